@@ -1,0 +1,349 @@
+//! Serial transport to the hand: the [`HandLink`] abstraction and its
+//! [`SerialLink`] implementation over the `serialport` crate (a real UART
+//! adapter or the simulator's pseudo-terminal, which opens the same way).
+//!
+//! A link tracks when it last decoded a valid reply, so the control loop can
+//! tell a healthy link ([`LinkState::Up`]), an open port that has stopped
+//! answering ([`LinkState::Silent`]) and a port that failed or was closed
+//! ([`LinkState::Disconnected`]); [`HandLink::reconnect`] reopens it.
+
+use std::collections::VecDeque;
+use std::fmt;
+use std::io::{ErrorKind, Read, Write};
+use std::time::{Duration, Instant};
+
+use serialport::{DataBits, FlowControl, Parity, SerialPort, StopBits};
+use thiserror::Error;
+use tracing::{debug, warn};
+
+use crate::protocol::{Command, DEFAULT_ADDRESS, DecoderStats, FrameDecoder, Reply};
+
+/// Default baud rate of the hand's UART.
+pub const DEFAULT_BAUD: u32 = 460_800;
+
+/// Errors from a [`HandLink`].
+#[derive(Debug, Error)]
+pub enum LinkError {
+    /// The port could not be opened.
+    #[error("cannot open serial port {path}: {source}")]
+    Open {
+        /// Port path.
+        path: String,
+        /// Underlying error.
+        #[source]
+        source: serialport::Error,
+    },
+    /// A read or write failed; the port has been closed.
+    #[error("serial I/O on {path} failed: {source}")]
+    Io {
+        /// Port path.
+        path: String,
+        /// Underlying error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The link has no open port (after an I/O error); call
+    /// [`HandLink::reconnect`].
+    #[error("serial port {0} is not open")]
+    NotConnected(String),
+}
+
+/// Health of a link.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum LinkState {
+    /// A valid reply arrived within the lost-link window.
+    Up,
+    /// The port is open but no valid reply arrived within the window.
+    Silent,
+    /// The port is closed (an I/O error, or never opened).
+    Disconnected,
+}
+
+impl fmt::Display for LinkState {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            LinkState::Up => "up",
+            LinkState::Silent => "silent",
+            LinkState::Disconnected => "disconnected",
+        })
+    }
+}
+
+/// Counters kept by a link.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct LinkStats {
+    /// Frames written.
+    pub frames_sent: u64,
+    /// Bytes written.
+    pub bytes_sent: u64,
+    /// Bytes read.
+    pub bytes_received: u64,
+    /// Valid replies decoded.
+    pub replies: u64,
+    /// Checksum-valid frames that were not a well-formed reply.
+    pub malformed_replies: u64,
+    /// Successful (re)opens of the port, the first one included.
+    pub opens: u64,
+    /// Failed open attempts.
+    pub failed_opens: u64,
+    /// I/O errors (each one closes the port).
+    pub io_errors: u64,
+    /// Frame decoder counters, accumulated over every connection.
+    pub decoder: DecoderStats,
+}
+
+/// A connection to a hand that sends commands and yields decoded replies.
+pub trait HandLink: Send {
+    /// Sends one command.
+    fn send(&mut self, command: &Command) -> Result<(), LinkError>;
+
+    /// Waits up to `timeout` for the next valid reply; `Ok(None)` when none
+    /// arrived in time. A zero timeout only drains what is already there.
+    fn recv(&mut self, timeout: Duration) -> Result<Option<Reply>, LinkError>;
+
+    /// Closes and reopens the connection.
+    fn reconnect(&mut self) -> Result<(), LinkError>;
+
+    /// Current health, judged at `now`.
+    fn state(&self, now: Instant) -> LinkState;
+
+    /// Counters so far.
+    fn stats(&self) -> LinkStats;
+
+    /// Human-readable name of the endpoint (the port path).
+    fn name(&self) -> String;
+}
+
+/// Settings of a [`SerialLink`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SerialConfig {
+    /// Port path (`/dev/ttyUSB0`, or the simulator's pty).
+    pub path: String,
+    /// Baud rate; 8N1 without flow control is always used.
+    pub baud: u32,
+    /// Slave address of the hand.
+    pub address: u8,
+    /// Longest single blocking read.
+    pub read_timeout: Duration,
+    /// The link counts as [`LinkState::Silent`] once no valid reply has
+    /// arrived for this long.
+    pub lost_after: Duration,
+}
+
+impl SerialConfig {
+    /// Defaults (460800 baud, address 0x50, 5 ms reads, 250 ms lost-link
+    /// window) for `path`.
+    pub fn new(path: impl Into<String>) -> Self {
+        SerialConfig {
+            path: path.into(),
+            baud: DEFAULT_BAUD,
+            address: DEFAULT_ADDRESS,
+            read_timeout: Duration::from_millis(5),
+            lost_after: Duration::from_millis(250),
+        }
+    }
+}
+
+/// A [`HandLink`] over a serial port.
+pub struct SerialLink {
+    config: SerialConfig,
+    port: Option<Box<dyn SerialPort>>,
+    decoder: FrameDecoder,
+    decoder_base: DecoderStats,
+    pending: VecDeque<Reply>,
+    frames: Vec<Vec<u8>>,
+    /// Reference for the lost-link window: last valid reply, or the open.
+    last_heard: Instant,
+    stats: LinkStats,
+    wire: Vec<u8>,
+}
+
+impl fmt::Debug for SerialLink {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("SerialLink")
+            .field("config", &self.config)
+            .field("open", &self.port.is_some())
+            .field("stats", &self.stats)
+            .finish()
+    }
+}
+
+fn add_stats(a: DecoderStats, b: DecoderStats) -> DecoderStats {
+    DecoderStats {
+        frames: a.frames + b.frames,
+        bad_checksum: a.bad_checksum + b.bad_checksum,
+        short_skipped: a.short_skipped + b.short_skipped,
+        bad_escape: a.bad_escape + b.bad_escape,
+        oversize: a.oversize + b.oversize,
+        garbage_bytes: a.garbage_bytes + b.garbage_bytes,
+    }
+}
+
+impl SerialLink {
+    /// Opens the port described by `config`.
+    pub fn open(config: SerialConfig) -> Result<Self, LinkError> {
+        let mut link = SerialLink {
+            config,
+            port: None,
+            decoder: FrameDecoder::new(),
+            decoder_base: DecoderStats::default(),
+            pending: VecDeque::new(),
+            frames: Vec::new(),
+            last_heard: Instant::now(),
+            stats: LinkStats::default(),
+            wire: Vec::with_capacity(64),
+        };
+        link.open_port()?;
+        Ok(link)
+    }
+
+    /// The settings this link was opened with.
+    pub fn config(&self) -> &SerialConfig {
+        &self.config
+    }
+
+    fn open_port(&mut self) -> Result<(), LinkError> {
+        self.close();
+        let result = serialport::new(&self.config.path, self.config.baud)
+            .data_bits(DataBits::Eight)
+            .parity(Parity::None)
+            .stop_bits(StopBits::One)
+            .flow_control(FlowControl::None)
+            .timeout(self.config.read_timeout)
+            .open();
+        match result {
+            Ok(port) => {
+                // Whatever was queued before belongs to a previous session.
+                let _ = port.clear(serialport::ClearBuffer::All);
+                debug!(path = %self.config.path, baud = self.config.baud, "serial port open");
+                self.port = Some(port);
+                self.last_heard = Instant::now();
+                self.stats.opens += 1;
+                Ok(())
+            }
+            Err(source) => {
+                self.stats.failed_opens += 1;
+                Err(LinkError::Open {
+                    path: self.config.path.clone(),
+                    source,
+                })
+            }
+        }
+    }
+
+    fn close(&mut self) {
+        self.port = None;
+        self.decoder_base = add_stats(self.decoder_base, self.decoder.stats());
+        self.decoder = FrameDecoder::new();
+        self.pending.clear();
+    }
+
+    fn io_error(&mut self, source: std::io::Error) -> LinkError {
+        warn!(path = %self.config.path, error = %source, "serial I/O error, closing port");
+        self.stats.io_errors += 1;
+        self.close();
+        LinkError::Io {
+            path: self.config.path.clone(),
+            source,
+        }
+    }
+
+    /// One read of at most `timeout`; decodes whatever arrived.
+    fn read_once(&mut self, timeout: Duration) -> Result<(), LinkError> {
+        let Some(port) = self.port.as_mut() else {
+            return Err(LinkError::NotConnected(self.config.path.clone()));
+        };
+        if let Err(e) = port.set_timeout(timeout) {
+            return Err(self.io_error(std::io::Error::other(e)));
+        }
+        let mut buf = [0u8; 512];
+        match port.read(&mut buf) {
+            Ok(0) => Ok(()),
+            Ok(n) => {
+                self.stats.bytes_received += n as u64;
+                self.frames.clear();
+                self.decoder.push(&buf[..n], &mut self.frames);
+                for raw in self.frames.drain(..) {
+                    match Reply::decode_raw(&raw) {
+                        Ok(reply) => {
+                            self.stats.replies += 1;
+                            self.last_heard = Instant::now();
+                            self.pending.push_back(reply);
+                        }
+                        Err(e) => {
+                            self.stats.malformed_replies += 1;
+                            debug!(error = %e, "dropping malformed reply");
+                        }
+                    }
+                }
+                Ok(())
+            }
+            Err(e) if matches!(e.kind(), ErrorKind::TimedOut | ErrorKind::WouldBlock) => Ok(()),
+            Err(e) if e.kind() == ErrorKind::Interrupted => Ok(()),
+            Err(e) => Err(self.io_error(e)),
+        }
+    }
+}
+
+impl HandLink for SerialLink {
+    fn send(&mut self, command: &Command) -> Result<(), LinkError> {
+        self.wire.clear();
+        crate::protocol::stuff_into(&command.encode_raw(self.config.address), &mut self.wire);
+        let Some(port) = self.port.as_mut() else {
+            return Err(LinkError::NotConnected(self.config.path.clone()));
+        };
+        let result = port.write_all(&self.wire).and_then(|()| port.flush());
+        match result {
+            Ok(()) => {
+                self.stats.frames_sent += 1;
+                self.stats.bytes_sent += self.wire.len() as u64;
+                Ok(())
+            }
+            Err(e) => Err(self.io_error(e)),
+        }
+    }
+
+    fn recv(&mut self, timeout: Duration) -> Result<Option<Reply>, LinkError> {
+        if let Some(r) = self.pending.pop_front() {
+            return Ok(Some(r));
+        }
+        let deadline = Instant::now() + timeout;
+        loop {
+            let now = Instant::now();
+            let remaining = deadline.saturating_duration_since(now);
+            // A zero timeout still polls once (serialport treats 0 as "now").
+            self.read_once(remaining.min(self.config.read_timeout))?;
+            if let Some(r) = self.pending.pop_front() {
+                return Ok(Some(r));
+            }
+            if Instant::now() >= deadline {
+                return Ok(None);
+            }
+        }
+    }
+
+    fn reconnect(&mut self) -> Result<(), LinkError> {
+        self.open_port()
+    }
+
+    fn state(&self, now: Instant) -> LinkState {
+        if self.port.is_none() {
+            LinkState::Disconnected
+        } else if now.saturating_duration_since(self.last_heard) <= self.config.lost_after {
+            LinkState::Up
+        } else {
+            LinkState::Silent
+        }
+    }
+
+    fn stats(&self) -> LinkStats {
+        LinkStats {
+            decoder: add_stats(self.decoder_base, self.decoder.stats()),
+            ..self.stats
+        }
+    }
+
+    fn name(&self) -> String {
+        self.config.path.clone()
+    }
+}
