@@ -1,0 +1,410 @@
+//! The CPU decoder: MODEL.md's forward pass composed from [`crate::ops`],
+//! with weights packed once and every buffer allocated once per model.
+
+use std::time::Instant;
+
+use autograsp_loaders::{LayerNormParams, ModelConfig, ModelWeights, Normalization};
+
+use crate::error::EngineError;
+use crate::ops::conv2d::{Conv2dWeights, conv2d};
+use crate::ops::flip::{conditional_flip, flip};
+use crate::ops::head::{action_head, unnormalize_actions};
+use crate::ops::image_norm::normalize_imagenet;
+use crate::ops::layer_norm::{NormParams, layer_norm, two_norm};
+use crate::ops::linear::LinearWeights;
+use crate::ops::mamba::{MambaScratch, MambaWeights, mamba_residual};
+use crate::ops::maxpool::maxpool_3x3_s2;
+use crate::ops::scan_order::central_aware_scan;
+use crate::ops::tokens::{TokenWeights, assemble_tokens, gather_scan, normalize_proprio};
+use crate::policy::{Actions, Policy, PolicyInput, StepTiming};
+use crate::trace::Trace;
+
+/// LayerNorm parameters owned by the CPU model.
+#[derive(Debug, Clone)]
+struct Norm {
+    gamma: Vec<f32>,
+    beta: Vec<f32>,
+}
+
+impl Norm {
+    fn new(p: &LayerNormParams) -> Self {
+        Self {
+            gamma: p.weight.data.clone(),
+            beta: p.bias.data.clone(),
+        }
+    }
+
+    fn params(&self) -> NormParams<'_> {
+        NormParams {
+            gamma: &self.gamma,
+            beta: &self.beta,
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Block {
+    conv1: Conv2dWeights,
+    conv2: Conv2dWeights,
+    downsample: Option<Conv2dWeights>,
+}
+
+#[derive(Debug, Clone)]
+struct DecoderLayer {
+    norm_feat: Norm,
+    norm_act: Norm,
+    mixer: MambaWeights,
+}
+
+/// Every activation buffer of one step, allocated at construction.
+#[derive(Debug, Default)]
+struct Buffers {
+    image: Vec<f32>,
+    x: Vec<f32>,
+    t0: Vec<f32>,
+    t1: Vec<f32>,
+    t2: Vec<f32>,
+    cols: Vec<f32>,
+    gathered: Vec<f32>,
+    hn: Vec<f32>,
+    seq: Vec<f32>,
+    normed: Vec<f32>,
+    mamba: MambaScratch,
+    a_norm: Vec<f32>,
+    actions: Vec<f32>,
+}
+
+/// The decoder on the CPU: the reference the GPU path is checked against and
+/// the fallback where no GPU exists. Matmuls and convolutions use the `gemm`
+/// crate on every rayon thread.
+pub struct CpuDecoder {
+    cfg: ModelConfig,
+    stem: Conv2dWeights,
+    blocks: Vec<Block>,
+    latent_proj: LinearWeights,
+    proprio_proj: LinearWeights,
+    image_proj: LinearWeights,
+    pos_embed: Vec<f32>,
+    action_queries: Vec<f32>,
+    encoder: Vec<(Norm, MambaWeights)>,
+    decoder: Vec<DecoderLayer>,
+    head_norm: Norm,
+    action_head: LinearWeights,
+    norm: Normalization,
+    scan_order: Vec<(usize, usize)>,
+    buf: Buffers,
+    timing: StepTiming,
+}
+
+impl CpuDecoder {
+    /// Pack `weights` for the CPU and allocate every buffer.
+    pub fn new(weights: &ModelWeights) -> Self {
+        let cfg = weights.config.clone();
+        let bb = &weights.backbone;
+        let blocks: Vec<Block> = bb
+            .blocks
+            .iter()
+            .map(|b| Block {
+                conv1: Conv2dWeights::from_conv_bn(&b.conv1),
+                conv2: Conv2dWeights::from_conv_bn(&b.conv2),
+                downsample: b.downsample.as_ref().map(Conv2dWeights::from_conv_bn),
+            })
+            .collect();
+        let stem = Conv2dWeights::from_conv_bn(&bb.conv1);
+        let encoder: Vec<(Norm, MambaWeights)> = weights
+            .encoder
+            .iter()
+            .map(|b| (Norm::new(&b.norm), MambaWeights::from_params(&b.mixer)))
+            .collect();
+        let decoder: Vec<DecoderLayer> = weights
+            .decoder
+            .iter()
+            .map(|b| DecoderLayer {
+                norm_feat: Norm::new(&b.norm_feat),
+                norm_act: Norm::new(&b.norm_act),
+                mixer: MambaWeights::from_params(&b.mixer),
+            })
+            .collect();
+
+        let (h, w) = (cfg.image_height, cfg.image_width);
+        let (sh, sw) = (stem.out_size(h), stem.out_size(w));
+        let max_act = sh * sw * stem.cout;
+        let max_cols = backbone_max_cols(&stem, &blocks, h, w);
+        let d = cfg.d_model;
+        let mixer = encoder
+            .first()
+            .map(|(_, m)| m)
+            .or(decoder.first().map(|l| &l.mixer))
+            .expect("at least one Mamba block");
+        let buf = Buffers {
+            image: vec![0.0; h * w * 3],
+            x: vec![0.0; max_act],
+            t0: vec![0.0; max_act],
+            t1: vec![0.0; max_act],
+            t2: vec![0.0; max_act],
+            cols: Vec::with_capacity(max_cols),
+            gathered: vec![0.0; cfg.image_tokens() * autograsp_loaders::layout::FEATURE_CHANNELS],
+            hn: vec![0.0; cfg.history * cfg.proprio_width()],
+            seq: vec![0.0; cfg.l2() * d],
+            normed: vec![0.0; cfg.l2() * d],
+            mamba: MambaScratch::new(mixer, cfg.l2()),
+            a_norm: vec![0.0; cfg.chunk * cfg.joints],
+            actions: vec![0.0; cfg.chunk * cfg.joints],
+        };
+        Self {
+            stem,
+            blocks,
+            latent_proj: LinearWeights::from_params(&weights.latent_proj),
+            proprio_proj: LinearWeights::from_params(&weights.proprio_proj),
+            image_proj: LinearWeights::from_params(&weights.image_proj),
+            pos_embed: weights.pos_embed.data.clone(),
+            action_queries: weights.action_queries.data.clone(),
+            encoder,
+            decoder,
+            head_norm: Norm::new(&weights.head_norm),
+            action_head: LinearWeights::from_params(&weights.action_head),
+            norm: weights.norm.clone(),
+            scan_order: central_aware_scan(cfg.feat_h(), cfg.feat_w()),
+            buf,
+            timing: StepTiming::default(),
+            cfg,
+        }
+    }
+
+    /// The forward pass; with `trace`, every stage is copied out as well.
+    fn forward(
+        &mut self,
+        input: &PolicyInput<'_>,
+        mut trace: Option<&mut Trace>,
+    ) -> Result<(), EngineError> {
+        input.validate(&self.cfg)?;
+        let t0 = Instant::now();
+        let (hf, wf) = self.backbone(input.frame);
+        let c = autograsp_loaders::layout::FEATURE_CHANNELS;
+        if let Some(tr) = trace.as_deref_mut() {
+            tr.push(
+                "features",
+                vec![hf, wf, c],
+                self.buf.x[..hf * wf * c].to_vec(),
+            );
+        }
+        let t1 = Instant::now();
+        self.tokens(input, hf, wf);
+        let (l1, d) = (self.cfg.l1(), self.cfg.d_model);
+        if let Some(tr) = trace.as_deref_mut() {
+            tr.push("tokens", vec![l1, d], self.buf.seq[..l1 * d].to_vec());
+        }
+        self.encode();
+        if let Some(tr) = trace.as_deref_mut() {
+            tr.push("encoded", vec![l1, d], self.buf.seq[..l1 * d].to_vec());
+        }
+        let t2 = Instant::now();
+        self.decode();
+        let (l2, k, j) = (self.cfg.l2(), self.cfg.chunk, self.cfg.joints);
+        if let Some(tr) = trace.as_deref_mut() {
+            tr.push(
+                "action_tokens",
+                vec![k, d],
+                self.buf.seq[l1 * d..l2 * d].to_vec(),
+            );
+        }
+        self.head();
+        if let Some(tr) = trace {
+            tr.push("actions_norm", vec![k, j], self.buf.a_norm.clone());
+            tr.push("actions", vec![k, j], self.buf.actions.clone());
+        }
+        let t3 = Instant::now();
+        self.timing = StepTiming {
+            backbone: (t1 - t0).as_secs_f64(),
+            encoder: (t2 - t1).as_secs_f64(),
+            decoder: (t3 - t2).as_secs_f64(),
+        };
+        Ok(())
+    }
+
+    /// Steps 1–2: normalise the frame and run ResNet-18; the features end up
+    /// in `buf.x` as `Hf×Wf×512`. Returns `(Hf, Wf)`.
+    fn backbone(&mut self, frame: &[u8]) -> (usize, usize) {
+        let b = &mut self.buf;
+        let (mut h, mut w) = (self.cfg.image_height, self.cfg.image_width);
+        normalize_imagenet(frame, &mut b.image);
+        let (sh, sw) = conv2d(
+            &b.image,
+            h,
+            w,
+            &self.stem,
+            None,
+            true,
+            &mut b.cols,
+            &mut b.t0,
+        );
+        let mut c = self.stem.cout;
+        (h, w) = maxpool_3x3_s2(&b.t0[..sh * sw * c], sh, sw, c, &mut b.x);
+        for blk in &self.blocks {
+            let x = &b.x[..h * w * c];
+            let (oh, ow) = conv2d(x, h, w, &blk.conv1, None, true, &mut b.cols, &mut b.t0);
+            let co = blk.conv1.cout;
+            let residual: &[f32] = match &blk.downsample {
+                Some(ds) => {
+                    conv2d(x, h, w, ds, None, false, &mut b.cols, &mut b.t1);
+                    &b.t1[..oh * ow * co]
+                }
+                None => x,
+            };
+            conv2d(
+                &b.t0[..oh * ow * co],
+                oh,
+                ow,
+                &blk.conv2,
+                Some(residual),
+                true,
+                &mut b.cols,
+                &mut b.t2,
+            );
+            std::mem::swap(&mut b.x, &mut b.t2);
+            (h, w, c) = (oh, ow, co);
+        }
+        (h, w)
+    }
+
+    /// Steps 3–4: scan order, projections and `pos_embed` into `buf.seq`.
+    fn tokens(&mut self, input: &PolicyInput<'_>, hf: usize, wf: usize) {
+        let b = &mut self.buf;
+        let c = autograsp_loaders::layout::FEATURE_CHANNELS;
+        gather_scan(
+            &b.x[..hf * wf * c],
+            wf,
+            c,
+            &self.scan_order,
+            &mut b.gathered,
+        );
+        normalize_proprio(
+            input.proprio,
+            &self.norm.proprio_mean,
+            &self.norm.proprio_std,
+            &mut b.hn,
+        );
+        let weights = TokenWeights {
+            latent_proj: &self.latent_proj,
+            proprio_proj: &self.proprio_proj,
+            image_proj: &self.image_proj,
+            pos_embed: &self.pos_embed,
+        };
+        let l1 = self.cfg.l1();
+        assemble_tokens(
+            &weights,
+            input.latent,
+            &b.hn,
+            self.cfg.history,
+            &b.gathered,
+            &mut b.seq[..l1 * self.cfg.d_model],
+        );
+    }
+
+    /// Step 5: N1 bidirectional blocks, `x = flip(x + Mamba(LN(x)))`.
+    fn encode(&mut self) {
+        let (l1, d, eps) = (self.cfg.l1(), self.cfg.d_model, self.cfg.layer_norm_eps);
+        let b = &mut self.buf;
+        for (norm, mixer) in &self.encoder {
+            layer_norm(&b.seq, l1, &norm.gamma, &norm.beta, eps, &mut b.normed);
+            mamba_residual(mixer, &b.normed, l1, &mut b.mamba, &mut b.seq);
+            flip(&mut b.seq[..l1 * d], l1, d);
+        }
+    }
+
+    /// Step 6: append the action queries, then N2 prefix-bidirectional
+    /// blocks, `x = cond_flip(x + Mamba(two_norm(x)))`.
+    fn decode(&mut self) {
+        let (l1, l2, d, eps) = (
+            self.cfg.l1(),
+            self.cfg.l2(),
+            self.cfg.d_model,
+            self.cfg.layer_norm_eps,
+        );
+        let b = &mut self.buf;
+        b.seq[l1 * d..l2 * d].copy_from_slice(&self.action_queries);
+        for layer in &self.decoder {
+            two_norm(
+                &b.seq,
+                l2,
+                l1,
+                layer.norm_feat.params(),
+                layer.norm_act.params(),
+                eps,
+                &mut b.normed,
+            );
+            mamba_residual(&layer.mixer, &b.normed, l2, &mut b.mamba, &mut b.seq);
+            conditional_flip(&mut b.seq, l1, d);
+        }
+    }
+
+    /// Step 7: head and un-normalisation into `buf.actions`.
+    fn head(&mut self) {
+        let (l1, l2, d, k) = (
+            self.cfg.l1(),
+            self.cfg.l2(),
+            self.cfg.d_model,
+            self.cfg.chunk,
+        );
+        let b = &mut self.buf;
+        action_head(
+            &b.seq[l1 * d..l2 * d],
+            k,
+            self.head_norm.params(),
+            self.cfg.layer_norm_eps,
+            &self.action_head,
+            &mut b.normed,
+            &mut b.a_norm,
+        );
+        unnormalize_actions(
+            &b.a_norm,
+            &self.norm.action_mean,
+            &self.norm.action_std,
+            &mut b.actions,
+        );
+    }
+}
+
+/// The largest im2col matrix any backbone convolution needs.
+fn backbone_max_cols(stem: &Conv2dWeights, blocks: &[Block], h: usize, w: usize) -> usize {
+    let cols = |c: &Conv2dWeights, h: usize, w: usize| {
+        c.out_size(h) * c.out_size(w) * c.kernel * c.kernel * c.cin
+    };
+    let mut most = cols(stem, h, w);
+    let (mut h, mut w) = (stem.out_size(h).div_ceil(2), stem.out_size(w).div_ceil(2));
+    for blk in blocks {
+        most = most.max(cols(&blk.conv1, h, w));
+        (h, w) = (blk.conv1.out_size(h), blk.conv1.out_size(w));
+        most = most.max(cols(&blk.conv2, h, w));
+    }
+    most
+}
+
+impl Policy for CpuDecoder {
+    fn config(&self) -> &ModelConfig {
+        &self.cfg
+    }
+
+    fn device(&self) -> String {
+        format!("cpu ({} threads)", rayon::current_num_threads())
+    }
+
+    fn infer(&mut self, input: &PolicyInput<'_>) -> Result<Actions, EngineError> {
+        self.forward(input, None)?;
+        Ok(Actions {
+            chunk: self.cfg.chunk,
+            joints: self.cfg.joints,
+            values: self.buf.actions.clone(),
+        })
+    }
+
+    fn infer_traced(&mut self, input: &PolicyInput<'_>) -> Result<Trace, EngineError> {
+        let mut trace = Trace::default();
+        self.forward(input, Some(&mut trace))?;
+        Ok(trace)
+    }
+
+    fn last_timing(&self) -> Option<StepTiming> {
+        Some(self.timing)
+    }
+}

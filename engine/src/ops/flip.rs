@@ -1,0 +1,24 @@
+//! Sequence flips: the encoder's full flip and the decoder's conditional
+//! flip of the first L1 tokens.
+
+/// Reverse the order of the `rows` tokens (each `d` wide) of `x` in place.
+pub fn flip(x: &mut [f32], rows: usize, d: usize) {
+    let (mut i, mut j) = (0, rows);
+    while i + 1 < j {
+        j -= 1;
+        let (a, b) = x.split_at_mut(j * d);
+        a[i * d..(i + 1) * d].swap_with_slice(&mut b[..d]);
+        i += 1;
+    }
+}
+
+/// Reverse the first `l1` tokens only; the rest keep their place.
+pub fn conditional_flip(x: &mut [f32], l1: usize, d: usize) {
+    flip(&mut x[..l1 * d], l1, d);
+}
+
+/// Where token `i` of a flipped sequence of `rows` came from (the index map
+/// kernels use instead of copying).
+pub fn flipped_index(i: usize, rows: usize) -> usize {
+    rows - 1 - i
+}

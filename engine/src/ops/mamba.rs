@@ -1,0 +1,138 @@
+//! The Mamba layer (inference), composed from the ops above exactly as
+//! MODEL.md's listing:
+//!
+//! ```text
+//! [xi, g] = split(x @ in_proj.weightᵀ, d_inner)
+//! u       = silu(causal_conv1d(xi))
+//! [dr, B, C] = split(u @ x_proj.weightᵀ, [R, N, N])
+//! Δ       = softplus(dr @ dt_proj.weightᵀ + dt_proj.bias)
+//! y       = selective_scan(u, Δ, A = -exp(A_log), B, C, D)
+//! out     = (y * silu(g)) @ out_proj.weightᵀ
+//! ```
+
+use autograsp_loaders::MambaParams;
+
+use super::activation::softplus;
+use super::conv1d::causal_conv1d_silu;
+use super::gate::gate_silu;
+use super::gemm::matmul_lda;
+use super::linear::{LinearWeights, linear, linear_accumulate};
+use super::selective_scan::{ScanInputs, selective_scan};
+
+/// One Mamba layer packed for the CPU.
+#[derive(Debug, Clone)]
+pub struct MambaWeights {
+    /// d.
+    pub d_model: usize,
+    /// d_inner.
+    pub d_inner: usize,
+    /// N.
+    pub d_state: usize,
+    /// R.
+    pub dt_rank: usize,
+    /// `in_proj`, `[d → 2·d_inner]`.
+    pub in_proj: LinearWeights,
+    /// Conv weight `[d_inner, K]`.
+    pub conv_weight: Vec<f32>,
+    /// Conv bias `[d_inner]`.
+    pub conv_bias: Vec<f32>,
+    /// `x_proj`, `[d_inner → R+2N]`.
+    pub x_proj: LinearWeights,
+    /// `dt_proj`, `[R → d_inner]` with bias.
+    pub dt_proj: LinearWeights,
+    /// `A = -exp(A_log)`, `[d_inner, N]`.
+    pub a: Vec<f32>,
+    /// `[d_inner]`.
+    pub d: Vec<f32>,
+    /// `out_proj`, `[d_inner → d]`.
+    pub out_proj: LinearWeights,
+}
+
+impl MambaWeights {
+    /// Pack a loaded mixer.
+    pub fn from_params(p: &MambaParams) -> Self {
+        let d_inner = p.d.len();
+        Self {
+            d_model: p.in_proj.in_features(),
+            d_inner,
+            d_state: p.a_log.shape[1],
+            dt_rank: p.dt_proj.in_features(),
+            in_proj: LinearWeights::from_params(&p.in_proj),
+            conv_weight: p.conv1d_weight.data.clone(),
+            conv_bias: p.conv1d_bias.data.clone(),
+            x_proj: LinearWeights::from_params(&p.x_proj),
+            dt_proj: LinearWeights::from_params(&p.dt_proj),
+            a: p.a_log.data.iter().map(|v| -v.exp()).collect(),
+            d: p.d.data.clone(),
+            out_proj: LinearWeights::from_params(&p.out_proj),
+        }
+    }
+}
+
+/// Intermediate buffers of one Mamba layer, sized once for the longest
+/// sequence and reused by every layer and step.
+#[derive(Debug, Default)]
+pub struct MambaScratch {
+    xz: Vec<f32>,
+    u: Vec<f32>,
+    x_dbl: Vec<f32>,
+    delta: Vec<f32>,
+    y: Vec<f32>,
+    scan: Vec<f32>,
+}
+
+impl MambaScratch {
+    /// Buffers for sequences up to `max_len` tokens of layers shaped like `w`.
+    pub fn new(w: &MambaWeights, max_len: usize) -> Self {
+        let di = w.d_inner;
+        Self {
+            xz: vec![0.0; max_len * 2 * di],
+            u: vec![0.0; max_len * di],
+            x_dbl: vec![0.0; max_len * (w.dt_rank + 2 * w.d_state)],
+            delta: vec![0.0; max_len * di],
+            y: vec![0.0; max_len * di],
+            scan: vec![0.0; max_len * di],
+        }
+    }
+}
+
+/// `residual += Mamba(x)` for `len` tokens of `x` (`len×d`): the block's
+/// residual add is fused into `out_proj`'s GEMM.
+pub fn mamba_residual(
+    w: &MambaWeights,
+    x: &[f32],
+    len: usize,
+    s: &mut MambaScratch,
+    residual: &mut [f32],
+) {
+    let (di, n, r) = (w.d_inner, w.d_state, w.dt_rank);
+    let dbl_w = r + 2 * n;
+    let xz = &mut s.xz[..len * 2 * di];
+    linear(x, len, &w.in_proj, xz);
+    let u = &mut s.u[..len * di];
+    causal_conv1d_silu(xz, 2 * di, len, &w.conv_weight, &w.conv_bias, u);
+    let x_dbl = &mut s.x_dbl[..len * dbl_w];
+    linear(u, len, &w.x_proj, x_dbl);
+    let delta = &mut s.delta[..len * di];
+    for row in delta.chunks_exact_mut(di) {
+        row.copy_from_slice(w.dt_proj.bias.as_deref().expect("dt_proj has a bias"));
+    }
+    matmul_lda(len, di, r, x_dbl, dbl_w, &w.dt_proj.weight_t, delta, true);
+    delta.iter_mut().for_each(|v| *v = softplus(*v));
+    let y = &mut s.y[..len * di];
+    let inputs = ScanInputs {
+        len,
+        channels: di,
+        n,
+        u,
+        delta,
+        a: &w.a,
+        b: &x_dbl[r..],
+        c: &x_dbl[r + n..],
+        bc_stride: dbl_w,
+        d: &w.d,
+    };
+    selective_scan(&inputs, &mut s.scan, y);
+    gate_silu(y, di, &xz[di..], 2 * di);
+    linear_accumulate(y, len, &w.out_proj, residual);
+}

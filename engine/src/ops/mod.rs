@@ -1,0 +1,21 @@
+//! The CPU reference of every op of the decoder, one file per op. Each has a
+//! WGSL twin of the same name in `kernels/`.
+//!
+//! Layouts: token sequences are row-major `[tokens, channels]`; images and
+//! feature maps are row-major HWC `[rows, cols, channels]`.
+
+pub mod activation;
+pub mod conv1d;
+pub mod conv2d;
+pub mod flip;
+pub mod gate;
+pub mod gemm;
+pub mod head;
+pub mod image_norm;
+pub mod layer_norm;
+pub mod linear;
+pub mod mamba;
+pub mod maxpool;
+pub mod scan_order;
+pub mod selective_scan;
+pub mod tokens;

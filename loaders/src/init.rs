@@ -1,0 +1,192 @@
+//! Random-weight checkpoints in the contract's layout, for users and
+//! benchmarks without a trained model. Scales follow the usual
+//! initialisations (Kaiming for convolutions, PyTorch's uniform default for
+//! linears, S4D-real `A_log`, inverse-softplus `dt_proj.bias`) and BatchNorm
+//! statistics that keep activations in a realistic, finite range.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use half::{bf16, f16};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, Normal};
+use safetensors::tensor::TensorView;
+
+use crate::checkpoint::DType;
+use crate::config::ModelConfig;
+use crate::error::LoadError;
+use crate::layout::{self, TensorSpec};
+
+/// One named tensor of a checkpoint being written, values in F32.
+#[derive(Debug, Clone)]
+pub struct NamedTensor {
+    /// The safetensors key.
+    pub name: String,
+    /// The shape.
+    pub shape: Vec<usize>,
+    /// Row-major values.
+    pub data: Vec<f32>,
+}
+
+/// Random values for every tensor of the contract, deterministic in `seed`.
+pub fn random_tensors(cfg: &ModelConfig, seed: u64) -> Vec<NamedTensor> {
+    let mut rng = StdRng::seed_from_u64(seed);
+    layout::expected_tensors(cfg)
+        .into_iter()
+        .map(|TensorSpec { name, shape }| {
+            let data = random_values(&name, &shape, cfg, &mut rng);
+            NamedTensor { name, shape, data }
+        })
+        .collect()
+}
+
+fn uniform(rng: &mut StdRng, n: usize, bound: f32) -> Vec<f32> {
+    (0..n).map(|_| rng.random_range(-bound..=bound)).collect()
+}
+
+fn normal(rng: &mut StdRng, n: usize, mean: f32, std: f32) -> Vec<f32> {
+    let dist = Normal::new(mean, std).expect("finite std");
+    (0..n).map(|_| dist.sample(rng)).collect()
+}
+
+fn random_values(name: &str, shape: &[usize], cfg: &ModelConfig, rng: &mut StdRng) -> Vec<f32> {
+    let n: usize = shape.iter().product();
+    let leaf = name.rsplit('.').next().unwrap_or(name);
+    let fan_in = shape
+        .get(1..)
+        .map(|s| s.iter().product::<usize>())
+        .unwrap_or(1)
+        .max(1);
+    if name.starts_with("backbone.") {
+        let second_bn = name.contains(".bn2.");
+        return match leaf {
+            "weight" if shape.len() == 4 => normal(rng, n, 0.0, (2.0 / fan_in as f32).sqrt()),
+            // Smaller gains on the residual branch keep the stack's variance bounded.
+            "weight" => (0..n)
+                .map(|_| rng.random_range(if second_bn { 0.2..0.5 } else { 0.5..1.0 }))
+                .collect(),
+            "bias" => normal(rng, n, 0.0, 0.1),
+            "running_mean" => normal(rng, n, 0.0, 0.2),
+            "running_var" => (0..n).map(|_| rng.random_range(0.5..2.0)).collect(),
+            _ => normal(rng, n, 0.0, 0.1),
+        };
+    }
+    let (di, ns) = (cfg.d_inner(), cfg.d_state);
+    match (name, leaf) {
+        ("pos_embed", _) => normal(rng, n, 0.0, 0.02),
+        ("action_queries", _) => normal(rng, n, 0.0, 1.0),
+        ("norm.proprio_mean", _) => (0..n)
+            .map(|i| if i < cfg.joints { 30.0 } else { 200.0 })
+            .collect(),
+        ("norm.proprio_std", _) => (0..n)
+            .map(|i| if i < cfg.joints { 20.0 } else { 150.0 })
+            .collect(),
+        ("norm.action_mean", _) => (0..n).map(|i| if i == 5 { -30.0 } else { 30.0 }).collect(),
+        ("norm.action_std", _) => vec![20.0; n],
+        (_, "A_log") => (0..di)
+            .flat_map(|_| (1..=ns).map(|s| (s as f32).ln()))
+            .collect(),
+        (_, "D") => vec![1.0; n],
+        (_, "bias") if name.ends_with("dt_proj.bias") => (0..n)
+            .map(|_| {
+                // dt log-uniform in [1e-3, 1e-1]; bias = softplus⁻¹(dt).
+                let dt = (rng.random_range(1e-3f32.ln()..1e-1f32.ln())).exp();
+                dt + (-(-dt).exp_m1()).ln()
+            })
+            .collect(),
+        (_, "weight") if name.contains("norm") => normal(rng, n, 1.0, 0.05),
+        (_, "bias") if name.contains("norm") => normal(rng, n, 0.0, 0.02),
+        (_, "weight") if name.ends_with("dt_proj.weight") => {
+            uniform(rng, n, (cfg.dt_rank as f32).powf(-0.5))
+        }
+        _ => uniform(rng, n, 1.0 / (fan_in as f32).sqrt()),
+    }
+}
+
+fn encode(dtype: DType, data: &[f32]) -> Vec<u8> {
+    match dtype {
+        DType::F32 => data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        DType::F16 => data
+            .iter()
+            .flat_map(|v| f16::from_f32(*v).to_le_bytes())
+            .collect(),
+        DType::BF16 => data
+            .iter()
+            .flat_map(|v| bf16::from_f32(*v).to_le_bytes())
+            .collect(),
+    }
+}
+
+/// Write `tensors` as a checkpoint for `cfg`, storing weights as `dtype`
+/// (the `norm.*` statistics always as F32, as the contract says).
+pub fn write_checkpoint(
+    path: impl AsRef<Path>,
+    cfg: &ModelConfig,
+    tensors: &[NamedTensor],
+    dtype: DType,
+) -> Result<(), LoadError> {
+    let path = path.as_ref();
+    let bytes = serialize_checkpoint(path, cfg, tensors, dtype)?;
+    std::fs::write(path, bytes).map_err(|e| LoadError::Write {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })
+}
+
+/// The safetensors bytes of a checkpoint (see [`write_checkpoint`]); `path`
+/// names it in errors.
+pub fn serialize_checkpoint(
+    path: &Path,
+    cfg: &ModelConfig,
+    tensors: &[NamedTensor],
+    dtype: DType,
+) -> Result<Vec<u8>, LoadError> {
+    let encoded: Vec<(String, DType, Vec<usize>, Vec<u8>)> = tensors
+        .iter()
+        .map(|t| {
+            let dt = if t.name.starts_with("norm.") {
+                DType::F32
+            } else {
+                dtype
+            };
+            (t.name.clone(), dt, t.shape.clone(), encode(dt, &t.data))
+        })
+        .collect();
+    let write_err = |reason: String| LoadError::Write {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let views = encoded
+        .iter()
+        .map(|(name, dt, shape, bytes)| {
+            TensorView::new(dt.to_safetensors(), shape.clone(), bytes)
+                .map(|v| (name.clone(), v))
+                .map_err(|e| write_err(format!("tensor `{name}`: {e}")))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let meta: HashMap<String, String> = cfg.to_metadata();
+    safetensors::serialize(views, Some(meta)).map_err(|e| write_err(e.to_string()))
+}
+
+/// A validated random-weight model for `cfg` built in memory, with weights
+/// rounded through `dtype` exactly as a checkpoint written by `init` would be.
+pub fn random_weights(
+    cfg: &ModelConfig,
+    seed: u64,
+    dtype: DType,
+) -> Result<crate::ModelWeights, LoadError> {
+    let name = Path::new("<random weights>");
+    let bytes = serialize_checkpoint(name, cfg, &random_tensors(cfg, seed), dtype)?;
+    crate::ModelWeights::from_checkpoint(&crate::Checkpoint::from_bytes(name, bytes)?)
+}
+
+/// Write a random-weight checkpoint for `cfg` (see [`random_tensors`]).
+pub fn write_random_checkpoint(
+    path: impl AsRef<Path>,
+    cfg: &ModelConfig,
+    seed: u64,
+    dtype: DType,
+) -> Result<(), LoadError> {
+    write_checkpoint(path, cfg, &random_tensors(cfg, seed), dtype)
+}

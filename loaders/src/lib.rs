@@ -1,0 +1,23 @@
+//! Loaders for autograsp: the VTM-VAE decoder checkpoint (safetensors, see
+//! `shared/spec/MODEL.md`), camera frames and proprioception histories.
+//!
+//! Everything here validates strictly and reports a [`LoadError`] that names
+//! the file, the key and the expected and actual value.
+
+pub mod checkpoint;
+pub mod config;
+pub mod csv;
+pub mod error;
+pub mod frame;
+pub mod init;
+pub mod layout;
+pub mod weights;
+
+pub use checkpoint::{Checkpoint, DType};
+pub use config::ModelConfig;
+pub use error::LoadError;
+pub use frame::RgbFrame;
+pub use weights::{
+    BasicBlock, ConvBn, DecoderBlock, EncoderBlock, LayerNormParams, Linear, MambaParams,
+    ModelWeights, Normalization, Param, ResNet18,
+};

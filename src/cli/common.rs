@@ -1,0 +1,101 @@
+//! Arguments and helpers shared by several subcommands.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use autograsp_engine::DeviceChoice;
+use autograsp_loaders::{DType, ModelConfig, ModelWeights};
+use clap::ValueEnum;
+
+/// `--device`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum DeviceArg {
+    /// The CPU reference path (all cores).
+    Cpu,
+    /// The best GPU adapter (AUTOGRASP_ADAPTER=<substring> picks one by name).
+    Gpu,
+    /// A GPU when one is usable, otherwise the CPU.
+    Auto,
+}
+
+impl From<DeviceArg> for DeviceChoice {
+    fn from(d: DeviceArg) -> Self {
+        match d {
+            DeviceArg::Cpu => DeviceChoice::Cpu,
+            DeviceArg::Gpu => DeviceChoice::Gpu,
+            DeviceArg::Auto => DeviceChoice::Auto,
+        }
+    }
+}
+
+/// `--config`: a built-in model shape.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ConfigArg {
+    /// The paper's model: 240×320 frames, d = 512, 4 + 6 Mamba blocks, p = 30, k = 20.
+    Paper,
+    /// The `tiny` fixture's shape: 64×80 frames, d = 32, 2 + 2 blocks.
+    Tiny,
+}
+
+impl ConfigArg {
+    /// The configuration, with `d_model` overridden when given.
+    pub fn config(self, d_model: Option<usize>) -> ModelConfig {
+        let cfg = match self {
+            ConfigArg::Paper => ModelConfig::paper(),
+            ConfigArg::Tiny => ModelConfig::tiny(),
+        };
+        match d_model {
+            Some(d) => cfg.with_d_model(d),
+            None => cfg,
+        }
+    }
+}
+
+/// `--dtype` for written weights.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum DTypeArg {
+    /// 32-bit floats.
+    F32,
+    /// 16-bit IEEE halves (normalisation statistics stay F32).
+    F16,
+}
+
+impl From<DTypeArg> for DType {
+    fn from(d: DTypeArg) -> Self {
+        match d {
+            DTypeArg::F32 => DType::F32,
+            DTypeArg::F16 => DType::F16,
+        }
+    }
+}
+
+/// Weights from `--checkpoint`, or a random-weight model of `--config`.
+pub fn model_weights(
+    checkpoint: Option<&PathBuf>,
+    config: ConfigArg,
+    seed: u64,
+) -> anyhow::Result<ModelWeights> {
+    match checkpoint {
+        Some(path) => Ok(ModelWeights::load(path)?),
+        None => {
+            let cfg = config.config(None);
+            tracing::info!(
+                "building a random-weight {:?} model (d = {}, {}×{} frames)",
+                config,
+                cfg.d_model,
+                cfg.image_width,
+                cfg.image_height
+            );
+            autograsp_loaders::init::random_weights(&cfg, seed, DType::F32)
+                .context("random-weight model")
+        }
+    }
+}
+
+/// `a b c` with two decimals, for printing action rows.
+pub fn format_row(row: &[f32]) -> String {
+    row.iter()
+        .map(|v| format!("{v:8.2}"))
+        .collect::<Vec<_>>()
+        .join(" ")
+}

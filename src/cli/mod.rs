@@ -1,0 +1,44 @@
+//! The command-line interface: one module per subcommand.
+
+mod bench;
+mod common;
+mod demo;
+mod infer;
+mod init;
+mod inspect;
+
+use clap::{Parser, Subcommand};
+
+/// autograsp: biosignal-free prosthetic hand control. Runs the decoder of a
+/// visual-tactile-motor VAE (ResNet-18 + central-aware Mamba) on one
+/// wrist-camera frame and the proprioception history, and predicts the next
+/// joint targets of a PSYONIC Ability Hand.
+#[derive(Debug, Parser)]
+#[command(name = "autograsp", version, about, long_about = None, propagate_version = true)]
+pub struct Cli {
+    /// Log debug messages (or set AUTOGRASP_LOG, e.g. AUTOGRASP_LOG=debug).
+    #[arg(long, short, global = true)]
+    pub verbose: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    Infer(infer::InferArgs),
+    Inspect(inspect::InspectArgs),
+    Init(init::InitArgs),
+    Bench(bench::BenchArgs),
+    Demo(demo::DemoArgs),
+}
+
+/// Run the parsed command.
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Infer(a) => infer::run(a),
+        Command::Inspect(a) => inspect::run(a),
+        Command::Init(a) => init::run(a),
+        Command::Bench(a) => bench::run(a),
+        Command::Demo(a) => demo::run(a),
+    }
+}
