@@ -10,6 +10,7 @@
 
 pub mod cpu;
 pub mod error;
+pub mod gpu;
 pub mod ops;
 pub mod policy;
 pub mod trace;

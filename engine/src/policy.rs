@@ -118,12 +118,13 @@ pub fn load_policy(
 ) -> Result<Box<dyn Policy>, EngineError> {
     match device {
         DeviceChoice::Cpu => Ok(Box::new(crate::cpu::CpuDecoder::new(weights))),
-        DeviceChoice::Gpu => Err(EngineError::DeviceUnavailable(
-            "the GPU path is not built yet; use --device cpu".into(),
-        )),
-        DeviceChoice::Auto => {
-            tracing::info!("no GPU path available; running on the CPU");
-            Ok(Box::new(crate::cpu::CpuDecoder::new(weights)))
-        }
+        DeviceChoice::Gpu => Ok(Box::new(crate::gpu::GpuDecoder::new(weights)?)),
+        DeviceChoice::Auto => match crate::gpu::GpuDecoder::new(weights) {
+            Ok(gpu) => Ok(Box::new(gpu)),
+            Err(e) => {
+                tracing::warn!("no usable GPU ({e}); running on the CPU");
+                Ok(Box::new(crate::cpu::CpuDecoder::new(weights)))
+            }
+        },
     }
 }

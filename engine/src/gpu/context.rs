@@ -1,0 +1,576 @@
+//! Adapter selection, device creation with error capture, buffer helpers,
+//! batched uploads and a synchronous submit-and-read with a timeout.
+
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use crate::error::EngineError;
+use crate::gpu::pipeline::PipelineCache;
+
+/// Environment variable that picks an adapter by (case-insensitive)
+/// substring of its name, e.g. `AUTOGRASP_ADAPTER=llvmpipe`.
+pub const ADAPTER_ENV: &str = "AUTOGRASP_ADAPTER";
+/// Environment variable that, set to `1`, keeps every weight in F32 on the
+/// device even where the adapter supports `SHADER_F16`.
+pub const FORCE_F32_ENV: &str = "AUTOGRASP_FORCE_F32";
+/// Write this many buffers through the queue, then submit and wait before
+/// writing more (large unflushed batches of `write_buffer` have silently
+/// lost data in other engines).
+const UPLOAD_BATCH: usize = 64;
+/// Also flush after this many bytes of pending uploads.
+const UPLOAD_BATCH_BYTES: usize = 64 << 20;
+/// How long one step may take before the device is considered hung.
+pub const DEFAULT_POLL_TIMEOUT: Duration = Duration::from_secs(120);
+
+/// What the engine knows about one adapter (for `autograsp devices` and for
+/// error messages).
+#[derive(Debug, Clone)]
+pub struct AdapterSummary {
+    /// Adapter name as the driver reports it.
+    pub name: String,
+    /// Backend (Vulkan, Metal, Dx12, Gl).
+    pub backend: wgpu::Backend,
+    /// Discrete, integrated, virtual, CPU or other.
+    pub device_type: wgpu::DeviceType,
+    /// Driver name and version string.
+    pub driver: String,
+    /// Whether it can run compute shaders at all.
+    pub compute: bool,
+    /// Supported features.
+    pub features: wgpu::Features,
+    /// Supported limits.
+    pub limits: wgpu::Limits,
+}
+
+impl AdapterSummary {
+    fn of(adapter: &wgpu::Adapter) -> Self {
+        let info = adapter.get_info();
+        Self {
+            name: info.name,
+            backend: info.backend,
+            device_type: info.device_type,
+            driver: format!("{} {}", info.driver, info.driver_info)
+                .trim()
+                .to_string(),
+            compute: adapter
+                .get_downlevel_capabilities()
+                .flags
+                .contains(wgpu::DownlevelFlags::COMPUTE_SHADERS),
+            features: adapter.features(),
+            limits: adapter.limits(),
+        }
+    }
+
+    /// `name (backend, type)`, the form used in logs and `Policy::device()`.
+    pub fn describe(&self) -> String {
+        format!("{} ({:?}, {:?})", self.name, self.backend, self.device_type)
+    }
+
+    /// Preference rank: discrete > integrated > virtual > CPU > other, then
+    /// native backends over GL.
+    fn rank(&self) -> (u8, u8) {
+        let ty = match self.device_type {
+            wgpu::DeviceType::DiscreteGpu => 0,
+            wgpu::DeviceType::IntegratedGpu => 1,
+            wgpu::DeviceType::VirtualGpu => 2,
+            wgpu::DeviceType::Cpu => 3,
+            wgpu::DeviceType::Other => 4,
+        };
+        let backend = match self.backend {
+            wgpu::Backend::Vulkan | wgpu::Backend::Metal | wgpu::Backend::Dx12 => 0,
+            _ => 1,
+        };
+        (ty, backend)
+    }
+}
+
+fn instance() -> wgpu::Instance {
+    wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env())
+}
+
+/// Every adapter wgpu can see on this host (respecting `WGPU_BACKEND`).
+pub fn list_adapters() -> Vec<AdapterSummary> {
+    let inst = instance();
+    pollster::block_on(inst.enumerate_adapters(wgpu::Backends::all()))
+        .iter()
+        .map(AdapterSummary::of)
+        .collect()
+}
+
+/// Choose an adapter: the one whose name contains `AUTOGRASP_ADAPTER` when
+/// set, otherwise the best compute-capable one. The error lists every
+/// adapter seen.
+fn select_adapter(
+    inst: &wgpu::Instance,
+    wanted: Option<&str>,
+) -> Result<(wgpu::Adapter, AdapterSummary), EngineError> {
+    let adapters = pollster::block_on(inst.enumerate_adapters(wgpu::Backends::all()));
+    let summaries: Vec<AdapterSummary> = adapters.iter().map(AdapterSummary::of).collect();
+    let seen = || {
+        if summaries.is_empty() {
+            "no adapters at all (is a Vulkan driver such as mesa-vulkan-drivers installed?)"
+                .to_string()
+        } else {
+            summaries
+                .iter()
+                .map(|s| s.describe())
+                .collect::<Vec<_>>()
+                .join("; ")
+        }
+    };
+    let wanted = wanted.map(str::trim).filter(|s| !s.is_empty());
+    let mut candidates: Vec<usize> = (0..summaries.len())
+        .filter(|&i| summaries[i].compute)
+        .filter(|&i| match &wanted {
+            Some(w) => summaries[i].name.to_lowercase().contains(&w.to_lowercase()),
+            None => true,
+        })
+        .collect();
+    candidates.sort_by_key(|&i| summaries[i].rank());
+    match candidates.first() {
+        Some(&i) => {
+            let summary = summaries[i].clone();
+            let adapter = adapters.into_iter().nth(i).expect("index from enumerate");
+            Ok((adapter, summary))
+        }
+        None => Err(EngineError::DeviceUnavailable(match wanted {
+            Some(w) => format!(
+                "no compute-capable GPU adapter matches {ADAPTER_ENV}={w:?}; adapters seen: {}",
+                seen()
+            ),
+            None => format!("no compute-capable GPU adapter; adapters seen: {}", seen()),
+        })),
+    }
+}
+
+/// How to pick and open the device.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct GpuOptions {
+    /// Case-insensitive substring of the adapter name; `None` takes the best
+    /// compute-capable adapter.
+    pub adapter: Option<String>,
+    /// Keep F16 weights as F16 where the adapter has `SHADER_F16`.
+    pub allow_f16: bool,
+}
+
+impl Default for GpuOptions {
+    fn default() -> Self {
+        Self {
+            adapter: None,
+            allow_f16: true,
+        }
+    }
+}
+
+impl GpuOptions {
+    /// [`ADAPTER_ENV`] and [`FORCE_F32_ENV`] applied to the defaults.
+    pub fn from_env() -> Self {
+        Self {
+            adapter: std::env::var(ADAPTER_ENV)
+                .ok()
+                .filter(|s| !s.trim().is_empty()),
+            allow_f16: !std::env::var(FORCE_F32_ENV).is_ok_and(|v| v.trim() == "1"),
+        }
+    }
+}
+
+/// A weight or activation element type on the device.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum DeviceDType {
+    /// 32-bit float.
+    F32,
+    /// 16-bit float (needs `SHADER_F16`; arithmetic stays F32).
+    F16,
+}
+
+impl DeviceDType {
+    /// Bytes per element.
+    pub fn size(self) -> usize {
+        match self {
+            DeviceDType::F32 => 4,
+            DeviceDType::F16 => 2,
+        }
+    }
+}
+
+/// A read-only weight tensor on the device, in its device dtype.
+#[derive(Debug)]
+pub struct GpuWeight {
+    /// The storage buffer.
+    pub buffer: wgpu::Buffer,
+    /// Element type of `buffer`.
+    pub dtype: DeviceDType,
+    /// Number of elements.
+    pub len: usize,
+}
+
+/// The device, its queue, captured errors and the pipeline cache.
+pub struct GpuContext {
+    pub(crate) device: wgpu::Device,
+    pub(crate) queue: wgpu::Queue,
+    summary: AdapterSummary,
+    f16: bool,
+    timestamps: bool,
+    errors: Arc<Mutex<Vec<String>>>,
+    lost: Arc<Mutex<Option<String>>>,
+    pub(crate) pipelines: PipelineCache,
+    pending_writes: usize,
+    pending_bytes: usize,
+    poll_timeout: Duration,
+}
+
+impl std::fmt::Debug for GpuContext {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GpuContext")
+            .field("adapter", &self.summary.describe())
+            .field("f16", &self.f16)
+            .field("timestamps", &self.timestamps)
+            .finish()
+    }
+}
+
+impl GpuContext {
+    /// Open the adapter chosen by [`GpuOptions::from_env`].
+    pub fn new() -> Result<Self, EngineError> {
+        Self::with_options(&GpuOptions::from_env())
+    }
+
+    /// Open the adapter chosen by `opts` with `SHADER_F16` (where allowed
+    /// and supported) and `TIMESTAMP_QUERY` (where supported).
+    pub fn with_options(opts: &GpuOptions) -> Result<Self, EngineError> {
+        let allow_f16 = opts.allow_f16;
+        let inst = instance();
+        let (adapter, summary) = select_adapter(&inst, opts.adapter.as_deref())?;
+        let f16 = allow_f16 && summary.features.contains(wgpu::Features::SHADER_F16);
+        let timestamps = summary.features.contains(wgpu::Features::TIMESTAMP_QUERY);
+        let mut features = wgpu::Features::empty();
+        if f16 {
+            features |= wgpu::Features::SHADER_F16;
+        }
+        if timestamps {
+            features |= wgpu::Features::TIMESTAMP_QUERY;
+        }
+        // The portable defaults (8 storage buffers per stage, 256
+        // invocations, 16 KiB workgroup memory, 65535 workgroups per
+        // dimension), with the adapter's buffer sizes.
+        let limits = wgpu::Limits {
+            max_buffer_size: summary.limits.max_buffer_size,
+            max_storage_buffer_binding_size: summary.limits.max_storage_buffer_binding_size,
+            ..wgpu::Limits::default()
+        };
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("autograsp"),
+            required_features: features,
+            required_limits: limits,
+            ..Default::default()
+        }))
+        .map_err(|e| {
+            EngineError::DeviceUnavailable(format!("could not open {}: {e}", summary.describe()))
+        })?;
+        let errors: Arc<Mutex<Vec<String>>> = Arc::default();
+        let sink = errors.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            tracing::error!("uncaptured wgpu error: {e}");
+            if let Ok(mut v) = sink.lock() {
+                v.push(e.to_string());
+            }
+        }));
+        let lost: Arc<Mutex<Option<String>>> = Arc::default();
+        let lost_sink = lost.clone();
+        device.set_device_lost_callback(move |reason, message| {
+            if reason != wgpu::DeviceLostReason::Destroyed {
+                tracing::error!("wgpu device lost ({reason:?}): {message}");
+            }
+            if let Ok(mut v) = lost_sink.lock() {
+                *v = Some(format!("{reason:?}: {message}"));
+            }
+        });
+        tracing::info!(
+            adapter = %summary.describe(),
+            f16,
+            timestamps,
+            "opened GPU device"
+        );
+        Ok(Self {
+            device,
+            queue,
+            summary,
+            f16,
+            timestamps,
+            errors,
+            lost,
+            pipelines: PipelineCache::default(),
+            pending_writes: 0,
+            pending_bytes: 0,
+            poll_timeout: DEFAULT_POLL_TIMEOUT,
+        })
+    }
+
+    /// The adapter in use.
+    pub fn adapter(&self) -> &AdapterSummary {
+        &self.summary
+    }
+
+    /// Whether F16 weights are kept as F16 on this device.
+    pub fn f16_weights(&self) -> bool {
+        self.f16
+    }
+
+    /// Whether per-pass timestamp queries are available.
+    pub fn timestamps(&self) -> bool {
+        self.timestamps
+    }
+
+    /// The device's limits.
+    pub fn limits(&self) -> wgpu::Limits {
+        self.device.limits()
+    }
+
+    /// Set how long a submission may run before it is reported as hung.
+    pub fn set_poll_timeout(&mut self, timeout: Duration) {
+        self.poll_timeout = timeout;
+    }
+
+    /// Turn captured uncaptured errors or a lost device into an error.
+    pub fn check(&self, during: &str) -> Result<(), EngineError> {
+        if let Some(reason) = self.lost.lock().ok().and_then(|l| l.clone()) {
+            return Err(EngineError::DeviceLost(format!("{during}: {reason}")));
+        }
+        let mut errs = self
+            .errors
+            .lock()
+            .map_err(|_| EngineError::Gpu(format!("{during}: error sink poisoned")))?;
+        if !errs.is_empty() {
+            let all = errs.drain(..).collect::<Vec<_>>().join("; ");
+            return Err(EngineError::Gpu(format!("{during}: {all}")));
+        }
+        Ok(())
+    }
+
+    /// An uninitialised storage buffer of `bytes` (rounded up to 4), usable
+    /// as a copy source and destination.
+    pub fn storage(&self, label: &str, bytes: usize) -> wgpu::Buffer {
+        self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size: bytes.max(4).next_multiple_of(4) as u64,
+            usage: wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_SRC
+                | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        })
+    }
+
+    /// A storage buffer of `len` f32 values.
+    pub fn storage_f32(&self, label: &str, len: usize) -> wgpu::Buffer {
+        self.storage(label, len * 4)
+    }
+
+    /// A uniform buffer holding `params` (created once per dispatch).
+    pub fn uniform<T: bytemuck::Pod>(&mut self, label: &str, params: &T) -> wgpu::Buffer {
+        let bytes = bytemuck::bytes_of(params);
+        let buf = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size: bytes.len().next_multiple_of(16) as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        self.write(&buf, 0, bytes);
+        buf
+    }
+
+    /// Queue a write of `bytes` into `buffer`, flushing the queue every
+    /// [`UPLOAD_BATCH`] writes or 64 MiB.
+    pub fn write(&mut self, buffer: &wgpu::Buffer, offset: u64, bytes: &[u8]) {
+        if bytes.is_empty() {
+            return;
+        }
+        if bytes.len().is_multiple_of(4) {
+            self.queue.write_buffer(buffer, offset, bytes);
+        } else {
+            let mut padded = bytes.to_vec();
+            padded.resize(bytes.len().next_multiple_of(4), 0);
+            self.queue.write_buffer(buffer, offset, &padded);
+        }
+        self.pending_writes += 1;
+        self.pending_bytes += bytes.len();
+        if (self.pending_writes >= UPLOAD_BATCH || self.pending_bytes >= UPLOAD_BATCH_BYTES)
+            && let Err(e) = self.flush_uploads() {
+                tracing::error!("upload flush failed: {e}");
+            }
+    }
+
+    /// Submit pending queue writes and wait for them.
+    pub fn flush_uploads(&mut self) -> Result<(), EngineError> {
+        if self.pending_writes == 0 {
+            return Ok(());
+        }
+        self.pending_writes = 0;
+        self.pending_bytes = 0;
+        let index = self.queue.submit(std::iter::empty());
+        self.wait(index, "upload")
+    }
+
+    /// A storage buffer initialised with `data`.
+    pub fn upload_f32(&mut self, label: &str, data: &[f32]) -> wgpu::Buffer {
+        let buf = self.storage_f32(label, data.len());
+        self.write(&buf, 0, bytemuck::cast_slice(data));
+        buf
+    }
+
+    /// A storage buffer initialised with `data`.
+    pub fn upload_u32(&mut self, label: &str, data: &[u32]) -> wgpu::Buffer {
+        let buf = self.storage(label, data.len() * 4);
+        self.write(&buf, 0, bytemuck::cast_slice(data));
+        buf
+    }
+
+    /// Upload a weight: as F16 when `stored_f16` and the device keeps F16
+    /// weights (the values are then F16-exact by construction), otherwise
+    /// as F32.
+    pub fn upload_weight(&mut self, label: &str, data: &[f32], stored_f16: bool) -> GpuWeight {
+        if stored_f16 && self.f16 {
+            let halves: Vec<half::f16> = data.iter().map(|&v| half::f16::from_f32(v)).collect();
+            let buffer = self.storage(label, halves.len() * 2);
+            self.write(&buffer, 0, bytemuck::cast_slice(&halves));
+            GpuWeight {
+                buffer,
+                dtype: DeviceDType::F16,
+                len: data.len(),
+            }
+        } else {
+            GpuWeight {
+                buffer: self.upload_f32(label, data),
+                dtype: DeviceDType::F32,
+                len: data.len(),
+            }
+        }
+    }
+
+    /// A MAP_READ staging buffer of `bytes`.
+    pub fn staging(&self, label: &str, bytes: usize) -> wgpu::Buffer {
+        self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size: bytes.max(4).next_multiple_of(4) as u64,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        })
+    }
+
+    /// Wait for `index` with the poll timeout; a timeout or error is typed.
+    pub fn wait(&self, index: wgpu::SubmissionIndex, during: &str) -> Result<(), EngineError> {
+        self.device
+            .poll(wgpu::PollType::Wait {
+                submission_index: Some(index),
+                timeout: Some(self.poll_timeout),
+            })
+            .map_err(|e| match e {
+                wgpu::PollError::Timeout => EngineError::GpuTimeout {
+                    during: during.to_string(),
+                    seconds: self.poll_timeout.as_secs_f32(),
+                },
+                other => EngineError::Gpu(format!("{during}: poll failed: {other}")),
+            })?;
+        self.check(during)
+    }
+
+    /// Submit `encoder`, wait, then map `staging` and return its first
+    /// `bytes` bytes.
+    pub fn submit_and_read(
+        &mut self,
+        encoder: wgpu::CommandEncoder,
+        staging: &wgpu::Buffer,
+        bytes: usize,
+        during: &str,
+    ) -> Result<Vec<u8>, EngineError> {
+        self.flush_uploads()?;
+        let index = self.queue.submit([encoder.finish()]);
+        let slot: Arc<Mutex<Option<Result<(), wgpu::BufferAsyncError>>>> = Arc::default();
+        let s2 = slot.clone();
+        let size = bytes.next_multiple_of(4) as u64;
+        staging.map_async(wgpu::MapMode::Read, 0..size, move |r| {
+            if let Ok(mut g) = s2.lock() {
+                *g = Some(r);
+            }
+        });
+        self.wait(index, during)?;
+        // The map callback runs in the poll that saw the submission finish;
+        // poll once more in case it is queued behind it.
+        let mapped = slot.lock().ok().and_then(|mut g| g.take());
+        let mapped = match mapped {
+            Some(r) => r,
+            None => {
+                self.device
+                    .poll(wgpu::PollType::Wait {
+                        submission_index: None,
+                        timeout: Some(self.poll_timeout),
+                    })
+                    .map_err(|e| EngineError::Gpu(format!("{during}: poll failed: {e}")))?;
+                slot.lock().ok().and_then(|mut g| g.take()).ok_or_else(|| {
+                    EngineError::Gpu(format!("{during}: readback was never mapped"))
+                })?
+            }
+        };
+        mapped.map_err(|e| EngineError::Gpu(format!("{during}: map failed: {e}")))?;
+        let out = {
+            let view = staging
+                .get_mapped_range(0..size)
+                .map_err(|e| EngineError::Gpu(format!("{during}: mapped range: {e}")))?;
+            view[..bytes].to_vec()
+        };
+        staging.unmap();
+        self.check(during)?;
+        Ok(out)
+    }
+
+    /// Copy `buffers` (buffer, element count) into one staging buffer after
+    /// the work in `encoder`, submit, and return each as f32 values. Meant
+    /// for tests and one-off reads; the decoder keeps its staging buffers.
+    pub fn read_f32s(
+        &mut self,
+        mut encoder: wgpu::CommandEncoder,
+        buffers: &[(&wgpu::Buffer, usize)],
+    ) -> Result<Vec<Vec<f32>>, EngineError> {
+        let total: usize = buffers.iter().map(|(_, n)| n * 4).sum();
+        let staging = self.staging("read_f32s", total);
+        let mut offset = 0u64;
+        for (buf, n) in buffers {
+            if *n > 0 {
+                encoder.copy_buffer_to_buffer(buf, 0, &staging, offset, (*n * 4) as u64);
+            }
+            offset += (*n * 4) as u64;
+        }
+        let bytes = self.submit_and_read(encoder, &staging, total, "read back")?;
+        let mut out = Vec::with_capacity(buffers.len());
+        let mut start = 0;
+        for (_, n) in buffers {
+            out.push(bytemuck::pod_collect_to_vec(&bytes[start..start + n * 4]));
+            start += n * 4;
+        }
+        Ok(out)
+    }
+
+    /// A fresh command encoder.
+    pub fn encoder(&self, label: &str) -> wgpu::CommandEncoder {
+        self.device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) })
+    }
+
+    /// Run `dispatches` in one compute pass and return `outputs` as f32.
+    pub fn run(
+        &mut self,
+        dispatches: &[crate::gpu::dispatch::Dispatch],
+        outputs: &[(&wgpu::Buffer, usize)],
+    ) -> Result<Vec<Vec<f32>>, EngineError> {
+        let mut encoder = self.encoder("run");
+        {
+            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some("run"),
+                timestamp_writes: None,
+            });
+            for d in dispatches {
+                d.encode(&mut pass);
+            }
+        }
+        self.read_f32s(encoder, outputs)
+    }
+}

@@ -1,0 +1,196 @@
+//! Host side of `kernels/conv2d.wgsl`: HWC convolution as an implicit GEMM
+//! with inference BatchNorm, optional residual and optional ReLU fused (the
+//! GPU twin of `ops::conv2d`), plus the weight repacking it needs.
+
+use autograsp_loaders::{ConvBn, DType};
+
+use crate::error::EngineError;
+use crate::gpu::context::{GpuContext, GpuWeight};
+use crate::gpu::dispatch::{Dispatch, LaunchSpec};
+use crate::gpu::gemm::BK;
+use crate::gpu::pipeline::Kernel;
+
+/// Input size and convolution geometry.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Conv2dShape {
+    /// Input rows.
+    pub h: usize,
+    /// Input columns.
+    pub w: usize,
+    /// Input channels.
+    pub cin: usize,
+    /// Output channels.
+    pub cout: usize,
+    /// Square kernel size.
+    pub kernel: usize,
+    /// Stride (both axes).
+    pub stride: usize,
+    /// Zero padding (both axes).
+    pub pad: usize,
+}
+
+impl Conv2dShape {
+    /// Output rows.
+    pub fn ho(&self) -> usize {
+        (self.h + 2 * self.pad - self.kernel) / self.stride + 1
+    }
+
+    /// Output columns.
+    pub fn wo(&self) -> usize {
+        (self.w + 2 * self.pad - self.kernel) / self.stride + 1
+    }
+
+    /// Output values, `ho*wo*cout`.
+    pub fn out_len(&self) -> usize {
+        self.ho() * self.wo() * self.cout
+    }
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    h: u32,
+    w: u32,
+    cin: u32,
+    ho: u32,
+    wo: u32,
+    cout: u32,
+    kw: u32,
+    stride: u32,
+    pad: u32,
+    m: u32,
+    kdim: u32,
+    pad_: u32,
+}
+
+/// A convolution's weights on the device: the raw weight repacked to
+/// `[Cout, kh, kw, Cin]` in its stored dtype, and `[scale | bias]` of the
+/// folded BatchNorm in F32.
+#[derive(Debug)]
+pub struct GpuConv {
+    /// Geometry of the weight (input size filled in per use).
+    pub cout: usize,
+    /// Input channels.
+    pub cin: usize,
+    /// Kernel size.
+    pub kernel: usize,
+    /// Stride.
+    pub stride: usize,
+    /// Padding.
+    pub pad: usize,
+    /// Repacked weight.
+    pub weight: GpuWeight,
+    /// `[scale (Cout) | bias (Cout)]`.
+    pub scale_bias: wgpu::Buffer,
+}
+
+/// Repack PyTorch's `[Cout, Cin, kh, kw]` into `[Cout, kh, kw, Cin]`, the
+/// order of the implicit GEMM's K index on HWC input.
+pub fn repack_ohwi(weight: &[f32], cout: usize, cin: usize, k: usize) -> Vec<f32> {
+    let mut out = vec![0.0; weight.len()];
+    for o in 0..cout {
+        for i in 0..cin {
+            for y in 0..k {
+                for x in 0..k {
+                    out[((o * k + y) * k + x) * cin + i] = weight[((o * cin + i) * k + y) * k + x];
+                }
+            }
+        }
+    }
+    out
+}
+
+impl GpuConv {
+    /// Upload one conv + BN (raw weight in its stored dtype, BN as
+    /// scale and bias applied in the epilogue).
+    pub fn upload(ctx: &mut GpuContext, label: &str, conv: &ConvBn) -> Self {
+        let packed = repack_ohwi(&conv.weight.data, conv.cout, conv.cin, conv.kernel);
+        let weight = ctx.upload_weight(label, &packed, conv.weight.dtype == DType::F16);
+        let sb: Vec<f32> = conv.scale.iter().chain(&conv.bias).copied().collect();
+        let scale_bias = ctx.upload_f32(&format!("{label}.scale_bias"), &sb);
+        Self {
+            cout: conv.cout,
+            cin: conv.cin,
+            kernel: conv.kernel,
+            stride: conv.stride,
+            pad: conv.pad,
+            weight,
+            scale_bias,
+        }
+    }
+
+    /// The geometry on an `h×w` input.
+    pub fn shape(&self, h: usize, w: usize) -> Conv2dShape {
+        Conv2dShape {
+            h,
+            w,
+            cin: self.cin,
+            cout: self.cout,
+            kernel: self.kernel,
+            stride: self.stride,
+            pad: self.pad,
+        }
+    }
+}
+
+/// Prepare `out = [relu](conv(x)·scale + bias [+ residual])` on an `h×w`
+/// HWC input.
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d(
+    ctx: &mut GpuContext,
+    label: impl Into<String>,
+    conv: &GpuConv,
+    h: usize,
+    w: usize,
+    x: &wgpu::Buffer,
+    residual: Option<&wgpu::Buffer>,
+    relu: bool,
+    out: &wgpu::Buffer,
+) -> Result<Dispatch, EngineError> {
+    let s = conv.shape(h, w);
+    let m = (s.ho() * s.wo()) as u32;
+    let kdim = (s.kernel * s.kernel * s.cin) as u32;
+    let tile_m: u32 = if m >= 1024 { 64 } else { 32 };
+    let tile_n: u32 = if s.cout >= 64 { 64 } else { 32 };
+    let check = !(m.is_multiple_of(tile_m) && (s.cout as u32).is_multiple_of(tile_n) && kdim.is_multiple_of(BK));
+    let entry = if s.cin.is_multiple_of(4) {
+        "conv_vec4"
+    } else {
+        "conv_scalar"
+    };
+    let params = Params {
+        h: h as u32,
+        w: w as u32,
+        cin: s.cin as u32,
+        ho: s.ho() as u32,
+        wo: s.wo() as u32,
+        cout: s.cout as u32,
+        kw: s.kernel as u32,
+        stride: s.stride as u32,
+        pad: s.pad as u32,
+        m,
+        kdim,
+        pad_: 0,
+    };
+    let constants = [
+        ("WG_X", (tile_n / 4) as f64),
+        ("WG_Y", (tile_m / 4) as f64),
+        ("CHECK_BOUNDS", check as u8 as f64),
+        ("HAS_RES", residual.is_some() as u8 as f64),
+        ("RELU", relu as u8 as f64),
+    ];
+    let res = residual.unwrap_or(&conv.scale_bias);
+    Dispatch::new(
+        ctx,
+        LaunchSpec {
+            kernel: Kernel::Conv2d,
+            entry,
+            dtype: conv.weight.dtype,
+            constants: &constants,
+            label: label.into(),
+            workgroups: m.div_ceil(tile_m) * (s.cout as u32).div_ceil(tile_n),
+        },
+        &params,
+        &[x, &conv.weight.buffer, &conv.scale_bias, res, out],
+    )
+}

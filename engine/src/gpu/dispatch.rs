@@ -1,0 +1,135 @@
+//! One prepared kernel launch: pipeline, bind group (with its own uniform
+//! parameter block) and workgroup grid, all created once at plan time.
+
+use std::sync::Arc;
+
+use crate::error::EngineError;
+use crate::gpu::context::{DeviceDType, GpuContext};
+use crate::gpu::pipeline::Kernel;
+
+/// A kernel launch ready to be encoded into a compute pass any number of
+/// times.
+#[derive(Debug)]
+pub struct Dispatch {
+    /// What this launch computes, e.g. `encoder.2.in_proj`.
+    pub label: String,
+    /// The kernel file it runs.
+    pub kernel: Kernel,
+    /// The entry point.
+    pub entry: &'static str,
+    pipeline: Arc<wgpu::ComputePipeline>,
+    bind_group: wgpu::BindGroup,
+    groups: [u32; 3],
+    _params: wgpu::Buffer,
+}
+
+/// Spread `total` workgroups over a grid whose dimensions stay within
+/// `max_per_dim`; kernels number workgroups `x + y * num_workgroups.x` and
+/// ignore the (at most one row of) surplus.
+pub fn fold_workgroups(total: u32, max_per_dim: u32) -> [u32; 3] {
+    let total = total.max(1);
+    if total <= max_per_dim {
+        return [total, 1, 1];
+    }
+    let y = total.div_ceil(max_per_dim);
+    [total.div_ceil(y), y, 1]
+}
+
+/// What a kernel launch needs besides its buffers.
+pub struct LaunchSpec<'a> {
+    /// Kernel file.
+    pub kernel: Kernel,
+    /// Entry point.
+    pub entry: &'static str,
+    /// Weight dtype the pipeline is specialised for.
+    pub dtype: DeviceDType,
+    /// Override constants.
+    pub constants: &'a [(&'static str, f64)],
+    /// Launch label (for profiling and wgpu labels).
+    pub label: String,
+    /// Total workgroups (folded onto 2-D when above the limit).
+    pub workgroups: u32,
+}
+
+impl Dispatch {
+    /// Build a launch: `params` becomes the uniform at binding 0 and
+    /// `buffers` bindings 1.. in order.
+    pub fn new<T: bytemuck::Pod>(
+        ctx: &mut GpuContext,
+        spec: LaunchSpec<'_>,
+        params: &T,
+        buffers: &[&wgpu::Buffer],
+    ) -> Result<Self, EngineError> {
+        let expected = spec.kernel.storage_bindings();
+        if buffers.len() != expected {
+            return Err(EngineError::Gpu(format!(
+                "{}: {} buffers bound, kernel {} takes {expected}",
+                spec.label,
+                buffers.len(),
+                spec.kernel.name()
+            )));
+        }
+        let pipeline = ctx.pipelines.get(
+            &ctx.device,
+            spec.kernel,
+            spec.entry,
+            spec.dtype,
+            spec.constants,
+        )?;
+        let uniform = ctx.uniform(&format!("{}.params", spec.label), params);
+        let mut entries = vec![wgpu::BindGroupEntry {
+            binding: 0,
+            resource: uniform.as_entire_binding(),
+        }];
+        for (i, b) in buffers.iter().enumerate() {
+            entries.push(wgpu::BindGroupEntry {
+                binding: i as u32 + 1,
+                resource: b.as_entire_binding(),
+            });
+        }
+        let layout = ctx.pipelines.bind_group_layout(&ctx.device, spec.kernel);
+        let bind_group = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(&spec.label),
+            layout,
+            entries: &entries,
+        });
+        let max = ctx.limits().max_compute_workgroups_per_dimension;
+        Ok(Self {
+            label: spec.label,
+            kernel: spec.kernel,
+            entry: spec.entry,
+            pipeline,
+            bind_group,
+            groups: fold_workgroups(spec.workgroups, max),
+            _params: uniform,
+        })
+    }
+
+    /// The (folded) workgroup grid.
+    pub fn grid(&self) -> [u32; 3] {
+        self.groups
+    }
+
+    /// Record this launch into `pass`.
+    pub fn encode(&self, pass: &mut wgpu::ComputePass<'_>) {
+        pass.set_pipeline(&self.pipeline);
+        pass.set_bind_group(0, &self.bind_group, &[]);
+        pass.dispatch_workgroups(self.groups[0], self.groups[1], self.groups[2]);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::fold_workgroups;
+
+    #[test]
+    fn folding_stays_within_the_limit_and_covers_the_total() {
+        for total in [1u32, 7, 65535, 65536, 200_000, 4_294_967] {
+            let [x, y, z] = fold_workgroups(total, 65535);
+            assert!(x <= 65535 && y <= 65535 && z == 1, "{total}: {x}x{y}");
+            assert!(x as u64 * y as u64 >= total as u64);
+            // surplus is less than one row
+            assert!((x as u64 * y as u64) - (total as u64) < x as u64);
+        }
+    }
+}

@@ -1,0 +1,70 @@
+//! Host side of `kernels/head.wgsl`: head LayerNorm, action head and
+//! un-normalisation (the GPU twin of `ops::head`).
+
+use autograsp_loaders::{ModelConfig, ModelWeights};
+
+use crate::error::EngineError;
+use crate::gpu::context::{DeviceDType, GpuContext};
+use crate::gpu::dispatch::{Dispatch, LaunchSpec};
+use crate::gpu::pipeline::Kernel;
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    first_row: u32,
+    d: u32,
+    joints: u32,
+    chunk: u32,
+    eps: f32,
+    pad: [u32; 3],
+}
+
+/// Upload `head_norm gain | bias | action_head.weight | bias | action_mean
+/// | action_std` (F32).
+pub fn upload_params(ctx: &mut GpuContext, w: &ModelWeights) -> wgpu::Buffer {
+    let mut data = w.head_norm.weight.data.clone();
+    data.extend(&w.head_norm.bias.data);
+    data.extend(&w.action_head.weight.data);
+    match &w.action_head.bias {
+        Some(b) => data.extend(&b.data),
+        None => data.extend(std::iter::repeat_n(0.0, w.config.joints)),
+    }
+    data.extend(&w.norm.action_mean);
+    data.extend(&w.norm.action_std);
+    ctx.upload_f32("head.params", &data)
+}
+
+/// Prepare the head on the `k` action tokens starting at row `first_row`
+/// of `x`; `out` receives `a_norm [k, J]` then `a [k, J]`.
+pub fn head(
+    ctx: &mut GpuContext,
+    label: impl Into<String>,
+    cfg: &ModelConfig,
+    first_row: usize,
+    x: &wgpu::Buffer,
+    params: &wgpu::Buffer,
+    out: &wgpu::Buffer,
+) -> Result<Dispatch, EngineError> {
+    let d = cfg.d_model;
+    let wg = if d >= 256 { 128.0 } else { 32.0 };
+    Dispatch::new(
+        ctx,
+        LaunchSpec {
+            kernel: Kernel::Head,
+            entry: "main",
+            dtype: DeviceDType::F32,
+            constants: &[("WG", wg), ("D", d as f64)],
+            label: label.into(),
+            workgroups: cfg.chunk as u32,
+        },
+        &Params {
+            first_row: first_row as u32,
+            d: d as u32,
+            joints: cfg.joints as u32,
+            chunk: cfg.chunk as u32,
+            eps: cfg.layer_norm_eps,
+            pad: [0; 3],
+        },
+        &[x, params, out],
+    )
+}

@@ -1,0 +1,56 @@
+//! Host side of `kernels/image_norm.wgsl` (the GPU twin of
+//! `ops::image_norm`): the RGB8 frame as packed bytes in, normalised HWC f32
+//! out.
+
+use crate::error::EngineError;
+use crate::gpu::context::{DeviceDType, GpuContext};
+use crate::gpu::dispatch::{Dispatch, LaunchSpec};
+use crate::gpu::pipeline::Kernel;
+
+const WG: u32 = 256;
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    len: u32,
+    pad: [u32; 3],
+}
+
+/// The frame bytes packed four to a little-endian u32 (zero padded), the
+/// form `frame` takes on the device.
+pub fn pack_bytes(bytes: &[u8]) -> Vec<u32> {
+    bytes
+        .chunks(4)
+        .map(|c| {
+            let mut b = [0u8; 4];
+            b[..c.len()].copy_from_slice(c);
+            u32::from_le_bytes(b)
+        })
+        .collect()
+}
+
+/// Prepare the normalisation of `len` bytes (`H*W*3`) from `frame`.
+pub fn image_norm(
+    ctx: &mut GpuContext,
+    label: impl Into<String>,
+    len: usize,
+    frame: &wgpu::Buffer,
+    out: &wgpu::Buffer,
+) -> Result<Dispatch, EngineError> {
+    Dispatch::new(
+        ctx,
+        LaunchSpec {
+            kernel: Kernel::ImageNorm,
+            entry: "main",
+            dtype: DeviceDType::F32,
+            constants: &[("WG", WG as f64)],
+            label: label.into(),
+            workgroups: (len as u32).div_ceil(WG),
+        },
+        &Params {
+            len: len as u32,
+            pad: [0; 3],
+        },
+        &[frame, out],
+    )
+}

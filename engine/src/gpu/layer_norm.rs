@@ -1,0 +1,78 @@
+//! Host side of `kernels/layer_norm.wgsl`: LayerNorm and the decoder's
+//! two-norm in one kernel (the GPU twin of `ops::layer_norm`).
+
+use autograsp_loaders::LayerNormParams;
+
+use crate::error::EngineError;
+use crate::gpu::context::{DeviceDType, GpuContext};
+use crate::gpu::dispatch::{Dispatch, LaunchSpec};
+use crate::gpu::pipeline::Kernel;
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    rows: u32,
+    d: u32,
+    split: u32,
+    eps: f32,
+}
+
+/// Upload `[gain0 | bias0 | gain1 | bias1]`: rows before the split use the
+/// first set, the rest the second (pass the same set twice for a plain
+/// LayerNorm).
+pub fn upload_params(
+    ctx: &mut GpuContext,
+    label: &str,
+    first: &LayerNormParams,
+    second: &LayerNormParams,
+) -> wgpu::Buffer {
+    let data: Vec<f32> = [&first.weight, &first.bias, &second.weight, &second.bias]
+        .iter()
+        .flat_map(|p| p.data.iter().copied())
+        .collect();
+    ctx.upload_f32(label, &data)
+}
+
+/// Invocations per row for width `d`.
+fn workgroup(d: usize) -> u32 {
+    if d >= 512 {
+        128
+    } else if d >= 128 {
+        64
+    } else {
+        32
+    }
+}
+
+/// Prepare the (two-)norm of `rows×d` `x` into `out`.
+#[allow(clippy::too_many_arguments)]
+pub fn two_norm(
+    ctx: &mut GpuContext,
+    label: impl Into<String>,
+    rows: usize,
+    d: usize,
+    split: usize,
+    eps: f32,
+    x: &wgpu::Buffer,
+    params: &wgpu::Buffer,
+    out: &wgpu::Buffer,
+) -> Result<Dispatch, EngineError> {
+    Dispatch::new(
+        ctx,
+        LaunchSpec {
+            kernel: Kernel::LayerNorm,
+            entry: "main",
+            dtype: DeviceDType::F32,
+            constants: &[("WG", workgroup(d) as f64)],
+            label: label.into(),
+            workgroups: rows as u32,
+        },
+        &Params {
+            rows: rows as u32,
+            d: d as u32,
+            split: split as u32,
+            eps,
+        },
+        &[x, params, out],
+    )
+}

@@ -1,0 +1,60 @@
+//! Host side of `kernels/maxpool.wgsl` (the GPU twin of `ops::maxpool`).
+
+use crate::error::EngineError;
+use crate::gpu::context::GpuContext;
+use crate::gpu::dispatch::{Dispatch, LaunchSpec};
+use crate::gpu::pipeline::Kernel;
+
+const WG: u32 = 256;
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    h: u32,
+    w: u32,
+    c: u32,
+    ho: u32,
+    wo: u32,
+    kernel: u32,
+    stride: u32,
+    pad: u32,
+}
+
+/// Output size of ResNet's 3×3/2 pad-1 max pool on `h×w`.
+pub fn pooled(h: usize, w: usize) -> (usize, usize) {
+    ((h + 2 - 3) / 2 + 1, (w + 2 - 3) / 2 + 1)
+}
+
+/// Prepare the 3×3, stride 2, padding 1 max pool of an `h×w×c` HWC input.
+pub fn maxpool3x3s2(
+    ctx: &mut GpuContext,
+    label: impl Into<String>,
+    (h, w, c): (usize, usize, usize),
+    x: &wgpu::Buffer,
+    out: &wgpu::Buffer,
+) -> Result<Dispatch, EngineError> {
+    let (ho, wo) = pooled(h, w);
+    let params = Params {
+        h: h as u32,
+        w: w as u32,
+        c: c as u32,
+        ho: ho as u32,
+        wo: wo as u32,
+        kernel: 3,
+        stride: 2,
+        pad: 1,
+    };
+    Dispatch::new(
+        ctx,
+        LaunchSpec {
+            kernel: Kernel::Maxpool,
+            entry: "main",
+            dtype: crate::gpu::context::DeviceDType::F32,
+            constants: &[("WG", WG as f64)],
+            label: label.into(),
+            workgroups: ((ho * wo * c) as u32).div_ceil(WG),
+        },
+        &params,
+        &[x, out],
+    )
+}

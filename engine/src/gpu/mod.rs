@@ -1,0 +1,36 @@
+//! The wgpu compute path: hand-written WGSL kernels (`kernels/*.wgsl`, one
+//! file per op family, specialised with `override` constants) and the
+//! [`GpuDecoder`] that plans the whole model once and runs a step as one
+//! command submission.
+//!
+//! - [`context`]: adapter selection (`AUTOGRASP_ADAPTER`), device with error
+//!   capture, batched uploads, submit-and-read with a timeout.
+//! - [`pipeline`]: the kernels and the pipeline cache; [`dispatch`]: one
+//!   prepared launch.
+//! - one host file per kernel, named like the CPU op it mirrors:
+//!   [`gemm`], [`conv2d`], [`maxpool`], [`image_norm`], [`layer_norm`],
+//!   [`conv1d`], [`selective_scan`], [`tokens`], [`head`]; [`flip`] holds
+//!   the index maps that replace the sequence flips; [`mamba`] composes a
+//!   layer.
+//! - [`decoder`]: the [`GpuDecoder`]; [`profile`]: per-kernel timestamps.
+
+pub mod context;
+pub mod conv1d;
+pub mod conv2d;
+pub mod decoder;
+pub mod dispatch;
+pub mod flip;
+pub mod gemm;
+pub mod head;
+pub mod image_norm;
+pub mod layer_norm;
+pub mod mamba;
+pub mod maxpool;
+pub mod pipeline;
+pub mod profile;
+pub mod selective_scan;
+pub mod tokens;
+
+pub use context::{AdapterSummary, GpuContext, list_adapters};
+pub use decoder::GpuDecoder;
+pub use profile::{KernelSummary, KernelTime, Profile};

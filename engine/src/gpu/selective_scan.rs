@@ -1,0 +1,101 @@
+//! Host side of `kernels/selective_scan.wgsl`: Δ-softplus, discretisation,
+//! the recurrence, the D skip and the `silu(g)` gate in one kernel (the GPU
+//! twin of `ops::selective_scan` followed by `ops::gate`).
+
+use crate::error::EngineError;
+use crate::gpu::context::{DeviceDType, GpuContext};
+use crate::gpu::dispatch::{Dispatch, LaunchSpec};
+use crate::gpu::flip::IndexMap;
+use crate::gpu::pipeline::Kernel;
+
+/// Time steps per chunk between the workgroup's reductions.
+const TCH: u32 = 16;
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    len: u32,
+    d_inner: u32,
+    n_state: u32,
+    dt_rank: u32,
+    ld_xz: u32,
+    ld_dbc: u32,
+    l_rev: u32,
+    rev: u32,
+}
+
+/// Sizes of one scan.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ScanShape {
+    /// Sequence length L.
+    pub len: usize,
+    /// Channels (d_inner).
+    pub d_inner: usize,
+    /// State size N.
+    pub n_state: usize,
+    /// Rank R of Δ (offset of B within a row of `dbc`).
+    pub dt_rank: usize,
+}
+
+/// The buffers a scan reads and writes.
+#[derive(Debug, Clone, Copy)]
+pub struct ScanBuffers<'a> {
+    /// in_proj output `[L, 2*d_inner]` (the gate is its second half).
+    pub xz: &'a wgpu::Buffer,
+    /// conv1d + SiLU output `[L, d_inner]`.
+    pub u: &'a wgpu::Buffer,
+    /// Δ before softplus `[L, d_inner]`.
+    pub dt: &'a wgpu::Buffer,
+    /// x_proj output `[L, R + 2N]`.
+    pub dbc: &'a wgpu::Buffer,
+    /// `[A_log (d_inner*N) | D (d_inner)]`.
+    pub a_log_d: &'a wgpu::Buffer,
+    /// Gated output `[L, d_inner]`.
+    pub out: &'a wgpu::Buffer,
+}
+
+/// Invocations per workgroup for state size `n`: a multiple of `n`, 64 or
+/// more where possible, within the 256-invocation limit.
+fn workgroup(n: usize) -> Result<u32, EngineError> {
+    if n == 0 || n > 256 {
+        return Err(EngineError::Gpu(format!(
+            "selective scan: d_state = {n} is outside 1..=256"
+        )));
+    }
+    let n = n as u32;
+    Ok(n * (64 / n).max(1))
+}
+
+/// Prepare the fused scan of `shape` with the order given by `map`.
+pub fn selective_scan(
+    ctx: &mut GpuContext,
+    label: impl Into<String>,
+    shape: ScanShape,
+    map: IndexMap,
+    b: ScanBuffers<'_>,
+) -> Result<Dispatch, EngineError> {
+    let wg = workgroup(shape.n_state)?;
+    let per_wg = wg / shape.n_state as u32;
+    Dispatch::new(
+        ctx,
+        LaunchSpec {
+            kernel: Kernel::SelectiveScan,
+            entry: "main",
+            dtype: DeviceDType::F32,
+            constants: &[("WG", wg as f64), ("TCH", TCH as f64)],
+            label: label.into(),
+            workgroups: (shape.d_inner as u32).div_ceil(per_wg),
+        },
+        &Params {
+            len: shape.len as u32,
+            d_inner: shape.d_inner as u32,
+            n_state: shape.n_state as u32,
+            dt_rank: shape.dt_rank as u32,
+            ld_xz: 2 * shape.d_inner as u32,
+            ld_dbc: (shape.dt_rank + 2 * shape.n_state) as u32,
+            l_rev: map.l_rev as u32,
+            rev: map.reversed as u32,
+        },
+        &[b.xz, b.u, b.dt, b.dbc, b.a_log_d, b.out],
+    )
+}

@@ -1,0 +1,113 @@
+//! Host side of `kernels/tokens.wgsl`: token assembly (the GPU twin of
+//! `ops::tokens`). The image projection runs beforehand as a GEMM over every
+//! cell of the feature map; this kernel gathers it in central-aware scan
+//! order, computes the latent and proprio projections and adds `pos_embed`.
+
+use autograsp_loaders::{ModelConfig, ModelWeights};
+
+use crate::error::EngineError;
+use crate::gpu::context::{DeviceDType, GpuContext};
+use crate::gpu::dispatch::{Dispatch, LaunchSpec};
+use crate::gpu::pipeline::Kernel;
+
+const WG: u32 = 256;
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    d: u32,
+    latent: u32,
+    proprio: u32,
+    history: u32,
+    l1: u32,
+    pad: [u32; 3],
+}
+
+/// The constant inputs of token assembly on the device.
+#[derive(Debug)]
+pub struct GpuTokenParams {
+    /// `latent_proj.weight [d, Z] | proprio_proj.weight [d, J+F]` (F32).
+    pub weights: wgpu::Buffer,
+    /// `latent bias | proprio bias | proprio mean | proprio std | pos_embed`.
+    pub small: wgpu::Buffer,
+    /// Cell index `r*Wf + c` of each image token.
+    pub scan: wgpu::Buffer,
+}
+
+impl GpuTokenParams {
+    /// Upload from the loaded weights and the scan order (`(row, col)`
+    /// pairs, as `ops::scan_order::central_aware_scan` gives them).
+    pub fn upload(
+        ctx: &mut GpuContext,
+        w: &ModelWeights,
+        scan_order: &[(usize, usize)],
+    ) -> Result<Self, EngineError> {
+        let cfg = &w.config;
+        if scan_order.len() != cfg.image_tokens() {
+            return Err(EngineError::Gpu(format!(
+                "scan order has {} cells, the feature grid {}",
+                scan_order.len(),
+                cfg.image_tokens()
+            )));
+        }
+        let weights: Vec<f32> = w
+            .latent_proj
+            .weight
+            .data
+            .iter()
+            .chain(&w.proprio_proj.weight.data)
+            .copied()
+            .collect();
+        let bias = |l: &autograsp_loaders::Linear| {
+            l.bias.as_ref().map(|b| b.data.clone()).unwrap_or_default()
+        };
+        let mut small = bias(&w.latent_proj);
+        small.extend(bias(&w.proprio_proj));
+        small.extend(&w.norm.proprio_mean);
+        small.extend(&w.norm.proprio_std);
+        small.extend(&w.pos_embed.data);
+        let scan: Vec<u32> = scan_order
+            .iter()
+            .map(|&(r, c)| (r * cfg.feat_w() + c) as u32)
+            .collect();
+        Ok(Self {
+            weights: ctx.upload_f32("tokens.weights", &weights),
+            small: ctx.upload_f32("tokens.small", &small),
+            scan: ctx.upload_u32("tokens.scan", &scan),
+        })
+    }
+}
+
+/// Prepare token assembly into `out` (`[L1, d]`) from `inputs` (`z ++ h`)
+/// and `img` (image_proj of every feature cell, raster order).
+pub fn tokens(
+    ctx: &mut GpuContext,
+    label: impl Into<String>,
+    cfg: &ModelConfig,
+    p: &GpuTokenParams,
+    inputs: &wgpu::Buffer,
+    img: &wgpu::Buffer,
+    out: &wgpu::Buffer,
+) -> Result<Dispatch, EngineError> {
+    let params = Params {
+        d: cfg.d_model as u32,
+        latent: cfg.latent_dim as u32,
+        proprio: cfg.proprio_width() as u32,
+        history: cfg.history as u32,
+        l1: cfg.l1() as u32,
+        pad: [0; 3],
+    };
+    Dispatch::new(
+        ctx,
+        LaunchSpec {
+            kernel: Kernel::Tokens,
+            entry: "main",
+            dtype: DeviceDType::F32,
+            constants: &[("WG", WG as f64)],
+            label: label.into(),
+            workgroups: ((cfg.l1() * cfg.d_model) as u32).div_ceil(WG),
+        },
+        &params,
+        &[inputs, &p.weights, &p.small, &p.scan, img, out],
+    )
+}

@@ -1,0 +1,221 @@
+// 2-D convolution as an implicit GEMM, mirroring `engine/src/ops/conv2d.rs`.
+//
+// Activations are HWC (`[H, W, Cin]` in, `[Ho, Wo, Cout]` out). The GEMM is
+//
+//     out[m, co] = sum_kk A[m, kk] * Wt[co, kk]
+//
+// with m = oy*Wo + ox, kk = (ky*KW + kx)*Cin + ci, and A gathered on the fly
+// from the input (zero padding). The weight is repacked on the host from
+// PyTorch's `[Cout, Cin, kh, kw]` to `[Cout, kh, kw, Cin]` and stays in its
+// stored dtype `wt` (unfolded: BatchNorm is applied in the epilogue, since
+// folded F16 weights would no longer be F16-exact). Fused epilogue:
+//
+//     v = acc * scale[co] + bias[co]   (inference BatchNorm)
+//     v += residual[m, co]             (HAS_RES)
+//     v = max(v, 0)                    (RELU)
+//
+// Tiling is that of `gemm.wgsl`: (4*WG_Y) x (4*WG_X) outputs per workgroup,
+// 4x4 per invocation, BK = 16. `conv_vec4` needs Cin % 4 == 0 (four
+// consecutive kk then lie in one input pixel); `conv_scalar` takes any Cin.
+
+struct Params {
+    h: u32,
+    w: u32,
+    cin: u32,
+    ho: u32,
+    wo: u32,
+    cout: u32,
+    kw: u32,
+    stride: u32,
+    pad: u32,
+    m: u32,
+    kdim: u32,
+    _pad: u32,
+}
+
+override WG_X: u32 = 16u;
+override WG_Y: u32 = 16u;
+// Bounds checks on M, N and K (spatial padding is always checked).
+override CHECK_BOUNDS: bool = true;
+override HAS_RES: bool = false;
+override RELU: bool = true;
+
+const BK: u32 = 16u;
+override BM: u32 = 4u * WG_Y;
+override BN: u32 = 4u * WG_X;
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(1) var<storage, read> x4: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> wgt: array<wt>;
+@group(0) @binding(2) var<storage, read> wgt4: array<vec4<wt>>;
+// scale[0..Cout] then bias[Cout..2*Cout].
+@group(0) @binding(3) var<storage, read> sb: array<f32>;
+@group(0) @binding(4) var<storage, read> res: array<f32>;
+@group(0) @binding(5) var<storage, read_write> out: array<f32>;
+
+var<workgroup> as_: array<vec4<f32>, BK * BM / 4u>;
+var<workgroup> bs_: array<vec4<f32>, BK * BN / 4u>;
+
+fn store_a(row: u32, kk: u32, v: f32) {
+    as_[kk * (BM / 4u) + row / 4u][row % 4u] = v;
+}
+
+fn store_b(col: u32, kk: u32, v: f32) {
+    bs_[kk * (BN / 4u) + col / 4u][col % 4u] = v;
+}
+
+// Input offset of A[m, kk] (ci of a group of four for the vec4 path), or
+// 0xffffffff where it falls into the zero padding or out of range.
+fn a_offset(m: u32, kk: u32) -> u32 {
+    if (CHECK_BOUNDS && (m >= p.m || kk >= p.kdim)) {
+        return 0xffffffffu;
+    }
+    let oy = m / p.wo;
+    let ox = m % p.wo;
+    let pix = kk / p.cin;
+    let ci = kk % p.cin;
+    let ky = pix / p.kw;
+    let kx = pix % p.kw;
+    let iy = i32(oy * p.stride + ky) - i32(p.pad);
+    let ix = i32(ox * p.stride + kx) - i32(p.pad);
+    if (iy < 0 || ix < 0 || iy >= i32(p.h) || ix >= i32(p.w)) {
+        return 0xffffffffu;
+    }
+    return (u32(iy) * p.w + u32(ix)) * p.cin + ci;
+}
+
+fn tile_origin(wid: vec3<u32>, nwg: vec3<u32>) -> vec2<u32> {
+    let t = wid.x + wid.y * nwg.x;
+    let tiles_n = (p.cout + BN - 1u) / BN;
+    return vec2<u32>((t % tiles_n) * BN, (t / tiles_n) * BM);
+}
+
+fn epilogue(m0: u32, n0: u32, tx: u32, ty: u32, acc: array<vec4<f32>, 4>) {
+    for (var i = 0u; i < 4u; i++) {
+        let row = m0 + ty * 4u + i;
+        if (CHECK_BOUNDS && row >= p.m) {
+            break;
+        }
+        for (var j = 0u; j < 4u; j++) {
+            let col = n0 + tx * 4u + j;
+            if (CHECK_BOUNDS && col >= p.cout) {
+                break;
+            }
+            var v = acc[i][j] * sb[col] + sb[p.cout + col];
+            let o = row * p.cout + col;
+            if (HAS_RES) {
+                v += res[o];
+            }
+            if (RELU) {
+                v = max(v, 0.0);
+            }
+            out[o] = v;
+        }
+    }
+}
+
+fn accumulate(tx: u32, ty: u32, acc: ptr<function, array<vec4<f32>, 4>>) {
+    for (var kk = 0u; kk < BK; kk++) {
+        let av = as_[kk * (BM / 4u) + ty];
+        let bv = bs_[kk * (BN / 4u) + tx];
+        (*acc)[0] += av.x * bv;
+        (*acc)[1] += av.y * bv;
+        (*acc)[2] += av.z * bv;
+        (*acc)[3] += av.w * bv;
+    }
+}
+
+@compute @workgroup_size(WG_X, WG_Y, 1)
+fn conv_vec4(
+    @builtin(local_invocation_id) lid3: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+) {
+    let o = tile_origin(wid, nwg);
+    let n0 = o.x;
+    let m0 = o.y;
+    if (m0 >= p.m) {
+        return;
+    }
+    let nthreads = WG_X * WG_Y;
+    let kq_per_row = BK / 4u;
+    var acc: array<vec4<f32>, 4>;
+    for (var k0 = 0u; k0 < p.kdim; k0 += BK) {
+        for (var i = lid; i < BM * kq_per_row; i += nthreads) {
+            let r = i / kq_per_row;
+            let kq = i % kq_per_row;
+            let off = a_offset(m0 + r, k0 + kq * 4u);
+            var v = vec4<f32>(0.0);
+            if (off != 0xffffffffu) {
+                v = x4[off / 4u];
+            }
+            store_a(r, kq * 4u, v.x);
+            store_a(r, kq * 4u + 1u, v.y);
+            store_a(r, kq * 4u + 2u, v.z);
+            store_a(r, kq * 4u + 3u, v.w);
+        }
+        for (var i = lid; i < BN * kq_per_row; i += nthreads) {
+            let r = i / kq_per_row;
+            let kq = i % kq_per_row;
+            let col = n0 + r;
+            let kk = k0 + kq * 4u;
+            var v = vec4<f32>(0.0);
+            if (!CHECK_BOUNDS || (col < p.cout && kk < p.kdim)) {
+                v = vec4<f32>(wgt4[(col * p.kdim + kk) / 4u]);
+            }
+            store_b(r, kq * 4u, v.x);
+            store_b(r, kq * 4u + 1u, v.y);
+            store_b(r, kq * 4u + 2u, v.z);
+            store_b(r, kq * 4u + 3u, v.w);
+        }
+        workgroupBarrier();
+        accumulate(lid3.x, lid3.y, &acc);
+        workgroupBarrier();
+    }
+    epilogue(m0, n0, lid3.x, lid3.y, acc);
+}
+
+@compute @workgroup_size(WG_X, WG_Y, 1)
+fn conv_scalar(
+    @builtin(local_invocation_id) lid3: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+) {
+    let o = tile_origin(wid, nwg);
+    let n0 = o.x;
+    let m0 = o.y;
+    if (m0 >= p.m) {
+        return;
+    }
+    let nthreads = WG_X * WG_Y;
+    var acc: array<vec4<f32>, 4>;
+    for (var k0 = 0u; k0 < p.kdim; k0 += BK) {
+        for (var i = lid; i < BM * BK; i += nthreads) {
+            let r = i / BK;
+            let kk = i % BK;
+            let off = a_offset(m0 + r, k0 + kk);
+            var v = 0.0;
+            if (off != 0xffffffffu) {
+                v = x[off];
+            }
+            store_a(r, kk, v);
+        }
+        for (var i = lid; i < BN * BK; i += nthreads) {
+            let r = i / BK;
+            let kk = i % BK;
+            let col = n0 + r;
+            var v = 0.0;
+            if (!CHECK_BOUNDS || (col < p.cout && k0 + kk < p.kdim)) {
+                v = f32(wgt[col * p.kdim + k0 + kk]);
+            }
+            store_b(r, kk, v);
+        }
+        workgroupBarrier();
+        accumulate(lid3.x, lid3.y, &acc);
+        workgroupBarrier();
+    }
+    epilogue(m0, n0, lid3.x, lid3.y, acc);
+}

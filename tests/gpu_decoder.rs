@@ -1,0 +1,377 @@
+//! The whole GPU decoder: every traced stage against the PyTorch fixtures
+//! (`tiny`, `paper256`) and against the CPU path, F16 weights kept F16 on
+//! the device and widened to F32; GPU = CPU on random `init` models of
+//! several configurations (odd `n_encoder_layers` included); adapter
+//! selection, input errors and profiling.
+//!
+//! Run one at a time: `cargo test --test gpu_decoder -- --test-threads=1`.
+//! Without an adapter every test prints why it is skipped; with
+//! `AUTOGRASP_REQUIRE_GPU=1` it fails instead.
+
+mod gpu_support;
+
+use std::path::PathBuf;
+
+use autograsp_engine::gpu::GpuDecoder;
+use autograsp_engine::gpu::context::GpuOptions;
+use autograsp_engine::{CpuDecoder, EngineError, Policy, PolicyInput, Trace};
+use autograsp_loaders::{DType, ModelConfig, ModelWeights};
+use gpu_support::{check, context_with, rel_err};
+use safetensors::SafeTensors;
+
+/// Per-stage bound, relative to each tensor's max magnitude: the F32 target
+/// of MODEL.md (1e-4) with headroom for the order of f32 sums on a GPU.
+const STAGE_TOL: f32 = 2e-4;
+
+fn fixture_dir(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared/fixtures")
+        .join(name)
+}
+
+/// A fixture's inputs and expected stages.
+struct Case {
+    image: Vec<u8>,
+    proprio: Vec<f32>,
+    latent: Vec<f32>,
+    expected: Vec<(String, Vec<f32>)>,
+}
+
+fn load_case(name: &str) -> Option<(ModelWeights, Case)> {
+    let dir = fixture_dir(name);
+    if !dir.join("case.safetensors").exists() {
+        panic!("fixture {} is missing", dir.display());
+    }
+    let weights = ModelWeights::load(dir.join("checkpoint.safetensors")).unwrap();
+    let bytes = std::fs::read(dir.join("case.safetensors")).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let f32s = |key: &str| -> Vec<f32> {
+        let t = st.tensor(key).unwrap();
+        t.data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect()
+    };
+    let case = Case {
+        image: st.tensor("image").unwrap().data().to_vec(),
+        proprio: f32s("proprio"),
+        latent: f32s("latent"),
+        expected: Trace::NAMES
+            .iter()
+            .map(|n| (n.to_string(), f32s(n)))
+            .collect(),
+    };
+    Some((weights, case))
+}
+
+fn gpu_decoder(test: &str, w: &ModelWeights, allow_f16: bool) -> Option<GpuDecoder> {
+    let ctx = context_with(
+        test,
+        &GpuOptions {
+            adapter: std::env::var("AUTOGRASP_ADAPTER").ok(),
+            allow_f16,
+        },
+    )?;
+    Some(GpuDecoder::with_context(ctx, w).unwrap())
+}
+
+/// Compare every stage of `got` with `want`; returns the worst error.
+fn compare(label: &str, got: &Trace, want: &[(String, Vec<f32>)], tol: f32) -> f32 {
+    let mut worst = 0f32;
+    for (name, values) in want {
+        let stage = got
+            .get(name)
+            .unwrap_or_else(|| panic!("{label}: stage {name} missing"));
+        worst = worst.max(check(&format!("{label}: {name}"), &stage.data, values, tol));
+    }
+    worst
+}
+
+fn cpu_trace(w: &ModelWeights, input: &PolicyInput<'_>) -> Vec<(String, Vec<f32>)> {
+    let mut cpu = CpuDecoder::new(w);
+    cpu.infer_traced(input)
+        .unwrap()
+        .stages
+        .into_iter()
+        .map(|s| (s.name.to_string(), s.data))
+        .collect()
+}
+
+fn fixture_test(test: &str, name: &str) {
+    let Some((w, case)) = load_case(name) else {
+        return;
+    };
+    let input = PolicyInput {
+        frame: &case.image,
+        proprio: &case.proprio,
+        latent: &case.latent,
+    };
+    let cpu = cpu_trace(&w, &input);
+    eprintln!("{name}: CPU vs fixture (for reference)");
+    for (stage, values) in &cpu {
+        let (_, want) = case.expected.iter().find(|(n, _)| n == stage).unwrap();
+        eprintln!("  cpu {stage:<52} {:.2e}", rel_err(values, want));
+    }
+    for allow_f16 in [true, false] {
+        let Some(mut gpu) = gpu_decoder(test, &w, allow_f16) else {
+            return;
+        };
+        let mode = if gpu.f16_tensors() > 0 {
+            format!("F16 weights on device ({} tensors)", gpu.f16_tensors())
+        } else {
+            "F32 weights on device".to_string()
+        };
+        eprintln!(
+            "{name}: {} — {mode}, {} launches",
+            gpu.device(),
+            gpu.dispatch_count()
+        );
+        let started = std::time::Instant::now();
+        let trace = gpu.infer_traced(&input).unwrap();
+        eprintln!("  traced step {:.3} s", started.elapsed().as_secs_f64());
+        compare(
+            &format!("{name} gpu vs fixture"),
+            &trace,
+            &case.expected,
+            STAGE_TOL,
+        );
+        compare(&format!("{name} gpu vs cpu"), &trace, &cpu, STAGE_TOL);
+        let actions = gpu.infer(&input).unwrap();
+        assert_eq!(
+            actions.values,
+            trace.get("actions").unwrap().data,
+            "infer and infer_traced disagree"
+        );
+        if !gpu.context().f16_weights() {
+            break; // the adapter has no SHADER_F16: both runs would be F32
+        }
+    }
+}
+
+#[test]
+fn tiny_fixture_every_stage_matches_fixture_and_cpu() {
+    fixture_test("tiny_fixture_every_stage_matches_fixture_and_cpu", "tiny");
+}
+
+#[test]
+fn paper256_fixture_every_stage_matches_fixture_and_cpu() {
+    fixture_test(
+        "paper256_fixture_every_stage_matches_fixture_and_cpu",
+        "paper256",
+    );
+}
+
+fn random_input(cfg: &ModelConfig, seed: u64) -> (Vec<u8>, Vec<f32>, Vec<f32>) {
+    let frame: Vec<u8> = (0..cfg.image_height * cfg.image_width * 3)
+        .map(|i| ((i as u64 * 2654435761 + seed) >> 7) as u8)
+        .collect();
+    let proprio: Vec<f32> = gpu_support::random(seed, cfg.history * cfg.proprio_width(), 80.0)
+        .iter()
+        .map(|v| v + 40.0)
+        .collect();
+    let latent = gpu_support::random(seed + 1, cfg.latent_dim, 1.0);
+    (frame, proprio, latent)
+}
+
+#[test]
+fn random_models_of_several_configs_gpu_equals_cpu() {
+    let test = "random_models_of_several_configs_gpu_equals_cpu";
+    let configs = [
+        (
+            "tiny, N1 = 3 (odd: the decoder sees the reversed order), N2 = 1",
+            ModelConfig {
+                n_encoder_layers: 3,
+                n_decoder_layers: 1,
+                ..ModelConfig::tiny()
+            },
+            DType::F32,
+        ),
+        (
+            "d 36 (not a multiple of 4), N 5, 50x70 frame, N1 = 1, F16",
+            ModelConfig {
+                image_height: 50,
+                image_width: 70,
+                d_state: 5,
+                d_conv: 3,
+                history: 3,
+                chunk: 4,
+                latent_dim: 5,
+                n_encoder_layers: 1,
+                n_decoder_layers: 2,
+                ..ModelConfig::tiny().with_d_model(36)
+            },
+            DType::F16,
+        ),
+        (
+            "d 64, N 16, 96x128 frame, N1 = 2, N2 = 3, BF16 (widened)",
+            ModelConfig {
+                image_height: 96,
+                image_width: 128,
+                d_state: 16,
+                history: 6,
+                chunk: 7,
+                latent_dim: 16,
+                n_encoder_layers: 2,
+                n_decoder_layers: 3,
+                ..ModelConfig::tiny().with_d_model(64)
+            },
+            DType::BF16,
+        ),
+    ];
+    for (i, (what, cfg, dtype)) in configs.into_iter().enumerate() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.safetensors");
+        autograsp_loaders::init::write_random_checkpoint(&path, &cfg, 7 + i as u64, dtype).unwrap();
+        let w = ModelWeights::load(&path).unwrap();
+        let (frame, proprio, latent) = random_input(&cfg, 11 + i as u64);
+        let input = PolicyInput {
+            frame: &frame,
+            proprio: &proprio,
+            latent: &latent,
+        };
+        let cpu = cpu_trace(&w, &input);
+        let Some(mut gpu) = gpu_decoder(test, &w, true) else {
+            return;
+        };
+        eprintln!("{what}: {} F16 tensors on device", gpu.f16_tensors());
+        let trace = gpu.infer_traced(&input).unwrap();
+        compare(&format!("init #{i} gpu vs cpu"), &trace, &cpu, STAGE_TOL);
+    }
+}
+
+#[test]
+fn repeated_steps_are_deterministic_and_bad_inputs_are_errors() {
+    let test = "repeated_steps_are_deterministic_and_bad_inputs_are_errors";
+    let Some((w, case)) = load_case("tiny") else {
+        return;
+    };
+    let Some(mut gpu) = gpu_decoder(test, &w, true) else {
+        return;
+    };
+    let input = PolicyInput {
+        frame: &case.image,
+        proprio: &case.proprio,
+        latent: &case.latent,
+    };
+    let first = gpu.infer(&input).unwrap();
+    // A different input in between must not leak into the next step.
+    let other_latent = vec![0.5; case.latent.len()];
+    let other = gpu
+        .infer(&PolicyInput {
+            latent: &other_latent,
+            ..input
+        })
+        .unwrap();
+    assert_ne!(first.values, other.values, "the latent has no effect");
+    let again = gpu.infer(&input).unwrap();
+    assert_eq!(first.values, again.values, "steps are not repeatable");
+    assert_eq!(
+        (first.chunk, first.joints),
+        (w.config.chunk, w.config.joints)
+    );
+
+    let short = &case.image[..case.image.len() - 3];
+    let err = gpu
+        .infer(&PolicyInput {
+            frame: short,
+            ..input
+        })
+        .unwrap_err();
+    assert!(
+        matches!(err, EngineError::InputShape { name: "frame", .. }),
+        "{err}"
+    );
+    let mut nan = case.proprio.clone();
+    nan[5] = f32::NAN;
+    let err = gpu
+        .infer(&PolicyInput {
+            proprio: &nan,
+            ..input
+        })
+        .unwrap_err();
+    assert!(
+        matches!(
+            err,
+            EngineError::NonFiniteInput {
+                name: "proprio",
+                index: 5
+            }
+        ),
+        "{err}"
+    );
+    // The decoder still works after rejected inputs.
+    assert_eq!(gpu.infer(&input).unwrap().values, first.values);
+}
+
+#[test]
+fn adapter_selection_by_name_and_error_listing_adapters() {
+    let test = "adapter_selection_by_name_and_error_listing_adapters";
+    let Some(ctx) = context_with(test, &GpuOptions::default()) else {
+        return;
+    };
+    let name = ctx.adapter().name.clone();
+    drop(ctx);
+    // A case-insensitive substring of the name selects that adapter.
+    let part: String = name.chars().take(4).collect::<String>().to_uppercase();
+    let again = autograsp_engine::gpu::GpuContext::with_options(&GpuOptions {
+        adapter: Some(part.clone()),
+        allow_f16: true,
+    })
+    .unwrap();
+    assert!(again.adapter().name.to_uppercase().contains(&part));
+    drop(again);
+    let err = autograsp_engine::gpu::GpuContext::with_options(&GpuOptions {
+        adapter: Some("no-such-adapter-xyz".into()),
+        allow_f16: true,
+    })
+    .unwrap_err();
+    let msg = err.to_string();
+    eprintln!("  error for an unknown adapter: {msg}");
+    assert!(matches!(err, EngineError::DeviceUnavailable(_)));
+    assert!(
+        msg.contains("adapters seen") && msg.contains(&name),
+        "{msg}"
+    );
+    assert!(!autograsp_engine::gpu::list_adapters().is_empty());
+}
+
+#[test]
+fn profile_times_every_launch() {
+    let test = "profile_times_every_launch";
+    let Some((w, case)) = load_case("tiny") else {
+        return;
+    };
+    let Some(mut gpu) = gpu_decoder(test, &w, true) else {
+        return;
+    };
+    let input = PolicyInput {
+        frame: &case.image,
+        proprio: &case.proprio,
+        latent: &case.latent,
+    };
+    if !gpu.can_profile() {
+        let err = gpu.profile(&input).unwrap_err();
+        eprintln!("SKIPPED {test}: {err}");
+        assert!(!gpu_support::gpu_required() || !gpu.context().timestamps());
+        return;
+    }
+    let p = gpu.profile(&input).unwrap();
+    assert_eq!(p.kernels.len(), gpu.dispatch_count());
+    assert!(
+        p.kernels
+            .iter()
+            .all(|k| k.nanos.is_finite() && k.nanos >= 0.0)
+    );
+    for s in p.by_kernel() {
+        eprintln!(
+            "  {:<16} {:>3} launches {:>10.1} us",
+            s.kernel,
+            s.launches,
+            s.nanos / 1e3
+        );
+    }
+    // Profiling does not disturb the results of normal steps.
+    let a = gpu.infer(&input).unwrap();
+    let (_, want) = case.expected.iter().find(|(n, _)| n == "actions").unwrap();
+    assert!(rel_err(&a.values, want) < STAGE_TOL);
+}

@@ -1,0 +1,593 @@
+//! Every WGSL kernel against its CPU reference in `autograsp_engine::ops`,
+//! on random data and awkward shapes (not multiples of the tile, length 1,
+//! the model's largest shapes), with F32 and F16 weights.
+//!
+//! Run one at a time: `cargo test --test gpu_ops -- --test-threads=1`.
+//! Without an adapter every test prints why it is skipped; with
+//! `AUTOGRASP_REQUIRE_GPU=1` it fails instead.
+
+mod gpu_support;
+
+use autograsp_engine::gpu::GpuContext;
+use autograsp_engine::gpu::conv1d::conv1d_silu;
+use autograsp_engine::gpu::conv2d::{GpuConv, conv2d};
+use autograsp_engine::gpu::flip::IndexMap;
+use autograsp_engine::gpu::gemm::{GemmShape, linear, variant};
+use autograsp_engine::gpu::head;
+use autograsp_engine::gpu::image_norm::{image_norm, pack_bytes};
+use autograsp_engine::gpu::layer_norm::{self, two_norm};
+use autograsp_engine::gpu::maxpool::maxpool3x3s2;
+use autograsp_engine::gpu::selective_scan::{ScanBuffers, ScanShape, selective_scan};
+use autograsp_engine::gpu::tokens::{GpuTokenParams, tokens};
+use autograsp_engine::ops;
+use autograsp_engine::ops::layer_norm::NormParams;
+use autograsp_engine::ops::linear::LinearWeights;
+use autograsp_loaders::weights::fold_batch_norm;
+use autograsp_loaders::{DType, LayerNormParams, ModelConfig, ModelWeights, Param};
+use gpu_support::{check, context, random, to_f16_exact};
+
+/// F32 kernels agree with the CPU to rounding; this bounds every op test.
+const TOL: f32 = 1e-4;
+
+fn param(shape: Vec<usize>, data: Vec<f32>, dtype: DType) -> Param {
+    Param { shape, data, dtype }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn gemm_case(
+    ctx: &mut GpuContext,
+    seed: u64,
+    (m, n, k): (usize, usize, usize),
+    lda: usize,
+    a_off: usize,
+    f16: bool,
+    with_bias: bool,
+    accumulate: bool,
+) {
+    let a = random(seed, a_off + m * lda, 1.0);
+    let mut w = random(seed + 1, n * k, 1.0 / (k as f32).sqrt());
+    if f16 {
+        w = to_f16_exact(&w);
+    }
+    let bias = random(seed + 2, n, 0.5);
+    let c0 = random(seed + 3, m * n, 1.0);
+
+    let a_buf = ctx.upload_f32("a", &a);
+    let w_buf = ctx.upload_weight("w", &w, f16);
+    assert_eq!(
+        w_buf.dtype == autograsp_engine::gpu::context::DeviceDType::F16,
+        f16 && ctx.f16_weights()
+    );
+    let b_buf = ctx.upload_f32("bias", &bias);
+    let c_buf = ctx.upload_f32("c", if accumulate { &c0 } else { &[] });
+    let c_buf = if accumulate {
+        c_buf
+    } else {
+        ctx.storage_f32("c", m * n)
+    };
+    let shape = GemmShape {
+        m: m as u32,
+        n: n as u32,
+        k: k as u32,
+        lda: lda as u32,
+        ldc: n as u32,
+        a_off: a_off as u32,
+        c_off: 0,
+        pad: 0,
+    };
+    let v = variant(&shape);
+    let d = linear(
+        ctx,
+        "gemm",
+        shape,
+        &a_buf,
+        &w_buf,
+        with_bias.then_some(&b_buf),
+        &c_buf,
+        accumulate,
+    )
+    .unwrap();
+    let got = ctx.run(&[d], &[(&c_buf, m * n)]).unwrap().remove(0);
+
+    let wt = LinearWeights::from_rows(&w, n, k, None).weight_t;
+    let mut want: Vec<f32> = (0..m * n)
+        .map(|i| (if accumulate { c0[i] } else { 0.0 }) + if with_bias { bias[i % n] } else { 0.0 })
+        .collect();
+    ops::gemm::matmul_lda(m, n, k, &a[a_off..], lda, &wt, &mut want, true);
+    check(
+        &format!(
+            "gemm {m}x{n}x{k} lda {lda} off {a_off} {} {}{}{} [{} {}x{}{}]",
+            if f16 { "f16" } else { "f32" },
+            if with_bias { "bias" } else { "" },
+            if accumulate { " acc" } else { "" },
+            "",
+            v.entry,
+            v.tile_m,
+            v.tile_n,
+            if v.check_bounds { "" } else { " nobounds" }
+        ),
+        &got,
+        &want,
+        TOL,
+    );
+}
+
+#[test]
+fn gemm_matches_cpu_on_awkward_and_model_shapes() {
+    let Some(mut ctx) = context("gemm_matches_cpu_on_awkward_and_model_shapes") else {
+        return;
+    };
+    let mut seed = 10;
+    for f16 in [false, true] {
+        for &(shape, lda, off, bias, acc) in &[
+            ((1, 1, 1), 1, 0, true, false),
+            ((1, 7, 5), 5, 0, true, true),            // matvec, tiny
+            ((1, 512, 512), 512, 0, true, false),     // matvec, latent-like
+            ((3, 5, 7), 7, 0, false, false),          // scalar, all ragged
+            ((65, 33, 17), 17, 0, true, true),        // scalar, one past the tile
+            ((64, 64, 64), 64, 0, true, false),       // vec4, no bounds checks
+            ((1280, 64, 32), 32, 0, false, false),    // 64-row tiles, no bounds
+            ((131, 48, 512), 512, 0, false, false),   // x_proj (d 256)
+            ((131, 512, 32), 64, 0, true, false),     // dt_proj: strided A
+            ((131, 512, 16), 48, 4, true, false),     // strided, offset A
+            ((111, 6, 2), 48, 0, true, false),        // tiny dt_rank, scalar
+            ((131, 512, 1024), 1024, 0, false, true), // out_proj (d 512)
+            ((80, 512, 512), 512, 0, true, false),    // image_proj (paper)
+        ] {
+            gemm_case(&mut ctx, seed, shape, lda, off, f16, bias, acc);
+            seed += 10;
+        }
+    }
+    // The largest GEMM of the paper model, once: in_proj at d = 512.
+    gemm_case(&mut ctx, 999, (131, 2048, 512), 512, 0, true, false, false);
+}
+
+#[allow(clippy::too_many_arguments)]
+fn conv_case(
+    ctx: &mut GpuContext,
+    seed: u64,
+    (h, w, cin, cout): (usize, usize, usize, usize),
+    (k, stride, pad): (usize, usize, usize),
+    residual: bool,
+    relu: bool,
+    f16: bool,
+) {
+    let fan_in = cin * k * k;
+    let mut weight = random(seed, cout * fan_in, (6.0 / fan_in as f32).sqrt());
+    if f16 {
+        weight = to_f16_exact(&weight);
+    }
+    let gamma: Vec<f32> = random(seed + 1, cout, 0.5)
+        .iter()
+        .map(|v| v + 1.0)
+        .collect();
+    let beta = random(seed + 2, cout, 0.2);
+    let mean = random(seed + 3, cout, 0.2);
+    let var: Vec<f32> = random(seed + 4, cout, 0.5)
+        .iter()
+        .map(|v| v + 1.0)
+        .collect();
+    let dtype = if f16 { DType::F16 } else { DType::F32 };
+    let cb = fold_batch_norm(
+        param(vec![cout, cin, k, k], weight, dtype),
+        &gamma,
+        &beta,
+        &mean,
+        &var,
+        1e-5,
+        stride,
+        pad,
+    );
+    let x = random(seed + 5, h * w * cin, 1.0);
+    let gc = GpuConv::upload(ctx, "conv", &cb);
+    let shape = gc.shape(h, w);
+    let (ho, wo) = (shape.ho(), shape.wo());
+    let res = random(seed + 6, ho * wo * cout, 1.0);
+    let x_buf = ctx.upload_f32("x", &x);
+    let r_buf = ctx.upload_f32("res", &res);
+    let o_buf = ctx.storage_f32("out", ho * wo * cout);
+    let d = conv2d(
+        ctx,
+        "conv",
+        &gc,
+        h,
+        w,
+        &x_buf,
+        residual.then_some(&r_buf),
+        relu,
+        &o_buf,
+    )
+    .unwrap();
+    let entry = d.entry;
+    let got = ctx
+        .run(&[d], &[(&o_buf, ho * wo * cout)])
+        .unwrap()
+        .remove(0);
+
+    let cw = ops::conv2d::Conv2dWeights::from_conv_bn(&cb);
+    let mut want = vec![0.0; ho * wo * cout];
+    let mut scratch = Vec::new();
+    ops::conv2d::conv2d(
+        &x,
+        h,
+        w,
+        &cw,
+        residual.then_some(res.as_slice()),
+        relu,
+        &mut scratch,
+        &mut want,
+    );
+    check(
+        &format!(
+            "conv {h}x{w}x{cin}->{cout} k{k}/{stride} p{pad}{}{} {} [{entry}]",
+            if residual { " +res" } else { "" },
+            if relu { " relu" } else { "" },
+            if f16 { "f16" } else { "f32" }
+        ),
+        &got,
+        &want,
+        TOL,
+    );
+}
+
+#[test]
+fn conv2d_matches_cpu_with_fused_epilogues() {
+    let Some(mut ctx) = context("conv2d_matches_cpu_with_fused_epilogues") else {
+        return;
+    };
+    let mut seed = 100;
+    for f16 in [false, true] {
+        for &(dims, geom, res, relu) in &[
+            ((1, 1, 3, 1), (7, 2, 3), false, true), // a 1×1 input, one channel out
+            ((37, 45, 3, 64), (7, 2, 3), false, true), // the stem on an odd frame
+            ((15, 20, 64, 64), (3, 1, 1), true, true), // basic block conv2 + residual
+            ((15, 20, 64, 128), (3, 2, 1), false, true), // stride-2 conv1
+            ((15, 20, 64, 128), (1, 2, 0), false, false), // downsample shortcut
+            ((9, 7, 5, 10), (3, 1, 1), true, false), // scalar path, ragged
+            ((8, 8, 16, 64), (3, 1, 1), false, true), // 64 rows × 64: no bounds
+            ((4, 5, 512, 512), (3, 1, 1), true, true), // layer4 (K = 4608)
+        ] {
+            conv_case(&mut ctx, seed, dims, geom, res, relu, f16);
+            seed += 10;
+        }
+    }
+    // The model's largest convolution: the stem on a 240×320 frame.
+    conv_case(
+        &mut ctx,
+        900,
+        (240, 320, 3, 64),
+        (7, 2, 3),
+        false,
+        true,
+        true,
+    );
+}
+
+#[test]
+fn maxpool_and_image_norm_match_cpu() {
+    let Some(mut ctx) = context("maxpool_and_image_norm_match_cpu") else {
+        return;
+    };
+    for (i, &(h, w, c)) in [(1, 1, 3), (15, 21, 7), (120, 160, 64)].iter().enumerate() {
+        let x = random(200 + i as u64, h * w * c, 2.0);
+        let (ho, wo) = (
+            ops::conv2d::conv_out_size(h, 3, 2, 1),
+            ops::conv2d::conv_out_size(w, 3, 2, 1),
+        );
+        let xb = ctx.upload_f32("x", &x);
+        let ob = ctx.storage_f32("o", ho * wo * c);
+        let d = maxpool3x3s2(&mut ctx, "pool", (h, w, c), &xb, &ob).unwrap();
+        let got = ctx.run(&[d], &[(&ob, ho * wo * c)]).unwrap().remove(0);
+        let mut want = vec![0.0; ho * wo * c];
+        ops::maxpool::maxpool_3x3_s2(&x, h, w, c, &mut want);
+        check(&format!("maxpool {h}x{w}x{c}"), &got, &want, 0.0);
+    }
+    for &(h, w) in &[(1, 1), (17, 23), (240, 320)] {
+        let frame: Vec<u8> = (0..h * w * 3)
+            .map(|i| ((i * 7919 + 13) % 256) as u8)
+            .collect();
+        let fb = ctx.upload_u32("frame", &pack_bytes(&frame));
+        let ob = ctx.storage_f32("o", h * w * 3);
+        let d = image_norm(&mut ctx, "norm", h * w * 3, &fb, &ob).unwrap();
+        let got = ctx.run(&[d], &[(&ob, h * w * 3)]).unwrap().remove(0);
+        let mut want = vec![0.0; h * w * 3];
+        ops::image_norm::normalize_imagenet(&frame, &mut want);
+        check(&format!("image_norm {h}x{w}"), &got, &want, 1e-6);
+    }
+}
+
+fn ln_params(seed: u64, d: usize) -> LayerNormParams {
+    LayerNormParams {
+        weight: param(
+            vec![d],
+            random(seed, d, 0.3).iter().map(|v| v + 1.0).collect(),
+            DType::F32,
+        ),
+        bias: param(vec![d], random(seed + 1, d, 0.3), DType::F32),
+    }
+}
+
+#[test]
+fn layer_norm_and_two_norm_match_cpu() {
+    let Some(mut ctx) = context("layer_norm_and_two_norm_match_cpu") else {
+        return;
+    };
+    for &(rows, d, split, offset) in &[
+        (1, 1, 1, 0.0),
+        (1, 7, 0, 0.0),
+        (7, 37, 4, 3.0),
+        (11, 32, 11, 0.0),
+        (131, 512, 111, 50.0), // large mean: Welford keeps precision
+        (131, 256, 111, 0.0),
+    ] {
+        let x: Vec<f32> = random(300 + d as u64, rows * d, 2.0)
+            .iter()
+            .map(|v| v + offset)
+            .collect();
+        let (p0, p1) = (ln_params(400, d), ln_params(500, d));
+        let xb = ctx.upload_f32("x", &x);
+        let pb = layer_norm::upload_params(&mut ctx, "ln", &p0, &p1);
+        let ob = ctx.storage_f32("o", rows * d);
+        let dsp = two_norm(&mut ctx, "ln", rows, d, split, 1e-5, &xb, &pb, &ob).unwrap();
+        let got = ctx.run(&[dsp], &[(&ob, rows * d)]).unwrap().remove(0);
+        let mut want = vec![0.0; rows * d];
+        fn np(p: &LayerNormParams) -> NormParams<'_> {
+            NormParams {
+                gamma: &p.weight.data,
+                beta: &p.bias.data,
+            }
+        }
+        ops::layer_norm::two_norm(&x, rows, split, np(&p0), np(&p1), 1e-5, &mut want);
+        check(
+            &format!("two_norm {rows}x{d} split {split} (mean {offset})"),
+            &got,
+            &want,
+            TOL,
+        );
+    }
+}
+
+/// Rows of `phys` (width `w`) in the logical order of `map`; a flip map is
+/// its own inverse, so this also maps logical rows back to physical.
+fn reorder(map: IndexMap, rows: &[f32], w: usize) -> Vec<f32> {
+    map.to_logical(rows, w)
+}
+
+#[test]
+fn conv1d_matches_cpu_in_both_orders() {
+    let Some(mut ctx) = context("conv1d_matches_cpu_in_both_orders") else {
+        return;
+    };
+    for &(len, di, k, l_rev, rev) in &[
+        (1, 3, 4, 1, false),
+        (3, 5, 4, 3, true), // shorter than the kernel
+        (11, 64, 4, 11, true),
+        (16, 64, 4, 11, true), // conditional flip: prefix only
+        (131, 1024, 4, 111, true),
+        (131, 1024, 4, 111, false),
+    ] {
+        let map = IndexMap {
+            l_rev,
+            reversed: rev,
+        };
+        let xz = random(600 + len as u64, len * 2 * di, 1.5);
+        let wgt = random(601, di * k, 0.5);
+        let bias = random(602, di, 0.2);
+        let wb: Vec<f32> = wgt.iter().chain(&bias).copied().collect();
+        let xb = ctx.upload_f32("xz", &xz);
+        let wbb = ctx.upload_f32("wb", &wb);
+        let ub = ctx.storage_f32("u", len * di);
+        let d = conv1d_silu(&mut ctx, "conv1d", len, di, k, 2 * di, map, &xb, &wbb, &ub).unwrap();
+        let got = ctx.run(&[d], &[(&ub, len * di)]).unwrap().remove(0);
+        let logical = reorder(map, &xz, 2 * di);
+        let mut want = vec![0.0; len * di];
+        ops::conv1d::causal_conv1d_silu(&logical, 2 * di, len, &wgt, &bias, &mut want);
+        let want = reorder(map, &want, di);
+        check(
+            &format!("conv1d L{len} di{di} K{k} rev {rev} (prefix {l_rev})"),
+            &got,
+            &want,
+            TOL,
+        );
+    }
+}
+
+#[test]
+fn fused_selective_scan_matches_cpu_scan_and_gate() {
+    let Some(mut ctx) = context("fused_selective_scan_matches_cpu_scan_and_gate") else {
+        return;
+    };
+    for &(len, di, n, r, l_rev, rev) in &[
+        (1, 5, 3, 1, 1, false),
+        (17, 70, 8, 2, 17, true), // channels not a multiple of the workgroup
+        (16, 64, 16, 16, 11, true),
+        (131, 512, 16, 16, 111, true),   // paper256 decoder
+        (131, 1024, 16, 32, 111, false), // paper decoder at d = 512
+    ] {
+        let map = IndexMap {
+            l_rev,
+            reversed: rev,
+        };
+        let ld = r + 2 * n;
+        let xz = random(700 + len as u64, len * 2 * di, 2.0);
+        let u = random(701, len * di, 1.0);
+        // dt before softplus around softplus⁻¹(0.01..0.1), a few above 20.
+        let mut dt: Vec<f32> = random(702, len * di, 2.0).iter().map(|v| v - 3.0).collect();
+        if dt.len() > 3 {
+            dt[3] = 25.0;
+        }
+        let dbc = random(703, len * ld, 1.0);
+        let a_log: Vec<f32> = (0..di * n).map(|i| ((i % n) as f32 + 1.0).ln()).collect();
+        let dskip = random(704, di, 1.0);
+        let ad: Vec<f32> = a_log.iter().chain(&dskip).copied().collect();
+        let bufs = [
+            ctx.upload_f32("xz", &xz),
+            ctx.upload_f32("u", &u),
+            ctx.upload_f32("dt", &dt),
+            ctx.upload_f32("dbc", &dbc),
+            ctx.upload_f32("ad", &ad),
+            ctx.storage_f32("y", len * di),
+        ];
+        let dsp = selective_scan(
+            &mut ctx,
+            "scan",
+            ScanShape {
+                len,
+                d_inner: di,
+                n_state: n,
+                dt_rank: r,
+            },
+            map,
+            ScanBuffers {
+                xz: &bufs[0],
+                u: &bufs[1],
+                dt: &bufs[2],
+                dbc: &bufs[3],
+                a_log_d: &bufs[4],
+                out: &bufs[5],
+            },
+        )
+        .unwrap();
+        let got = ctx.run(&[dsp], &[(&bufs[5], len * di)]).unwrap().remove(0);
+
+        let (xz_l, u_l) = (reorder(map, &xz, 2 * di), reorder(map, &u, di));
+        let (dt_l, dbc_l) = (reorder(map, &dt, di), reorder(map, &dbc, ld));
+        let delta: Vec<f32> = dt_l.iter().map(|&v| ops::activation::softplus(v)).collect();
+        let a: Vec<f32> = a_log.iter().map(|v| -v.exp()).collect();
+        let inputs = ops::selective_scan::ScanInputs {
+            len,
+            channels: di,
+            n,
+            u: &u_l,
+            delta: &delta,
+            a: &a,
+            b: &dbc_l[r..],
+            c: &dbc_l[r + n..],
+            bc_stride: ld,
+            d: &dskip,
+        };
+        let mut want = vec![0.0; len * di];
+        ops::selective_scan::selective_scan(&inputs, &mut Vec::new(), &mut want);
+        ops::gate::gate_silu(&mut want, di, &xz_l[di..], 2 * di);
+        let want = reorder(map, &want, di);
+        check(
+            &format!("scan+gate L{len} di{di} N{n} R{r} rev {rev} (prefix {l_rev})"),
+            &got,
+            &want,
+            TOL,
+        );
+    }
+}
+
+fn random_model(cfg: &ModelConfig, seed: u64, dtype: DType) -> ModelWeights {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("model.safetensors");
+    autograsp_loaders::init::write_random_checkpoint(&path, cfg, seed, dtype).unwrap();
+    ModelWeights::load(&path).unwrap()
+}
+
+#[test]
+fn tokens_and_head_match_cpu() {
+    let Some(mut ctx) = context("tokens_and_head_match_cpu") else {
+        return;
+    };
+    for (cfg, dtype) in [
+        (ModelConfig::tiny(), DType::F32),
+        (ModelConfig::tiny(), DType::F16),
+        (
+            ModelConfig {
+                image_height: 40,
+                image_width: 70, // a 2×3 grid
+                latent_dim: 3,
+                history: 1,
+                chunk: 1,
+                ..ModelConfig::tiny().with_d_model(20)
+            },
+            DType::F32,
+        ),
+    ] {
+        let w = random_model(&cfg, 42, dtype);
+        let (d, l1, cells) = (cfg.d_model, cfg.l1(), cfg.image_tokens());
+        let feats = random(800, cells * 512, 1.0);
+        let z = random(801, cfg.latent_dim, 1.0);
+        let h: Vec<f32> = random(802, cfg.history * cfg.proprio_width(), 100.0)
+            .iter()
+            .map(|v| v + 50.0)
+            .collect();
+        let scan = ops::scan_order::central_aware_scan(cfg.feat_h(), cfg.feat_w());
+
+        // GPU: image_proj GEMM over every cell, then assembly.
+        let fb = ctx.upload_f32("features", &feats);
+        let inputs: Vec<f32> = z.iter().chain(&h).copied().collect();
+        let ib = ctx.upload_f32("inputs", &inputs);
+        let ip = &w.image_proj;
+        let ipw = ctx.upload_weight("ip", &ip.weight.data, ip.weight.dtype == DType::F16);
+        let ipb = ctx.upload_f32("ipb", &ip.bias.as_ref().unwrap().data);
+        let img = ctx.storage_f32("img", cells * d);
+        let tp = GpuTokenParams::upload(&mut ctx, &w, &scan).unwrap();
+        let out = ctx.storage_f32("tokens", l1 * d);
+        let d1 = linear(
+            &mut ctx,
+            "image_proj",
+            GemmShape::dense(cells, d, 512),
+            &fb,
+            &ipw,
+            Some(&ipb),
+            &img,
+            false,
+        )
+        .unwrap();
+        let d2 = tokens(&mut ctx, "tokens", &cfg, &tp, &ib, &img, &out).unwrap();
+        let got = ctx.run(&[d1, d2], &[(&out, l1 * d)]).unwrap().remove(0);
+
+        let lat = LinearWeights::from_params(&w.latent_proj);
+        let pro = LinearWeights::from_params(&w.proprio_proj);
+        let imw = LinearWeights::from_params(&w.image_proj);
+        let mut hn = vec![0.0; h.len()];
+        ops::tokens::normalize_proprio(&h, &w.norm.proprio_mean, &w.norm.proprio_std, &mut hn);
+        let mut gathered = vec![0.0; cells * 512];
+        ops::tokens::gather_scan(&feats, cfg.feat_w(), 512, &scan, &mut gathered);
+        let mut want = vec![0.0; l1 * d];
+        let tw = ops::tokens::TokenWeights {
+            latent_proj: &lat,
+            proprio_proj: &pro,
+            image_proj: &imw,
+            pos_embed: &w.pos_embed.data,
+        };
+        ops::tokens::assemble_tokens(&tw, &z, &hn, cfg.history, &gathered, &mut want);
+        check(&format!("tokens L1 {l1} d {d} {dtype}"), &got, &want, TOL);
+
+        // Head on rows L1.. of a random residual stream.
+        let (k, j) = (cfg.chunk, cfg.joints);
+        let x = random(803, (l1 + k) * d, 3.0);
+        let xb = ctx.upload_f32("x", &x);
+        let hp = head::upload_params(&mut ctx, &w);
+        let hb = ctx.storage_f32("head", 2 * k * j);
+        let dh = head::head(&mut ctx, "head", &cfg, l1, &xb, &hp, &hb).unwrap();
+        let got = ctx.run(&[dh], &[(&hb, 2 * k * j)]).unwrap().remove(0);
+        let hw = LinearWeights::from_params(&w.action_head);
+        let mut normed = vec![0.0; k * d];
+        let mut a_norm = vec![0.0; k * j];
+        ops::head::action_head(
+            &x[l1 * d..],
+            k,
+            NormParams {
+                gamma: &w.head_norm.weight.data,
+                beta: &w.head_norm.bias.data,
+            },
+            cfg.layer_norm_eps,
+            &hw,
+            &mut normed,
+            &mut a_norm,
+        );
+        let mut a = vec![0.0; k * j];
+        ops::head::unnormalize_actions(&a_norm, &w.norm.action_mean, &w.norm.action_std, &mut a);
+        check(
+            &format!("actions_norm k {k} d {d}"),
+            &got[..k * j],
+            &a_norm,
+            TOL,
+        );
+        check(&format!("actions k {k} d {d}"), &got[k * j..], &a, TOL);
+    }
+}
