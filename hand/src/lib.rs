@@ -1,9 +1,12 @@
 //! The hand side of autograsp: the PSYONIC Ability Hand serial protocol,
-//! a serial transport, a simulated hand on a pseudo-terminal and the
-//! temporal ensemble that turns predicted action chunks into commands.
+//! a serial transport, a simulated hand on a pseudo-terminal, the temporal
+//! ensemble, camera frame sources and the closed control loop.
 #![warn(missing_docs)]
 
+pub mod control;
+pub mod demo;
 pub mod ensemble;
 pub mod protocol;
+pub mod scene;
 pub mod sim;
 pub mod transport;

@@ -578,7 +578,10 @@ impl SimHand {
     }
 
     /// Closes the pty (clients see a hang-up); with `reopen_after`, opens a
-    /// new one after that delay (see [`SimConfig::link_path`]).
+    /// new one after that delay. The symlink of [`SimConfig::link_path`] is
+    /// removed meanwhile and then points at the new pty; a bare pty path
+    /// may be reused by whichever pty is opened next, so clients that
+    /// reconnect should use the symlink.
     pub fn disconnect(&self, reopen_after: Option<Duration>) {
         self.shared
             .lock()
@@ -633,6 +636,11 @@ fn run(cfg: SimConfig, master: TTYPort, shared: Arc<Shared>) {
             shared.lock().snapshot.connected = false;
             if port.take().is_some() {
                 info!("simulated hand: pty closed (disconnect)");
+            }
+            // The pty number will be reused by the next pty anyone opens:
+            // leave no link pointing at it.
+            if let Some(link) = &cfg.link_path {
+                let _ = std::fs::remove_file(link);
             }
             bad_base += decoder.stats().bad_checksum;
             decoder = FrameDecoder::for_commands();

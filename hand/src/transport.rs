@@ -21,6 +21,15 @@ use crate::protocol::{Command, DEFAULT_ADDRESS, DecoderStats, FrameDecoder, Repl
 /// Default baud rate of the hand's UART.
 pub const DEFAULT_BAUD: u32 = 460_800;
 
+/// Parses a slave address written in decimal (`80`) or hex (`0x50`).
+pub fn parse_address(s: &str) -> Result<u8, String> {
+    let parsed = match s.strip_prefix("0x").or_else(|| s.strip_prefix("0X")) {
+        Some(hex) => u8::from_str_radix(hex, 16),
+        None => s.parse(),
+    };
+    parsed.map_err(|e| format!("`{s}` is not a byte address: {e}"))
+}
+
 /// Errors from a [`HandLink`].
 #[derive(Debug, Error)]
 pub enum LinkError {
@@ -345,5 +354,25 @@ impl HandLink for SerialLink {
 
     fn name(&self) -> String {
         self.config.path.clone()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn addresses() {
+        assert_eq!(parse_address("0x50"), Ok(0x50));
+        assert_eq!(parse_address("80"), Ok(80));
+        assert!(parse_address("0x150").is_err());
+        assert!(parse_address("hand").is_err());
+    }
+
+    #[test]
+    fn open_failure_is_typed() {
+        let err = SerialLink::open(SerialConfig::new("/nonexistent/tty")).unwrap_err();
+        assert!(matches!(err, LinkError::Open { .. }), "{err}");
+        assert!(err.to_string().contains("/nonexistent/tty"));
     }
 }
