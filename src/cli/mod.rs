@@ -6,6 +6,8 @@ mod demo;
 mod infer;
 mod init;
 mod inspect;
+mod run;
+mod sim_hand;
 
 use clap::{Parser, Subcommand};
 
@@ -30,6 +32,8 @@ enum Command {
     Init(init::InitArgs),
     Bench(bench::BenchArgs),
     Demo(demo::DemoArgs),
+    Run(run::RunArgs),
+    SimHand(sim_hand::SimHandArgs),
 }
 
 /// Run the parsed command.
@@ -40,5 +44,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Init(a) => init::run(a),
         Command::Bench(a) => bench::run(a),
         Command::Demo(a) => demo::run(a),
+        Command::Run(a) => run::run(a),
+        Command::SimHand(a) => sim_hand::run(a),
     }
 }

@@ -676,7 +676,12 @@ impl<'a> ControlLoop<'a> {
         match result {
             Ok(reason) => {
                 s.stop_reason = reason;
-                info!("{}", st.summary);
+                info!(
+                    steps = s.steps,
+                    commands = s.commands_sent,
+                    rate_hz = format!("{:.2}", s.command_rate_hz),
+                    "control loop finished: {reason}"
+                );
                 Ok(st.summary)
             }
             Err(e) => {
