@@ -15,8 +15,9 @@
 //     v = max(v, 0)                    (RELU)
 //
 // Tiling is that of `gemm.wgsl`: (4*WG_Y) x (4*WG_X) outputs per workgroup,
-// 4x4 per invocation, BK = 16. `conv_vec4` needs Cin % 4 == 0 (four
-// consecutive kk then lie in one input pixel); `conv_scalar` takes any Cin.
+// 4x4 per invocation, BK = 16. `conv_vec4` needs Cin % 16 == 0 (a K tile
+// then lies in one input pixel: vec4 loads, no index arithmetic per
+// element); `conv_scalar` takes any Cin.
 
 struct Params {
     h: u32,
@@ -126,6 +127,11 @@ fn accumulate(tx: u32, ty: u32, acc: ptr<function, array<vec4<f32>, 4>>) {
     }
 }
 
+// Most loads of a tile stay within one input pixel when Cin is a multiple
+// of BK: the K loop then runs over (ky, kx, channel chunk) with no integer
+// division at all, each invocation's tile rows decoded once up front.
+const MAX_ITEMS: u32 = 4u;
+
 @compute @workgroup_size(WG_X, WG_Y, 1)
 fn conv_vec4(
     @builtin(local_invocation_id) lid3: vec3<u32>,
@@ -141,38 +147,61 @@ fn conv_vec4(
     }
     let nthreads = WG_X * WG_Y;
     let kq_per_row = BK / 4u;
+    // The A rows this invocation loads: input origin (iy0, ix0) of each.
+    var iy0: array<i32, MAX_ITEMS>;
+    var ix0: array<i32, MAX_ITEMS>;
+    var live: array<bool, MAX_ITEMS>;
+    for (var j = 0u; j < MAX_ITEMS; j++) {
+        let i = lid + j * nthreads;
+        let m = m0 + i / kq_per_row;
+        live[j] = i < BM * kq_per_row && m < p.m;
+        let oy = m / p.wo;
+        let ox = m % p.wo;
+        iy0[j] = i32(oy * p.stride) - i32(p.pad);
+        ix0[j] = i32(ox * p.stride) - i32(p.pad);
+    }
     var acc: array<vec4<f32>, 4>;
-    for (var k0 = 0u; k0 < p.kdim; k0 += BK) {
-        for (var i = lid; i < BM * kq_per_row; i += nthreads) {
-            let r = i / kq_per_row;
-            let kq = i % kq_per_row;
-            let off = a_offset(m0 + r, k0 + kq * 4u);
-            var v = vec4<f32>(0.0);
-            if (off != 0xffffffffu) {
-                v = x4[off / 4u];
+    var kbase = 0u;
+    for (var ky = 0u; ky < p.kw; ky++) {
+        for (var kx = 0u; kx < p.kw; kx++) {
+            for (var ci0 = 0u; ci0 < p.cin; ci0 += BK) {
+                for (var j = 0u; j < MAX_ITEMS; j++) {
+                    let i = lid + j * nthreads;
+                    if (i >= BM * kq_per_row) {
+                        break;
+                    }
+                    let r = i / kq_per_row;
+                    let kq = i % kq_per_row;
+                    let iy = iy0[j] + i32(ky);
+                    let ix = ix0[j] + i32(kx);
+                    var v = vec4<f32>(0.0);
+                    if (live[j] && iy >= 0 && ix >= 0 && iy < i32(p.h) && ix < i32(p.w)) {
+                        v = x4[((u32(iy) * p.w + u32(ix)) * p.cin + ci0) / 4u + kq];
+                    }
+                    store_a(r, kq * 4u, v.x);
+                    store_a(r, kq * 4u + 1u, v.y);
+                    store_a(r, kq * 4u + 2u, v.z);
+                    store_a(r, kq * 4u + 3u, v.w);
+                }
+                for (var i = lid; i < BN * kq_per_row; i += nthreads) {
+                    let r = i / kq_per_row;
+                    let kq = i % kq_per_row;
+                    let col = n0 + r;
+                    var v = vec4<f32>(0.0);
+                    if (!CHECK_BOUNDS || col < p.cout) {
+                        v = vec4<f32>(wgt4[(col * p.kdim + kbase) / 4u + kq]);
+                    }
+                    store_b(r, kq * 4u, v.x);
+                    store_b(r, kq * 4u + 1u, v.y);
+                    store_b(r, kq * 4u + 2u, v.z);
+                    store_b(r, kq * 4u + 3u, v.w);
+                }
+                workgroupBarrier();
+                accumulate(lid3.x, lid3.y, &acc);
+                workgroupBarrier();
+                kbase += BK;
             }
-            store_a(r, kq * 4u, v.x);
-            store_a(r, kq * 4u + 1u, v.y);
-            store_a(r, kq * 4u + 2u, v.z);
-            store_a(r, kq * 4u + 3u, v.w);
         }
-        for (var i = lid; i < BN * kq_per_row; i += nthreads) {
-            let r = i / kq_per_row;
-            let kq = i % kq_per_row;
-            let col = n0 + r;
-            let kk = k0 + kq * 4u;
-            var v = vec4<f32>(0.0);
-            if (!CHECK_BOUNDS || (col < p.cout && kk < p.kdim)) {
-                v = vec4<f32>(wgt4[(col * p.kdim + kk) / 4u]);
-            }
-            store_b(r, kq * 4u, v.x);
-            store_b(r, kq * 4u + 1u, v.y);
-            store_b(r, kq * 4u + 2u, v.z);
-            store_b(r, kq * 4u + 3u, v.w);
-        }
-        workgroupBarrier();
-        accumulate(lid3.x, lid3.y, &acc);
-        workgroupBarrier();
     }
     epilogue(m0, n0, lid3.x, lid3.y, acc);
 }

@@ -21,7 +21,7 @@ use safetensors::SafeTensors;
 
 /// Per-stage bound, relative to each tensor's max magnitude: the F32 target
 /// of MODEL.md (1e-4) with headroom for the order of f32 sums on a GPU.
-const STAGE_TOL: f32 = 2e-4;
+const STAGE_TOL: f32 = 5e-5;
 
 fn fixture_dir(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -374,4 +374,115 @@ fn profile_times_every_launch() {
     let a = gpu.infer(&input).unwrap();
     let (_, want) = case.expected.iter().find(|(n, _)| n == "actions").unwrap();
     assert!(rel_err(&a.values, want) < STAGE_TOL);
+}
+
+fn autograsp(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_autograsp"))
+        .args(args)
+        .output()
+        .expect("the autograsp binary runs")
+}
+
+#[test]
+fn cli_devices_infer_and_bench_on_the_gpu() {
+    let test = "cli_devices_infer_and_bench_on_the_gpu";
+    let Some(ctx) = context_with(test, &GpuOptions::default()) else {
+        return;
+    };
+    let adapter = ctx.adapter().name.clone();
+    drop(ctx);
+
+    let out = autograsp(&["devices", "--json"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let list: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let list = list.as_array().unwrap();
+    assert!(
+        list.iter()
+            .any(|a| a["name"] == adapter.as_str() && a["default"] == true)
+    );
+    assert!(
+        list.iter()
+            .all(|a| a["limits"]["max_compute_workgroups_per_dimension"].is_u64())
+    );
+
+    // infer --device gpu --json on the tiny fixture reports the adapter.
+    let Some((_, case)) = load_case("tiny") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let csv = dir.path().join("proprio.csv");
+    let rows: Vec<String> = case
+        .proprio
+        .chunks(36)
+        .map(|r| {
+            r.iter()
+                .map(|v| format!("{v:e}"))
+                .collect::<Vec<_>>()
+                .join(",")
+        })
+        .collect();
+    std::fs::write(&csv, rows.join("\n")).unwrap();
+    let fx = fixture_dir("tiny");
+    let out = autograsp(&[
+        "infer",
+        "--checkpoint",
+        fx.join("checkpoint.safetensors").to_str().unwrap(),
+        "--image",
+        fx.join("frame.png").to_str().unwrap(),
+        "--proprio",
+        csv.to_str().unwrap(),
+        "--device",
+        "gpu",
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let device = v["device"].as_str().unwrap();
+    assert!(device.contains(&adapter), "{device}");
+    let got: Vec<f32> = v["actions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|r| {
+            r.as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap() as f32)
+        })
+        .collect();
+    let (_, want) = case.expected.iter().find(|(n, _)| n == "actions").unwrap();
+    check("cli infer --device gpu: actions", &got, want, STAGE_TOL);
+
+    let out = autograsp(&[
+        "bench",
+        "--device",
+        "gpu",
+        "--config",
+        "tiny",
+        "--steps",
+        "2",
+        "--warmup",
+        "1",
+        "--per-kernel",
+    ]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains(&adapter), "{stdout}");
+    assert!(
+        stdout.contains("per-kernel GPU time") || stdout.contains("per-kernel: unavailable"),
+        "{stdout}"
+    );
+    eprintln!("{stdout}");
 }

@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
+use autograsp_engine::gpu::GpuDecoder;
 use autograsp_engine::{Policy, PolicyInput, StepTiming, load_policy};
 use clap::Args;
 
@@ -33,6 +34,9 @@ pub struct BenchArgs {
     /// Warm-up steps (not measured).
     #[arg(long, default_value_t = 3)]
     warmup: usize,
+    /// Also list GPU time per kernel from timestamp queries (needs --device gpu).
+    #[arg(long)]
+    per_kernel: bool,
 }
 
 /// Sorted-sample statistics in milliseconds.
@@ -62,7 +66,24 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.steps > 0, "--steps must be at least 1");
     let weights = model_weights(a.checkpoint.as_ref(), a.config, 0)?;
     let cfg = weights.config.clone();
-    let mut policy = load_policy(&weights, a.device.into())?;
+    anyhow::ensure!(
+        !a.per_kernel || a.device == DeviceArg::Gpu,
+        "--per-kernel needs --device gpu"
+    );
+    let mut gpu = if a.per_kernel {
+        Some(GpuDecoder::new(&weights)?)
+    } else {
+        None
+    };
+    let mut boxed = match gpu {
+        Some(_) => None,
+        None => Some(load_policy(&weights, a.device.into())?),
+    };
+    let policy: &mut dyn Policy = match (gpu.as_mut(), boxed.as_mut()) {
+        (Some(g), _) => g,
+        (None, Some(b)) => b.as_mut(),
+        (None, None) => unreachable!("one of the two is built above"),
+    };
     drop(weights);
     let frame = synthetic_frame(&cfg, 0.5);
     let proprio = synthetic_proprio(&cfg);
@@ -101,7 +122,10 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
             last_report = Instant::now();
         }
     }
-    report(policy.as_ref(), &mut totals, &parts);
+    report(policy, &mut totals, &parts);
+    if let Some(g) = gpu.as_mut() {
+        super::devices::print_per_kernel(g, &input, a.steps.min(10))?;
+    }
     Ok(())
 }
 

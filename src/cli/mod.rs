@@ -3,6 +3,7 @@
 mod bench;
 mod common;
 mod demo;
+mod devices;
 mod infer;
 mod init;
 mod inspect;
@@ -34,6 +35,7 @@ enum Command {
     Demo(demo::DemoArgs),
     Run(run::RunArgs),
     SimHand(sim_hand::SimHandArgs),
+    Devices(devices::DevicesArgs),
 }
 
 /// Run the parsed command.
@@ -46,5 +48,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Demo(a) => demo::run(a),
         Command::Run(a) => run::run(a),
         Command::SimHand(a) => sim_hand::run(a),
+        Command::Devices(a) => devices::run(a),
     }
 }

@@ -68,7 +68,7 @@ impl AdapterSummary {
 
     /// Preference rank: discrete > integrated > virtual > CPU > other, then
     /// native backends over GL.
-    fn rank(&self) -> (u8, u8) {
+    pub fn rank(&self) -> (u8, u8) {
         let ty = match self.device_type {
             wgpu::DeviceType::DiscreteGpu => 0,
             wgpu::DeviceType::IntegratedGpu => 1,
@@ -394,9 +394,10 @@ impl GpuContext {
         self.pending_writes += 1;
         self.pending_bytes += bytes.len();
         if (self.pending_writes >= UPLOAD_BATCH || self.pending_bytes >= UPLOAD_BATCH_BYTES)
-            && let Err(e) = self.flush_uploads() {
-                tracing::error!("upload flush failed: {e}");
-            }
+            && let Err(e) = self.flush_uploads()
+        {
+            tracing::error!("upload flush failed: {e}");
+        }
     }
 
     /// Submit pending queue writes and wait for them.

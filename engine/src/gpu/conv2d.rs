@@ -152,8 +152,11 @@ pub fn conv2d(
     let kdim = (s.kernel * s.kernel * s.cin) as u32;
     let tile_m: u32 = if m >= 1024 { 64 } else { 32 };
     let tile_n: u32 = if s.cout >= 64 { 64 } else { 32 };
-    let check = !(m.is_multiple_of(tile_m) && (s.cout as u32).is_multiple_of(tile_n) && kdim.is_multiple_of(BK));
-    let entry = if s.cin.is_multiple_of(4) {
+    let check = !(m.is_multiple_of(tile_m)
+        && (s.cout as u32).is_multiple_of(tile_n)
+        && kdim.is_multiple_of(BK));
+    // Four loads of A per invocation at most (tile rows × BK/4 ≤ 4 × threads).
+    let entry = if s.cin.is_multiple_of(BK as usize) && tile_n >= 16 {
         "conv_vec4"
     } else {
         "conv_scalar"

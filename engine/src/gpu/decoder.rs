@@ -23,7 +23,7 @@ use crate::gpu::maxpool::{maxpool3x3s2, pooled};
 use crate::gpu::profile::{KernelTime, Profile};
 use crate::gpu::tokens::{GpuTokenParams, tokens};
 use crate::ops::scan_order::central_aware_scan;
-use crate::policy::{Actions, Policy, PolicyInput, StepTiming};
+use crate::policy::{Actions, Policy, PolicyInput};
 use crate::trace::Trace;
 
 /// Byte offsets of the traced stages inside the trace staging buffer.
@@ -54,7 +54,6 @@ pub struct GpuDecoder {
     trace: TraceLayout,
     encoded_map: IndexMap,
     timestamps: Option<Timestamps>,
-    timing: Option<StepTiming>,
     f16_weights: usize,
     /// Weights and activations referenced only through bind groups.
     _keep: Vec<wgpu::Buffer>,
@@ -382,7 +381,6 @@ impl GpuDecoder {
             trace,
             encoded_map,
             timestamps,
-            timing: None,
             f16_weights,
             _keep: keep,
             _mixers: mixers,
@@ -597,7 +595,6 @@ impl Policy for GpuDecoder {
     }
 
     fn infer(&mut self, input: &PolicyInput<'_>) -> Result<Actions, EngineError> {
-        let started = Instant::now();
         self.write_inputs(input)?;
         let enc = self.encode(Readback::Actions, false);
         let n = self.cfg.chunk * self.cfg.joints;
@@ -605,11 +602,6 @@ impl Policy for GpuDecoder {
         let raw = self
             .ctx
             .submit_and_read(enc, &staging, n * 4, "inference step")?;
-        self.timing = Some(StepTiming {
-            backbone: 0.0,
-            encoder: 0.0,
-            decoder: started.elapsed().as_secs_f64(),
-        });
         Ok(self.actions_from(bytemuck::pod_collect_to_vec(&raw)))
     }
 
@@ -642,7 +634,7 @@ impl Policy for GpuDecoder {
         Ok(trace)
     }
 
-    fn last_timing(&self) -> Option<StepTiming> {
-        self.timing
-    }
+    // `last_timing` stays `None`: a step is one submission, so wall time
+    // cannot be split by stage; `GpuDecoder::profile` gives GPU time per
+    // launch instead.
 }

@@ -73,12 +73,15 @@ pub fn variant(shape: &GemmShape) -> GemmVariant {
             check_bounds: true,
         };
     }
-    let vec4 = shape.k.is_multiple_of(4) && shape.lda.is_multiple_of(4) && shape.a_off.is_multiple_of(4);
+    let vec4 =
+        shape.k.is_multiple_of(4) && shape.lda.is_multiple_of(4) && shape.a_off.is_multiple_of(4);
     // Short sequences (the Mamba layers' ~100 rows) get 32-row tiles so
     // that more workgroups share the work.
     let tile_m = if shape.m >= 1024 { 64 } else { 32 };
     let tile_n = 64;
-    let check_bounds = !(shape.m.is_multiple_of(tile_m) && shape.n.is_multiple_of(tile_n) && shape.k.is_multiple_of(BK));
+    let check_bounds = !(shape.m.is_multiple_of(tile_m)
+        && shape.n.is_multiple_of(tile_n)
+        && shape.k.is_multiple_of(BK));
     GemmVariant {
         entry: if vec4 { "gemm_vec4" } else { "gemm_scalar" },
         tile_m,

@@ -31,6 +31,8 @@ pub mod profile;
 pub mod selective_scan;
 pub mod tokens;
 
-pub use context::{AdapterSummary, GpuContext, list_adapters};
+pub use context::{AdapterSummary, GpuContext, GpuOptions, list_adapters};
 pub use decoder::GpuDecoder;
 pub use profile::{KernelSummary, KernelTime, Profile};
+/// The wgpu version the engine is built on (for adapter features and limits).
+pub use wgpu;
