@@ -13,26 +13,28 @@ pub fn softplus(v: f32) -> f32 {
 }
 
 /// `exp(x)` for `x ≤ 0` to within a few ULP, written so that loops over it
-/// vectorise (no libm call): range reduction `x = k·ln2 + r`, a degree-6
-/// polynomial for `exp(r)`, and `2^k` built in the exponent bits. Inputs
-/// below -87 give 0 (below the smallest normal, as the selective scan's
-/// decay factors do).
+/// vectorise (no libm call, no rounding instruction): range reduction
+/// `x = k·ln2 + r` with `k` rounded by the 1.5·2²³ magic-number trick, a
+/// degree-6 polynomial for `exp(r)`, and `2^k` built in the exponent bits.
+/// Inputs below -87 give `exp(-87)` ≈ 1.6e-38 (the selective scan's decay
+/// factors are that small only when the state has long vanished).
 #[inline(always)]
 pub fn exp_nonpositive(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
+    const MAGIC: f32 = 12_582_912.0; // 1.5·2²³: adding it rounds to an integer.
     let x = x.max(-87.0);
-    let k = (x * LOG2E).round();
+    let shifted = x * LOG2E + MAGIC;
+    let k = shifted - MAGIC;
+    let k_int = shifted.to_bits().wrapping_sub(MAGIC.to_bits()) as i32;
     let r = (x - k * LN2_HI) - k * LN2_LO;
-    // Taylor/minimax coefficients of exp on [-ln2/2, ln2/2].
     let p = 1.0
         + r * (1.0
             + r * (0.5
                 + r * (0.166_666_67
                     + r * (0.041_666_668 + r * (0.008_333_334 + r * 0.001_388_889)))));
-    let bits = ((k as i32 + 127) as u32) << 23;
-    p * f32::from_bits(bits)
+    p * f32::from_bits(((k_int + 127) as u32) << 23)
 }
 
 #[cfg(test)]
@@ -48,8 +50,8 @@ mod tests {
             worst = worst.max(((a - b) / b).abs());
         }
         assert!(worst < 5e-7, "worst relative error {worst}");
-        assert_eq!(exp_nonpositive(-200.0), 0.0f32.max(exp_nonpositive(-200.0)));
         assert!(exp_nonpositive(-200.0) < 1e-37);
+        assert_eq!(exp_nonpositive(0.0), 1.0);
     }
 
     #[test]

@@ -144,7 +144,9 @@ pub fn conv2d(
 }
 
 /// Rows of `cols` are output positions; each holds the `(ky, kx, ci)` patch
-/// (zeros where it falls into the padding).
+/// (zeros where it falls into the padding). In HWC the in-bounds `kx` range
+/// of one kernel row is a single contiguous run of the input row, so each
+/// kernel row is one copy.
 fn im2col(
     input: &[f32],
     h: usize,
@@ -162,25 +164,22 @@ fn im2col(
         .for_each(|(oy, row)| {
             for ox in 0..ow {
                 let dst = &mut row[ox * patch..(ox + 1) * patch];
+                // Kernel columns kx in kx_lo..kx_hi land inside the input row.
+                let x0 = (ox * s) as isize - pad as isize;
+                let kx_lo = (-x0).clamp(0, k as isize) as usize;
+                let kx_hi = (w as isize - x0).clamp(0, k as isize) as usize;
                 for ky in 0..k {
                     let iy = (oy * s + ky) as isize - pad as isize;
                     let line = &mut dst[ky * k * cin..(ky + 1) * k * cin];
-                    if iy < 0 || iy >= h as isize {
+                    if iy < 0 || iy >= h as isize || kx_lo >= kx_hi {
                         line.fill(0.0);
                         continue;
                     }
-                    let src_row = &input[iy as usize * w * cin..(iy as usize + 1) * w * cin];
-                    for kx in 0..k {
-                        let ix = (ox * s + kx) as isize - pad as isize;
-                        let cell = &mut line[kx * cin..(kx + 1) * cin];
-                        if ix < 0 || ix >= w as isize {
-                            cell.fill(0.0);
-                        } else {
-                            cell.copy_from_slice(
-                                &src_row[ix as usize * cin..(ix as usize + 1) * cin],
-                            );
-                        }
-                    }
+                    line[..kx_lo * cin].fill(0.0);
+                    line[kx_hi * cin..].fill(0.0);
+                    let start = (iy as usize * w + (x0 + kx_lo as isize) as usize) * cin;
+                    line[kx_lo * cin..kx_hi * cin]
+                        .copy_from_slice(&input[start..start + (kx_hi - kx_lo) * cin]);
                 }
             }
         });

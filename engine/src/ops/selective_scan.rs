@@ -6,8 +6,8 @@ use rayon::prelude::*;
 
 use super::activation::exp_nonpositive;
 
-/// Channels one task scans together.
-const CHANNEL_BLOCK: usize = 32;
+/// Channels scanned together as SIMD lanes (one task each).
+const LANES: usize = 16;
 
 /// The scan's operands. `u`, `delta` are `len×channels`; `a` is
 /// `channels×n` (already `-exp(A_log)`); `b[t·bc_stride + i]` and
@@ -36,63 +36,85 @@ pub struct ScanInputs<'a> {
     pub d: &'a [f32],
 }
 
-/// Run the scan into `y` (`len×channels`). `scratch` (kept between calls)
-/// holds the channel-major result before it is transposed into `y`.
+/// Run the scan into `y` (`len×channels`). Channels are independent: each
+/// task scans a block of [`LANES`] channels as SIMD lanes (the sum over the
+/// state runs per lane, in order, so it vectorises without reassociation).
+/// `scratch` (kept between calls) holds each block's `len×LANES` result
+/// before it is copied into `y`.
 pub fn selective_scan(x: &ScanInputs<'_>, scratch: &mut Vec<f32>, y: &mut [f32]) {
     let (len, ch) = (x.len, x.channels);
-    scratch.resize(len * ch, 0.0);
+    let blocks = ch.div_ceil(LANES);
+    scratch.resize(blocks * len * LANES, 0.0);
     scratch
-        .par_chunks_mut(CHANNEL_BLOCK * len)
+        .par_chunks_mut(len * LANES)
         .enumerate()
-        .for_each(|(blk, out)| {
-            let c0 = blk * CHANNEL_BLOCK;
-            scan_block(x, c0, out.len() / len, out);
-        });
+        .for_each(|(blk, out)| scan_block(x, blk * LANES, out));
     for t in 0..len {
-        for c in 0..ch {
-            y[t * ch + c] = scratch[c * len + t];
+        for blk in 0..blocks {
+            let c0 = blk * LANES;
+            let count = LANES.min(ch - c0);
+            y[t * ch + c0..t * ch + c0 + count]
+                .copy_from_slice(&scratch[(blk * len + t) * LANES..][..count]);
         }
     }
 }
 
-fn scan_block(x: &ScanInputs<'_>, c0: usize, count: usize, out: &mut [f32]) {
+fn scan_block(x: &ScanInputs<'_>, c0: usize, out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
         // SAFETY: the CPU supports the features `scan_block_avx2` is compiled for.
-        unsafe { scan_block_avx2(x, c0, count, out) };
+        unsafe { scan_block_avx2(x, c0, out) };
         return;
     }
-    scan_block_generic(x, c0, count, out);
+    scan_block_lanes(x, c0, out);
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn scan_block_avx2(x: &ScanInputs<'_>, c0: usize, count: usize, out: &mut [f32]) {
-    scan_block_generic(x, c0, count, out);
+fn scan_block_avx2(x: &ScanInputs<'_>, c0: usize, out: &mut [f32]) {
+    scan_block_lanes(x, c0, out);
 }
 
-/// Scan channels `c0..c0+count`, writing `out[(c-c0)·len + t]`.
+/// Scan channels `c0..c0+LANES` (lanes past `channels` are zero and
+/// discarded), writing `out[t·LANES + lane]`.
 #[inline(always)]
-fn scan_block_generic(x: &ScanInputs<'_>, c0: usize, count: usize, out: &mut [f32]) {
+fn scan_block_lanes(x: &ScanInputs<'_>, c0: usize, out: &mut [f32]) {
     let (len, ch, n) = (x.len, x.channels, x.n);
-    let mut state = vec![0.0f32; n];
-    for i in 0..count {
-        let c = c0 + i;
-        let a = &x.a[c * n..(c + 1) * n];
-        state.fill(0.0);
-        for t in 0..len {
-            let dt = x.delta[t * ch + c];
-            let ut = x.u[t * ch + c];
-            let dtu = dt * ut;
-            let b = &x.b[t * x.bc_stride..][..n];
-            let cc = &x.c[t * x.bc_stride..][..n];
-            let mut acc = 0.0f32;
-            for j in 0..n {
-                let s = exp_nonpositive(dt * a[j]) * state[j] + dtu * b[j];
-                state[j] = s;
-                acc += s * cc[j];
+    let count = LANES.min(ch - c0);
+    let lanes = |src: &[f32], base: usize| {
+        let mut v = [0.0f32; LANES];
+        v[..count].copy_from_slice(&src[base..base + count]);
+        v
+    };
+    // A transposed to [state][lane] and the state itself, per lane.
+    let mut a = vec![[0.0f32; LANES]; n];
+    for (j, aj) in a.iter_mut().enumerate() {
+        for l in 0..count {
+            aj[l] = x.a[(c0 + l) * n + j];
+        }
+    }
+    let d = lanes(x.d, c0);
+    let mut state = vec![[0.0f32; LANES]; n];
+    for t in 0..len {
+        let dt = lanes(x.delta, t * ch + c0);
+        let u = lanes(x.u, t * ch + c0);
+        let mut dtu = [0.0f32; LANES];
+        let mut acc = [0.0f32; LANES];
+        for l in 0..LANES {
+            dtu[l] = dt[l] * u[l];
+        }
+        let b = &x.b[t * x.bc_stride..][..n];
+        let c = &x.c[t * x.bc_stride..][..n];
+        for (j, (s, aj)) in state.iter_mut().zip(&a).enumerate() {
+            let (bj, cj) = (b[j], c[j]);
+            for l in 0..LANES {
+                s[l] = exp_nonpositive(dt[l] * aj[l]) * s[l] + dtu[l] * bj;
+                acc[l] += s[l] * cj;
             }
-            out[i * len + t] = acc + x.d[c] * ut;
+        }
+        let o = &mut out[t * LANES..(t + 1) * LANES];
+        for l in 0..LANES {
+            o[l] = acc[l] + d[l] * u[l];
         }
     }
 }

@@ -1,0 +1,145 @@
+//! Timings of the CPU path's heaviest ops at the paper model's shapes, and
+//! of whole decoder steps. Run with `cargo bench --bench cpu_ops`.
+//! (A plain harness: median of repeated runs after warm-up, GFLOP/s where
+//! the op's work is well defined.)
+
+use std::hint::black_box;
+use std::time::Instant;
+
+use autograsp_engine::ops::conv2d::{Conv2dWeights, conv2d};
+use autograsp_engine::ops::gemm::matmul;
+use autograsp_engine::ops::selective_scan::{ScanInputs, selective_scan};
+use autograsp_engine::{CpuDecoder, Policy, PolicyInput};
+use autograsp_loaders::{DType, ModelConfig};
+
+/// Median seconds of `runs` calls after two warm-up calls.
+fn time(runs: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    f();
+    let mut t: Vec<f64> = (0..runs)
+        .map(|_| {
+            let s = Instant::now();
+            f();
+            s.elapsed().as_secs_f64()
+        })
+        .collect();
+    t.sort_by(f64::total_cmp);
+    t[runs / 2]
+}
+
+fn report(name: &str, secs: f64, flops: f64) {
+    if flops > 0.0 {
+        println!(
+            "{name:<44} {:>9.3} ms  {:>7.1} GFLOP/s",
+            secs * 1e3,
+            flops / secs / 1e9
+        );
+    } else {
+        println!("{name:<44} {:>9.3} ms", secs * 1e3);
+    }
+}
+
+fn main() {
+    println!("threads: {}", rayon::current_num_threads());
+    for (m, n, k) in [
+        (111, 2048, 512),
+        (131, 512, 1024),
+        (131, 64, 1024),
+        (4800, 64, 576),
+        (300, 512, 4608),
+    ] {
+        let a = vec![0.5f32; m * k];
+        let b = vec![0.25f32; k * n];
+        let mut c = vec![0.0f32; m * n];
+        let s = time(30, || {
+            matmul(m, n, k, black_box(&a), black_box(&b), &mut c, false)
+        });
+        report(
+            &format!("matmul {m}x{k} · {k}x{n}"),
+            s,
+            2.0 * (m * n * k) as f64,
+        );
+    }
+    // (h, w, cin, cout, kernel, stride, pad): the stem and one conv per stage.
+    for (h, w, cin, cout, k, st, p) in [
+        (240, 320, 3, 64, 7, 2, 3),
+        (60, 80, 64, 64, 3, 1, 1),
+        (30, 40, 128, 128, 3, 1, 1),
+        (15, 20, 256, 256, 3, 1, 1),
+        (8, 10, 512, 512, 3, 1, 1),
+    ] {
+        let conv = Conv2dWeights::from_oihw(
+            &vec![0.01; cout * cin * k * k],
+            cout,
+            cin,
+            k,
+            st,
+            p,
+            vec![0.0; cout],
+        );
+        let x = vec![0.5f32; h * w * cin];
+        let (oh, ow) = (conv.out_size(h), conv.out_size(w));
+        let mut out = vec![0.0; oh * ow * cout];
+        let mut scratch = Vec::new();
+        let s = time(20, || {
+            conv2d(
+                black_box(&x),
+                h,
+                w,
+                &conv,
+                None,
+                true,
+                &mut scratch,
+                &mut out,
+            );
+        });
+        report(
+            &format!("conv2d {h}x{w}x{cin}->{cout} k{k}/{st}"),
+            s,
+            2.0 * (oh * ow * cout * cin * k * k) as f64,
+        );
+    }
+    let (len, ch, n) = (131, 1024, 16);
+    let u = vec![0.1f32; len * ch];
+    let delta = vec![0.01f32; len * ch];
+    let a = vec![-1.0f32; ch * n];
+    let bc = vec![0.2f32; len * (32 + 2 * n)];
+    let d = vec![1.0f32; ch];
+    let mut y = vec![0.0; len * ch];
+    let mut scratch = Vec::new();
+    let x = ScanInputs {
+        len,
+        channels: ch,
+        n,
+        u: &u,
+        delta: &delta,
+        a: &a,
+        b: &bc[32..],
+        c: &bc[32 + n..],
+        bc_stride: 32 + 2 * n,
+        d: &d,
+    };
+    let s = time(30, || selective_scan(black_box(&x), &mut scratch, &mut y));
+    report(&format!("selective_scan L{len} C{ch} N{n}"), s, 0.0);
+
+    for (name, cfg) in [
+        ("tiny", ModelConfig::tiny()),
+        ("paper", ModelConfig::paper()),
+    ] {
+        let weights =
+            autograsp_loaders::init::random_weights(&cfg, 0, DType::F32).expect("random model");
+        let mut dec = CpuDecoder::new(&weights);
+        let frame = vec![128u8; cfg.image_height * cfg.image_width * 3];
+        let proprio = vec![1.0f32; cfg.history * cfg.proprio_width()];
+        let latent = vec![0.0f32; cfg.latent_dim];
+        let input = PolicyInput {
+            frame: &frame,
+            proprio: &proprio,
+            latent: &latent,
+        };
+        let s = time(if name == "tiny" { 50 } else { 10 }, || {
+            dec.infer(black_box(&input)).expect("step");
+        });
+        report(&format!("decoder step ({name})"), s, 0.0);
+    }
+}
