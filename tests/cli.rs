@@ -1,0 +1,330 @@
+//! The `autograsp` binary end to end: outputs, JSON shape, and that every
+//! error is one line on stderr with exit code 2.
+
+mod common;
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+use common::{FixtureCase, Tolerance};
+
+fn autograsp(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_autograsp"))
+        .args(args)
+        .env("AUTOGRASP_LOG", "warn")
+        .output()
+        .expect("autograsp runs")
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Assert a clean failure: exit code 2, one `error:` line naming `parts`.
+fn assert_fails(o: &Output, parts: &[&str]) {
+    let err = stderr(o);
+    assert_eq!(o.status.code(), Some(2), "exit code; stderr: {err}");
+    let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "one error line, got {lines:?}");
+    assert!(lines[0].starts_with("error: "), "{}", lines[0]);
+    for p in parts {
+        assert!(lines[0].contains(p), "{:?} lacks {p:?}", lines[0]);
+    }
+    assert!(!err.contains("panicked"), "{err}");
+}
+
+fn write_proprio(dir: &Path, case: &FixtureCase, rows: usize) -> String {
+    let path = dir.join("proprio.csv");
+    let text = autograsp_loaders::csv::format_matrix(&case.proprio[..rows * 36], 36);
+    std::fs::write(&path, text).unwrap();
+    path.to_string_lossy().into_owned()
+}
+
+#[test]
+fn infer_json_matches_the_fixture() {
+    let case = FixtureCase::load("tiny");
+    let dir = tempfile::tempdir().unwrap();
+    let proprio = write_proprio(dir.path(), &case, 4);
+    let frame = common::fixtures_dir().join("tiny/frame.png");
+    let ckpt = case.checkpoint.to_string_lossy().into_owned();
+    let o = autograsp(&[
+        "infer",
+        "--checkpoint",
+        &ckpt,
+        "--image",
+        frame.to_str().unwrap(),
+        "--proprio",
+        &proprio,
+        "--device",
+        "cpu",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = stdout(&o);
+    assert_eq!(
+        out.trim().lines().count(),
+        1,
+        "exactly one JSON object: {out}"
+    );
+    let v: serde_json::Value = serde_json::from_str(out.trim()).expect("JSON");
+    let rows = v["actions"].as_array().expect("actions array");
+    assert_eq!(rows.len(), 5);
+    let got: Vec<f32> = rows
+        .iter()
+        .flat_map(|r| {
+            let r = r.as_array().expect("row");
+            assert_eq!(r.len(), 6);
+            r.iter()
+                .map(|x| x.as_f64().unwrap() as f32)
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    let (_, expected) = case.expected("actions");
+    Tolerance::FIXTURE.check("cli infer tiny", &got, &expected);
+    assert!(v["device"].as_str().unwrap().starts_with("cpu"));
+    assert!(v["elapsed_ms"].as_f64().unwrap() > 0.0);
+    assert_eq!(v.as_object().unwrap().len(), 3);
+
+    // The table form prints k rows.
+    let o = autograsp(&[
+        "infer",
+        "--checkpoint",
+        &ckpt,
+        "--image",
+        frame.to_str().unwrap(),
+        "--proprio",
+        &proprio,
+        "--device",
+        "cpu",
+    ]);
+    assert!(o.status.success());
+    assert_eq!(
+        stdout(&o)
+            .lines()
+            .filter(|l| l.trim_start().starts_with(char::is_numeric))
+            .count(),
+        5
+    );
+
+    // A sampled latent changes the answer, deterministically.
+    let sampled = |seed: &str| {
+        stdout(&autograsp(&[
+            "infer",
+            "--checkpoint",
+            &ckpt,
+            "--image",
+            frame.to_str().unwrap(),
+            "--proprio",
+            &proprio,
+            "--device",
+            "cpu",
+            "--json",
+            "--sample-latent",
+            seed,
+        ]))
+    };
+    let a: serde_json::Value = serde_json::from_str(sampled("3").trim()).unwrap();
+    let b: serde_json::Value = serde_json::from_str(sampled("3").trim()).unwrap();
+    assert_eq!(a["actions"], b["actions"]);
+    assert_ne!(a["actions"], v["actions"]);
+}
+
+#[test]
+fn infer_errors_are_one_line_exit_2() {
+    let case = FixtureCase::load("tiny");
+    let dir = tempfile::tempdir().unwrap();
+    let frame = common::fixtures_dir().join("tiny/frame.png");
+    let frame = frame.to_str().unwrap();
+    let ckpt = case.checkpoint.to_string_lossy().into_owned();
+    let short = write_proprio(dir.path(), &case, 3);
+    assert_fails(
+        &autograsp(&[
+            "infer",
+            "--checkpoint",
+            &ckpt,
+            "--image",
+            frame,
+            "--proprio",
+            &short,
+            "--device",
+            "cpu",
+        ]),
+        &["proprio.csv", "expected 4 rows"],
+    );
+    let bogus = dir.path().join("bogus.safetensors");
+    std::fs::write(&bogus, b"nope").unwrap();
+    assert_fails(
+        &autograsp(&[
+            "infer",
+            "--checkpoint",
+            bogus.to_str().unwrap(),
+            "--image",
+            frame,
+            "--proprio",
+            &short,
+        ]),
+        &["bogus.safetensors", "not a safetensors file"],
+    );
+    let good = write_proprio(dir.path(), &case, 4);
+    assert_fails(
+        &autograsp(&[
+            "infer",
+            "--checkpoint",
+            &ckpt,
+            "--image",
+            "/nonexistent.png",
+            "--proprio",
+            &good,
+            "--device",
+            "cpu",
+        ]),
+        &["/nonexistent.png"],
+    );
+    let latent = dir.path().join("z.csv");
+    std::fs::write(&latent, "1,2,3\n").unwrap();
+    assert_fails(
+        &autograsp(&[
+            "infer",
+            "--checkpoint",
+            &ckpt,
+            "--image",
+            frame,
+            "--proprio",
+            &good,
+            "--latent",
+            latent.to_str().unwrap(),
+            "--device",
+            "cpu",
+        ]),
+        &["z.csv", "expected 8 columns, found 3"],
+    );
+}
+
+#[test]
+fn init_then_inspect() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("tiny16.safetensors");
+    let o = autograsp(&[
+        "init",
+        "--config",
+        "tiny",
+        "--d-model",
+        "48",
+        "--dtype",
+        "f16",
+        "--seed",
+        "3",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = autograsp(&["inspect", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = stdout(&o);
+    for part in [
+        "validation: OK",
+        "d_model         48",
+        "dt_rank 3",
+        "backbone",
+        "encoder",
+        "decoder",
+        "F16 ×",
+        "F32 × 4",
+        "L1 = 11, L2 = 16",
+    ] {
+        assert!(
+            text.contains(part),
+            "inspect output lacks {part:?}:\n{text}"
+        );
+    }
+    // The same seed writes the same file.
+    let again = dir.path().join("again.safetensors");
+    autograsp(&[
+        "init",
+        "--config",
+        "tiny",
+        "--d-model",
+        "48",
+        "--dtype",
+        "f16",
+        "--seed",
+        "3",
+        "--out",
+        again.to_str().unwrap(),
+    ]);
+    let (a, b) = (
+        autograsp_loaders::Checkpoint::open(&out).unwrap(),
+        autograsp_loaders::Checkpoint::open(&again).unwrap(),
+    );
+    assert_eq!(a.names(), b.names());
+    for name in a.names() {
+        assert!(
+            a.raw(&name).unwrap().bytes == b.raw(&name).unwrap().bytes,
+            "`{name}` differs between runs"
+        );
+    }
+    // A damaged file fails validation with exit code 2.
+    let bytes = std::fs::read(&out).unwrap();
+    std::fs::write(&out, &bytes[..bytes.len() / 2]).unwrap();
+    assert_fails(
+        &autograsp(&["inspect", out.to_str().unwrap()]),
+        &["tiny16.safetensors", "truncated"],
+    );
+}
+
+#[test]
+fn inspect_reads_the_fixtures() {
+    let o = autograsp(&[
+        "inspect",
+        common::fixtures_dir()
+            .join("paper256/checkpoint.safetensors")
+            .to_str()
+            .unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = stdout(&o);
+    assert!(
+        text.contains("validation: OK")
+            && text.contains("240×320")
+            && text.contains("d_model         256"),
+        "{text}"
+    );
+}
+
+#[test]
+fn bench_reports_latency_and_stage_split() {
+    let o = autograsp(&[
+        "bench", "--device", "cpu", "--config", "tiny", "--steps", "3", "--warmup", "1",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = stdout(&o);
+    assert!(
+        text.contains("median") && text.contains("min") && text.contains("max"),
+        "{text}"
+    );
+    assert!(
+        text.contains("backbone") && text.contains("encoder") && text.contains("decoder"),
+        "{text}"
+    );
+    assert_fails(
+        &autograsp(&[
+            "bench", "--device", "cpu", "--config", "tiny", "--steps", "0",
+        ]),
+        &["--steps"],
+    );
+}
+
+#[test]
+fn usage_errors_exit_2() {
+    let o = autograsp(&["infer", "--checkpoint"]);
+    assert_eq!(o.status.code(), Some(2));
+    let o = autograsp(&["--help"]);
+    assert!(o.status.success());
+    for cmd in ["infer", "inspect", "init", "bench", "demo"] {
+        assert!(stdout(&o).contains(cmd), "--help lists {cmd}");
+    }
+}
