@@ -31,7 +31,14 @@ struct Params {
     pad: u32,
     m: u32,
     kdim: u32,
-    _pad: u32,
+    // Split-K (see gemm.wgsl): K range per split, tiles per split, splits.
+    k_chunk: u32,
+    tiles: u32,
+    splits: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+    _pad3: u32,
 }
 
 override WG_X: u32 = 16u;
@@ -40,6 +47,8 @@ override WG_Y: u32 = 16u;
 override CHECK_BOUNDS: bool = true;
 override HAS_RES: bool = false;
 override RELU: bool = true;
+// Write raw partial sums to out[split][m][co] for `splitk_reduce`.
+override SPLIT: bool = false;
 
 const BK: u32 = 16u;
 override BM: u32 = 4u * WG_Y;
@@ -68,8 +77,8 @@ fn store_b(col: u32, kk: u32, v: f32) {
 
 // Input offset of A[m, kk] (ci of a group of four for the vec4 path), or
 // 0xffffffff where it falls into the zero padding or out of range.
-fn a_offset(m: u32, kk: u32) -> u32 {
-    if (CHECK_BOUNDS && (m >= p.m || kk >= p.kdim)) {
+fn a_offset(m: u32, kk: u32, k_hi: u32) -> u32 {
+    if (CHECK_BOUNDS && (m >= p.m || kk >= k_hi)) {
         return 0xffffffffu;
     }
     let oy = m / p.wo;
@@ -86,13 +95,31 @@ fn a_offset(m: u32, kk: u32) -> u32 {
     return (u32(iy) * p.w + u32(ix)) * p.cin + ci;
 }
 
-fn tile_origin(wid: vec3<u32>, nwg: vec3<u32>) -> vec2<u32> {
-    let t = wid.x + wid.y * nwg.x;
+// (n0, m0, split) of this workgroup; m0 >= M for the folded grid's surplus.
+fn tile_origin(wid: vec3<u32>, nwg: vec3<u32>) -> vec3<u32> {
+    let linear = wid.x + wid.y * nwg.x;
+    let split = linear / p.tiles;
+    let t = linear % p.tiles;
     let tiles_n = (p.cout + BN - 1u) / BN;
-    return vec2<u32>((t % tiles_n) * BN, (t / tiles_n) * BM);
+    var m0 = (t / tiles_n) * BM;
+    if (split >= p.splits) {
+        m0 = p.m;
+    }
+    return vec3<u32>((t % tiles_n) * BN, m0, split);
 }
 
-fn epilogue(m0: u32, n0: u32, tx: u32, ty: u32, acc: array<vec4<f32>, 4>) {
+fn finish(o: u32, col: u32, acc: f32) {
+    var v = acc * sb[col] + sb[p.cout + col];
+    if (HAS_RES) {
+        v += res[o];
+    }
+    if (RELU) {
+        v = max(v, 0.0);
+    }
+    out[o] = v;
+}
+
+fn epilogue(m0: u32, n0: u32, split: u32, tx: u32, ty: u32, acc: array<vec4<f32>, 4>) {
     for (var i = 0u; i < 4u; i++) {
         let row = m0 + ty * 4u + i;
         if (CHECK_BOUNDS && row >= p.m) {
@@ -103,15 +130,12 @@ fn epilogue(m0: u32, n0: u32, tx: u32, ty: u32, acc: array<vec4<f32>, 4>) {
             if (CHECK_BOUNDS && col >= p.cout) {
                 break;
             }
-            var v = acc[i][j] * sb[col] + sb[p.cout + col];
             let o = row * p.cout + col;
-            if (HAS_RES) {
-                v += res[o];
+            if (SPLIT) {
+                out[split * p.m * p.cout + o] = acc[i][j];
+            } else {
+                finish(o, col, acc[i][j]);
             }
-            if (RELU) {
-                v = max(v, 0.0);
-            }
-            out[o] = v;
         }
     }
 }
@@ -160,11 +184,17 @@ fn conv_vec4(
         iy0[j] = i32(oy * p.stride) - i32(p.pad);
         ix0[j] = i32(ox * p.stride) - i32(p.pad);
     }
+    let k_lo = o.z * p.k_chunk;
+    let k_hi = min(p.kdim, k_lo + p.k_chunk);
     var acc: array<vec4<f32>, 4>;
     var kbase = 0u;
     for (var ky = 0u; ky < p.kw; ky++) {
         for (var kx = 0u; kx < p.kw; kx++) {
             for (var ci0 = 0u; ci0 < p.cin; ci0 += BK) {
+                if (kbase < k_lo || kbase >= k_hi) {
+                    kbase += BK;
+                    continue;
+                }
                 for (var j = 0u; j < MAX_ITEMS; j++) {
                     let i = lid + j * nthreads;
                     if (i >= BM * kq_per_row) {
@@ -203,7 +233,7 @@ fn conv_vec4(
             }
         }
     }
-    epilogue(m0, n0, lid3.x, lid3.y, acc);
+    epilogue(m0, n0, o.z, lid3.x, lid3.y, acc);
 }
 
 @compute @workgroup_size(WG_X, WG_Y, 1)
@@ -220,12 +250,14 @@ fn conv_scalar(
         return;
     }
     let nthreads = WG_X * WG_Y;
+    let k_lo = o.z * p.k_chunk;
+    let k_hi = min(p.kdim, k_lo + p.k_chunk);
     var acc: array<vec4<f32>, 4>;
-    for (var k0 = 0u; k0 < p.kdim; k0 += BK) {
+    for (var k0 = k_lo; k0 < k_hi; k0 += BK) {
         for (var i = lid; i < BM * BK; i += nthreads) {
             let r = i / BK;
             let kk = i % BK;
-            let off = a_offset(m0 + r, k0 + kk);
+            let off = a_offset(m0 + r, k0 + kk, k_hi);
             var v = 0.0;
             if (off != 0xffffffffu) {
                 v = x[off];
@@ -237,7 +269,7 @@ fn conv_scalar(
             let kk = i % BK;
             let col = n0 + r;
             var v = 0.0;
-            if (!CHECK_BOUNDS || (col < p.cout && k0 + kk < p.kdim)) {
+            if (!CHECK_BOUNDS || (col < p.cout && k0 + kk < k_hi)) {
                 v = f32(wgt[col * p.kdim + k0 + kk]);
             }
             store_b(r, kk, v);
@@ -246,5 +278,24 @@ fn conv_scalar(
         accumulate(lid3.x, lid3.y, &acc);
         workgroupBarrier();
     }
-    epilogue(m0, n0, lid3.x, lid3.y, acc);
+    epilogue(m0, n0, o.z, lid3.x, lid3.y, acc);
+}
+
+// Sum the split-K partials (bound in x's slot) and apply the epilogue.
+@compute @workgroup_size(256, 1, 1)
+fn splitk_reduce(
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+) {
+    let i = (wid.x + wid.y * nwg.x) * 256u + lid;
+    let mn = p.m * p.cout;
+    if (i >= mn) {
+        return;
+    }
+    var v = 0.0;
+    for (var sp = 0u; sp < p.splits; sp++) {
+        v += x[sp * mn + i];
+    }
+    finish(i, i % p.cout, v);
 }

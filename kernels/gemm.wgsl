@@ -13,6 +13,8 @@
 // - `gemm_scalar`: the same tiling with scalar loads (any K / lda).
 // - `matvec`: one row of A (M == 1): a group of MV_T invocations per output
 //   reduces a coalesced dot product in workgroup memory.
+// - `splitk_reduce`: sums the split-K partials (bound in A's slot), adds the
+//   bias (and C's previous contents) and writes C.
 //
 // Workgroups are numbered linearly (x fastest, then y) so the host can fold
 // more than 65535 tiles onto a 2-D grid.
@@ -25,7 +27,13 @@ struct Params {
     ldc: u32,
     a_off: u32,
     c_off: u32,
-    _pad: u32,
+    // Split-K: each split covers k_chunk of K (a multiple of BK) ...
+    k_chunk: u32,
+    // ... and the grid holds `splits` copies of the `tiles` output tiles.
+    tiles: u32,
+    splits: u32,
+    _pad0: u32,
+    _pad1: u32,
 }
 
 // Invocations per workgroup along N and M; each computes a 4x4 block, so a
@@ -37,6 +45,10 @@ override CHECK_BOUNDS: bool = true;
 override HAS_BIAS: bool = true;
 // Add the previous contents of C (in-place residual `x += f(x)`).
 override ACCUMULATE: bool = false;
+// Split-K: write raw partial sums to c[split][m][n] (dense) for
+// `splitk_reduce` to add up and finish; used when the output has too few
+// tiles to occupy the device.
+override SPLIT: bool = false;
 // Invocations cooperating on one output in `matvec`.
 override MV_T: u32 = 32u;
 override MV_WG: u32 = 256u;
@@ -70,7 +82,7 @@ fn store_b(col: u32, kk: u32, v: f32) {
     bs_[kk * (BN / 4u) + col / 4u][col % 4u] = v;
 }
 
-fn load_tiles_vec4(m0: u32, n0: u32, k0: u32, lid: u32) {
+fn load_tiles_vec4(m0: u32, n0: u32, k0: u32, k_hi: u32, lid: u32) {
     let nthreads = WG_X * WG_Y;
     let kq_per_row = BK / 4u;
     for (var i = lid; i < BM * kq_per_row; i += nthreads) {
@@ -79,7 +91,7 @@ fn load_tiles_vec4(m0: u32, n0: u32, k0: u32, lid: u32) {
         let row = m0 + r;
         let kk = k0 + kq * 4u;
         var v = vec4<f32>(0.0);
-        if (!CHECK_BOUNDS || (row < p.m && kk < p.k)) {
+        if (!CHECK_BOUNDS || (row < p.m && kk < k_hi)) {
             v = a4[(p.a_off + row * p.lda + kk) / 4u];
         }
         store_a(r, kq * 4u, v.x);
@@ -93,7 +105,7 @@ fn load_tiles_vec4(m0: u32, n0: u32, k0: u32, lid: u32) {
         let col = n0 + r;
         let kk = k0 + kq * 4u;
         var v = vec4<f32>(0.0);
-        if (!CHECK_BOUNDS || (col < p.n && kk < p.k)) {
+        if (!CHECK_BOUNDS || (col < p.n && kk < k_hi)) {
             v = vec4<f32>(w4[(col * p.k + kk) / 4u]);
         }
         store_b(r, kq * 4u, v.x);
@@ -103,14 +115,14 @@ fn load_tiles_vec4(m0: u32, n0: u32, k0: u32, lid: u32) {
     }
 }
 
-fn load_tiles_scalar(m0: u32, n0: u32, k0: u32, lid: u32) {
+fn load_tiles_scalar(m0: u32, n0: u32, k0: u32, k_hi: u32, lid: u32) {
     let nthreads = WG_X * WG_Y;
     for (var i = lid; i < BM * BK; i += nthreads) {
         let r = i / BK;
         let kk = i % BK;
         let row = m0 + r;
         var v = 0.0;
-        if (!CHECK_BOUNDS || (row < p.m && k0 + kk < p.k)) {
+        if (!CHECK_BOUNDS || (row < p.m && k0 + kk < k_hi)) {
             v = a[p.a_off + row * p.lda + k0 + kk];
         }
         store_a(r, kk, v);
@@ -120,14 +132,14 @@ fn load_tiles_scalar(m0: u32, n0: u32, k0: u32, lid: u32) {
         let kk = i % BK;
         let col = n0 + r;
         var v = 0.0;
-        if (!CHECK_BOUNDS || (col < p.n && k0 + kk < p.k)) {
+        if (!CHECK_BOUNDS || (col < p.n && k0 + kk < k_hi)) {
             v = f32(w[col * p.k + k0 + kk]);
         }
         store_b(r, kk, v);
     }
 }
 
-fn epilogue(m0: u32, n0: u32, tx: u32, ty: u32, acc: array<vec4<f32>, 4>) {
+fn epilogue(m0: u32, n0: u32, split: u32, tx: u32, ty: u32, acc: array<vec4<f32>, 4>) {
     for (var i = 0u; i < 4u; i++) {
         let row = m0 + ty * 4u + i;
         if (CHECK_BOUNDS && row >= p.m) {
@@ -137,6 +149,10 @@ fn epilogue(m0: u32, n0: u32, tx: u32, ty: u32, acc: array<vec4<f32>, 4>) {
             let col = n0 + tx * 4u + j;
             if (CHECK_BOUNDS && col >= p.n) {
                 break;
+            }
+            if (SPLIT) {
+                c[(split * p.m + row) * p.n + col] = acc[i][j];
+                continue;
             }
             var v = acc[i][j];
             if (HAS_BIAS) {
@@ -151,10 +167,17 @@ fn epilogue(m0: u32, n0: u32, tx: u32, ty: u32, acc: array<vec4<f32>, 4>) {
     }
 }
 
-fn tile_origin(wid: vec3<u32>, nwg: vec3<u32>) -> vec2<u32> {
-    let t = tile_index(wid, nwg);
+// (n0, m0, split) of this workgroup; m0 >= M for the folded grid's surplus.
+fn tile_origin(wid: vec3<u32>, nwg: vec3<u32>) -> vec3<u32> {
+    let linear = tile_index(wid, nwg);
+    let split = linear / p.tiles;
+    let t = linear % p.tiles;
     let tiles_n = (p.n + BN - 1u) / BN;
-    return vec2<u32>((t % tiles_n) * BN, (t / tiles_n) * BM);
+    var m0 = (t / tiles_n) * BM;
+    if (split >= p.splits) {
+        m0 = p.m;
+    }
+    return vec3<u32>((t % tiles_n) * BN, m0, split);
 }
 
 @compute @workgroup_size(WG_X, WG_Y, 1)
@@ -170,9 +193,11 @@ fn gemm_vec4(
     if (m0 >= p.m) {
         return; // a whole padding workgroup of the folded grid (uniform)
     }
+    let k_lo = o.z * p.k_chunk;
+    let k_hi = min(p.k, k_lo + p.k_chunk);
     var acc: array<vec4<f32>, 4>;
-    for (var k0 = 0u; k0 < p.k; k0 += BK) {
-        load_tiles_vec4(m0, n0, k0, lid);
+    for (var k0 = k_lo; k0 < k_hi; k0 += BK) {
+        load_tiles_vec4(m0, n0, k0, k_hi, lid);
         workgroupBarrier();
         for (var kk = 0u; kk < BK; kk++) {
             let av = as_[kk * (BM / 4u) + lid3.y];
@@ -184,7 +209,7 @@ fn gemm_vec4(
         }
         workgroupBarrier();
     }
-    epilogue(m0, n0, lid3.x, lid3.y, acc);
+    epilogue(m0, n0, o.z, lid3.x, lid3.y, acc);
 }
 
 @compute @workgroup_size(WG_X, WG_Y, 1)
@@ -200,9 +225,11 @@ fn gemm_scalar(
     if (m0 >= p.m) {
         return;
     }
+    let k_lo = o.z * p.k_chunk;
+    let k_hi = min(p.k, k_lo + p.k_chunk);
     var acc: array<vec4<f32>, 4>;
-    for (var k0 = 0u; k0 < p.k; k0 += BK) {
-        load_tiles_scalar(m0, n0, k0, lid);
+    for (var k0 = k_lo; k0 < k_hi; k0 += BK) {
+        load_tiles_scalar(m0, n0, k0, k_hi, lid);
         workgroupBarrier();
         for (var kk = 0u; kk < BK; kk++) {
             let av = as_[kk * (BM / 4u) + lid3.y];
@@ -214,7 +241,7 @@ fn gemm_scalar(
         }
         workgroupBarrier();
     }
-    epilogue(m0, n0, lid3.x, lid3.y, acc);
+    epilogue(m0, n0, o.z, lid3.x, lid3.y, acc);
 }
 
 @compute @workgroup_size(MV_WG, 1, 1)
@@ -251,4 +278,31 @@ fn matvec(
         }
         c[o] = v;
     }
+}
+
+@compute @workgroup_size(MV_WG, 1, 1)
+fn splitk_reduce(
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+) {
+    let i = tile_index(wid, nwg) * MV_WG + lid;
+    let mn = p.m * p.n;
+    if (i >= mn) {
+        return;
+    }
+    var v = 0.0;
+    for (var sp = 0u; sp < p.splits; sp++) {
+        v += a[sp * mn + i];
+    }
+    let row = i / p.n;
+    let col = i % p.n;
+    if (HAS_BIAS) {
+        v += bias[col];
+    }
+    let o = p.c_off + row * p.ldc + col;
+    if (ACCUMULATE) {
+        v += c[o];
+    }
+    c[o] = v;
 }

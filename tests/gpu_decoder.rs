@@ -236,6 +236,25 @@ fn random_models_of_several_configs_gpu_equals_cpu() {
         eprintln!("{what}: {} F16 tensors on device", gpu.f16_tensors());
         let trace = gpu.infer_traced(&input).unwrap();
         compare(&format!("init #{i} gpu vs cpu"), &trace, &cpu, STAGE_TOL);
+        if i == 2 {
+            // The same model planned as for a discrete GPU (split-K launches).
+            let mut ctx = context_with(test, &GpuOptions::default()).unwrap();
+            ctx.set_split_k_target(256);
+            let mut gpu = GpuDecoder::with_context(ctx, &w).unwrap();
+            let splits = gpu
+                .dispatches()
+                .filter(|d| d.entries().contains(&"splitk_reduce"))
+                .count();
+            eprintln!("{what}, split-K planning: {splits} split launches");
+            assert!(splits > 0);
+            let trace = gpu.infer_traced(&input).unwrap();
+            compare(
+                &format!("init #{i} split-K gpu vs cpu"),
+                &trace,
+                &cpu,
+                STAGE_TOL,
+            );
+        }
     }
 }
 

@@ -87,6 +87,11 @@ fn gemm_case(
         accumulate,
     )
     .unwrap();
+    let split = if d.entries().contains(&"splitk_reduce") {
+        " split-K"
+    } else {
+        ""
+    };
     let got = ctx.run(&[d], &[(&c_buf, m * n)]).unwrap().remove(0);
 
     let wt = LinearWeights::from_rows(&w, n, k, None).weight_t;
@@ -100,7 +105,7 @@ fn gemm_case(
             if f16 { "f16" } else { "f32" },
             if with_bias { "bias" } else { "" },
             if accumulate { " acc" } else { "" },
-            "",
+            split,
             v.entry,
             v.tile_m,
             v.tile_n,
@@ -198,7 +203,7 @@ fn conv_case(
         &o_buf,
     )
     .unwrap();
-    let entry = d.entry;
+    let entry = d.entries().join("+");
     let got = ctx
         .run(&[d], &[(&o_buf, ho * wo * cout)])
         .unwrap()
@@ -261,6 +266,36 @@ fn conv2d_matches_cpu_with_fused_epilogues() {
         true,
         true,
     );
+}
+
+#[test]
+fn split_k_gemm_and_conv_match_cpu() {
+    let Some(mut ctx) = context("split_k_gemm_and_conv_match_cpu") else {
+        return;
+    };
+    // Plan as for a discrete GPU: small grids split K over workgroups.
+    ctx.set_split_k_target(256);
+    let mut seed = 1000;
+    for f16 in [false, true] {
+        for &(shape, lda, off, bias, acc) in &[
+            ((131, 48, 1024), 1024, 0, false, false), // x_proj at d = 512
+            ((131, 512, 1024), 1024, 0, false, true), // out_proj, residual
+            ((65, 33, 300), 300, 0, true, true),      // scalar, ragged splits
+            ((20, 70, 517), 517, 3, true, false),     // odd K and offset
+        ] {
+            gemm_case(&mut ctx, seed, shape, lda, off, f16, bias, acc);
+            seed += 10;
+        }
+        for &(dims, geom, res, relu) in &[
+            ((4, 5, 512, 512), (3, 1, 1), true, true),   // layer4 conv2
+            ((8, 10, 256, 512), (3, 2, 1), false, true), // layer4 conv1, stride 2
+            ((8, 10, 256, 512), (1, 2, 0), false, false), // layer4 shortcut
+            ((9, 7, 40, 10), (3, 1, 1), true, false),    // scalar path split
+        ] {
+            conv_case(&mut ctx, seed, dims, geom, res, relu, f16);
+            seed += 10;
+        }
+    }
 }
 
 #[test]

@@ -143,6 +143,17 @@ fn select_adapter(
     }
 }
 
+/// Split-K target by adapter type: enough workgroups to fill a discrete
+/// GPU's compute units twice over; a CPU adapter (lavapipe) gains nothing
+/// from more workgroups than cores.
+fn default_split_k_target(ty: wgpu::DeviceType) -> u32 {
+    match ty {
+        wgpu::DeviceType::Cpu => 1,
+        wgpu::DeviceType::IntegratedGpu => 64,
+        _ => 256,
+    }
+}
+
 /// How to pick and open the device.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct GpuOptions {
@@ -217,6 +228,8 @@ pub struct GpuContext {
     pending_writes: usize,
     pending_bytes: usize,
     poll_timeout: Duration,
+    split_k_target: u32,
+    split_k_scratch: Option<(wgpu::Buffer, usize)>,
 }
 
 impl std::fmt::Debug for GpuContext {
@@ -294,7 +307,6 @@ impl GpuContext {
         Ok(Self {
             device,
             queue,
-            summary,
             f16,
             timestamps,
             errors,
@@ -303,6 +315,9 @@ impl GpuContext {
             pending_writes: 0,
             pending_bytes: 0,
             poll_timeout: DEFAULT_POLL_TIMEOUT,
+            split_k_target: default_split_k_target(summary.device_type),
+            split_k_scratch: None,
+            summary,
         })
     }
 
@@ -324,6 +339,33 @@ impl GpuContext {
     /// The device's limits.
     pub fn limits(&self) -> wgpu::Limits {
         self.device.limits()
+    }
+
+    /// How many workgroups a GEMM or convolution should launch at least:
+    /// below it, K is split across workgroups and the partial sums are
+    /// reduced by a second launch.
+    pub fn split_k_target(&self) -> u32 {
+        self.split_k_target
+    }
+
+    /// Change [`GpuContext::split_k_target`] for launches planned from now
+    /// on (1 disables split-K).
+    pub fn set_split_k_target(&mut self, workgroups: u32) {
+        self.split_k_target = workgroups.max(1);
+    }
+
+    /// A scratch buffer of at least `floats` values for split-K partial
+    /// sums, shared by every split launch planned on this context (launches
+    /// of one pass run in order, so they can share it).
+    pub fn split_k_scratch(&mut self, floats: usize) -> wgpu::Buffer {
+        match &self.split_k_scratch {
+            Some((buf, len)) if *len >= floats => buf.clone(),
+            _ => {
+                let buf = self.storage_f32("split_k.partials", floats);
+                self.split_k_scratch = Some((buf.clone(), floats));
+                buf
+            }
+        }
     }
 
     /// Set how long a submission may run before it is reported as hung.

@@ -7,7 +7,7 @@ use autograsp_loaders::{ConvBn, DType};
 use crate::error::EngineError;
 use crate::gpu::context::{GpuContext, GpuWeight};
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
-use crate::gpu::gemm::BK;
+use crate::gpu::gemm::{BK, split_k};
 use crate::gpu::pipeline::Kernel;
 
 /// Input size and convolution geometry.
@@ -60,7 +60,10 @@ struct Params {
     pad: u32,
     m: u32,
     kdim: u32,
-    pad_: u32,
+    k_chunk: u32,
+    tiles: u32,
+    splits: u32,
+    pad_: [u32; 4],
 }
 
 /// A convolution's weights on the device: the raw weight repacked to
@@ -161,6 +164,8 @@ pub fn conv2d(
     } else {
         "conv_scalar"
     };
+    let tiles = m.div_ceil(tile_m) * (s.cout as u32).div_ceil(tile_n);
+    let (k_chunk, splits) = split_k(tiles, kdim, ctx.split_k_target());
     let params = Params {
         h: h as u32,
         w: w as u32,
@@ -173,27 +178,63 @@ pub fn conv2d(
         pad: s.pad as u32,
         m,
         kdim,
-        pad_: 0,
+        k_chunk,
+        tiles,
+        splits,
+        pad_: [0; 4],
     };
+    let flag = |b: bool| b as u8 as f64;
     let constants = [
         ("WG_X", (tile_n / 4) as f64),
         ("WG_Y", (tile_m / 4) as f64),
-        ("CHECK_BOUNDS", check as u8 as f64),
-        ("HAS_RES", residual.is_some() as u8 as f64),
-        ("RELU", relu as u8 as f64),
+        ("CHECK_BOUNDS", flag(check)),
+        ("HAS_RES", flag(residual.is_some())),
+        ("RELU", flag(relu)),
+        ("SPLIT", flag(splits > 1)),
     ];
     let res = residual.unwrap_or(&conv.scale_bias);
-    Dispatch::new(
+    let label = label.into();
+    let spec = |entry, label, workgroups, constants| LaunchSpec {
+        kernel: Kernel::Conv2d,
+        entry,
+        dtype: conv.weight.dtype,
+        constants,
+        label,
+        workgroups,
+    };
+    if splits == 1 {
+        return Dispatch::new(
+            ctx,
+            spec(entry, label, tiles, &constants),
+            &params,
+            &[x, &conv.weight.buffer, &conv.scale_bias, res, out],
+        );
+    }
+    let partials = ctx.split_k_scratch((splits * m * s.cout as u32) as usize);
+    let first = Dispatch::new(
         ctx,
-        LaunchSpec {
-            kernel: Kernel::Conv2d,
+        spec(
             entry,
-            dtype: conv.weight.dtype,
-            constants: &constants,
-            label: label.into(),
-            workgroups: m.div_ceil(tile_m) * (s.cout as u32).div_ceil(tile_n),
-        },
+            format!("{label}.split{splits}"),
+            tiles * splits,
+            &constants,
+        ),
         &params,
-        &[x, &conv.weight.buffer, &conv.scale_bias, res, out],
-    )
+        &[x, &conv.weight.buffer, &conv.scale_bias, res, &partials],
+    )?;
+    let reduce_constants = [("HAS_RES", flag(residual.is_some())), ("RELU", flag(relu))];
+    let reduce = Dispatch::new(
+        ctx,
+        spec(
+            "splitk_reduce",
+            format!("{label}.reduce"),
+            (m * s.cout as u32).div_ceil(256),
+            &reduce_constants,
+        ),
+        &params,
+        &[&partials, &conv.weight.buffer, &conv.scale_bias, res, out],
+    )?;
+    let mut d = first.followed_by(reduce);
+    d.label = label;
+    Ok(d)
 }

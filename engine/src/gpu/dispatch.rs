@@ -21,6 +21,8 @@ pub struct Dispatch {
     bind_group: wgpu::BindGroup,
     groups: [u32; 3],
     _params: wgpu::Buffer,
+    /// A launch that must follow in the same pass (the split-K reduction).
+    then: Option<Box<Dispatch>>,
 }
 
 /// Spread `total` workgroups over a grid whose dimensions stay within
@@ -102,7 +104,23 @@ impl Dispatch {
             bind_group,
             groups: fold_workgroups(spec.workgroups, max),
             _params: uniform,
+            then: None,
         })
+    }
+
+    /// This launch followed by `next` (encoded together, timed together).
+    pub fn followed_by(mut self, next: Dispatch) -> Self {
+        self.then = Some(Box::new(next));
+        self
+    }
+
+    /// Entry points of this launch and its follow-ups.
+    pub fn entries(&self) -> Vec<&'static str> {
+        let mut v = vec![self.entry];
+        if let Some(t) = &self.then {
+            v.extend(t.entries());
+        }
+        v
     }
 
     /// The (folded) workgroup grid.
@@ -115,6 +133,9 @@ impl Dispatch {
         pass.set_pipeline(&self.pipeline);
         pass.set_bind_group(0, &self.bind_group, &[]);
         pass.dispatch_workgroups(self.groups[0], self.groups[1], self.groups[2]);
+        if let Some(t) = &self.then {
+            t.encode(pass);
+        }
     }
 }
 

@@ -111,44 +111,164 @@ pub fn linear(
         )));
     }
     let v = variant(&shape);
-    let (constants, workgroups) = if v.entry == "matvec" {
-        let mv_wg = 256.0;
-        let mv_t = 32.0;
-        let per_wg = (mv_wg / mv_t) as u32;
-        (
-            vec![
-                ("MV_WG", mv_wg),
-                ("MV_T", mv_t),
-                ("HAS_BIAS", bias.is_some() as u8 as f64),
-                ("ACCUMULATE", accumulate as u8 as f64),
-            ],
-            shape.n.div_ceil(per_wg),
-        )
-    } else {
-        (
-            vec![
-                ("WG_X", (v.tile_n / 4) as f64),
-                ("WG_Y", (v.tile_m / 4) as f64),
-                ("CHECK_BOUNDS", v.check_bounds as u8 as f64),
-                ("HAS_BIAS", bias.is_some() as u8 as f64),
-                ("ACCUMULATE", accumulate as u8 as f64),
-            ],
-            shape.m.div_ceil(v.tile_m) * shape.n.div_ceil(v.tile_n),
-        )
-    };
     // An unused bias binding still needs a read-only buffer: the weight.
     let bias_buf = bias.unwrap_or(&w.buffer);
-    Dispatch::new(
+    let flag = |b: bool| b as u8 as f64;
+    if v.entry == "matvec" {
+        let (mv_wg, mv_t) = (256.0, 32.0);
+        let per_wg = (mv_wg / mv_t) as u32;
+        return Dispatch::new(
+            ctx,
+            LaunchSpec {
+                kernel: Kernel::Gemm,
+                entry: v.entry,
+                dtype: w.dtype,
+                constants: &[
+                    ("MV_WG", mv_wg),
+                    ("MV_T", mv_t),
+                    ("HAS_BIAS", flag(bias.is_some())),
+                    ("ACCUMULATE", flag(accumulate)),
+                ],
+                label,
+                workgroups: shape.n.div_ceil(per_wg),
+            },
+            &Params::new(&shape, shape.k.max(1), 1, 1),
+            &[a, &w.buffer, bias_buf, c],
+        );
+    }
+    let tiles = shape.m.div_ceil(v.tile_m) * shape.n.div_ceil(v.tile_n);
+    let (k_chunk, splits) = split_k(tiles, shape.k, ctx.split_k_target());
+    let params = Params::new(&shape, k_chunk, tiles, splits);
+    let constants = [
+        ("WG_X", (v.tile_n / 4) as f64),
+        ("WG_Y", (v.tile_m / 4) as f64),
+        ("CHECK_BOUNDS", flag(v.check_bounds)),
+        ("HAS_BIAS", flag(bias.is_some())),
+        ("ACCUMULATE", flag(accumulate)),
+        ("SPLIT", flag(splits > 1)),
+    ];
+    if splits == 1 {
+        return Dispatch::new(
+            ctx,
+            LaunchSpec {
+                kernel: Kernel::Gemm,
+                entry: v.entry,
+                dtype: w.dtype,
+                constants: &constants,
+                label,
+                workgroups: tiles,
+            },
+            &params,
+            &[a, &w.buffer, bias_buf, c],
+        );
+    }
+    let partials = ctx.split_k_scratch((splits * shape.m * shape.n) as usize);
+    let first = Dispatch::new(
         ctx,
         LaunchSpec {
             kernel: Kernel::Gemm,
             entry: v.entry,
             dtype: w.dtype,
             constants: &constants,
-            label,
-            workgroups,
+            label: format!("{label}.split{splits}"),
+            workgroups: tiles * splits,
         },
-        &shape,
-        &[a, &w.buffer, bias_buf, c],
-    )
+        &params,
+        &[a, &w.buffer, bias_buf, &partials],
+    )?;
+    let reduce = Dispatch::new(
+        ctx,
+        LaunchSpec {
+            kernel: Kernel::Gemm,
+            entry: "splitk_reduce",
+            dtype: w.dtype,
+            constants: &[
+                ("MV_WG", 256.0),
+                ("HAS_BIAS", flag(bias.is_some())),
+                ("ACCUMULATE", flag(accumulate)),
+            ],
+            label: format!("{label}.reduce"),
+            workgroups: (shape.m * shape.n).div_ceil(256),
+        },
+        &params,
+        &[&partials, &w.buffer, bias_buf, c],
+    )?;
+    let mut d = first.followed_by(reduce);
+    d.label = label;
+    Ok(d)
+}
+
+/// The uniform block of `gemm.wgsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    lda: u32,
+    ldc: u32,
+    a_off: u32,
+    c_off: u32,
+    k_chunk: u32,
+    tiles: u32,
+    splits: u32,
+    pad: [u32; 2],
+}
+
+impl Params {
+    fn new(s: &GemmShape, k_chunk: u32, tiles: u32, splits: u32) -> Self {
+        Self {
+            m: s.m,
+            n: s.n,
+            k: s.k,
+            lda: s.lda,
+            ldc: s.ldc,
+            a_off: s.a_off,
+            c_off: s.c_off,
+            k_chunk,
+            tiles,
+            splits,
+            pad: [0; 2],
+        }
+    }
+}
+
+/// Split-K for an output of `tiles` tiles over `k`: the K range per split
+/// (a multiple of [`BK`]) and the number of splits, so that about `target`
+/// workgroups run, each over at least 8 K tiles, at most 16 splits.
+pub fn split_k(tiles: u32, k: u32, target: u32) -> (u32, u32) {
+    let k = k.max(1);
+    let want = if tiles >= target {
+        1
+    } else {
+        target.div_ceil(tiles.max(1))
+    };
+    let by_k = (k / (8 * BK)).max(1);
+    let splits = want.min(by_k).clamp(1, 16);
+    let chunk = k.div_ceil(splits).div_ceil(BK) * BK;
+    (chunk, k.div_ceil(chunk))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{BK, split_k};
+
+    #[test]
+    fn split_k_covers_k_in_tile_multiples() {
+        for (tiles, k, target) in [
+            (5, 1024, 256),
+            (1, 16, 256),
+            (300, 147, 256),
+            (24, 4608, 256),
+            (3, 100, 64),
+        ] {
+            let (chunk, splits) = split_k(tiles, k, target);
+            assert!(chunk % BK == 0 && chunk * splits >= k && chunk * (splits - 1) < k);
+            assert!((1..=16).contains(&splits));
+            if tiles >= target {
+                assert_eq!(splits, 1);
+            }
+        }
+        assert_eq!(split_k(5, 1024, 256).1, 8);
+    }
 }
