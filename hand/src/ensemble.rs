@@ -54,6 +54,8 @@ pub struct TemporalEnsemble {
     joints: usize,
     /// Chunks ordered by start step, oldest first.
     chunks: VecDeque<Chunk>,
+    /// Start step and final action of the newest chunk pushed.
+    last: Option<(u64, Vec<f32>)>,
 }
 
 impl TemporalEnsemble {
@@ -68,6 +70,7 @@ impl TemporalEnsemble {
             chunk,
             joints,
             chunks: VecDeque::with_capacity(chunk + 1),
+            last: None,
         })
     }
 
@@ -94,6 +97,10 @@ impl TemporalEnsemble {
         }
         if values.iter().any(|v| !v.is_finite()) {
             return Err(EnsembleError::NonFinite { step: start });
+        }
+        if self.last.as_ref().is_none_or(|(s, _)| start >= *s) {
+            let final_row = &values[(self.chunk - 1) * self.joints..];
+            self.last = Some((start, final_row.to_vec()));
         }
         let chunk = Chunk {
             start,
@@ -147,9 +154,17 @@ impl TemporalEnsemble {
         Some(out)
     }
 
+    /// The final action of the newest chunk pushed (its furthest
+    /// prediction), kept after the chunk expires: the target to hold when a
+    /// slow policy leaves steps that no chunk covers.
+    pub fn last_target(&self) -> Option<&[f32]> {
+        self.last.as_ref().map(|(_, v)| v.as_slice())
+    }
+
     /// Forgets every chunk.
     pub fn clear(&mut self) {
         self.chunks.clear();
+        self.last = None;
     }
 }
 
@@ -190,8 +205,10 @@ mod tests {
             "{c:?}"
         );
         assert_eq!(e.contributors(3), 2);
-        // Step 5: only chunk2 would have covered 2..=4: nothing left.
+        // Step 5: only chunk2 would have covered 2..=4: nothing left, but
+        // the newest chunk's final action is still known.
         assert_eq!(e.command(5), None);
+        assert_eq!(e.last_target(), Some(&[10.0, 42.0][..]));
     }
 
     #[test]
@@ -220,9 +237,13 @@ mod tests {
         assert_eq!(e.command(13), Some(vec![4.5]));
         assert_eq!(e.command(14), Some(vec![5.0]));
         assert_eq!(e.command(15), None);
+        // An older chunk arriving late does not replace the newest target.
         e.push(20, &[1.0; 4]).unwrap();
+        e.push(18, &[2.0; 4]).unwrap();
+        assert_eq!(e.last_target(), Some(&[1.0][..]));
         e.clear();
         assert_eq!(e.command(20), None);
+        assert_eq!(e.last_target(), None);
     }
 
     #[test]

@@ -415,6 +415,26 @@ fn slow_inference_keeps_the_command_rate() {
 }
 
 #[test]
+fn policy_slower_than_its_horizon_holds_the_final_target() {
+    // k = 5 at 30 Hz is a 167 ms horizon; the policy takes 300 ms.
+    let mut policy = TestPolicy::new(60.0);
+    policy.cfg.chunk = 5;
+    policy.sleep = Duration::from_millis(300);
+    let sim = SimHand::spawn(SimConfig::default()).unwrap();
+    let run = run_loop(sim, policy, config(2500), |_, _| {});
+    let s = run.result.expect("run");
+    assert_rate(&s, 30.0);
+    assert!(s.empty_ensemble_steps > s.steps / 3, "{s}");
+    let last = s.last_command.unwrap();
+    assert!(
+        (last[0] - 60.0).abs() < 1.0,
+        "holds the final target: {last:?}"
+    );
+    assert!((last[5] + 60.0).abs() < 1.0, "{last:?}");
+    assert_valid_and_opened(&run.sim);
+}
+
+#[test]
 fn stop_flag_opens_the_hand() {
     let sim = SimHand::spawn(SimConfig::default()).unwrap();
     let t0 = Instant::now();

@@ -10,7 +10,9 @@
 //! ([`ControlConfig::deadline_fraction`] of the period). A chunk that is in
 //! by then joins the ensemble before the command; otherwise the step is a
 //! *deadline miss* and the command comes from the entries that earlier
-//! chunks hold for this step (the late chunk joins when it arrives). The
+//! chunks hold for this step (the late chunk joins when it arrives); a
+//! step that no chunk predicts at all (a policy slower than its own
+//! horizon) holds the newest chunk's final target. The
 //! command is then clamped and rate-limited ([`SafetyLimits`]), sent, and
 //! the reply read (bounded by [`ControlConfig::reply_timeout`]). So a slow
 //! policy lowers the policy rate, never the command rate or the hand's
@@ -293,7 +295,8 @@ pub struct RunSummary {
     pub infer_max_ms: f64,
     /// Steps whose own inference was not in by the deadline.
     pub deadline_misses: u64,
-    /// Steps for which no chunk covered the step (previous command held).
+    /// Steps for which no chunk covered the step (the newest chunk's final
+    /// target, or before any chunk the previous command, was held).
     pub empty_ensemble_steps: u64,
     /// Steps where a target had to be clamped to the joint ranges.
     pub clamped_steps: u64,
@@ -830,8 +833,17 @@ impl<'a> ControlLoop<'a> {
                     t
                 }
                 None => {
+                    // No chunk predicts this step (the policy is slower than
+                    // its horizon): hold the newest chunk's final target.
                     st.summary.empty_ensemble_steps += 1;
-                    st.previous
+                    match st.ensemble.last_target() {
+                        Some(v) => {
+                            let mut t = [0f32; NUM_JOINTS];
+                            t.copy_from_slice(v);
+                            t
+                        }
+                        None => st.previous,
+                    }
                 }
             };
             let (command, limited) = cfg.safety.apply(&target, &st.previous, dt);
