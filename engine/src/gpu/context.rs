@@ -438,7 +438,11 @@ impl GpuContext {
         if (self.pending_writes >= UPLOAD_BATCH || self.pending_bytes >= UPLOAD_BATCH_BYTES)
             && let Err(e) = self.flush_uploads()
         {
+            // Surfaced by the next `check` (the decoder checks after planning).
             tracing::error!("upload flush failed: {e}");
+            if let Ok(mut errs) = self.errors.lock() {
+                errs.push(format!("upload flush failed: {e}"));
+            }
         }
     }
 

@@ -47,6 +47,15 @@ pub fn head(
 ) -> Result<Dispatch, EngineError> {
     let d = cfg.d_model;
     let wg = if d >= 256 { 128.0 } else { 32.0 };
+    // The normalised row and three reduction arrays live in workgroup memory.
+    let shared = (d + 3 * wg as usize) * 4;
+    let limit = ctx.limits().max_compute_workgroup_storage_size as usize;
+    if shared > limit {
+        return Err(EngineError::Gpu(format!(
+            "{}: d_model = {d} needs {shared} bytes of workgroup memory, the device allows {limit}",
+            Kernel::Head.name()
+        )));
+    }
     Dispatch::new(
         ctx,
         LaunchSpec {

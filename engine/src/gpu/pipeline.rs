@@ -275,3 +275,38 @@ impl PipelineCache {
         self.pipelines.is_empty()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::{DeviceDType, Kernel};
+
+    /// Every kernel, in both weight dtypes, parses and validates with naga
+    /// (wgpu's shader compiler) without a device, so CI hosts with no
+    /// adapter still check the WGSL; and each stays within the portable
+    /// limit of 8 storage buffers per stage.
+    #[test]
+    fn every_kernel_validates_offline_within_portable_limits() {
+        for kernel in Kernel::ALL {
+            assert!(kernel.storage_bindings() <= 8, "{}", kernel.name());
+            for dtype in [DeviceDType::F32, DeviceDType::F16] {
+                let src = kernel.specialised_source(dtype);
+                let module = naga::front::wgsl::parse_str(&src).unwrap_or_else(|e| {
+                    panic!("{}.wgsl ({dtype:?}): {}", kernel.name(), e.emit_to_string(&src))
+                });
+                naga::valid::Validator::new(
+                    naga::valid::ValidationFlags::all(),
+                    naga::valid::Capabilities::all(),
+                )
+                .validate(&module)
+                .unwrap_or_else(|e| {
+                    panic!("{}.wgsl ({dtype:?}): {}", kernel.name(), e.emit_to_string(&src))
+                });
+                assert!(
+                    !module.entry_points.is_empty(),
+                    "{}.wgsl has no entry point",
+                    kernel.name()
+                );
+            }
+        }
+    }
+}
