@@ -208,12 +208,10 @@ fn maxpool_matches_naive_with_padding() {
     }
 }
 
-fn scan_inputs(
-    rng: &mut StdRng,
-    len: usize,
-    ch: usize,
-    n: usize,
-) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
+/// Random `(u, Δ, A, [dr|B|C], D)` for a scan with a 3-wide Δ rank.
+type ScanData = (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>);
+
+fn scan_inputs(rng: &mut StdRng, len: usize, ch: usize, n: usize) -> ScanData {
     let u = random(rng, len * ch, 2.0);
     let delta: Vec<f32> = (0..len * ch)
         .map(|_| softplus(rng.random_range(-5.0..2.0)))

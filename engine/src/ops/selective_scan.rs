@@ -89,8 +89,8 @@ fn scan_block_lanes(x: &ScanInputs<'_>, c0: usize, out: &mut [f32]) {
     // A transposed to [state][lane] and the state itself, per lane.
     let mut a = vec![[0.0f32; LANES]; n];
     for (j, aj) in a.iter_mut().enumerate() {
-        for l in 0..count {
-            aj[l] = x.a[(c0 + l) * n + j];
+        for (l, al) in aj.iter_mut().enumerate().take(count) {
+            *al = x.a[(c0 + l) * n + j];
         }
     }
     let d = lanes(x.d, c0);
@@ -130,11 +130,11 @@ pub fn selective_scan_naive(x: &ScanInputs<'_>) -> Vec<f32> {
             let dt = x.delta[t * ch + c] as f64;
             let u = x.u[t * ch + c] as f64;
             let mut acc = 0.0f64;
-            for j in 0..n {
+            for (j, sj) in s.iter_mut().enumerate() {
                 let bj = x.b[t * x.bc_stride + j] as f64;
                 let cj = x.c[t * x.bc_stride + j] as f64;
-                s[j] = (dt * x.a[c * n + j] as f64).exp() * s[j] + dt * bj * u;
-                acc += s[j] * cj;
+                *sj = (dt * x.a[c * n + j] as f64).exp() * *sj + dt * bj * u;
+                acc += *sj * cj;
             }
             y[t * ch + c] = (acc + x.d[c] as f64 * u) as f32;
         }
