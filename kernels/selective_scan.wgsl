@@ -10,12 +10,17 @@
 // over logical time t, where logical t lives at physical row `phys(t)` (the
 // flips as an index map, see conv1d.wgsl); out is written at that row.
 //
-// Layout: one invocation per (channel, state); a workgroup holds WG / N
-// channels (WG a multiple of N). Each invocation carries its state in a
-// register through the sequence. Time runs in chunks of TCH steps: every
-// invocation writes s·C for TCH steps into workgroup memory, then the
-// workgroup reduces over n for each (step, channel) of the chunk and writes
-// the gated output — two barriers per chunk, not per step.
+// Layout: one invocation per (channel, state); a workgroup holds
+// CPW = WG / N_STATE channels. Each invocation carries its state in a
+// register through the sequence. Time runs in chunks of TCH steps:
+//   1. the workgroup stages the chunk's Δ = softplus(dt) and Δ·u (once per
+//      channel, not once per state) and B, C (once per state) in workgroup
+//      memory with coalesced loads;
+//   2. each invocation runs the TCH recurrence steps from workgroup memory
+//      (no global-memory latency on the sequential path) and writes s·C;
+//   3. the workgroup reduces over n for each (step, channel) and writes the
+//      gated output.
+// Three barriers per chunk, none per step.
 
 struct Params {
     len: u32,
@@ -29,7 +34,9 @@ struct Params {
 }
 
 override WG: u32 = 64u;
+override N_STATE: u32 = 16u;
 override TCH: u32 = 16u;
+override CPW: u32 = WG / N_STATE;
 
 @group(0) @binding(0) var<uniform> p: Params;
 // in_proj output [L, 2*d_inner]: xi then the gate g.
@@ -45,6 +52,10 @@ override TCH: u32 = 16u;
 @group(0) @binding(6) var<storage, read_write> out: array<f32>;
 
 var<workgroup> part: array<f32, TCH * WG>;
+var<workgroup> s_delta: array<f32, TCH * CPW>;
+var<workgroup> s_du: array<f32, TCH * CPW>;
+var<workgroup> s_b: array<f32, TCH * N_STATE>;
+var<workgroup> s_c: array<f32, TCH * N_STATE>;
 
 fn phys(t: u32) -> u32 {
     if (p.rev != 0u && t < p.l_rev) {
@@ -66,45 +77,61 @@ fn main(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let n_state = p.n_state;
-    let per_wg = WG / n_state;
-    let c0 = (wid.x + wid.y * nwg.x) * per_wg;
-    let c = c0 + lid / n_state;
-    let n = lid % n_state;
-    let valid = c < p.d_inner && lid < per_wg * n_state;
+    let c0 = (wid.x + wid.y * nwg.x) * CPW;
+    let cl = lid / N_STATE;
+    let c = c0 + cl;
+    let n = lid % N_STATE;
+    let valid = c < p.d_inner && lid < CPW * N_STATE;
     var a = 0.0;
     if (valid) {
-        a = -exp(ad[c * n_state + n]);
+        a = -exp(ad[c * N_STATE + n]);
     }
     var s = 0.0;
     for (var t0 = 0u; t0 < p.len; t0 += TCH) {
         let steps = min(TCH, p.len - t0);
+        // 1. Stage the chunk's inputs.
+        for (var q = lid; q < steps * CPW; q += WG) {
+            let ch = c0 + q % CPW;
+            var delta = 0.0;
+            var du = 0.0;
+            if (ch < p.d_inner) {
+                let r = phys(t0 + q / CPW);
+                delta = softplus(dt[r * p.d_inner + ch]);
+                du = delta * u[r * p.d_inner + ch];
+            }
+            s_delta[q] = delta;
+            s_du[q] = du;
+        }
+        for (var q = lid; q < steps * N_STATE; q += WG) {
+            let r = phys(t0 + q / N_STATE);
+            let k = q % N_STATE;
+            s_b[q] = dbc[r * p.ld_dbc + p.dt_rank + k];
+            s_c[q] = dbc[r * p.ld_dbc + p.dt_rank + N_STATE + k];
+        }
+        workgroupBarrier();
+        // 2. The recurrence, from workgroup memory.
         for (var tt = 0u; tt < steps; tt++) {
             var v = 0.0;
             if (valid) {
-                let r = phys(t0 + tt);
-                let delta = softplus(dt[r * p.d_inner + c]);
-                let uu = u[r * p.d_inner + c];
-                let b = dbc[r * p.ld_dbc + p.dt_rank + n];
-                let cc = dbc[r * p.ld_dbc + p.dt_rank + n_state + n];
-                s = exp(delta * a) * s + delta * b * uu;
-                v = s * cc;
+                let i = tt * CPW + cl;
+                s = exp(s_delta[i] * a) * s + s_du[i] * s_b[tt * N_STATE + n];
+                v = s * s_c[tt * N_STATE + n];
             }
             part[tt * WG + lid] = v;
         }
         workgroupBarrier();
-        for (var q = lid; q < steps * per_wg; q += WG) {
-            let tt = q / per_wg;
-            let cl = q % per_wg;
-            let ch = c0 + cl;
+        // 3. Reduce over n, D skip, gate.
+        for (var q = lid; q < steps * CPW; q += WG) {
+            let tt = q / CPW;
+            let cq = q % CPW;
+            let ch = c0 + cq;
             if (ch < p.d_inner) {
                 var y = 0.0;
-                for (var k = 0u; k < n_state; k++) {
-                    y += part[tt * WG + cl * n_state + k];
+                for (var k = 0u; k < N_STATE; k++) {
+                    y += part[tt * WG + cq * N_STATE + k];
                 }
                 let r = phys(t0 + tt);
-                let uu = u[r * p.d_inner + ch];
-                y += ad[p.d_inner * n_state + ch] * uu;
+                y += ad[p.d_inner * N_STATE + ch] * u[r * p.d_inner + ch];
                 let g = xz[r * p.ld_xz + p.d_inner + ch];
                 out[r * p.d_inner + ch] = y * (g / (1.0 + exp(-g)));
             }

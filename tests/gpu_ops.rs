@@ -436,7 +436,8 @@ fn fused_selective_scan_matches_cpu_scan_and_gate() {
         (1, 5, 3, 1, 1, false),
         (17, 70, 8, 2, 17, true), // channels not a multiple of the workgroup
         (16, 64, 16, 16, 11, true),
-        (131, 512, 16, 16, 111, true),   // paper256 decoder
+        (40, 9, 100, 3, 40, true),     // large state: shorter chunks to fit
+        (131, 512, 16, 16, 111, true), // paper256 decoder
         (131, 1024, 16, 32, 111, false), // paper decoder at d = 512
     ] {
         let map = IndexMap {

@@ -8,8 +8,11 @@ use crate::gpu::dispatch::{Dispatch, LaunchSpec};
 use crate::gpu::flip::IndexMap;
 use crate::gpu::pipeline::Kernel;
 
-/// Time steps per chunk between the workgroup's reductions.
+/// Time steps per chunk between the workgroup's reductions (fewer when
+/// the chunk's workgroup arrays would not fit).
 const TCH: u32 = 16;
+/// Workgroup memory the scan may use (the portable minimum).
+const SHARED_BYTES: u32 = 16 << 10;
 
 #[repr(C)]
 #[derive(Debug, Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -75,14 +78,22 @@ pub fn selective_scan(
     b: ScanBuffers<'_>,
 ) -> Result<Dispatch, EngineError> {
     let wg = workgroup(shape.n_state)?;
-    let per_wg = wg / shape.n_state as u32;
+    let n = shape.n_state as u32;
+    let per_wg = wg / n;
+    // Per step: s·C of every invocation, Δ and Δ·u per channel, B and C.
+    let per_step = (wg + 2 * per_wg + 2 * n) * 4;
+    let tch = TCH.min(SHARED_BYTES / per_step).max(1);
     Dispatch::new(
         ctx,
         LaunchSpec {
             kernel: Kernel::SelectiveScan,
             entry: "main",
             dtype: DeviceDType::F32,
-            constants: &[("WG", wg as f64), ("TCH", TCH as f64)],
+            constants: &[
+                ("WG", wg as f64),
+                ("N_STATE", n as f64),
+                ("TCH", tch as f64),
+            ],
             label: label.into(),
             workgroups: (shape.d_inner as u32).div_ceil(per_wg),
         },
