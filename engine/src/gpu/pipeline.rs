@@ -291,7 +291,11 @@ mod tests {
             for dtype in [DeviceDType::F32, DeviceDType::F16] {
                 let src = kernel.specialised_source(dtype);
                 let module = naga::front::wgsl::parse_str(&src).unwrap_or_else(|e| {
-                    panic!("{}.wgsl ({dtype:?}): {}", kernel.name(), e.emit_to_string(&src))
+                    panic!(
+                        "{}.wgsl ({dtype:?}): {}",
+                        kernel.name(),
+                        e.emit_to_string(&src)
+                    )
                 });
                 naga::valid::Validator::new(
                     naga::valid::ValidationFlags::all(),
@@ -299,7 +303,11 @@ mod tests {
                 )
                 .validate(&module)
                 .unwrap_or_else(|e| {
-                    panic!("{}.wgsl ({dtype:?}): {}", kernel.name(), e.emit_to_string(&src))
+                    panic!(
+                        "{}.wgsl ({dtype:?}): {}",
+                        kernel.name(),
+                        e.emit_to_string(&src)
+                    )
                 });
                 assert!(
                     !module.entry_points.is_empty(),
