@@ -331,6 +331,32 @@ fn maxpool_and_image_norm_match_cpu() {
     }
 }
 
+#[test]
+fn dispatches_beyond_65535_workgroups_fold_onto_2d() {
+    let Some(mut ctx) = context("dispatches_beyond_65535_workgroups_fold_onto_2d") else {
+        return;
+    };
+    // 2400×2400 RGB: 17.28 M values, 67 500 workgroups of 256.
+    let len = 2400 * 2400 * 3;
+    let frame: Vec<u8> = (0..len)
+        .map(|i| ((i * 2_654_435_761usize) >> 11) as u8)
+        .collect();
+    let fb = ctx.upload_u32("frame", &pack_bytes(&frame));
+    let ob = ctx.storage_f32("o", len);
+    let d = image_norm(&mut ctx, "norm", len, &fb, &ob).unwrap();
+    let [x, y, z] = d.grid();
+    let max = ctx.limits().max_compute_workgroups_per_dimension;
+    eprintln!(
+        "  grid {x}×{y}×{z} for {} workgroups (limit {max})",
+        len.div_ceil(256)
+    );
+    assert!(y > 1 && x <= max && y <= max && z == 1);
+    let got = ctx.run(&[d], &[(&ob, len)]).unwrap().remove(0);
+    let mut want = vec![0.0; len];
+    ops::image_norm::normalize_imagenet(&frame, &mut want);
+    check("image_norm 2400x2400 (folded grid)", &got, &want, 1e-6);
+}
+
 fn ln_params(seed: u64, d: usize) -> LayerNormParams {
     LayerNormParams {
         weight: param(
