@@ -8,7 +8,8 @@ use autograsp_engine::{Policy, PolicyInput, StepTiming, load_policy};
 use clap::Args;
 
 use super::common::{ConfigArg, DeviceArg, model_weights};
-use super::demo::{synthetic_frame, synthetic_proprio};
+use super::demo::resting_proprio;
+use autograsp_hand::scene::SyntheticScene;
 
 /// Measure the decoder's step latency (median/min/max after warm-up) and the
 /// per-stage split (backbone, encoder, decoder) on synthetic inputs.
@@ -85,8 +86,11 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         (None, None) => unreachable!("one of the two is built above"),
     };
     drop(weights);
-    let frame = synthetic_frame(&cfg, 0.5);
-    let proprio = synthetic_proprio(&cfg);
+    // Mid-approach of the synthetic scene: an object near the camera centre.
+    let frame = SyntheticScene::new(cfg.image_width, cfg.image_height, 30.0)
+        .render(1.5)
+        .data;
+    let proprio = resting_proprio(&cfg);
     let latent = vec![0.0; cfg.latent_dim];
     let input = PolicyInput {
         frame: &frame,

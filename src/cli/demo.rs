@@ -1,110 +1,114 @@
 //! `autograsp demo`: the main job on embedded defaults, runnable on a fresh
-//! clone with no file.
+//! clone with no file: the closed loop on a simulated hand.
 
 use std::path::PathBuf;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
-use autograsp_engine::{PolicyInput, load_policy};
+use anyhow::Context;
+use autograsp_engine::load_policy;
+use autograsp_hand::control::StopFlag;
+use autograsp_hand::demo::{DemoOptions, run_demo};
 use autograsp_loaders::ModelConfig;
 use clap::Args;
 
-use super::common::{ConfigArg, DeviceArg, format_row, model_weights};
+use super::common::{ConfigArg, DeviceArg, model_weights};
 
-/// Run the decoder on a synthetic wrist-camera frame and proprio history
-/// with a random-weight paper-size model (or --checkpoint), and print the
-/// predicted joint targets and the timing. Random weights make random grasps.
+/// The whole loop with nothing to set up: the simulated Ability Hand on a
+/// pseudo-terminal in this process, a synthetic wrist-camera scene (an
+/// object approaches the camera centre, is lifted and lowered), a
+/// random-weight paper-size model (or --checkpoint), 30 Hz for 10 s, then the
+/// summary. Random weights make random grasps: the demo shows the engine and
+/// the loop working, not a trained policy.
 #[derive(Debug, Args)]
 pub struct DemoArgs {
     /// Use this checkpoint instead of a random-weight paper-size model.
     #[arg(long, value_name = "FILE")]
     checkpoint: Option<PathBuf>,
-    /// Where to run.
+    /// Where to run the decoder.
     #[arg(long, value_enum, default_value = "auto")]
     device: DeviceArg,
-    /// Control steps to run (the object approaches over them).
-    #[arg(long, default_value_t = 5)]
-    steps: usize,
+    /// How long the loop runs, seconds.
+    #[arg(long, value_name = "S", default_value_t = 10.0)]
+    duration: f64,
+    /// Command rate in Hz.
+    #[arg(long, default_value_t = 30.0)]
+    hz: f64,
+    /// Size of the simulated object between the fingers, mm (0: none).
+    #[arg(long, value_name = "MM", default_value_t = 60.0)]
+    object: f32,
+    /// Record every step into this new directory (layout in the README).
+    #[arg(long, value_name = "DIR")]
+    record: Option<PathBuf>,
 }
 
-/// A synthetic wrist-camera frame: a table top with an object whose size
-/// grows with `approach` ∈ [0, 1] (0 = far, 1 = in the hand), centred.
-pub fn synthetic_frame(cfg: &ModelConfig, approach: f32) -> Vec<u8> {
-    let (h, w) = (cfg.image_height, cfg.image_width);
-    let radius = (0.08 + 0.35 * approach.clamp(0.0, 1.0)) * h as f32;
-    let (cy, cx) = (h as f32 * 0.55, w as f32 * 0.5);
-    let mut data = Vec::with_capacity(h * w * 3);
-    for y in 0..h {
-        for x in 0..w {
-            let (dy, dx) = (y as f32 - cy, x as f32 - cx);
-            let r = (dy * dy + dx * dx).sqrt();
-            let px = if r < radius {
-                let shade = 1.0 - 0.5 * r / radius;
-                [
-                    (200.0 * shade) as u8,
-                    (60.0 * shade) as u8,
-                    (40.0 * shade) as u8,
-                ]
-            } else {
-                let grain = ((x * 7 + y * 13) % 17) as u8;
-                [150 + grain, 120 + grain, 90 + grain / 2]
-            };
-            data.extend_from_slice(&px);
-        }
-    }
-    data
-}
-
-/// A synthetic proprio history: an open hand at rest, no contact.
-pub fn synthetic_proprio(cfg: &ModelConfig) -> Vec<f32> {
-    let mut rows = Vec::with_capacity(cfg.history * cfg.proprio_width());
-    for t in 0..cfg.history {
-        for j in 0..cfg.proprio_width() {
-            let v = if j < cfg.joints {
-                let base = if j == 5 { -10.0 } else { 10.0 };
-                base + 0.1 * t as f32
-            } else {
-                0.0
-            };
-            rows.push(v);
-        }
-    }
-    rows
+/// A synthetic proprio history for one-off benchmarks: an open hand at rest,
+/// no contact.
+pub fn resting_proprio(cfg: &ModelConfig) -> Vec<f32> {
+    (0..cfg.history)
+        .flat_map(|_| {
+            (0..cfg.proprio_width()).map(|j| match j {
+                5 => -10.0,
+                j if j < cfg.joints => 10.0,
+                _ => 0.0,
+            })
+        })
+        .collect()
 }
 
 /// Run `demo`.
 pub fn run(a: DemoArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        a.duration.is_finite() && a.duration > 0.0,
+        "--duration must be positive, got {}",
+        a.duration
+    );
+    anyhow::ensure!(
+        a.hz.is_finite() && a.hz > 0.0,
+        "--hz must be positive, got {}",
+        a.hz
+    );
     let t = Instant::now();
     let weights = model_weights(a.checkpoint.as_ref(), ConfigArg::Paper, 0)?;
-    let cfg = weights.config.clone();
-    let mut policy = load_policy(&weights, a.device.into())?;
+    let policy = load_policy(&weights, a.device.into())?;
     drop(weights);
     println!(
-        "model ready in {:.1} s on {}",
+        "decoder ready in {:.1} s on {}",
         t.elapsed().as_secs_f64(),
         policy.device()
     );
-    println!(
-        "random weights make random grasps: the numbers show the engine works, not a trained policy"
-    );
-    let proprio = synthetic_proprio(&cfg);
-    let latent = vec![0.0; cfg.latent_dim];
-    let steps = a.steps.max(1);
-    for step in 0..steps {
-        let approach = step as f32 / (steps.max(2) - 1) as f32;
-        let frame = synthetic_frame(&cfg, approach);
-        let input = PolicyInput {
-            frame: &frame,
-            proprio: &proprio,
-            latent: &latent,
-        };
-        let t = Instant::now();
-        let actions = policy.infer(&input)?;
+    if a.checkpoint.is_none() {
         println!(
-            "step {step}: object {:>3.0}% close, inference {:6.1} ms, next target [{}]",
-            approach * 100.0,
-            t.elapsed().as_secs_f64() * 1e3,
-            format_row(actions.row(0)).trim()
+            "random weights make random grasps: this shows the engine and the loop working, not a trained policy"
         );
+    }
+    let stop = StopFlag::new();
+    let on_signal = stop.clone();
+    ctrlc::set_handler(move || on_signal.stop()).context("installing the Ctrl-C handler")?;
+    let options = DemoOptions {
+        duration: Duration::from_secs_f64(a.duration),
+        hz: a.hz,
+        object_mm: a.object,
+        record_dir: a.record.clone(),
+        ..DemoOptions::default()
+    };
+    // The loop logs its once-a-second status line itself.
+    let report = run_demo(policy, &options, &stop, &mut |_| {})?;
+    println!("simulated hand on {}", report.pty.display());
+    println!("{}", report.summary);
+    let s = &report.sim;
+    let fmt = |v: &[f32]| {
+        v.iter()
+            .map(|x| format!("{x:6.1}"))
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
+    println!(
+        "hand at the end: positions [{}] deg, status 0x{:02x}",
+        fmt(&s.positions_deg),
+        s.status
+    );
+    if let Some(dir) = &a.record {
+        println!("recording in {}", dir.display());
     }
     Ok(())
 }
