@@ -442,7 +442,14 @@ fn conv1d_matches_cpu_in_both_orders() {
         let got = ctx.run(&[d], &[(&ub, len * di)]).unwrap().remove(0);
         let logical = reorder(map, &xz, 2 * di);
         let mut want = vec![0.0; len * di];
-        ops::conv1d::causal_conv1d_silu(&logical, 2 * di, len, &wgt, &bias, &mut want);
+        ops::conv1d::causal_conv1d_silu(
+            &logical,
+            2 * di,
+            len,
+            &ops::conv1d::transpose_weight(&wgt, di),
+            &bias,
+            &mut want,
+        );
         let want = reorder(map, &want, di);
         check(
             &format!("conv1d L{len} di{di} K{k} rev {rev} (prefix {l_rev})"),
@@ -454,88 +461,137 @@ fn conv1d_matches_cpu_in_both_orders() {
 }
 
 #[test]
-fn fused_selective_scan_matches_cpu_scan_and_gate() {
-    let Some(mut ctx) = context("fused_selective_scan_matches_cpu_scan_and_gate") else {
+fn fused_selective_scan_matches_cpu_dt_proj_scan_and_gate() {
+    let Some(mut ctx) = context("fused_selective_scan_matches_cpu_dt_proj_scan_and_gate") else {
         return;
     };
-    for &(len, di, n, r, l_rev, rev) in &[
-        (1, 5, 3, 1, 1, false),
-        (17, 70, 8, 2, 17, true), // channels not a multiple of the workgroup
-        (16, 64, 16, 16, 11, true),
-        (40, 9, 100, 3, 40, true),     // large state: shorter chunks to fit
-        (131, 512, 16, 16, 111, true), // paper256 decoder
-        (131, 1024, 16, 32, 111, false), // paper decoder at d = 512
-    ] {
-        let map = IndexMap {
-            l_rev,
-            reversed: rev,
-        };
-        let ld = r + 2 * n;
-        let xz = random(700 + len as u64, len * 2 * di, 2.0);
-        let u = random(701, len * di, 1.0);
-        // dt before softplus around softplus⁻¹(0.01..0.1), a few above 20.
-        let mut dt: Vec<f32> = random(702, len * di, 2.0).iter().map(|v| v - 3.0).collect();
-        if dt.len() > 3 {
-            dt[3] = 25.0;
+    let mut seed = 700;
+    for f16 in [false, true] {
+        for &(len, di, n, r, l_rev, rev) in &[
+            (1, 5, 3, 1, 1, false),
+            (17, 70, 8, 2, 17, true), // channels not a multiple of the workgroup
+            (16, 64, 16, 16, 11, true),
+            (40, 9, 100, 3, 40, true), // large state: shorter chunks to fit
+            (131, 512, 16, 16, 111, true), // paper256 decoder
+            (131, 1024, 16, 32, 111, false), // paper decoder at d = 512
+        ] {
+            scan_case(
+                &mut ctx,
+                seed,
+                (len, di, n, r),
+                IndexMap {
+                    l_rev,
+                    reversed: rev,
+                },
+                f16,
+            );
+            seed += 10;
         }
-        let dbc = random(703, len * ld, 1.0);
-        let a_log: Vec<f32> = (0..di * n).map(|i| ((i % n) as f32 + 1.0).ln()).collect();
-        let dskip = random(704, di, 1.0);
-        let ad: Vec<f32> = a_log.iter().chain(&dskip).copied().collect();
-        let bufs = [
-            ctx.upload_f32("xz", &xz),
-            ctx.upload_f32("u", &u),
-            ctx.upload_f32("dt", &dt),
-            ctx.upload_f32("dbc", &dbc),
-            ctx.upload_f32("ad", &ad),
-            ctx.storage_f32("y", len * di),
-        ];
-        let dsp = selective_scan(
-            &mut ctx,
-            "scan",
-            ScanShape {
-                len,
-                d_inner: di,
-                n_state: n,
-                dt_rank: r,
-            },
-            map,
-            ScanBuffers {
-                xz: &bufs[0],
-                u: &bufs[1],
-                dt: &bufs[2],
-                dbc: &bufs[3],
-                a_log_d: &bufs[4],
-                out: &bufs[5],
-            },
-        )
-        .unwrap();
-        let got = ctx.run(&[dsp], &[(&bufs[5], len * di)]).unwrap().remove(0);
+    }
+}
 
-        let (xz_l, u_l) = (reorder(map, &xz, 2 * di), reorder(map, &u, di));
-        let (dt_l, dbc_l) = (reorder(map, &dt, di), reorder(map, &dbc, ld));
-        let delta: Vec<f32> = dt_l.iter().map(|&v| ops::activation::softplus(v)).collect();
-        let a: Vec<f32> = a_log.iter().map(|v| -v.exp()).collect();
-        let inputs = ops::selective_scan::ScanInputs {
+fn scan_case(
+    ctx: &mut GpuContext,
+    seed: u64,
+    (len, di, n, r): (usize, usize, usize, usize),
+    map: IndexMap,
+    f16: bool,
+) {
+    let ld = r + 2 * n;
+    let xz = random(seed, len * 2 * di, 2.0);
+    let u = random(seed + 1, len * di, 1.0);
+    let dbc = random(seed + 2, len * ld, 1.0);
+    let mut dt_w = random(seed + 3, di * r, 1.0 / (r as f32).sqrt());
+    if f16 {
+        dt_w = to_f16_exact(&dt_w);
+    }
+    // Δ before softplus around softplus⁻¹(0.01..0.1); one channel above 20
+    // (softplus's linear branch).
+    let mut dt_b: Vec<f32> = random(seed + 4, di, 1.0).iter().map(|v| v - 3.0).collect();
+    if di > 3 {
+        dt_b[3] = 20.5;
+    }
+    let a_log: Vec<f32> = (0..di * n).map(|i| ((i % n) as f32 + 1.0).ln()).collect();
+    let dskip = random(seed + 5, di, 1.0);
+    let ad: Vec<f32> = a_log.iter().chain(&dskip).chain(&dt_b).copied().collect();
+    let bufs = [
+        ctx.upload_f32("xz", &xz),
+        ctx.upload_f32("u", &u),
+        ctx.upload_f32("dbc", &dbc),
+        ctx.upload_f32("ad", &ad),
+        ctx.storage_f32("y", len * di),
+    ];
+    let w = ctx.upload_weight("dt_w", &dt_w, f16);
+    let dsp = selective_scan(
+        ctx,
+        "scan",
+        ScanShape {
             len,
-            channels: di,
-            n,
-            u: &u_l,
-            delta: &delta,
-            a: &a,
-            b: &dbc_l[r..],
-            c: &dbc_l[r + n..],
-            bc_stride: ld,
-            d: &dskip,
+            d_inner: di,
+            n_state: n,
+            dt_rank: r,
+        },
+        map,
+        ScanBuffers {
+            xz: &bufs[0],
+            u: &bufs[1],
+            dt_w: &w,
+            dbc: &bufs[2],
+            a_log_d: &bufs[3],
+            out: &bufs[4],
+        },
+    )
+    .unwrap();
+    let got = ctx.run(&[dsp], &[(&bufs[4], len * di)]).unwrap().remove(0);
+
+    // CPU: dt_proj on the rank-R slice, softplus, scan, gate — in logical order.
+    let (xz_l, u_l) = (reorder(map, &xz, 2 * di), reorder(map, &u, di));
+    let dbc_l = reorder(map, &dbc, ld);
+    let dtp = LinearWeights::from_rows(&dt_w, di, r, None);
+    let mut dt: Vec<f32> = (0..len * di).map(|i| dt_b[i % di]).collect();
+    ops::gemm::matmul_lda(len, di, r, &dbc_l, ld, &dtp.weight_t, &mut dt, true);
+    let delta: Vec<f32> = dt.iter().map(|&v| ops::activation::softplus(v)).collect();
+    let a: Vec<f32> = a_log.iter().map(|v| -v.exp()).collect();
+    let inputs = ops::selective_scan::ScanInputs {
+        len,
+        channels: di,
+        n,
+        u: &u_l,
+        delta: &delta,
+        a: &a,
+        b: &dbc_l[r..],
+        c: &dbc_l[r + n..],
+        bc_stride: ld,
+        d: &dskip,
+    };
+    let mut want = vec![0.0; len * di];
+    ops::selective_scan::selective_scan(&inputs, &mut Vec::new(), &mut want);
+    ops::gate::gate_silu(&mut want, di, &xz_l[di..], 2 * di);
+    let want = reorder(map, &want, di);
+    check(
+        &format!(
+            "dt_proj+scan+gate L{len} di{di} N{n} R{r} rev {} (prefix {}) {}",
+            map.reversed,
+            map.l_rev,
+            if f16 { "f16" } else { "f32" }
+        ),
+        &got,
+        &want,
+        TOL,
+    );
+    if di > 3 {
+        // The large-Δ channel dominates the scale: check the others alone.
+        let keep = |v: &[f32]| -> Vec<f32> {
+            v.iter()
+                .enumerate()
+                .filter(|(i, _)| i % di != 3)
+                .map(|(_, x)| *x)
+                .collect()
         };
-        let mut want = vec![0.0; len * di];
-        ops::selective_scan::selective_scan(&inputs, &mut Vec::new(), &mut want);
-        ops::gate::gate_silu(&mut want, di, &xz_l[di..], 2 * di);
-        let want = reorder(map, &want, di);
         check(
-            &format!("scan+gate L{len} di{di} N{n} R{r} rev {rev} (prefix {l_rev})"),
-            &got,
-            &want,
+            "  ... channels with Δ < 20 only",
+            &keep(&got),
+            &keep(&want),
             TOL,
         );
     }

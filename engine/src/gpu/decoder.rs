@@ -301,7 +301,7 @@ impl GpuDecoder {
         let hp = head::upload_params(&mut ctx, w);
         let head_out = ctx.storage_f32("head.out", 2 * k * j);
         pass2.push(head(&mut ctx, "head", &cfg, l1, &x, &hp, &head_out)?);
-        keep.extend([hp, normed, mb.xz, mb.u, mb.dbc, mb.dt, mb.y]);
+        keep.extend([hp, normed, mb.xz, mb.u, mb.dbc, mb.y]);
 
         // Readback and trace staging.
         let actions_staging = ctx.staging("actions.staging", k * j * 4);

@@ -1,4 +1,4 @@
-//! One Mamba layer on the GPU (the twin of `ops::mamba`): six launches that
+//! One Mamba layer on the GPU (the twin of `ops::mamba`): five launches that
 //! take the normalised sequence and add the layer's output onto the
 //! residual stream in place.
 //!
@@ -6,8 +6,8 @@
 //! xz  = u_ln @ in_proj.wᵀ                    gemm
 //! u   = silu(conv1d(xz[:, :di]))             conv1d      (index map)
 //! dbc = u @ x_proj.wᵀ                        gemm
-//! dt  = dbc[:, :R] @ dt_proj.wᵀ + b          gemm (lda = R + 2N)
-//! y   = scan(softplus(dt), A, B, C, D)·silu(g) selective_scan (index map)
+//! y   = scan(softplus(dbc[:, :R] @ dt_proj.wᵀ + b), A, B, C, D)·silu(g)
+//!                                            selective_scan (index map)
 //! x  += y @ out_proj.wᵀ                      gemm (accumulate)
 //! ```
 
@@ -30,7 +30,6 @@ pub struct GpuMamba {
     conv_wb: wgpu::Buffer,
     x_proj: GpuWeight,
     dt_proj: GpuWeight,
-    dt_bias: wgpu::Buffer,
     a_log_d: wgpu::Buffer,
     out_proj: GpuWeight,
 }
@@ -46,8 +45,6 @@ pub struct MambaBuffers {
     /// `[L, R + 2N]`.
     pub dbc: wgpu::Buffer,
     /// `[L, d_inner]`.
-    pub dt: wgpu::Buffer,
-    /// `[L, d_inner]`.
     pub y: wgpu::Buffer,
 }
 
@@ -59,7 +56,6 @@ impl MambaBuffers {
             xz: ctx.storage_f32("mamba.xz", max_len * 2 * di),
             u: ctx.storage_f32("mamba.u", max_len * di),
             dbc: ctx.storage_f32("mamba.dbc", max_len * (cfg.dt_rank + 2 * cfg.d_state)),
-            dt: ctx.storage_f32("mamba.dt", max_len * di),
             y: ctx.storage_f32("mamba.y", max_len * di),
         }
     }
@@ -79,19 +75,25 @@ impl GpuMamba {
             .chain(&m.conv1d_bias.data)
             .copied()
             .collect();
-        let a_log_d: Vec<f32> = m.a_log.data.iter().chain(&m.d.data).copied().collect();
         let dt_bias = m
             .dt_proj
             .bias
             .as_ref()
             .map(|b| b.data.clone())
             .unwrap_or_else(|| vec![0.0; m.dt_proj.out_features()]);
+        let a_log_d: Vec<f32> = m
+            .a_log
+            .data
+            .iter()
+            .chain(&m.d.data)
+            .chain(&dt_bias)
+            .copied()
+            .collect();
         Self {
             in_proj: weight(ctx, &format!("{label}.in_proj"), &m.in_proj.weight),
             conv_wb: ctx.upload_f32(&format!("{label}.conv1d"), &conv_wb),
             x_proj: weight(ctx, &format!("{label}.x_proj"), &m.x_proj.weight),
             dt_proj: weight(ctx, &format!("{label}.dt_proj"), &m.dt_proj.weight),
-            dt_bias: ctx.upload_f32(&format!("{label}.dt_proj.bias"), &dt_bias),
             a_log_d: ctx.upload_f32(&format!("{label}.A_log_D"), &a_log_d),
             out_proj: weight(ctx, &format!("{label}.out_proj"), &m.out_proj.weight),
         }
@@ -113,7 +115,7 @@ impl GpuMamba {
     ) -> Result<Vec<Dispatch>, EngineError> {
         let (d, di, r, n) = (cfg.d_model, cfg.d_inner(), cfg.dt_rank, cfg.d_state);
         let ldbc = r + 2 * n;
-        let mut out = Vec::with_capacity(6);
+        let mut out = Vec::with_capacity(5);
         out.push(linear(
             ctx,
             format!("{label}.in_proj"),
@@ -146,19 +148,6 @@ impl GpuMamba {
             &b.dbc,
             false,
         )?);
-        out.push(linear(
-            ctx,
-            format!("{label}.dt_proj"),
-            GemmShape {
-                lda: ldbc as u32,
-                ..GemmShape::dense(len, di, r)
-            },
-            &b.dbc,
-            &self.dt_proj,
-            Some(&self.dt_bias),
-            &b.dt,
-            false,
-        )?);
         out.push(selective_scan(
             ctx,
             format!("{label}.scan"),
@@ -172,7 +161,7 @@ impl GpuMamba {
             ScanBuffers {
                 xz: &b.xz,
                 u: &b.u,
-                dt: &b.dt,
+                dt_w: &self.dt_proj,
                 dbc: &b.dbc,
                 a_log_d: &self.a_log_d,
                 out: &b.y,

@@ -90,7 +90,7 @@ impl Kernel {
 
     /// Whether the kernel reads weights of type `wt`.
     fn has_weight_type(self) -> bool {
-        matches!(self, Kernel::Gemm | Kernel::Conv2d)
+        matches!(self, Kernel::Gemm | Kernel::Conv2d | Kernel::SelectiveScan)
     }
 
     /// Storage bindings 1.. (binding 0 is always the uniform params).

@@ -1,9 +1,10 @@
-//! Host side of `kernels/selective_scan.wgsl`: Δ-softplus, discretisation,
-//! the recurrence, the D skip and the `silu(g)` gate in one kernel (the GPU
-//! twin of `ops::selective_scan` followed by `ops::gate`).
+//! Host side of `kernels/selective_scan.wgsl`: the Δ projection and its
+//! softplus, discretisation, the recurrence, the D skip and the `silu(g)`
+//! gate in one kernel (the GPU twin of `dt_proj` + `ops::activation::softplus`
+//! + `ops::selective_scan` + `ops::gate`).
 
 use crate::error::EngineError;
-use crate::gpu::context::{DeviceDType, GpuContext};
+use crate::gpu::context::{GpuContext, GpuWeight};
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
 use crate::gpu::flip::IndexMap;
 use crate::gpu::pipeline::Kernel;
@@ -47,11 +48,11 @@ pub struct ScanBuffers<'a> {
     pub xz: &'a wgpu::Buffer,
     /// conv1d + SiLU output `[L, d_inner]`.
     pub u: &'a wgpu::Buffer,
-    /// Δ before softplus `[L, d_inner]`.
-    pub dt: &'a wgpu::Buffer,
-    /// x_proj output `[L, R + 2N]`.
+    /// `dt_proj.weight [d_inner, R]` (F32 or F16).
+    pub dt_w: &'a GpuWeight,
+    /// x_proj output `[L, R + 2N]`: dr, B, C.
     pub dbc: &'a wgpu::Buffer,
-    /// `[A_log (d_inner*N) | D (d_inner)]`.
+    /// `[A_log (d_inner*N) | D (d_inner) | dt_proj.bias (d_inner)]`.
     pub a_log_d: &'a wgpu::Buffer,
     /// Gated output `[L, d_inner]`.
     pub out: &'a wgpu::Buffer,
@@ -80,18 +81,26 @@ pub fn selective_scan(
     let wg = workgroup(shape.n_state)?;
     let n = shape.n_state as u32;
     let per_wg = wg / n;
-    // Per step: s·C of every invocation, Δ and Δ·u per channel, B and C.
-    let per_step = (wg + 2 * per_wg + 2 * n) * 4;
+    let r = shape.dt_rank as u32;
+    if b.dt_w.len != shape.d_inner * shape.dt_rank {
+        return Err(EngineError::Gpu(format!(
+            "selective scan: dt_proj weight has {} values, needs {}x{}",
+            b.dt_w.len, shape.d_inner, shape.dt_rank
+        )));
+    }
+    // Per step: s·C of every invocation, Δ and Δ·u per channel, B, C, dr.
+    let per_step = (wg + 2 * per_wg + 2 * n + r) * 4;
     let tch = TCH.min(SHARED_BYTES / per_step).max(1);
     Dispatch::new(
         ctx,
         LaunchSpec {
             kernel: Kernel::SelectiveScan,
             entry: "main",
-            dtype: DeviceDType::F32,
+            dtype: b.dt_w.dtype,
             constants: &[
                 ("WG", wg as f64),
                 ("N_STATE", n as f64),
+                ("DT_RANK", r as f64),
                 ("TCH", tch as f64),
             ],
             label: label.into(),
@@ -107,6 +116,6 @@ pub fn selective_scan(
             l_rev: map.l_rev as u32,
             rev: map.reversed as u32,
         },
-        &[b.xz, b.u, b.dt, b.dbc, b.a_log_d, b.out],
+        &[b.xz, b.u, &b.dt_w.buffer, b.dbc, b.a_log_d, b.out],
     )
 }
