@@ -5,7 +5,7 @@ mod common;
 
 use autograsp_engine::ops::{
     activation::{silu, softplus},
-    conv1d::causal_conv1d_silu,
+    conv1d::{causal_conv1d_silu, transpose_weight},
     conv2d::{Conv2dWeights, conv2d, conv2d_naive},
     flip::{conditional_flip, flip, flipped_index},
     layer_norm::{NormParams, layer_norm, two_norm},
@@ -348,7 +348,7 @@ fn causal_conv1d_matches_naive() {
         let w = random(&mut rng, ch * k, 1.0);
         let b = random(&mut rng, ch, 1.0);
         let mut out = vec![0.0; len * ch];
-        causal_conv1d_silu(&x, stride, len, &w, &b, &mut out);
+        causal_conv1d_silu(&x, stride, len, &transpose_weight(&w, ch), &b, &mut out);
         let mut want = vec![0.0; len * ch];
         for t in 0..len {
             for c in 0..ch {

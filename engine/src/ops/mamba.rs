@@ -32,8 +32,8 @@ pub struct MambaWeights {
     pub dt_rank: usize,
     /// `in_proj`, `[d → 2·d_inner]`.
     pub in_proj: LinearWeights,
-    /// Conv weight `[d_inner, K]`.
-    pub conv_weight: Vec<f32>,
+    /// Conv weight transposed to `[K, d_inner]`.
+    pub conv_weight_t: Vec<f32>,
     /// Conv bias `[d_inner]`.
     pub conv_bias: Vec<f32>,
     /// `x_proj`, `[d_inner → R+2N]`.
@@ -58,7 +58,7 @@ impl MambaWeights {
             d_state: p.a_log.shape[1],
             dt_rank: p.dt_proj.in_features(),
             in_proj: LinearWeights::from_params(&p.in_proj),
-            conv_weight: p.conv1d_weight.data.clone(),
+            conv_weight_t: super::conv1d::transpose_weight(&p.conv1d_weight.data, d_inner),
             conv_bias: p.conv1d_bias.data.clone(),
             x_proj: LinearWeights::from_params(&p.x_proj),
             dt_proj: LinearWeights::from_params(&p.dt_proj),
@@ -110,7 +110,7 @@ pub fn mamba_residual(
     let xz = &mut s.xz[..len * 2 * di];
     linear(x, len, &w.in_proj, xz);
     let u = &mut s.u[..len * di];
-    causal_conv1d_silu(xz, 2 * di, len, &w.conv_weight, &w.conv_bias, u);
+    causal_conv1d_silu(xz, 2 * di, len, &w.conv_weight_t, &w.conv_bias, u);
     let x_dbl = &mut s.x_dbl[..len * dbl_w];
     linear(u, len, &w.x_proj, x_dbl);
     let delta = &mut s.delta[..len * di];

@@ -4,7 +4,7 @@
 
 use rayon::prelude::*;
 
-use super::activation::exp_nonpositive;
+use super::activation::exp_approx;
 
 /// Channels scanned together as SIMD lanes (one task each).
 const LANES: usize = 16;
@@ -108,7 +108,7 @@ fn scan_block_lanes(x: &ScanInputs<'_>, c0: usize, out: &mut [f32]) {
         for (j, (s, aj)) in state.iter_mut().zip(&a).enumerate() {
             let (bj, cj) = (b[j], c[j]);
             for l in 0..LANES {
-                s[l] = exp_nonpositive(dt[l] * aj[l]) * s[l] + dtu[l] * bj;
+                s[l] = exp_approx(dt[l] * aj[l]) * s[l] + dtu[l] * bj;
                 acc[l] += s[l] * cj;
             }
         }
