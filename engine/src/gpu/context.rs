@@ -230,6 +230,7 @@ pub struct GpuContext {
     poll_timeout: Duration,
     split_k_target: u32,
     split_k_scratch: Option<(wgpu::Buffer, usize)>,
+    f16_uploads: usize,
 }
 
 impl std::fmt::Debug for GpuContext {
@@ -317,6 +318,7 @@ impl GpuContext {
             poll_timeout: DEFAULT_POLL_TIMEOUT,
             split_k_target: default_split_k_target(summary.device_type),
             split_k_scratch: None,
+            f16_uploads: 0,
             summary,
         })
     }
@@ -334,6 +336,11 @@ impl GpuContext {
     /// Whether per-pass timestamp queries are available.
     pub fn timestamps(&self) -> bool {
         self.timestamps
+    }
+
+    /// Number of weight tensors uploaded as F16 so far.
+    pub fn f16_uploads(&self) -> usize {
+        self.f16_uploads
     }
 
     /// The device's limits.
@@ -479,6 +486,7 @@ impl GpuContext {
             let halves: Vec<half::f16> = data.iter().map(|&v| half::f16::from_f32(v)).collect();
             let buffer = self.storage(label, halves.len() * 2);
             self.write(&buffer, 0, bytemuck::cast_slice(&halves));
+            self.f16_uploads += 1;
             GpuWeight {
                 buffer,
                 dtype: DeviceDType::F16,

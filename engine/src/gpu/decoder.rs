@@ -351,13 +351,7 @@ impl GpuDecoder {
         };
         ctx.flush_uploads()?;
         ctx.check("planning the decoder")?;
-        let f16_weights = w
-            .dtype_counts
-            .iter()
-            .filter(|(dt, _)| *dt == DType::F16)
-            .map(|(_, n)| *n)
-            .sum::<usize>();
-        let f16_weights = if ctx.f16_weights() { f16_weights } else { 0 };
+        let f16_weights = ctx.f16_uploads();
         tracing::info!(
             device = %ctx.adapter().describe(),
             dispatches = n_dispatch,
@@ -411,7 +405,8 @@ impl GpuDecoder {
         self.passes.iter().flatten()
     }
 
-    /// Number of checkpoint tensors kept as F16 on the device.
+    /// Number of weight tensors kept as F16 on the device (matmul and conv
+    /// weights stored as F16; small per-channel parameters are F32).
     pub fn f16_tensors(&self) -> usize {
         self.f16_weights
     }

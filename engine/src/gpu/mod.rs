@@ -13,6 +13,12 @@
 //!   the index maps that replace the sequence flips; [`mamba`] composes a
 //!   layer.
 //! - [`decoder`]: the [`GpuDecoder`]; [`profile`]: per-kernel timestamps.
+//!
+//! Weights: matmul and convolution weights stored as F16 stay F16 on the
+//! device where the adapter has `SHADER_F16` (arithmetic is F32), unless
+//! `AUTOGRASP_FORCE_F32=1`; everything else is F32. GEMMs and convolutions
+//! whose output has too few tiles to fill the device split K across
+//! workgroups ([`GpuContext::split_k_target`]).
 
 pub mod context;
 pub mod conv1d;
