@@ -428,7 +428,7 @@ impl GpuContext {
     }
 
     /// Queue a write of `bytes` into `buffer`, flushing the queue every
-    /// [`UPLOAD_BATCH`] writes or 64 MiB.
+    /// 64 writes or 64 MiB.
     pub fn write(&mut self, buffer: &wgpu::Buffer, offset: u64, bytes: &[u8]) {
         if bytes.is_empty() {
             return;
