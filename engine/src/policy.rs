@@ -119,12 +119,31 @@ pub fn load_policy(
     match device {
         DeviceChoice::Cpu => Ok(Box::new(crate::cpu::CpuDecoder::new(weights))),
         DeviceChoice::Gpu => Ok(Box::new(crate::gpu::GpuDecoder::new(weights)?)),
-        DeviceChoice::Auto => match crate::gpu::GpuDecoder::new(weights) {
+        DeviceChoice::Auto => match auto_gpu(weights) {
             Ok(gpu) => Ok(Box::new(gpu)),
-            Err(e) => {
-                tracing::warn!("no usable GPU ({e}); running on the CPU");
+            Err(reason) => {
+                tracing::warn!("{reason}; running on the CPU");
                 Ok(Box::new(crate::cpu::CpuDecoder::new(weights)))
             }
         },
     }
+}
+
+/// The GPU decoder `auto` takes: a hardware adapter, or a software one
+/// (lavapipe) only when `AUTOGRASP_ADAPTER` names it, since on the same CPU
+/// the CPU path is many times faster. The error is the reason to fall back.
+fn auto_gpu(weights: &ModelWeights) -> Result<crate::gpu::GpuDecoder, String> {
+    let opts = crate::gpu::GpuOptions::from_env();
+    let ctx =
+        crate::gpu::GpuContext::with_options(&opts).map_err(|e| format!("no usable GPU ({e})"))?;
+    let adapter = ctx.adapter();
+    if adapter.device_type == wgpu::DeviceType::Cpu && opts.adapter.is_none() {
+        return Err(format!(
+            "the best GPU adapter is the software renderer {:?}, slower than the CPU path (set {}=<name> or use --device gpu to run on it anyway)",
+            adapter.name,
+            crate::gpu::context::ADAPTER_ENV
+        ));
+    }
+    crate::gpu::GpuDecoder::with_context(ctx, weights)
+        .map_err(|e| format!("GPU decoder failed to load ({e})"))
 }

@@ -84,8 +84,14 @@ impl AdapterSummary {
     }
 }
 
+/// The wgpu instance: the primary compute backends (Vulkan, Metal, DX12)
+/// unless `WGPU_BACKEND` names others. GL is left out by default: it offers
+/// no compute beyond what Vulkan does here, and probing EGL on a headless
+/// host prints driver errors.
 fn instance() -> wgpu::Instance {
-    wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env())
+    let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+    desc.backends = wgpu::Backends::from_env().unwrap_or(wgpu::Backends::PRIMARY);
+    wgpu::Instance::new(desc)
 }
 
 /// Every adapter wgpu can see on this host (respecting `WGPU_BACKEND`).
