@@ -169,6 +169,34 @@ pub fn print_per_kernel(
         gpu.dispatch_count(),
         total / 1e3
     );
+    // The same split as the CPU bench: backbone; tokens + encoder; decoder + head.
+    let stage_of = |label: &str| match label.split('.').next().unwrap_or("") {
+        "backbone" | "image_norm" => 0,
+        "decoder" | "head" | "head_norm" | "action_head" => 2,
+        _ => 1,
+    };
+    let stages: Vec<f64> = (0..3)
+        .map(|st| {
+            median(
+                profiles
+                    .iter()
+                    .map(|p| {
+                        p.kernels
+                            .iter()
+                            .filter(|k| stage_of(&k.label) == st)
+                            .map(|k| k.nanos)
+                            .sum()
+                    })
+                    .collect(),
+            )
+        })
+        .collect();
+    println!(
+        "stages:   backbone {:.2} ms   encoder {:.2} ms   decoder {:.2} ms   (GPU time, medians)",
+        stages[0] / 1e6,
+        stages[1] / 1e6,
+        stages[2] / 1e6
+    );
     let mut slowest: Vec<(String, f64)> = (0..profiles[0].kernels.len())
         .map(|i| {
             (
