@@ -44,6 +44,23 @@ fn write_proprio(dir: &Path, case: &FixtureCase, rows: usize) -> String {
     path.to_string_lossy().into_owned()
 }
 
+/// `autograsp infer --checkpoint CKPT --image FRAME --proprio PROPRIO --device cpu EXTRA...`.
+fn infer_cpu(ckpt: &str, frame: &str, proprio: &str, extra: &[&str]) -> Output {
+    let mut args = vec![
+        "infer",
+        "--checkpoint",
+        ckpt,
+        "--image",
+        frame,
+        "--proprio",
+        proprio,
+        "--device",
+        "cpu",
+    ];
+    args.extend_from_slice(extra);
+    autograsp(&args)
+}
+
 #[test]
 fn infer_json_matches_the_fixture() {
     let case = FixtureCase::load("tiny");
@@ -51,18 +68,8 @@ fn infer_json_matches_the_fixture() {
     let proprio = write_proprio(dir.path(), &case, 4);
     let frame = common::fixtures_dir().join("tiny/frame.png");
     let ckpt = case.checkpoint.to_string_lossy().into_owned();
-    let o = autograsp(&[
-        "infer",
-        "--checkpoint",
-        &ckpt,
-        "--image",
-        frame.to_str().unwrap(),
-        "--proprio",
-        &proprio,
-        "--device",
-        "cpu",
-        "--json",
-    ]);
+    let frame = frame.to_str().unwrap();
+    let o = infer_cpu(&ckpt, frame, &proprio, &["--json"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let out = stdout(&o);
     assert_eq!(
@@ -90,17 +97,7 @@ fn infer_json_matches_the_fixture() {
     assert_eq!(v.as_object().unwrap().len(), 3);
 
     // The table form prints k rows.
-    let o = autograsp(&[
-        "infer",
-        "--checkpoint",
-        &ckpt,
-        "--image",
-        frame.to_str().unwrap(),
-        "--proprio",
-        &proprio,
-        "--device",
-        "cpu",
-    ]);
+    let o = infer_cpu(&ckpt, frame, &proprio, &[]);
     assert!(o.status.success());
     assert_eq!(
         stdout(&o)
@@ -112,20 +109,12 @@ fn infer_json_matches_the_fixture() {
 
     // A sampled latent changes the answer, deterministically.
     let sampled = |seed: &str| {
-        stdout(&autograsp(&[
-            "infer",
-            "--checkpoint",
+        stdout(&infer_cpu(
             &ckpt,
-            "--image",
-            frame.to_str().unwrap(),
-            "--proprio",
+            frame,
             &proprio,
-            "--device",
-            "cpu",
-            "--json",
-            "--sample-latent",
-            seed,
-        ]))
+            &["--json", "--sample-latent", seed],
+        ))
     };
     let a: serde_json::Value = serde_json::from_str(sampled("3").trim()).unwrap();
     let b: serde_json::Value = serde_json::from_str(sampled("3").trim()).unwrap();
@@ -142,17 +131,7 @@ fn infer_errors_are_one_line_exit_2() {
     let ckpt = case.checkpoint.to_string_lossy().into_owned();
     let short = write_proprio(dir.path(), &case, 3);
     assert_fails(
-        &autograsp(&[
-            "infer",
-            "--checkpoint",
-            &ckpt,
-            "--image",
-            frame,
-            "--proprio",
-            &short,
-            "--device",
-            "cpu",
-        ]),
+        &infer_cpu(&ckpt, frame, &short, &[]),
         &["proprio.csv", "expected 4 rows"],
     );
     let bogus = dir.path().join("bogus.safetensors");
@@ -171,35 +150,13 @@ fn infer_errors_are_one_line_exit_2() {
     );
     let good = write_proprio(dir.path(), &case, 4);
     assert_fails(
-        &autograsp(&[
-            "infer",
-            "--checkpoint",
-            &ckpt,
-            "--image",
-            "/nonexistent.png",
-            "--proprio",
-            &good,
-            "--device",
-            "cpu",
-        ]),
+        &infer_cpu(&ckpt, "/nonexistent.png", &good, &[]),
         &["/nonexistent.png"],
     );
     let latent = dir.path().join("z.csv");
     std::fs::write(&latent, "1,2,3\n").unwrap();
     assert_fails(
-        &autograsp(&[
-            "infer",
-            "--checkpoint",
-            &ckpt,
-            "--image",
-            frame,
-            "--proprio",
-            &good,
-            "--latent",
-            latent.to_str().unwrap(),
-            "--device",
-            "cpu",
-        ]),
+        &infer_cpu(&ckpt, frame, &good, &["--latent", latent.to_str().unwrap()]),
         &["z.csv", "expected 8 columns, found 3"],
     );
 }
