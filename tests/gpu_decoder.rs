@@ -187,10 +187,10 @@ fn random_models_of_several_configs_gpu_equals_cpu() {
             DType::F32,
         ),
         (
-            "d 36 (not a multiple of 4), N 5, 50x70 frame, N1 = 1, F16",
+            "d 36 (not a multiple of 4), N 5, 50x71 frame (H·W·3 not a multiple of 4), N1 = 1, F16",
             ModelConfig {
                 image_height: 50,
-                image_width: 70,
+                image_width: 71,
                 d_state: 5,
                 d_conv: 3,
                 history: 3,

@@ -16,7 +16,7 @@ use crate::gpu::dispatch::Dispatch;
 use crate::gpu::flip::IndexMap;
 use crate::gpu::gemm::{GemmShape, linear};
 use crate::gpu::head::{self, head};
-use crate::gpu::image_norm::{image_norm, pack_bytes};
+use crate::gpu::image_norm::image_norm;
 use crate::gpu::layer_norm::{self, two_norm};
 use crate::gpu::mamba::{GpuMamba, MambaBuffers};
 use crate::gpu::maxpool::{maxpool3x3s2, pooled};
@@ -419,17 +419,26 @@ impl GpuDecoder {
 
     fn write_inputs(&mut self, input: &PolicyInput<'_>) -> Result<(), EngineError> {
         input.validate(&self.cfg)?;
-        let frame = pack_bytes(input.frame);
-        // Direct queue writes: they travel with the step's one submission.
-        self.ctx
-            .queue
-            .write_buffer(&self.frame, 0, bytemuck::cast_slice(&frame));
-        let mut inp = Vec::with_capacity(input.latent.len() + input.proprio.len());
-        inp.extend_from_slice(input.latent);
-        inp.extend_from_slice(input.proprio);
-        self.ctx
-            .queue
-            .write_buffer(&self.inputs, 0, bytemuck::cast_slice(&inp));
+        // Direct queue writes straight from the caller's slices (no per-step
+        // staging vectors): they travel with the step's one submission. The
+        // frame goes up as packed bytes; writes must be 4-byte multiples, so
+        // a ragged tail of H·W·3 is padded on its own.
+        let queue = &self.ctx.queue;
+        let aligned = input.frame.len() / 4 * 4;
+        if aligned > 0 {
+            queue.write_buffer(&self.frame, 0, &input.frame[..aligned]);
+        }
+        if aligned < input.frame.len() {
+            let mut tail = [0u8; 4];
+            tail[..input.frame.len() - aligned].copy_from_slice(&input.frame[aligned..]);
+            queue.write_buffer(&self.frame, aligned as u64, &tail);
+        }
+        queue.write_buffer(&self.inputs, 0, bytemuck::cast_slice(input.latent));
+        queue.write_buffer(
+            &self.inputs,
+            f32_bytes(input.latent.len()),
+            bytemuck::cast_slice(input.proprio),
+        );
         Ok(())
     }
 
