@@ -107,7 +107,8 @@ pub enum DeviceChoice {
     Cpu,
     /// A GPU adapter; an error when none is usable.
     Gpu,
-    /// A GPU when one is usable, otherwise the CPU (the reason is logged).
+    /// A hardware GPU when one is usable, otherwise the CPU (the reason is
+    /// logged); a software adapter only when `AUTOGRASP_ADAPTER` names it.
     Auto,
 }
 

@@ -14,7 +14,8 @@ pub enum DeviceArg {
     Cpu,
     /// The best GPU adapter (AUTOGRASP_ADAPTER=<substring> picks one by name).
     Gpu,
-    /// A GPU when one is usable, otherwise the CPU.
+    /// A hardware GPU when one is usable, otherwise the CPU (a software
+    /// Vulkan adapter such as lavapipe only when AUTOGRASP_ADAPTER names it).
     Auto,
 }
 
