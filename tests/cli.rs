@@ -285,3 +285,67 @@ fn usage_errors_exit_2() {
         assert!(stdout(&o).contains(cmd), "--help lists {cmd}");
     }
 }
+
+#[test]
+fn auto_device_skips_a_software_adapter_unless_named() {
+    let adapters = autograsp_engine::gpu::list_adapters();
+    let Some(best) = adapters
+        .iter()
+        .filter(|a| a.compute)
+        .min_by_key(|a| a.rank())
+    else {
+        assert!(
+            std::env::var("AUTOGRASP_REQUIRE_GPU").as_deref() != Ok("1"),
+            "no GPU adapter but AUTOGRASP_REQUIRE_GPU=1"
+        );
+        println!("SKIPPED: no GPU adapter");
+        return;
+    };
+    let case = FixtureCase::load("tiny");
+    let dir = tempfile::tempdir().unwrap();
+    let proprio = write_proprio(dir.path(), &case, 4);
+    let frame = common::fixtures_dir().join("tiny/frame.png");
+    let ckpt = case.checkpoint.to_string_lossy().into_owned();
+    let run = |adapter: Option<&str>| {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_autograsp"));
+        cmd.args([
+            "infer",
+            "--checkpoint",
+            &ckpt,
+            "--image",
+            frame.to_str().unwrap(),
+            "--proprio",
+            &proprio,
+            "--json",
+        ])
+        .env("AUTOGRASP_LOG", "warn")
+        .env_remove("AUTOGRASP_ADAPTER");
+        if let Some(a) = adapter {
+            cmd.env("AUTOGRASP_ADAPTER", a);
+        }
+        let o = cmd.output().unwrap();
+        assert!(o.status.success(), "{}", stderr(&o));
+        let v: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+        (v["device"].as_str().unwrap().to_string(), stderr(&o))
+    };
+    let (device, log) = run(None);
+    if best.device_type == autograsp_engine::gpu::wgpu::DeviceType::Cpu {
+        assert!(device.starts_with("cpu"), "auto took {device}");
+        assert!(
+            log.contains("software renderer"),
+            "the fallback reason is logged: {log}"
+        );
+        let (named, _) = run(Some(&best.name));
+        assert!(
+            named.contains(&best.name),
+            "AUTOGRASP_ADAPTER={} gave {named}",
+            best.name
+        );
+    } else {
+        assert!(
+            device.contains(&best.name),
+            "auto should take {} but took {device}",
+            best.name
+        );
+    }
+}
