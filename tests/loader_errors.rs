@@ -53,7 +53,7 @@ fn case_with(edit: impl FnOnce(&mut Vec<NamedTensor>)) -> Case {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("model.safetensors");
     let cfg = tiny();
-    let mut tensors = random_tensors(&cfg, 7);
+    let mut tensors = random_tensors(&cfg, 7).unwrap();
     edit(&mut tensors);
     write_checkpoint(&path, &cfg, &tensors, DType::F32).unwrap();
     Case { _dir: dir, path }
@@ -114,7 +114,11 @@ fn num_batches_tracked_is_ignored() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("m.safetensors");
     let cfg = tiny();
-    let mut raw: Vec<_> = random_tensors(&cfg, 1).iter().map(f32_bytes).collect();
+    let mut raw: Vec<_> = random_tensors(&cfg, 1)
+        .unwrap()
+        .iter()
+        .map(f32_bytes)
+        .collect();
     raw.push((
         "backbone.bn1.num_batches_tracked".into(),
         Dtype::I64,
@@ -144,7 +148,11 @@ fn missing_metadata() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("m.safetensors");
     let cfg = tiny();
-    let raw: Vec<_> = random_tensors(&cfg, 1).iter().map(f32_bytes).collect();
+    let raw: Vec<_> = random_tensors(&cfg, 1)
+        .unwrap()
+        .iter()
+        .map(f32_bytes)
+        .collect();
     let mut meta = cfg.to_metadata();
     meta.remove("d_state");
     write_raw(&path, &raw, meta);
@@ -158,7 +166,11 @@ fn malformed_metadata() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("m.safetensors");
     let cfg = tiny();
-    let raw: Vec<_> = random_tensors(&cfg, 1).iter().map(f32_bytes).collect();
+    let raw: Vec<_> = random_tensors(&cfg, 1)
+        .unwrap()
+        .iter()
+        .map(f32_bytes)
+        .collect();
     for (key, value, expected) in [
         ("d_model", "thirty-two", "positive decimal integer"),
         ("history", "0", "positive decimal integer"),
@@ -178,7 +190,11 @@ fn unsupported_dtype() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("m.safetensors");
     let cfg = tiny();
-    let mut raw: Vec<_> = random_tensors(&cfg, 1).iter().map(f32_bytes).collect();
+    let mut raw: Vec<_> = random_tensors(&cfg, 1)
+        .unwrap()
+        .iter()
+        .map(f32_bytes)
+        .collect();
     let t = raw.iter_mut().find(|t| t.0 == "latent_proj.bias").unwrap();
     t.1 = Dtype::I32;
     write_raw(&path, &raw, cfg.to_metadata());
@@ -191,7 +207,11 @@ fn unsupported_dtype() {
         ],
     );
     // norm.* must be F32.
-    let mut raw: Vec<_> = random_tensors(&cfg, 1).iter().map(f32_bytes).collect();
+    let mut raw: Vec<_> = random_tensors(&cfg, 1)
+        .unwrap()
+        .iter()
+        .map(f32_bytes)
+        .collect();
     let t = raw.iter_mut().find(|t| t.0 == "norm.action_std").unwrap();
     let halves: Vec<u8> = t
         .3

@@ -111,9 +111,9 @@ impl Checkpoint {
     /// Map `path` and validate its safetensors header.
     pub fn open(path: impl AsRef<Path>) -> Result<Self, LoadError> {
         let path = path.as_ref().to_path_buf();
-        let io = |source| LoadError::Io {
+        let io = |error| LoadError::Io {
             path: path.clone(),
-            source,
+            error,
         };
         let file = File::open(&path).map_err(io)?;
         // SAFETY: the mapping is read-only and private to this process; the

@@ -4,7 +4,44 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use crate::error::LoadError;
+use crate::error::{ConfigError, LoadError};
+use crate::layout::{FEATURE_CHANNELS, STAGE_CHANNELS};
+
+/// Largest `image_height` and `image_width` (rows and columns of the model
+/// input frame). Real cameras give at most 4K; the paper uses 240×320.
+pub const MAX_IMAGE_SIDE: usize = 4096;
+/// Largest `d_model` (token width; the paper's is 512).
+pub const MAX_D_MODEL: usize = 8192;
+/// Largest `d_state` (SSM state size; the paper's is 16). Also the GPU
+/// scan's workgroup limit.
+pub const MAX_D_STATE: usize = 256;
+/// Largest `d_conv` (causal conv kernel; the paper's is 4).
+pub const MAX_D_CONV: usize = 64;
+/// Largest `expand` (`d_inner = expand·d_model`; the paper's is 2).
+pub const MAX_EXPAND: usize = 16;
+/// Largest `dt_rank` in absolute terms; it must also be at most `d_model`
+/// (the paper's is `ceil(d_model/16)`).
+pub const MAX_DT_RANK: usize = MAX_D_MODEL;
+/// Largest `n_encoder_layers` and `n_decoder_layers` (blocks per stack; the
+/// paper has 4 and 6).
+pub const MAX_BLOCKS: usize = 64;
+/// Largest `history` (proprioception samples; the paper's is 30).
+pub const MAX_HISTORY: usize = 4096;
+/// Largest `chunk` (predicted actions; the paper's is 20).
+pub const MAX_CHUNK: usize = 4096;
+/// Largest `latent_dim` (the paper's is 32).
+pub const MAX_LATENT_DIM: usize = 4096;
+/// Largest `joints` (the Ability Hand has 6).
+pub const MAX_JOINTS: usize = 64;
+/// Largest `forces` (the Ability Hand has 30 fingertip sensors).
+pub const MAX_FORCES: usize = 256;
+/// Largest total parameter count (every tensor of the contract, running
+/// statistics included): 2 GiB of F32 weights. The paper's model has about
+/// 27 million.
+pub const MAX_PARAMETERS: usize = 1 << 29;
+/// Largest planned activation memory of one step in bytes (see
+/// [`ModelConfig::planned_activation_floats`]): 2 GiB.
+pub const MAX_ACTIVATION_BYTES: usize = 2 << 30;
 
 /// Value of the `format` metadata key.
 pub const FORMAT: &str = "vtm-vae-decoder";
@@ -49,7 +86,7 @@ pub struct ModelConfig {
 }
 
 /// The integer metadata keys, in the order of MODEL.md's table.
-const INT_KEYS: [&str; 14] = [
+pub const INT_KEYS: [&str; 14] = [
     "image_height",
     "image_width",
     "d_model",
@@ -65,6 +102,105 @@ const INT_KEYS: [&str; 14] = [
     "joints",
     "forces",
 ];
+
+/// The upper limit of each key of [`INT_KEYS`], in the same order (every
+/// key's lower limit is 1; `dt_rank` is also at most `d_model`).
+pub const INT_LIMITS: [usize; 14] = [
+    MAX_IMAGE_SIDE,
+    MAX_IMAGE_SIDE,
+    MAX_D_MODEL,
+    MAX_D_STATE,
+    MAX_D_CONV,
+    MAX_EXPAND,
+    MAX_DT_RANK,
+    MAX_BLOCKS,
+    MAX_BLOCKS,
+    MAX_HISTORY,
+    MAX_CHUNK,
+    MAX_LATENT_DIM,
+    MAX_JOINTS,
+    MAX_FORCES,
+];
+
+/// Every size derived from a configuration, computed with checked
+/// arithmetic by [`ModelConfig::derived`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DerivedSizes {
+    /// ResNet-18 output rows, `ceil(H/32)`.
+    pub feat_h: usize,
+    /// ResNet-18 output columns, `ceil(W/32)`.
+    pub feat_w: usize,
+    /// Image tokens, `Hf·Wf`.
+    pub image_tokens: usize,
+    /// Mamba inner width, `E·d`.
+    pub d_inner: usize,
+    /// Proprioception width, `J+F`.
+    pub proprio_width: usize,
+    /// Encoder sequence length, `1 + p + Hf·Wf`.
+    pub l1: usize,
+    /// Decoder sequence length, `L1 + k`.
+    pub l2: usize,
+    /// Elements of every tensor of the contract together.
+    pub parameters: usize,
+    /// Elements of the largest backbone activation (the stem output for
+    /// frames of 32 pixels or more per side).
+    pub largest_backbone_activation: usize,
+    /// Floats of every buffer a step plans (see
+    /// [`ModelConfig::planned_activation_floats`]).
+    pub activation_floats: usize,
+    /// `activation_floats · 4`.
+    pub activation_bytes: usize,
+}
+
+/// `a·b`, or an overflow error naming `what` and its inputs.
+fn mul(
+    what: &'static str,
+    inputs: &dyn Fn() -> String,
+    a: usize,
+    b: usize,
+) -> Result<usize, ConfigError> {
+    a.checked_mul(b).ok_or_else(|| ConfigError::Overflow {
+        what,
+        inputs: inputs(),
+    })
+}
+
+/// `a+b`, or an overflow error naming `what` and its inputs.
+fn add(
+    what: &'static str,
+    inputs: &dyn Fn() -> String,
+    a: usize,
+    b: usize,
+) -> Result<usize, ConfigError> {
+    a.checked_add(b).ok_or_else(|| ConfigError::Overflow {
+        what,
+        inputs: inputs(),
+    })
+}
+
+/// Sum of products, checked: `Σ Π factors`.
+fn sum_of_products(
+    what: &'static str,
+    inputs: &dyn Fn() -> String,
+    terms: &[&[usize]],
+) -> Result<usize, ConfigError> {
+    let mut total = 0usize;
+    for factors in terms {
+        let mut p = 1usize;
+        for &f in *factors {
+            p = mul(what, inputs, p, f)?;
+        }
+        total = add(what, inputs, total, p)?;
+    }
+    Ok(total)
+}
+
+/// Output size of a convolution or pooling window along one axis.
+/// Saturating, so that it never panics on an unvalidated size; exact for
+/// `n ≥ 1` (every window of ResNet-18 has `2·pad + 1 ≥ kernel`).
+fn conv_out(n: usize, kernel: usize, stride: usize, pad: usize) -> usize {
+    n.saturating_add(2 * pad).saturating_sub(kernel) / stride + 1
+}
 
 impl ModelConfig {
     /// The paper's model: 240×320 frames, d = 512, 4 + 6 blocks, p = 30, k = 20.
@@ -123,6 +259,11 @@ impl ModelConfig {
         self
     }
 
+    // The accessors below are exact for a configuration that passed
+    // [`ModelConfig::validate`] (every checkpoint the loaders return). On
+    // other values they saturate instead of wrapping, so an unchecked size
+    // can never come out small; [`ModelConfig::derived`] is the checked form.
+
     /// ResNet-18 output rows, `ceil(H/32)`.
     pub fn feat_h(&self) -> usize {
         self.image_height.div_ceil(32)
@@ -135,27 +276,243 @@ impl ModelConfig {
 
     /// Number of image tokens, `Hf*Wf`.
     pub fn image_tokens(&self) -> usize {
-        self.feat_h() * self.feat_w()
+        self.feat_h().saturating_mul(self.feat_w())
     }
 
     /// Mamba inner width, `E*d`.
     pub fn d_inner(&self) -> usize {
-        self.expand * self.d_model
+        self.expand.saturating_mul(self.d_model)
     }
 
     /// Proprioception width, `J+F`.
     pub fn proprio_width(&self) -> usize {
-        self.joints + self.forces
+        self.joints.saturating_add(self.forces)
     }
 
     /// Encoder sequence length, `1 + p + Hf*Wf`.
     pub fn l1(&self) -> usize {
-        1 + self.history + self.image_tokens()
+        1usize
+            .saturating_add(self.history)
+            .saturating_add(self.image_tokens())
     }
 
     /// Decoder sequence length, `L1 + k`.
     pub fn l2(&self) -> usize {
-        self.l1() + self.chunk
+        self.l1().saturating_add(self.chunk)
+    }
+
+    /// The integer sizes in the order of [`INT_KEYS`].
+    pub fn int_values(&self) -> [usize; 14] {
+        [
+            self.image_height,
+            self.image_width,
+            self.d_model,
+            self.d_state,
+            self.d_conv,
+            self.expand,
+            self.dt_rank,
+            self.n_encoder_layers,
+            self.n_decoder_layers,
+            self.history,
+            self.chunk,
+            self.latent_dim,
+            self.joints,
+            self.forces,
+        ]
+    }
+
+    /// Check every size against its documented limit (the `MAX_*`
+    /// constants of this module) and every derived size against overflow,
+    /// [`MAX_PARAMETERS`] and [`MAX_ACTIVATION_BYTES`]. Nothing is allocated
+    /// from a size before this passes.
+    pub fn validate(&self) -> Result<DerivedSizes, ConfigError> {
+        for ((key, value), max) in INT_KEYS.into_iter().zip(self.int_values()).zip(INT_LIMITS) {
+            if !(1..=max).contains(&value) {
+                return Err(ConfigError::OutOfRange {
+                    key,
+                    value,
+                    min: 1,
+                    max,
+                    why: "the documented limit of the loaders",
+                });
+            }
+        }
+        if self.dt_rank > self.d_model {
+            return Err(ConfigError::OutOfRange {
+                key: "dt_rank",
+                value: self.dt_rank,
+                min: 1,
+                max: self.d_model,
+                why: "dt_rank is at most d_model",
+            });
+        }
+        let sizes = self.derived()?;
+        if sizes.parameters > MAX_PARAMETERS {
+            return Err(ConfigError::TooLarge {
+                what: "the parameter count",
+                value: sizes.parameters,
+                limit: MAX_PARAMETERS,
+                inputs: self.describe(),
+            });
+        }
+        if sizes.activation_bytes > MAX_ACTIVATION_BYTES {
+            return Err(ConfigError::TooLarge {
+                what: "the planned activation bytes of one step",
+                value: sizes.activation_bytes,
+                limit: MAX_ACTIVATION_BYTES,
+                inputs: format!(
+                    "{}; largest backbone activation {} floats",
+                    self.describe(),
+                    sizes.largest_backbone_activation
+                ),
+            });
+        }
+        Ok(sizes)
+    }
+
+    /// Every key and value, `key = value, …`, for error messages.
+    fn describe(&self) -> String {
+        INT_KEYS
+            .iter()
+            .zip(self.int_values())
+            .map(|(k, v)| format!("{k} = {v}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
+
+    /// Every derived size, with checked arithmetic: an overflow is an error
+    /// naming the size and the keys it comes from. Does not check limits
+    /// (see [`ModelConfig::validate`]).
+    pub fn derived(&self) -> Result<DerivedSizes, ConfigError> {
+        let all = || self.describe();
+        let frame = || {
+            format!(
+                "image_height = {}, image_width = {}",
+                self.image_height, self.image_width
+            )
+        };
+        let (feat_h, feat_w) = (self.feat_h(), self.feat_w());
+        let image_tokens = mul("the image token count Hf·Wf", &frame, feat_h, feat_w)?;
+        let d_inner = mul(
+            "d_inner = expand·d_model",
+            &|| format!("expand = {}, d_model = {}", self.expand, self.d_model),
+            self.expand,
+            self.d_model,
+        )?;
+        let proprio_width = add(
+            "the proprioception width J+F",
+            &|| format!("joints = {}, forces = {}", self.joints, self.forces),
+            self.joints,
+            self.forces,
+        )?;
+        let seq = || {
+            format!(
+                "history = {}, chunk = {}, {}",
+                self.history,
+                self.chunk,
+                frame()
+            )
+        };
+        let l1 = add("L1 = 1 + p + Hf·Wf", &seq, 1, self.history)
+            .and_then(|v| add("L1 = 1 + p + Hf·Wf", &seq, v, image_tokens))?;
+        let l2 = add("L2 = L1 + k", &seq, l1, self.chunk)?;
+        let (d, n, r, k) = (self.d_model, self.d_state, self.dt_rank, self.d_conv);
+        let dbl = add(
+            "the x_proj width R + 2N",
+            &all,
+            r,
+            mul("the x_proj width R + 2N", &all, 2, n)?,
+        )?;
+        let params = "the parameter count";
+        let mamba = sum_of_products(
+            params,
+            &all,
+            &[
+                &[2, d_inner, d],
+                &[d_inner, k],
+                &[d_inner],
+                &[dbl, d_inner],
+                &[d_inner, r],
+                &[d_inner],
+                &[d_inner, n],
+                &[d_inner],
+                &[d, d_inner],
+            ],
+        )?;
+        let encoder_block = add(params, &all, mul(params, &all, 2, d)?, mamba)?;
+        let decoder_block = add(params, &all, mul(params, &all, 4, d)?, mamba)?;
+        let rest = sum_of_products(
+            params,
+            &all,
+            &[
+                &[backbone_parameters()],
+                &[d, FEATURE_CHANNELS],
+                &[d],
+                &[d, proprio_width],
+                &[d],
+                &[d, self.latent_dim],
+                &[d],
+                &[l1, d],
+                &[self.chunk, d],
+                &[self.n_encoder_layers, encoder_block],
+                &[self.n_decoder_layers, decoder_block],
+                &[2, d],
+                &[self.joints, d],
+                &[self.joints],
+                &[2, proprio_width],
+                &[2, self.joints],
+            ],
+        )?;
+        let largest_backbone_activation = backbone_activations(self.image_height, self.image_width)
+            .into_iter()
+            .try_fold(0usize, |m, (c, h, w)| {
+                Ok::<_, ConfigError>(m.max(sum_of_products(
+                    "a backbone activation",
+                    &frame,
+                    &[&[c, h, w]],
+                )?))
+            })?;
+        let acts = "the planned activation floats";
+        let activation_floats = sum_of_products(
+            acts,
+            &all,
+            &[
+                // The frame and four backbone buffers of the largest stage.
+                &[self.image_height, self.image_width, 3],
+                &[4, largest_backbone_activation],
+                // Gathered features, normalised history, token sequences.
+                &[image_tokens, FEATURE_CHANNELS],
+                &[self.history, proprio_width],
+                &[2, l2, d],
+                // One Mamba layer's scratch: xz, u, Δ, y, scan, x_dbl.
+                &[l2, 6, d_inner],
+                &[l2, dbl],
+                // Normalised and de-normalised actions.
+                &[2, self.chunk, self.joints],
+            ],
+        )?;
+        let activation_bytes = mul(acts, &all, activation_floats, 4)?;
+        Ok(DerivedSizes {
+            feat_h,
+            feat_w,
+            image_tokens,
+            d_inner,
+            proprio_width,
+            l1,
+            l2,
+            parameters: rest,
+            largest_backbone_activation,
+            activation_floats,
+            activation_bytes,
+        })
+    }
+
+    /// Floats of the buffers one step plans: the frame, four buffers of the
+    /// largest backbone activation, the gathered features and history, two
+    /// `L2×d` sequences, one Mamba layer's scratch (`L2·(6·d_inner + R + 2N)`)
+    /// and the actions. `None` when it overflows.
+    pub fn planned_activation_floats(&self) -> Option<usize> {
+        self.derived().ok().map(|s| s.activation_floats)
     }
 
     /// Read and validate the configuration from safetensors metadata.
@@ -186,14 +543,20 @@ impl ModelConfig {
             return Err(bad("version", &format!("{VERSION:?}"), version));
         }
         let mut ints = [0usize; INT_KEYS.len()];
-        for (slot, key) in ints.iter_mut().zip(INT_KEYS) {
+        for ((slot, key), max) in ints.iter_mut().zip(INT_KEYS).zip(INT_LIMITS) {
             let raw = get(key)?;
             *slot = raw
                 .trim()
                 .parse::<usize>()
                 .ok()
-                .filter(|v| *v > 0)
-                .ok_or_else(|| bad(key, "a positive decimal integer", raw))?;
+                .filter(|v| (1..=max).contains(v))
+                .ok_or_else(|| {
+                    bad(
+                        key,
+                        &format!("a positive decimal integer at most {max}"),
+                        raw,
+                    )
+                })?;
         }
         let float = |key: &str| -> Result<f32, LoadError> {
             let raw = get(key)?;
@@ -219,7 +582,7 @@ impl ModelConfig {
             joints,
             forces,
         ] = ints;
-        Ok(Self {
+        let cfg = Self {
             image_height,
             image_width,
             d_model,
@@ -236,27 +599,17 @@ impl ModelConfig {
             forces,
             layer_norm_eps: float("layer_norm_eps")?,
             batch_norm_eps: float("batch_norm_eps")?,
-        })
+        };
+        cfg.validate().map_err(|error| LoadError::Config {
+            path: path.to_path_buf(),
+            error,
+        })?;
+        Ok(cfg)
     }
 
     /// The metadata map that [`ModelConfig::from_metadata`] reads back.
     pub fn to_metadata(&self) -> HashMap<String, String> {
-        let ints = [
-            self.image_height,
-            self.image_width,
-            self.d_model,
-            self.d_state,
-            self.d_conv,
-            self.expand,
-            self.dt_rank,
-            self.n_encoder_layers,
-            self.n_decoder_layers,
-            self.history,
-            self.chunk,
-            self.latent_dim,
-            self.joints,
-            self.forces,
-        ];
+        let ints = self.int_values();
         let mut meta: HashMap<String, String> = INT_KEYS
             .iter()
             .zip(ints)
@@ -274,6 +627,41 @@ impl ModelConfig {
         );
         meta
     }
+}
+
+/// Parameters of ResNet-18 up to layer4 (running statistics included),
+/// which do not depend on the configuration.
+fn backbone_parameters() -> usize {
+    let bn = |c: usize| 4 * c;
+    let mut n = 64 * 3 * 7 * 7 + bn(64);
+    let mut cin = 64;
+    for (stage, &c) in STAGE_CHANNELS.iter().enumerate() {
+        for block in 0..2 {
+            let block_in = if block == 0 { cin } else { c };
+            n += c * block_in * 9 + bn(c) + c * c * 9 + bn(c);
+            if block == 0 && stage > 0 {
+                n += c * cin + bn(c);
+            }
+        }
+        cin = c;
+    }
+    n
+}
+
+/// `(channels, rows, columns)` of every backbone activation for an `h×w`
+/// frame (`h, w ≥ 1`): the stem, the max-pool and each stage's output.
+fn backbone_activations(h: usize, w: usize) -> Vec<(usize, usize, usize)> {
+    let (mut h, mut w) = (conv_out(h, 7, 2, 3), conv_out(w, 7, 2, 3));
+    let mut out = vec![(64, h, w)];
+    (h, w) = (conv_out(h, 3, 2, 1), conv_out(w, 3, 2, 1));
+    out.push((64, h, w));
+    for (stage, &c) in STAGE_CHANNELS.iter().enumerate() {
+        if stage > 0 {
+            (h, w) = (conv_out(h, 3, 2, 1), conv_out(w, 3, 2, 1));
+        }
+        out.push((c, h, w));
+    }
+    out
 }
 
 #[cfg(test)]

@@ -4,9 +4,16 @@
 
 use std::path::Path;
 
+use crate::bounded::read_bounded;
 use crate::error::LoadError;
 
-/// Read a numeric CSV of exactly `rows × cols` cells, row-major.
+/// Largest CSV file read, in bytes (32 MiB). A history at the largest
+/// configuration (4096 rows of 320 values) written with 8 significant
+/// digits is about 14 MiB; the paper's is about 10 KiB.
+pub const MAX_CSV_BYTES: u64 = 32 << 20;
+
+/// Read a numeric CSV of exactly `rows × cols` cells, row-major. The file
+/// is read through [`read_bounded`] with [`MAX_CSV_BYTES`].
 pub fn read_matrix(
     path: impl AsRef<Path>,
     rows: usize,
@@ -17,11 +24,21 @@ pub fn read_matrix(
         path: path.to_path_buf(),
         reason,
     };
-    let text = std::fs::read_to_string(path).map_err(|source| LoadError::Io {
-        path: path.to_path_buf(),
-        source,
+    let cells = rows.checked_mul(cols).ok_or_else(|| {
+        err(format!(
+            "{rows} rows of {cols} values is more cells than can be addressed"
+        ))
     })?;
-    let mut values = Vec::with_capacity(rows * cols);
+    let bytes = read_bounded(path, MAX_CSV_BYTES, "CSV file")?;
+    let text = String::from_utf8(bytes).map_err(|e| {
+        err(format!(
+            "not UTF-8 text (invalid byte at offset {})",
+            e.utf8_error().valid_up_to()
+        ))
+    })?;
+    // Every value takes at least two bytes ("0,"), so the file bounds the
+    // allocation whatever `rows × cols` claims.
+    let mut values = Vec::with_capacity(cells.min(text.len() / 2 + 1));
     let mut seen_rows = 0;
     for (line_no, line) in text.lines().enumerate() {
         let line = line.trim();

@@ -6,11 +6,25 @@ use std::path::PathBuf;
 /// Every variant names the file; tensor errors name the key.
 #[derive(Debug, thiserror::Error)]
 pub enum LoadError {
-    /// The file could not be opened or mapped.
-    #[error("{path}: {source}")]
+    /// The file could not be opened, read or mapped. The I/O error is shown
+    /// in the message and deliberately not exposed as the error's `source()`,
+    /// so a printed error chain names it once.
+    #[error("{path}: {error}")]
     Io {
+        /// The file.
         path: PathBuf,
-        source: std::io::Error,
+        /// What the operating system said.
+        error: std::io::Error,
+    },
+    /// A file larger than the limit for its kind (read no further).
+    #[error("{path}: {what} larger than the limit of {limit} bytes")]
+    FileTooLarge {
+        /// The file.
+        path: PathBuf,
+        /// What kind of file it is ("CSV file", "image file").
+        what: &'static str,
+        /// The limit in bytes.
+        limit: u64,
     },
     /// The bytes are not a safetensors file at all.
     #[error("{path}: not a safetensors file: {reason}")]
@@ -35,6 +49,15 @@ pub enum LoadError {
         key: String,
         expected: String,
         actual: String,
+    },
+    /// A size in the metadata (or one derived from it) is out of its
+    /// documented range; the message names the key, the value and the limit.
+    #[error("{path}: metadata: {error}")]
+    Config {
+        /// The checkpoint.
+        path: PathBuf,
+        /// Which size is out of range.
+        error: ConfigError,
     },
     /// A tensor the model needs is absent.
     #[error("{path}: missing tensor `{key}` (expected shape {expected:?})")]
@@ -84,6 +107,17 @@ pub enum LoadError {
         index: usize,
         value: f32,
     },
+    /// A `*.num_batches_tracked` key that is not an integer scalar at a
+    /// BatchNorm layer of the contract.
+    #[error("{path}: tensor `{key}`: {reason}")]
+    BadCounter {
+        /// The checkpoint.
+        path: PathBuf,
+        /// The tensor key.
+        key: String,
+        /// What is wrong with it.
+        reason: String,
+    },
     /// An image that cannot be decoded.
     #[error("{path}: cannot read image: {reason}")]
     Image { path: PathBuf, reason: String },
@@ -93,4 +127,44 @@ pub enum LoadError {
     /// A checkpoint could not be written.
     #[error("{path}: cannot write checkpoint: {reason}")]
     Write { path: PathBuf, reason: String },
+}
+
+/// A model size out of its documented range (see the limits in
+/// [`crate::config`]), or a derived size that overflows or exceeds a limit.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ConfigError {
+    /// A metadata size key outside its allowed range.
+    #[error("`{key}` = {value} is out of range: expected {min}..={max} ({why})")]
+    OutOfRange {
+        /// The metadata key.
+        key: &'static str,
+        /// Its value.
+        value: usize,
+        /// Smallest allowed value.
+        min: usize,
+        /// Largest allowed value.
+        max: usize,
+        /// Where the limit comes from.
+        why: &'static str,
+    },
+    /// A size derived from the metadata does not fit in `usize`.
+    #[error("{what} overflows ({inputs})")]
+    Overflow {
+        /// The derived size.
+        what: &'static str,
+        /// The keys and values it is computed from.
+        inputs: String,
+    },
+    /// A derived size above its documented limit.
+    #[error("{what} = {value} exceeds the limit of {limit} ({inputs})")]
+    TooLarge {
+        /// The derived size.
+        what: &'static str,
+        /// Its value.
+        value: usize,
+        /// The limit.
+        limit: usize,
+        /// The keys and values it is computed from.
+        inputs: String,
+    },
 }

@@ -15,7 +15,7 @@ use safetensors::tensor::TensorView;
 
 use crate::checkpoint::DType;
 use crate::config::ModelConfig;
-use crate::error::LoadError;
+use crate::error::{ConfigError, LoadError};
 use crate::layout::{self, TensorSpec};
 
 /// One named tensor of a checkpoint being written, values in F32.
@@ -30,15 +30,29 @@ pub struct NamedTensor {
 }
 
 /// Random values for every tensor of the contract, deterministic in `seed`.
-pub fn random_tensors(cfg: &ModelConfig, seed: u64) -> Vec<NamedTensor> {
+/// Fails, before anything is allocated, when `cfg` is outside the limits of
+/// [`crate::config`].
+pub fn random_tensors(cfg: &ModelConfig, seed: u64) -> Result<Vec<NamedTensor>, ConfigError> {
     let mut rng = StdRng::seed_from_u64(seed);
-    layout::expected_tensors(cfg)
+    Ok(layout::expected_tensors(cfg)?
         .into_iter()
         .map(|TensorSpec { name, shape }| {
             let data = random_values(&name, &shape, cfg, &mut rng);
             NamedTensor { name, shape, data }
         })
-        .collect()
+        .collect())
+}
+
+/// [`random_tensors`], with a configuration error reported against `path`.
+fn random_tensors_for(
+    path: &Path,
+    cfg: &ModelConfig,
+    seed: u64,
+) -> Result<Vec<NamedTensor>, LoadError> {
+    random_tensors(cfg, seed).map_err(|error| LoadError::Config {
+        path: path.to_path_buf(),
+        error,
+    })
 }
 
 fn uniform(rng: &mut StdRng, n: usize, bound: f32) -> Vec<f32> {
@@ -177,7 +191,7 @@ pub fn random_weights(
     dtype: DType,
 ) -> Result<crate::ModelWeights, LoadError> {
     let name = Path::new("<random weights>");
-    let bytes = serialize_checkpoint(name, cfg, &random_tensors(cfg, seed), dtype)?;
+    let bytes = serialize_checkpoint(name, cfg, &random_tensors_for(name, cfg, seed)?, dtype)?;
     crate::ModelWeights::from_checkpoint(&crate::Checkpoint::from_bytes(name, bytes)?)
 }
 
@@ -188,5 +202,6 @@ pub fn write_random_checkpoint(
     seed: u64,
     dtype: DType,
 ) -> Result<(), LoadError> {
-    write_checkpoint(path, cfg, &random_tensors(cfg, seed), dtype)
+    let path = path.as_ref();
+    write_checkpoint(path, cfg, &random_tensors_for(path, cfg, seed)?, dtype)
 }

@@ -2,6 +2,7 @@
 //! configuration (MODEL.md, "Checkpoint file").
 
 use crate::config::ModelConfig;
+use crate::error::ConfigError;
 
 /// Output channels of ResNet-18's four stages.
 pub const STAGE_CHANNELS: [usize; 4] = [64, 128, 256, 512];
@@ -63,9 +64,13 @@ pub struct TensorSpec {
     pub shape: Vec<usize>,
 }
 
-/// Every tensor the contract requires for `cfg`, in a stable order.
-pub fn expected_tensors(cfg: &ModelConfig) -> Vec<TensorSpec> {
-    let mut out = Vec::new();
+/// Every tensor the contract requires for `cfg`, in a stable order. The
+/// configuration is validated first ([`ModelConfig::validate`]), so the list
+/// is never built from an out-of-range size.
+pub fn expected_tensors(cfg: &ModelConfig) -> Result<Vec<TensorSpec>, ConfigError> {
+    cfg.validate()?;
+    // 116 fixed tensors, 11 per encoder block and 13 per decoder block.
+    let mut out = Vec::with_capacity(128 + 11 * cfg.n_encoder_layers + 13 * cfg.n_decoder_layers);
     let mut push = |name: String, shape: &[usize]| {
         out.push(TensorSpec {
             name,
@@ -125,7 +130,7 @@ pub fn expected_tensors(cfg: &ModelConfig) -> Vec<TensorSpec> {
     push("norm.proprio_std".into(), &[pw]);
     push("norm.action_mean".into(), &[cfg.joints]);
     push("norm.action_std".into(), &[cfg.joints]);
-    out
+    Ok(out)
 }
 
 fn mamba(push: &mut dyn FnMut(String, &[usize]), p: &str, cfg: &ModelConfig) {
@@ -147,9 +152,20 @@ fn mamba(push: &mut dyn FnMut(String, &[usize]), p: &str, cfg: &ModelConfig) {
     push(format!("{p}.out_proj.weight"), &[d, di]);
 }
 
-/// Keys the loader ignores (PyTorch's BatchNorm counters).
-pub fn is_ignored(name: &str) -> bool {
-    name.ends_with("num_batches_tracked")
+/// Suffix of PyTorch's BatchNorm counters, which the loader checks and then
+/// ignores.
+pub const COUNTER_SUFFIX: &str = ".num_batches_tracked";
+
+/// For a `<prefix>.num_batches_tracked` key, the BatchNorm prefix; `None`
+/// for every other key.
+pub fn counter_prefix(name: &str) -> Option<&str> {
+    name.strip_suffix(COUNTER_SUFFIX)
+}
+
+/// True when `prefix` is a BatchNorm layer of the backbone, i.e. the
+/// contract has `<prefix>.running_var` (`known` holds the expected names).
+pub fn is_batch_norm(prefix: &str, known: &std::collections::HashSet<&str>) -> bool {
+    prefix.starts_with("backbone.") && known.contains(format!("{prefix}.running_var").as_str())
 }
 
 #[cfg(test)]
@@ -159,6 +175,7 @@ mod tests {
     #[test]
     fn paper_parameter_count() {
         let n: usize = expected_tensors(&ModelConfig::paper())
+            .unwrap()
             .iter()
             .filter(|t| Part::of(&t.name) == Part::Backbone)
             .map(|t| t.shape.iter().product::<usize>())
@@ -166,5 +183,50 @@ mod tests {
         // torchvision resnet18 without fc: 11,176,512 parameters incl. BN
         // weight/bias; plus running stats (2 per BN channel = 9,600).
         assert_eq!(n, 11_176_512 + 9_600);
+    }
+
+    #[test]
+    fn planned_parameter_count_matches_the_list() {
+        for cfg in [
+            ModelConfig::paper(),
+            ModelConfig::tiny(),
+            ModelConfig::paper_with_d_model(256),
+        ] {
+            let listed: usize = expected_tensors(&cfg)
+                .unwrap()
+                .iter()
+                .map(|t| t.shape.iter().product::<usize>())
+                .sum();
+            assert_eq!(cfg.validate().unwrap().parameters, listed, "{cfg:?}");
+        }
+    }
+
+    #[test]
+    fn the_list_is_not_built_for_an_invalid_config() {
+        let cfg = ModelConfig {
+            n_encoder_layers: 1_000_000_000_000,
+            ..ModelConfig::tiny()
+        };
+        let err = expected_tensors(&cfg).unwrap_err().to_string();
+        assert!(
+            err.contains("n_encoder_layers") && err.contains("64"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn counter_prefixes() {
+        let specs = expected_tensors(&ModelConfig::tiny()).unwrap();
+        let known: std::collections::HashSet<&str> =
+            specs.iter().map(|t| t.name.as_str()).collect();
+        assert_eq!(
+            counter_prefix("backbone.bn1.num_batches_tracked"),
+            Some("backbone.bn1")
+        );
+        assert!(is_batch_norm("backbone.bn1", &known));
+        assert!(is_batch_norm("backbone.layer2.0.downsample.1", &known));
+        assert!(!is_batch_norm("backbone.layer2.0.downsample.0", &known));
+        assert!(!is_batch_norm("backbone.bn9", &known));
+        assert!(!is_batch_norm("encoder.0.norm", &known));
     }
 }

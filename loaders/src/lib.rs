@@ -4,6 +4,7 @@
 //! Everything here validates strictly and reports a [`LoadError`] that names
 //! the file, the key and the expected and actual value.
 
+pub mod bounded;
 pub mod checkpoint;
 pub mod config;
 pub mod csv;
@@ -15,7 +16,7 @@ pub mod weights;
 
 pub use checkpoint::{Checkpoint, DType};
 pub use config::ModelConfig;
-pub use error::LoadError;
+pub use error::{ConfigError, LoadError};
 pub use frame::RgbFrame;
 pub use weights::{
     BasicBlock, ConvBn, DecoderBlock, EncoderBlock, LayerNormParams, Linear, MambaParams,

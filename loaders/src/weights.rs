@@ -207,10 +207,17 @@ impl ModelWeights {
     pub fn from_checkpoint(ckpt: &Checkpoint) -> Result<Self, LoadError> {
         let path = ckpt.path();
         let config = ModelConfig::from_metadata(path, ckpt.metadata())?;
-        let expected = layout::expected_tensors(&config);
+        let expected = layout::expected_tensors(&config).map_err(|error| LoadError::Config {
+            path: path.to_path_buf(),
+            error,
+        })?;
         let known: HashSet<&str> = expected.iter().map(|t| t.name.as_str()).collect();
         for name in ckpt.names() {
-            if layout::is_ignored(&name) || known.contains(name.as_str()) {
+            if known.contains(name.as_str()) {
+                continue;
+            }
+            if let Some(prefix) = layout::counter_prefix(&name) {
+                check_counter(ckpt, &name, prefix, &known)?;
                 continue;
             }
             let shape = ckpt
@@ -321,6 +328,43 @@ impl ModelWeights {
             config,
         })
     }
+}
+
+/// A `<prefix>.num_batches_tracked` key is accepted (and then ignored) only
+/// as an I64 or I32 scalar (shape `[]` or `[1]`) at a BatchNorm layer that
+/// the contract has.
+fn check_counter(
+    ckpt: &Checkpoint,
+    name: &str,
+    prefix: &str,
+    known: &HashSet<&str>,
+) -> Result<(), LoadError> {
+    let bad = |reason: String| LoadError::BadCounter {
+        path: ckpt.path().to_path_buf(),
+        key: name.to_string(),
+        reason,
+    };
+    if !layout::is_batch_norm(prefix, known) {
+        return Err(bad(format!(
+            "a BatchNorm counter at `{prefix}`, which is not a BatchNorm layer of the contract"
+        )));
+    }
+    let raw = ckpt
+        .raw(name)
+        .ok_or_else(|| bad("listed but absent".into()))?;
+    if !matches!(raw.dtype, safetensors::Dtype::I64 | safetensors::Dtype::I32) {
+        return Err(bad(format!(
+            "a BatchNorm counter must be I64 or I32, found {:?}",
+            raw.dtype
+        )));
+    }
+    if !(raw.shape.is_empty() || raw.shape == [1]) {
+        return Err(bad(format!(
+            "a BatchNorm counter must be a scalar (shape [] or [1]), found shape {:?}",
+            raw.shape
+        )));
+    }
+    Ok(())
 }
 
 /// Moves validated tensors into the typed structures. Every name it asks
