@@ -215,6 +215,54 @@ fn config_from(v: [usize; 14]) -> ModelConfig {
 }
 
 #[test]
+fn derived_sizes_use_checked_arithmetic() {
+    // Unvalidated values that wrapped before: d_inner = 2^63·32 was 0 and
+    // L1 = 1 + (2^64-1) + 6 was 6. Now each is an overflow naming its keys.
+    let cases = [
+        (
+            ModelConfig {
+                expand: 1 << 63,
+                ..ModelConfig::tiny()
+            },
+            "d_inner",
+            "expand = 9223372036854775808",
+        ),
+        (
+            ModelConfig {
+                history: usize::MAX,
+                ..ModelConfig::tiny()
+            },
+            "L1",
+            "history = 18446744073709551615",
+        ),
+        (
+            ModelConfig {
+                image_height: usize::MAX,
+                image_width: usize::MAX,
+                ..ModelConfig::tiny()
+            },
+            "image token count",
+            "image_width = 18446744073709551615",
+        ),
+        (
+            ModelConfig {
+                joints: usize::MAX,
+                ..ModelConfig::tiny()
+            },
+            "proprioception width",
+            "joints = 18446744073709551615",
+        ),
+    ];
+    for (cfg, what, inputs) in cases {
+        let err = cfg.derived().unwrap_err();
+        assert!(matches!(err, ConfigError::Overflow { .. }), "{err:?}");
+        assert_mentions(&err.to_string(), &[what, inputs, "overflows"]);
+        // The plain accessors saturate rather than wrap to a small size.
+        assert!(cfg.l2() >= cfg.l1() && cfg.d_inner() >= cfg.expand.min(cfg.d_model));
+    }
+}
+
+#[test]
 fn dt_rank_is_at_most_d_model() {
     let cfg = ModelConfig {
         d_model: 8,
