@@ -14,8 +14,8 @@
 //     v += residual[m, co]             (HAS_RES)
 //     v = max(v, 0)                    (RELU)
 //
-// Tiling is that of `gemm.wgsl`: (4*WG_Y) x (4*WG_X) outputs per workgroup,
-// 4x4 per invocation, BK = 16. `conv_vec4` needs Cin % 16 == 0 (a K tile
+// Tiling is that of `gemm.wgsl` (`common/tile.wgsl`, appended by the host):
+// (4*WG_Y) x (4*WG_X) outputs per workgroup, 4x4 per invocation, BK = 16. `conv_vec4` needs Cin % 16 == 0 (a K tile
 // then lies in one input pixel: vec4 loads, no index arithmetic per
 // element); `conv_scalar` takes any Cin.
 
@@ -41,13 +41,14 @@ struct Params {
     _pad3: u32,
 }
 
+// Invocations per workgroup along N and M (see common/tile.wgsl).
 override WG_X: u32 = 16u;
 override WG_Y: u32 = 16u;
 // Bounds checks on M, N and K (spatial padding is always checked).
 override CHECK_BOUNDS: bool = true;
 override HAS_RES: bool = false;
 override RELU: bool = true;
-// Write raw partial sums to out[split][m][co] for `splitk_reduce`.
+// Split-K partials instead of the output.
 override SPLIT: bool = false;
 
 const BK: u32 = 16u;
@@ -57,23 +58,12 @@ override BN: u32 = 4u * WG_X;
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 @group(0) @binding(1) var<storage, read> x4: array<vec4<f32>>;
-@group(0) @binding(2) var<storage, read> wgt: array<wt>;
-@group(0) @binding(2) var<storage, read> wgt4: array<vec4<wt>>;
+@group(0) @binding(2) var<storage, read> w: array<wt>;
+@group(0) @binding(2) var<storage, read> w4: array<vec4<wt>>;
 // scale[0..Cout] then bias[Cout..2*Cout].
 @group(0) @binding(3) var<storage, read> sb: array<f32>;
 @group(0) @binding(4) var<storage, read> res: array<f32>;
 @group(0) @binding(5) var<storage, read_write> out: array<f32>;
-
-var<workgroup> as_: array<vec4<f32>, BK * BM / 4u>;
-var<workgroup> bs_: array<vec4<f32>, BK * BN / 4u>;
-
-fn store_a(row: u32, kk: u32, v: f32) {
-    as_[kk * (BM / 4u) + row / 4u][row % 4u] = v;
-}
-
-fn store_b(col: u32, kk: u32, v: f32) {
-    bs_[kk * (BN / 4u) + col / 4u][col % 4u] = v;
-}
 
 // Input offset of A[m, kk] (ci of a group of four for the vec4 path), or
 // 0xffffffff where it falls into the zero padding or out of range.
@@ -95,20 +85,9 @@ fn a_offset(m: u32, kk: u32, k_hi: u32) -> u32 {
     return (u32(iy) * p.w + u32(ix)) * p.cin + ci;
 }
 
-// (n0, m0, split) of this workgroup; m0 >= M for the folded grid's surplus.
-fn tile_origin(wid: vec3<u32>, nwg: vec3<u32>) -> vec3<u32> {
-    let linear = wid.x + wid.y * nwg.x;
-    let split = linear / p.tiles;
-    let t = linear % p.tiles;
-    let tiles_n = (p.cout + BN - 1u) / BN;
-    var m0 = (t / tiles_n) * BM;
-    if (split >= p.splits) {
-        m0 = p.m;
-    }
-    return vec3<u32>((t % tiles_n) * BN, m0, split);
-}
-
-fn finish(o: u32, col: u32, acc: f32) {
+// out[row, col] = BN(acc) (+ residual) (ReLU).
+fn finish(row: u32, col: u32, acc: f32) {
+    let o = row * p.cout + col;
     var v = acc * sb[col] + sb[p.cout + col];
     if (HAS_RES) {
         v += res[o];
@@ -117,38 +96,6 @@ fn finish(o: u32, col: u32, acc: f32) {
         v = max(v, 0.0);
     }
     out[o] = v;
-}
-
-fn epilogue(m0: u32, n0: u32, split: u32, tx: u32, ty: u32, acc: array<vec4<f32>, 4>) {
-    for (var i = 0u; i < 4u; i++) {
-        let row = m0 + ty * 4u + i;
-        if (CHECK_BOUNDS && row >= p.m) {
-            break;
-        }
-        for (var j = 0u; j < 4u; j++) {
-            let col = n0 + tx * 4u + j;
-            if (CHECK_BOUNDS && col >= p.cout) {
-                break;
-            }
-            let o = row * p.cout + col;
-            if (SPLIT) {
-                out[split * p.m * p.cout + o] = acc[i][j];
-            } else {
-                finish(o, col, acc[i][j]);
-            }
-        }
-    }
-}
-
-fn accumulate(tx: u32, ty: u32, acc: ptr<function, array<vec4<f32>, 4>>) {
-    for (var kk = 0u; kk < BK; kk++) {
-        let av = as_[kk * (BM / 4u) + ty];
-        let bv = bs_[kk * (BN / 4u) + tx];
-        (*acc)[0] += av.x * bv;
-        (*acc)[1] += av.y * bv;
-        (*acc)[2] += av.z * bv;
-        (*acc)[3] += av.w * bv;
-    }
 }
 
 // Most loads of a tile stay within one input pixel when Cin is a multiple
@@ -163,7 +110,7 @@ fn conv_vec4(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let o = tile_origin(wid, nwg);
+    let o = tile_origin(wid, nwg, p.m, p.cout, p.tiles, p.splits);
     let n0 = o.x;
     let m0 = o.y;
     if (m0 >= p.m) {
@@ -208,24 +155,9 @@ fn conv_vec4(
                     if (live[j] && iy >= 0 && ix >= 0 && iy < i32(p.h) && ix < i32(p.w)) {
                         v = x4[((u32(iy) * p.w + u32(ix)) * p.cin + ci0) / 4u + kq];
                     }
-                    store_a(r, kq * 4u, v.x);
-                    store_a(r, kq * 4u + 1u, v.y);
-                    store_a(r, kq * 4u + 2u, v.z);
-                    store_a(r, kq * 4u + 3u, v.w);
+                    store_a4(r, kq * 4u, v);
                 }
-                for (var i = lid; i < BN * kq_per_row; i += nthreads) {
-                    let r = i / kq_per_row;
-                    let kq = i % kq_per_row;
-                    let col = n0 + r;
-                    var v = vec4<f32>(0.0);
-                    if (!CHECK_BOUNDS || col < p.cout) {
-                        v = vec4<f32>(wgt4[(col * p.kdim + kbase) / 4u + kq]);
-                    }
-                    store_b(r, kq * 4u, v.x);
-                    store_b(r, kq * 4u + 1u, v.y);
-                    store_b(r, kq * 4u + 2u, v.z);
-                    store_b(r, kq * 4u + 3u, v.w);
-                }
+                load_b_vec4(n0, p.cout, p.kdim, kbase, k_hi, lid);
                 workgroupBarrier();
                 accumulate(lid3.x, lid3.y, &acc);
                 workgroupBarrier();
@@ -233,7 +165,7 @@ fn conv_vec4(
             }
         }
     }
-    epilogue(m0, n0, o.z, lid3.x, lid3.y, acc);
+    epilogue(m0, n0, o.z, lid3.x, lid3.y, acc, p.m, p.cout);
 }
 
 @compute @workgroup_size(WG_X, WG_Y, 1)
@@ -243,7 +175,7 @@ fn conv_scalar(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let o = tile_origin(wid, nwg);
+    let o = tile_origin(wid, nwg, p.m, p.cout, p.tiles, p.splits);
     let n0 = o.x;
     let m0 = o.y;
     if (m0 >= p.m) {
@@ -264,21 +196,12 @@ fn conv_scalar(
             }
             store_a(r, kk, v);
         }
-        for (var i = lid; i < BN * BK; i += nthreads) {
-            let r = i / BK;
-            let kk = i % BK;
-            let col = n0 + r;
-            var v = 0.0;
-            if (!CHECK_BOUNDS || (col < p.cout && k0 + kk < k_hi)) {
-                v = f32(wgt[col * p.kdim + k0 + kk]);
-            }
-            store_b(r, kk, v);
-        }
+        load_b_scalar(n0, p.cout, p.kdim, k0, k_hi, lid);
         workgroupBarrier();
         accumulate(lid3.x, lid3.y, &acc);
         workgroupBarrier();
     }
-    epilogue(m0, n0, o.z, lid3.x, lid3.y, acc);
+    epilogue(m0, n0, o.z, lid3.x, lid3.y, acc, p.m, p.cout);
 }
 
 // Sum the split-K partials (bound in x's slot) and apply the epilogue.
@@ -288,7 +211,7 @@ fn splitk_reduce(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let i = (wid.x + wid.y * nwg.x) * 256u + lid;
+    let i = tile_index(wid, nwg) * 256u + lid;
     let mn = p.m * p.cout;
     if (i >= mn) {
         return;
@@ -297,5 +220,5 @@ fn splitk_reduce(
     for (var sp = 0u; sp < p.splits; sp++) {
         v += x[sp * mn + i];
     }
-    finish(i, i % p.cout, v);
+    finish(i / p.cout, i % p.cout, v);
 }

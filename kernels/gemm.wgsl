@@ -16,8 +16,8 @@
 // - `splitk_reduce`: sums the split-K partials (bound in A's slot), adds the
 //   bias (and C's previous contents) and writes C.
 //
-// Workgroups are numbered linearly (x fastest, then y) so the host can fold
-// more than 65535 tiles onto a 2-D grid.
+// The tiling (`common/tile.wgsl`, appended by the host) is shared with
+// conv2d.wgsl.
 
 struct Params {
     m: u32,
@@ -36,18 +36,15 @@ struct Params {
     _pad1: u32,
 }
 
-// Invocations per workgroup along N and M; each computes a 4x4 block, so a
-// tile is (4*WG_X) columns by (4*WG_Y) rows.
+// Invocations per workgroup along N and M (see common/tile.wgsl).
 override WG_X: u32 = 16u;
 override WG_Y: u32 = 16u;
-// No bounds checks at all: only when M, N are multiples of the tile and K of BK.
 override CHECK_BOUNDS: bool = true;
 override HAS_BIAS: bool = true;
 // Add the previous contents of C (in-place residual `x += f(x)`).
 override ACCUMULATE: bool = false;
-// Split-K: write raw partial sums to c[split][m][n] (dense) for
-// `splitk_reduce` to add up and finish; used when the output has too few
-// tiles to occupy the device.
+// Split-K partials instead of C (used when the output has too few tiles to
+// occupy the device).
 override SPLIT: bool = false;
 // Invocations cooperating on one output in `matvec`.
 override MV_T: u32 = 32u;
@@ -63,26 +60,25 @@ override BN: u32 = 4u * WG_X;
 @group(0) @binding(2) var<storage, read> w: array<wt>;
 @group(0) @binding(2) var<storage, read> w4: array<vec4<wt>>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
-@group(0) @binding(4) var<storage, read_write> c: array<f32>;
+// C.
+@group(0) @binding(4) var<storage, read_write> out: array<f32>;
 
-// K-major tiles: as_[k*(BM/4) + i] holds rows 4i..4i+3 of column k.
-var<workgroup> as_: array<vec4<f32>, BK * BM / 4u>;
-var<workgroup> bs_: array<vec4<f32>, BK * BN / 4u>;
 var<workgroup> red: array<f32, MV_WG>;
 
-fn tile_index(wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
-    return wid.x + wid.y * nwg.x;
+// C[row, col] = v (+ bias) (+ C's previous contents).
+fn finish(row: u32, col: u32, acc: f32) {
+    var v = acc;
+    if (HAS_BIAS) {
+        v += bias[col];
+    }
+    let o = p.c_off + row * p.ldc + col;
+    if (ACCUMULATE) {
+        v += out[o];
+    }
+    out[o] = v;
 }
 
-fn store_a(row: u32, kk: u32, v: f32) {
-    as_[kk * (BM / 4u) + row / 4u][row % 4u] = v;
-}
-
-fn store_b(col: u32, kk: u32, v: f32) {
-    bs_[kk * (BN / 4u) + col / 4u][col % 4u] = v;
-}
-
-fn load_tiles_vec4(m0: u32, n0: u32, k0: u32, k_hi: u32, lid: u32) {
+fn load_a_vec4(m0: u32, k0: u32, k_hi: u32, lid: u32) {
     let nthreads = WG_X * WG_Y;
     let kq_per_row = BK / 4u;
     for (var i = lid; i < BM * kq_per_row; i += nthreads) {
@@ -94,28 +90,11 @@ fn load_tiles_vec4(m0: u32, n0: u32, k0: u32, k_hi: u32, lid: u32) {
         if (!CHECK_BOUNDS || (row < p.m && kk < k_hi)) {
             v = a4[(p.a_off + row * p.lda + kk) / 4u];
         }
-        store_a(r, kq * 4u, v.x);
-        store_a(r, kq * 4u + 1u, v.y);
-        store_a(r, kq * 4u + 2u, v.z);
-        store_a(r, kq * 4u + 3u, v.w);
-    }
-    for (var i = lid; i < BN * kq_per_row; i += nthreads) {
-        let r = i / kq_per_row;
-        let kq = i % kq_per_row;
-        let col = n0 + r;
-        let kk = k0 + kq * 4u;
-        var v = vec4<f32>(0.0);
-        if (!CHECK_BOUNDS || (col < p.n && kk < k_hi)) {
-            v = vec4<f32>(w4[(col * p.k + kk) / 4u]);
-        }
-        store_b(r, kq * 4u, v.x);
-        store_b(r, kq * 4u + 1u, v.y);
-        store_b(r, kq * 4u + 2u, v.z);
-        store_b(r, kq * 4u + 3u, v.w);
+        store_a4(r, kq * 4u, v);
     }
 }
 
-fn load_tiles_scalar(m0: u32, n0: u32, k0: u32, k_hi: u32, lid: u32) {
+fn load_a_scalar(m0: u32, k0: u32, k_hi: u32, lid: u32) {
     let nthreads = WG_X * WG_Y;
     for (var i = lid; i < BM * BK; i += nthreads) {
         let r = i / BK;
@@ -127,57 +106,6 @@ fn load_tiles_scalar(m0: u32, n0: u32, k0: u32, k_hi: u32, lid: u32) {
         }
         store_a(r, kk, v);
     }
-    for (var i = lid; i < BN * BK; i += nthreads) {
-        let r = i / BK;
-        let kk = i % BK;
-        let col = n0 + r;
-        var v = 0.0;
-        if (!CHECK_BOUNDS || (col < p.n && k0 + kk < k_hi)) {
-            v = f32(w[col * p.k + k0 + kk]);
-        }
-        store_b(r, kk, v);
-    }
-}
-
-fn epilogue(m0: u32, n0: u32, split: u32, tx: u32, ty: u32, acc: array<vec4<f32>, 4>) {
-    for (var i = 0u; i < 4u; i++) {
-        let row = m0 + ty * 4u + i;
-        if (CHECK_BOUNDS && row >= p.m) {
-            break;
-        }
-        for (var j = 0u; j < 4u; j++) {
-            let col = n0 + tx * 4u + j;
-            if (CHECK_BOUNDS && col >= p.n) {
-                break;
-            }
-            if (SPLIT) {
-                c[(split * p.m + row) * p.n + col] = acc[i][j];
-                continue;
-            }
-            var v = acc[i][j];
-            if (HAS_BIAS) {
-                v += bias[col];
-            }
-            let o = p.c_off + row * p.ldc + col;
-            if (ACCUMULATE) {
-                v += c[o];
-            }
-            c[o] = v;
-        }
-    }
-}
-
-// (n0, m0, split) of this workgroup; m0 >= M for the folded grid's surplus.
-fn tile_origin(wid: vec3<u32>, nwg: vec3<u32>) -> vec3<u32> {
-    let linear = tile_index(wid, nwg);
-    let split = linear / p.tiles;
-    let t = linear % p.tiles;
-    let tiles_n = (p.n + BN - 1u) / BN;
-    var m0 = (t / tiles_n) * BM;
-    if (split >= p.splits) {
-        m0 = p.m;
-    }
-    return vec3<u32>((t % tiles_n) * BN, m0, split);
 }
 
 @compute @workgroup_size(WG_X, WG_Y, 1)
@@ -187,29 +115,21 @@ fn gemm_vec4(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let o = tile_origin(wid, nwg);
-    let n0 = o.x;
-    let m0 = o.y;
-    if (m0 >= p.m) {
+    let o = tile_origin(wid, nwg, p.m, p.n, p.tiles, p.splits);
+    if (o.y >= p.m) {
         return; // a whole padding workgroup of the folded grid (uniform)
     }
     let k_lo = o.z * p.k_chunk;
     let k_hi = min(p.k, k_lo + p.k_chunk);
     var acc: array<vec4<f32>, 4>;
     for (var k0 = k_lo; k0 < k_hi; k0 += BK) {
-        load_tiles_vec4(m0, n0, k0, k_hi, lid);
+        load_a_vec4(o.y, k0, k_hi, lid);
+        load_b_vec4(o.x, p.n, p.k, k0, k_hi, lid);
         workgroupBarrier();
-        for (var kk = 0u; kk < BK; kk++) {
-            let av = as_[kk * (BM / 4u) + lid3.y];
-            let bv = bs_[kk * (BN / 4u) + lid3.x];
-            acc[0] += av.x * bv;
-            acc[1] += av.y * bv;
-            acc[2] += av.z * bv;
-            acc[3] += av.w * bv;
-        }
+        accumulate(lid3.x, lid3.y, &acc);
         workgroupBarrier();
     }
-    epilogue(m0, n0, o.z, lid3.x, lid3.y, acc);
+    epilogue(o.y, o.x, o.z, lid3.x, lid3.y, acc, p.m, p.n);
 }
 
 @compute @workgroup_size(WG_X, WG_Y, 1)
@@ -219,29 +139,21 @@ fn gemm_scalar(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let o = tile_origin(wid, nwg);
-    let n0 = o.x;
-    let m0 = o.y;
-    if (m0 >= p.m) {
+    let o = tile_origin(wid, nwg, p.m, p.n, p.tiles, p.splits);
+    if (o.y >= p.m) {
         return;
     }
     let k_lo = o.z * p.k_chunk;
     let k_hi = min(p.k, k_lo + p.k_chunk);
     var acc: array<vec4<f32>, 4>;
     for (var k0 = k_lo; k0 < k_hi; k0 += BK) {
-        load_tiles_scalar(m0, n0, k0, k_hi, lid);
+        load_a_scalar(o.y, k0, k_hi, lid);
+        load_b_scalar(o.x, p.n, p.k, k0, k_hi, lid);
         workgroupBarrier();
-        for (var kk = 0u; kk < BK; kk++) {
-            let av = as_[kk * (BM / 4u) + lid3.y];
-            let bv = bs_[kk * (BN / 4u) + lid3.x];
-            acc[0] += av.x * bv;
-            acc[1] += av.y * bv;
-            acc[2] += av.z * bv;
-            acc[3] += av.w * bv;
-        }
+        accumulate(lid3.x, lid3.y, &acc);
         workgroupBarrier();
     }
-    epilogue(m0, n0, o.z, lid3.x, lid3.y, acc);
+    epilogue(o.y, o.x, o.z, lid3.x, lid3.y, acc, p.m, p.n);
 }
 
 @compute @workgroup_size(MV_WG, 1, 1)
@@ -268,15 +180,7 @@ fn matvec(
         workgroupBarrier();
     }
     if (lane == 0u && col < p.n) {
-        var v = red[lid];
-        if (HAS_BIAS) {
-            v += bias[col];
-        }
-        let o = p.c_off + col;
-        if (ACCUMULATE) {
-            v += c[o];
-        }
-        c[o] = v;
+        finish(0u, col, red[lid]);
     }
 }
 
@@ -295,14 +199,5 @@ fn splitk_reduce(
     for (var sp = 0u; sp < p.splits; sp++) {
         v += a[sp * mn + i];
     }
-    let row = i / p.n;
-    let col = i % p.n;
-    if (HAS_BIAS) {
-        v += bias[col];
-    }
-    let o = p.c_off + row * p.ldc + col;
-    if (ACCUMULATE) {
-        v += c[o];
-    }
-    c[o] = v;
+    finish(i / p.n, i % p.n, v);
 }

@@ -5,7 +5,7 @@
 //     a_norm = action_head(LayerNorm_head(x))     (J values)
 //     a      = a_norm * action_std + action_mean
 //
-// One workgroup per action token: Welford LayerNorm as in layer_norm.wgsl,
+// One workgroup per action token: Welford LayerNorm (`common/welford.wgsl`),
 // the normalised row kept in workgroup memory, then one reduced dot product
 // per joint. Output: a_norm [k, J] then a [k, J].
 
@@ -32,9 +32,6 @@ override D: u32 = 512u;
 @group(0) @binding(3) var<storage, read_write> out: array<f32>;
 
 var<workgroup> xs: array<f32, D>;
-var<workgroup> w_n: array<f32, WG>;
-var<workgroup> w_mean: array<f32, WG>;
-var<workgroup> w_m2: array<f32, WG>;
 
 @compute @workgroup_size(WG, 1, 1)
 fn main(
@@ -48,36 +45,9 @@ fn main(
     }
     let d = p.d;
     let base = (p.first_row + tok) * d;
-    var n = 0.0;
-    var mean = 0.0;
-    var m2 = 0.0;
-    for (var j = lid; j < d; j += WG) {
-        let v = x[base + j];
-        n += 1.0;
-        let delta = v - mean;
-        mean += delta / n;
-        m2 += delta * (v - mean);
-    }
-    w_n[lid] = n;
-    w_mean[lid] = mean;
-    w_m2[lid] = m2;
-    workgroupBarrier();
-    for (var stride = WG / 2u; stride > 0u; stride /= 2u) {
-        if (lid < stride) {
-            let na = w_n[lid];
-            let nb = w_n[lid + stride];
-            let nab = na + nb;
-            if (nb > 0.0) {
-                let delta = w_mean[lid + stride] - w_mean[lid];
-                w_mean[lid] = w_mean[lid] + delta * (nb / nab);
-                w_m2[lid] = w_m2[lid] + w_m2[lid + stride] + delta * delta * (na * nb / nab);
-                w_n[lid] = nab;
-            }
-        }
-        workgroupBarrier();
-    }
-    let mu = w_mean[0];
-    let rstd = inverseSqrt(w_m2[0] / f32(d) + p.eps);
+    let stats = row_stats(base, d, p.eps, lid);
+    let mu = stats.x;
+    let rstd = stats.y;
     for (var j = lid; j < d; j += WG) {
         xs[j] = (x[base + j] - mu) * rstd * prm[j] + prm[d + j];
     }
@@ -89,21 +59,12 @@ fn main(
         for (var j = lid; j < d; j += WG) {
             s += xs[j] * prm[wo + jt * d + j];
         }
-        // reuse w_n as the reduction buffer
-        w_n[lid] = s;
-        workgroupBarrier();
-        for (var stride = WG / 2u; stride > 0u; stride /= 2u) {
-            if (lid < stride) {
-                w_n[lid] += w_n[lid + stride];
-            }
-            workgroupBarrier();
-        }
+        let total = workgroup_sum(s, lid);
         if (lid == 0u) {
-            let a = w_n[0] + prm[bo + jt];
+            let a = total + prm[bo + jt];
             out[tok * p.joints + jt] = a;
             out[p.chunk * p.joints + tok * p.joints + jt] =
                 a * prm[bo + 2u * p.joints + jt] + prm[bo + p.joints + jt];
         }
-        workgroupBarrier();
     }
 }

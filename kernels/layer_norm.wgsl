@@ -3,9 +3,8 @@
 // uses set 0 (gain, bias) when r < split and set 1 otherwise, so a plain
 // LayerNorm is split == rows and the decoder's two-norm is split == L1.
 //
-// One workgroup per row. Each invocation runs Welford over a strided slice
-// of the row, the partial (count, mean, M2) triples are merged pairwise in
-// workgroup memory (Chan et al.), and the biased variance normalises the row.
+// One workgroup per row: Welford row statistics (`common/welford.wgsl`,
+// appended by the host), then the biased variance normalises the row.
 // The rows are read in place order: flips never move tokens, and a norm is
 // per-token, so no index map is needed here.
 
@@ -25,10 +24,6 @@ override WG: u32 = 64u;
 @group(0) @binding(2) var<storage, read> gb: array<f32>;
 @group(0) @binding(3) var<storage, read_write> out: array<f32>;
 
-var<workgroup> w_n: array<f32, WG>;
-var<workgroup> w_mean: array<f32, WG>;
-var<workgroup> w_m2: array<f32, WG>;
-
 @compute @workgroup_size(WG, 1, 1)
 fn main(
     @builtin(local_invocation_index) lid: u32,
@@ -40,36 +35,9 @@ fn main(
         return;
     }
     let base = row * p.d;
-    var n = 0.0;
-    var mean = 0.0;
-    var m2 = 0.0;
-    for (var j = lid; j < p.d; j += WG) {
-        let v = x[base + j];
-        n += 1.0;
-        let delta = v - mean;
-        mean += delta / n;
-        m2 += delta * (v - mean);
-    }
-    w_n[lid] = n;
-    w_mean[lid] = mean;
-    w_m2[lid] = m2;
-    workgroupBarrier();
-    for (var stride = WG / 2u; stride > 0u; stride /= 2u) {
-        if (lid < stride) {
-            let na = w_n[lid];
-            let nb = w_n[lid + stride];
-            let nab = na + nb;
-            if (nb > 0.0) {
-                let delta = w_mean[lid + stride] - w_mean[lid];
-                w_mean[lid] = w_mean[lid] + delta * (nb / nab);
-                w_m2[lid] = w_m2[lid] + w_m2[lid + stride] + delta * delta * (na * nb / nab);
-                w_n[lid] = nab;
-            }
-        }
-        workgroupBarrier();
-    }
-    let mu = w_mean[0];
-    let rstd = inverseSqrt(w_m2[0] / f32(p.d) + p.eps);
+    let stats = row_stats(base, p.d, p.eps, lid);
+    let mu = stats.x;
+    let rstd = stats.y;
     let pset = select(2u * p.d, 0u, row < p.split);
     for (var j = lid; j < p.d; j += WG) {
         out[base + j] = (x[base + j] - mu) * rstd * gb[pset + j] + gb[pset + p.d + j];

@@ -5,21 +5,9 @@ use crate::error::EngineError;
 use crate::gpu::context::{DeviceDType, GpuContext};
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
 use crate::gpu::flip::IndexMap;
-use crate::gpu::pipeline::Kernel;
+use autograsp_kernels::conv1d::Params;
 
 const WG: u32 = 256;
-
-#[repr(C)]
-#[derive(Debug, Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    len: u32,
-    d_inner: u32,
-    k: u32,
-    ld: u32,
-    l_rev: u32,
-    rev: u32,
-    pad: [u32; 2],
-}
 
 /// Prepare `u = silu(conv1d(xi))` where xi is the first `d_inner` columns
 /// of `xz` (row stride `ld`), `wb` is `[weight (d_inner*K) | bias]`.
@@ -39,7 +27,6 @@ pub fn conv1d_silu(
     Dispatch::new(
         ctx,
         LaunchSpec {
-            kernel: Kernel::Conv1d,
             entry: "main",
             dtype: DeviceDType::F32,
             constants: &[("WG", WG as f64)],
@@ -53,7 +40,8 @@ pub fn conv1d_silu(
             ld: ld as u32,
             l_rev: map.l_rev as u32,
             rev: map.reversed as u32,
-            pad: [0; 2],
+            _pad0: 0,
+            _pad1: 0,
         },
         &[xz, wb, u],
     )

@@ -8,7 +8,7 @@ use crate::error::EngineError;
 use crate::gpu::context::{GpuContext, GpuWeight};
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
 use crate::gpu::gemm::{BK, split_k};
-use crate::gpu::pipeline::Kernel;
+use autograsp_kernels::conv2d::Params;
 
 /// Input size and convolution geometry.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -44,26 +44,6 @@ impl Conv2dShape {
     pub fn out_len(&self) -> usize {
         self.ho() * self.wo() * self.cout
     }
-}
-
-#[repr(C)]
-#[derive(Debug, Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    h: u32,
-    w: u32,
-    cin: u32,
-    ho: u32,
-    wo: u32,
-    cout: u32,
-    kw: u32,
-    stride: u32,
-    pad: u32,
-    m: u32,
-    kdim: u32,
-    k_chunk: u32,
-    tiles: u32,
-    splits: u32,
-    pad_: [u32; 4],
 }
 
 /// A convolution's weights on the device: the raw weight repacked to
@@ -181,7 +161,10 @@ pub fn conv2d(
         k_chunk,
         tiles,
         splits,
-        pad_: [0; 4],
+        _pad0: 0,
+        _pad1: 0,
+        _pad2: 0,
+        _pad3: 0,
     };
     let flag = |b: bool| b as u8 as f64;
     let constants = [
@@ -195,7 +178,6 @@ pub fn conv2d(
     let res = residual.unwrap_or(&conv.scale_bias);
     let label = label.into();
     let spec = |entry, label, workgroups, constants| LaunchSpec {
-        kernel: Kernel::Conv2d,
         entry,
         dtype: conv.weight.dtype,
         constants,

@@ -5,6 +5,8 @@ use std::sync::Arc;
 
 use crate::error::EngineError;
 use crate::gpu::context::{DeviceDType, GpuContext};
+use autograsp_kernels::KernelParams;
+
 use crate::gpu::pipeline::Kernel;
 
 /// A kernel launch ready to be encoded into a compute pass any number of
@@ -37,10 +39,9 @@ pub fn fold_workgroups(total: u32, max_per_dim: u32) -> [u32; 3] {
     [total.div_ceil(y), y, 1]
 }
 
-/// What a kernel launch needs besides its buffers.
+/// What a kernel launch needs besides its parameters and buffers (the
+/// kernel is the one its parameter type belongs to).
 pub struct LaunchSpec<'a> {
-    /// Kernel file.
-    pub kernel: Kernel,
     /// Entry point.
     pub entry: &'static str,
     /// Weight dtype the pipeline is specialised for.
@@ -54,30 +55,27 @@ pub struct LaunchSpec<'a> {
 }
 
 impl Dispatch {
-    /// Build a launch: `params` becomes the uniform at binding 0 and
-    /// `buffers` bindings 1.. in order.
-    pub fn new<T: bytemuck::Pod>(
+    /// Build a launch of `P`'s kernel: `params` becomes the uniform at
+    /// binding 0 and `buffers` bindings 1.. in order.
+    pub fn new<P: KernelParams>(
         ctx: &mut GpuContext,
         spec: LaunchSpec<'_>,
-        params: &T,
+        params: &P,
         buffers: &[&wgpu::Buffer],
     ) -> Result<Self, EngineError> {
-        let expected = spec.kernel.storage_bindings();
+        let kernel = P::KERNEL;
+        let expected = kernel.storage_bindings();
         if buffers.len() != expected {
             return Err(EngineError::Gpu(format!(
                 "{}: {} buffers bound, kernel {} takes {expected}",
                 spec.label,
                 buffers.len(),
-                spec.kernel.name()
+                kernel.name()
             )));
         }
-        let pipeline = ctx.pipelines.get(
-            &ctx.device,
-            spec.kernel,
-            spec.entry,
-            spec.dtype,
-            spec.constants,
-        )?;
+        let pipeline =
+            ctx.pipelines
+                .get(&ctx.device, kernel, spec.entry, spec.dtype, spec.constants)?;
         let uniform = ctx.uniform(&format!("{}.params", spec.label), params);
         let mut entries = vec![wgpu::BindGroupEntry {
             binding: 0,
@@ -89,7 +87,7 @@ impl Dispatch {
                 resource: b.as_entire_binding(),
             });
         }
-        let layout = ctx.pipelines.bind_group_layout(&ctx.device, spec.kernel);
+        let layout = ctx.pipelines.bind_group_layout(&ctx.device, kernel);
         let bind_group = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some(&spec.label),
             layout,
@@ -98,7 +96,7 @@ impl Dispatch {
         let max = ctx.limits().max_compute_workgroups_per_dimension;
         Ok(Self {
             label: spec.label,
-            kernel: spec.kernel,
+            kernel,
             entry: spec.entry,
             pipeline,
             bind_group,

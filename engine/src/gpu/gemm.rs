@@ -5,7 +5,7 @@
 use crate::error::EngineError;
 use crate::gpu::context::{GpuContext, GpuWeight};
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
-use crate::gpu::pipeline::Kernel;
+use autograsp_kernels::gemm::Params;
 
 /// K-tile depth of the kernel.
 pub const BK: u32 = 16;
@@ -120,7 +120,6 @@ pub fn linear(
         return Dispatch::new(
             ctx,
             LaunchSpec {
-                kernel: Kernel::Gemm,
                 entry: v.entry,
                 dtype: w.dtype,
                 constants: &[
@@ -132,13 +131,13 @@ pub fn linear(
                 label,
                 workgroups: shape.n.div_ceil(per_wg),
             },
-            &Params::new(&shape, shape.k.max(1), 1, 1),
+            &gemm_params(&shape, shape.k.max(1), 1, 1),
             &[a, &w.buffer, bias_buf, c],
         );
     }
     let tiles = shape.m.div_ceil(v.tile_m) * shape.n.div_ceil(v.tile_n);
     let (k_chunk, splits) = split_k(tiles, shape.k, ctx.split_k_target());
-    let params = Params::new(&shape, k_chunk, tiles, splits);
+    let params = gemm_params(&shape, k_chunk, tiles, splits);
     let constants = [
         ("WG_X", (v.tile_n / 4) as f64),
         ("WG_Y", (v.tile_m / 4) as f64),
@@ -151,7 +150,6 @@ pub fn linear(
         return Dispatch::new(
             ctx,
             LaunchSpec {
-                kernel: Kernel::Gemm,
                 entry: v.entry,
                 dtype: w.dtype,
                 constants: &constants,
@@ -166,7 +164,6 @@ pub fn linear(
     let first = Dispatch::new(
         ctx,
         LaunchSpec {
-            kernel: Kernel::Gemm,
             entry: v.entry,
             dtype: w.dtype,
             constants: &constants,
@@ -179,7 +176,6 @@ pub fn linear(
     let reduce = Dispatch::new(
         ctx,
         LaunchSpec {
-            kernel: Kernel::Gemm,
             entry: "splitk_reduce",
             dtype: w.dtype,
             constants: &[
@@ -198,38 +194,21 @@ pub fn linear(
     Ok(d)
 }
 
-/// The uniform block of `gemm.wgsl`.
-#[repr(C)]
-#[derive(Debug, Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    m: u32,
-    n: u32,
-    k: u32,
-    lda: u32,
-    ldc: u32,
-    a_off: u32,
-    c_off: u32,
-    k_chunk: u32,
-    tiles: u32,
-    splits: u32,
-    pad: [u32; 2],
-}
-
-impl Params {
-    fn new(s: &GemmShape, k_chunk: u32, tiles: u32, splits: u32) -> Self {
-        Self {
-            m: s.m,
-            n: s.n,
-            k: s.k,
-            lda: s.lda,
-            ldc: s.ldc,
-            a_off: s.a_off,
-            c_off: s.c_off,
-            k_chunk,
-            tiles,
-            splits,
-            pad: [0; 2],
-        }
+/// The kernel's parameters for `s` split `splits` ways over `k_chunk`.
+fn gemm_params(s: &GemmShape, k_chunk: u32, tiles: u32, splits: u32) -> Params {
+    Params {
+        m: s.m,
+        n: s.n,
+        k: s.k,
+        lda: s.lda,
+        ldc: s.ldc,
+        a_off: s.a_off,
+        c_off: s.c_off,
+        k_chunk,
+        tiles,
+        splits,
+        _pad0: 0,
+        _pad1: 0,
     }
 }
 

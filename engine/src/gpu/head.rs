@@ -7,17 +7,7 @@ use crate::error::EngineError;
 use crate::gpu::context::{DeviceDType, GpuContext};
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
 use crate::gpu::pipeline::Kernel;
-
-#[repr(C)]
-#[derive(Debug, Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    first_row: u32,
-    d: u32,
-    joints: u32,
-    chunk: u32,
-    eps: f32,
-    pad: [u32; 3],
-}
+use autograsp_kernels::head::Params;
 
 /// Upload `head_norm gain | bias | action_head.weight | bias | action_mean
 /// | action_std` (F32).
@@ -59,7 +49,6 @@ pub fn head(
     Dispatch::new(
         ctx,
         LaunchSpec {
-            kernel: Kernel::Head,
             entry: "main",
             dtype: DeviceDType::F32,
             constants: &[("WG", wg), ("D", d as f64)],
@@ -72,7 +61,9 @@ pub fn head(
             joints: cfg.joints as u32,
             chunk: cfg.chunk as u32,
             eps: cfg.layer_norm_eps,
-            pad: [0; 3],
+            _pad0: 0,
+            _pad1: 0,
+            _pad2: 0,
         },
         &[x, params, out],
     )

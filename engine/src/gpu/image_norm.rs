@@ -5,16 +5,9 @@
 use crate::error::EngineError;
 use crate::gpu::context::{DeviceDType, GpuContext};
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
-use crate::gpu::pipeline::Kernel;
+use autograsp_kernels::image_norm::Params;
 
 const WG: u32 = 256;
-
-#[repr(C)]
-#[derive(Debug, Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    len: u32,
-    pad: [u32; 3],
-}
 
 /// The frame bytes packed four to a little-endian u32 (zero padded), the
 /// form `frame` takes on the device.
@@ -40,7 +33,6 @@ pub fn image_norm(
     Dispatch::new(
         ctx,
         LaunchSpec {
-            kernel: Kernel::ImageNorm,
             entry: "main",
             dtype: DeviceDType::F32,
             constants: &[("WG", WG as f64)],
@@ -49,7 +41,9 @@ pub fn image_norm(
         },
         &Params {
             len: len as u32,
-            pad: [0; 3],
+            _pad0: 0,
+            _pad1: 0,
+            _pad2: 0,
         },
         &[frame, out],
     )

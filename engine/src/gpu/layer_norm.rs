@@ -6,16 +6,7 @@ use autograsp_loaders::LayerNormParams;
 use crate::error::EngineError;
 use crate::gpu::context::{DeviceDType, GpuContext};
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
-use crate::gpu::pipeline::Kernel;
-
-#[repr(C)]
-#[derive(Debug, Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    rows: u32,
-    d: u32,
-    split: u32,
-    eps: f32,
-}
+use autograsp_kernels::layer_norm::Params;
 
 /// Upload `[gain0 | bias0 | gain1 | bias1]`: rows before the split use the
 /// first set, the rest the second (pass the same set twice for a plain
@@ -60,7 +51,6 @@ pub fn two_norm(
     Dispatch::new(
         ctx,
         LaunchSpec {
-            kernel: Kernel::LayerNorm,
             entry: "main",
             dtype: DeviceDType::F32,
             constants: &[("WG", workgroup(d) as f64)],

@@ -3,22 +3,9 @@
 use crate::error::EngineError;
 use crate::gpu::context::GpuContext;
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
-use crate::gpu::pipeline::Kernel;
+use autograsp_kernels::maxpool::Params;
 
 const WG: u32 = 256;
-
-#[repr(C)]
-#[derive(Debug, Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    h: u32,
-    w: u32,
-    c: u32,
-    ho: u32,
-    wo: u32,
-    kernel: u32,
-    stride: u32,
-    pad: u32,
-}
 
 /// Output size of ResNet's 3×3/2 pad-1 max pool on `h×w`.
 pub fn pooled(h: usize, w: usize) -> (usize, usize) {
@@ -47,7 +34,6 @@ pub fn maxpool3x3s2(
     Dispatch::new(
         ctx,
         LaunchSpec {
-            kernel: Kernel::Maxpool,
             entry: "main",
             dtype: crate::gpu::context::DeviceDType::F32,
             constants: &[("WG", WG as f64)],

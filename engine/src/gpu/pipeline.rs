@@ -1,5 +1,6 @@
-//! The WGSL kernels, their bind-group layouts and a cache of compiled
-//! pipelines keyed by (kernel, entry point, weight dtype, override constants).
+//! A cache of compiled pipelines keyed by (kernel, entry point, weight
+//! dtype, override constants), with the bind-group layouts that the
+//! kernels' declarations (`autograsp_kernels`) describe.
 //!
 //! Kernels are specialised with WGSL `override` constants only. The one
 //! thing an override cannot change is a type, so a kernel that reads
@@ -9,117 +10,11 @@
 use std::collections::HashMap;
 use std::sync::Arc;
 
+use autograsp_kernels::Access;
+pub use autograsp_kernels::Kernel;
+
 use crate::error::EngineError;
 use crate::gpu::context::DeviceDType;
-
-/// One WGSL kernel file of `kernels/`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub enum Kernel {
-    /// `gemm.wgsl`: tiled GEMM / linear and the matrix-vector kernel.
-    Gemm,
-    /// `conv2d.wgsl`: implicit-GEMM conv with fused BN / residual / ReLU.
-    Conv2d,
-    /// `maxpool.wgsl`.
-    Maxpool,
-    /// `image_norm.wgsl`.
-    ImageNorm,
-    /// `layer_norm.wgsl`: LayerNorm and two-norm.
-    LayerNorm,
-    /// `conv1d.wgsl`: causal depthwise conv + SiLU.
-    Conv1d,
-    /// `selective_scan.wgsl`: scan with softplus, D skip and gate fused.
-    SelectiveScan,
-    /// `tokens.wgsl`: token assembly.
-    Tokens,
-    /// `head.wgsl`: head LayerNorm, action head, un-normalisation.
-    Head,
-}
-
-/// How a binding after the uniform at binding 0 is accessed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Access {
-    Read,
-    ReadWrite,
-}
-
-use Access::{Read, ReadWrite};
-
-impl Kernel {
-    /// Every kernel.
-    pub const ALL: [Kernel; 9] = [
-        Kernel::Gemm,
-        Kernel::Conv2d,
-        Kernel::Maxpool,
-        Kernel::ImageNorm,
-        Kernel::LayerNorm,
-        Kernel::Conv1d,
-        Kernel::SelectiveScan,
-        Kernel::Tokens,
-        Kernel::Head,
-    ];
-
-    /// The file stem in `kernels/` (and of the CPU op it mirrors).
-    pub fn name(self) -> &'static str {
-        match self {
-            Kernel::Gemm => "gemm",
-            Kernel::Conv2d => "conv2d",
-            Kernel::Maxpool => "maxpool",
-            Kernel::ImageNorm => "image_norm",
-            Kernel::LayerNorm => "layer_norm",
-            Kernel::Conv1d => "conv1d",
-            Kernel::SelectiveScan => "selective_scan",
-            Kernel::Tokens => "tokens",
-            Kernel::Head => "head",
-        }
-    }
-
-    /// The WGSL source.
-    pub fn source(self) -> &'static str {
-        match self {
-            Kernel::Gemm => include_str!("../../../kernels/gemm.wgsl"),
-            Kernel::Conv2d => include_str!("../../../kernels/conv2d.wgsl"),
-            Kernel::Maxpool => include_str!("../../../kernels/maxpool.wgsl"),
-            Kernel::ImageNorm => include_str!("../../../kernels/image_norm.wgsl"),
-            Kernel::LayerNorm => include_str!("../../../kernels/layer_norm.wgsl"),
-            Kernel::Conv1d => include_str!("../../../kernels/conv1d.wgsl"),
-            Kernel::SelectiveScan => include_str!("../../../kernels/selective_scan.wgsl"),
-            Kernel::Tokens => include_str!("../../../kernels/tokens.wgsl"),
-            Kernel::Head => include_str!("../../../kernels/head.wgsl"),
-        }
-    }
-
-    /// Whether the kernel reads weights of type `wt`.
-    fn has_weight_type(self) -> bool {
-        matches!(self, Kernel::Gemm | Kernel::Conv2d | Kernel::SelectiveScan)
-    }
-
-    /// Storage bindings 1.. (binding 0 is always the uniform params).
-    fn storage(self) -> &'static [Access] {
-        match self {
-            Kernel::Gemm => &[Read, Read, Read, ReadWrite],
-            Kernel::Conv2d => &[Read, Read, Read, Read, ReadWrite],
-            Kernel::Maxpool | Kernel::ImageNorm => &[Read, ReadWrite],
-            Kernel::LayerNorm | Kernel::Conv1d | Kernel::Head => &[Read, Read, ReadWrite],
-            Kernel::SelectiveScan => &[Read, Read, Read, Read, Read, ReadWrite],
-            Kernel::Tokens => &[Read, Read, Read, Read, Read, ReadWrite],
-        }
-    }
-
-    /// Number of storage buffers bound (at most 8, the portable limit).
-    pub fn storage_bindings(self) -> usize {
-        self.storage().len()
-    }
-
-    /// The source with the dtype prelude for `dtype`.
-    pub fn specialised_source(self, dtype: DeviceDType) -> String {
-        let prelude = match (self.has_weight_type(), dtype) {
-            (false, _) => "",
-            (true, DeviceDType::F32) => "alias wt = f32;\n",
-            (true, DeviceDType::F16) => "enable f16;\nalias wt = f16;\n",
-        };
-        format!("{prelude}{}", self.source())
-    }
-}
 
 type PipelineKey = (Kernel, &'static str, DeviceDType, Vec<(&'static str, u64)>);
 
@@ -173,13 +68,13 @@ impl PipelineCache {
                 },
                 count: None,
             }];
-            for (i, access) in kernel.storage().iter().enumerate() {
+            for (i, access) in kernel.spec().storage.iter().enumerate() {
                 entries.push(wgpu::BindGroupLayoutEntry {
                     binding: i as u32 + 1,
                     visibility: wgpu::ShaderStages::COMPUTE,
                     ty: wgpu::BindingType::Buffer {
                         ty: wgpu::BufferBindingType::Storage {
-                            read_only: *access == Read,
+                            read_only: *access == Access::Read,
                         },
                         has_dynamic_offset: false,
                         min_binding_size: None,
@@ -211,7 +106,8 @@ impl PipelineCache {
         dtype: DeviceDType,
         constants: &[(&'static str, f64)],
     ) -> Result<Arc<wgpu::ComputePipeline>, EngineError> {
-        let dtype = if kernel.has_weight_type() {
+        check_declared(kernel, entry, constants)?;
+        let dtype = if kernel.spec().weight_type {
             dtype
         } else {
             DeviceDType::F32
@@ -226,7 +122,7 @@ impl PipelineCache {
             return Ok(p.clone());
         }
         if let std::collections::hash_map::Entry::Vacant(e) = self.modules.entry((kernel, dtype)) {
-            let source = kernel.specialised_source(dtype);
+            let source = kernel.specialised_source(dtype == DeviceDType::F16);
             let module = scoped(
                 device,
                 || format!("{}.wgsl ({dtype:?})", kernel.name()),
@@ -276,45 +172,28 @@ impl PipelineCache {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::{DeviceDType, Kernel};
-
-    /// Every kernel, in both weight dtypes, parses and validates with naga
-    /// (wgpu's shader compiler) without a device, so CI hosts with no
-    /// adapter still check the WGSL; and each stays within the portable
-    /// limit of 8 storage buffers per stage.
-    #[test]
-    fn every_kernel_validates_offline_within_portable_limits() {
-        for kernel in Kernel::ALL {
-            assert!(kernel.storage_bindings() <= 8, "{}", kernel.name());
-            for dtype in [DeviceDType::F32, DeviceDType::F16] {
-                let src = kernel.specialised_source(dtype);
-                let module = naga::front::wgsl::parse_str(&src).unwrap_or_else(|e| {
-                    panic!(
-                        "{}.wgsl ({dtype:?}): {}",
-                        kernel.name(),
-                        e.emit_to_string(&src)
-                    )
-                });
-                naga::valid::Validator::new(
-                    naga::valid::ValidationFlags::all(),
-                    naga::valid::Capabilities::all(),
-                )
-                .validate(&module)
-                .unwrap_or_else(|e| {
-                    panic!(
-                        "{}.wgsl ({dtype:?}): {}",
-                        kernel.name(),
-                        e.emit_to_string(&src)
-                    )
-                });
-                assert!(
-                    !module.entry_points.is_empty(),
-                    "{}.wgsl has no entry point",
-                    kernel.name()
-                );
-            }
-        }
+/// An entry point or override constant the kernel does not declare is an
+/// error here, naming it, rather than a driver message at pipeline creation.
+fn check_declared(
+    kernel: Kernel,
+    entry: &str,
+    constants: &[(&'static str, f64)],
+) -> Result<(), EngineError> {
+    let spec = kernel.spec();
+    if !spec.entry_points.contains(&entry) {
+        return Err(EngineError::Shader {
+            kernel: format!("{}.wgsl", spec.name),
+            message: format!("no entry point `{entry}` (it has {:?})", spec.entry_points),
+        });
     }
+    if let Some((name, _)) = constants.iter().find(|(n, _)| !spec.overrides.contains(n)) {
+        return Err(EngineError::Shader {
+            kernel: format!("{}.wgsl", spec.name),
+            message: format!(
+                "no override constant `{name}` (it has {:?})",
+                spec.overrides
+            ),
+        });
+    }
+    Ok(())
 }

@@ -7,26 +7,13 @@ use crate::error::EngineError;
 use crate::gpu::context::{GpuContext, GpuWeight};
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
 use crate::gpu::flip::IndexMap;
-use crate::gpu::pipeline::Kernel;
+use autograsp_kernels::selective_scan::Params;
 
 /// Time steps per chunk between the workgroup's reductions (fewer when
 /// the chunk's workgroup arrays would not fit).
 const TCH: u32 = 16;
 /// Workgroup memory the scan may use (the portable minimum).
 const SHARED_BYTES: u32 = 16 << 10;
-
-#[repr(C)]
-#[derive(Debug, Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    len: u32,
-    d_inner: u32,
-    n_state: u32,
-    dt_rank: u32,
-    ld_xz: u32,
-    ld_dbc: u32,
-    l_rev: u32,
-    rev: u32,
-}
 
 /// Sizes of one scan.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -94,7 +81,6 @@ pub fn selective_scan(
     Dispatch::new(
         ctx,
         LaunchSpec {
-            kernel: Kernel::SelectiveScan,
             entry: "main",
             dtype: b.dt_w.dtype,
             constants: &[

@@ -8,20 +8,9 @@ use autograsp_loaders::{ModelConfig, ModelWeights};
 use crate::error::EngineError;
 use crate::gpu::context::{DeviceDType, GpuContext};
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
-use crate::gpu::pipeline::Kernel;
+use autograsp_kernels::tokens::Params;
 
 const WG: u32 = 256;
-
-#[repr(C)]
-#[derive(Debug, Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    d: u32,
-    latent: u32,
-    proprio: u32,
-    history: u32,
-    l1: u32,
-    pad: [u32; 3],
-}
 
 /// The constant inputs of token assembly on the device.
 #[derive(Debug)]
@@ -95,12 +84,13 @@ pub fn tokens(
         proprio: cfg.proprio_width() as u32,
         history: cfg.history as u32,
         l1: cfg.l1() as u32,
-        pad: [0; 3],
+        _pad0: 0,
+        _pad1: 0,
+        _pad2: 0,
     };
     Dispatch::new(
         ctx,
         LaunchSpec {
-            kernel: Kernel::Tokens,
             entry: "main",
             dtype: DeviceDType::F32,
             constants: &[("WG", WG as f64)],

@@ -1,0 +1,76 @@
+//! `conv2d.wgsl`: 2-D convolution as an implicit GEMM with the BatchNorm, residual and ReLU epilogue fused, and its split-K reduction.
+
+use crate::{Access, Kernel, KernelSpec, kernel_params};
+
+kernel_params! {
+    /// The uniform block of `conv2d.wgsl` (`struct Params`).
+    pub struct Params for Kernel::Conv2d {
+        /// Input height.
+        pub h: u32,
+        /// Input width.
+        pub w: u32,
+        /// Input channels.
+        pub cin: u32,
+        /// Output height.
+        pub ho: u32,
+        /// Output width.
+        pub wo: u32,
+        /// Output channels.
+        pub cout: u32,
+        /// Kernel size (square).
+        pub kw: u32,
+        /// Stride.
+        pub stride: u32,
+        /// Zero padding.
+        pub pad: u32,
+        /// Output pixels ho*wo (the GEMM M).
+        pub m: u32,
+        /// The GEMM K: kw*kw*cin.
+        pub kdim: u32,
+        /// Split-K: the K range of one split.
+        pub k_chunk: u32,
+        /// Output tiles per split.
+        pub tiles: u32,
+        /// Split-K splits (1 without split-K).
+        pub splits: u32,
+        /// Padding to 16 bytes.
+        pub _pad0: u32,
+        /// Padding to 16 bytes.
+        pub _pad1: u32,
+        /// Padding to 16 bytes.
+        pub _pad2: u32,
+        /// Padding to 16 bytes.
+        pub _pad3: u32,
+    }
+}
+
+/// Entry points of `conv2d.wgsl`.
+pub const ENTRY_POINTS: &[&str] = &["conv_vec4", "conv_scalar", "splitk_reduce"];
+
+/// The declarations of `conv2d.wgsl`.
+pub static SPEC: KernelSpec = KernelSpec::new::<Params>(
+    "conv2d",
+    concat!(
+        include_str!("../conv2d.wgsl"),
+        include_str!("../common/tile.wgsl"),
+    ),
+    true,
+    ENTRY_POINTS,
+    &[
+        "WG_X",
+        "WG_Y",
+        "CHECK_BOUNDS",
+        "SPLIT",
+        "BM",
+        "BN",
+        "HAS_RES",
+        "RELU",
+    ],
+    &[
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+    ],
+);

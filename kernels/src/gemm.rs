@@ -1,0 +1,60 @@
+//! `gemm.wgsl`: tiled GEMM / linear with bias, the matrix-vector kernel and the split-K reduction.
+
+use crate::{Access, Kernel, KernelSpec, kernel_params};
+
+kernel_params! {
+    /// The uniform block of `gemm.wgsl` (`struct Params`).
+    pub struct Params for Kernel::Gemm {
+        /// Rows of A and C.
+        pub m: u32,
+        /// Columns of C (rows of W).
+        pub n: u32,
+        /// The reduction length.
+        pub k: u32,
+        /// Row stride of A.
+        pub lda: u32,
+        /// Row stride of C.
+        pub ldc: u32,
+        /// First element of A.
+        pub a_off: u32,
+        /// First element of C.
+        pub c_off: u32,
+        /// Split-K: the K range of one split (a multiple of the K tile).
+        pub k_chunk: u32,
+        /// Output tiles per split.
+        pub tiles: u32,
+        /// Split-K splits (1 without split-K).
+        pub splits: u32,
+        /// Padding to 16 bytes.
+        pub _pad0: u32,
+        /// Padding to 16 bytes.
+        pub _pad1: u32,
+    }
+}
+
+/// Entry points of `gemm.wgsl`.
+pub const ENTRY_POINTS: &[&str] = &["gemm_vec4", "gemm_scalar", "matvec", "splitk_reduce"];
+
+/// The declarations of `gemm.wgsl`.
+pub static SPEC: KernelSpec = KernelSpec::new::<Params>(
+    "gemm",
+    concat!(
+        include_str!("../gemm.wgsl"),
+        include_str!("../common/tile.wgsl"),
+    ),
+    true,
+    ENTRY_POINTS,
+    &[
+        "WG_X",
+        "WG_Y",
+        "CHECK_BOUNDS",
+        "SPLIT",
+        "BM",
+        "BN",
+        "HAS_BIAS",
+        "ACCUMULATE",
+        "MV_T",
+        "MV_WG",
+    ],
+    &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+);
