@@ -8,7 +8,10 @@ use std::time::Duration;
 use autograsp_engine::Policy;
 use thiserror::Error;
 
-use crate::control::{ControlConfig, ControlError, ControlLoop, RunSummary, StatusLine, StopFlag};
+use crate::control::{
+    ControlConfig, ControlError, ControlLoop, DEFAULT_ENSEMBLE_M, DEFAULT_HZ, RunSummary,
+    StatusLine, StopFlag,
+};
 use crate::scene::SyntheticScene;
 use crate::sim::{SimConfig, SimError, SimHand, SimSnapshot, VirtualObject};
 use crate::transport::{LinkError, SerialConfig, SerialLink};
@@ -46,8 +49,8 @@ impl Default for DemoOptions {
     fn default() -> Self {
         DemoOptions {
             duration: Duration::from_secs(10),
-            hz: 30.0,
-            ensemble_m: 0.01,
+            hz: DEFAULT_HZ,
+            ensemble_m: DEFAULT_ENSEMBLE_M,
             object_mm: 60.0,
             record_dir: None,
         }
@@ -74,6 +77,16 @@ pub fn run_demo(
     stop: &StopFlag,
     on_status: &mut dyn FnMut(&StatusLine),
 ) -> Result<DemoReport, DemoError> {
+    let model = policy.config();
+    let config = ControlConfig {
+        hz: options.hz,
+        ensemble_m: options.ensemble_m,
+        duration: Some(options.duration),
+        record_dir: options.record_dir.clone(),
+        ..ControlConfig::default()
+    };
+    // Settings first: a bad one fails before anything starts.
+    config.validate()?;
     let object = (options.object_mm > 0.0).then_some(VirtualObject {
         size_mm: options.object_mm,
     });
@@ -83,16 +96,8 @@ pub fn run_demo(
     })?;
     let pty = sim.path();
     let mut link = SerialLink::open(SerialConfig::new(pty.to_string_lossy()))?;
-    let model = policy.config();
-    let mut scene = SyntheticScene::new(model.image_width, model.image_height, options.hz);
-    let config = ControlConfig {
-        hz: options.hz,
-        ensemble_m: options.ensemble_m,
-        duration: Some(options.duration),
-        record_dir: options.record_dir.clone(),
-        ..ControlConfig::default()
-    };
-    let summary = ControlLoop::new(config, policy, &mut link, &mut scene)
+    let scene = SyntheticScene::new(model.image_width, model.image_height, options.hz);
+    let summary = ControlLoop::new(config, policy, &mut link, Box::new(scene))
         .with_stop_flag(stop.clone())
         .on_status(|line| on_status(line))
         .run()?;

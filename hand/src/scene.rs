@@ -13,7 +13,7 @@ use thiserror::Error;
 #[derive(Debug, Error)]
 pub enum SceneError {
     /// The frame directory could not be listed.
-    #[error("cannot list frame directory {path}: {source}")]
+    #[error("cannot list frame directory {path}")]
     ListDir {
         /// Directory.
         path: PathBuf,

@@ -50,10 +50,10 @@ use crate::protocol::{
 #[derive(Debug, Error)]
 pub enum SimError {
     /// The pseudo-terminal could not be created.
-    #[error("cannot open a pseudo-terminal: {0}")]
+    #[error("cannot open a pseudo-terminal")]
     Pty(#[source] serialport::Error),
     /// The stable symlink could not be created.
-    #[error("cannot create symlink {path}: {source}")]
+    #[error("cannot create symlink {path}")]
     Symlink {
         /// Link path.
         path: PathBuf,
@@ -65,11 +65,29 @@ pub enum SimError {
     #[error("the pseudo-terminal has no slave path")]
     NoPath,
     /// The simulator thread could not be started.
-    #[error("cannot start the simulator thread: {0}")]
+    #[error("cannot start the simulator thread")]
     Thread(#[source] std::io::Error),
     /// The simulator thread panicked.
     #[error("the simulator thread panicked")]
     Panicked,
+    /// A setting is out of its range.
+    #[error("invalid simulator setting {name} = {value}: expected {expected}")]
+    Setting {
+        /// The setting.
+        name: &'static str,
+        /// Its value.
+        value: String,
+        /// What is accepted.
+        expected: &'static str,
+    },
+    /// The symlink path is taken by something this simulator did not create.
+    #[error("refusing to replace {path}: {reason}")]
+    LinkTaken {
+        /// The link path.
+        path: PathBuf,
+        /// What is there.
+        reason: &'static str,
+    },
 }
 
 /// An object between the fingers, as a diameter.
@@ -105,6 +123,29 @@ pub struct Faults {
     /// Joints that do not move (their status bit is set while commanded
     /// away from where they are stuck).
     pub stalled: [bool; NUM_JOINTS],
+    /// Answer every frame with this reply variant, whatever its header
+    /// asks (e.g. V3: a hand that sends no touch data).
+    pub force_variant: Option<ReplyVariant>,
+}
+
+impl Faults {
+    /// Checks that every probability is in [0, 1].
+    pub fn validate(&self) -> Result<(), SimError> {
+        for (name, p) in [
+            ("drop_reply_prob", self.drop_reply_prob),
+            ("corrupt_reply_prob", self.corrupt_reply_prob),
+            ("garbage_prob", self.garbage_prob),
+        ] {
+            if !(0.0..=1.0).contains(&p) {
+                return Err(SimError::Setting {
+                    name,
+                    value: p.to_string(),
+                    expected: "a probability in [0, 1]",
+                });
+            }
+        }
+        Ok(())
+    }
 }
 
 /// Settings of the simulated hand.
@@ -152,6 +193,60 @@ impl Default for SimConfig {
             seed: 0x5EED,
             link_path: None,
         }
+    }
+}
+
+impl SimConfig {
+    /// Checks the settings: probabilities in [0, 1], finite positive
+    /// dynamics, a finite object size ≥ 0 and initial positions in range.
+    pub fn validate(&self) -> Result<(), SimError> {
+        self.faults.validate()?;
+        let bad = |name, value: String, expected| {
+            Err(SimError::Setting {
+                name,
+                value,
+                expected,
+            })
+        };
+        if let Some(o) = self.object
+            && !(o.size_mm.is_finite() && (0.0..=1000.0).contains(&o.size_mm))
+        {
+            return bad("object size_mm", o.size_mm.to_string(), "0 to 1000 mm");
+        }
+        if !(self.max_speed_deg_s.is_finite() && self.max_speed_deg_s > 0.0) {
+            return bad(
+                "max_speed_deg_s",
+                self.max_speed_deg_s.to_string(),
+                "a finite speed > 0",
+            );
+        }
+        if !(self.touch_gain_per_deg.is_finite() && self.touch_gain_per_deg >= 0.0) {
+            return bad(
+                "touch_gain_per_deg",
+                self.touch_gain_per_deg.to_string(),
+                "a finite gain ≥ 0",
+            );
+        }
+        if !self.stall_margin_deg.is_finite() {
+            return bad(
+                "stall_margin_deg",
+                self.stall_margin_deg.to_string(),
+                "a finite angle",
+            );
+        }
+        let in_range = self
+            .initial_positions_deg
+            .iter()
+            .zip(JOINT_RANGES_DEG)
+            .all(|(p, (lo, hi))| p.is_finite() && *p >= lo && *p <= hi);
+        if !in_range {
+            return bad(
+                "initial_positions_deg",
+                format!("{:?}", self.initial_positions_deg),
+                "finite angles within the joint ranges",
+            );
+        }
+        Ok(())
     }
 }
 
@@ -494,6 +589,46 @@ impl std::fmt::Debug for SimHand {
     }
 }
 
+/// Whether `link` is still the symlink this simulator made to `target`.
+fn is_our_link(link: &Path, target: &Path) -> bool {
+    std::fs::symlink_metadata(link).is_ok_and(|m| m.file_type().is_symlink())
+        && std::fs::read_link(link).is_ok_and(|t| t == target)
+}
+
+/// Removes `link` only if it is the symlink this simulator made to `target`.
+fn remove_our_link(link: &Path, target: Option<&Path>) {
+    if let Some(t) = target
+        && is_our_link(link, t)
+    {
+        let _ = std::fs::remove_file(link);
+    }
+}
+
+/// Creates the symlink `link` → `path`; refuses to replace anything
+/// (`symlink` fails if the name exists, so this never races).
+fn make_link(link: &Path, path: &Path) -> Result<(), SimError> {
+    std::os::unix::fs::symlink(path, link).map_err(|source| {
+        if source.kind() == ErrorKind::AlreadyExists {
+            let what = match std::fs::symlink_metadata(link) {
+                Ok(m) if m.file_type().is_symlink() => {
+                    "a symbolic link this simulator did not create is there"
+                }
+                Ok(m) if m.is_dir() => "a directory is there",
+                _ => "a file is there",
+            };
+            SimError::LinkTaken {
+                path: link.to_path_buf(),
+                reason: what,
+            }
+        } else {
+            SimError::Symlink {
+                path: link.to_path_buf(),
+                source,
+            }
+        }
+    })
+}
+
 fn open_pty(link_path: Option<&Path>) -> Result<(TTYPort, PathBuf), SimError> {
     let (mut master, slave) = TTYPort::pair().map_err(SimError::Pty)?;
     let path = PathBuf::from(slave.name().ok_or(SimError::NoPath)?);
@@ -504,18 +639,17 @@ fn open_pty(link_path: Option<&Path>) -> Result<(TTYPort, PathBuf), SimError> {
         .set_timeout(Duration::from_millis(1))
         .map_err(SimError::Pty)?;
     if let Some(link) = link_path {
-        let _ = std::fs::remove_file(link);
-        std::os::unix::fs::symlink(&path, link).map_err(|source| SimError::Symlink {
-            path: link.to_path_buf(),
-            source,
-        })?;
+        make_link(link, &path)?;
     }
     Ok((master, path))
 }
 
 impl SimHand {
     /// Opens a pty and starts the simulated hand on its own thread.
+    /// The settings are checked first ([`SimConfig::validate`]); a
+    /// [`SimConfig::link_path`] that is already taken is refused.
     pub fn spawn(config: SimConfig) -> Result<SimHand, SimError> {
+        config.validate()?;
         let (master, path) = open_pty(config.link_path.as_deref())?;
         let mut snapshot = SimSnapshot::new(&config);
         snapshot.ptys_opened = 1;
@@ -610,7 +744,8 @@ impl Drop for SimHand {
             warn!(error = %e, "simulated hand did not stop cleanly");
         }
         if let Some(link) = &self.link_path {
-            let _ = std::fs::remove_file(link);
+            let target = self.shared.lock().path.clone();
+            remove_our_link(link, Some(&target));
         }
     }
 }
@@ -640,7 +775,8 @@ fn run(cfg: SimConfig, master: TTYPort, shared: Arc<Shared>) {
             // The pty number will be reused by the next pty anyone opens:
             // leave no link pointing at it.
             if let Some(link) = &cfg.link_path {
-                let _ = std::fs::remove_file(link);
+                let target = shared.lock().path.clone();
+                remove_our_link(link, Some(&target));
             }
             bad_base += decoder.stats().bad_checksum;
             decoder = FrameDecoder::for_commands();
@@ -706,8 +842,12 @@ fn run(cfg: SimConfig, master: TTYPort, shared: Arc<Shared>) {
                 model.snap.wrong_address += 1;
                 continue;
             }
-            let Some((header, variant)) = model.apply(cmd.command, now) else {
+            let Some((header, asked)) = model.apply(cmd.command, now) else {
                 continue;
+            };
+            let (header, variant) = match faults.force_variant {
+                Some(v) => ((header & 0xF0) | v.nibble(), v),
+                None => (header, asked),
             };
             let reply = model.reply(header, variant);
             if rng.random::<f64>() < faults.drop_reply_prob {

@@ -10,13 +10,17 @@
 use std::collections::VecDeque;
 use std::fmt;
 use std::io::{ErrorKind, Read, Write};
+use std::sync::{Arc, Mutex, TryLockError};
 use std::time::{Duration, Instant};
 
 use serialport::{DataBits, FlowControl, Parity, SerialPort, StopBits};
 use thiserror::Error;
 use tracing::{debug, warn};
 
-use crate::protocol::{Command, DEFAULT_ADDRESS, DecoderStats, FrameDecoder, Reply};
+use crate::control::guard::EmergencyOpen;
+use crate::protocol::{
+    Command, DEFAULT_ADDRESS, DecoderStats, FrameDecoder, OPEN_POSITION_DEG, Reply, ReplyVariant,
+};
 
 /// Default baud rate of the hand's UART.
 pub const DEFAULT_BAUD: u32 = 460_800;
@@ -34,7 +38,7 @@ pub fn parse_address(s: &str) -> Result<u8, String> {
 #[derive(Debug, Error)]
 pub enum LinkError {
     /// The port could not be opened.
-    #[error("cannot open serial port {path}: {source}")]
+    #[error("cannot open serial port {path}")]
     Open {
         /// Port path.
         path: String,
@@ -43,7 +47,7 @@ pub enum LinkError {
         source: serialport::Error,
     },
     /// A read or write failed; the port has been closed.
-    #[error("serial I/O on {path} failed: {source}")]
+    #[error("serial I/O on {path} failed")]
     Io {
         /// Port path.
         path: String,
@@ -121,6 +125,45 @@ pub trait HandLink: Send {
 
     /// Human-readable name of the endpoint (the port path).
     fn name(&self) -> String;
+
+    /// An independent way to command the hand open from any thread (for
+    /// the [`crate::control::guard::OpenGuard`] and panic hooks); `None`
+    /// when the link has none.
+    fn emergency_open(&self) -> Option<Arc<dyn EmergencyOpen>> {
+        None
+    }
+}
+
+/// The emergency line of a [`SerialLink`]: a duplicate of the open port's
+/// descriptor (renewed on every reconnect) and the encoded open command.
+struct SerialEmergency {
+    frame: Vec<u8>,
+    port: Mutex<Option<Box<dyn SerialPort>>>,
+}
+
+impl EmergencyOpen for SerialEmergency {
+    fn open_now(&self) -> bool {
+        // Never wait long: the caller may be a panic hook on a thread that
+        // was replacing the port.
+        let t0 = Instant::now();
+        let mut guard = loop {
+            match self.port.try_lock() {
+                Ok(g) => break g,
+                Err(TryLockError::Poisoned(p)) => break p.into_inner(),
+                Err(TryLockError::WouldBlock) if t0.elapsed() < Duration::from_millis(20) => {
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                Err(TryLockError::WouldBlock) => return false,
+            }
+        };
+        match guard.as_mut() {
+            Some(port) => port
+                .write_all(&self.frame)
+                .and_then(|()| port.flush())
+                .is_ok(),
+            None => false,
+        }
+    }
 }
 
 /// Settings of a [`SerialLink`].
@@ -165,6 +208,7 @@ pub struct SerialLink {
     last_heard: Instant,
     stats: LinkStats,
     wire: Vec<u8>,
+    emergency: Arc<SerialEmergency>,
 }
 
 impl fmt::Debug for SerialLink {
@@ -192,7 +236,6 @@ impl SerialLink {
     /// Opens the port described by `config`.
     pub fn open(config: SerialConfig) -> Result<Self, LinkError> {
         let mut link = SerialLink {
-            config,
             port: None,
             decoder: FrameDecoder::new(),
             decoder_base: DecoderStats::default(),
@@ -201,6 +244,12 @@ impl SerialLink {
             last_heard: Instant::now(),
             stats: LinkStats::default(),
             wire: Vec::with_capacity(64),
+            emergency: Arc::new(SerialEmergency {
+                frame: Command::position_deg(&OPEN_POSITION_DEG, ReplyVariant::V1)
+                    .encode(config.address),
+                port: Mutex::new(None),
+            }),
+            config,
         };
         link.open_port()?;
         Ok(link)
@@ -225,6 +274,12 @@ impl SerialLink {
                 // Whatever was queued before belongs to a previous session.
                 let _ = port.clear(serialport::ClearBuffer::All);
                 debug!(path = %self.config.path, baud = self.config.baud, "serial port open");
+                let dup = port.try_clone().ok();
+                *self
+                    .emergency
+                    .port
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner()) = dup;
                 self.port = Some(port);
                 self.last_heard = Instant::now();
                 self.stats.opens += 1;
@@ -241,6 +296,13 @@ impl SerialLink {
     }
 
     fn close(&mut self) {
+        // The duplicate goes too: the port is opened exclusively, and a
+        // reopen would fail while any descriptor of it is still open.
+        *self
+            .emergency
+            .port
+            .lock()
+            .unwrap_or_else(|p| p.into_inner()) = None;
         self.port = None;
         self.decoder_base = add_stats(self.decoder_base, self.decoder.stats());
         self.decoder = FrameDecoder::new();
@@ -354,6 +416,10 @@ impl HandLink for SerialLink {
 
     fn name(&self) -> String {
         self.config.path.clone()
+    }
+
+    fn emergency_open(&self) -> Option<Arc<dyn EmergencyOpen>> {
+        Some(Arc::clone(&self.emergency) as Arc<dyn EmergencyOpen>)
     }
 }
 

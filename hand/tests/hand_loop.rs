@@ -4,15 +4,16 @@
 
 use std::path::Path;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use autograsp_engine::{Actions, EngineError, Policy, PolicyInput, Trace};
 use autograsp_hand::control::{
-    ControlConfig, ControlError, ControlLoop, RunSummary, StatusLine, StopFlag, StopReason,
+    ControlConfig, ControlError, ControlLoop, FsStorage, RecordStorage, RunSummary, StatusLine,
+    StopFlag, StopReason,
 };
-use autograsp_hand::protocol::{JOINT_RANGES_DEG, NUM_JOINTS};
-use autograsp_hand::scene::SyntheticScene;
+use autograsp_hand::protocol::{JOINT_RANGES_DEG, NUM_JOINTS, ReplyVariant};
+use autograsp_hand::scene::{DirectoryFrames, FrameSource, SceneError, SyntheticScene};
 use autograsp_hand::sim::{Faults, SimConfig, SimHand, SimSnapshot, VirtualObject};
 use autograsp_hand::transport::{SerialConfig, SerialLink};
 use autograsp_loaders::ModelConfig;
@@ -35,6 +36,10 @@ struct TestPolicy {
     close_deg: f32,
     calls: Arc<AtomicU64>,
     fail_after: Option<u64>,
+    /// Every odd call fails with an engine error.
+    fail_odd: bool,
+    /// Every odd call returns a chunk with a NaN in it.
+    nan_odd: bool,
 }
 
 impl TestPolicy {
@@ -45,6 +50,8 @@ impl TestPolicy {
             close_deg,
             calls: Arc::new(AtomicU64::new(0)),
             fail_after: None,
+            fail_odd: false,
+            nan_odd: false,
         }
     }
 }
@@ -59,7 +66,7 @@ impl Policy for TestPolicy {
     fn infer(&mut self, input: &PolicyInput<'_>) -> Result<Actions, EngineError> {
         input.validate(&self.cfg)?;
         let n = self.calls.fetch_add(1, Ordering::SeqCst);
-        if self.fail_after.is_some_and(|f| n >= f) {
+        if self.fail_after.is_some_and(|f| n >= f) || (self.fail_odd && n % 2 == 1) {
             return Err(EngineError::Gpu("injected failure".into()));
         }
         std::thread::sleep(self.sleep);
@@ -74,6 +81,9 @@ impl Policy for TestPolicy {
                 let v = from + (self.close_deg - from) * (i + 1) as f32 / k as f32;
                 values.push(v * sign);
             }
+        }
+        if self.nan_odd && n % 2 == 1 {
+            values[3] = f32::NAN;
         }
         Ok(Actions {
             chunk: k,
@@ -98,15 +108,25 @@ fn run_loop(
     config: ControlConfig,
     during: impl FnOnce(&SimHand, &StopFlag) + Send,
 ) -> Run {
+    let m = policy.cfg.clone();
+    let scene = SyntheticScene::new(m.image_width, m.image_height, config.hz);
+    run_loop_with(sim, policy, config, Box::new(scene), during)
+}
+
+fn run_loop_with(
+    sim: SimHand,
+    policy: TestPolicy,
+    config: ControlConfig,
+    frames: Box<dyn FrameSource>,
+    during: impl FnOnce(&SimHand, &StopFlag) + Send,
+) -> Run {
     let path = sim.path().to_string_lossy().into_owned();
     let mut link = SerialLink::open(SerialConfig::new(path)).expect("open pty");
-    let m = policy.cfg.clone();
-    let mut scene = SyntheticScene::new(m.image_width, m.image_height, config.hz);
     let stop = StopFlag::new();
     let mut statuses = Vec::new();
     let result = std::thread::scope(|s| {
         s.spawn(|| during(&sim, &stop));
-        ControlLoop::new(config, Box::new(policy), &mut link, &mut scene)
+        ControlLoop::new(config, Box::new(policy), &mut link, frames)
             .with_stop_flag(stop.clone())
             .on_status(|l| statuses.push(l.clone()))
             .run()
@@ -457,10 +477,18 @@ fn fatal_policy_error_opens_the_hand() {
     let run = run_loop(sim, policy, config(10_000), |_, _| {});
     match run.result {
         Err(ControlError::Aborted { error, summary }) => {
-            assert!(matches!(*error, ControlError::Inference(_)), "{error}");
+            // Failures are failed steps until too many come in a row.
+            match &*error {
+                ControlError::InferenceFailures { count, last } => {
+                    assert_eq!(*count, 30);
+                    assert!(matches!(**last, ControlError::Inference(_)), "{last}");
+                }
+                other => panic!("expected InferenceFailures, got {other}"),
+            }
+            assert_eq!(summary.inference_failures, 30);
             assert_eq!(summary.stop_reason, StopReason::Fatal);
             assert!(summary.opened_at_end);
-            assert!(summary.steps >= 9);
+            assert!(summary.steps >= 39);
         }
         other => panic!("expected an abort, got {other:?}"),
     }
@@ -494,14 +522,361 @@ fn mismatched_frames_are_rejected() {
     let sim = SimHand::spawn(SimConfig::default()).unwrap();
     let path = sim.path().to_string_lossy().into_owned();
     let mut link = SerialLink::open(SerialConfig::new(path)).unwrap();
-    let mut scene = SyntheticScene::new(32, 32, 30.0);
+    let scene = SyntheticScene::new(32, 32, 30.0);
     let err = ControlLoop::new(
         config(100),
         Box::new(TestPolicy::new(0.0)),
         &mut link,
-        &mut scene,
+        Box::new(scene),
     )
     .run()
     .unwrap_err();
     assert!(matches!(err, ControlError::ModelMismatch(_)), "{err}");
+}
+
+#[test]
+fn inference_errors_are_failed_steps_and_control_goes_on() {
+    let mut policy = TestPolicy::new(60.0);
+    policy.fail_odd = true;
+    let sim = SimHand::spawn(SimConfig::default()).unwrap();
+    let run = run_loop(sim, policy, config(1500), |_, _| {});
+    let s = run.result.expect("failed inferences do not end the run");
+    assert_eq!(s.stop_reason, StopReason::Duration);
+    assert!(s.inference_failures > 0, "{s}");
+    assert!(s.inferences > 0, "{s}");
+    assert_eq!(s.commands_sent, s.steps, "every step still commanded");
+    assert_valid_and_opened(&run.sim);
+}
+
+#[test]
+fn non_finite_actions_are_failed_steps() {
+    let mut policy = TestPolicy::new(60.0);
+    policy.nan_odd = true;
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("rec");
+    let sim = SimHand::spawn(SimConfig::default()).unwrap();
+    let cfg = ControlConfig {
+        record_dir: Some(rec.clone()),
+        ..config(1500)
+    };
+    let run = run_loop(sim, policy, cfg, |_, _| {});
+    let s = run.result.expect("run");
+    assert!(s.inference_failures > 0, "{s}");
+    assert!(s.inferences > 0, "{s}");
+    // No recorded chunk holds a NaN (serde writes it as null) and every
+    // command is a finite number.
+    for l in read_lines(&rec) {
+        if let Some(values) = l["chunk"]["values"].as_array() {
+            for row in values {
+                assert!(row.as_array().unwrap().iter().all(|v| v.is_f64()), "{l}");
+            }
+        }
+        if let Some(c) = l["command"].as_array() {
+            assert!(c.iter().all(|v| v.as_f64().is_some_and(f64::is_finite)));
+        }
+    }
+    assert_valid_and_opened(&run.sim);
+}
+
+#[test]
+fn a_hand_without_touch_data_is_refused_at_calibration() {
+    let sim = SimHand::spawn(SimConfig {
+        faults: Faults {
+            force_variant: Some(ReplyVariant::V3),
+            ..Faults::default()
+        },
+        ..SimConfig::default()
+    })
+    .unwrap();
+    let run = run_loop(sim, TestPolicy::new(60.0), config(1000), |_, _| {});
+    match run.result {
+        Err(ControlError::NoTouchData { variant, .. }) => assert_eq!(variant, ReplyVariant::V3),
+        other => panic!("expected NoTouchData, got {other:?}"),
+    }
+    assert_valid_and_opened(&run.sim);
+}
+
+#[test]
+fn replies_without_touch_once_running_are_counted_not_zeros() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("rec");
+    let sim = SimHand::spawn(SimConfig {
+        object: Some(VirtualObject { size_mm: 60.0 }),
+        ..SimConfig::default()
+    })
+    .unwrap();
+    let cfg = ControlConfig {
+        record_dir: Some(rec.clone()),
+        ..config(2500)
+    };
+    let run = run_loop(sim, TestPolicy::new(80.0), cfg, |sim, _| {
+        // Wait until the fingers press on the object (forces > 0), then
+        // make the hand answer V3 for a while.
+        let t0 = Instant::now();
+        while sim.snapshot().touch.iter().all(|t| *t == 0) && t0.elapsed() < Duration::from_secs(2)
+        {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        sim.set_faults(Faults {
+            force_variant: Some(ReplyVariant::V3),
+            ..Faults::default()
+        });
+        std::thread::sleep(Duration::from_millis(400));
+        sim.set_faults(Faults::default());
+    });
+    let s = run.result.expect("run");
+    assert!(s.replies_without_touch > 0, "{s}");
+    assert!(s.stale_proprio_steps >= s.replies_without_touch, "{s}");
+    // While the hand pressed on the object no step saw forces drop to 0
+    // because of a reply without touch data.
+    let lines = read_lines(&rec);
+    let pressed: Vec<_> = lines
+        .iter()
+        .skip_while(|l| l["proprio"][6].as_f64().unwrap() <= 100.0)
+        .collect();
+    assert!(!pressed.is_empty());
+    assert!(
+        pressed
+            .iter()
+            .all(|l| l["proprio"][6].as_f64().unwrap() > 0.0),
+        "a force read as 0"
+    );
+    assert_valid_and_opened(&run.sim);
+}
+
+/// A frame source that blocks at frame 10 until the test releases it.
+struct StallingFrames {
+    scene: SyntheticScene,
+    stalled: std::sync::mpsc::Sender<()>,
+    release: std::sync::mpsc::Receiver<()>,
+}
+
+impl FrameSource for StallingFrames {
+    fn size(&self) -> (usize, usize) {
+        self.scene.size()
+    }
+    fn next_frame(
+        &mut self,
+        step: u64,
+        t: Duration,
+    ) -> Result<Option<autograsp_loaders::RgbFrame>, SceneError> {
+        if step == 10 {
+            let _ = self.stalled.send(());
+            let _ = self.release.recv();
+        }
+        self.scene.next_frame(step, t)
+    }
+}
+
+#[test]
+fn a_stalled_frame_source_does_not_stop_the_commands() {
+    let (stalled_tx, stalled_rx) = std::sync::mpsc::channel();
+    let (release_tx, release_rx) = std::sync::mpsc::channel();
+    let m = model();
+    let frames = StallingFrames {
+        scene: SyntheticScene::new(m.image_width, m.image_height, 30.0),
+        stalled: stalled_tx,
+        release: release_rx,
+    };
+    let counts = std::sync::Mutex::new(None);
+    let counts_ref = &counts;
+    let sim = SimHand::spawn(SimConfig::default()).unwrap();
+    let run = run_loop_with(
+        sim,
+        TestPolicy::new(60.0),
+        config(10_000),
+        Box::new(frames),
+        move |sim, stop| {
+            stalled_rx.recv().expect("the source stalls");
+            let before = sim.snapshot().control_frames;
+            std::thread::sleep(Duration::from_millis(1500));
+            let during = sim.snapshot().control_frames - before;
+            *counts_ref.lock().unwrap() = Some(during);
+            release_tx.send(()).unwrap();
+            std::thread::sleep(Duration::from_millis(300));
+            stop.stop();
+        },
+    );
+    let s = run.result.expect("run");
+    let during = counts.lock().unwrap().expect("measured");
+    assert!(during > 0, "no command while the frame source was blocked");
+    assert!(s.frames_reused > 0, "{s}");
+    assert_eq!(s.commands_sent, s.steps);
+    assert_valid_and_opened(&run.sim);
+}
+
+#[test]
+fn a_corrupt_frame_is_skipped_and_counted() {
+    let dir = tempfile::tempdir().unwrap();
+    for i in 0..12 {
+        let path = dir.path().join(format!("{i:03}.png"));
+        if i == 5 {
+            std::fs::write(&path, b"\x89PNG\r\n\x1a\nthis is not a PNG").unwrap();
+        } else {
+            image::RgbImage::from_pixel(80, 64, image::Rgb([i as u8 * 10, 50, 50]))
+                .save(&path)
+                .unwrap();
+        }
+    }
+    let frames = DirectoryFrames::open(dir.path(), 80, 64).unwrap();
+    let sim = SimHand::spawn(SimConfig::default()).unwrap();
+    let run = run_loop_with(
+        sim,
+        TestPolicy::new(60.0),
+        config(10_000),
+        Box::new(frames),
+        |_, _| {},
+    );
+    let s = run.result.expect("a corrupt frame does not abort the run");
+    assert_eq!(s.stop_reason, StopReason::FramesExhausted);
+    assert_eq!(s.frames_failed, 1, "{s}");
+    assert!(s.opened_at_end);
+    assert_valid_and_opened(&run.sim);
+}
+
+/// Files whose writes fail with "no space left" once `left` bytes are used.
+struct FullDisk {
+    left: Arc<AtomicI64>,
+}
+
+struct FullDiskFile {
+    inner: Box<dyn std::io::Write + Send>,
+    left: Arc<AtomicI64>,
+}
+
+impl std::io::Write for FullDiskFile {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = buf.len() as i64;
+        if self.left.fetch_sub(n, Ordering::SeqCst) < n {
+            return Err(std::io::Error::from(std::io::ErrorKind::StorageFull));
+        }
+        self.inner.write(buf)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.inner.flush()
+    }
+}
+
+impl RecordStorage for FullDisk {
+    fn create_new(&self, path: &Path) -> std::io::Result<Box<dyn std::io::Write + Send>> {
+        let inner = FsStorage.create_new(path)?;
+        Ok(Box::new(FullDiskFile {
+            inner,
+            left: Arc::clone(&self.left),
+        }))
+    }
+}
+
+#[test]
+fn a_full_disk_stops_the_recording_and_control_goes_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("rec");
+    let sim = SimHand::spawn(SimConfig::default()).unwrap();
+    let path = sim.path().to_string_lossy().into_owned();
+    let mut link = SerialLink::open(SerialConfig::new(path)).unwrap();
+    let m = model();
+    let scene = SyntheticScene::new(m.image_width, m.image_height, 30.0);
+    let cfg = ControlConfig {
+        record_dir: Some(rec.clone()),
+        ..config(2000)
+    };
+    let s = ControlLoop::new(
+        cfg,
+        Box::new(TestPolicy::new(60.0)),
+        &mut link,
+        Box::new(scene),
+    )
+    .with_record_storage(Box::new(FullDisk {
+        left: Arc::new(AtomicI64::new(40_000)),
+    }))
+    .run()
+    .expect("a full disk does not abort the run");
+    std::thread::sleep(Duration::from_millis(50));
+    let snap = sim.shutdown().unwrap();
+    assert_eq!(s.stop_reason, StopReason::Duration);
+    assert_eq!(s.record_errors, 1, "{s}");
+    assert!(s.recorded_steps > 0 && s.recorded_steps < s.steps, "{s}");
+    assert_eq!(s.commands_sent, s.steps, "control went on");
+    assert!(s.opened_at_end);
+    // What was written is consistent: every line names a complete frame.
+    for l in read_lines(&rec) {
+        let frame = rec.join(l["frame"].as_str().unwrap());
+        image::open(&frame).expect("complete PNG");
+    }
+    assert_valid_and_opened(&snap);
+}
+
+#[test]
+fn settings_out_of_range_are_errors() {
+    for hz in [
+        1.0,
+        3.0,
+        4.99,
+        1e-300,
+        0.0,
+        -5.0,
+        f64::NAN,
+        f64::INFINITY,
+        201.0,
+    ] {
+        let c = ControlConfig {
+            hz,
+            ..ControlConfig::default()
+        };
+        match c.validate() {
+            Err(ControlError::Setting { name, .. }) => assert_eq!(name, "hz"),
+            other => panic!("hz {hz}: {other:?}"),
+        }
+    }
+    for m in [-0.01, f32::NAN, f32::INFINITY] {
+        let c = ControlConfig {
+            ensemble_m: m,
+            ..ControlConfig::default()
+        };
+        assert!(
+            matches!(
+                c.validate(),
+                Err(ControlError::Setting {
+                    name: "ensemble_m",
+                    ..
+                })
+            ),
+            "m {m}"
+        );
+    }
+    for d in [1e20, f64::NAN, -1.0, 0.0, f64::INFINITY] {
+        assert!(
+            autograsp_hand::control::run_duration("--duration", d).is_err(),
+            "{d}"
+        );
+    }
+    assert!(autograsp_hand::control::run_duration("--duration", 2.5).is_ok());
+    let v3 = ControlConfig {
+        reply_variant: ReplyVariant::V3,
+        ..ControlConfig::default()
+    };
+    assert!(v3.validate().is_err());
+    for hz in [5.0, 30.0, 200.0] {
+        let c = ControlConfig {
+            hz,
+            ..ControlConfig::default()
+        };
+        c.validate().unwrap();
+    }
+}
+
+#[test]
+fn a_rate_below_the_keep_alive_does_not_succeed() {
+    let sim = SimHand::spawn(SimConfig::default()).unwrap();
+    let cfg = ControlConfig {
+        hz: 3.0,
+        ..config(1000)
+    };
+    let run = run_loop(sim, TestPolicy::new(60.0), cfg, |_, _| {});
+    assert!(
+        matches!(run.result, Err(ControlError::Setting { name: "hz", .. })),
+        "{:?}",
+        run.result
+    );
+    assert_eq!(run.sim.control_frames, 0, "nothing was commanded");
 }

@@ -2,11 +2,10 @@
 //! clone with no file: the closed loop on a simulated hand.
 
 use std::path::PathBuf;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
-use anyhow::Context;
 use autograsp_engine::load_policy;
-use autograsp_hand::control::StopFlag;
+use autograsp_hand::control::{ControlConfig, DEFAULT_HZ, StopFlag, run_duration};
 use autograsp_hand::demo::{DemoOptions, run_demo};
 use autograsp_loaders::ModelConfig;
 use clap::Args;
@@ -27,16 +26,18 @@ pub struct DemoArgs {
     /// Where to run the decoder.
     #[arg(long, value_enum, default_value = "auto")]
     device: DeviceArg,
-    /// How long the loop runs, seconds.
+    /// How long the loop runs, seconds (at most 30 days).
     #[arg(long, value_name = "S", default_value_t = 10.0)]
     duration: f64,
-    /// Command rate in Hz.
-    #[arg(long, default_value_t = 30.0)]
+    /// Command rate in Hz, 5 to 200 (the hand's 300 ms keep-alive needs at
+    /// least 5 Hz).
+    #[arg(long, default_value_t = DEFAULT_HZ)]
     hz: f64,
-    /// Size of the simulated object between the fingers, mm (0: none).
+    /// Size of the simulated object between the fingers, 0 to 1000 mm (0: none).
     #[arg(long, value_name = "MM", default_value_t = 60.0)]
     object: f32,
-    /// Record every step into this new directory (layout in the README).
+    /// Record every step into this directory, which must not exist or be
+    /// empty (layout in the README).
     #[arg(long, value_name = "DIR")]
     record: Option<PathBuf>,
 }
@@ -57,16 +58,24 @@ pub fn resting_proprio(cfg: &ModelConfig) -> Vec<f32> {
 
 /// Run `demo`.
 pub fn run(a: DemoArgs) -> anyhow::Result<()> {
-    anyhow::ensure!(
-        a.duration.is_finite() && a.duration > 0.0,
-        "--duration must be positive, got {}",
-        a.duration
-    );
-    anyhow::ensure!(
-        a.hz.is_finite() && a.hz > 0.0,
-        "--hz must be positive, got {}",
-        a.hz
-    );
+    // Every setting is checked before the model is built.
+    let duration = run_duration("--duration", a.duration)?;
+    let defaults = DemoOptions::default();
+    ControlConfig {
+        hz: a.hz,
+        ensemble_m: defaults.ensemble_m,
+        duration: Some(duration),
+        record_dir: a.record.clone(),
+        ..ControlConfig::default()
+    }
+    .validate()?;
+    autograsp_hand::sim::SimConfig {
+        object: Some(autograsp_hand::sim::VirtualObject { size_mm: a.object }),
+        ..Default::default()
+    }
+    .validate()?;
+    let stop = StopFlag::new();
+    crate::exit::install_stop_signals(stop.clone())?;
     let t = Instant::now();
     let weights = model_weights(a.checkpoint.as_ref(), ConfigArg::Paper, 0)?;
     let policy = load_policy(&weights, a.device.into())?;
@@ -81,15 +90,12 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
             "random weights make random grasps: this shows the engine and the loop working, not a trained policy"
         );
     }
-    let stop = StopFlag::new();
-    let on_signal = stop.clone();
-    ctrlc::set_handler(move || on_signal.stop()).context("installing the Ctrl-C handler")?;
     let options = DemoOptions {
-        duration: Duration::from_secs_f64(a.duration),
+        duration,
         hz: a.hz,
         object_mm: a.object,
         record_dir: a.record.clone(),
-        ..DemoOptions::default()
+        ..defaults
     };
     // The loop logs its once-a-second status line itself.
     let report = run_demo(policy, &options, &stop, &mut |_| {})?;

@@ -2,11 +2,12 @@
 //! simulated hand in this process.
 
 use std::path::PathBuf;
-use std::time::Duration;
 
-use anyhow::Context;
 use autograsp_engine::load_policy;
-use autograsp_hand::control::{ControlConfig, ControlError, ControlLoop, StopFlag};
+use autograsp_hand::control::{
+    ControlConfig, ControlError, ControlLoop, DEFAULT_ENSEMBLE_M, DEFAULT_HZ, StatusLine, StopFlag,
+    run_duration,
+};
 use autograsp_hand::scene::{DirectoryFrames, FrameSource, SyntheticScene};
 use autograsp_hand::sim::{SimConfig, SimHand, VirtualObject};
 use autograsp_hand::transport::{DEFAULT_BAUD, SerialConfig, SerialLink};
@@ -17,15 +18,16 @@ use super::common::DeviceArg;
 
 /// Drive a PSYONIC Ability Hand with the decoder: every step one frame and
 /// the proprio history in, the temporal ensemble of the predicted chunks
-/// out, clamped and rate-limited, at a fixed rate. Ctrl-C opens the hand
-/// and stops.
+/// out, clamped and rate-limited, at a fixed rate. SIGINT (Ctrl-C),
+/// SIGTERM, SIGHUP and SIGQUIT open the hand and stop (exit 0); an error
+/// opens the hand and exits 2.
 #[derive(Debug, Args)]
 pub struct RunArgs {
     /// The decoder checkpoint (safetensors, see MODEL.md).
     #[arg(long, value_name = "FILE")]
     checkpoint: PathBuf,
     /// Frames from this directory (PNG/JPEG, sorted by name, one per step;
-    /// the run ends after the last).
+    /// the run ends after the last; a frame that fails to load is skipped).
     #[arg(
         long,
         value_name = "DIR",
@@ -42,16 +44,19 @@ pub struct RunArgs {
     /// Where to run the decoder.
     #[arg(long, value_enum, default_value = "auto")]
     device: DeviceArg,
-    /// Command rate in Hz.
-    #[arg(long, default_value_t = 30.0)]
+    /// Command rate in Hz, 5 to 200 (the hand's 300 ms keep-alive needs at
+    /// least 5 Hz).
+    #[arg(long, default_value_t = DEFAULT_HZ)]
     hz: f64,
-    /// Temporal ensemble decay m (weights exp(-m·rank), oldest rank 0).
-    #[arg(long, default_value_t = 0.01)]
+    /// Temporal ensemble decay m ≥ 0 (weights exp(-m·rank), oldest rank 0).
+    #[arg(long, default_value_t = DEFAULT_ENSEMBLE_M)]
     ensemble_m: f32,
-    /// Record every step (frame PNG, proprio, chunk, command) into this new directory.
+    /// Record every step (frame PNG, proprio, chunk, command) into this
+    /// directory, which must not exist or be empty.
     #[arg(long, value_name = "DIR")]
     record: Option<PathBuf>,
-    /// Stop after this many seconds (default: until Ctrl-C or the end of the frames).
+    /// Stop after this many seconds, at most 30 days (default: until a stop
+    /// signal or the end of the frames).
     #[arg(long, value_name = "S")]
     duration: Option<f64>,
     /// Baud rate of the serial port (8N1).
@@ -60,38 +65,65 @@ pub struct RunArgs {
     /// Slave address of the hand.
     #[arg(long, default_value = "0x50", value_parser = autograsp_hand::transport::parse_address)]
     address: u8,
-    /// With `--hand sim`: size of the virtual object between the fingers, mm (0: none).
+    /// With `--hand sim`: size of the virtual object between the fingers,
+    /// 0 to 1000 mm (0: none).
     #[arg(long, value_name = "MM", default_value_t = 60.0)]
     sim_object: f32,
 }
 
+/// Fault injection for the exit-path tests: `AUTOGRASP_FAULT_PANIC=loop`
+/// panics in the control loop's thread at its first status line, `thread`
+/// in another thread. Unset in normal use.
+const FAULT_PANIC_ENV: &str = "AUTOGRASP_FAULT_PANIC";
+
+fn fault_panic(_line: &StatusLine) {
+    match std::env::var(FAULT_PANIC_ENV).as_deref() {
+        Ok("loop") => panic!("injected panic in the control loop ({FAULT_PANIC_ENV}=loop)"),
+        Ok("thread") => {
+            let _ = std::thread::spawn(|| {
+                panic!("injected panic in a thread ({FAULT_PANIC_ENV}=thread)")
+            })
+            .join();
+        }
+        _ => {}
+    }
+}
+
 /// Run `run`.
 pub fn run(a: RunArgs) -> anyhow::Result<()> {
-    let duration = match a.duration {
-        Some(s) if !(s.is_finite() && s > 0.0) => {
-            anyhow::bail!("--duration must be positive, got {s}")
-        }
-        Some(s) => Some(Duration::from_secs_f64(s)),
-        None => None,
+    // Every setting is checked before anything is loaded or opened.
+    let duration = a
+        .duration
+        .map(|s| run_duration("--duration", s))
+        .transpose()?;
+    let config = ControlConfig {
+        hz: a.hz,
+        ensemble_m: a.ensemble_m,
+        duration,
+        record_dir: a.record.clone(),
+        ..ControlConfig::default()
     };
+    config.validate()?;
+    let sim_config = (a.hand == "sim").then(|| SimConfig {
+        object: (a.sim_object != 0.0).then_some(VirtualObject {
+            size_mm: a.sim_object,
+        }),
+        address: a.address,
+        ..SimConfig::default()
+    });
+    if let Some(c) = &sim_config {
+        c.validate()?;
+    }
+    let stop = StopFlag::new();
+    crate::exit::install_stop_signals(stop.clone())?;
+
     let weights = ModelWeights::load(&a.checkpoint)?;
     let policy = load_policy(&weights, a.device.into())?;
     drop(weights);
     let cfg = policy.config().clone();
     tracing::info!("decoder ready on {}", policy.device());
 
-    let sim = if a.hand == "sim" {
-        let object = (a.sim_object > 0.0).then_some(VirtualObject {
-            size_mm: a.sim_object,
-        });
-        Some(SimHand::spawn(SimConfig {
-            object,
-            address: a.address,
-            ..SimConfig::default()
-        })?)
-    } else {
-        None
-    };
+    let sim = sim_config.map(SimHand::spawn).transpose()?;
     let port = match &sim {
         Some(s) => s.path().to_string_lossy().into_owned(),
         None => a.hand.clone(),
@@ -101,7 +133,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         address: a.address,
         ..SerialConfig::new(port)
     })?;
-    let mut frames: Box<dyn FrameSource> = match &a.frames {
+    let frames: Box<dyn FrameSource> = match &a.frames {
         Some(dir) => Box::new(DirectoryFrames::open(
             dir,
             cfg.image_width,
@@ -109,19 +141,9 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         )?),
         None => Box::new(SyntheticScene::new(cfg.image_width, cfg.image_height, a.hz)),
     };
-
-    let stop = StopFlag::new();
-    let on_signal = stop.clone();
-    ctrlc::set_handler(move || on_signal.stop()).context("installing the Ctrl-C handler")?;
-    let config = ControlConfig {
-        hz: a.hz,
-        ensemble_m: a.ensemble_m,
-        duration,
-        record_dir: a.record.clone(),
-        ..ControlConfig::default()
-    };
-    let result = ControlLoop::new(config, policy, &mut link, frames.as_mut())
+    let result = ControlLoop::new(config, policy, &mut link, frames)
         .with_stop_flag(stop)
+        .on_status(fault_panic)
         .run();
     drop(sim);
     match result {
@@ -131,7 +153,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         }
         Err(ControlError::Aborted { error, summary }) => {
             println!("{summary}");
-            Err(anyhow::Error::new(*error).context("control loop aborted"))
+            Err(ControlError::Aborted { error, summary }.into())
         }
         Err(e) => Err(e.into()),
     }

@@ -13,6 +13,9 @@ use std::time::{Duration, Instant};
 use autograsp_engine::{Actions, EngineError, Policy, PolicyInput};
 use tracing::debug;
 
+/// Longest wait for a running inference when the worker shuts down.
+pub(crate) const SHUTDOWN_WAIT: Duration = Duration::from_millis(300);
+
 /// One observation to run the policy on.
 pub(crate) struct Job {
     /// Control step of the observation.
@@ -130,7 +133,10 @@ impl InferenceWorker {
         }
     }
 
-    /// Asks the thread to stop after its current job and waits for it.
+    /// Asks the thread to stop after its current job and waits for it at
+    /// most [`SHUTDOWN_WAIT`]; a job that runs longer is left to finish on
+    /// its own (the thread then ends), so a slow policy cannot hold up the
+    /// end of a run.
     pub fn shutdown(mut self) {
         self.stop();
     }
@@ -142,6 +148,19 @@ impl InferenceWorker {
             slot.shutdown = true;
             slot.job = None;
             cv.notify_all();
+        }
+        let deadline = Instant::now() + SHUTDOWN_WAIT;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match self.results.recv_timeout(left) {
+                Ok(_) => continue,
+                Err(RecvTimeoutError::Disconnected) => break,
+                Err(RecvTimeoutError::Timeout) => {
+                    debug!("inference still running at shutdown: not waiting for it");
+                    self.thread = None;
+                    return;
+                }
+            }
         }
         if let Some(t) = self.thread.take()
             && t.join().is_err()

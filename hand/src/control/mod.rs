@@ -29,11 +29,31 @@
 //! # Start and end
 //!
 //! Before the loop the hand is commanded open and the force sensors are
-//! zeroed ([`ForceCalibration`]). On the end of the run, Ctrl-C (a
-//! [`StopFlag`]) or a fatal error the hand is commanded open, then the loop
-//! returns.
+//! zeroed ([`ForceCalibration`]); a hand whose replies carry no touch data
+//! is refused there ([`ControlError::NoTouchData`]). On the end of the run,
+//! a stop request (a [`StopFlag`], set by the CLI on SIGINT, SIGTERM,
+//! SIGHUP or SIGQUIT) or a fatal error the hand is commanded open, then the
+//! loop returns. An [`guard::OpenGuard`] held for the whole run also opens
+//! it when the run unwinds from a panic, and [`guard::open_all_hands`]
+//! reaches it from a panic hook or a signal watchdog.
+//!
+//! # Failures that do not stop control
+//!
+//! - A failed inference (an engine error, a non-finite or misshapen chunk)
+//!   is a failed step: nothing from it is sent, it is counted
+//!   ([`RunSummary::inference_failures`]); only
+//!   [`ControlConfig::max_inference_failures_in_a_row`] failures in a row
+//!   end the run.
+//! - A frame that fails to load or decode is skipped and counted; frames
+//!   come from their own thread ([`ControlConfig::frame_queue`]).
+//! - A reply without touch data once running is counted and not used as
+//!   proprioception.
+//! - A recording write error stops the recording (logged once, counted).
 
+mod frames;
+pub mod guard;
 mod inference;
+mod phases;
 pub mod proprio;
 pub mod record;
 pub mod safety;
@@ -42,21 +62,82 @@ use std::fmt;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use autograsp_engine::{EngineError, Policy};
 use thiserror::Error;
-use tracing::{debug, error, info, warn};
+use tracing::{debug, info, warn};
 
-use crate::ensemble::{EnsembleError, TemporalEnsemble};
+use crate::ensemble::EnsembleError;
 use crate::protocol::{Command, NUM_JOINTS, NUM_TOUCH, OPEN_POSITION_DEG, Reply, ReplyVariant};
 use crate::scene::{FrameSource, SceneError};
 use crate::transport::{HandLink, LinkError, LinkState, LinkStats};
 
-use inference::{Done, InferenceWorker, Job};
 pub use proprio::{ForceCalibration, PROPRIO_WIDTH, ProprioHistory};
-pub use record::{RecordError, Recorder, RecordingMeta, StepRecord};
+pub use record::{
+    FsStorage, RecordCounts, RecordError, RecordStorage, Recorder, RecordingMeta, StepRecord,
+};
 pub use safety::{Limited, SafetyLimits};
+
+/// `error: cause: cause` on one line: an error and its `source()` chain,
+/// each cause once (the `Display` impls of this crate leave their source
+/// out).
+pub fn error_chain(e: &dyn std::error::Error) -> String {
+    let mut out = e.to_string();
+    let mut cur = e.source();
+    while let Some(c) = cur {
+        out.push_str(": ");
+        out.push_str(&c.to_string());
+        cur = c.source();
+    }
+    out
+}
+
+/// Sleeps until `deadline` in slices of at most 10 ms, returning early
+/// once `stop` is set: a stop request acts within 10 ms at any rate.
+pub(crate) fn sleep_until(deadline: Instant, stop: &StopFlag) {
+    loop {
+        if stop.is_stopped() {
+            return;
+        }
+        let Some(rest) = deadline.checked_duration_since(Instant::now()) else {
+            return;
+        };
+        if rest.is_zero() {
+            return;
+        }
+        std::thread::sleep(rest.min(SLEEP_SLICE));
+    }
+}
+
+/// Longest single sleep of the loop and the calibration.
+const SLEEP_SLICE: Duration = Duration::from_millis(10);
+
+/// Lowest command rate: its period (200 ms) stays inside the link's 250 ms
+/// lost-link window and the hand's 300 ms API timeout.
+pub const MIN_HZ: f64 = 5.0;
+/// Highest command rate.
+pub const MAX_HZ: f64 = 200.0;
+/// Default command rate (`run`, `demo` and [`ControlConfig::default`]).
+pub const DEFAULT_HZ: f64 = 30.0;
+/// Default temporal ensemble decay `m`.
+pub const DEFAULT_ENSEMBLE_M: f32 = 0.01;
+/// Longest run duration that can be asked for (30 days); without a
+/// duration a run goes on until stopped.
+pub const MAX_RUN_SECONDS: f64 = 30.0 * 24.0 * 3600.0;
+
+/// A run duration from seconds: finite, positive and at most
+/// [`MAX_RUN_SECONDS`] (`name` names the setting in the error).
+pub fn run_duration(name: &'static str, seconds: f64) -> Result<Duration, ControlError> {
+    if !(seconds.is_finite() && seconds > 0.0 && seconds <= MAX_RUN_SECONDS) {
+        return Err(ControlError::setting(
+            name,
+            seconds,
+            format!("a number of seconds in (0, {MAX_RUN_SECONDS}]"),
+        ));
+    }
+    Ok(Duration::from_secs_f64(seconds))
+}
 
 /// A shared flag that asks a running loop to stop (e.g. from Ctrl-C).
 #[derive(Debug, Clone, Default)]
@@ -113,13 +194,22 @@ pub struct ControlConfig {
     pub open_frames: usize,
     /// Recording directory (`--record`), created by the loop.
     pub record_dir: Option<PathBuf>,
+    /// Failed inferences in a row that end the run (a policy that keeps
+    /// failing leaves the hand holding its last command).
+    pub max_inference_failures_in_a_row: u32,
+    /// Frames the frame thread may read ahead.
+    pub frame_queue: usize,
+    /// Steps the recording thread may fall behind before steps are dropped.
+    pub record_queue: usize,
+    /// Longest wait for the first frame before the loop starts ticking.
+    pub first_frame_timeout: Duration,
 }
 
 impl Default for ControlConfig {
     fn default() -> Self {
         ControlConfig {
-            hz: 30.0,
-            ensemble_m: 0.01,
+            hz: DEFAULT_HZ,
+            ensemble_m: DEFAULT_ENSEMBLE_M,
             duration: None,
             max_steps: None,
             deadline_fraction: 0.6,
@@ -133,7 +223,167 @@ impl Default for ControlConfig {
             status_interval: Duration::from_secs(1),
             open_frames: 3,
             record_dir: None,
+            max_inference_failures_in_a_row: 30,
+            frame_queue: 2,
+            record_queue: 64,
+            first_frame_timeout: Duration::from_secs(5),
         }
+    }
+}
+
+fn check(
+    ok: bool,
+    name: &'static str,
+    value: impl fmt::Debug,
+    expected: &str,
+) -> Result<(), ControlError> {
+    if ok {
+        Ok(())
+    } else {
+        Err(ControlError::setting(name, format!("{value:?}"), expected))
+    }
+}
+
+fn within(d: Duration, lo: Duration, hi: Duration) -> bool {
+    d >= lo && d <= hi
+}
+
+impl ControlConfig {
+    /// Checks every setting; the error names the setting, its value and
+    /// what is accepted.
+    pub fn validate(&self) -> Result<(), ControlError> {
+        let ms = Duration::from_millis;
+        check(
+            self.hz.is_finite() && (MIN_HZ..=MAX_HZ).contains(&self.hz),
+            "hz",
+            self.hz,
+            &format!(
+                "{MIN_HZ} to {MAX_HZ} Hz (the hand's 300 ms keep-alive needs at least {MIN_HZ} Hz)"
+            ),
+        )?;
+        check(
+            self.ensemble_m.is_finite() && self.ensemble_m >= 0.0,
+            "ensemble_m",
+            self.ensemble_m,
+            "a finite number ≥ 0",
+        )?;
+        if let Some(d) = self.duration {
+            check(
+                d > Duration::ZERO && d.as_secs_f64() <= MAX_RUN_SECONDS,
+                "duration",
+                d,
+                &format!("more than 0 and at most {MAX_RUN_SECONDS} s"),
+            )?;
+        }
+        check(
+            self.max_steps != Some(0),
+            "max_steps",
+            self.max_steps,
+            "at least 1",
+        )?;
+        check(
+            (0.0..=0.95).contains(&self.deadline_fraction),
+            "deadline_fraction",
+            self.deadline_fraction,
+            "0 to 0.95",
+        )?;
+        check(
+            within(self.reply_timeout, ms(1), ms(100)),
+            "reply_timeout",
+            self.reply_timeout,
+            "1 to 100 ms",
+        )?;
+        check(
+            self.reply_variant.has_touch(),
+            "reply_variant",
+            self.reply_variant,
+            "V1 or V2 (replies with touch data)",
+        )?;
+        self.validate_safety()?;
+        self.validate_timing()?;
+        check(
+            (1..=100).contains(&self.open_frames),
+            "open_frames",
+            self.open_frames,
+            "1 to 100",
+        )?;
+        check(
+            self.max_inference_failures_in_a_row >= 1,
+            "max_inference_failures_in_a_row",
+            self.max_inference_failures_in_a_row,
+            "at least 1",
+        )?;
+        check(
+            (1..=64).contains(&self.frame_queue),
+            "frame_queue",
+            self.frame_queue,
+            "1 to 64 frames",
+        )?;
+        check(
+            (1..=4096).contains(&self.record_queue),
+            "record_queue",
+            self.record_queue,
+            "1 to 4096 steps",
+        )
+    }
+
+    fn validate_safety(&self) -> Result<(), ControlError> {
+        let s = &self.safety;
+        check(
+            s.max_rate_deg_s.is_finite() && s.max_rate_deg_s > 0.0,
+            "safety.max_rate_deg_s",
+            s.max_rate_deg_s,
+            "a finite rate > 0",
+        )?;
+        check(
+            s.ranges_deg
+                .iter()
+                .all(|(lo, hi)| lo.is_finite() && hi.is_finite() && lo <= hi),
+            "safety.ranges_deg",
+            s.ranges_deg,
+            "finite (low, high) pairs with low ≤ high",
+        )?;
+        check(
+            (1..=1000).contains(&self.calibration_samples),
+            "calibration_samples",
+            self.calibration_samples,
+            "1 to 1000",
+        )?;
+        check(
+            self.open_tolerance_deg.is_finite() && self.open_tolerance_deg >= 0.0,
+            "open_tolerance_deg",
+            self.open_tolerance_deg,
+            "a finite angle ≥ 0",
+        )
+    }
+
+    fn validate_timing(&self) -> Result<(), ControlError> {
+        let ms = Duration::from_millis;
+        let s = Duration::from_secs;
+        check(
+            within(self.calibration_timeout, ms(100), s(60)),
+            "calibration_timeout",
+            self.calibration_timeout,
+            "100 ms to 60 s",
+        )?;
+        check(
+            within(self.retry_interval, ms(10), s(10)),
+            "retry_interval",
+            self.retry_interval,
+            "10 ms to 10 s",
+        )?;
+        check(
+            within(self.status_interval, ms(10), s(3600)),
+            "status_interval",
+            self.status_interval,
+            "10 ms to 1 h",
+        )?;
+        check(
+            within(self.first_frame_timeout, Duration::ZERO, s(60)),
+            "first_frame_timeout",
+            self.first_frame_timeout,
+            "at most 60 s",
+        )
     }
 }
 
@@ -143,6 +393,41 @@ pub enum ControlError {
     /// The settings are unusable.
     #[error("invalid control settings: {0}")]
     Config(String),
+    /// One setting is out of its range.
+    #[error("invalid control setting {name} = {value}: expected {expected}")]
+    Setting {
+        /// The setting.
+        name: &'static str,
+        /// Its value.
+        value: String,
+        /// What is accepted.
+        expected: String,
+    },
+    /// The hand answers without touch data, which the policy needs.
+    #[error(
+        "the hand on {link} answers with {variant:?} replies, which carry no touch data; the policy needs V1 or V2 replies"
+    )]
+    NoTouchData {
+        /// The link's name.
+        link: String,
+        /// The variant the hand answered with.
+        variant: ReplyVariant,
+    },
+    /// Too many inferences in a row failed.
+    #[error("{count} inferences in a row failed; the last one")]
+    InferenceFailures {
+        /// Failures in a row.
+        count: u32,
+        /// The last failure.
+        #[source]
+        last: Box<ControlError>,
+    },
+    /// A chunk held a NaN or an infinity.
+    #[error("the policy returned a non-finite action in the chunk of step {step}")]
+    NonFiniteAction {
+        /// Step of the observation.
+        step: u64,
+    },
     /// The model's sizes do not fit this hand or frame source.
     #[error("model does not fit: {0}")]
     ModelMismatch(String),
@@ -158,7 +443,7 @@ pub enum ControlError {
     #[error(transparent)]
     Link(#[from] LinkError),
     /// The policy failed.
-    #[error("inference failed: {0}")]
+    #[error("inference failed")]
     Inference(#[from] EngineError),
     /// The inference thread stopped or could not start.
     #[error("inference thread: {0}")]
@@ -184,13 +469,29 @@ pub enum ControlError {
     Record(#[from] RecordError),
     /// A fatal error ended a run that had started; the hand was commanded
     /// open and `summary` tells what happened until then.
-    #[error("control loop aborted after {} steps: {error}", summary.steps)]
+    #[error("control loop aborted after {} steps", summary.steps)]
     Aborted {
         /// The error.
+        #[source]
         error: Box<ControlError>,
         /// The run until the error.
         summary: Box<RunSummary>,
     },
+}
+
+impl ControlError {
+    /// A [`ControlError::Setting`].
+    pub fn setting(
+        name: &'static str,
+        value: impl fmt::Display,
+        expected: impl Into<String>,
+    ) -> Self {
+        ControlError::Setting {
+            name,
+            value: value.to_string(),
+            expected: expected.into(),
+        }
+    }
 }
 
 /// Why a run ended.
@@ -320,8 +621,66 @@ pub struct RunSummary {
     pub opened_at_end: bool,
     /// Steps written to the recording.
     pub recorded_steps: u64,
+    /// Recording write errors (the first one stops the recording).
+    pub record_errors: u64,
+    /// Steps not recorded because the recording thread was behind.
+    pub record_dropped: u64,
+    /// Inferences that failed (engine error, non-finite or misshapen
+    /// chunk); nothing from them was sent.
+    pub inference_failures: u64,
+    /// Frames that failed to load or decode (skipped).
+    pub frames_failed: u64,
+    /// Steps that had no new frame in time and kept the previous one (or,
+    /// before any frame, ran no inference).
+    pub frames_reused: u64,
+    /// Replies without touch data (not used as proprioception).
+    pub replies_without_touch: u64,
     /// The policy's device.
     pub device: String,
+}
+
+impl RunSummary {
+    /// An empty summary for a run on `device` with `calibration`.
+    fn new(device: String, calibration: ForceCalibration) -> Self {
+        RunSummary {
+            stop_reason: StopReason::Duration,
+            steps: 0,
+            duration: Duration::ZERO,
+            commands_sent: 0,
+            command_rate_hz: 0.0,
+            command_interval_min_ms: f64::NAN,
+            command_interval_max_ms: f64::NAN,
+            tick_late_p99_ms: f64::NAN,
+            overruns: 0,
+            replies: 0,
+            stale_proprio_steps: 0,
+            inferences: 0,
+            inferences_skipped: 0,
+            infer_p50_ms: f64::NAN,
+            infer_p99_ms: f64::NAN,
+            infer_max_ms: f64::NAN,
+            deadline_misses: 0,
+            empty_ensemble_steps: 0,
+            clamped_steps: 0,
+            rate_limited_steps: 0,
+            link_losses: 0,
+            steps_without_link: 0,
+            reconnect_attempts: 0,
+            reconnects: 0,
+            link: LinkStats::default(),
+            calibration,
+            last_command: None,
+            opened_at_end: false,
+            recorded_steps: 0,
+            record_errors: 0,
+            record_dropped: 0,
+            inference_failures: 0,
+            frames_failed: 0,
+            frames_reused: 0,
+            replies_without_touch: 0,
+            device,
+        }
+    }
 }
 
 impl fmt::Display for RunSummary {
@@ -346,8 +705,9 @@ impl fmt::Display for RunSummary {
         )?;
         writeln!(
             f,
-            "  inference: {} done, {} skipped, p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms, {} deadline misses, {} steps with an empty ensemble",
+            "  inference: {} done, {} failed, {} skipped, p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms, {} deadline misses, {} steps with an empty ensemble",
             self.inferences,
+            self.inference_failures,
             self.inferences_skipped,
             self.infer_p50_ms,
             self.infer_p99_ms,
@@ -357,13 +717,19 @@ impl fmt::Display for RunSummary {
         )?;
         writeln!(
             f,
+            "  frames: {} failed (skipped), {} steps kept the previous frame",
+            self.frames_failed, self.frames_reused
+        )?;
+        writeln!(
+            f,
             "  safety: {} steps clamped, {} rate-limited",
             self.clamped_steps, self.rate_limited_steps
         )?;
         writeln!(
             f,
-            "  link: {} replies, {} stale steps, {} losses, {} steps without link, {}/{} reconnects, {} bad checksums",
+            "  link: {} replies ({} without touch data), {} stale steps, {} losses, {} steps without link, {}/{} reconnects, {} bad checksums",
             self.replies,
+            self.replies_without_touch,
             self.stale_proprio_steps,
             self.link_losses,
             self.steps_without_link,
@@ -373,13 +739,15 @@ impl fmt::Display for RunSummary {
         )?;
         write!(
             f,
-            "  hand {} at the end; {} steps recorded",
+            "  hand {} at the end; {} steps recorded, {} record errors, {} steps not recorded (queue full)",
             if self.opened_at_end {
                 "commanded open"
             } else {
                 "NOT commanded open"
             },
-            self.recorded_steps
+            self.recorded_steps,
+            self.record_errors,
+            self.record_dropped
         )
     }
 }
@@ -401,47 +769,36 @@ pub struct ControlLoop<'a> {
     config: ControlConfig,
     policy: Option<Box<dyn Policy>>,
     link: &'a mut dyn HandLink,
-    frames: &'a mut dyn FrameSource,
+    frames: Option<Box<dyn FrameSource>>,
+    frame_size: (usize, usize),
     stop: StopFlag,
     on_status: Option<StatusCallback<'a>>,
-}
-
-/// Mutable state of a run.
-struct RunState {
-    summary: RunSummary,
-    history: ProprioHistory,
-    ensemble: TemporalEnsemble,
-    previous: [f32; NUM_JOINTS],
-    link_up: bool,
-    next_retry: Instant,
-    last_send: Option<Instant>,
-    intervals_ms: Vec<f64>,
-    late_ms: Vec<f64>,
-    infer_ms: Vec<f64>,
-    window_infer_ms: Vec<f64>,
-    window_commands: u64,
-    recorder: Option<Recorder>,
+    record_storage: Option<Box<dyn RecordStorage>>,
 }
 
 impl<'a> ControlLoop<'a> {
-    /// A loop driving `link` with `policy`, frames from `frames`.
+    /// A loop driving `link` with `policy`, frames from `frames` (read on
+    /// a thread of their own).
     pub fn new(
         config: ControlConfig,
         policy: Box<dyn Policy>,
         link: &'a mut dyn HandLink,
-        frames: &'a mut dyn FrameSource,
+        frames: Box<dyn FrameSource>,
     ) -> Self {
+        let frame_size = frames.size();
         ControlLoop {
             config,
             policy: Some(policy),
             link,
-            frames,
+            frames: Some(frames),
+            frame_size,
             stop: StopFlag::new(),
             on_status: None,
+            record_storage: None,
         }
     }
 
-    /// Uses `stop` to end the run early (set it from a Ctrl-C handler).
+    /// Uses `stop` to end the run early (set it from a signal handler).
     pub fn with_stop_flag(mut self, stop: StopFlag) -> Self {
         self.stop = stop;
         self
@@ -453,20 +810,14 @@ impl<'a> ControlLoop<'a> {
         self
     }
 
-    fn validate(&self) -> Result<(), ControlError> {
-        let c = &self.config;
-        if !(c.hz.is_finite() && c.hz > 0.0 && c.hz <= 1000.0) {
-            return Err(ControlError::Config(format!(
-                "rate {} Hz is not in (0, 1000]",
-                c.hz
-            )));
-        }
-        if !(0.0..=0.95).contains(&c.deadline_fraction) {
-            return Err(ControlError::Config(format!(
-                "deadline fraction {} is not in [0, 0.95]",
-                c.deadline_fraction
-            )));
-        }
+    /// Creates the recording's files through `storage` instead of the file
+    /// system directly (tests inject a full disk this way).
+    pub fn with_record_storage(mut self, storage: Box<dyn RecordStorage>) -> Self {
+        self.record_storage = Some(storage);
+        self
+    }
+
+    fn validate_model(&self) -> Result<(), ControlError> {
         let Some(policy) = self.policy.as_ref() else {
             return Err(ControlError::Config("the loop has already run".into()));
         };
@@ -477,7 +828,7 @@ impl<'a> ControlLoop<'a> {
                 m.joints, m.forces, NUM_JOINTS, NUM_TOUCH
             )));
         }
-        let (w, h) = self.frames.size();
+        let (w, h) = self.frame_size;
         if (w, h) != (m.image_width, m.image_height) {
             return Err(ControlError::ModelMismatch(format!(
                 "frames are {w}×{h}, the model takes {}×{}",
@@ -493,9 +844,10 @@ impl<'a> ControlLoop<'a> {
     }
 
     /// Opens the hand and zeroes the force sensors; returns the
-    /// calibration and the last reply.
+    /// calibration and the last reply (which carries touch data). Waits in
+    /// slices of at most 10 ms, so a stop request acts at once.
     fn calibrate(&mut self) -> Result<(ForceCalibration, Reply), ControlError> {
-        let c = &self.config;
+        let c = self.config.clone();
         let period = Duration::from_secs_f64(1.0 / c.hz);
         let open = Command::position_deg(&OPEN_POSITION_DEG, c.reply_variant);
         let t0 = Instant::now();
@@ -511,14 +863,20 @@ impl<'a> ControlLoop<'a> {
                 if tick >= next_retry {
                     next_retry = tick + c.retry_interval;
                     if let Err(e) = self.link.reconnect() {
-                        debug!(error = %e, "calibration: reconnect failed");
+                        debug!("calibration: reconnect failed: {}", error_chain(&e));
                     }
                 }
             } else if let Err(e) = self.link.send(&open) {
-                warn!(error = %e, "calibration: send failed");
+                warn!("calibration: send failed: {}", error_chain(&e));
             }
-            let wait = c.reply_timeout.max(period / 2);
+            let wait = c.reply_timeout.max(period / 2).min(SLEEP_SLICE * 5);
             if let Ok(Some(r)) = self.link.recv(wait) {
+                if !r.variant().has_touch() {
+                    return Err(ControlError::NoTouchData {
+                        link: self.link.name(),
+                        variant: r.variant(),
+                    });
+                }
                 let is_open = r
                     .positions_deg()
                     .iter()
@@ -528,9 +886,7 @@ impl<'a> ControlLoop<'a> {
                 }
                 last = Some(r);
             }
-            if let Some(rest) = period.checked_sub(tick.elapsed()) {
-                std::thread::sleep(rest);
-            }
+            sleep_until(tick + period, &self.stop);
         }
         let Some(last) = last else {
             return Err(ControlError::NoHand {
@@ -560,16 +916,26 @@ impl<'a> ControlLoop<'a> {
     }
 
     /// Runs until the duration, step limit, end of frames, a stop request
-    /// or a fatal error; the hand is commanded open at the end.
+    /// or a fatal error; the hand is commanded open at the end, and by the
+    /// run's [`guard::OpenGuard`] on any other way out.
     pub fn run(mut self) -> Result<RunSummary, ControlError> {
-        self.validate()?;
-        let Some(policy) = self.policy.take() else {
+        self.config.validate()?;
+        self.validate_model()?;
+        let (Some(policy), Some(frames)) = (self.policy.take(), self.frames.take()) else {
             return Err(ControlError::Config("the loop has already run".into()));
         };
-        let model = policy.config().clone();
-        let device = policy.device();
-        let mut recorder = match &self.config.record_dir {
-            Some(dir) => Some(Recorder::create(dir)?),
+        let _guard = guard::OpenGuard::arm(self.link.emergency_open());
+        let thread_err = |e: std::io::Error| ControlError::InferenceThread(e.to_string());
+        // Started first, so the first frame is read during the calibration.
+        let pump = frames::FramePump::spawn(frames, self.config.frame_queue).map_err(thread_err)?;
+        let recorder = match &self.config.record_dir {
+            Some(dir) => {
+                let storage = self
+                    .record_storage
+                    .take()
+                    .unwrap_or_else(|| Box::new(FsStorage));
+                Some(Recorder::create_with(dir, storage)?)
+            }
             None => None,
         };
         let (calibration, first) = match self.calibrate() {
@@ -579,421 +945,7 @@ impl<'a> ControlLoop<'a> {
                 return Err(e);
             }
         };
-        if let Some(rec) = recorder.as_mut() {
-            let meta = RecordingMeta {
-                format: "autograsp-recording",
-                version: 1,
-                hz: self.config.hz,
-                joint_names: crate::protocol::JOINT_NAMES,
-                history: model.history,
-                chunk: model.chunk,
-                proprio_width: PROPRIO_WIDTH,
-                image_width: model.image_width,
-                image_height: model.image_height,
-                ensemble_m: self.config.ensemble_m,
-                reply_variant: format!("{:?}", self.config.reply_variant),
-                force_offsets: calibration.offsets.to_vec(),
-                started_unix_ms: SystemTime::now()
-                    .duration_since(UNIX_EPOCH)
-                    .map(|d| d.as_millis())
-                    .unwrap_or(0),
-                device: device.clone(),
-                units: record::RecordingUnits::default(),
-            };
-            if let Err(e) = rec.write_meta(&meta) {
-                self.open_hand();
-                return Err(e.into());
-            }
-        }
-
-        let mut history = ProprioHistory::new(model.history);
-        history.push(calibration.sample(&first));
-        let ensemble = TemporalEnsemble::new(self.config.ensemble_m, model.chunk, NUM_JOINTS)?;
-        let worker = InferenceWorker::spawn(policy, vec![0.0; model.latent_dim])
-            .map_err(|e| ControlError::InferenceThread(e.to_string()))?;
-
-        let mut st = RunState {
-            summary: RunSummary {
-                stop_reason: StopReason::Duration,
-                steps: 0,
-                duration: Duration::ZERO,
-                commands_sent: 0,
-                command_rate_hz: 0.0,
-                command_interval_min_ms: f64::NAN,
-                command_interval_max_ms: f64::NAN,
-                tick_late_p99_ms: f64::NAN,
-                overruns: 0,
-                replies: 0,
-                stale_proprio_steps: 0,
-                inferences: 0,
-                inferences_skipped: 0,
-                infer_p50_ms: f64::NAN,
-                infer_p99_ms: f64::NAN,
-                infer_max_ms: f64::NAN,
-                deadline_misses: 0,
-                empty_ensemble_steps: 0,
-                clamped_steps: 0,
-                rate_limited_steps: 0,
-                link_losses: 0,
-                steps_without_link: 0,
-                reconnect_attempts: 0,
-                reconnects: 0,
-                link: LinkStats::default(),
-                calibration: calibration.clone(),
-                last_command: None,
-                opened_at_end: false,
-                recorded_steps: 0,
-                device,
-            },
-            history,
-            ensemble,
-            previous: first.positions_deg(),
-            link_up: true,
-            next_retry: Instant::now(),
-            last_send: None,
-            intervals_ms: Vec::new(),
-            late_ms: Vec::new(),
-            infer_ms: Vec::new(),
-            window_infer_ms: Vec::new(),
-            window_commands: 0,
-            recorder: recorder.take(),
-        };
-
-        let result = self.main_loop(&worker, &calibration, &model, &mut st);
-        st.summary.opened_at_end = self.open_hand();
-        worker.shutdown();
-        let s = &mut st.summary;
-        s.link = self.link.stats();
-        s.command_rate_hz = if s.duration > Duration::ZERO {
-            s.commands_sent as f64 / s.duration.as_secs_f64()
-        } else {
-            0.0
-        };
-        s.command_interval_min_ms = st.intervals_ms.iter().copied().fold(f64::NAN, f64::min);
-        s.command_interval_max_ms = st.intervals_ms.iter().copied().fold(f64::NAN, f64::max);
-        s.tick_late_p99_ms = percentile(&mut st.late_ms, 0.99);
-        s.infer_p50_ms = percentile(&mut st.infer_ms, 0.5);
-        s.infer_p99_ms = percentile(&mut st.infer_ms, 0.99);
-        s.infer_max_ms = st.infer_ms.iter().copied().fold(f64::NAN, f64::max);
-        s.recorded_steps = st.recorder.as_ref().map_or(0, Recorder::steps_written);
-        match result {
-            Ok(reason) => {
-                s.stop_reason = reason;
-                info!(
-                    steps = s.steps,
-                    commands = s.commands_sent,
-                    rate_hz = format!("{:.2}", s.command_rate_hz),
-                    "control loop finished: {reason}"
-                );
-                Ok(st.summary)
-            }
-            Err(e) => {
-                s.stop_reason = StopReason::Fatal;
-                error!(error = %e, "control loop aborted");
-                Err(ControlError::Aborted {
-                    error: Box::new(e),
-                    summary: Box::new(st.summary),
-                })
-            }
-        }
-    }
-
-    /// Takes a finished inference into the ensemble.
-    fn take_done(
-        &self,
-        done: Done,
-        st: &mut RunState,
-        arrived: &mut Option<record::RecordedChunk>,
-    ) -> Result<(), ControlError> {
-        let actions = done.result?;
-        let ms = done.elapsed.as_secs_f64() * 1e3;
-        st.infer_ms.push(ms);
-        st.window_infer_ms.push(ms);
-        st.summary.inferences += 1;
-        st.ensemble.push(done.step, &actions.values)?;
-        if st.recorder.is_some() {
-            *arrived = Some(record::RecordedChunk {
-                from_step: done.step,
-                values: actions
-                    .values
-                    .chunks_exact(NUM_JOINTS)
-                    .map(|r| {
-                        let mut row = [0f32; NUM_JOINTS];
-                        row.copy_from_slice(r);
-                        row
-                    })
-                    .collect(),
-            });
-        }
-        Ok(())
-    }
-
-    fn main_loop(
-        &mut self,
-        worker: &InferenceWorker,
-        calibration: &ForceCalibration,
-        model: &autograsp_loaders::ModelConfig,
-        st: &mut RunState,
-    ) -> Result<StopReason, ControlError> {
-        let cfg = self.config.clone();
-        let period = Duration::from_secs_f64(1.0 / cfg.hz);
-        let deadline_in = period.mul_f64(cfg.deadline_fraction);
-        let dt = period.as_secs_f32();
-        let frame_len = model.image_width * model.image_height * 3;
-        let start = Instant::now();
-        let mut next_status = start + cfg.status_interval;
-        let mut window_start = start;
-        let mut tick = start;
-        let mut step: u64 = 0;
-        let gone = |_| ControlError::InferenceThread("the inference thread stopped".into());
-
-        let reason = loop {
-            // Wait for this step's tick.
-            let now = Instant::now();
-            if let Some(rest) = tick.checked_duration_since(now) {
-                std::thread::sleep(rest);
-            }
-            let step_start = Instant::now();
-            let late = step_start.saturating_duration_since(tick);
-            st.late_ms.push(late.as_secs_f64() * 1e3);
-            if late > period {
-                // Far behind: do not burst to catch up, restart the grid.
-                st.summary.overruns += 1;
-                tick = step_start;
-            }
-            let elapsed = step_start.duration_since(start);
-            if self.stop.is_stopped() {
-                break StopReason::Interrupted;
-            }
-            if cfg.duration.is_some_and(|d| elapsed >= d) {
-                break StopReason::Duration;
-            }
-            if cfg.max_steps.is_some_and(|n| step >= n) {
-                break StopReason::MaxSteps;
-            }
-
-            // Observation and inference request.
-            let Some(frame) = self.frames.next_frame(step, elapsed)? else {
-                break StopReason::FramesExhausted;
-            };
-            if frame.data.len() != frame_len {
-                return Err(ControlError::FrameSize {
-                    step,
-                    expected: frame_len,
-                    got: frame.data.len(),
-                });
-            }
-            let frame = Arc::new(frame.data);
-            let mut arrived = None;
-            while let Some(done) = worker.try_recv().map_err(gone)? {
-                self.take_done(done, st, &mut arrived)?;
-            }
-            let proprio = st
-                .history
-                .window()
-                .ok_or_else(|| ControlError::Config("empty proprio history".into()))?;
-            if worker.submit(Job {
-                step,
-                frame: Arc::clone(&frame),
-                proprio,
-            }) {
-                st.summary.inferences_skipped += 1;
-            }
-
-            // Wait for this step's own chunk until the deadline.
-            let deadline = step_start + deadline_in;
-            let mut on_time = false;
-            loop {
-                let left = deadline.saturating_duration_since(Instant::now());
-                match worker.recv_timeout(left).map_err(gone)? {
-                    Some(done) => {
-                        let own = done.step == step;
-                        self.take_done(done, st, &mut arrived)?;
-                        if own {
-                            on_time = true;
-                            break;
-                        }
-                    }
-                    None => break,
-                }
-                if Instant::now() >= deadline {
-                    break;
-                }
-            }
-            let deadline_miss = !on_time;
-            if deadline_miss {
-                st.summary.deadline_misses += 1;
-            }
-
-            // Command from the ensemble, through the safety limits.
-            let target = match st.ensemble.command(step) {
-                Some(v) => {
-                    let mut t = [0f32; NUM_JOINTS];
-                    t.copy_from_slice(&v);
-                    t
-                }
-                None => {
-                    // No chunk predicts this step (the policy is slower than
-                    // its horizon): hold the newest chunk's final target.
-                    st.summary.empty_ensemble_steps += 1;
-                    match st.ensemble.last_target() {
-                        Some(v) => {
-                            let mut t = [0f32; NUM_JOINTS];
-                            t.copy_from_slice(v);
-                            t
-                        }
-                        None => st.previous,
-                    }
-                }
-            };
-            let (command, limited) = cfg.safety.apply(&target, &st.previous, dt);
-            st.summary.clamped_steps += u64::from(limited.clamped);
-            st.summary.rate_limited_steps += u64::from(limited.rate_limited);
-
-            // Talk to the hand.
-            let now = Instant::now();
-            let state = self.link.state(now);
-            let mut sent = None;
-            if state == LinkState::Up {
-                if !st.link_up {
-                    info!(link = %self.link.name(), "hand link restored");
-                    st.link_up = true;
-                }
-                match self
-                    .link
-                    .send(&Command::position_deg(&command, cfg.reply_variant))
-                {
-                    Ok(()) => {
-                        let t = Instant::now();
-                        if let Some(prev) = st.last_send.replace(t) {
-                            st.intervals_ms
-                                .push(t.duration_since(prev).as_secs_f64() * 1e3);
-                        }
-                        st.summary.commands_sent += 1;
-                        st.window_commands += 1;
-                        st.previous = command;
-                        st.summary.last_command = Some(command);
-                        sent = Some(command);
-                    }
-                    Err(e) => warn!(error = %e, "command not sent"),
-                }
-            } else {
-                if st.link_up {
-                    warn!(link = %self.link.name(), state = %state, "hand link lost: commanding stopped");
-                    st.link_up = false;
-                    st.summary.link_losses += 1;
-                    st.last_send = None;
-                }
-                st.summary.steps_without_link += 1;
-                if now >= st.next_retry {
-                    st.next_retry = now + cfg.retry_interval;
-                    if state == LinkState::Disconnected {
-                        st.summary.reconnect_attempts += 1;
-                        match self.link.reconnect() {
-                            Ok(()) => {
-                                st.summary.reconnects += 1;
-                                info!(link = %self.link.name(), "reconnected");
-                            }
-                            Err(e) => debug!(error = %e, "reconnect failed"),
-                        }
-                    }
-                    if self.link.state(Instant::now()) != LinkState::Disconnected {
-                        let probe = Command::ReadOnly {
-                            variant: cfg.reply_variant,
-                        };
-                        if let Err(e) = self.link.send(&probe) {
-                            debug!(error = %e, "probe not sent");
-                        }
-                    }
-                }
-            }
-
-            // Replies: wait briefly for the answer, keep the newest.
-            let next_tick = tick + period;
-            let budget = next_tick
-                .saturating_duration_since(Instant::now())
-                .saturating_sub(Duration::from_millis(1));
-            let mut wait = cfg.reply_timeout.min(budget);
-            let mut newest = None;
-            loop {
-                match self.link.recv(wait) {
-                    Ok(Some(r)) => {
-                        newest = Some(r);
-                        st.summary.replies += 1;
-                        wait = Duration::ZERO;
-                    }
-                    Ok(None) => break,
-                    Err(e) => {
-                        debug!(error = %e, "receive failed");
-                        break;
-                    }
-                }
-            }
-            let fresh = newest.is_some();
-            match newest {
-                Some(r) => {
-                    let sample = calibration.sample(&r);
-                    st.history.push(sample);
-                    if !st.link_up || sent.is_none() {
-                        // Resume from where the hand really is.
-                        st.previous = r.positions_deg();
-                    }
-                }
-                None => {
-                    st.summary.stale_proprio_steps += 1;
-                    if let Some(last) = st.history.latest().copied() {
-                        st.history.push(last);
-                    }
-                }
-            }
-
-            // Recording.
-            if let Some(rec) = st.recorder.as_mut() {
-                let record = StepRecord {
-                    step,
-                    t: elapsed.as_secs_f64(),
-                    frame: Recorder::frame_name(step),
-                    proprio: st.history.latest().map(|s| s.to_vec()).unwrap_or_default(),
-                    proprio_fresh: fresh,
-                    chunk: arrived,
-                    command: sent,
-                    deadline_miss,
-                    link: state.to_string(),
-                };
-                rec.write_step(&record, &frame, model.image_width, model.image_height)?;
-            }
-
-            // Status line.
-            let now = Instant::now();
-            if now >= next_status {
-                let window = now.duration_since(window_start).as_secs_f64().max(1e-9);
-                let line = StatusLine {
-                    elapsed: now.duration_since(start),
-                    steps: step + 1,
-                    command_rate_hz: st.window_commands as f64 / window,
-                    inferences: st.summary.inferences,
-                    infer_p50_ms: percentile(&mut st.window_infer_ms, 0.5),
-                    infer_p99_ms: percentile(&mut st.window_infer_ms, 0.99),
-                    deadline_misses: st.summary.deadline_misses,
-                    link: self.link.state(now),
-                };
-                info!("{line}");
-                if let Some(cb) = self.on_status.as_mut() {
-                    cb(&line);
-                }
-                st.window_infer_ms.clear();
-                st.window_commands = 0;
-                window_start = now;
-                next_status = now + cfg.status_interval;
-            }
-
-            step += 1;
-            st.summary.steps = step;
-            st.summary.duration = start.elapsed();
-            tick += period;
-        };
-        st.summary.duration = start.elapsed();
-        Ok(reason)
+        phases::run_calibrated(self, policy, pump, recorder, calibration, first)
     }
 
     /// Commands the hand open (reconnecting once if needed); returns
@@ -1003,7 +955,10 @@ impl<'a> ControlLoop<'a> {
         if self.link.state(Instant::now()) == LinkState::Disconnected
             && let Err(e) = self.link.reconnect()
         {
-            warn!(error = %e, "cannot reopen the hand link to open the hand");
+            warn!(
+                "cannot reopen the hand link to open the hand: {}",
+                error_chain(&e)
+            );
             return false;
         }
         let mut sent = false;
@@ -1011,7 +966,7 @@ impl<'a> ControlLoop<'a> {
             match self.link.send(&open) {
                 Ok(()) => sent = true,
                 Err(e) => {
-                    warn!(error = %e, "open command not sent");
+                    warn!("open command not sent: {}", error_chain(&e));
                     break;
                 }
             }

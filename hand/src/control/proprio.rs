@@ -53,17 +53,17 @@ impl ForceCalibration {
     }
 
     /// One proprioception sample from a reply: joint degrees, then the
-    /// calibrated force readings (raw counts minus offset, never below 0;
-    /// zeros when the reply carries no touch data).
-    pub fn sample(&self, reply: &Reply) -> [f32; PROPRIO_WIDTH] {
+    /// calibrated force readings (raw counts minus offset, never below 0).
+    /// `None` when the reply carries no touch data (a V3 reply): the policy
+    /// needs the forces, and zeros in their place would mislead it.
+    pub fn sample(&self, reply: &Reply) -> Option<[f32; PROPRIO_WIDTH]> {
+        let touch = reply.touch_raw()?;
         let mut out = [0f32; PROPRIO_WIDTH];
         out[..NUM_JOINTS].copy_from_slice(&reply.positions_deg());
-        if let Some(touch) = reply.touch_raw() {
-            for (i, t) in touch.iter().enumerate() {
-                out[NUM_JOINTS + i] = (f32::from(*t) - self.offsets[i]).max(0.0);
-            }
+        for (i, t) in touch.iter().enumerate() {
+            out[NUM_JOINTS + i] = (f32::from(*t) - self.offsets[i]).max(0.0);
         }
-        out
+        Some(out)
     }
 }
 
@@ -147,15 +147,25 @@ mod tests {
         let cal = ForceCalibration::from_replies(&open);
         assert_eq!(cal.samples, 3);
         assert!(cal.offsets.iter().all(|o| (*o - 12.0).abs() < 1e-6));
-        let s = cal.sample(&reply(30.0, 112));
+        let s = cal.sample(&reply(30.0, 112)).unwrap();
         assert!((s[0] - 30.0).abs() < 0.01);
         assert!(s[NUM_JOINTS..].iter().all(|f| (*f - 100.0).abs() < 1e-4));
         // Below the offset reads 0, not negative.
         assert!(
-            cal.sample(&reply(0.0, 3))[NUM_JOINTS..]
+            cal.sample(&reply(0.0, 3)).unwrap()[NUM_JOINTS..]
                 .iter()
                 .all(|f| *f == 0.0)
         );
+    }
+
+    #[test]
+    fn a_reply_without_touch_gives_no_sample() {
+        let mut r = reply(10.0, 50);
+        r.data = ReplyData::V3 {
+            currents: [0; NUM_JOINTS],
+            rotor_velocities: [0; NUM_JOINTS],
+        };
+        assert!(ForceCalibration::default().sample(&r).is_none());
     }
 
     #[test]

@@ -1,7 +1,7 @@
 //! Command safety: joint-range clamping and a rate limit on commanded
 //! positions.
 
-use crate::protocol::{JOINT_RANGES_DEG, NUM_JOINTS};
+use crate::protocol::{JOINT_RANGES_DEG, NUM_JOINTS, OPEN_POSITION_DEG};
 
 /// Limits applied to every commanded position.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -33,7 +33,9 @@ pub struct Limited {
 impl SafetyLimits {
     /// Clamps `target` to the joint ranges (a non-finite value becomes the
     /// previous command) and limits its change from `previous` to
-    /// `max_rate_deg_s × dt_s`.
+    /// `max_rate_deg_s × dt_s`. The result is always finite and in range:
+    /// a non-finite `previous` counts as the open position, and a
+    /// non-finite rate or `dt_s` as no movement.
     pub fn apply(
         &self,
         target: &[f32; NUM_JOINTS],
@@ -42,19 +44,28 @@ impl SafetyLimits {
     ) -> ([f32; NUM_JOINTS], Limited) {
         let mut out = [0f32; NUM_JOINTS];
         let mut limited = Limited::default();
-        let max_step = (self.max_rate_deg_s * dt_s).max(0.0);
+        let max_step = self.max_rate_deg_s * dt_s;
+        let max_step = if max_step.is_finite() {
+            max_step.max(0.0)
+        } else {
+            0.0
+        };
         for j in 0..NUM_JOINTS {
             let (lo, hi) = self.ranges_deg[j];
+            let prev = if previous[j].is_finite() {
+                previous[j].clamp(lo, hi)
+            } else {
+                OPEN_POSITION_DEG[j].clamp(lo, hi)
+            };
             let mut v = target[j];
             if !v.is_finite() {
-                v = previous[j];
+                v = prev;
                 limited.clamped = true;
             }
             if v < lo || v > hi {
                 v = v.clamp(lo, hi);
                 limited.clamped = true;
             }
-            let prev = previous[j].clamp(lo, hi);
             if (v - prev).abs() > max_step {
                 v = prev + (v - prev).signum() * max_step;
                 limited.rate_limited = true;
@@ -86,5 +97,26 @@ mod tests {
         );
         assert!((out[0] - 80.0).abs() < 1e-4);
         assert!((out[5] + 80.0).abs() < 1e-4);
+    }
+
+    #[test]
+    fn never_returns_a_non_finite_command() {
+        let s = SafetyLimits::default();
+        let bad = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 1e30, -1e30, 5.0];
+        for dt in [f32::NAN, f32::INFINITY, 0.0, 0.033] {
+            for prev in [[0.0; 6], bad] {
+                let (out, _) = s.apply(&bad, &prev, dt);
+                for (j, v) in out.iter().enumerate() {
+                    let (lo, hi) = JOINT_RANGES_DEG[j];
+                    assert!(v.is_finite() && *v >= lo && *v <= hi, "joint {j}: {v}");
+                }
+            }
+        }
+        let wild = SafetyLimits {
+            max_rate_deg_s: f32::NAN,
+            ..s
+        };
+        let (out, _) = wild.apply(&[50.0; 6], &[f32::NAN; 6], 0.033);
+        assert!(out.iter().all(|v| v.is_finite()), "{out:?}");
     }
 }

@@ -1,0 +1,642 @@
+//! The running loop, one named phase per function: tick, frame, inference
+//! hand-off, command, link, replies, record, status. [`Metrics`] collects
+//! what the phases measure; the [`RunSummary`] is built from it at the end.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use autograsp_engine::Policy;
+use autograsp_loaders::ModelConfig;
+use tracing::{debug, error, info, warn};
+
+use super::frames::{FramePump, Polled};
+use super::inference::{Done, InferenceWorker, Job};
+use super::record::{RecordJob, RecordPump, RecordedChunk, RecordingUnits};
+use super::{
+    ControlError, ControlLoop, ForceCalibration, PROPRIO_WIDTH, ProprioHistory, Recorder,
+    RecordingMeta, RunSummary, StatusLine, StepRecord, StopReason, error_chain, percentile,
+    sleep_until,
+};
+use crate::ensemble::TemporalEnsemble;
+use crate::protocol::{Command, NUM_JOINTS, Reply};
+use crate::transport::LinkState;
+
+/// How long the end of a run waits for the recording thread to write what
+/// is queued.
+const RECORD_DRAIN_WAIT: Duration = Duration::from_millis(500);
+
+/// What the phases measure; the summary is built from it.
+struct Metrics {
+    summary: RunSummary,
+    intervals_ms: Vec<f64>,
+    late_ms: Vec<f64>,
+    infer_ms: Vec<f64>,
+    window_infer_ms: Vec<f64>,
+    window_commands: u64,
+    failures_in_a_row: u32,
+}
+
+impl Metrics {
+    /// Fills the summary's derived figures.
+    fn finish(mut self) -> RunSummary {
+        let s = &mut self.summary;
+        s.command_rate_hz = if s.duration > Duration::ZERO {
+            s.commands_sent as f64 / s.duration.as_secs_f64()
+        } else {
+            0.0
+        };
+        let fold = |v: &[f64], f: fn(f64, f64) -> f64| v.iter().copied().fold(f64::NAN, f);
+        s.command_interval_min_ms = fold(&self.intervals_ms, f64::min);
+        s.command_interval_max_ms = fold(&self.intervals_ms, f64::max);
+        s.tick_late_p99_ms = percentile(&mut self.late_ms, 0.99);
+        s.infer_p50_ms = percentile(&mut self.infer_ms, 0.5);
+        s.infer_p99_ms = percentile(&mut self.infer_ms, 0.99);
+        s.infer_max_ms = fold(&self.infer_ms, f64::max);
+        self.summary
+    }
+}
+
+/// Mutable state of a run.
+struct RunState {
+    m: Metrics,
+    history: ProprioHistory,
+    ensemble: TemporalEnsemble,
+    previous: [f32; NUM_JOINTS],
+    link_up: bool,
+    next_retry: Instant,
+    last_send: Option<Instant>,
+    record: Option<RecordPump>,
+    frame: Option<Arc<Vec<u8>>>,
+}
+
+/// The step grid and the status window.
+struct Clock {
+    start: Instant,
+    period: Duration,
+    deadline_in: Duration,
+    tick: Instant,
+    next_status: Instant,
+    window_start: Instant,
+}
+
+/// What one step did, for its record.
+struct StepOutcome {
+    elapsed: Duration,
+    arrived: Option<RecordedChunk>,
+    deadline_miss: bool,
+    state: LinkState,
+    sent: Option<[f32; NUM_JOINTS]>,
+    fresh: bool,
+}
+
+/// After the calibration: writes the recording's meta data, starts the
+/// threads, runs the loop, opens the hand and builds the summary.
+pub(super) fn run_calibrated(
+    mut lp: ControlLoop<'_>,
+    policy: Box<dyn Policy>,
+    mut pump: FramePump,
+    recorder: Option<Recorder>,
+    calibration: ForceCalibration,
+    first: Reply,
+) -> Result<RunSummary, ControlError> {
+    let model = policy.config().clone();
+    let device = policy.device();
+    let mut summary = RunSummary::new(device.clone(), calibration.clone());
+    let record = lp.start_recording(recorder, &model, &calibration, &device, &mut summary);
+    let mut history = ProprioHistory::new(model.history);
+    // The calibration only returns a reply with touch data.
+    if let Some(sample) = calibration.sample(&first) {
+        history.push(sample);
+    }
+    let ensemble = TemporalEnsemble::new(lp.config.ensemble_m, model.chunk, NUM_JOINTS)?;
+    let worker = InferenceWorker::spawn(policy, vec![0.0; model.latent_dim])
+        .map_err(|e| ControlError::InferenceThread(e.to_string()))?;
+    let mut st = RunState {
+        m: Metrics {
+            summary,
+            intervals_ms: Vec::new(),
+            late_ms: Vec::new(),
+            infer_ms: Vec::new(),
+            window_infer_ms: Vec::new(),
+            window_commands: 0,
+            failures_in_a_row: 0,
+        },
+        history,
+        ensemble,
+        previous: first.positions_deg(),
+        link_up: true,
+        next_retry: Instant::now(),
+        last_send: None,
+        record,
+        frame: None,
+    };
+    let frame_len = model.image_width * model.image_height * 3;
+    if let Polled::Frame(f) = pump.first(lp.config.first_frame_timeout, &lp.stop)
+        && f.data.len() == frame_len
+    {
+        st.frame = Some(Arc::new(f.data));
+    }
+    let result = lp.main_loop(&worker, &calibration, &model, &mut pump, &mut st);
+    st.m.summary.opened_at_end = lp.open_hand();
+    worker.shutdown();
+    let counts = st.record.take().map(|r| r.finish(RECORD_DRAIN_WAIT));
+    st.m.summary.link = lp.link.stats();
+    st.m.summary.frames_failed = pump.failed;
+    if let Some(c) = counts {
+        st.m.summary.recorded_steps = c.written;
+        st.m.summary.record_errors += c.errors;
+        st.m.summary.record_dropped = c.dropped;
+    }
+    let mut s = st.m.finish();
+    match result {
+        Ok(reason) => {
+            s.stop_reason = reason;
+            info!(
+                steps = s.steps,
+                commands = s.commands_sent,
+                rate_hz = format!("{:.2}", s.command_rate_hz),
+                "control loop finished: {reason}"
+            );
+            Ok(s)
+        }
+        Err(e) => {
+            s.stop_reason = StopReason::Fatal;
+            error!("control loop aborted: {}", error_chain(&e));
+            Err(ControlError::Aborted {
+                error: Box::new(e),
+                summary: Box::new(s),
+            })
+        }
+    }
+}
+
+impl ControlLoop<'_> {
+    /// Writes `meta.json` and moves the recorder onto its thread; a failure
+    /// is logged once and counted, and the run goes on unrecorded.
+    fn start_recording(
+        &self,
+        recorder: Option<Recorder>,
+        model: &ModelConfig,
+        calibration: &ForceCalibration,
+        device: &str,
+        summary: &mut RunSummary,
+    ) -> Option<RecordPump> {
+        let rec = recorder?;
+        let meta = RecordingMeta {
+            format: "autograsp-recording",
+            version: 1,
+            hz: self.config.hz,
+            joint_names: crate::protocol::JOINT_NAMES,
+            history: model.history,
+            chunk: model.chunk,
+            proprio_width: PROPRIO_WIDTH,
+            image_width: model.image_width,
+            image_height: model.image_height,
+            ensemble_m: self.config.ensemble_m,
+            reply_variant: format!("{:?}", self.config.reply_variant),
+            force_offsets: calibration.offsets.to_vec(),
+            started_unix_ms: SystemTime::now()
+                .duration_since(UNIX_EPOCH)
+                .map(|d| d.as_millis())
+                .unwrap_or(0),
+            device: device.to_string(),
+            units: RecordingUnits::default(),
+        };
+        let started = rec
+            .write_meta(&meta)
+            .map_err(|e| error_chain(&e))
+            .and_then(|()| {
+                RecordPump::spawn(rec, self.config.record_queue)
+                    .map_err(|e| format!("cannot start the recording thread: {e}"))
+            });
+        match started {
+            Ok(pump) => Some(pump),
+            Err(msg) => {
+                error!("{msg}; recording stopped, control goes on");
+                summary.record_errors += 1;
+                None
+            }
+        }
+    }
+
+    fn main_loop(
+        &mut self,
+        worker: &InferenceWorker,
+        calibration: &ForceCalibration,
+        model: &ModelConfig,
+        pump: &mut FramePump,
+        st: &mut RunState,
+    ) -> Result<StopReason, ControlError> {
+        let period = Duration::from_secs_f64(1.0 / self.config.hz);
+        let start = Instant::now();
+        let mut clock = Clock {
+            start,
+            period,
+            deadline_in: period.mul_f64(self.config.deadline_fraction),
+            tick: start,
+            next_status: start + self.config.status_interval,
+            window_start: start,
+        };
+        let frame_len = model.image_width * model.image_height * 3;
+        let mut step: u64 = 0;
+        let reason = loop {
+            let (step_start, elapsed) = self.phase_tick(&mut clock, st);
+            if let Some(reason) = self.stop_reason(elapsed, step) {
+                break reason;
+            }
+            if !phase_frame(pump, frame_len, st) {
+                break StopReason::FramesExhausted;
+            }
+            let mut arrived = None;
+            let on_time = self.phase_inference(
+                worker,
+                step,
+                step_start + clock.deadline_in,
+                st,
+                &mut arrived,
+            )?;
+            let target = phase_command(step, st);
+            let (command, limited) =
+                self.config
+                    .safety
+                    .apply(&target, &st.previous, period.as_secs_f32());
+            st.m.summary.clamped_steps += u64::from(limited.clamped);
+            st.m.summary.rate_limited_steps += u64::from(limited.rate_limited);
+            let (state, sent) = self.phase_link(command, st);
+            let fresh = self.phase_replies(&clock, calibration, sent, st);
+            let outcome = StepOutcome {
+                elapsed,
+                arrived,
+                deadline_miss: !on_time,
+                state,
+                sent,
+                fresh,
+            };
+            phase_record(step, outcome, model, st);
+            self.phase_status(&mut clock, step, st);
+            step += 1;
+            st.m.summary.steps = step;
+            st.m.summary.duration = clock.start.elapsed();
+            clock.tick += period;
+        };
+        st.m.summary.duration = clock.start.elapsed();
+        Ok(reason)
+    }
+
+    /// Tick: waits for the step's time (in slices, so a stop acts at once);
+    /// a step more than a period late restarts the grid instead of bursting.
+    fn phase_tick(&self, clock: &mut Clock, st: &mut RunState) -> (Instant, Duration) {
+        sleep_until(clock.tick, &self.stop);
+        let step_start = Instant::now();
+        let late = step_start.saturating_duration_since(clock.tick);
+        st.m.late_ms.push(late.as_secs_f64() * 1e3);
+        if late > clock.period {
+            st.m.summary.overruns += 1;
+            clock.tick = step_start;
+        }
+        (step_start, step_start.duration_since(clock.start))
+    }
+
+    fn stop_reason(&self, elapsed: Duration, step: u64) -> Option<StopReason> {
+        if self.stop.is_stopped() {
+            Some(StopReason::Interrupted)
+        } else if self.config.duration.is_some_and(|d| elapsed >= d) {
+            Some(StopReason::Duration)
+        } else if self.config.max_steps.is_some_and(|n| step >= n) {
+            Some(StopReason::MaxSteps)
+        } else {
+            None
+        }
+    }
+
+    /// Inference hand-off: takes finished chunks, submits this step's
+    /// observation and waits for its chunk until the deadline; returns
+    /// whether it came in time.
+    fn phase_inference(
+        &self,
+        worker: &InferenceWorker,
+        step: u64,
+        deadline: Instant,
+        st: &mut RunState,
+        arrived: &mut Option<RecordedChunk>,
+    ) -> Result<bool, ControlError> {
+        let gone = |_| ControlError::InferenceThread("the inference thread stopped".into());
+        while let Some(done) = worker.try_recv().map_err(gone)? {
+            self.take_done(done, st, arrived)?;
+        }
+        let (Some(frame), Some(proprio)) = (st.frame.clone(), st.history.window()) else {
+            return Ok(false);
+        };
+        if worker.submit(Job {
+            step,
+            frame,
+            proprio,
+        }) {
+            st.m.summary.inferences_skipped += 1;
+        }
+        let mut on_time = false;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match worker.recv_timeout(left).map_err(gone)? {
+                Some(done) => {
+                    let own = done.step == step;
+                    on_time |= self.take_done(done, st, arrived)? && own;
+                    if own {
+                        break;
+                    }
+                }
+                None => break,
+            }
+            if Instant::now() >= deadline {
+                break;
+            }
+        }
+        if !on_time {
+            st.m.summary.deadline_misses += 1;
+        }
+        Ok(on_time)
+    }
+
+    /// Takes a finished inference into the ensemble; returns whether it
+    /// was usable. A failed one (engine error, non-finite or misshapen
+    /// chunk) is counted and dropped; only too many in a row are an error.
+    fn take_done(
+        &self,
+        done: Done,
+        st: &mut RunState,
+        arrived: &mut Option<RecordedChunk>,
+    ) -> Result<bool, ControlError> {
+        let ms = done.elapsed.as_secs_f64() * 1e3;
+        st.m.infer_ms.push(ms);
+        st.m.window_infer_ms.push(ms);
+        let used = match done.result {
+            Err(e) => Err(ControlError::Inference(e)),
+            Ok(a) if !a.values.iter().all(|v| v.is_finite()) => {
+                Err(ControlError::NonFiniteAction { step: done.step })
+            }
+            Ok(a) => st
+                .ensemble
+                .push(done.step, &a.values)
+                .map(|()| a)
+                .map_err(ControlError::from),
+        };
+        let actions = match used {
+            Ok(a) => a,
+            Err(e) => {
+                st.m.summary.inference_failures += 1;
+                st.m.failures_in_a_row += 1;
+                if st.m.summary.inference_failures == 1 {
+                    warn!("failed step, nothing sent from it: {}", error_chain(&e));
+                } else {
+                    debug!("failed step: {}", error_chain(&e));
+                }
+                if st.m.failures_in_a_row >= self.config.max_inference_failures_in_a_row {
+                    return Err(ControlError::InferenceFailures {
+                        count: st.m.failures_in_a_row,
+                        last: Box::new(e),
+                    });
+                }
+                return Ok(false);
+            }
+        };
+        st.m.failures_in_a_row = 0;
+        st.m.summary.inferences += 1;
+        if st.record.is_some() {
+            *arrived = Some(RecordedChunk {
+                from_step: done.step,
+                values: actions
+                    .values
+                    .chunks_exact(NUM_JOINTS)
+                    .map(|r| {
+                        let mut row = [0f32; NUM_JOINTS];
+                        row.copy_from_slice(r);
+                        row
+                    })
+                    .collect(),
+            });
+        }
+        Ok(true)
+    }
+
+    /// Link: sends the command while the link is up; otherwise counts the
+    /// step and reconnects/probes every retry interval.
+    fn phase_link(
+        &mut self,
+        command: [f32; NUM_JOINTS],
+        st: &mut RunState,
+    ) -> (LinkState, Option<[f32; NUM_JOINTS]>) {
+        let now = Instant::now();
+        let state = self.link.state(now);
+        if state != LinkState::Up {
+            self.link_lost(state, now, st);
+            return (state, None);
+        }
+        if !st.link_up {
+            info!(link = %self.link.name(), "hand link restored");
+            st.link_up = true;
+        }
+        let cmd = Command::position_deg(&command, self.config.reply_variant);
+        if let Err(e) = self.link.send(&cmd) {
+            warn!("command not sent: {}", error_chain(&e));
+            return (state, None);
+        }
+        let t = Instant::now();
+        if let Some(prev) = st.last_send.replace(t) {
+            st.m.intervals_ms
+                .push(t.duration_since(prev).as_secs_f64() * 1e3);
+        }
+        st.m.summary.commands_sent += 1;
+        st.m.window_commands += 1;
+        st.previous = command;
+        st.m.summary.last_command = Some(command);
+        (state, Some(command))
+    }
+
+    fn link_lost(&mut self, state: LinkState, now: Instant, st: &mut RunState) {
+        if st.link_up {
+            warn!(link = %self.link.name(), state = %state, "hand link lost: commanding stopped");
+            st.link_up = false;
+            st.m.summary.link_losses += 1;
+            st.last_send = None;
+        }
+        st.m.summary.steps_without_link += 1;
+        if now < st.next_retry {
+            return;
+        }
+        st.next_retry = now + self.config.retry_interval;
+        if state == LinkState::Disconnected {
+            st.m.summary.reconnect_attempts += 1;
+            match self.link.reconnect() {
+                Ok(()) => {
+                    st.m.summary.reconnects += 1;
+                    info!(link = %self.link.name(), "reconnected");
+                }
+                Err(e) => debug!("reconnect failed: {}", error_chain(&e)),
+            }
+        }
+        if self.link.state(Instant::now()) != LinkState::Disconnected {
+            let probe = Command::ReadOnly {
+                variant: self.config.reply_variant,
+            };
+            if let Err(e) = self.link.send(&probe) {
+                debug!("probe not sent: {}", error_chain(&e));
+            }
+        }
+    }
+
+    /// Replies: waits briefly for the answer and keeps the newest; returns
+    /// whether it refreshed the proprioception. A reply without touch data
+    /// is counted and not used as proprioception.
+    fn phase_replies(
+        &mut self,
+        clock: &Clock,
+        calibration: &ForceCalibration,
+        sent: Option<[f32; NUM_JOINTS]>,
+        st: &mut RunState,
+    ) -> bool {
+        let budget = (clock.tick + clock.period)
+            .saturating_duration_since(Instant::now())
+            .saturating_sub(Duration::from_millis(1));
+        let mut wait = self.config.reply_timeout.min(budget);
+        let mut newest = None;
+        loop {
+            match self.link.recv(wait) {
+                Ok(Some(r)) => {
+                    newest = Some(r);
+                    st.m.summary.replies += 1;
+                    wait = Duration::ZERO;
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    debug!("receive failed: {}", error_chain(&e));
+                    break;
+                }
+            }
+        }
+        if let Some(r) = &newest
+            && (!st.link_up || sent.is_none())
+        {
+            // Resume from where the hand really is.
+            st.previous = r.positions_deg();
+        }
+        match newest.map(|r| (r.variant(), calibration.sample(&r))) {
+            Some((_, Some(sample))) => {
+                st.history.push(sample);
+                true
+            }
+            Some((variant, None)) => {
+                st.m.summary.replies_without_touch += 1;
+                if st.m.summary.replies_without_touch == 1 {
+                    warn!(
+                        "the hand answered with a {variant:?} reply, without touch data: not used"
+                    );
+                }
+                repeat_latest(st);
+                false
+            }
+            None => {
+                repeat_latest(st);
+                false
+            }
+        }
+    }
+
+    /// Status: the once-a-second line, logged and passed to the callback.
+    fn phase_status(&mut self, clock: &mut Clock, step: u64, st: &mut RunState) {
+        let now = Instant::now();
+        if now < clock.next_status {
+            return;
+        }
+        let window = now
+            .duration_since(clock.window_start)
+            .as_secs_f64()
+            .max(1e-9);
+        let line = StatusLine {
+            elapsed: now.duration_since(clock.start),
+            steps: step + 1,
+            command_rate_hz: st.m.window_commands as f64 / window,
+            inferences: st.m.summary.inferences,
+            infer_p50_ms: percentile(&mut st.m.window_infer_ms, 0.5),
+            infer_p99_ms: percentile(&mut st.m.window_infer_ms, 0.99),
+            deadline_misses: st.m.summary.deadline_misses,
+            link: self.link.state(now),
+        };
+        info!("{line}");
+        if let Some(cb) = self.on_status.as_mut() {
+            cb(&line);
+        }
+        st.m.window_infer_ms.clear();
+        st.m.window_commands = 0;
+        clock.window_start = now;
+        clock.next_status = now + self.config.status_interval;
+    }
+}
+
+/// A step without a fresh sample repeats the newest one.
+fn repeat_latest(st: &mut RunState) {
+    st.m.summary.stale_proprio_steps += 1;
+    if let Some(last) = st.history.latest().copied() {
+        st.history.push(last);
+    }
+}
+
+/// Frame: takes the frame thread's next frame without waiting; returns
+/// false once the source is exhausted. A step with nothing new keeps the
+/// previous frame; a frame of the wrong size is skipped and counted.
+fn phase_frame(pump: &mut FramePump, frame_len: usize, st: &mut RunState) -> bool {
+    match pump.poll() {
+        Polled::Frame(f) if f.data.len() == frame_len => st.frame = Some(Arc::new(f.data)),
+        Polled::Frame(f) => {
+            pump.count_failure(&ControlError::FrameSize {
+                step: st.m.summary.steps,
+                expected: frame_len,
+                got: f.data.len(),
+            });
+            st.m.summary.frames_reused += 1;
+        }
+        Polled::Nothing => st.m.summary.frames_reused += 1,
+        Polled::End => return false,
+    }
+    true
+}
+
+/// Command: the ensemble's target for `step`; a step no chunk predicts
+/// holds the newest chunk's final target (before any chunk, the previous
+/// command).
+fn phase_command(step: u64, st: &mut RunState) -> [f32; NUM_JOINTS] {
+    let mut t = st.previous;
+    match st.ensemble.command(step) {
+        Some(v) => t.copy_from_slice(&v),
+        None => {
+            st.m.summary.empty_ensemble_steps += 1;
+            if let Some(v) = st.ensemble.last_target() {
+                t.copy_from_slice(v);
+            }
+        }
+    }
+    t
+}
+
+/// Record: offers the step to the recording thread, never waiting.
+fn phase_record(step: u64, o: StepOutcome, model: &ModelConfig, st: &mut RunState) {
+    let (Some(rec), Some(frame)) = (st.record.as_mut(), st.frame.as_ref()) else {
+        return;
+    };
+    let record = StepRecord {
+        step,
+        t: o.elapsed.as_secs_f64(),
+        frame: Recorder::frame_name(step),
+        proprio: st.history.latest().map(|s| s.to_vec()).unwrap_or_default(),
+        proprio_fresh: o.fresh,
+        chunk: o.arrived,
+        command: o.sent,
+        deadline_miss: o.deadline_miss,
+        link: o.state.to_string(),
+    };
+    rec.offer(RecordJob {
+        record,
+        frame: Arc::clone(frame),
+        width: model.image_width,
+        height: model.image_height,
+    });
+}
