@@ -51,10 +51,24 @@ fn signal_name(sig: libc::c_int) -> &'static str {
         .map_or("signal", |(_, n)| n)
 }
 
+/// Time left to the open command on the wire before the process exits (a
+/// closed port may drop what the hand has not read yet).
+const OPEN_DRAIN: Duration = Duration::from_millis(50);
+
+/// Commands every running loop's hand open and gives the frames time to
+/// reach it; returns how many links took the command.
+fn open_hands_before_exit() -> usize {
+    let opened = open_all_hands();
+    if opened > 0 {
+        std::thread::sleep(OPEN_DRAIN);
+    }
+    opened
+}
+
 /// Installs the panic hook described in the module documentation.
 pub fn install_panic_hook() {
     std::panic::set_hook(Box::new(|info| {
-        open_all_hands();
+        open_hands_before_exit();
         let payload = info.payload();
         let msg = payload
             .downcast_ref::<&str>()
@@ -115,7 +129,7 @@ fn watch(stop: StopFlag) {
     while t0.elapsed() < STOP_GRACE {
         std::thread::sleep(Duration::from_millis(10));
     }
-    let opened = open_all_hands();
+    let opened = open_hands_before_exit();
     let mut err = std::io::stderr().lock();
     let _ = writeln!(
         err,

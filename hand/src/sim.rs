@@ -306,6 +306,8 @@ pub struct SimSnapshot {
     pub ptys_opened: u64,
     /// The last control command received.
     pub last_command: Option<Command>,
+    /// Position commands received whose targets were not all open (0°).
+    pub non_open_commands: u64,
 }
 
 impl SimSnapshot {
@@ -337,6 +339,7 @@ impl SimSnapshot {
             api_timeouts: 0,
             ptys_opened: 0,
             last_command: None,
+            non_open_commands: 0,
         }
     }
 }
@@ -507,6 +510,9 @@ impl HandModel {
             } => {
                 self.snap.control_frames += 1;
                 self.snap.last_command = Some(command);
+                if mode == ControlMode::Position && values.iter().any(|v| *v != 0) {
+                    self.snap.non_open_commands += 1;
+                }
                 if !self.snap.api_active {
                     self.snap.api_active = true;
                     self.snap.api_entries += 1;

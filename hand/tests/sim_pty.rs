@@ -433,3 +433,50 @@ fn client_can_reopen_the_same_pty() {
         .is_some()
     );
 }
+
+#[test]
+fn the_link_path_is_never_taken_from_someone_else() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("precious");
+    std::fs::write(&file, b"keep").unwrap();
+    let spawn = |link: &std::path::Path| {
+        SimHand::spawn(SimConfig {
+            link_path: Some(link.to_path_buf()),
+            ..SimConfig::default()
+        })
+    };
+    assert!(matches!(
+        spawn(&file),
+        Err(autograsp_hand::sim::SimError::LinkTaken { .. })
+    ));
+    assert_eq!(std::fs::read(&file).unwrap(), b"keep");
+    let foreign = dir.path().join("foreign");
+    std::os::unix::fs::symlink(&file, &foreign).unwrap();
+    assert!(spawn(&foreign).is_err());
+    assert_eq!(std::fs::read_link(&foreign).unwrap(), file);
+    // A link the simulator made is removed on drop; if someone replaced
+    // it meanwhile, theirs stays.
+    let ours = dir.path().join("ours");
+    let sim = spawn(&ours).unwrap();
+    std::fs::remove_file(&ours).unwrap();
+    std::fs::write(&ours, b"theirs").unwrap();
+    drop(sim);
+    assert_eq!(std::fs::read(&ours).unwrap(), b"theirs");
+}
+
+#[test]
+fn fault_probabilities_outside_0_1_are_refused() {
+    for p in [5.0, -0.1, f64::NAN, f64::INFINITY] {
+        let r = SimHand::spawn(SimConfig {
+            faults: Faults {
+                corrupt_reply_prob: p,
+                ..Faults::default()
+            },
+            ..SimConfig::default()
+        });
+        assert!(
+            matches!(r, Err(autograsp_hand::sim::SimError::Setting { .. })),
+            "{p}"
+        );
+    }
+}

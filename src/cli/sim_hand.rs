@@ -118,5 +118,6 @@ pub fn run(a: SimHandArgs) -> anyhow::Result<()> {
         }
         None => println!("last position target: none"),
     }
+    println!("non-open position commands: {}", s.non_open_commands);
     Ok(())
 }
