@@ -412,3 +412,54 @@ fn kill_9_during_recording_leaves_every_line_with_its_frame() {
         image::open(&frame).unwrap_or_else(|e| panic!("{}: {e}", frame.display()));
     }
 }
+
+#[test]
+fn demo_stops_on_sigterm_with_the_hand_open() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = tiny_checkpoint(dir.path());
+    let mut demo = bin()
+        .env("AUTOGRASP_LOG", "info")
+        .args([
+            "demo",
+            "--device",
+            "cpu",
+            "--duration",
+            "60",
+            "--checkpoint",
+        ])
+        .arg(&ckpt)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let reader = wait_running(&mut demo);
+    signal(&demo, libc::SIGTERM);
+    let out = demo.wait_with_output().unwrap();
+    let stderr = reader.join().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "{stdout}\n{}",
+        stderr.join("\n")
+    );
+    assert!(stdout.contains("run ended (interrupted)"), "{stdout}");
+    assert!(
+        stdout.contains("hand commanded open at the end"),
+        "{stdout}"
+    );
+    let end = stdout
+        .lines()
+        .find(|l| l.starts_with("hand at the end: positions ["))
+        .expect("final hand state");
+    let positions: Vec<f32> = end["hand at the end: positions [".len()..]
+        .split(']')
+        .next()
+        .unwrap()
+        .split_whitespace()
+        .map(|v| v.parse().unwrap())
+        .collect();
+    assert_eq!(positions.len(), 6);
+    // The open command acted (100 ms after it, at the simulator's speed).
+    assert!(positions.iter().all(|p| p.abs() < 45.0), "{end}");
+}

@@ -14,7 +14,7 @@ use autograsp_engine::{Actions, EngineError, Policy, PolicyInput};
 use tracing::debug;
 
 /// Longest wait for a running inference when the worker shuts down.
-pub(crate) const SHUTDOWN_WAIT: Duration = Duration::from_millis(300);
+pub(crate) const SHUTDOWN_WAIT: Duration = Duration::from_millis(200);
 
 /// One observation to run the policy on.
 pub(crate) struct Job {

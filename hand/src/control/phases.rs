@@ -23,7 +23,7 @@ use crate::transport::LinkState;
 
 /// How long the end of a run waits for the recording thread to write what
 /// is queued.
-const RECORD_DRAIN_WAIT: Duration = Duration::from_millis(500);
+const RECORD_DRAIN_WAIT: Duration = Duration::from_millis(300);
 
 /// What the phases measure; the summary is built from it.
 struct Metrics {
