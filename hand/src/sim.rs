@@ -756,6 +756,62 @@ impl Drop for SimHand {
     }
 }
 
+/// Answers the decoded `frames` (clearing them) into `out`, with the
+/// faults in force; returns the number of replies written to `out`.
+fn answer(
+    frames: &mut Vec<Vec<u8>>,
+    model: &mut HandModel,
+    cfg: &SimConfig,
+    faults: &Faults,
+    now: Instant,
+    rng: &mut StdRng,
+    out: &mut Vec<u8>,
+) -> u64 {
+    let mut replies = 0u64;
+    for raw in frames.drain(..) {
+        let cmd = match Command::decode_raw(&raw) {
+            Ok(c) => c,
+            Err(e) => {
+                model.snap.unknown_frames += 1;
+                debug!(error = %e, "simulated hand: unknown frame");
+                continue;
+            }
+        };
+        if cmd.address != cfg.address {
+            model.snap.wrong_address += 1;
+            continue;
+        }
+        let Some((header, asked)) = model.apply(cmd.command, now) else {
+            continue;
+        };
+        let (header, variant) = match faults.force_variant {
+            Some(v) => ((header & 0xF0) | v.nibble(), v),
+            None => (header, asked),
+        };
+        let reply = model.reply(header, variant);
+        if rng.random::<f64>() < faults.drop_reply_prob {
+            model.snap.replies_dropped += 1;
+            continue;
+        }
+        if rng.random::<f64>() < faults.garbage_prob {
+            let len = rng.random_range(1..=16);
+            out.extend((0..len).map(|_| rng.random::<u8>()));
+            model.snap.garbage_bursts += 1;
+        }
+        let start = out.len();
+        crate::protocol::stuff_into(&reply.encode_raw(), out);
+        if rng.random::<f64>() < faults.corrupt_reply_prob {
+            // Flip bits in one byte between the delimiters.
+            let inner = start + 1..out.len() - 1;
+            let at = rng.random_range(inner);
+            out[at] ^= rng.random_range(1..=255u8);
+            model.snap.replies_corrupted += 1;
+        }
+        replies += 1;
+    }
+    replies
+}
+
 /// The simulator thread.
 fn run(cfg: SimConfig, master: TTYPort, shared: Arc<Shared>) {
     let mut port: Option<TTYPort> = Some(master);
@@ -834,48 +890,15 @@ fn run(cfg: SimConfig, master: TTYPort, shared: Arc<Shared>) {
         }
 
         out.clear();
-        let mut replies = 0u64;
-        for raw in frames.drain(..) {
-            let cmd = match Command::decode_raw(&raw) {
-                Ok(c) => c,
-                Err(e) => {
-                    model.snap.unknown_frames += 1;
-                    debug!(error = %e, "simulated hand: unknown frame");
-                    continue;
-                }
-            };
-            if cmd.address != cfg.address {
-                model.snap.wrong_address += 1;
-                continue;
-            }
-            let Some((header, asked)) = model.apply(cmd.command, now) else {
-                continue;
-            };
-            let (header, variant) = match faults.force_variant {
-                Some(v) => ((header & 0xF0) | v.nibble(), v),
-                None => (header, asked),
-            };
-            let reply = model.reply(header, variant);
-            if rng.random::<f64>() < faults.drop_reply_prob {
-                model.snap.replies_dropped += 1;
-                continue;
-            }
-            if rng.random::<f64>() < faults.garbage_prob {
-                let len = rng.random_range(1..=16);
-                out.extend((0..len).map(|_| rng.random::<u8>()));
-                model.snap.garbage_bursts += 1;
-            }
-            let start = out.len();
-            crate::protocol::stuff_into(&reply.encode_raw(), &mut out);
-            if rng.random::<f64>() < faults.corrupt_reply_prob {
-                // Flip bits in one byte between the delimiters.
-                let inner = start + 1..out.len() - 1;
-                let at = rng.random_range(inner);
-                out[at] ^= rng.random_range(1..=255u8);
-                model.snap.replies_corrupted += 1;
-            }
-            replies += 1;
-        }
+        let replies = answer(
+            &mut frames,
+            &mut model,
+            &cfg,
+            &faults,
+            now,
+            &mut rng,
+            &mut out,
+        );
         model.check_timeout(now, &cfg);
         model.snap.bad_checksums = bad_base + decoder.stats().bad_checksum;
         model.snap.replies_sent += replies;
