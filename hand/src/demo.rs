@@ -30,6 +30,11 @@ pub enum DemoError {
     Control(#[from] ControlError),
 }
 
+/// Default length of the demo, seconds.
+pub const DEFAULT_DEMO_SECONDS: f64 = 10.0;
+/// Default size of the simulated object between the fingers, mm.
+pub const DEFAULT_OBJECT_MM: f32 = 60.0;
+
 /// Settings of the demo.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DemoOptions {
@@ -48,10 +53,10 @@ pub struct DemoOptions {
 impl Default for DemoOptions {
     fn default() -> Self {
         DemoOptions {
-            duration: Duration::from_secs(10),
+            duration: Duration::from_secs_f64(DEFAULT_DEMO_SECONDS),
             hz: DEFAULT_HZ,
             ensemble_m: DEFAULT_ENSEMBLE_M,
-            object_mm: 60.0,
+            object_mm: DEFAULT_OBJECT_MM,
             record_dir: None,
         }
     }

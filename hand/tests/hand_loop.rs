@@ -880,3 +880,33 @@ fn a_rate_below_the_keep_alive_does_not_succeed() {
     );
     assert_eq!(run.sim.control_frames, 0, "nothing was commanded");
 }
+
+#[test]
+fn a_stop_during_calibration_ends_it() {
+    let sim = SimHand::spawn(SimConfig {
+        faults: Faults {
+            drop_reply_prob: 1.0,
+            ..Faults::default()
+        },
+        ..SimConfig::default()
+    })
+    .unwrap();
+    let cfg = ControlConfig {
+        hz: 5.0,
+        calibration_timeout: Duration::from_secs(30),
+        ..config(1000)
+    };
+    let run = run_loop(sim, TestPolicy::new(40.0), cfg, |_, stop| {
+        std::thread::sleep(Duration::from_millis(300));
+        stop.stop();
+    });
+    match run.result {
+        Err(ControlError::NoHand { waited, .. }) => {
+            assert!(
+                waited < Duration::from_secs(30),
+                "calibration ran out its timeout"
+            )
+        }
+        other => panic!("expected NoHand, got {other:?}"),
+    }
+}

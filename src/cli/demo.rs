@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use autograsp_engine::load_policy;
 use autograsp_hand::control::{ControlConfig, DEFAULT_HZ, StopFlag, run_duration};
-use autograsp_hand::demo::{DemoOptions, run_demo};
+use autograsp_hand::demo::{DEFAULT_DEMO_SECONDS, DEFAULT_OBJECT_MM, DemoOptions, run_demo};
 use autograsp_loaders::ModelConfig;
 use clap::Args;
 
@@ -27,14 +27,14 @@ pub struct DemoArgs {
     #[arg(long, value_enum, default_value = "auto")]
     device: DeviceArg,
     /// How long the loop runs, seconds (at most 30 days).
-    #[arg(long, value_name = "S", default_value_t = 10.0)]
+    #[arg(long, value_name = "S", default_value_t = DEFAULT_DEMO_SECONDS)]
     duration: f64,
     /// Command rate in Hz, 5 to 200 (the hand's 300 ms keep-alive needs at
     /// least 5 Hz).
     #[arg(long, default_value_t = DEFAULT_HZ)]
     hz: f64,
     /// Size of the simulated object between the fingers, 0 to 1000 mm (0: none).
-    #[arg(long, value_name = "MM", default_value_t = 60.0)]
+    #[arg(long, value_name = "MM", default_value_t = DEFAULT_OBJECT_MM)]
     object: f32,
     /// Record every step into this directory, which must not exist or be
     /// empty (layout in the README).

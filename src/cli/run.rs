@@ -8,6 +8,7 @@ use autograsp_hand::control::{
     ControlConfig, ControlError, ControlLoop, DEFAULT_ENSEMBLE_M, DEFAULT_HZ, StatusLine, StopFlag,
     run_duration,
 };
+use autograsp_hand::demo::DEFAULT_OBJECT_MM;
 use autograsp_hand::scene::{DirectoryFrames, FrameSource, SyntheticScene};
 use autograsp_hand::sim::{SimConfig, SimHand, VirtualObject};
 use autograsp_hand::transport::{DEFAULT_BAUD, SerialConfig, SerialLink};
@@ -67,7 +68,7 @@ pub struct RunArgs {
     address: u8,
     /// With `--hand sim`: size of the virtual object between the fingers,
     /// 0 to 1000 mm (0: none).
-    #[arg(long, value_name = "MM", default_value_t = 60.0)]
+    #[arg(long, value_name = "MM", default_value_t = DEFAULT_OBJECT_MM)]
     sim_object: f32,
 }
 
