@@ -8,7 +8,10 @@ use std::time::Duration;
 use autograsp_engine::Policy;
 use thiserror::Error;
 
-use crate::control::{ControlConfig, ControlError, ControlLoop, RunSummary, StatusLine, StopFlag};
+use crate::control::{
+    ControlConfig, ControlError, ControlLoop, DEFAULT_ENSEMBLE_M, DEFAULT_HZ, RunSummary,
+    StatusLine, StopFlag,
+};
 use crate::scene::SyntheticScene;
 use crate::sim::{SimConfig, SimError, SimHand, SimSnapshot, VirtualObject};
 use crate::transport::{LinkError, SerialConfig, SerialLink};
@@ -26,6 +29,11 @@ pub enum DemoError {
     #[error(transparent)]
     Control(#[from] ControlError),
 }
+
+/// Default length of the demo, seconds.
+pub const DEFAULT_DEMO_SECONDS: f64 = 10.0;
+/// Default size of the simulated object between the fingers, mm.
+pub const DEFAULT_OBJECT_MM: f32 = 60.0;
 
 /// Settings of the demo.
 #[derive(Debug, Clone, PartialEq)]
@@ -45,10 +53,10 @@ pub struct DemoOptions {
 impl Default for DemoOptions {
     fn default() -> Self {
         DemoOptions {
-            duration: Duration::from_secs(10),
-            hz: 30.0,
-            ensemble_m: 0.01,
-            object_mm: 60.0,
+            duration: Duration::from_secs_f64(DEFAULT_DEMO_SECONDS),
+            hz: DEFAULT_HZ,
+            ensemble_m: DEFAULT_ENSEMBLE_M,
+            object_mm: DEFAULT_OBJECT_MM,
             record_dir: None,
         }
     }
@@ -74,6 +82,16 @@ pub fn run_demo(
     stop: &StopFlag,
     on_status: &mut dyn FnMut(&StatusLine),
 ) -> Result<DemoReport, DemoError> {
+    let model = policy.config();
+    let config = ControlConfig {
+        hz: options.hz,
+        ensemble_m: options.ensemble_m,
+        duration: Some(options.duration),
+        record_dir: options.record_dir.clone(),
+        ..ControlConfig::default()
+    };
+    // Settings first: a bad one fails before anything starts.
+    config.validate()?;
     let object = (options.object_mm > 0.0).then_some(VirtualObject {
         size_mm: options.object_mm,
     });
@@ -83,16 +101,8 @@ pub fn run_demo(
     })?;
     let pty = sim.path();
     let mut link = SerialLink::open(SerialConfig::new(pty.to_string_lossy()))?;
-    let model = policy.config();
-    let mut scene = SyntheticScene::new(model.image_width, model.image_height, options.hz);
-    let config = ControlConfig {
-        hz: options.hz,
-        ensemble_m: options.ensemble_m,
-        duration: Some(options.duration),
-        record_dir: options.record_dir.clone(),
-        ..ControlConfig::default()
-    };
-    let summary = ControlLoop::new(config, policy, &mut link, &mut scene)
+    let scene = SyntheticScene::new(model.image_width, model.image_height, options.hz);
+    let summary = ControlLoop::new(config, policy, &mut link, Box::new(scene))
         .with_stop_flag(stop.clone())
         .on_status(|line| on_status(line))
         .run()?;
