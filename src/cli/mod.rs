@@ -7,8 +7,11 @@ mod devices;
 mod infer;
 mod init;
 mod inspect;
+mod recording;
+mod report;
 mod run;
 mod sim_hand;
+mod verify;
 
 use clap::{Parser, Subcommand};
 
@@ -36,6 +39,8 @@ enum Command {
     Run(run::RunArgs),
     SimHand(sim_hand::SimHandArgs),
     Devices(devices::DevicesArgs),
+    Verify(verify::VerifyArgs),
+    Report(report::ReportArgs),
 }
 
 /// Run the parsed command.
@@ -49,5 +54,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Run(a) => run::run(a),
         Command::SimHand(a) => sim_hand::run(a),
         Command::Devices(a) => devices::run(a),
+        Command::Verify(a) => verify::run(a),
+        Command::Report(a) => report::run(a),
     }
 }

@@ -1,0 +1,279 @@
+//! Reading a recording directory (`run --record` / `demo --record`; layout
+//! in the README) for `report` and `replay`: tolerant of a crash (missing,
+//! truncated or corrupt lines are skipped and counted), bounded in size.
+
+use std::fs::File;
+use std::io::{BufRead, BufReader, Read};
+use std::path::{Component, Path, PathBuf};
+
+use anyhow::Context;
+use serde::Deserialize;
+
+/// Joints of the Ability Hand.
+pub const JOINTS: usize = 6;
+/// Touch sites of the Ability Hand.
+pub const FORCES: usize = 30;
+/// Width of one proprioception sample.
+pub const PROPRIO_WIDTH: usize = JOINTS + FORCES;
+/// Longest `steps.jsonl` line read (longer ones are skipped).
+const MAX_LINE: usize = 1 << 20;
+/// Most step lines read (about 18 hours at 30 Hz).
+const MAX_STEPS: usize = 2_000_000;
+/// Largest `meta.json` read.
+const MAX_META: u64 = 1 << 20;
+/// Longest chunk read.
+const MAX_CHUNK: usize = 4096;
+
+/// `meta.json`, every key optional so that a partial file still reads.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(default)]
+pub struct Meta {
+    /// Control rate in Hz.
+    pub hz: Option<f64>,
+    /// Proprioception history length p.
+    pub history: Option<usize>,
+    /// Action chunk length k.
+    pub chunk: Option<usize>,
+    /// Frame columns.
+    pub image_width: Option<usize>,
+    /// Frame rows.
+    pub image_height: Option<usize>,
+    /// The policy's device.
+    pub device: Option<String>,
+    /// Temporal ensemble decay.
+    pub ensemble_m: Option<f32>,
+    /// Reply variant.
+    pub reply_variant: Option<String>,
+    /// SHA-256 of the checkpoint file (hex), when the run had one.
+    pub checkpoint_sha256: Option<String>,
+    /// The latent the policy was given at every step.
+    pub latent: Option<Vec<f32>>,
+    /// The proprioception sample in the history before step 0.
+    pub initial_proprio: Option<Vec<f32>>,
+}
+
+/// A chunk as recorded.
+#[derive(Debug, Clone, Deserialize)]
+pub struct Chunk {
+    /// The step whose observation produced it.
+    pub from_step: u64,
+    /// `k` rows of joint targets, degrees.
+    pub values: Vec<[f32; JOINTS]>,
+}
+
+/// One valid line of `steps.jsonl`.
+#[derive(Debug, Clone, Deserialize)]
+pub struct Step {
+    /// Step number.
+    pub step: u64,
+    /// Seconds since the start.
+    pub t: f64,
+    /// Frame path relative to the directory.
+    #[serde(default)]
+    pub frame: Option<String>,
+    /// The newest proprioception sample.
+    pub proprio: Vec<f32>,
+    /// Whether it came from a reply of this step.
+    #[serde(default)]
+    pub proprio_fresh: bool,
+    /// The chunk that arrived at this step.
+    #[serde(default)]
+    pub chunk: Option<Chunk>,
+    /// The command sent.
+    #[serde(default)]
+    pub command: Option<[f32; JOINTS]>,
+    /// No new chunk since the previous step.
+    #[serde(default)]
+    pub deadline_miss: bool,
+    /// Link state.
+    #[serde(default)]
+    pub link: String,
+}
+
+impl Step {
+    fn valid(&self) -> bool {
+        let finite = |v: &[f32]| v.iter().all(|x| x.is_finite());
+        self.t.is_finite()
+            && self.proprio.len() == PROPRIO_WIDTH
+            && finite(&self.proprio)
+            && self.command.as_ref().is_none_or(|c| finite(c))
+            && self.chunk.as_ref().is_none_or(|c| {
+                !c.values.is_empty()
+                    && c.values.len() <= MAX_CHUNK
+                    && c.from_step <= self.step
+                    && c.values.iter().all(|r| finite(r))
+            })
+    }
+
+    /// The joint positions of the proprioception sample.
+    pub fn joints(&self) -> &[f32] {
+        &self.proprio[..JOINTS]
+    }
+
+    /// The 30 force readings of the proprioception sample.
+    pub fn forces(&self) -> &[f32] {
+        &self.proprio[JOINTS..]
+    }
+}
+
+/// A recording read from disk.
+#[derive(Debug, Clone)]
+pub struct Recording {
+    /// The directory.
+    pub dir: PathBuf,
+    /// `meta.json` (default when missing or unreadable).
+    pub meta: Meta,
+    /// Why `meta.json` could not be used, if so.
+    pub meta_problem: Option<String>,
+    /// The valid step lines, sorted by step, one per step.
+    pub steps: Vec<Step>,
+    /// Lines skipped: unparsable, truncated, invalid or duplicated.
+    pub skipped_lines: usize,
+}
+
+impl Recording {
+    /// Read `dir/meta.json` and `dir/steps.jsonl`. Only a missing or
+    /// unreadable `steps.jsonl` is an error.
+    pub fn open(dir: &Path) -> anyhow::Result<Recording> {
+        anyhow::ensure!(
+            dir.is_dir(),
+            "recording {} is not a directory",
+            dir.display()
+        );
+        let (meta, meta_problem) = match read_meta(&dir.join("meta.json")) {
+            Ok(m) => (m, None),
+            Err(e) => (Meta::default(), Some(format!("{e:#}"))),
+        };
+        let path = dir.join("steps.jsonl");
+        let file = File::open(&path).with_context(|| format!("cannot open {}", path.display()))?;
+        let mut reader = BufReader::new(file);
+        let mut steps: Vec<Step> = Vec::new();
+        let mut skipped = 0usize;
+        let mut line = Vec::new();
+        loop {
+            line.clear();
+            let n = (&mut reader)
+                .take(MAX_LINE as u64 + 1)
+                .read_until(b'\n', &mut line)
+                .with_context(|| format!("cannot read {}", path.display()))?;
+            if n == 0 {
+                break;
+            }
+            if line.len() > MAX_LINE && line.last() != Some(&b'\n') {
+                // Too long: skip to the end of this line.
+                skipped += 1;
+                let mut rest = Vec::new();
+                loop {
+                    rest.clear();
+                    let m = (&mut reader)
+                        .take(MAX_LINE as u64)
+                        .read_until(b'\n', &mut rest)
+                        .with_context(|| format!("cannot read {}", path.display()))?;
+                    if m == 0 || rest.last() == Some(&b'\n') {
+                        break;
+                    }
+                }
+                continue;
+            }
+            if line.iter().all(|b| b.is_ascii_whitespace()) {
+                continue;
+            }
+            match serde_json::from_slice::<Step>(&line) {
+                Ok(s) if s.valid() => {
+                    if steps.len() >= MAX_STEPS {
+                        anyhow::bail!(
+                            "{} has more than {MAX_STEPS} steps, the most read",
+                            path.display()
+                        );
+                    }
+                    steps.push(s);
+                }
+                _ => skipped += 1,
+            }
+        }
+        steps.sort_by_key(|s| s.step);
+        let before = steps.len();
+        steps.dedup_by_key(|s| s.step);
+        skipped += before - steps.len();
+        Ok(Recording {
+            dir: dir.to_path_buf(),
+            meta,
+            meta_problem,
+            steps,
+            skipped_lines: skipped,
+        })
+    }
+
+    /// The step line for `step`, if recorded.
+    pub fn step(&self, step: u64) -> Option<&Step> {
+        self.steps
+            .binary_search_by_key(&step, |s| s.step)
+            .ok()
+            .map(|i| &self.steps[i])
+    }
+
+    /// The control rate: `meta.json`'s, else from the step times.
+    pub fn hz(&self) -> Option<f64> {
+        if let Some(hz) = self.meta.hz.filter(|h| h.is_finite() && *h > 0.0) {
+            return Some(hz);
+        }
+        let (a, b) = (self.steps.first()?, self.steps.last()?);
+        let dt = b.t - a.t;
+        (b.step > a.step && dt > 0.0).then(|| (b.step - a.step) as f64 / dt)
+    }
+
+    /// The chunk predicted from step `from`'s observation, if it arrived.
+    pub fn chunk_from(&self, from: u64) -> Option<&Chunk> {
+        // It arrives at `from` or later.
+        let start = self.steps.partition_point(|s| s.step < from);
+        self.steps[start..]
+            .iter()
+            .filter_map(|s| s.chunk.as_ref())
+            .find(|c| c.from_step == from)
+    }
+
+    /// The frame file of `step` inside the directory (the recorded
+    /// relative path, refused when it leaves the directory).
+    pub fn frame_path(&self, step: &Step) -> PathBuf {
+        let default = format!("frames/{:06}.png", step.step);
+        let rel = step
+            .frame
+            .as_deref()
+            .filter(|f| {
+                Path::new(f)
+                    .components()
+                    .all(|c| matches!(c, Component::Normal(_)))
+            })
+            .unwrap_or(&default);
+        self.dir.join(rel)
+    }
+}
+
+fn read_meta(path: &Path) -> anyhow::Result<Meta> {
+    let file = File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let mut bytes = Vec::new();
+    file.take(MAX_META + 1)
+        .read_to_end(&mut bytes)
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    anyhow::ensure!(
+        bytes.len() as u64 <= MAX_META,
+        "{} is larger than {MAX_META} bytes",
+        path.display()
+    );
+    serde_json::from_slice(&bytes).with_context(|| format!("{} is not valid JSON", path.display()))
+}
+
+/// Decode a recorded frame (PNG), bounded to `max_w × max_h` pixels;
+/// `None` when it is missing or unreadable.
+pub fn load_frame(path: &Path, max_w: u32, max_h: u32) -> Option<image::RgbImage> {
+    let mut reader = image::ImageReader::open(path)
+        .ok()?
+        .with_guessed_format()
+        .ok()?;
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(max_w);
+    limits.max_image_height = Some(max_h);
+    limits.max_alloc = Some(256 << 20);
+    reader.limits(limits);
+    Some(reader.decode().ok()?.to_rgb8())
+}
