@@ -331,3 +331,90 @@ fn report_without_steps_is_an_error() {
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("steps.jsonl"), "{}", stderr(&o));
 }
+
+fn replay_json(dir: &Path, checkpoint: &str) -> (Output, serde_json::Value) {
+    let o = autograsp(&[
+        "replay",
+        dir.to_str().unwrap(),
+        "--checkpoint",
+        checkpoint,
+        "--device",
+        "cpu",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v = serde_json::from_str(stdout(&o).trim()).expect("one JSON object");
+    (o, v)
+}
+
+#[test]
+fn replay_of_a_cpu_recording_on_the_cpu_agrees() {
+    let dir = demo_recording();
+    let case = FixtureCase::load("tiny");
+    let (o, v) = replay_json(dir, case.checkpoint.to_str().unwrap());
+    let lines = std::fs::read_to_string(dir.join("steps.jsonl"))
+        .unwrap()
+        .lines()
+        .count();
+    assert_eq!(v["steps"].as_u64().unwrap() as usize, lines);
+    let recorded_chunks = std::fs::read_to_string(dir.join("steps.jsonl"))
+        .unwrap()
+        .lines()
+        .filter(|l| l.contains("\"from_step\""))
+        .count();
+    assert!(recorded_chunks > 10, "{recorded_chunks} chunks recorded");
+    assert_eq!(v["chunks"].as_u64().unwrap() as usize, recorded_chunks);
+    let diff = v["max_abs_diff_deg"].as_f64().unwrap();
+    assert!(diff <= 1e-3, "replay differs by {diff} degrees");
+    assert!(v["worst_step"].is_u64());
+    assert_eq!(v["checkpoint_matches"], true);
+    assert!(!stderr(&o).contains("WARN"), "{}", stderr(&o));
+}
+
+#[test]
+fn replay_with_another_checkpoint_warns_and_differs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let other = tmp.path().join("other.safetensors");
+    let o = autograsp(&[
+        "init",
+        "--config",
+        "tiny",
+        "--seed",
+        "77",
+        "--out",
+        other.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let (o, v) = replay_json(demo_recording(), other.to_str().unwrap());
+    let err = stderr(&o);
+    assert!(
+        err.contains("is not the checkpoint this recording was made with"),
+        "{err}"
+    );
+    assert_eq!(v["checkpoint_matches"], false);
+    assert!(v["max_abs_diff_deg"].as_f64().unwrap() > 1e-3, "{v}");
+}
+
+#[test]
+fn replay_of_a_recording_without_its_inputs_is_a_clear_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("old");
+    copy_recording(demo_recording(), &dir);
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("meta.json")).unwrap()).unwrap();
+    let mut meta = meta.as_object().unwrap().clone();
+    meta.remove("latent");
+    std::fs::write(dir.join("meta.json"), serde_json::to_string(&meta).unwrap()).unwrap();
+    let case = FixtureCase::load("tiny");
+    let o = autograsp(&[
+        "replay",
+        dir.to_str().unwrap(),
+        "--checkpoint",
+        case.checkpoint.to_str().unwrap(),
+        "--device",
+        "cpu",
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = stderr(&o);
+    assert!(err.contains("meta.json: no `latent`"), "{err}");
+}

@@ -40,6 +40,8 @@ pub struct DemoOptions {
     pub object_mm: f32,
     /// Recording directory, if any.
     pub record_dir: Option<PathBuf>,
+    /// SHA-256 (hex) of the checkpoint file, for the recording.
+    pub checkpoint_sha256: Option<String>,
 }
 
 impl Default for DemoOptions {
@@ -50,6 +52,7 @@ impl Default for DemoOptions {
             ensemble_m: 0.01,
             object_mm: 60.0,
             record_dir: None,
+            checkpoint_sha256: None,
         }
     }
 }
@@ -90,6 +93,7 @@ pub fn run_demo(
         ensemble_m: options.ensemble_m,
         duration: Some(options.duration),
         record_dir: options.record_dir.clone(),
+        checkpoint_sha256: options.checkpoint_sha256.clone(),
         ..ControlConfig::default()
     };
     let summary = ControlLoop::new(config, policy, &mut link, &mut scene)

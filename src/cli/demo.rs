@@ -89,6 +89,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         hz: a.hz,
         object_mm: a.object,
         record_dir: a.record.clone(),
+        checkpoint_sha256: super::recording::digest_for_record(a.checkpoint.as_ref(), &a.record)?,
         ..DemoOptions::default()
     };
     // The loop logs its once-a-second status line itself.

@@ -8,6 +8,7 @@ mod infer;
 mod init;
 mod inspect;
 mod recording;
+mod replay;
 mod report;
 mod run;
 mod sim_hand;
@@ -41,6 +42,7 @@ enum Command {
     Devices(devices::DevicesArgs),
     Verify(verify::VerifyArgs),
     Report(report::ReportArgs),
+    Replay(replay::ReplayArgs),
 }
 
 /// Run the parsed command.
@@ -56,5 +58,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Devices(a) => devices::run(a),
         Command::Verify(a) => verify::run(a),
         Command::Report(a) => report::run(a),
+        Command::Replay(a) => replay::run(a),
     }
 }

@@ -277,3 +277,141 @@ pub fn load_frame(path: &Path, max_w: u32, max_h: u32) -> Option<image::RgbImage
     reader.limits(limits);
     Some(reader.decode().ok()?.to_rgb8())
 }
+
+impl Recording {
+    /// The `p×36` proprioception window the policy was given at `step`,
+    /// rebuilt as the control loop's ring fills it: the sample before step
+    /// 0 (`meta.initial_proprio`) then the samples recorded at the steps
+    /// before `step`, the last `p` of them, padded at the front with the
+    /// oldest. An error names what is missing.
+    pub fn policy_window(&self, step: u64, p: usize) -> Result<Vec<[f32; PROPRIO_WIDTH]>, String> {
+        check_history(p)?;
+        let mut rows: Vec<[f32; PROPRIO_WIDTH]> = Vec::with_capacity(p);
+        if step < p as u64 {
+            let init = self
+                .meta
+                .initial_proprio
+                .as_deref()
+                .ok_or("meta.json has no initial_proprio (recorded by an older autograsp)")?;
+            rows.push(to_row(init).ok_or_else(|| {
+                format!(
+                    "meta.json initial_proprio has {} finite values, expected {PROPRIO_WIDTH}",
+                    init.len()
+                )
+            })?);
+        }
+        for s in step.saturating_sub(p as u64)..step {
+            let line = self
+                .step(s)
+                .ok_or_else(|| format!("step {s} is not recorded"))?;
+            rows.push(to_row(&line.proprio).ok_or_else(|| format!("step {s}: bad proprio"))?);
+        }
+        let first = rows[0];
+        while rows.len() < p {
+            rows.insert(0, first);
+        }
+        Ok(rows)
+    }
+}
+
+fn check_history(p: usize) -> Result<(), String> {
+    if p == 0 || p > 4096 {
+        return Err(format!("history length {p} is not in 1..=4096"));
+    }
+    Ok(())
+}
+
+fn to_row(v: &[f32]) -> Option<[f32; PROPRIO_WIDTH]> {
+    let row: [f32; PROPRIO_WIDTH] = v.try_into().ok()?;
+    row.iter().all(|x| x.is_finite()).then_some(row)
+}
+
+/// SHA-256 of a file, lowercase hex.
+pub fn sha256_file(path: &Path) -> anyhow::Result<String> {
+    use sha2::{Digest, Sha256};
+    let mut file =
+        File::open(path).with_context(|| format!("cannot open {} to hash it", path.display()))?;
+    let mut hasher = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = file
+            .read(&mut buf)
+            .with_context(|| format!("cannot read {} to hash it", path.display()))?;
+        if n == 0 {
+            break;
+        }
+        hasher.update(&buf[..n]);
+    }
+    Ok(hasher
+        .finalize()
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect())
+}
+
+/// The checkpoint's digest for `meta.json` when the run records (`None`
+/// without a recording or a checkpoint file).
+pub fn digest_for_record(
+    checkpoint: Option<&PathBuf>,
+    record: &Option<PathBuf>,
+) -> anyhow::Result<Option<String>> {
+    match (checkpoint, record) {
+        (Some(path), Some(_)) => Ok(Some(sha256_file(path)?)),
+        _ => Ok(None),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use autograsp_hand::control::ProprioHistory;
+
+    fn step(s: u64) -> Step {
+        Step {
+            step: s,
+            t: s as f64 / 30.0,
+            frame: None,
+            proprio: vec![s as f32; PROPRIO_WIDTH],
+            proprio_fresh: true,
+            chunk: None,
+            command: None,
+            deadline_miss: false,
+            link: "up".into(),
+        }
+    }
+
+    /// The rebuilt window is the control loop's ring at every step, before
+    /// and after it fills.
+    #[test]
+    fn policy_window_matches_the_loops_history() {
+        let p = 4;
+        let rec = Recording {
+            dir: PathBuf::from("."),
+            meta: Meta {
+                initial_proprio: Some(vec![-1.0; PROPRIO_WIDTH]),
+                ..Meta::default()
+            },
+            meta_problem: None,
+            steps: (0..10).map(step).collect(),
+            skipped_lines: 0,
+        };
+        let mut ring = ProprioHistory::new(p);
+        ring.push([-1.0; PROPRIO_WIDTH]);
+        for s in 0..10u64 {
+            let want = ring.window().unwrap();
+            let got: Vec<f32> = rec
+                .policy_window(s, p)
+                .unwrap()
+                .iter()
+                .flatten()
+                .copied()
+                .collect();
+            assert_eq!(got, want, "step {s}");
+            ring.push([s as f32; PROPRIO_WIDTH]);
+        }
+        // A missing step is named.
+        let mut gap = rec.clone();
+        gap.steps.remove(5);
+        assert!(gap.policy_window(7, p).unwrap_err().contains("step 5"));
+    }
+}

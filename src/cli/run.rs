@@ -118,6 +118,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         ensemble_m: a.ensemble_m,
         duration,
         record_dir: a.record.clone(),
+        checkpoint_sha256: super::recording::digest_for_record(Some(&a.checkpoint), &a.record)?,
         ..ControlConfig::default()
     };
     let result = ControlLoop::new(config, policy, &mut link, frames.as_mut())

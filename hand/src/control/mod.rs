@@ -113,6 +113,8 @@ pub struct ControlConfig {
     pub open_frames: usize,
     /// Recording directory (`--record`), created by the loop.
     pub record_dir: Option<PathBuf>,
+    /// SHA-256 (hex) of the checkpoint file, written to `meta.json`.
+    pub checkpoint_sha256: Option<String>,
 }
 
 impl Default for ControlConfig {
@@ -133,6 +135,7 @@ impl Default for ControlConfig {
             status_interval: Duration::from_secs(1),
             open_frames: 3,
             record_dir: None,
+            checkpoint_sha256: None,
         }
     }
 }
@@ -579,6 +582,7 @@ impl<'a> ControlLoop<'a> {
                 return Err(e);
             }
         };
+        let latent = vec![0.0; model.latent_dim];
         if let Some(rec) = recorder.as_mut() {
             let meta = RecordingMeta {
                 format: "autograsp-recording",
@@ -599,6 +603,9 @@ impl<'a> ControlLoop<'a> {
                     .unwrap_or(0),
                 device: device.clone(),
                 units: record::RecordingUnits::default(),
+                checkpoint_sha256: self.config.checkpoint_sha256.clone(),
+                latent: latent.clone(),
+                initial_proprio: calibration.sample(&first).to_vec(),
             };
             if let Err(e) = rec.write_meta(&meta) {
                 self.open_hand();
@@ -609,7 +616,7 @@ impl<'a> ControlLoop<'a> {
         let mut history = ProprioHistory::new(model.history);
         history.push(calibration.sample(&first));
         let ensemble = TemporalEnsemble::new(self.config.ensemble_m, model.chunk, NUM_JOINTS)?;
-        let worker = InferenceWorker::spawn(policy, vec![0.0; model.latent_dim])
+        let worker = InferenceWorker::spawn(policy, latent)
             .map_err(|e| ControlError::InferenceThread(e.to_string()))?;
 
         let mut st = RunState {

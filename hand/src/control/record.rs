@@ -14,7 +14,9 @@
 //! `history` (p), `chunk` (k), `proprio_width` (36), `image_width`,
 //! `image_height`, `ensemble_m`, `reply_variant`, `force_offsets` (the 30
 //! calibration offsets subtracted from the raw touch readings),
-//! `started_unix_ms`, `device`, and `units`.
+//! `started_unix_ms`, `device`, `units`, `checkpoint_sha256` (hex digest
+//! of the checkpoint file, or null), `latent` (the z given at every step) and
+//! `initial_proprio` (the sample in the history before step 0).
 //!
 //! Each line of `steps.jsonl`:
 //!
@@ -111,6 +113,15 @@ pub struct RecordingMeta {
     pub device: String,
     /// Units of the recorded quantities.
     pub units: RecordingUnits,
+    /// SHA-256 (hex) of the checkpoint file the policy was loaded from,
+    /// `None` for an in-memory model; `replay` checks it.
+    pub checkpoint_sha256: Option<String>,
+    /// The latent z given to the policy at every step.
+    pub latent: Vec<f32>,
+    /// The proprioception sample in the history before step 0 (the last
+    /// calibration reply); with each step's `proprio` it rebuilds every
+    /// step's `p×36` window.
+    pub initial_proprio: Vec<f32>,
 }
 
 /// Units stated in `meta.json`.
