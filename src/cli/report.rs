@@ -367,7 +367,16 @@ fn draw_grid(
     let cols = moments.len();
     let col_w = w / cols as u32;
     let (ox, oy) = (area.get_base_pixel().0, area.get_base_pixel().1);
-    let k = rec.meta.chunk.unwrap_or(20).clamp(1, 4096);
+    let k = rec
+        .meta
+        .chunk
+        .or_else(|| {
+            rec.steps
+                .iter()
+                .find_map(|s| s.chunk.as_ref().map(|c| c.values.len()))
+        })
+        .unwrap_or(20)
+        .clamp(1, 4096);
     for (c, &m) in moments.iter().enumerate() {
         let col = area
             .clone()
@@ -573,11 +582,10 @@ fn draw_timeline(area: &Area<'_>, rec: &Recording, moments: &[u64]) -> anyhow::R
             ch.draw_series(LineSeries::new(seg, color.stroke_width(3)))
                 .map_err(draw_err)?;
         }
-        ch.draw_series(LineSeries::new(
-            steps.iter().map(|s| (s.t, f64::from(s.proprio[j]))),
-            color.mix(0.9).stroke_width(1),
-        ))
-        .map_err(draw_err)?;
+        for seg in segments(steps, |s| Some(s.proprio[j])) {
+            ch.draw_series(LineSeries::new(seg, color.mix(0.9).stroke_width(1)))
+                .map_err(draw_err)?;
+        }
     }
     legend(&panels[1], &JOINT_LABELS, "joints")?;
     // Summed force per finger.
