@@ -17,8 +17,8 @@ pub const FORCES: usize = 30;
 pub const PROPRIO_WIDTH: usize = JOINTS + FORCES;
 /// Longest `steps.jsonl` line read (longer ones are skipped).
 const MAX_LINE: usize = 1 << 20;
-/// Most step lines read (about 18 hours at 30 Hz).
-const MAX_STEPS: usize = 2_000_000;
+/// Most step lines read (about 3.7 hours at 30 Hz).
+const MAX_STEPS: usize = 400_000;
 /// Largest `meta.json` read.
 const MAX_META: u64 = 1 << 20;
 /// Longest chunk read.

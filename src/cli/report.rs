@@ -698,33 +698,54 @@ fn draw_timeline(area: &Area<'_>, rec: &Recording, moments: &[u64]) -> anyhow::R
     } else {
         (t1 - t0) / steps.len().max(1) as f64
     };
-    let band = |row: usize, t: f64, color: RGBColor| {
-        Rectangle::new(
-            [(t, row as f64 + 0.15), (t + w, row as f64 + 0.85)],
-            color.filled(),
-        )
-    };
-    let mut rects = Vec::new();
-    for s in steps {
-        if s.deadline_miss {
-            rects.push(band(3, s.t, RGBColor(214, 39, 40)));
+    // One rectangle per run of consecutive steps in the same state, so a
+    // long trial draws as many rectangles as it has changes.
+    let mut rects: Vec<Rectangle<(f64, f64)>> = Vec::new();
+    let mut runs: [Option<(f64, f64, RGBColor)>; 4] = [None; 4];
+    let flush = |row: usize, run: Option<(f64, f64, RGBColor)>, rects: &mut Vec<_>| {
+        if let Some((a, b, color)) = run {
+            rects.push(Rectangle::new(
+                [(a, row as f64 + 0.15), (b, row as f64 + 0.85)],
+                color.filled(),
+            ));
         }
+    };
+    let mut prev: Option<&Step> = None;
+    for s in steps {
         let link = match s.link.as_str() {
             "up" => RGBColor(120, 200, 120),
             "silent" => RGBColor(255, 160, 40),
             _ => RGBColor(30, 30, 30),
         };
-        rects.push(band(2, s.t, link));
-        if !s.proprio_fresh {
-            rects.push(band(1, s.t, RGBColor(150, 150, 150)));
+        let gap = prev.is_some_and(|p| p.step + 1 != s.step);
+        let states: [Option<RGBColor>; 4] = [
+            None,
+            (!s.proprio_fresh).then_some(RGBColor(150, 150, 150)),
+            Some(link),
+            s.deadline_miss.then_some(RGBColor(214, 39, 40)),
+        ];
+        for (row, state) in states.into_iter().enumerate().skip(1) {
+            let cur = &mut runs[row];
+            match (state, *cur) {
+                (Some(c), Some((a, _, rc))) if rc == c && !gap => *cur = Some((a, s.t + w, c)),
+                (Some(c), old) => {
+                    flush(row, old, &mut rects);
+                    *cur = Some((s.t, s.t + w, c));
+                }
+                (None, old) => {
+                    flush(row, old, &mut rects);
+                    *cur = None;
+                }
+            }
         }
+        if let (true, Some(p)) = (gap, prev) {
+            // Steps not recorded between two recorded ones.
+            flush(0, Some((p.t + w, s.t, RGBColor(148, 103, 189))), &mut rects);
+        }
+        prev = Some(s);
     }
-    for pair in steps.windows(2) {
-        let (a, b) = (&pair[0], &pair[1]);
-        for missing in 1..(b.step - a.step).min(100_000) {
-            let t = a.t + w * missing as f64;
-            rects.push(band(0, t, RGBColor(148, 103, 189)));
-        }
+    for (row, run) in runs.into_iter().enumerate() {
+        flush(row, run, &mut rects);
     }
     ch.draw_series(rects).map_err(draw_err)?;
     Ok(())
