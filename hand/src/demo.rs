@@ -48,6 +48,8 @@ pub struct DemoOptions {
     pub object_mm: f32,
     /// Recording directory, if any.
     pub record_dir: Option<PathBuf>,
+    /// SHA-256 (hex) of the checkpoint file, for the recording.
+    pub checkpoint_sha256: Option<String>,
 }
 
 impl Default for DemoOptions {
@@ -58,6 +60,7 @@ impl Default for DemoOptions {
             ensemble_m: DEFAULT_ENSEMBLE_M,
             object_mm: DEFAULT_OBJECT_MM,
             record_dir: None,
+            checkpoint_sha256: None,
         }
     }
 }
@@ -88,6 +91,7 @@ pub fn run_demo(
         ensemble_m: options.ensemble_m,
         duration: Some(options.duration),
         record_dir: options.record_dir.clone(),
+        checkpoint_sha256: options.checkpoint_sha256.clone(),
         ..ControlConfig::default()
     };
     // Settings first: a bad one fails before anything starts.

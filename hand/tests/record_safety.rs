@@ -24,6 +24,9 @@ fn meta() -> RecordingMeta {
         started_unix_ms: 0,
         device: "test".into(),
         units: Default::default(),
+        checkpoint_sha256: None,
+        latent: vec![0.0; 4],
+        initial_proprio: vec![0.0; 36],
     }
 }
 

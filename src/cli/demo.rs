@@ -95,6 +95,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         hz: a.hz,
         object_mm: a.object,
         record_dir: a.record.clone(),
+        checkpoint_sha256: super::recording::digest_for_record(a.checkpoint.as_ref(), &a.record)?,
         ..defaults
     };
     // The loop logs its once-a-second status line itself.

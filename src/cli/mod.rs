@@ -7,8 +7,12 @@ mod devices;
 mod infer;
 mod init;
 mod inspect;
+mod recording;
+mod replay;
+mod report;
 mod run;
 mod sim_hand;
+mod verify;
 
 use clap::{Parser, Subcommand};
 
@@ -36,6 +40,9 @@ enum Command {
     Run(run::RunArgs),
     SimHand(sim_hand::SimHandArgs),
     Devices(devices::DevicesArgs),
+    Verify(verify::VerifyArgs),
+    Report(report::ReportArgs),
+    Replay(replay::ReplayArgs),
 }
 
 /// Run the parsed command.
@@ -49,5 +56,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Run(a) => run::run(a),
         Command::SimHand(a) => sim_hand::run(a),
         Command::Devices(a) => devices::run(a),
+        Command::Verify(a) => verify::run(a),
+        Command::Report(a) => report::run(a),
+        Command::Replay(a) => replay::run(a),
     }
 }

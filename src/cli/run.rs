@@ -105,6 +105,10 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         ..ControlConfig::default()
     };
     config.validate()?;
+    let config = ControlConfig {
+        checkpoint_sha256: super::recording::digest_for_record(Some(&a.checkpoint), &a.record)?,
+        ..config
+    };
     let sim_config = (a.hand == "sim").then(|| SimConfig {
         object: (a.sim_object != 0.0).then_some(VirtualObject {
             size_mm: a.sim_object,

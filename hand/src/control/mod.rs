@@ -194,6 +194,8 @@ pub struct ControlConfig {
     pub open_frames: usize,
     /// Recording directory (`--record`), created by the loop.
     pub record_dir: Option<PathBuf>,
+    /// SHA-256 (hex) of the checkpoint file, written to `meta.json`.
+    pub checkpoint_sha256: Option<String>,
     /// Failed inferences in a row that end the run (a policy that keeps
     /// failing leaves the hand holding its last command).
     pub max_inference_failures_in_a_row: u32,
@@ -223,6 +225,7 @@ impl Default for ControlConfig {
             status_interval: Duration::from_secs(1),
             open_frames: 3,
             record_dir: None,
+            checkpoint_sha256: None,
             max_inference_failures_in_a_row: 30,
             frame_queue: 2,
             record_queue: 64,

@@ -102,14 +102,23 @@ pub(super) fn run_calibrated(
     let model = policy.config().clone();
     let device = policy.device();
     let mut summary = RunSummary::new(device.clone(), calibration.clone());
-    let record = lp.start_recording(recorder, &model, &calibration, &device, &mut summary);
-    let mut history = ProprioHistory::new(model.history);
     // The calibration only returns a reply with touch data.
-    if let Some(sample) = calibration.sample(&first) {
+    let initial = calibration.sample(&first);
+    let latent = vec![0.0; model.latent_dim];
+    let start = RecordingStart {
+        model: &model,
+        calibration: &calibration,
+        device: &device,
+        latent: &latent,
+        initial_proprio: initial.map(|s| s.to_vec()).unwrap_or_default(),
+    };
+    let record = lp.start_recording(recorder, &start, &mut summary);
+    let mut history = ProprioHistory::new(model.history);
+    if let Some(sample) = initial {
         history.push(sample);
     }
     let ensemble = TemporalEnsemble::new(lp.config.ensemble_m, model.chunk, NUM_JOINTS)?;
-    let worker = InferenceWorker::spawn(policy, vec![0.0; model.latent_dim])
+    let worker = InferenceWorker::spawn(policy, latent)
         .map_err(|e| ControlError::InferenceThread(e.to_string()))?;
     let mut st = RunState {
         m: Metrics {
@@ -170,18 +179,28 @@ pub(super) fn run_calibrated(
     }
 }
 
+/// What `meta.json` records of the run's start, besides the configuration.
+struct RecordingStart<'a> {
+    model: &'a ModelConfig,
+    calibration: &'a ForceCalibration,
+    device: &'a str,
+    /// The latent z given at every step.
+    latent: &'a [f32],
+    /// The history's sample before step 0 (the last calibration reply).
+    initial_proprio: Vec<f32>,
+}
+
 impl ControlLoop<'_> {
     /// Writes `meta.json` and moves the recorder onto its thread; a failure
     /// is logged once and counted, and the run goes on unrecorded.
     fn start_recording(
         &self,
         recorder: Option<Recorder>,
-        model: &ModelConfig,
-        calibration: &ForceCalibration,
-        device: &str,
+        start: &RecordingStart<'_>,
         summary: &mut RunSummary,
     ) -> Option<RecordPump> {
         let rec = recorder?;
+        let (model, calibration, device) = (start.model, start.calibration, start.device);
         let meta = RecordingMeta {
             format: "autograsp-recording",
             version: 1,
@@ -201,6 +220,9 @@ impl ControlLoop<'_> {
                 .unwrap_or(0),
             device: device.to_string(),
             units: RecordingUnits::default(),
+            checkpoint_sha256: self.config.checkpoint_sha256.clone(),
+            latent: start.latent.to_vec(),
+            initial_proprio: start.initial_proprio.clone(),
         };
         let started = rec
             .write_meta(&meta)
