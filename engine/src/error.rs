@@ -13,6 +13,26 @@ pub enum EngineError {
     /// An input that contains NaN or infinity.
     #[error("input `{name}`: non-finite value at index {index}")]
     NonFiniteInput { name: &'static str, index: usize },
+    /// A step produced NaN or infinity: the weights or inputs are out of
+    /// the model's numeric range. `stage` is the first traced stage that
+    /// holds one (a [`crate::Trace`] name).
+    #[error(
+        "non-finite output: stage `{stage}` has a NaN or infinite value at index {index} (weights or inputs out of range)"
+    )]
+    NonFiniteOutput { stage: &'static str, index: usize },
+    /// An executor returned a number of actions other than `chunk × joints`.
+    #[error("output `actions`: expected {expected} values, got {actual}")]
+    OutputShape { expected: usize, actual: usize },
+    /// An engine option outside its range.
+    #[error("option `{name}`: {value} is out of range (expected {expected})")]
+    InvalidOption {
+        name: &'static str,
+        value: String,
+        expected: String,
+    },
+    /// The CPU path's worker pool could not be started.
+    #[error("cannot start {threads} CPU worker threads: {message}")]
+    CpuThreads { threads: usize, message: String },
     /// The requested device is not available.
     #[error("{0}")]
     DeviceUnavailable(String),

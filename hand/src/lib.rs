@@ -5,7 +5,7 @@
 
 pub mod control;
 pub mod demo;
-pub mod ensemble;
+pub use autograsp_engine::ensemble;
 pub mod protocol;
 pub mod scene;
 pub mod sim;

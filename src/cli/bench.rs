@@ -72,13 +72,21 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         "--per-kernel needs --device gpu"
     );
     let mut gpu = if a.per_kernel {
-        Some(GpuDecoder::new(&weights)?)
+        Some(GpuDecoder::with_context(
+            autograsp_engine::gpu::GpuContext::with_options(
+                &super::common::engine_options(a.device).gpu_options(),
+            )?,
+            &weights,
+        )?)
     } else {
         None
     };
     let mut boxed = match gpu {
         Some(_) => None,
-        None => Some(load_policy(&weights, a.device.into())?),
+        None => Some(load_policy(
+            &weights,
+            &super::common::engine_options(a.device),
+        )?),
     };
     let policy: &mut dyn Policy = match (gpu.as_mut(), boxed.as_mut()) {
         (Some(g), _) => g,

@@ -3,7 +3,8 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use autograsp_engine::DeviceChoice;
+use autograsp_engine::gpu::context::{ADAPTER_ENV, FORCE_F32_ENV};
+use autograsp_engine::{DeviceChoice, EngineOptions};
 use autograsp_loaders::{DType, ModelConfig, ModelWeights};
 use clap::ValueEnum;
 
@@ -26,6 +27,20 @@ impl From<DeviceArg> for DeviceChoice {
             DeviceArg::Gpu => DeviceChoice::Gpu,
             DeviceArg::Auto => DeviceChoice::Auto,
         }
+    }
+}
+
+/// The engine options for `--device`, with `AUTOGRASP_ADAPTER=<substring>`
+/// (adapter by name) and `AUTOGRASP_FORCE_F32=1` (F32 weights on the GPU)
+/// from the environment: the one place the CLI turns them into options.
+pub fn engine_options(device: DeviceArg) -> EngineOptions {
+    EngineOptions {
+        device: device.into(),
+        adapter: std::env::var(ADAPTER_ENV)
+            .ok()
+            .filter(|s| !s.trim().is_empty()),
+        force_f32: std::env::var(FORCE_F32_ENV).is_ok_and(|v| v.trim() == "1"),
+        cpu_threads: 0,
     }
 }
 

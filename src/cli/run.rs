@@ -75,7 +75,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         None => None,
     };
     let weights = ModelWeights::load(&a.checkpoint)?;
-    let policy = load_policy(&weights, a.device.into())?;
+    let policy = load_policy(&weights, &super::common::engine_options(a.device))?;
     drop(weights);
     let cfg = policy.config().clone();
     tracing::info!("decoder ready on {}", policy.device());

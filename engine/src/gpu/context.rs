@@ -7,11 +7,14 @@ use std::time::Duration;
 use crate::error::EngineError;
 use crate::gpu::pipeline::PipelineCache;
 
-/// Environment variable that picks an adapter by (case-insensitive)
-/// substring of its name, e.g. `AUTOGRASP_ADAPTER=llvmpipe`.
+/// The CLI's environment variable that picks an adapter by
+/// (case-insensitive) substring of its name, e.g. `AUTOGRASP_ADAPTER=llvmpipe`
+/// (the CLI maps it onto [`GpuOptions::adapter`]; the library reads no
+/// environment).
 pub const ADAPTER_ENV: &str = "AUTOGRASP_ADAPTER";
-/// Environment variable that, set to `1`, keeps every weight in F32 on the
-/// device even where the adapter supports `SHADER_F16`.
+/// The CLI's environment variable that, set to `1`, keeps every weight in
+/// F32 on the device even where the adapter supports `SHADER_F16` (mapped
+/// onto [`GpuOptions::allow_f16`]).
 pub const FORCE_F32_ENV: &str = "AUTOGRASP_FORCE_F32";
 /// Write this many buffers through the queue, then submit and wait before
 /// writing more (large unflushed batches of `write_buffer` have silently
@@ -141,7 +144,7 @@ fn select_adapter(
         }
         None => Err(EngineError::DeviceUnavailable(match wanted {
             Some(w) => format!(
-                "no compute-capable GPU adapter matches {ADAPTER_ENV}={w:?}; adapters seen: {}",
+                "no compute-capable GPU adapter's name contains {w:?} (the adapter option, {ADAPTER_ENV} on the CLI); adapters seen: {}",
                 seen()
             ),
             None => format!("no compute-capable GPU adapter; adapters seen: {}", seen()),
@@ -175,18 +178,6 @@ impl Default for GpuOptions {
         Self {
             adapter: None,
             allow_f16: true,
-        }
-    }
-}
-
-impl GpuOptions {
-    /// [`ADAPTER_ENV`] and [`FORCE_F32_ENV`] applied to the defaults.
-    pub fn from_env() -> Self {
-        Self {
-            adapter: std::env::var(ADAPTER_ENV)
-                .ok()
-                .filter(|s| !s.trim().is_empty()),
-            allow_f16: !std::env::var(FORCE_F32_ENV).is_ok_and(|v| v.trim() == "1"),
         }
     }
 }
@@ -250,9 +241,11 @@ impl std::fmt::Debug for GpuContext {
 }
 
 impl GpuContext {
-    /// Open the adapter chosen by [`GpuOptions::from_env`].
+    /// Open the best compute-capable adapter with the default options
+    /// (F16 weights kept F16 where supported). The library reads no
+    /// environment variables; see [`GpuContext::with_options`].
     pub fn new() -> Result<Self, EngineError> {
-        Self::with_options(&GpuOptions::from_env())
+        Self::with_options(&GpuOptions::default())
     }
 
     /// Open the adapter chosen by `opts` with `SHADER_F16` (where allowed

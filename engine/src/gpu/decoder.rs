@@ -83,8 +83,8 @@ fn f32_bytes(n: usize) -> u64 {
 
 impl GpuDecoder {
     /// Plan the decoder for `weights` on the adapter chosen by
-    /// [`GpuContext::new`] (best adapter, or `AUTOGRASP_ADAPTER`; F16
-    /// weights kept F16 unless `AUTOGRASP_FORCE_F32=1`).
+    /// [`GpuContext::new`] (the best adapter, F16 weights kept F16; use
+    /// [`GpuDecoder::with_context`] to choose).
     pub fn new(weights: &ModelWeights) -> Result<Self, EngineError> {
         Self::with_context(GpuContext::new()?, weights)
     }

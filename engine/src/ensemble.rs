@@ -11,11 +11,19 @@ use std::collections::VecDeque;
 
 use thiserror::Error;
 
+/// The most actions per chunk an ensemble accepts (MODEL.md's `k` is 20).
+pub const MAX_CHUNK: usize = 4096;
+/// The most values per action an ensemble accepts (the hand has 6 joints).
+pub const MAX_JOINTS: usize = 4096;
+
 /// Errors from building or feeding a [`TemporalEnsemble`].
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum EnsembleError {
-    /// Chunk length or joint count of zero, or a non-finite `m`.
-    #[error("invalid ensemble parameters: chunk {chunk}, joints {joints}, m {m}")]
+    /// Chunk length or joint count of zero or above [`MAX_CHUNK`] /
+    /// [`MAX_JOINTS`], or an `m` that is negative or not finite.
+    #[error(
+        "invalid ensemble parameters: chunk {chunk}, joints {joints}, m {m} (expected chunk and joints in 1..=4096 and a finite m ≥ 0)"
+    )]
     InvalidParameters {
         /// Actions per chunk.
         chunk: usize,
@@ -60,9 +68,12 @@ pub struct TemporalEnsemble {
 
 impl TemporalEnsemble {
     /// An empty ensemble for chunks of `chunk` actions of `joints` values,
-    /// with weight decay `m` (MODEL.md's default is 0.01).
+    /// with weight decay `m` (MODEL.md's default is 0.01). A negative `m`
+    /// would weight the newest chunk most and an infinite one only the
+    /// oldest: both are refused, as is NaN.
     pub fn new(m: f32, chunk: usize, joints: usize) -> Result<Self, EnsembleError> {
-        if chunk == 0 || joints == 0 || !m.is_finite() {
+        let sizes_ok = (1..=MAX_CHUNK).contains(&chunk) && (1..=MAX_JOINTS).contains(&joints);
+        if !sizes_ok || !m.is_finite() || m < 0.0 {
             return Err(EnsembleError::InvalidParameters { chunk, joints, m });
         }
         Ok(TemporalEnsemble {
@@ -86,7 +97,9 @@ impl TemporalEnsemble {
 
     /// Adds the chunk predicted from the observation of step `start`
     /// (`chunk × joints` values, row-major, entry 0 for step `start`). A
-    /// chunk for a step already held replaces it.
+    /// chunk for a step already held replaces it. Chunks that end before
+    /// the newest chunk's start are dropped. A refused chunk changes
+    /// nothing.
     pub fn push(&mut self, start: u64, values: &[f32]) -> Result<(), EnsembleError> {
         let expected = self.chunk * self.joints;
         if values.len() != expected {
@@ -111,6 +124,19 @@ impl TemporalEnsemble {
             Some(i) => self.chunks.insert(i, chunk),
             None => self.chunks.push_back(chunk),
         }
+        // Commands are asked at or after the newest chunk's start, so a
+        // chunk ending before it can never contribute: dropping it bounds
+        // the held chunks to `k` even when no command is asked.
+        if let Some(&(newest, _)) = self.last.as_ref() {
+            let k = self.chunk as u64;
+            while self
+                .chunks
+                .front()
+                .is_some_and(|c| c.start.saturating_add(k) <= newest)
+            {
+                self.chunks.pop_front();
+            }
+        }
         Ok(())
     }
 
@@ -128,7 +154,11 @@ impl TemporalEnsemble {
     /// step are dropped, so steps must be asked in non-decreasing order.
     pub fn command(&mut self, step: u64) -> Option<Vec<f32>> {
         let k = self.chunk as u64;
-        while self.chunks.front().is_some_and(|c| c.start + k <= step) {
+        while self
+            .chunks
+            .front()
+            .is_some_and(|c| c.start.saturating_add(k) <= step)
+        {
             self.chunks.pop_front();
         }
         let mut out = vec![0f32; self.joints];
@@ -247,9 +277,43 @@ mod tests {
     }
 
     #[test]
+    fn holds_at_most_k_chunks_without_commands() {
+        let mut e = TemporalEnsemble::new(0.0, 3, 1).unwrap();
+        for s in 0..1000 {
+            e.push(s, &[s as f32; 3]).unwrap();
+        }
+        assert_eq!(e.chunks.len(), 3);
+        // Steps 997..=999 cover 999: mean of the three held chunks.
+        assert_eq!(e.contributors(999), 3);
+        assert_eq!(e.command(999), Some(vec![998.0]));
+        // u64 starts near the end of the range do not overflow.
+        e.push(u64::MAX - 1, &[1.0; 3]).unwrap();
+        assert_eq!(e.command(u64::MAX), Some(vec![1.0]));
+    }
+
+    #[test]
     fn rejects_bad_input() {
         assert!(TemporalEnsemble::new(0.01, 0, 6).is_err());
-        assert!(TemporalEnsemble::new(f32::NAN, 2, 6).is_err());
+        assert!(TemporalEnsemble::new(0.01, 2, 0).is_err());
+        assert!(TemporalEnsemble::new(0.01, MAX_CHUNK + 1, 6).is_err());
+        assert!(TemporalEnsemble::new(0.01, 2, MAX_JOINTS + 1).is_err());
+        assert!(TemporalEnsemble::new(0.01, MAX_CHUNK, MAX_JOINTS).is_ok());
+        for m in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, -0.01, -1e-30] {
+            assert_eq!(
+                TemporalEnsemble::new(m, 2, 6)
+                    .map(|_| ())
+                    .unwrap_err()
+                    .to_string(),
+                EnsembleError::InvalidParameters {
+                    chunk: 2,
+                    joints: 6,
+                    m
+                }
+                .to_string(),
+                "m = {m}"
+            );
+        }
+        assert!(TemporalEnsemble::new(0.0, 2, 6).is_ok());
         let mut e = TemporalEnsemble::new(0.01, 2, 2).unwrap();
         assert_eq!(
             e.push(0, &[1.0; 3]),
@@ -258,10 +322,15 @@ mod tests {
                 got: 3
             })
         );
-        assert_eq!(
-            e.push(0, &[1.0, f32::NAN, 0.0, 0.0]),
-            Err(EnsembleError::NonFinite { step: 0 })
-        );
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            assert_eq!(
+                e.push(3, &[1.0, 0.0, bad, 0.0]),
+                Err(EnsembleError::NonFinite { step: 3 })
+            );
+        }
+        // A refused chunk leaves the ensemble as it was.
+        assert_eq!(e.command(3), None);
+        assert_eq!(e.last_target(), None);
         assert_eq!(e.chunk_len(), 2);
         assert_eq!(e.joints(), 2);
     }
