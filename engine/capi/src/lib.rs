@@ -1,0 +1,783 @@
+//! The C ABI of autograsp: `autograsp.h` over the engine and the temporal
+//! ensemble, built as `libautograsp.a` and `libautograsp.so`.
+//!
+//! Every entry point:
+//! - checks its pointers and lengths (`AG_ERR_ARGUMENT`) before reading;
+//! - catches panics (`AG_ERR_INTERNAL`), so none crosses into C;
+//! - on failure, stores the message (the CLI's wording: the error chain
+//!   joined by ": ") in a thread-local that [`ag_last_error`] returns, and on
+//!   success clears it;
+//! - leaves its handle as it was when it refuses a call.
+//!
+//! The declarations below are the header's, one for one: `tests/capi.rs`
+//! parses both and fails when they disagree.
+#![allow(non_camel_case_types)]
+
+use std::cell::RefCell;
+use std::ffi::{CStr, CString, c_char};
+use std::panic::{AssertUnwindSafe, catch_unwind};
+
+use autograsp_engine::{
+    DeviceChoice, EngineError, EngineOptions, Policy, PolicyInput, TemporalEnsemble,
+};
+use autograsp_loaders::ModelWeights;
+
+/// A call's outcome (C `enum ag_status`).
+#[repr(transparent)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ag_status(pub u32);
+
+impl ag_status {
+    /// Success.
+    pub const AG_OK: ag_status = ag_status(0);
+    /// A null pointer, a wrong length or a bad option.
+    pub const AG_ERR_ARGUMENT: ag_status = ag_status(1);
+    /// The checkpoint cannot be read or fails validation.
+    pub const AG_ERR_CHECKPOINT: ag_status = ag_status(2);
+    /// No usable device for the requested choice.
+    pub const AG_ERR_DEVICE: ag_status = ag_status(3);
+    /// Non-finite input values.
+    pub const AG_ERR_INPUT: ag_status = ag_status(4);
+    /// The step failed: device lost, non-finite output.
+    pub const AG_ERR_INFERENCE: ag_status = ag_status(5);
+    /// A bug (a caught panic); the handle must be closed.
+    pub const AG_ERR_INTERNAL: ag_status = ag_status(6);
+    /// The ensemble has no chunk yet.
+    pub const AG_ERR_EMPTY: ag_status = ag_status(7);
+}
+
+/// Where to run (C `enum ag_device`). A newtype, not a Rust enum, so that
+/// any value a host writes is representable and an unknown one is refused.
+#[repr(transparent)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ag_device(pub u32);
+
+impl ag_device {
+    /// The CPU reference path.
+    pub const AG_DEVICE_CPU: ag_device = ag_device(0);
+    /// A GPU adapter.
+    pub const AG_DEVICE_GPU: ag_device = ag_device(1);
+    /// A hardware GPU when usable, otherwise the CPU.
+    pub const AG_DEVICE_AUTO: ag_device = ag_device(2);
+}
+
+/// Options of [`ag_policy_open`].
+#[repr(C)]
+#[derive(Debug, Clone, Copy)]
+pub struct ag_options {
+    /// Default `AG_DEVICE_AUTO`.
+    pub device: ag_device,
+    /// Substring of the GPU adapter's name, or NULL.
+    pub adapter: *const c_char,
+    /// 0 = all cores.
+    pub cpu_threads: u32,
+    /// Widen F16 weights on the GPU.
+    pub force_f32: bool,
+}
+
+/// The model's sizes, from [`ag_policy_config`].
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ag_config {
+    /// Frame height H.
+    pub image_height: u32,
+    /// Frame width W.
+    pub image_width: u32,
+    /// Proprio rows p.
+    pub history: u32,
+    /// Actions per step k.
+    pub chunk: u32,
+    /// Latent size Z.
+    pub latent_dim: u32,
+    /// Joints J.
+    pub joints: u32,
+    /// Force readings F.
+    pub forces: u32,
+}
+
+/// An open policy (opaque to C).
+pub struct ag_policy {
+    policy: Box<dyn Policy>,
+    config: ag_config,
+    frame_len: usize,
+    proprio_len: usize,
+    latent_len: usize,
+    actions_len: usize,
+    /// Set after a caught panic: the handle may be inconsistent.
+    broken: bool,
+}
+
+/// A temporal ensemble (opaque to C).
+pub struct ag_ensemble {
+    inner: TemporalEnsemble,
+    chunk_len: usize,
+}
+
+thread_local! {
+    static LAST_ERROR: RefCell<CString> = RefCell::new(CString::default());
+    /// The message of a panic caught on this thread, set by the hook.
+    static PANIC_MESSAGE: RefCell<Option<String>> = const { RefCell::new(None) };
+}
+
+/// A refused or failed call: its status and message.
+struct Failure {
+    status: ag_status,
+    message: String,
+}
+
+impl Failure {
+    fn new(status: ag_status, message: impl Into<String>) -> Self {
+        Self {
+            status,
+            message: message.into(),
+        }
+    }
+
+    fn argument(message: impl Into<String>) -> Self {
+        Self::new(ag_status::AG_ERR_ARGUMENT, message)
+    }
+}
+
+/// The error and its causes joined by ": ", as the CLI prints them.
+fn chain(err: &dyn std::error::Error) -> String {
+    let mut parts = vec![err.to_string()];
+    let mut source = err.source();
+    while let Some(cause) = source {
+        parts.push(cause.to_string());
+        source = cause.source();
+    }
+    parts.join(": ")
+}
+
+fn set_last_error(message: &str) {
+    // An interior NUL cannot be passed to C: cut the message there.
+    let bytes = message.as_bytes();
+    let end = bytes.iter().position(|&b| b == 0).unwrap_or(bytes.len());
+    let text = CString::new(&bytes[..end]).unwrap_or_default();
+    LAST_ERROR.with(|e| *e.borrow_mut() = text);
+}
+
+fn clear_last_error() {
+    LAST_ERROR.with(|e| *e.borrow_mut() = CString::default());
+}
+
+/// Install, once per process, a panic hook that records the message for
+/// [`ag_last_error`] instead of printing it: the library writes nothing to
+/// stdout or stderr.
+fn quiet_panics() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        std::panic::set_hook(Box::new(|info| {
+            let what = info
+                .payload()
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| info.payload().downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "unknown panic".to_string());
+            let at = info
+                .location()
+                .map(|l| format!(" at {}:{}", l.file(), l.line()))
+                .unwrap_or_default();
+            PANIC_MESSAGE.with(|m| *m.borrow_mut() = Some(format!("{what}{at}")));
+        }));
+    });
+}
+
+/// Run one entry point's body: catch a panic, record the message, return
+/// the status. `on_panic` runs after a caught panic (to mark a handle).
+fn guard(body: impl FnOnce() -> Result<(), Failure>, on_panic: impl FnOnce()) -> ag_status {
+    quiet_panics();
+    match catch_unwind(AssertUnwindSafe(body)) {
+        Ok(Ok(())) => {
+            clear_last_error();
+            ag_status::AG_OK
+        }
+        Ok(Err(f)) => {
+            set_last_error(&f.message);
+            f.status
+        }
+        Err(_) => {
+            on_panic();
+            let what = PANIC_MESSAGE
+                .with(|m| m.borrow_mut().take())
+                .unwrap_or_else(|| "unknown panic".to_string());
+            set_last_error(&format!(
+                "internal error (a bug in autograsp; close the handle): {what}"
+            ));
+            ag_status::AG_ERR_INTERNAL
+        }
+    }
+}
+
+/// `ptr` as a shared reference, or `AG_ERR_ARGUMENT` naming `what`.
+///
+/// # Safety
+/// A non-null `ptr` must point to a live, aligned `T`.
+unsafe fn non_null<'a, T>(ptr: *const T, what: &str) -> Result<&'a T, Failure> {
+    // SAFETY: the caller's contract; null is refused here.
+    unsafe { ptr.as_ref() }.ok_or_else(|| Failure::argument(format!("`{what}` is NULL")))
+}
+
+/// `ptr` as an exclusive reference, or `AG_ERR_ARGUMENT` naming `what`.
+///
+/// # Safety
+/// A non-null `ptr` must point to a live, aligned `T` no one else uses.
+unsafe fn non_null_mut<'a, T>(ptr: *mut T, what: &str) -> Result<&'a mut T, Failure> {
+    // SAFETY: the caller's contract; null is refused here.
+    unsafe { ptr.as_mut() }.ok_or_else(|| Failure::argument(format!("`{what}` is NULL")))
+}
+
+/// Check a buffer argument: non-null, aligned, exactly `expected` elements.
+fn check_buffer<T>(ptr: *const T, len: usize, expected: usize, what: &str) -> Result<(), Failure> {
+    if ptr.is_null() {
+        return Err(Failure::argument(format!("`{what}` is NULL")));
+    }
+    if !ptr.is_aligned() {
+        return Err(Failure::argument(format!(
+            "`{what}` is not aligned to {} bytes",
+            std::mem::align_of::<T>()
+        )));
+    }
+    if len != expected {
+        return Err(Failure::argument(format!(
+            "`{what}`: expected {expected} values, got {len}"
+        )));
+    }
+    Ok(())
+}
+
+/// The library's version, a static NUL-terminated string such as "0.1.0".
+#[unsafe(no_mangle)]
+pub extern "C" fn ag_version() -> *const c_char {
+    concat!(env!("CARGO_PKG_VERSION"), "\0").as_ptr().cast()
+}
+
+/// This thread's last error message, "" if the last call succeeded or none
+/// was made. Valid until the next autograsp call on this thread.
+#[unsafe(no_mangle)]
+pub extern "C" fn ag_last_error() -> *const c_char {
+    LAST_ERROR.with(|e| e.borrow().as_ptr())
+}
+
+/// Fill `options` with the defaults: `AG_DEVICE_AUTO`, no adapter, all
+/// cores, F16 weights kept. NULL is a no-op.
+///
+/// # Safety
+/// `options` is NULL or points to writable `ag_options`.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn ag_options_default(options: *mut ag_options) {
+    // SAFETY: the caller's contract; writing plain data cannot panic.
+    if let Some(o) = unsafe { options.as_mut() } {
+        *o = ag_options {
+            device: ag_device::AG_DEVICE_AUTO,
+            adapter: std::ptr::null(),
+            cpu_threads: 0,
+            force_f32: false,
+        };
+    }
+}
+
+/// The engine options `options` describe (NULL: the defaults).
+///
+/// # Safety
+/// `options` is NULL or points to a valid `ag_options` whose `adapter` is
+/// NULL or a NUL-terminated string.
+unsafe fn engine_options(options: *const ag_options) -> Result<EngineOptions, Failure> {
+    // SAFETY: the caller's contract.
+    let Some(o) = (unsafe { options.as_ref() }) else {
+        return Ok(EngineOptions::default());
+    };
+    let device = match o.device {
+        ag_device::AG_DEVICE_CPU => DeviceChoice::Cpu,
+        ag_device::AG_DEVICE_GPU => DeviceChoice::Gpu,
+        ag_device::AG_DEVICE_AUTO => DeviceChoice::Auto,
+        ag_device(other) => {
+            return Err(Failure::argument(format!(
+                "option `device`: {other} is not an ag_device (expected 0 = CPU, 1 = GPU, 2 = AUTO)"
+            )));
+        }
+    };
+    let adapter = if o.adapter.is_null() {
+        None
+    } else {
+        // SAFETY: the caller's contract: a NUL-terminated string.
+        let name = unsafe { CStr::from_ptr(o.adapter) };
+        let name = name
+            .to_str()
+            .map_err(|_| Failure::argument("option `adapter` is not valid UTF-8"))?;
+        Some(name.to_string()).filter(|s| !s.trim().is_empty())
+    };
+    let cpu_threads = usize::try_from(o.cpu_threads)
+        .map_err(|_| Failure::argument("option `cpu_threads` does not fit this platform"))?;
+    Ok(EngineOptions {
+        device,
+        adapter,
+        force_f32: o.force_f32,
+        cpu_threads,
+    })
+}
+
+/// The `ag_config` of a loaded model: every size must fit `uint32_t`.
+fn config_of(cfg: &autograsp_loaders::ModelConfig) -> Result<ag_config, Failure> {
+    let field = |name: &str, v: usize| {
+        u32::try_from(v).map_err(|_| {
+            Failure::new(
+                ag_status::AG_ERR_CHECKPOINT,
+                format!("checkpoint `{name}` = {v} does not fit the C ABI's uint32_t"),
+            )
+        })
+    };
+    Ok(ag_config {
+        image_height: field("image_height", cfg.image_height)?,
+        image_width: field("image_width", cfg.image_width)?,
+        history: field("history", cfg.history)?,
+        chunk: field("chunk", cfg.chunk)?,
+        latent_dim: field("latent_dim", cfg.latent_dim)?,
+        joints: field("joints", cfg.joints)?,
+        forces: field("forces", cfg.forces)?,
+    })
+}
+
+/// The status a policy-building error maps to.
+fn open_status(err: &EngineError) -> ag_status {
+    match err {
+        EngineError::InvalidOption { .. } => ag_status::AG_ERR_ARGUMENT,
+        _ => ag_status::AG_ERR_DEVICE,
+    }
+}
+
+/// The status a step's error maps to.
+fn infer_status(err: &EngineError) -> ag_status {
+    match err {
+        EngineError::InputShape { .. } => ag_status::AG_ERR_ARGUMENT,
+        EngineError::NonFiniteInput { .. } => ag_status::AG_ERR_INPUT,
+        _ => ag_status::AG_ERR_INFERENCE,
+    }
+}
+
+fn open(path: *const c_char, options: *const ag_options) -> Result<Box<ag_policy>, Failure> {
+    if path.is_null() {
+        return Err(Failure::argument("`checkpoint_path` is NULL"));
+    }
+    // SAFETY: the caller's contract: a NUL-terminated path.
+    let path = unsafe { CStr::from_ptr(path) };
+    let path = std::path::Path::new(
+        <std::ffi::OsStr as std::os::unix::ffi::OsStrExt>::from_bytes(path.to_bytes()),
+    );
+    // SAFETY: the caller's contract for `options`.
+    let options = unsafe { engine_options(options) }?;
+    let weights = ModelWeights::load(path)
+        .map_err(|e| Failure::new(ag_status::AG_ERR_CHECKPOINT, chain(&e)))?;
+    let cfg = &weights.config;
+    let config = config_of(cfg)?;
+    let sizes = (|| {
+        Some((
+            cfg.image_height
+                .checked_mul(cfg.image_width)?
+                .checked_mul(3)?,
+            cfg.history.checked_mul(cfg.proprio_width())?,
+            cfg.chunk.checked_mul(cfg.joints)?,
+        ))
+    })();
+    let Some((frame_len, proprio_len, actions_len)) = sizes else {
+        return Err(Failure::new(
+            ag_status::AG_ERR_CHECKPOINT,
+            "checkpoint sizes overflow the address space",
+        ));
+    };
+    let policy = autograsp_engine::load_policy(&weights, &options)
+        .map_err(|e| Failure::new(open_status(&e), chain(&e)))?;
+    Ok(Box::new(ag_policy {
+        policy,
+        config,
+        frame_len,
+        proprio_len,
+        latent_len: weights.config.latent_dim,
+        actions_len,
+        broken: false,
+    }))
+}
+
+/// Load the checkpoint at `checkpoint_path` (safetensors, MODEL.md) and
+/// build its decoder as `options` say (NULL: the defaults). On success
+/// `*out` holds a handle to close with [`ag_policy_close`]; on failure
+/// `*out` is NULL.
+///
+/// # Safety
+/// `checkpoint_path` is NULL or a NUL-terminated path; `options` is NULL or
+/// a valid `ag_options`; `out` is NULL or writable.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn ag_policy_open(
+    checkpoint_path: *const c_char,
+    options: *const ag_options,
+    out: *mut *mut ag_policy,
+) -> ag_status {
+    guard(
+        || {
+            // SAFETY: the caller's contract.
+            let out = unsafe { non_null_mut(out, "out") }?;
+            *out = std::ptr::null_mut();
+            *out = Box::into_raw(open(checkpoint_path, options)?);
+            Ok(())
+        },
+        || {},
+    )
+}
+
+/// The model's sizes.
+///
+/// # Safety
+/// `policy` is NULL or a handle from [`ag_policy_open`]; `out` is NULL or
+/// writable.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn ag_policy_config(
+    policy: *const ag_policy,
+    out: *mut ag_config,
+) -> ag_status {
+    guard(
+        || {
+            // SAFETY: the caller's contract.
+            let p = unsafe { non_null(policy, "policy") }?;
+            // SAFETY: the caller's contract.
+            let out = unsafe { non_null_mut(out, "out") }?;
+            *out = p.config;
+            Ok(())
+        },
+        || {},
+    )
+}
+
+/// What the policy runs on, e.g. "cpu (2 threads)", written like
+/// `snprintf`: at most `buf_len - 1` bytes and a NUL into `buf`. Returns
+/// the full length (without the NUL); 0 with the message set when `policy`
+/// is NULL, or `buf` is NULL while `buf_len` is not 0.
+///
+/// # Safety
+/// `policy` is NULL or a handle from [`ag_policy_open`]; `buf` is NULL or
+/// `buf_len` writable bytes.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn ag_policy_device(
+    policy: *const ag_policy,
+    buf: *mut c_char,
+    buf_len: usize,
+) -> usize {
+    let mut full = 0usize;
+    guard(
+        || {
+            // SAFETY: the caller's contract.
+            let p = unsafe { non_null(policy, "policy") }?;
+            if buf.is_null() && buf_len != 0 {
+                return Err(Failure::argument("`buf` is NULL but `buf_len` is not 0"));
+            }
+            let name = p.policy.device();
+            let bytes = name.as_bytes();
+            let bytes = &bytes[..bytes.iter().position(|&b| b == 0).unwrap_or(bytes.len())];
+            full = bytes.len();
+            if buf_len > 0 {
+                let n = full.min(buf_len - 1);
+                // SAFETY: `buf` has `buf_len > n` writable bytes.
+                unsafe {
+                    std::ptr::copy_nonoverlapping(bytes.as_ptr(), buf.cast::<u8>(), n);
+                    *buf.add(n) = 0;
+                }
+            }
+            Ok(())
+        },
+        || {},
+    );
+    full
+}
+
+/// One step: the frame (H×W×3 RGB8, row-major, at the model's size), the
+/// proprio history (`history×(joints+forces)`, oldest row first), the latent
+/// (`latent_dim`) in; `chunk×joints` joint targets in degrees out, exactly
+/// as `autograsp infer --json` prints them. `actions` is written only on
+/// success.
+///
+/// # Safety
+/// `policy` is NULL or a handle from [`ag_policy_open`], used by this thread
+/// only during the call; each non-NULL buffer holds its `*_len` elements.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn ag_policy_infer(
+    policy: *mut ag_policy,
+    frame_rgb8: *const u8,
+    frame_len: usize,
+    proprio: *const f32,
+    proprio_len: usize,
+    latent: *const f32,
+    latent_len: usize,
+    actions: *mut f32,
+    actions_len: usize,
+) -> ag_status {
+    guard(
+        || {
+            // SAFETY: the caller's contract.
+            let p = unsafe { non_null_mut(policy, "policy") }?;
+            if p.broken {
+                return Err(Failure::new(
+                    ag_status::AG_ERR_INTERNAL,
+                    "this handle hit an internal error earlier; close it and open a new one",
+                ));
+            }
+            check_buffer(frame_rgb8, frame_len, p.frame_len, "frame_rgb8")?;
+            check_buffer(proprio, proprio_len, p.proprio_len, "proprio")?;
+            check_buffer(latent, latent_len, p.latent_len, "latent")?;
+            check_buffer(actions.cast_const(), actions_len, p.actions_len, "actions")?;
+            // SAFETY: checked non-null, aligned and of these lengths above;
+            // the caller's contract makes them readable.
+            let input = unsafe {
+                PolicyInput {
+                    frame: std::slice::from_raw_parts(frame_rgb8, frame_len),
+                    proprio: std::slice::from_raw_parts(proprio, proprio_len),
+                    latent: std::slice::from_raw_parts(latent, latent_len),
+                }
+            };
+            let out = p
+                .policy
+                .infer(&input)
+                .map_err(|e| Failure::new(infer_status(&e), chain(&e)))?;
+            if out.values.len() != actions_len {
+                return Err(Failure::new(
+                    ag_status::AG_ERR_INFERENCE,
+                    format!(
+                        "output `actions`: expected {actions_len} values, got {}",
+                        out.values.len()
+                    ),
+                ));
+            }
+            // SAFETY: `actions` holds `actions_len` writable floats (checked
+            // above and the caller's contract).
+            unsafe { std::slice::from_raw_parts_mut(actions, actions_len) }
+                .copy_from_slice(&out.values);
+            Ok(())
+        },
+        || {
+            // SAFETY: the handle was valid on entry; a panic may have left
+            // the decoder half-updated, so refuse further steps.
+            if let Some(p) = unsafe { policy.as_mut() } {
+                p.broken = true;
+            }
+        },
+    )
+}
+
+/// Close a policy handle. NULL is a no-op.
+///
+/// # Safety
+/// `policy` is NULL or a handle from [`ag_policy_open`] not yet closed.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn ag_policy_close(policy: *mut ag_policy) {
+    if policy.is_null() {
+        return;
+    }
+    guard(
+        || {
+            // SAFETY: the caller's contract: from Box::into_raw, once.
+            drop(unsafe { Box::from_raw(policy) });
+            Ok(())
+        },
+        || {},
+    );
+}
+
+/// A temporal ensemble for chunks of `chunk` actions of `joints` values with
+/// weight decay `m` (MODEL.md: 0.01): the control loop's code. `m` must be
+/// finite and ≥ 0; `chunk` and `joints` in 1..=4096.
+///
+/// # Safety
+/// `out` is NULL or writable.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn ag_ensemble_new(
+    m: f32,
+    chunk: u32,
+    joints: u32,
+    out: *mut *mut ag_ensemble,
+) -> ag_status {
+    guard(
+        || {
+            // SAFETY: the caller's contract.
+            let out = unsafe { non_null_mut(out, "out") }?;
+            *out = std::ptr::null_mut();
+            let too_big = || Failure::argument("`chunk` × `joints` does not fit this platform");
+            let (k, j) = (
+                usize::try_from(chunk).map_err(|_| too_big())?,
+                usize::try_from(joints).map_err(|_| too_big())?,
+            );
+            let inner = TemporalEnsemble::new(m, k, j).map_err(|e| Failure::argument(chain(&e)))?;
+            let chunk_len = k.checked_mul(j).ok_or_else(too_big)?;
+            *out = Box::into_raw(Box::new(ag_ensemble { inner, chunk_len }));
+            Ok(())
+        },
+        || {},
+    )
+}
+
+/// Add the chunk predicted from the observation of `step` (`chunk×joints`
+/// values, row 0 for `step`). A refused chunk changes nothing.
+///
+/// # Safety
+/// `ensemble` is NULL or from [`ag_ensemble_new`]; `chunk` is NULL or
+/// holds `chunk_len` floats.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn ag_ensemble_push(
+    ensemble: *mut ag_ensemble,
+    step: u64,
+    chunk: *const f32,
+    chunk_len: usize,
+) -> ag_status {
+    guard(
+        || {
+            // SAFETY: the caller's contract.
+            let e = unsafe { non_null_mut(ensemble, "ensemble") }?;
+            check_buffer(chunk, chunk_len, e.chunk_len, "chunk")?;
+            // SAFETY: checked above; the caller's contract.
+            let values = unsafe { std::slice::from_raw_parts(chunk, chunk_len) };
+            e.inner
+                .push(step, values)
+                .map_err(|err| Failure::argument(chain(&err)))
+        },
+        || {},
+    )
+}
+
+/// The command for `step` (`joints` values): every held chunk covering it,
+/// weighted `exp(−m·rank)` with the oldest at rank 0; when none covers it,
+/// the newest chunk's last action; `AG_ERR_EMPTY` before any push. Ask
+/// steps in non-decreasing order.
+///
+/// # Safety
+/// `ensemble` is NULL or from [`ag_ensemble_new`]; `out` is NULL or holds
+/// `out_len` writable floats.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn ag_ensemble_command(
+    ensemble: *mut ag_ensemble,
+    step: u64,
+    out: *mut f32,
+    out_len: usize,
+) -> ag_status {
+    guard(
+        || {
+            // SAFETY: the caller's contract.
+            let e = unsafe { non_null_mut(ensemble, "ensemble") }?;
+            check_buffer(out.cast_const(), out_len, e.inner.joints(), "out")?;
+            let command = match e.inner.command(step) {
+                Some(c) => c,
+                None => match e.inner.last_target() {
+                    Some(last) => last.to_vec(),
+                    None => {
+                        return Err(Failure::new(
+                            ag_status::AG_ERR_EMPTY,
+                            "the ensemble has no chunk yet (push one first)",
+                        ));
+                    }
+                },
+            };
+            // SAFETY: checked above; the caller's contract.
+            unsafe { std::slice::from_raw_parts_mut(out, out_len) }.copy_from_slice(&command);
+            Ok(())
+        },
+        || {},
+    )
+}
+
+/// Free an ensemble. NULL is a no-op.
+///
+/// # Safety
+/// `ensemble` is NULL or from [`ag_ensemble_new`] not yet freed.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn ag_ensemble_free(ensemble: *mut ag_ensemble) {
+    if ensemble.is_null() {
+        return;
+    }
+    guard(
+        || {
+            // SAFETY: the caller's contract: from Box::into_raw, once.
+            drop(unsafe { Box::from_raw(ensemble) });
+            Ok(())
+        },
+        || {},
+    );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn last_error() -> String {
+        // SAFETY: ag_last_error returns a valid NUL-terminated string.
+        unsafe { CStr::from_ptr(ag_last_error()) }
+            .to_string_lossy()
+            .into_owned()
+    }
+
+    #[test]
+    fn a_panic_is_internal_silent_and_named() {
+        let status = guard(|| panic!("boom in a test"), || {});
+        assert_eq!(status, ag_status::AG_ERR_INTERNAL);
+        let msg = last_error();
+        assert!(
+            msg.contains("internal error") && msg.contains("boom in a test"),
+            "{msg}"
+        );
+        assert!(msg.contains("lib.rs:"), "names the location: {msg}");
+        // The next successful call clears it.
+        assert_eq!(guard(|| Ok(()), || {}), ag_status::AG_OK);
+        assert_eq!(last_error(), "");
+    }
+
+    #[test]
+    fn a_panic_in_infer_marks_the_handle() {
+        let mut marked = false;
+        let status = guard(|| panic!("mid-step"), || marked = true);
+        assert_eq!(status, ag_status::AG_ERR_INTERNAL);
+        assert!(marked);
+    }
+
+    #[test]
+    fn bad_device_value_is_an_argument_error() {
+        let mut o = ag_options {
+            device: ag_device(9),
+            adapter: std::ptr::null(),
+            cpu_threads: 0,
+            force_f32: false,
+        };
+        // SAFETY: a valid options struct.
+        let err = unsafe { engine_options(&o) }.map(|_| ()).unwrap_err();
+        assert_eq!(err.status, ag_status::AG_ERR_ARGUMENT);
+        assert!(err.message.contains("`device`: 9"), "{}", err.message);
+        o.device = ag_device::AG_DEVICE_CPU;
+        // SAFETY: as above.
+        let opts = unsafe { engine_options(&o) }
+            .map_err(|f| f.message)
+            .unwrap();
+        assert_eq!(opts.device, DeviceChoice::Cpu);
+    }
+
+    /// Without the `gpu` feature, AG_DEVICE_GPU is AG_ERR_DEVICE with a
+    /// message saying the library has no GPU support
+    /// (`cargo test -p autograsp-capi --no-default-features`).
+    #[cfg(not(feature = "gpu"))]
+    #[test]
+    fn gpu_without_the_feature_is_a_device_error() {
+        let ckpt = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../../shared/fixtures/tiny/checkpoint.safetensors\0"
+        );
+        let o = ag_options {
+            device: ag_device::AG_DEVICE_GPU,
+            adapter: std::ptr::null(),
+            cpu_threads: 0,
+            force_f32: false,
+        };
+        let mut p: *mut ag_policy = std::ptr::dangling_mut();
+        // SAFETY: valid path, options and out pointer.
+        let status = unsafe { ag_policy_open(ckpt.as_ptr().cast(), &o, &mut p) };
+        assert_eq!(status, ag_status::AG_ERR_DEVICE, "{}", last_error());
+        assert!(p.is_null());
+        assert!(
+            last_error().contains("without the `gpu` feature"),
+            "{}",
+            last_error()
+        );
+    }
+}

@@ -1,0 +1,380 @@
+/*
+ * A C host written against autograsp.h only: it reproduces the `tiny`
+ * fixture, provokes every documented status, runs the temporal ensemble on
+ * a hand-computed example and repeats open/infer/close.
+ *
+ * Usage: capi_test CHECKPOINT DIR REPEATS [no-gpu-probe]
+ *   DIR holds frame.bin (uint8), proprio.bin, latent.bin and expected.bin
+ *   (little-endian float32) and garbage.safetensors, written by
+ *   tests/capi.rs. The actions are written to DIR/actions.bin.
+ * Exit 0 when every check passes; otherwise 1 with the failed check on
+ * stderr. Built and run by tests/capi.rs.
+ */
+#include "autograsp.h"
+
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+static int failures = 0;
+
+#define CHECK(cond, ...)                                                  \
+  do {                                                                    \
+    if (!(cond)) {                                                        \
+      fprintf(stderr, "FAIL %s:%d: %s: ", __FILE__, __LINE__, #cond);     \
+      fprintf(stderr, __VA_ARGS__);                                       \
+      fprintf(stderr, " (last error: \"%s\")\n", ag_last_error());        \
+      failures++;                                                         \
+    }                                                                     \
+  } while (0)
+
+#define EXPECT_STATUS(call, want)                                         \
+  do {                                                                    \
+    ag_status got_ = (call);                                              \
+    CHECK(got_ == (want), "%s returned %d, expected %d", #call, (int)got_, \
+          (int)(want));                                                   \
+  } while (0)
+
+/* A failed call leaves a message containing `part`. */
+#define EXPECT_MESSAGE(part)                                              \
+  CHECK(strstr(ag_last_error(), (part)) != NULL, "message lacks \"%s\"", (part))
+
+static void *read_file(const char *dir, const char *name, size_t *len) {
+  char path[4096];
+  snprintf(path, sizeof path, "%s/%s", dir, name);
+  FILE *f = fopen(path, "rb");
+  if (!f) {
+    fprintf(stderr, "cannot open %s\n", path);
+    exit(1);
+  }
+  fseek(f, 0, SEEK_END);
+  long n = ftell(f);
+  fseek(f, 0, SEEK_SET);
+  void *buf = malloc(n > 0 ? (size_t)n : 1);
+  if (!buf || fread(buf, 1, (size_t)n, f) != (size_t)n) {
+    fprintf(stderr, "cannot read %s\n", path);
+    exit(1);
+  }
+  fclose(f);
+  *len = (size_t)n;
+  return buf;
+}
+
+static void write_file(const char *dir, const char *name, const void *data, size_t len) {
+  char path[4096];
+  snprintf(path, sizeof path, "%s/%s", dir, name);
+  FILE *f = fopen(path, "wb");
+  if (!f || fwrite(data, 1, len, f) != len || fclose(f) != 0) {
+    fprintf(stderr, "cannot write %s\n", path);
+    exit(1);
+  }
+}
+
+typedef struct inputs {
+  uint8_t *frame;
+  size_t frame_len;
+  float *proprio, *latent, *expected;
+  size_t proprio_len, latent_len, expected_len;
+} inputs;
+
+static ag_policy *open_cpu(const char *checkpoint, uint32_t threads) {
+  ag_options o;
+  ag_options_default(&o);
+  o.device = AG_DEVICE_CPU;
+  o.cpu_threads = threads;
+  ag_policy *p = NULL;
+  EXPECT_STATUS(ag_policy_open(checkpoint, &o, &p), AG_OK);
+  CHECK(p != NULL, "open gave a handle");
+  return p;
+}
+
+static ag_status infer(ag_policy *p, const inputs *in, float *actions, size_t actions_len) {
+  return ag_policy_infer(p, in->frame, in->frame_len, in->proprio, in->proprio_len, in->latent,
+                         in->latent_len, actions, actions_len);
+}
+
+/* max |got - want| / max |want|, the project's fixture tolerance. */
+static double rel_err(const float *got, const float *want, size_t n) {
+  double err = 0, scale = 0;
+  for (size_t i = 0; i < n; i++) {
+    if (!isfinite(got[i])) return INFINITY;
+    double d = fabs((double)got[i] - (double)want[i]);
+    if (d > err) err = d;
+    if (fabs(want[i]) > scale) scale = fabs(want[i]);
+  }
+  return scale > 0 ? err / scale : err;
+}
+
+static void test_defaults_and_version(void) {
+  CHECK(strlen(ag_version()) > 0, "version \"%s\"", ag_version());
+  ag_options o;
+  memset(&o, 0xab, sizeof o);
+  ag_options_default(&o);
+  CHECK(o.device == AG_DEVICE_AUTO && o.adapter == NULL && o.cpu_threads == 0 && !o.force_f32,
+        "defaults");
+  ag_options_default(NULL); /* a no-op */
+  ag_policy_close(NULL);
+  ag_ensemble_free(NULL);
+}
+
+static void test_fixture(const char *checkpoint, const char *dir, const inputs *in) {
+  ag_policy *p = open_cpu(checkpoint, 2);
+  if (!p) return;
+  CHECK(strcmp(ag_last_error(), "") == 0, "success clears the message");
+  ag_config c;
+  EXPECT_STATUS(ag_policy_config(p, &c), AG_OK);
+  CHECK((size_t)c.image_height * c.image_width * 3 == in->frame_len, "frame size");
+  CHECK((size_t)c.history * (c.joints + c.forces) == in->proprio_len, "proprio size");
+  CHECK(c.latent_dim == in->latent_len, "latent size");
+  CHECK((size_t)c.chunk * c.joints == in->expected_len, "actions size");
+
+  /* ag_policy_device behaves like snprintf. */
+  char name[128];
+  size_t n = ag_policy_device(p, name, sizeof name);
+  CHECK(n == strlen(name) && strcmp(name, "cpu (2 threads)") == 0, "device \"%s\"", name);
+  CHECK(ag_policy_device(p, NULL, 0) == n, "length without a buffer");
+  char small[4] = "xxx";
+  CHECK(ag_policy_device(p, small, sizeof small) == n && strcmp(small, "cpu") == 0,
+        "truncated to \"%s\"", small);
+  CHECK(ag_policy_device(NULL, name, sizeof name) == 0, "NULL policy");
+  EXPECT_MESSAGE("`policy` is NULL");
+
+  size_t k = in->expected_len;
+  float *actions = calloc(k, sizeof(float));
+  EXPECT_STATUS(infer(p, in, actions, k), AG_OK);
+  double e = rel_err(actions, in->expected, k);
+  printf("tiny fixture: max|err|/max|want| = %.2e\n", e);
+  CHECK(e <= 1e-4, "fixture error %.3e", e);
+  write_file(dir, "actions.bin", actions, k * sizeof(float));
+  free(actions);
+  ag_policy_close(p);
+}
+
+static int gpu_probe = 1;
+
+static void test_policy_errors(const char *checkpoint, const char *dir, const inputs *in) {
+  ag_policy *p = NULL;
+  ag_options o;
+  ag_options_default(&o);
+  o.device = AG_DEVICE_CPU;
+
+  /* AG_ERR_ARGUMENT at open. */
+  EXPECT_STATUS(ag_policy_open(NULL, &o, &p), AG_ERR_ARGUMENT);
+  EXPECT_MESSAGE("checkpoint_path");
+  CHECK(p == NULL, "no handle");
+  EXPECT_STATUS(ag_policy_open(checkpoint, &o, NULL), AG_ERR_ARGUMENT);
+  EXPECT_MESSAGE("`out` is NULL");
+  o.device = (ag_device)7;
+  EXPECT_STATUS(ag_policy_open(checkpoint, &o, &p), AG_ERR_ARGUMENT);
+  EXPECT_MESSAGE("device");
+  o.device = AG_DEVICE_CPU;
+  o.cpu_threads = 1000000;
+  EXPECT_STATUS(ag_policy_open(checkpoint, &o, &p), AG_ERR_ARGUMENT);
+  EXPECT_MESSAGE("cpu_threads");
+  o.cpu_threads = 1;
+  CHECK(p == NULL, "no handle after a refused open");
+
+  /* AG_ERR_CHECKPOINT: a missing file names the path; garbage fails. */
+  char missing[4096], garbage[4096];
+  snprintf(missing, sizeof missing, "%s/no-such-checkpoint.safetensors", dir);
+  EXPECT_STATUS(ag_policy_open(missing, &o, &p), AG_ERR_CHECKPOINT);
+  EXPECT_MESSAGE(missing);
+  snprintf(garbage, sizeof garbage, "%s/garbage.safetensors", dir);
+  EXPECT_STATUS(ag_policy_open(garbage, &o, &p), AG_ERR_CHECKPOINT);
+  EXPECT_MESSAGE("garbage.safetensors");
+  CHECK(p == NULL, "no handle");
+
+  /* AG_ERR_DEVICE: a GPU adapter that does not exist (or a CPU-only build). */
+  if (gpu_probe) {
+    o.device = AG_DEVICE_GPU;
+    o.adapter = "no-such-adapter-anywhere";
+    EXPECT_STATUS(ag_policy_open(checkpoint, &o, &p), AG_ERR_DEVICE);
+    CHECK(strlen(ag_last_error()) > 0, "a message");
+    printf("AG_DEVICE_GPU with a missing adapter: %s\n", ag_last_error());
+    CHECK(p == NULL, "no handle");
+  }
+  o.adapter = NULL;
+  o.device = AG_DEVICE_CPU;
+
+  p = open_cpu(checkpoint, 1);
+  if (!p) return;
+  size_t k = in->expected_len;
+  float *actions = calloc(k, sizeof(float));
+  float *good = calloc(k, sizeof(float));
+  EXPECT_STATUS(infer(p, in, good, k), AG_OK);
+
+  /* AG_ERR_ARGUMENT at config and infer. */
+  ag_config c;
+  EXPECT_STATUS(ag_policy_config(NULL, &c), AG_ERR_ARGUMENT);
+  EXPECT_STATUS(ag_policy_config(p, NULL), AG_ERR_ARGUMENT);
+  EXPECT_STATUS(ag_policy_infer(NULL, in->frame, in->frame_len, in->proprio, in->proprio_len,
+                                in->latent, in->latent_len, actions, k),
+                AG_ERR_ARGUMENT);
+  EXPECT_STATUS(ag_policy_infer(p, NULL, in->frame_len, in->proprio, in->proprio_len, in->latent,
+                                in->latent_len, actions, k),
+                AG_ERR_ARGUMENT);
+  EXPECT_MESSAGE("frame_rgb8");
+  EXPECT_STATUS(ag_policy_infer(p, in->frame, in->frame_len - 1, in->proprio, in->proprio_len,
+                                in->latent, in->latent_len, actions, k),
+                AG_ERR_ARGUMENT);
+  EXPECT_MESSAGE("expected");
+  EXPECT_STATUS(ag_policy_infer(p, in->frame, in->frame_len, in->proprio, in->proprio_len + 1,
+                                in->latent, in->latent_len, actions, k),
+                AG_ERR_ARGUMENT);
+  EXPECT_STATUS(ag_policy_infer(p, in->frame, in->frame_len, in->proprio, in->proprio_len, NULL,
+                                in->latent_len, actions, k),
+                AG_ERR_ARGUMENT);
+  EXPECT_STATUS(ag_policy_infer(p, in->frame, in->frame_len, in->proprio, in->proprio_len,
+                                in->latent, in->latent_len, NULL, k),
+                AG_ERR_ARGUMENT);
+  EXPECT_STATUS(ag_policy_infer(p, in->frame, in->frame_len, in->proprio, in->proprio_len,
+                                in->latent, in->latent_len, actions, k - 1),
+                AG_ERR_ARGUMENT);
+
+  /* AG_ERR_INPUT: NaN and infinity in the inputs. */
+  float *bad = malloc(in->proprio_len * sizeof(float));
+  memcpy(bad, in->proprio, in->proprio_len * sizeof(float));
+  bad[3] = NAN;
+  EXPECT_STATUS(ag_policy_infer(p, in->frame, in->frame_len, bad, in->proprio_len, in->latent,
+                                in->latent_len, actions, k),
+                AG_ERR_INPUT);
+  EXPECT_MESSAGE("proprio");
+  float *bad_latent = calloc(in->latent_len, sizeof(float));
+  bad_latent[0] = INFINITY;
+  EXPECT_STATUS(ag_policy_infer(p, in->frame, in->frame_len, in->proprio, in->proprio_len,
+                                bad_latent, in->latent_len, actions, k),
+                AG_ERR_INPUT);
+  EXPECT_MESSAGE("latent");
+
+  /* AG_ERR_INFERENCE: finite inputs near FLT_MAX overflow inside the model. */
+  for (size_t i = 0; i < in->proprio_len; i++) bad[i] = 3e38f;
+  for (size_t i = 0; i < k; i++) actions[i] = -1234.5f;
+  EXPECT_STATUS(ag_policy_infer(p, in->frame, in->frame_len, bad, in->proprio_len, in->latent,
+                                in->latent_len, actions, k),
+                AG_ERR_INFERENCE);
+  EXPECT_MESSAGE("non-finite output");
+  CHECK(actions[0] == -1234.5f, "actions untouched on failure");
+
+  /* Every refusal left the handle usable: the same result as before. */
+  EXPECT_STATUS(infer(p, in, actions, k), AG_OK);
+  CHECK(memcmp(actions, good, k * sizeof(float)) == 0, "same actions after refusals");
+  CHECK(strcmp(ag_last_error(), "") == 0, "success clears the message");
+
+  /* AG_ERR_INTERNAL is a caught panic: no valid call provokes it here; the
+   * Rust unit tests of engine/capi check the guard. */
+  free(bad);
+  free(bad_latent);
+  free(actions);
+  free(good);
+  ag_policy_close(p);
+}
+
+static int close_to(float a, float b) { return fabsf(a - b) < 1e-5f; }
+
+/* k = 3, J = 2, m = ln 2: weights 1, 1/2, 1/4 before normalisation. */
+static void test_ensemble(void) {
+  ag_ensemble *e = NULL;
+  float out[2] = {0, 0};
+  EXPECT_STATUS(ag_ensemble_new(-0.01f, 3, 2, &e), AG_ERR_ARGUMENT);
+  EXPECT_MESSAGE("m -0.01");
+  EXPECT_STATUS(ag_ensemble_new(NAN, 3, 2, &e), AG_ERR_ARGUMENT);
+  EXPECT_STATUS(ag_ensemble_new(INFINITY, 3, 2, &e), AG_ERR_ARGUMENT);
+  EXPECT_STATUS(ag_ensemble_new(0.01f, 0, 2, &e), AG_ERR_ARGUMENT);
+  EXPECT_STATUS(ag_ensemble_new(0.01f, 3, 0, &e), AG_ERR_ARGUMENT);
+  EXPECT_STATUS(ag_ensemble_new(0.01f, 100000, 100000, &e), AG_ERR_ARGUMENT);
+  EXPECT_STATUS(ag_ensemble_new(0.01f, 3, 2, NULL), AG_ERR_ARGUMENT);
+  CHECK(e == NULL, "no handle");
+
+  EXPECT_STATUS(ag_ensemble_new(0.69314718f, 3, 2, &e), AG_OK);
+  if (!e) return;
+  EXPECT_STATUS(ag_ensemble_command(e, 0, out, 2), AG_ERR_EMPTY);
+  EXPECT_MESSAGE("no chunk");
+
+  const float c0[6] = {0, 10, 1, 11, 2, 12};
+  const float c1[6] = {4, 20, 5, 21, 6, 22};
+  const float c2[6] = {8, 40, 9, 41, 10, 42};
+  const float nan_chunk[6] = {0, 0, NAN, 0, 0, 0};
+  EXPECT_STATUS(ag_ensemble_push(NULL, 0, c0, 6), AG_ERR_ARGUMENT);
+  EXPECT_STATUS(ag_ensemble_push(e, 0, NULL, 6), AG_ERR_ARGUMENT);
+  EXPECT_STATUS(ag_ensemble_push(e, 0, c0, 5), AG_ERR_ARGUMENT);
+  EXPECT_MESSAGE("expected 6 values, got 5");
+  EXPECT_STATUS(ag_ensemble_push(e, 0, nan_chunk, 6), AG_ERR_ARGUMENT);
+  EXPECT_MESSAGE("non-finite");
+  EXPECT_STATUS(ag_ensemble_command(e, 0, out, 2), AG_ERR_EMPTY);
+
+  EXPECT_STATUS(ag_ensemble_push(e, 0, c0, 6), AG_OK);
+  EXPECT_STATUS(ag_ensemble_command(e, 0, out, 2), AG_OK);
+  CHECK(out[0] == 0.0f && out[1] == 10.0f, "step 0: (%g, %g)", out[0], out[1]);
+  EXPECT_STATUS(ag_ensemble_command(e, 0, out, 3), AG_ERR_ARGUMENT);
+  EXPECT_STATUS(ag_ensemble_command(e, 0, NULL, 2), AG_ERR_ARGUMENT);
+  EXPECT_STATUS(ag_ensemble_command(NULL, 0, out, 2), AG_ERR_ARGUMENT);
+
+  /* Step 1: (1, 11) weight 1 and (4, 20) weight 1/2: (3/1.5, 21/1.5) = (2, 14). */
+  EXPECT_STATUS(ag_ensemble_push(e, 1, c1, 6), AG_OK);
+  EXPECT_STATUS(ag_ensemble_command(e, 1, out, 2), AG_OK);
+  CHECK(close_to(out[0], 2.0f) && close_to(out[1], 14.0f), "step 1: (%g, %g)", out[0], out[1]);
+  /* Step 2: (2, 12) w 1, (5, 21) w 1/2, (8, 40) w 1/4; total 7/4. */
+  EXPECT_STATUS(ag_ensemble_push(e, 2, c2, 6), AG_OK);
+  EXPECT_STATUS(ag_ensemble_command(e, 2, out, 2), AG_OK);
+  CHECK(close_to(out[0], 6.5f / 1.75f) && close_to(out[1], 32.5f / 1.75f), "step 2: (%g, %g)",
+        out[0], out[1]);
+  /* Step 3: chunk 0 expired; (6, 22) w 1 and (9, 41) w 1/2. */
+  EXPECT_STATUS(ag_ensemble_command(e, 3, out, 2), AG_OK);
+  CHECK(close_to(out[0], 10.5f / 1.5f) && close_to(out[1], 42.5f / 1.5f), "step 3: (%g, %g)",
+        out[0], out[1]);
+  /* Step 5: no chunk covers it: hold the newest chunk's last action. */
+  EXPECT_STATUS(ag_ensemble_command(e, 5, out, 2), AG_OK);
+  CHECK(out[0] == 10.0f && out[1] == 42.0f, "step 5 holds: (%g, %g)", out[0], out[1]);
+  ag_ensemble_free(e);
+}
+
+static void test_repeat(const char *checkpoint, const inputs *in, int repeats) {
+  float *actions = calloc(in->expected_len, sizeof(float));
+  for (int i = 0; i < repeats; i++) {
+    ag_policy *p = open_cpu(checkpoint, 1);
+    if (!p) break;
+    EXPECT_STATUS(infer(p, in, actions, in->expected_len), AG_OK);
+    ag_policy_close(p);
+    if (failures) break;
+  }
+  CHECK(rel_err(actions, in->expected, in->expected_len) <= 1e-4, "repeated result");
+  free(actions);
+  printf("open/infer/close repeated %d times\n", repeats);
+}
+
+int main(int argc, char **argv) {
+  if (argc != 4 && !(argc == 5 && strcmp(argv[4], "no-gpu-probe") == 0)) {
+    fprintf(stderr, "usage: %s CHECKPOINT DIR REPEATS [no-gpu-probe]\n", argv[0]);
+    return 2;
+  }
+  gpu_probe = argc == 4;
+  const char *checkpoint = argv[1], *dir = argv[2];
+  int repeats = atoi(argv[3]);
+  inputs in;
+  size_t bytes;
+  in.frame = read_file(dir, "frame.bin", &in.frame_len);
+  in.proprio = read_file(dir, "proprio.bin", &bytes);
+  in.proprio_len = bytes / sizeof(float);
+  in.latent = read_file(dir, "latent.bin", &bytes);
+  in.latent_len = bytes / sizeof(float);
+  in.expected = read_file(dir, "expected.bin", &bytes);
+  in.expected_len = bytes / sizeof(float);
+
+  test_defaults_and_version();
+  test_fixture(checkpoint, dir, &in);
+  test_policy_errors(checkpoint, dir, &in);
+  test_ensemble();
+  test_repeat(checkpoint, &in, repeats);
+
+  free(in.frame);
+  free(in.proprio);
+  free(in.latent);
+  free(in.expected);
+  if (failures) {
+    fprintf(stderr, "%d check(s) failed\n", failures);
+    return 1;
+  }
+  printf("all checks passed (autograsp %s)\n", ag_version());
+  return 0;
+}
