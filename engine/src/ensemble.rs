@@ -48,6 +48,12 @@ pub enum EnsembleError {
     },
 }
 
+/// Whether a chunk of `k` actions starting at `start` ends before `step`
+/// (covers none of `step`, `step + 1`, …), without overflow near `u64::MAX`.
+fn ends_before(start: u64, k: u64, step: u64) -> bool {
+    start <= step && step - start >= k
+}
+
 #[derive(Debug, Clone)]
 struct Chunk {
     start: u64,
@@ -132,7 +138,7 @@ impl TemporalEnsemble {
             while self
                 .chunks
                 .front()
-                .is_some_and(|c| c.start.saturating_add(k) <= newest)
+                .is_some_and(|c| ends_before(c.start, k, newest))
             {
                 self.chunks.pop_front();
             }
@@ -157,7 +163,7 @@ impl TemporalEnsemble {
         while self
             .chunks
             .front()
-            .is_some_and(|c| c.start.saturating_add(k) <= step)
+            .is_some_and(|c| ends_before(c.start, k, step))
         {
             self.chunks.pop_front();
         }
