@@ -101,7 +101,7 @@ pub fn run(a: ReplayArgs) -> anyhow::Result<()> {
         latent.len(),
         cfg.latent_dim
     );
-    let mut policy = load_policy(&weights, a.device.into())?;
+    let mut policy = load_policy(&weights, &super::common::engine_options(a.device))?;
     drop(weights);
     let (w, h) = (cfg.image_width, cfg.image_height);
     let mut worst: Option<Worst> = None;

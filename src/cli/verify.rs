@@ -6,14 +6,14 @@ use std::io::Write as _;
 use std::path::PathBuf;
 
 use anyhow::Context;
-use autograsp_engine::{CpuDecoder, DeviceChoice, Policy, PolicyInput, Trace, load_policy};
+use autograsp_engine::{CpuDecoder, Policy, PolicyInput, Trace, load_policy};
 use autograsp_hand::scene::SyntheticScene;
 use autograsp_loaders::{ModelConfig, csv, frame};
 use clap::{Args, ValueEnum};
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 
-use super::common::{ConfigArg, model_weights};
+use super::common::{ConfigArg, DeviceArg, model_weights};
 
 /// MODEL.md's agreement between the executors: 1e-4 relative to each
 /// stage's largest magnitude.
@@ -389,11 +389,11 @@ pub fn run(a: VerifyArgs) -> anyhow::Result<()> {
         latent: &latent,
     };
     input.validate(&cfg)?;
-    let choice = match a.device {
-        VerifyDevice::Gpu => DeviceChoice::Gpu,
+    let device = match a.device {
+        VerifyDevice::Gpu => DeviceArg::Gpu,
     };
-    let mut candidate =
-        load_policy(&weights, choice).context("verify needs a usable GPU adapter")?;
+    let mut candidate = load_policy(&weights, &super::common::engine_options(device))
+        .context("verify needs a usable GPU adapter")?;
     let mut reference = CpuDecoder::new(&weights);
     drop(weights);
     tracing::info!(
