@@ -451,7 +451,7 @@ fn compile(out: &Path, lib: &Path, shared: bool) {
             .arg(dir)
             .arg(format!("-l:{name}"))
             .arg(format!("-Wl,-rpath,{}", dir.display()))
-            .arg("-lm");
+            .args(["-lpthread", "-lm"]);
     } else {
         // What `cargo rustc -p autograsp-capi --crate-type staticlib --
         // --print native-static-libs` lists on Linux (README).

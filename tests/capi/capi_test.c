@@ -13,6 +13,7 @@
 #include "autograsp.h"
 
 #include <math.h>
+#include <pthread.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -343,6 +344,52 @@ static void test_repeat(const char *checkpoint, const inputs *in, int repeats) {
   printf("open/infer/close repeated %d times\n", repeats);
 }
 
+/* Two handles on two threads at once: each gets the fixture's actions, and
+ * each thread's last error is its own. */
+typedef struct worker {
+  const char *checkpoint;
+  const inputs *in;
+  int ok;
+  int own_error;
+} worker;
+
+static void *work(void *arg) {
+  worker *w = arg;
+  ag_options o;
+  ag_options_default(&o);
+  o.device = AG_DEVICE_CPU;
+  o.cpu_threads = 1;
+  ag_policy *p = NULL;
+  if (ag_policy_open(w->checkpoint, &o, &p) != AG_OK) return NULL;
+  float *actions = calloc(w->in->expected_len, sizeof(float));
+  int ok = 1;
+  for (int i = 0; i < 3; i++) {
+    ok &= infer(p, w->in, actions, w->in->expected_len) == AG_OK;
+    ok &= rel_err(actions, w->in->expected, w->in->expected_len) <= 1e-4;
+  }
+  /* A refusal on this thread sets this thread's message only. */
+  ok &= ag_policy_config(p, NULL) == AG_ERR_ARGUMENT;
+  w->own_error = strstr(ag_last_error(), "`out` is NULL") != NULL;
+  free(actions);
+  ag_policy_close(p);
+  w->ok = ok;
+  return NULL;
+}
+
+static void test_threads(const char *checkpoint, const inputs *in) {
+  worker w[2] = {{checkpoint, in, 0, 0}, {checkpoint, in, 0, 0}};
+  pthread_t t[2];
+  ag_ensemble *e = NULL;
+  EXPECT_STATUS(ag_ensemble_new(-1.0f, 3, 2, &e), AG_ERR_ARGUMENT); /* main's own error */
+  for (int i = 0; i < 2; i++) CHECK(pthread_create(&t[i], NULL, work, &w[i]) == 0, "thread");
+  for (int i = 0; i < 2; i++) pthread_join(t[i], NULL);
+  for (int i = 0; i < 2; i++) {
+    CHECK(w[i].ok, "thread %d: fixture on its own handle", i);
+    CHECK(w[i].own_error, "thread %d: its own message", i);
+  }
+  EXPECT_MESSAGE("invalid ensemble parameters"); /* untouched by the workers */
+}
+
 int main(int argc, char **argv) {
   if (argc != 4 && !(argc == 5 && strcmp(argv[4], "no-gpu-probe") == 0)) {
     fprintf(stderr, "usage: %s CHECKPOINT DIR REPEATS [no-gpu-probe]\n", argv[0]);
@@ -365,6 +412,7 @@ int main(int argc, char **argv) {
   test_fixture(checkpoint, dir, &in);
   test_policy_errors(checkpoint, dir, &in);
   test_ensemble();
+  test_threads(checkpoint, &in);
   test_repeat(checkpoint, &in, repeats);
 
   free(in.frame);
