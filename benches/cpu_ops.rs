@@ -91,7 +91,8 @@ fn main() {
                 true,
                 &mut scratch,
                 &mut out,
-            );
+            )
+            .expect("bench shapes fit");
         });
         report(
             &format!("conv2d {h}x{w}x{cin}->{cout} k{k}/{st}"),

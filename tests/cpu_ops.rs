@@ -126,11 +126,11 @@ fn conv2d_matches_naive_on_padding_and_stride_edges() {
         let packed = Conv2dWeights::from_oihw(&wt, cout, cin, k, s, p, b.clone());
         let res = random(&mut rng, oh * ow * cout, 1.0);
         let mut out = vec![f32::NAN; oh * ow * cout];
-        let dims = conv2d(&x, h, w, &packed, None, false, &mut scratch, &mut out);
+        let dims = conv2d(&x, h, w, &packed, None, false, &mut scratch, &mut out).unwrap();
         assert_eq!(dims, (oh, ow));
         let label = format!("conv {h}x{w}x{cin}->{cout} k{k}s{s}p{p}");
         TIGHT.check(&label, &out, &want);
-        conv2d(&x, h, w, &packed, Some(&res), true, &mut scratch, &mut out);
+        conv2d(&x, h, w, &packed, Some(&res), true, &mut scratch, &mut out).unwrap();
         let fused: Vec<f32> = want
             .iter()
             .zip(&res)
@@ -176,7 +176,8 @@ fn folded_batch_norm_equals_unfolded() {
         false,
         &mut Vec::new(),
         &mut out,
-    );
+    )
+    .unwrap();
     Tolerance { rel_to_max: 1e-5 }.check("folded BN", &out, &unfolded);
 }
 
@@ -187,7 +188,7 @@ fn maxpool_matches_naive_with_padding() {
         let x = random(&mut rng, h * w * c, 1.0);
         let (oh, ow) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
         let mut out = vec![0.0; oh * ow * c];
-        assert_eq!(maxpool_3x3_s2(&x, h, w, c, &mut out), (oh, ow));
+        assert_eq!(maxpool_3x3_s2(&x, h, w, c, &mut out).unwrap(), (oh, ow));
         for oy in 0..oh {
             for ox in 0..ow {
                 for ch in 0..c {
@@ -386,4 +387,112 @@ fn linear_matches_naive() {
             .collect();
         Tolerance { rel_to_max: 1e-5 }.check(&format!("linear {rows}x{inf}->{outf}"), &out, &want);
     }
+}
+
+/// Issue 7, class 3: frames whose stem output is smaller than a later
+/// layer's output (1×1 ends with a 1×1×512 map) ran out of scratch. Every
+/// frame size the GPU path runs must run on the CPU, with finite actions.
+#[test]
+fn cpu_decoder_runs_small_and_odd_frames() {
+    use autograsp_engine::{CpuDecoder, Policy, PolicyInput};
+    use autograsp_loaders::ModelConfig;
+    use autograsp_loaders::init::random_weights;
+    for (h, w) in [(1, 1), (3, 3), (2, 40), (4, 4), (7, 9), (40, 2), (33, 65)] {
+        let cfg = ModelConfig {
+            image_height: h,
+            image_width: w,
+            ..ModelConfig::tiny()
+        };
+        let weights = random_weights(&cfg, 7, DType::F32).expect("valid random model");
+        let mut decoder = CpuDecoder::new(&weights);
+        let frame: Vec<u8> = (0..h * w * 3).map(|i| (i * 37 % 256) as u8).collect();
+        let proprio = vec![0.5; cfg.history * cfg.proprio_width()];
+        let latent = vec![0.1; cfg.latent_dim];
+        let input = PolicyInput {
+            frame: &frame,
+            proprio: &proprio,
+            latent: &latent,
+        };
+        let actions = decoder
+            .infer(&input)
+            .unwrap_or_else(|e| panic!("{h}x{w}: {e}"));
+        assert_eq!(actions.values.len(), cfg.chunk * cfg.joints, "{h}x{w}");
+        assert!(
+            actions.values.iter().all(|v| v.is_finite()),
+            "{h}x{w}: non-finite action"
+        );
+        let trace = decoder.infer_traced(&input).expect("traced step");
+        let features = trace.get("features").expect("features traced");
+        assert_eq!(
+            features.shape,
+            vec![h.div_ceil(32), w.div_ceil(32), 512],
+            "{h}x{w}"
+        );
+    }
+}
+
+/// Bad calls into the CPU ops are errors, not panics.
+#[test]
+fn cpu_ops_report_bad_shapes_as_errors() {
+    use autograsp_engine::EngineError;
+    let conv = Conv2dWeights::from_oihw(&[0.5; 4 * 3 * 9], 4, 3, 3, 2, 1, vec![0.0; 4]);
+    let x = vec![1.0; 5 * 5 * 3];
+    let mut out = vec![0.0; 3 * 3 * 4];
+    let mut scratch = Vec::new();
+    let shape_err = |r: Result<(usize, usize), EngineError>| {
+        assert!(
+            matches!(r, Err(EngineError::InputShape { .. })),
+            "expected an InputShape error, got {r:?}"
+        )
+    };
+    // Input shorter than h×w×cin.
+    shape_err(conv2d(
+        &x[..10],
+        5,
+        5,
+        &conv,
+        None,
+        false,
+        &mut scratch,
+        &mut out,
+    ));
+    // Residual of the wrong size.
+    shape_err(conv2d(
+        &x,
+        5,
+        5,
+        &conv,
+        Some(&[0.0; 3]),
+        false,
+        &mut scratch,
+        &mut out,
+    ));
+    // Output buffer too small.
+    shape_err(conv2d(
+        &x,
+        5,
+        5,
+        &conv,
+        None,
+        false,
+        &mut scratch,
+        &mut out[..5],
+    ));
+    // A kernel larger than the padded input.
+    let big = Conv2dWeights::from_oihw(&[0.5; 49], 1, 1, 7, 1, 0, vec![0.0]);
+    shape_err(conv2d(
+        &[0.0; 4],
+        2,
+        2,
+        &big,
+        None,
+        false,
+        &mut scratch,
+        &mut out,
+    ));
+    assert!(out.iter().all(|v| *v == 0.0), "nothing written on error");
+    assert!(conv2d(&x, 5, 5, &conv, None, false, &mut scratch, &mut out).is_ok());
+    shape_err(maxpool_3x3_s2(&x[..7], 5, 5, 3, &mut out));
+    shape_err(maxpool_3x3_s2(&x, 5, 5, 3, &mut out[..2]));
+    shape_err(maxpool_3x3_s2(&[], 0, 0, 3, &mut out));
 }

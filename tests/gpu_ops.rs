@@ -221,7 +221,8 @@ fn conv_case(
         relu,
         &mut scratch,
         &mut want,
-    );
+    )
+    .unwrap();
     check(
         &format!(
             "conv {h}x{w}x{cin}->{cout} k{k}/{stride} p{pad}{}{} {} [{entry}]",
@@ -314,7 +315,7 @@ fn maxpool_and_image_norm_match_cpu() {
         let d = maxpool3x3s2(&mut ctx, "pool", (h, w, c), &xb, &ob).unwrap();
         let got = ctx.run(&[d], &[(&ob, ho * wo * c)]).unwrap().remove(0);
         let mut want = vec![0.0; ho * wo * c];
-        ops::maxpool::maxpool_3x3_s2(&x, h, w, c, &mut want);
+        ops::maxpool::maxpool_3x3_s2(&x, h, w, c, &mut want).unwrap();
         check(&format!("maxpool {h}x{w}x{c}"), &got, &want, 0.0);
     }
     for &(h, w) in &[(1, 1), (17, 23), (240, 320)] {

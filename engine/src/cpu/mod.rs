@@ -6,7 +6,7 @@ use std::time::Instant;
 use autograsp_loaders::{LayerNormParams, ModelConfig, ModelWeights, Normalization};
 
 use crate::error::EngineError;
-use crate::ops::conv2d::{Conv2dWeights, conv2d};
+use crate::ops::conv2d::{Conv2dWeights, checked_out_size, conv2d};
 use crate::ops::flip::{conditional_flip, flip};
 use crate::ops::head::{action_head, unnormalize_actions};
 use crate::ops::image_norm::normalize_imagenet;
@@ -127,27 +127,21 @@ impl CpuDecoder {
             .collect();
 
         let (h, w) = (cfg.image_height, cfg.image_width);
-        let (sh, sw) = (stem.out_size(h), stem.out_size(w));
-        let max_act = sh * sw * stem.cout;
-        let max_cols = backbone_max_cols(&stem, &blocks, h, w);
+        let sizes = backbone_sizes(&stem, &blocks, h, w);
+        let max_act = sizes.max_act;
         let d = cfg.d_model;
-        let mixer = encoder
-            .first()
-            .map(|(_, m)| m)
-            .or(decoder.first().map(|l| &l.mixer))
-            .expect("at least one Mamba block");
         let buf = Buffers {
             image: vec![0.0; h * w * 3],
             x: vec![0.0; max_act],
             t0: vec![0.0; max_act],
             t1: vec![0.0; max_act],
             t2: vec![0.0; max_act],
-            cols: Vec::with_capacity(max_cols),
+            cols: Vec::with_capacity(sizes.max_cols),
             gathered: vec![0.0; cfg.image_tokens() * autograsp_loaders::layout::FEATURE_CHANNELS],
             hn: vec![0.0; cfg.history * cfg.proprio_width()],
             seq: vec![0.0; cfg.l2() * d],
             normed: vec![0.0; cfg.l2() * d],
-            mamba: MambaScratch::new(mixer, cfg.l2()),
+            mamba: MambaScratch::with_dims(cfg.d_inner(), cfg.dt_rank, cfg.d_state, cfg.l2()),
             a_norm: vec![0.0; cfg.chunk * cfg.joints],
             actions: vec![0.0; cfg.chunk * cfg.joints],
         };
@@ -179,7 +173,14 @@ impl CpuDecoder {
     ) -> Result<(), EngineError> {
         input.validate(&self.cfg)?;
         let t0 = Instant::now();
-        let (hf, wf) = self.backbone(input.frame);
+        let (hf, wf) = self.backbone(input.frame)?;
+        if hf * wf != self.cfg.image_tokens() {
+            return Err(EngineError::InputShape {
+                name: "backbone feature map (image tokens)",
+                expected: self.cfg.image_tokens(),
+                actual: hf * wf,
+            });
+        }
         let c = autograsp_loaders::layout::FEATURE_CHANNELS;
         if let Some(tr) = trace.as_deref_mut() {
             tr.push(
@@ -194,12 +195,12 @@ impl CpuDecoder {
         if let Some(tr) = trace.as_deref_mut() {
             tr.push("tokens", vec![l1, d], self.buf.seq[..l1 * d].to_vec());
         }
-        self.encode();
+        self.encode()?;
         if let Some(tr) = trace.as_deref_mut() {
             tr.push("encoded", vec![l1, d], self.buf.seq[..l1 * d].to_vec());
         }
         let t2 = Instant::now();
-        self.decode();
+        self.decode()?;
         let (l2, k, j) = (self.cfg.l2(), self.cfg.chunk, self.cfg.joints);
         if let Some(tr) = trace.as_deref_mut() {
             tr.push(
@@ -224,7 +225,7 @@ impl CpuDecoder {
 
     /// Steps 1–2: normalise the frame and run ResNet-18; the features end up
     /// in `buf.x` as `Hf×Wf×512`. Returns `(Hf, Wf)`.
-    fn backbone(&mut self, frame: &[u8]) -> (usize, usize) {
+    fn backbone(&mut self, frame: &[u8]) -> Result<(usize, usize), EngineError> {
         let b = &mut self.buf;
         let (mut h, mut w) = (self.cfg.image_height, self.cfg.image_width);
         normalize_imagenet(frame, &mut b.image);
@@ -237,16 +238,16 @@ impl CpuDecoder {
             true,
             &mut b.cols,
             &mut b.t0,
-        );
+        )?;
         let mut c = self.stem.cout;
-        (h, w) = maxpool_3x3_s2(&b.t0[..sh * sw * c], sh, sw, c, &mut b.x);
+        (h, w) = maxpool_3x3_s2(&b.t0[..sh * sw * c], sh, sw, c, &mut b.x)?;
         for blk in &self.blocks {
             let x = &b.x[..h * w * c];
-            let (oh, ow) = conv2d(x, h, w, &blk.conv1, None, true, &mut b.cols, &mut b.t0);
+            let (oh, ow) = conv2d(x, h, w, &blk.conv1, None, true, &mut b.cols, &mut b.t0)?;
             let co = blk.conv1.cout;
             let residual: &[f32] = match &blk.downsample {
                 Some(ds) => {
-                    conv2d(x, h, w, ds, None, false, &mut b.cols, &mut b.t1);
+                    conv2d(x, h, w, ds, None, false, &mut b.cols, &mut b.t1)?;
                     &b.t1[..oh * ow * co]
                 }
                 None => x,
@@ -260,11 +261,11 @@ impl CpuDecoder {
                 true,
                 &mut b.cols,
                 &mut b.t2,
-            );
+            )?;
             std::mem::swap(&mut b.x, &mut b.t2);
             (h, w, c) = (oh, ow, co);
         }
-        (h, w)
+        Ok((h, w))
     }
 
     /// Steps 3–4: scan order, projections and `pos_embed` into `buf.seq`.
@@ -302,19 +303,20 @@ impl CpuDecoder {
     }
 
     /// Step 5: N1 bidirectional blocks, `x = flip(x + Mamba(LN(x)))`.
-    fn encode(&mut self) {
+    fn encode(&mut self) -> Result<(), EngineError> {
         let (l1, d, eps) = (self.cfg.l1(), self.cfg.d_model, self.cfg.layer_norm_eps);
         let b = &mut self.buf;
         for (norm, mixer) in &self.encoder {
             layer_norm(&b.seq, l1, &norm.gamma, &norm.beta, eps, &mut b.normed);
-            mamba_residual(mixer, &b.normed, l1, &mut b.mamba, &mut b.seq);
+            mamba_residual(mixer, &b.normed, l1, &mut b.mamba, &mut b.seq)?;
             flip(&mut b.seq[..l1 * d], l1, d);
         }
+        Ok(())
     }
 
     /// Step 6: append the action queries, then N2 prefix-bidirectional
     /// blocks, `x = cond_flip(x + Mamba(two_norm(x)))`.
-    fn decode(&mut self) {
+    fn decode(&mut self) -> Result<(), EngineError> {
         let (l1, l2, d, eps) = (
             self.cfg.l1(),
             self.cfg.l2(),
@@ -333,9 +335,10 @@ impl CpuDecoder {
                 eps,
                 &mut b.normed,
             );
-            mamba_residual(&layer.mixer, &b.normed, l2, &mut b.mamba, &mut b.seq);
+            mamba_residual(&layer.mixer, &b.normed, l2, &mut b.mamba, &mut b.seq)?;
             conditional_flip(&mut b.seq, l1, d);
         }
+        Ok(())
     }
 
     /// Step 7: head and un-normalisation into `buf.actions`.
@@ -365,19 +368,64 @@ impl CpuDecoder {
     }
 }
 
-/// The largest im2col matrix any backbone convolution needs.
-fn backbone_max_cols(stem: &Conv2dWeights, blocks: &[Block], h: usize, w: usize) -> usize {
-    let cols = |c: &Conv2dWeights, h: usize, w: usize| {
-        c.out_size(h) * c.out_size(w) * c.kernel * c.kernel * c.cin
+/// The largest buffers the backbone needs at some layer.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+struct BackboneSizes {
+    /// Values of the largest activation (any convolution's or the pool's
+    /// output, and the normalised frame).
+    max_act: usize,
+    /// Values of the largest im2col matrix.
+    max_cols: usize,
+}
+
+/// Walk the whole backbone for an `h×w` frame and record the largest
+/// activation and im2col matrix of any layer (the stem's output is not the
+/// largest for small frames: a 1×1 frame ends with a 1×1×512 map).
+/// Sizes that cannot be computed (a side smaller than a padded kernel) stop
+/// the walk; the forward pass then reports the error from the op.
+fn backbone_sizes(stem: &Conv2dWeights, blocks: &[Block], h: usize, w: usize) -> BackboneSizes {
+    let mut sizes = BackboneSizes {
+        max_act: h.saturating_mul(w).saturating_mul(stem.cin),
+        max_cols: 0,
     };
-    let mut most = cols(stem, h, w);
-    let (mut h, mut w) = (stem.out_size(h).div_ceil(2), stem.out_size(w).div_ceil(2));
+    // `None` once a size cannot be computed; what was seen so far stays.
+    let _ = walk_backbone(stem, blocks, h, w, &mut sizes);
+    sizes
+}
+
+fn walk_backbone(
+    stem: &Conv2dWeights,
+    blocks: &[Block],
+    h: usize,
+    w: usize,
+    sizes: &mut BackboneSizes,
+) -> Option<()> {
+    let mut visit = |c: &Conv2dWeights, h: usize, w: usize| -> Option<(usize, usize)> {
+        let (oh, ow) = (
+            checked_out_size(h, c.kernel, c.stride, c.pad)?,
+            checked_out_size(w, c.kernel, c.stride, c.pad)?,
+        );
+        let positions = oh.checked_mul(ow)?;
+        sizes.max_act = sizes.max_act.max(positions.checked_mul(c.cout)?);
+        let patch = c.kernel.checked_mul(c.kernel)?.checked_mul(c.cin)?;
+        sizes.max_cols = sizes.max_cols.max(positions.checked_mul(patch)?);
+        Some((oh, ow))
+    };
+    let (sh, sw) = visit(stem, h, w)?;
+    // The max-pool's output is smaller than its input: nothing to record.
+    let (mut h, mut w) = (
+        checked_out_size(sh, 3, 2, 1)?,
+        checked_out_size(sw, 3, 2, 1)?,
+    );
     for blk in blocks {
-        most = most.max(cols(&blk.conv1, h, w));
-        (h, w) = (blk.conv1.out_size(h), blk.conv1.out_size(w));
-        most = most.max(cols(&blk.conv2, h, w));
+        let (oh, ow) = visit(&blk.conv1, h, w)?;
+        if let Some(ds) = &blk.downsample {
+            visit(ds, h, w)?;
+        }
+        visit(&blk.conv2, oh, ow)?;
+        (h, w) = (oh, ow);
     }
-    most
+    Some(())
 }
 
 impl Policy for CpuDecoder {

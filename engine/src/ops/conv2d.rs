@@ -7,6 +7,7 @@ use autograsp_loaders::ConvBn;
 use rayon::prelude::*;
 
 use super::gemm::matmul;
+use crate::error::EngineError;
 
 /// A convolution packed for the CPU: `weight` is `[k·k·Cin, Cout]` with the
 /// patch index ordered `(ky, kx, ci)` to match HWC im2col rows.
@@ -85,7 +86,9 @@ pub fn conv_out_size(n: usize, kernel: usize, stride: usize, pad: usize) -> usiz
 
 /// Convolve `input` (`h×w×Cin`, HWC) into `out` (`oh×ow×Cout`):
 /// `out = [relu](conv(input) + bias [+ residual])`. `scratch` holds the
-/// im2col matrix and keeps its capacity between calls. Returns `(oh, ow)`.
+/// im2col matrix and keeps its capacity between calls. Returns `(oh, ow)`,
+/// or [`EngineError::InputShape`] when `input`, `residual` or `out` does not
+/// hold the sizes the convolution needs (nothing is written then).
 #[allow(clippy::too_many_arguments)]
 pub fn conv2d(
     input: &[f32],
@@ -96,16 +99,11 @@ pub fn conv2d(
     relu: bool,
     scratch: &mut Vec<f32>,
     out: &mut [f32],
-) -> (usize, usize) {
-    let (oh, ow) = (conv.out_size(h), conv.out_size(w));
+) -> Result<(usize, usize), EngineError> {
+    let (oh, ow) = check_shapes(input, h, w, conv, residual, out.len())?;
     let (cin, cout, k) = (conv.cin, conv.cout, conv.kernel);
     let patch = k * k * cin;
     let positions = oh * ow;
-    assert_eq!(
-        input.len(),
-        h * w * cin,
-        "conv2d: input is not {h}×{w}×{cin}"
-    );
     let out = &mut out[..positions * cout];
 
     let direct = k == 1 && conv.stride == 1 && conv.pad == 0;
@@ -117,11 +115,6 @@ pub fn conv2d(
 
     match residual {
         Some(res) => {
-            assert_eq!(
-                res.len(),
-                positions * cout,
-                "conv2d: residual is not {oh}×{ow}×{cout}"
-            );
             out.par_chunks_mut(cout)
                 .zip(res.par_chunks(cout))
                 .for_each(|(o, r)| {
@@ -140,7 +133,79 @@ pub fn conv2d(
         out.par_chunks_mut(4096)
             .for_each(|c| c.iter_mut().for_each(|v| *v = v.max(0.0)));
     }
-    (oh, ow)
+    Ok((oh, ow))
+}
+
+/// The output size of `conv` on an `h×w` input, after checking that the
+/// input fits the kernel and that `input`, `residual` and an output of
+/// `out_len` values have the sizes the call needs.
+pub fn check_shapes(
+    input: &[f32],
+    h: usize,
+    w: usize,
+    conv: &Conv2dWeights,
+    residual: Option<&[f32]>,
+    out_len: usize,
+) -> Result<(usize, usize), EngineError> {
+    check_conv_shapes(
+        input.len(),
+        (h, w),
+        (conv.cin, conv.cout),
+        (conv.kernel, conv.stride, conv.pad),
+        residual.map(<[f32]>::len),
+        out_len,
+    )
+}
+
+/// [`check_shapes`] on plain sizes: an input of `in_len` values that should
+/// be `h×w×cin`, `(kernel, stride, pad)`, an optional residual of
+/// `res_len` values and an output buffer of `out_len`.
+pub fn check_conv_shapes(
+    in_len: usize,
+    (h, w): (usize, usize),
+    (cin, cout): (usize, usize),
+    (kernel, stride, pad): (usize, usize, usize),
+    res_len: Option<usize>,
+    out_len: usize,
+) -> Result<(usize, usize), EngineError> {
+    let err = |name: &'static str, expected: Option<usize>, actual: usize| {
+        Err(EngineError::InputShape {
+            name,
+            expected: expected.unwrap_or(usize::MAX),
+            actual,
+        })
+    };
+    let size = |n: usize| checked_out_size(n, kernel, stride, pad);
+    let (Some(oh), Some(ow)) = (size(h), size(w)) else {
+        // The padded input is smaller than the kernel (or the stride is 0).
+        return err(
+            "conv2d input side (padded, at least the kernel)",
+            Some(kernel),
+            h.min(w).saturating_add(pad.saturating_mul(2)),
+        );
+    };
+    let want_in = h.checked_mul(w).and_then(|p| p.checked_mul(cin));
+    if want_in != Some(in_len) {
+        return err("conv2d input", want_in, in_len);
+    }
+    let want_out = oh.checked_mul(ow).and_then(|p| p.checked_mul(cout));
+    if let Some(r) = res_len
+        && want_out != Some(r)
+    {
+        return err("conv2d residual", want_out, r);
+    }
+    match want_out {
+        Some(n) if n <= out_len => Ok((oh, ow)),
+        _ => err("conv2d output buffer", want_out, out_len),
+    }
+}
+
+/// [`conv_out_size`] that is `None` where the padded input is smaller than
+/// the kernel, the stride is 0 or the sum overflows.
+pub fn checked_out_size(n: usize, kernel: usize, stride: usize, pad: usize) -> Option<usize> {
+    let padded = n.checked_add(pad.checked_mul(2)?)?;
+    let span = padded.checked_sub(kernel)?;
+    span.checked_div(stride)?.checked_add(1)
 }
 
 /// Rows of `cols` are output positions; each holds the `(ky, kx, ci)` patch

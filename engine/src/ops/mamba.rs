@@ -12,6 +12,8 @@
 
 use autograsp_loaders::MambaParams;
 
+use crate::error::EngineError;
+
 use super::activation::softplus;
 use super::conv1d::causal_conv1d_silu;
 use super::gate::gate_silu;
@@ -73,22 +75,28 @@ impl MambaWeights {
 /// sequence and reused by every layer and step.
 #[derive(Debug, Default)]
 pub struct MambaScratch {
-    xz: Vec<f32>,
-    u: Vec<f32>,
-    x_dbl: Vec<f32>,
-    delta: Vec<f32>,
-    y: Vec<f32>,
-    scan: Vec<f32>,
+    pub(super) xz: Vec<f32>,
+    pub(super) u: Vec<f32>,
+    pub(super) x_dbl: Vec<f32>,
+    pub(super) delta: Vec<f32>,
+    pub(super) y: Vec<f32>,
+    pub(super) scan: Vec<f32>,
 }
 
 impl MambaScratch {
     /// Buffers for sequences up to `max_len` tokens of layers shaped like `w`.
     pub fn new(w: &MambaWeights, max_len: usize) -> Self {
-        let di = w.d_inner;
+        Self::with_dims(w.d_inner, w.dt_rank, w.d_state, max_len)
+    }
+
+    /// Buffers for sequences up to `max_len` tokens of layers with inner
+    /// width `d_inner`, Δ rank `dt_rank` and state size `d_state`.
+    pub fn with_dims(d_inner: usize, dt_rank: usize, d_state: usize, max_len: usize) -> Self {
+        let di = d_inner;
         Self {
             xz: vec![0.0; max_len * 2 * di],
             u: vec![0.0; max_len * di],
-            x_dbl: vec![0.0; max_len * (w.dt_rank + 2 * w.d_state)],
+            x_dbl: vec![0.0; max_len * (dt_rank + 2 * d_state)],
             delta: vec![0.0; max_len * di],
             y: vec![0.0; max_len * di],
             scan: vec![0.0; max_len * di],
@@ -97,16 +105,20 @@ impl MambaScratch {
 }
 
 /// `residual += Mamba(x)` for `len` tokens of `x` (`len×d`): the block's
-/// residual add is fused into `out_proj`'s GEMM.
+/// residual add is fused into `out_proj`'s GEMM. A call whose `x`,
+/// `residual` or scratch is too small for `len` tokens, or a layer without
+/// `dt_proj.bias`, is an [`EngineError::InputShape`] (nothing is written).
 pub fn mamba_residual(
     w: &MambaWeights,
     x: &[f32],
     len: usize,
     s: &mut MambaScratch,
     residual: &mut [f32],
-) {
+) -> Result<(), EngineError> {
     let (di, n, r) = (w.d_inner, w.d_state, w.dt_rank);
     let dbl_w = r + 2 * n;
+    let dt_bias = w.dt_proj.bias.as_deref().unwrap_or(&[]);
+    check_call(w.d_model, di, dbl_w, dt_bias.len(), x, len, s, residual)?;
     let xz = &mut s.xz[..len * 2 * di];
     linear(x, len, &w.in_proj, xz);
     let u = &mut s.u[..len * di];
@@ -115,7 +127,7 @@ pub fn mamba_residual(
     linear(u, len, &w.x_proj, x_dbl);
     let delta = &mut s.delta[..len * di];
     for row in delta.chunks_exact_mut(di) {
-        row.copy_from_slice(w.dt_proj.bias.as_deref().expect("dt_proj has a bias"));
+        row.copy_from_slice(dt_bias);
     }
     matmul_lda(len, di, r, x_dbl, dbl_w, &w.dt_proj.weight_t, delta, true);
     delta.iter_mut().for_each(|v| *v = softplus(*v));
@@ -135,4 +147,48 @@ pub fn mamba_residual(
     selective_scan(&inputs, &mut s.scan, y);
     gate_silu(y, di, &xz[di..], 2 * di);
     linear_accumulate(y, len, &w.out_proj, residual);
+    Ok(())
+}
+
+/// The checks of [`mamba_residual`] (and its fast twin) for a layer of
+/// width `d`, inner width `di`, `x_proj` output width `dbl_w` and a
+/// `dt_proj` bias of `dt_bias_len` values.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn check_call(
+    d: usize,
+    di: usize,
+    dbl_w: usize,
+    dt_bias_len: usize,
+    x: &[f32],
+    len: usize,
+    s: &MambaScratch,
+    residual: &[f32],
+) -> Result<(), EngineError> {
+    let at_least = |name: &'static str, per_token: usize, actual: usize| {
+        let expected = len.saturating_mul(per_token);
+        if actual >= expected {
+            Ok(())
+        } else {
+            Err(EngineError::InputShape {
+                name,
+                expected,
+                actual,
+            })
+        }
+    };
+    at_least("mamba input", d, x.len())?;
+    at_least("mamba residual", d, residual.len())?;
+    at_least("mamba scratch xz", 2 * di, s.xz.len())?;
+    at_least("mamba scratch u", di, s.u.len())?;
+    at_least("mamba scratch x_dbl", dbl_w, s.x_dbl.len())?;
+    at_least("mamba scratch delta", di, s.delta.len())?;
+    at_least("mamba scratch y", di, s.y.len())?;
+    if dt_bias_len != di {
+        return Err(EngineError::InputShape {
+            name: "mamba dt_proj.bias",
+            expected: di,
+            actual: dt_bias_len,
+        });
+    }
+    Ok(())
 }

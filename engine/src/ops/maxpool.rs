@@ -1,20 +1,39 @@
 //! Step 2's pooling: 3×3 max-pool, stride 2, padding 1 (ResNet's stem), HWC.
 
+use crate::error::EngineError;
+
 /// Pool `input` (`h×w×c`) into `out`; padding never wins the max (it is
-/// -∞, as in PyTorch). Returns `(oh, ow)`.
+/// -∞, as in PyTorch). Returns `(oh, ow)`, or [`EngineError::InputShape`]
+/// when `input` or `out` does not hold the sizes the call needs.
 pub fn maxpool_3x3_s2(
     input: &[f32],
     h: usize,
     w: usize,
     c: usize,
     out: &mut [f32],
-) -> (usize, usize) {
-    let (oh, ow) = (
-        super::conv2d::conv_out_size(h, 3, 2, 1),
-        super::conv2d::conv_out_size(w, 3, 2, 1),
-    );
-    assert_eq!(input.len(), h * w * c, "maxpool: input is not {h}×{w}×{c}");
-    let out = &mut out[..oh * ow * c];
+) -> Result<(usize, usize), EngineError> {
+    let size = |n| super::conv2d::checked_out_size(n, 3, 2, 1);
+    let bad = |name, expected, actual| EngineError::InputShape {
+        name,
+        expected,
+        actual,
+    };
+    let (Some(oh), Some(ow)) = (size(h), size(w)) else {
+        return Err(bad("maxpool input side", 1, h.min(w)));
+    };
+    let in_len = h.checked_mul(w).and_then(|p| p.checked_mul(c));
+    if in_len != Some(input.len()) {
+        return Err(bad(
+            "maxpool input",
+            in_len.unwrap_or(usize::MAX),
+            input.len(),
+        ));
+    }
+    let out_len = oh * ow * c;
+    if out.len() < out_len {
+        return Err(bad("maxpool output buffer", out_len, out.len()));
+    }
+    let out = &mut out[..out_len];
     out.fill(f32::NEG_INFINITY);
     for oy in 0..oh {
         for ox in 0..ow {
@@ -35,5 +54,5 @@ pub fn maxpool_3x3_s2(
             }
         }
     }
-    (oh, ow)
+    Ok((oh, ow))
 }
