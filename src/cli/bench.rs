@@ -38,6 +38,68 @@ pub struct BenchArgs {
     /// Also list GPU time per kernel from timestamp queries (needs --device gpu).
     #[arg(long)]
     per_kernel: bool,
+    /// Print one JSON object (device, steps, median/min/max ms, per-stage
+    /// medians, achieved GFLOP/s) on stdout instead of the text report.
+    #[arg(long, conflicts_with = "per_kernel")]
+    json: bool,
+}
+
+/// Floating-point work of one step per stage, in FLOP: two per
+/// multiply-add of the convolutions, linear layers and causal conv1d, and
+/// of the scan's state update and read-out (element-wise work such as
+/// LayerNorm and activations is not counted).
+#[derive(Debug, Clone, Copy)]
+struct Work {
+    backbone: f64,
+    encoder: f64,
+    decoder: f64,
+}
+
+impl Work {
+    fn of(weights: &autograsp_loaders::ModelWeights) -> Self {
+        let cfg = &weights.config;
+        let conv = |c: &autograsp_loaders::ConvBn, h: usize, w: usize| {
+            let size = |n: usize| (n + 2 * c.pad).saturating_sub(c.kernel) / c.stride.max(1) + 1;
+            let (oh, ow) = (size(h), size(w));
+            let macs = oh * ow * c.cout * c.kernel * c.kernel * c.cin;
+            (macs as f64, oh, ow)
+        };
+        let bb = &weights.backbone;
+        let (mut macs, sh, sw) = conv(&bb.conv1, cfg.image_height, cfg.image_width);
+        let (mut h, mut w) = (sh.div_ceil(2), sw.div_ceil(2));
+        for blk in &bb.blocks {
+            let (m1, oh, ow) = conv(&blk.conv1, h, w);
+            let (m2, _, _) = conv(&blk.conv2, oh, ow);
+            let m3 = blk.downsample.as_ref().map_or(0.0, |d| conv(d, h, w).0);
+            macs += m1 + m2 + m3;
+            (h, w) = (oh, ow);
+        }
+        let (d, di, n, r) = (cfg.d_model, cfg.d_inner(), cfg.d_state, cfg.dt_rank);
+        let mamba = |len: usize| {
+            let per_token = d * 2 * di + di * (r + 2 * n) + r * di + di * d + di * cfg.d_conv;
+            (len * (per_token + 2 * di * n)) as f64
+        };
+        let tokens = cfg.latent_dim * d
+            + cfg.history * cfg.proprio_width() * d
+            + cfg.image_tokens() * autograsp_loaders::layout::FEATURE_CHANNELS * d;
+        let encoder = tokens as f64 + cfg.n_encoder_layers as f64 * mamba(cfg.l1());
+        let decoder =
+            cfg.n_decoder_layers as f64 * mamba(cfg.l2()) + (cfg.chunk * d * cfg.joints) as f64;
+        Self {
+            backbone: 2.0 * macs,
+            encoder: 2.0 * encoder,
+            decoder: 2.0 * decoder,
+        }
+    }
+
+    fn total(&self) -> f64 {
+        self.backbone + self.encoder + self.decoder
+    }
+}
+
+/// GFLOP/s for `flop` of work done in `ms` milliseconds.
+fn gflops(flop: f64, ms: f64) -> f64 {
+    if ms > 0.0 { flop / ms / 1e6 } else { 0.0 }
 }
 
 /// Sorted-sample statistics in milliseconds.
@@ -85,6 +147,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         (None, Some(b)) => b.as_mut(),
         (None, None) => unreachable!("one of the two is built above"),
     };
+    let work = Work::of(&weights);
     drop(weights);
     // Mid-approach of the synthetic scene: an object near the camera centre.
     let frame = SyntheticScene::new(cfg.image_width, cfg.image_height, 30.0)
@@ -126,14 +189,69 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
             last_report = Instant::now();
         }
     }
-    report(policy, &mut totals, &parts);
+    if a.json {
+        println!("{}", report_json(policy, &mut totals, &parts, &work));
+    } else {
+        report(policy, &mut totals, &parts, &work);
+    }
     if let Some(g) = gpu.as_mut() {
         super::devices::print_per_kernel(g, &input, a.steps.min(10))?;
     }
     Ok(())
 }
 
-fn report(policy: &dyn Policy, totals: &mut [f64], parts: &[StepTiming]) {
+/// Median per-stage milliseconds `(backbone, encoder, decoder)`.
+fn stage_medians(parts: &[StepTiming]) -> Option<(f64, f64, f64)> {
+    if parts.is_empty() {
+        return None;
+    }
+    let split = |f: fn(&StepTiming) -> f64| {
+        let mut v: Vec<f64> = parts.iter().map(f).collect();
+        stats(&mut v).median
+    };
+    Some((
+        split(|p| p.backbone),
+        split(|p| p.encoder),
+        split(|p| p.decoder),
+    ))
+}
+
+/// The `--json` object. Its keys are the stable part of the format; later
+/// fields (for example GPU dispatch counts) are added beside them.
+fn report_json(
+    policy: &dyn Policy,
+    totals: &mut [f64],
+    parts: &[StepTiming],
+    work: &Work,
+) -> serde_json::Value {
+    let s = stats(totals);
+    let mut out = serde_json::json!({
+        "device": policy.device(),
+        "steps": totals.len(),
+        "median_ms": s.median,
+        "min_ms": s.min,
+        "max_ms": s.max,
+        "stages": serde_json::Value::Null,
+        "gflops": {
+            "step": gflops(work.total(), s.median),
+        },
+        "work_gflop": {
+            "step": work.total() / 1e9,
+            "backbone": work.backbone / 1e9,
+            "encoder": work.encoder / 1e9,
+            "decoder": work.decoder / 1e9,
+        },
+    });
+    if let Some((b, e, d)) = stage_medians(parts) {
+        out["stages"] = serde_json::json!({ "backbone": b, "encoder": e, "decoder": d });
+        out["gflops"]["backbone"] = gflops(work.backbone, b).into();
+        out["gflops"]["encoder"] = gflops(work.encoder, e).into();
+        out["gflops"]["decoder"] = gflops(work.decoder, d).into();
+    }
+    out
+}
+
+fn report(policy: &dyn Policy, totals: &mut [f64], parts: &[StepTiming], work: &Work) {
     let s = stats(totals);
     println!("device:   {}", policy.device());
     println!(
@@ -143,18 +261,17 @@ fn report(policy: &dyn Policy, totals: &mut [f64], parts: &[StepTiming]) {
         s.max,
         totals.len()
     );
-    if !parts.is_empty() {
-        let split = |f: fn(&StepTiming) -> f64| {
-            let mut v: Vec<f64> = parts.iter().map(f).collect();
-            stats(&mut v).median
-        };
-        let (b, e, d) = (
-            split(|p| p.backbone),
-            split(|p| p.encoder),
-            split(|p| p.decoder),
-        );
+    if let Some((b, e, d)) = stage_medians(parts) {
         println!(
             "stages:   backbone {b:.2} ms   encoder {e:.2} ms   decoder {d:.2} ms   (medians)"
+        );
+        println!(
+            "GFLOP/s:  step {:.1}   backbone {:.1}   encoder {:.1}   decoder {:.1}   ({:.2} GFLOP a step)",
+            gflops(work.total(), s.median),
+            gflops(work.backbone, b),
+            gflops(work.encoder, e),
+            gflops(work.decoder, d),
+            work.total() / 1e9
         );
     }
 }

@@ -6,13 +6,16 @@ use std::time::Instant;
 use autograsp_loaders::{LayerNormParams, ModelConfig, ModelWeights, Normalization};
 
 use crate::error::EngineError;
-use crate::ops::conv2d::{Conv2dWeights, checked_out_size, conv2d};
+use crate::ops::conv2d::checked_out_size;
+use crate::ops::conv2d_fast::{PackedConv, conv2d_fast};
 use crate::ops::flip::{conditional_flip, flip};
 use crate::ops::head::{action_head, unnormalize_actions};
 use crate::ops::image_norm::normalize_imagenet;
+use crate::ops::isa::Isa;
 use crate::ops::layer_norm::{NormParams, layer_norm, two_norm};
 use crate::ops::linear::LinearWeights;
-use crate::ops::mamba::{MambaScratch, MambaWeights, mamba_residual};
+use crate::ops::mamba::MambaScratch;
+use crate::ops::mamba_fast::{MambaFast, mamba_residual_fast};
 use crate::ops::maxpool::maxpool_3x3_s2;
 use crate::ops::scan_order::central_aware_scan;
 use crate::ops::tokens::{TokenWeights, assemble_tokens, gather_scan, normalize_proprio};
@@ -44,16 +47,16 @@ impl Norm {
 
 #[derive(Debug, Clone)]
 struct Block {
-    conv1: Conv2dWeights,
-    conv2: Conv2dWeights,
-    downsample: Option<Conv2dWeights>,
+    conv1: PackedConv,
+    conv2: PackedConv,
+    downsample: Option<PackedConv>,
 }
 
 #[derive(Debug, Clone)]
 struct DecoderLayer {
     norm_feat: Norm,
     norm_act: Norm,
-    mixer: MambaWeights,
+    mixer: MambaFast,
 }
 
 /// Every activation buffer of one step, allocated at construction.
@@ -64,7 +67,6 @@ struct Buffers {
     t0: Vec<f32>,
     t1: Vec<f32>,
     t2: Vec<f32>,
-    cols: Vec<f32>,
     gathered: Vec<f32>,
     hn: Vec<f32>,
     seq: Vec<f32>,
@@ -75,18 +77,22 @@ struct Buffers {
 }
 
 /// The decoder on the CPU: the reference the GPU path is checked against and
-/// the fallback where no GPU exists. Matmuls and convolutions use the `gemm`
-/// crate on every rayon thread.
+/// the fallback where no GPU exists. Convolutions and the Mamba projections
+/// run the packed direct kernels of [`crate::ops::conv2d_fast`] (AVX-512,
+/// AVX2+FMA or portable, picked at construction) on the rayon threads of
+/// the pool the decoder is called from; each is tested against its
+/// reference op in `crate::ops`.
 pub struct CpuDecoder {
     cfg: ModelConfig,
-    stem: Conv2dWeights,
+    isa: Isa,
+    stem: PackedConv,
     blocks: Vec<Block>,
     latent_proj: LinearWeights,
     proprio_proj: LinearWeights,
     image_proj: LinearWeights,
     pos_embed: Vec<f32>,
     action_queries: Vec<f32>,
-    encoder: Vec<(Norm, MambaWeights)>,
+    encoder: Vec<(Norm, MambaFast)>,
     decoder: Vec<DecoderLayer>,
     head_norm: Norm,
     action_head: LinearWeights,
@@ -97,24 +103,36 @@ pub struct CpuDecoder {
 }
 
 impl CpuDecoder {
-    /// Pack `weights` for the CPU and allocate every buffer.
+    /// Pack `weights` for the CPU and allocate every buffer; the kernels
+    /// use the fastest instruction set this CPU has ([`Isa::detect`]).
     pub fn new(weights: &ModelWeights) -> Self {
+        Self::with_isa(weights, Isa::detect())
+    }
+
+    /// [`CpuDecoder::new`] on a chosen instruction-set path (one this CPU
+    /// lacks runs the portable path).
+    pub fn with_isa(weights: &ModelWeights, isa: Isa) -> Self {
+        let isa = if isa.is_available() {
+            isa
+        } else {
+            Isa::Portable
+        };
         let cfg = weights.config.clone();
         let bb = &weights.backbone;
         let blocks: Vec<Block> = bb
             .blocks
             .iter()
             .map(|b| Block {
-                conv1: Conv2dWeights::from_conv_bn(&b.conv1),
-                conv2: Conv2dWeights::from_conv_bn(&b.conv2),
-                downsample: b.downsample.as_ref().map(Conv2dWeights::from_conv_bn),
+                conv1: PackedConv::from_conv_bn(&b.conv1),
+                conv2: PackedConv::from_conv_bn(&b.conv2),
+                downsample: b.downsample.as_ref().map(PackedConv::from_conv_bn),
             })
             .collect();
-        let stem = Conv2dWeights::from_conv_bn(&bb.conv1);
-        let encoder: Vec<(Norm, MambaWeights)> = weights
+        let stem = PackedConv::from_conv_bn(&bb.conv1);
+        let encoder: Vec<(Norm, MambaFast)> = weights
             .encoder
             .iter()
-            .map(|b| (Norm::new(&b.norm), MambaWeights::from_params(&b.mixer)))
+            .map(|b| (Norm::new(&b.norm), MambaFast::from_params(&b.mixer)))
             .collect();
         let decoder: Vec<DecoderLayer> = weights
             .decoder
@@ -122,7 +140,7 @@ impl CpuDecoder {
             .map(|b| DecoderLayer {
                 norm_feat: Norm::new(&b.norm_feat),
                 norm_act: Norm::new(&b.norm_act),
-                mixer: MambaWeights::from_params(&b.mixer),
+                mixer: MambaFast::from_params(&b.mixer),
             })
             .collect();
 
@@ -136,7 +154,6 @@ impl CpuDecoder {
             t0: vec![0.0; max_act],
             t1: vec![0.0; max_act],
             t2: vec![0.0; max_act],
-            cols: Vec::with_capacity(sizes.max_cols),
             gathered: vec![0.0; cfg.image_tokens() * autograsp_loaders::layout::FEATURE_CHANNELS],
             hn: vec![0.0; cfg.history * cfg.proprio_width()],
             seq: vec![0.0; cfg.l2() * d],
@@ -146,6 +163,7 @@ impl CpuDecoder {
             actions: vec![0.0; cfg.chunk * cfg.joints],
         };
         Self {
+            isa,
             stem,
             blocks,
             latent_proj: LinearWeights::from_params(&weights.latent_proj),
@@ -229,39 +247,23 @@ impl CpuDecoder {
         let b = &mut self.buf;
         let (mut h, mut w) = (self.cfg.image_height, self.cfg.image_width);
         normalize_imagenet(frame, &mut b.image);
-        let (sh, sw) = conv2d(
-            &b.image,
-            h,
-            w,
-            &self.stem,
-            None,
-            true,
-            &mut b.cols,
-            &mut b.t0,
-        )?;
+        let isa = self.isa;
+        let (sh, sw) = conv2d_fast(isa, &b.image, h, w, &self.stem, None, true, &mut b.t0)?;
         let mut c = self.stem.cout;
         (h, w) = maxpool_3x3_s2(&b.t0[..sh * sw * c], sh, sw, c, &mut b.x)?;
         for blk in &self.blocks {
             let x = &b.x[..h * w * c];
-            let (oh, ow) = conv2d(x, h, w, &blk.conv1, None, true, &mut b.cols, &mut b.t0)?;
+            let (oh, ow) = conv2d_fast(isa, x, h, w, &blk.conv1, None, true, &mut b.t0)?;
             let co = blk.conv1.cout;
             let residual: &[f32] = match &blk.downsample {
                 Some(ds) => {
-                    conv2d(x, h, w, ds, None, false, &mut b.cols, &mut b.t1)?;
+                    conv2d_fast(isa, x, h, w, ds, None, false, &mut b.t1)?;
                     &b.t1[..oh * ow * co]
                 }
                 None => x,
             };
-            conv2d(
-                &b.t0[..oh * ow * co],
-                oh,
-                ow,
-                &blk.conv2,
-                Some(residual),
-                true,
-                &mut b.cols,
-                &mut b.t2,
-            )?;
+            let t0 = &b.t0[..oh * ow * co];
+            conv2d_fast(isa, t0, oh, ow, &blk.conv2, Some(residual), true, &mut b.t2)?;
             std::mem::swap(&mut b.x, &mut b.t2);
             (h, w, c) = (oh, ow, co);
         }
@@ -308,7 +310,7 @@ impl CpuDecoder {
         let b = &mut self.buf;
         for (norm, mixer) in &self.encoder {
             layer_norm(&b.seq, l1, &norm.gamma, &norm.beta, eps, &mut b.normed);
-            mamba_residual(mixer, &b.normed, l1, &mut b.mamba, &mut b.seq)?;
+            mamba_residual_fast(self.isa, mixer, &b.normed, l1, &mut b.mamba, &mut b.seq)?;
             flip(&mut b.seq[..l1 * d], l1, d);
         }
         Ok(())
@@ -335,7 +337,8 @@ impl CpuDecoder {
                 eps,
                 &mut b.normed,
             );
-            mamba_residual(&layer.mixer, &b.normed, l2, &mut b.mamba, &mut b.seq)?;
+            let mixer = &layer.mixer;
+            mamba_residual_fast(self.isa, mixer, &b.normed, l2, &mut b.mamba, &mut b.seq)?;
             conditional_flip(&mut b.seq, l1, d);
         }
         Ok(())
@@ -368,14 +371,12 @@ impl CpuDecoder {
     }
 }
 
-/// The largest buffers the backbone needs at some layer.
+/// The largest buffer the backbone needs at some layer.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
 struct BackboneSizes {
-    /// Values of the largest activation (any convolution's or the pool's
-    /// output, and the normalised frame).
+    /// Values of the largest activation (any convolution's output, and the
+    /// normalised frame).
     max_act: usize,
-    /// Values of the largest im2col matrix.
-    max_cols: usize,
 }
 
 /// Walk the whole backbone for an `h×w` frame and record the largest
@@ -383,10 +384,9 @@ struct BackboneSizes {
 /// largest for small frames: a 1×1 frame ends with a 1×1×512 map).
 /// Sizes that cannot be computed (a side smaller than a padded kernel) stop
 /// the walk; the forward pass then reports the error from the op.
-fn backbone_sizes(stem: &Conv2dWeights, blocks: &[Block], h: usize, w: usize) -> BackboneSizes {
+fn backbone_sizes(stem: &PackedConv, blocks: &[Block], h: usize, w: usize) -> BackboneSizes {
     let mut sizes = BackboneSizes {
         max_act: h.saturating_mul(w).saturating_mul(stem.cin),
-        max_cols: 0,
     };
     // `None` once a size cannot be computed; what was seen so far stays.
     let _ = walk_backbone(stem, blocks, h, w, &mut sizes);
@@ -394,21 +394,19 @@ fn backbone_sizes(stem: &Conv2dWeights, blocks: &[Block], h: usize, w: usize) ->
 }
 
 fn walk_backbone(
-    stem: &Conv2dWeights,
+    stem: &PackedConv,
     blocks: &[Block],
     h: usize,
     w: usize,
     sizes: &mut BackboneSizes,
 ) -> Option<()> {
-    let mut visit = |c: &Conv2dWeights, h: usize, w: usize| -> Option<(usize, usize)> {
+    let mut visit = |c: &PackedConv, h: usize, w: usize| -> Option<(usize, usize)> {
         let (oh, ow) = (
             checked_out_size(h, c.kernel, c.stride, c.pad)?,
             checked_out_size(w, c.kernel, c.stride, c.pad)?,
         );
         let positions = oh.checked_mul(ow)?;
         sizes.max_act = sizes.max_act.max(positions.checked_mul(c.cout)?);
-        let patch = c.kernel.checked_mul(c.kernel)?.checked_mul(c.cin)?;
-        sizes.max_cols = sizes.max_cols.max(positions.checked_mul(patch)?);
         Some((oh, ow))
     };
     let (sh, sw) = visit(stem, h, w)?;
@@ -434,7 +432,11 @@ impl Policy for CpuDecoder {
     }
 
     fn device(&self) -> String {
-        format!("cpu ({} threads)", rayon::current_num_threads())
+        format!(
+            "cpu ({} threads, {})",
+            rayon::current_num_threads(),
+            self.isa.name()
+        )
     }
 
     fn infer(&mut self, input: &PolicyInput<'_>) -> Result<Actions, EngineError> {

@@ -1,0 +1,606 @@
+//! The fast twin of [`super::conv2d`] and [`super::linear`]: a direct HWC
+//! convolution with no im2col and no zero fill. Weights are packed once at
+//! load into blocks of [`BLOCK`] output channels, `[Cout/32][ky][kx][Cin][32]`;
+//! a register-blocked micro-kernel computes a tile of consecutive output
+//! pixels × 32 channels, with bias, residual and ReLU fused into the store.
+//! A linear layer is the same kernel as a 1×1 convolution over tokens.
+//!
+//! Taps that fall into the padding are skipped, not multiplied by zeros:
+//! rows of taps are clipped per output row, columns per output pixel (the
+//! pixels near the left and right borders run one at a time with their own
+//! clipped tap range, the interior in full tiles).
+//!
+//! Paths: AVX-512F intrinsics, the same kernel auto-vectorised for
+//! AVX2+FMA, and portable Rust ([`Isa`]). Each is tested against the
+//! reference op.
+
+use autograsp_loaders::ConvBn;
+use rayon::prelude::*;
+
+use super::conv2d::check_conv_shapes;
+use super::isa::Isa;
+use crate::error::EngineError;
+
+/// Output channels per packed weight block (two AVX-512 registers).
+pub const BLOCK: usize = 32;
+
+/// Below this many multiply-adds a call runs on the calling thread.
+const PARALLEL_MACS: usize = 1 << 19;
+
+/// A convolution (or linear layer) packed for the fast kernels.
+#[derive(Debug, Clone)]
+pub struct PackedConv {
+    /// Input channels (a linear layer's input features).
+    pub cin: usize,
+    /// Output channels (a linear layer's output features).
+    pub cout: usize,
+    /// Square kernel size.
+    pub kernel: usize,
+    /// Stride.
+    pub stride: usize,
+    /// Zero padding.
+    pub pad: usize,
+    /// `[ceil(Cout/32)][ky][kx][Cin][32]`, channels past `cout` zero.
+    weight: Vec<f32>,
+    /// Bias padded with zeros to a whole number of blocks.
+    bias: Vec<f32>,
+}
+
+impl PackedConv {
+    /// Pack a loaded conv+BN (its folded weight and bias).
+    pub fn from_conv_bn(conv: &ConvBn) -> Self {
+        Self::from_oihw(
+            &conv.folded_weight,
+            conv.cout,
+            conv.cin,
+            conv.kernel,
+            conv.stride,
+            conv.pad,
+            &conv.bias,
+        )
+    }
+
+    /// Pack a PyTorch-layout `[Cout, Cin, k, k]` weight and its `[Cout]` bias.
+    pub fn from_oihw(
+        weight: &[f32],
+        cout: usize,
+        cin: usize,
+        kernel: usize,
+        stride: usize,
+        pad: usize,
+        bias: &[f32],
+    ) -> Self {
+        let kk = kernel * kernel;
+        let blocks = cout.div_ceil(BLOCK);
+        let mut packed = vec![0.0; blocks * kk * cin * BLOCK];
+        for co in 0..cout {
+            let (blk, lane) = (co / BLOCK, co % BLOCK);
+            for ci in 0..cin {
+                for tap in 0..kk {
+                    let dst = ((blk * kk + tap) * cin + ci) * BLOCK + lane;
+                    packed[dst] = weight[(co * cin + ci) * kk + tap];
+                }
+            }
+        }
+        let mut padded_bias = vec![0.0; blocks * BLOCK];
+        padded_bias[..cout].copy_from_slice(&bias[..cout]);
+        Self {
+            cin,
+            cout,
+            kernel,
+            stride,
+            pad,
+            weight: packed,
+            bias: padded_bias,
+        }
+    }
+
+    /// Pack a row-major `[out, in]` linear layer as a 1×1 convolution.
+    pub fn from_linear_rows(
+        weight: &[f32],
+        out_features: usize,
+        in_features: usize,
+        bias: Option<&[f32]>,
+    ) -> Self {
+        let zeros = vec![0.0; out_features];
+        Self::from_oihw(
+            weight,
+            out_features,
+            in_features,
+            1,
+            1,
+            0,
+            bias.unwrap_or(&zeros),
+        )
+    }
+
+    /// Pack a loaded linear layer.
+    pub fn from_linear(linear: &autograsp_loaders::Linear) -> Self {
+        Self::from_linear_rows(
+            &linear.weight.data,
+            linear.out_features(),
+            linear.in_features(),
+            linear.bias.as_ref().map(|b| b.data.as_slice()),
+        )
+    }
+
+    /// Output size along one axis for an input of `n`.
+    pub fn out_size(&self, n: usize) -> usize {
+        super::conv2d::conv_out_size(n, self.kernel, self.stride, self.pad)
+    }
+
+    /// Multiply-adds of one call on an `h×w` input.
+    pub fn macs(&self, h: usize, w: usize) -> usize {
+        self.out_size(h) * self.out_size(w) * self.cout * self.kernel * self.kernel * self.cin
+    }
+
+    fn blocks(&self) -> usize {
+        self.cout.div_ceil(BLOCK)
+    }
+}
+
+/// [`super::conv2d::conv2d`] without the scratch: `out = [relu](conv(input)
+/// + bias [+ residual])`, HWC, on the `isa` path. Returns `(oh, ow)`.
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d_fast(
+    isa: Isa,
+    input: &[f32],
+    h: usize,
+    w: usize,
+    conv: &PackedConv,
+    residual: Option<&[f32]>,
+    relu: bool,
+    out: &mut [f32],
+) -> Result<(usize, usize), EngineError> {
+    let (oh, ow) = check_conv_shapes(
+        input.len(),
+        (h, w),
+        (conv.cin, conv.cout),
+        (conv.kernel, conv.stride, conv.pad),
+        residual.map(<[f32]>::len),
+        out.len(),
+    )?;
+    let isa = usable(isa);
+    let plan = Plan {
+        rows: oh,
+        cols: ow,
+        in_h: h,
+        in_w: w,
+        in_px: conv.cin,
+        in_row: w * conv.cin,
+        out_px: conv.cout,
+        out_row: ow * conv.cout,
+    };
+    let res = residual.map_or(std::ptr::null(), <[f32]>::as_ptr);
+    // SAFETY: the shape check bounds every pixel the plan reads from
+    // `input` and `residual` and writes into `out`; `out` is borrowed
+    // exclusively, so nothing aliases it.
+    unsafe {
+        execute(
+            isa,
+            conv,
+            &plan,
+            input.as_ptr(),
+            res,
+            out.as_mut_ptr(),
+            relu,
+        )
+    };
+    Ok((oh, ow))
+}
+
+/// `out[r] = x[r] Wᵀ + b` (or `out[r] += …` when `accumulate`) for `rows`
+/// rows of `x`, rows `ldx` values apart in `x` and `ldo` apart in `out`.
+#[allow(clippy::too_many_arguments)]
+pub fn linear_fast(
+    isa: Isa,
+    x: &[f32],
+    rows: usize,
+    ldx: usize,
+    w: &PackedConv,
+    out: &mut [f32],
+    ldo: usize,
+    accumulate: bool,
+) -> Result<(), EngineError> {
+    let need = |name: &'static str, ld: usize, width: usize, actual: usize| {
+        let expected = match rows {
+            0 => Some(0),
+            r => (r - 1).checked_mul(ld).and_then(|v| v.checked_add(width)),
+        };
+        match expected {
+            Some(e) if ld >= width && actual >= e => Ok(()),
+            e => Err(EngineError::InputShape {
+                name,
+                expected: e.unwrap_or(usize::MAX),
+                actual,
+            }),
+        }
+    };
+    if w.kernel != 1 || w.stride != 1 || w.pad != 0 {
+        return Err(EngineError::InputShape {
+            name: "linear_fast kernel size (a 1×1 packing)",
+            expected: 1,
+            actual: w.kernel,
+        });
+    }
+    need("linear input", ldx, w.cin, x.len())?;
+    need("linear output", ldo, w.cout, out.len())?;
+    if rows == 0 {
+        return Ok(());
+    }
+    let plan = Plan {
+        rows: 1,
+        cols: rows,
+        in_h: 1,
+        in_w: rows,
+        in_px: ldx,
+        in_row: rows * ldx,
+        out_px: ldo,
+        out_row: rows * ldo,
+    };
+    let out_ptr = out.as_mut_ptr();
+    let res = if accumulate {
+        out_ptr.cast_const()
+    } else {
+        std::ptr::null()
+    };
+    // SAFETY: the checks above bound every row read from `x` and read from
+    // or written to `out`; the residual is `out` itself, and every output
+    // value is read before it is written by the same tile, once.
+    unsafe { execute(usable(isa), w, &plan, x.as_ptr(), res, out_ptr, false) };
+    Ok(())
+}
+
+/// `isa`, or the portable path when this CPU cannot run it.
+fn usable(isa: Isa) -> Isa {
+    if isa.is_available() {
+        isa
+    } else {
+        Isa::Portable
+    }
+}
+
+/// Where the pixels of one call live (all strides in values).
+#[derive(Debug, Clone, Copy)]
+struct Plan {
+    rows: usize,
+    cols: usize,
+    in_h: usize,
+    in_w: usize,
+    /// Between horizontally adjacent input pixels.
+    in_px: usize,
+    /// Between input rows.
+    in_row: usize,
+    /// Between adjacent output pixels.
+    out_px: usize,
+    /// Between output rows.
+    out_row: usize,
+}
+
+/// One micro-kernel call: `P` output pixels × one block of 32 channels.
+#[derive(Debug, Clone, Copy)]
+struct Tile {
+    /// Input at the tile's first pixel, first unclipped tap, channel 0.
+    inp: *const f32,
+    /// Input values between the tile's pixels.
+    px: usize,
+    /// Input values between kernel rows.
+    row: usize,
+    /// Input values between kernel columns.
+    tapx: usize,
+    cin: usize,
+    nky: usize,
+    nkx: usize,
+    /// Weights at the first unclipped tap of the block.
+    wgt: *const f32,
+    /// Weight values between kernel rows and columns.
+    wky: usize,
+    wkx: usize,
+    /// The block's 32 bias values.
+    bias: *const f32,
+    /// Output at the tile's first pixel, the block's first channel.
+    out: *mut f32,
+    /// Residual laid out as `out`, or null.
+    res: *const f32,
+    /// Output values between the tile's pixels.
+    ostride: usize,
+    /// Valid channels of the block (≤ 32).
+    nch: usize,
+    relu: bool,
+}
+
+/// A pointer that may cross into rayon tasks (each task touches its own
+/// output tile).
+#[derive(Clone, Copy)]
+struct Shared<T>(T);
+// SAFETY: used only for raw pointers whose tasks access disjoint outputs
+// and shared read-only inputs.
+unsafe impl<T> Send for Shared<T> {}
+// SAFETY: as above.
+unsafe impl<T> Sync for Shared<T> {}
+impl<T: Copy> Shared<T> {
+    fn get(self) -> T {
+        self.0
+    }
+}
+
+/// Output pixels per task along a row.
+fn segment(isa: Isa, tasks_per_seg: usize, cols: usize) -> usize {
+    let p = main_tile(isa);
+    let threads = rayon::current_num_threads();
+    // Prefer long segments (weights stay in cache) unless that leaves too
+    // few tasks to share out.
+    let long = 4 * p;
+    if tasks_per_seg * cols.div_ceil(long) >= 8 * threads {
+        long
+    } else {
+        p
+    }
+}
+
+fn main_tile(isa: Isa) -> usize {
+    match isa {
+        Isa::Avx512 => 12,
+        Isa::Avx2Fma => 3,
+        Isa::Portable => 2,
+    }
+}
+
+/// Run every tile of `plan`.
+///
+/// # Safety
+/// `inp`, `res` (when not null) and `out` must cover every pixel of the
+/// plan; `out` must not be read or written elsewhere meanwhile.
+unsafe fn execute(
+    isa: Isa,
+    conv: &PackedConv,
+    plan: &Plan,
+    inp: *const f32,
+    res: *const f32,
+    out: *mut f32,
+    relu: bool,
+) {
+    let blocks = conv.blocks();
+    let seg = segment(isa, blocks * plan.rows, plan.cols);
+    let segs = plan.cols.div_ceil(seg);
+    let tasks = blocks * plan.rows * segs;
+    let (inp, res, out) = (Shared(inp), Shared(res), Shared(out));
+    let task = move |t: usize| {
+        let (blk, rest) = (t / (plan.rows * segs), t % (plan.rows * segs));
+        let (oy, s) = (rest / segs, rest % segs);
+        let ox0 = s * seg;
+        let ox1 = (ox0 + seg).min(plan.cols);
+        // SAFETY: forwarded from the caller; the task's tile lies inside
+        // the plan.
+        unsafe {
+            run_row(
+                isa,
+                conv,
+                plan,
+                inp.get(),
+                res.get(),
+                out.get(),
+                relu,
+                blk,
+                oy,
+                ox0,
+                ox1,
+            )
+        };
+    };
+    let macs = plan.rows * plan.cols * conv.cout * conv.kernel * conv.kernel * conv.cin;
+    if macs < PARALLEL_MACS || rayon::current_num_threads() == 1 {
+        (0..tasks).for_each(task);
+    } else {
+        (0..tasks).into_par_iter().for_each(task);
+    }
+}
+
+/// Output pixels `ox0..ox1` of row `oy`, channel block `blk`.
+#[allow(clippy::too_many_arguments)]
+unsafe fn run_row(
+    isa: Isa,
+    conv: &PackedConv,
+    plan: &Plan,
+    inp: *const f32,
+    res: *const f32,
+    out: *mut f32,
+    relu: bool,
+    blk: usize,
+    oy: usize,
+    ox0: usize,
+    ox1: usize,
+) {
+    let (k, s, pad) = (conv.kernel, conv.stride, conv.pad);
+    // Kernel rows inside the input for this output row.
+    let iy0 = (oy * s) as isize - pad as isize;
+    let ky_lo = (-iy0).clamp(0, k as isize) as usize;
+    let ky_hi = (plan.in_h as isize - iy0).clamp(0, k as isize) as usize;
+    let nky = ky_hi.saturating_sub(ky_lo);
+    // Output columns whose every kernel column is inside the input.
+    let ox_lo = pad.div_ceil(s).min(plan.cols);
+    let ox_hi = if plan.in_w + pad >= k {
+        ((plan.in_w + pad - k) / s + 1).min(plan.cols)
+    } else {
+        0
+    };
+    let wblk = k * k * conv.cin * BLOCK;
+    let tile_at = |ox: usize, kx_lo: usize, kx_hi: usize| {
+        let ix = (ox * s) as isize - pad as isize + kx_lo as isize;
+        let iy = iy0 + ky_lo as isize;
+        let off = iy * plan.in_row as isize + ix * plan.in_px as isize;
+        let o = oy * plan.out_row + ox * plan.out_px + blk * BLOCK;
+        Tile {
+            inp: inp.wrapping_offset(off),
+            px: s * plan.in_px,
+            row: plan.in_row,
+            tapx: plan.in_px,
+            cin: conv.cin,
+            nky,
+            nkx: kx_hi.saturating_sub(kx_lo),
+            wgt: conv
+                .weight
+                .as_ptr()
+                .wrapping_add(blk * wblk + (ky_lo * k + kx_lo) * conv.cin * BLOCK),
+            wky: k * conv.cin * BLOCK,
+            wkx: conv.cin * BLOCK,
+            bias: conv.bias.as_ptr().wrapping_add(blk * BLOCK),
+            out: out.wrapping_add(o),
+            res: if res.is_null() {
+                res
+            } else {
+                res.wrapping_add(o)
+            },
+            ostride: plan.out_px,
+            nch: (conv.cout - blk * BLOCK).min(BLOCK),
+            relu,
+        }
+    };
+    let edge = |ox: usize| {
+        let x0 = (ox * s) as isize - pad as isize;
+        let kx_lo = (-x0).clamp(0, k as isize) as usize;
+        let kx_hi = (plan.in_w as isize - x0).clamp(0, k as isize) as usize;
+        // SAFETY: a single pixel with its taps clipped to the input.
+        unsafe { run_pixels(isa, &tile_at(ox, kx_lo, kx_hi.max(kx_lo)), 1) };
+    };
+    let (mid_lo, mid_hi) = (ox_lo.max(ox0), ox_hi.min(ox1));
+    if mid_lo >= mid_hi {
+        (ox0..ox1).for_each(edge);
+        return;
+    }
+    (ox0..mid_lo).for_each(edge);
+    // SAFETY: every pixel of mid_lo..mid_hi has all kernel columns inside.
+    unsafe { run_pixels(isa, &tile_at(mid_lo, 0, k), mid_hi - mid_lo) };
+    (mid_hi..ox1).for_each(edge);
+}
+
+/// `n` consecutive output pixels from `t`, in tiles of the path's sizes.
+unsafe fn run_pixels(isa: Isa, t: &Tile, n: usize) {
+    let mut t = *t;
+    let mut left = n;
+    macro_rules! tiles {
+        ($kernel:ident, $($p:literal),+) => {{
+            $(
+                while left >= $p {
+                    // SAFETY: the caller's tile covers these pixels.
+                    unsafe { $kernel::<$p>(&t) };
+                    t.inp = t.inp.wrapping_add($p * t.px);
+                    t.out = t.out.wrapping_add($p * t.ostride);
+                    if !t.res.is_null() {
+                        t.res = t.res.wrapping_add($p * t.ostride);
+                    }
+                    left -= $p;
+                }
+            )+
+        }};
+    }
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => tiles!(tile_avx512, 12, 8, 4, 2, 1),
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2Fma => tiles!(tile_avx2, 3, 2, 1),
+        _ => tiles!(tile_portable, 2, 1),
+    }
+}
+
+/// The AVX-512 micro-kernel: `P` pixels × 32 channels in `2·P` registers.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn tile_avx512<const P: usize>(t: &Tile) {
+    use std::arch::x86_64::*;
+    // SAFETY: the caller guarantees the tile's pointers cover every tap and
+    // pixel read and every channel written (masked to `nch`).
+    unsafe {
+        let b0 = _mm512_loadu_ps(t.bias);
+        let b1 = _mm512_loadu_ps(t.bias.add(16));
+        let mut a0 = [b0; P];
+        let mut a1 = [b1; P];
+        for ky in 0..t.nky {
+            for kx in 0..t.nkx {
+                let ip = t.inp.add(ky * t.row + kx * t.tapx);
+                let wp = t.wgt.add(ky * t.wky + kx * t.wkx);
+                for ci in 0..t.cin {
+                    let w0 = _mm512_loadu_ps(wp.add(ci * BLOCK));
+                    let w1 = _mm512_loadu_ps(wp.add(ci * BLOCK + 16));
+                    for p in 0..P {
+                        let x = _mm512_set1_ps(*ip.add(p * t.px + ci));
+                        a0[p] = _mm512_fmadd_ps(x, w0, a0[p]);
+                        a1[p] = _mm512_fmadd_ps(x, w1, a1[p]);
+                    }
+                }
+            }
+        }
+        let lanes = |n: usize| -> __mmask16 { ((1u32 << n.min(16)) - 1) as __mmask16 };
+        let (m0, m1) = (lanes(t.nch), lanes(t.nch.saturating_sub(16)));
+        let zero = _mm512_setzero_ps();
+        for p in 0..P {
+            let (mut v0, mut v1) = (a0[p], a1[p]);
+            if !t.res.is_null() {
+                let r = t.res.add(p * t.ostride);
+                v0 = _mm512_add_ps(v0, _mm512_maskz_loadu_ps(m0, r));
+                v1 = _mm512_add_ps(v1, _mm512_maskz_loadu_ps(m1, r.add(16)));
+            }
+            if t.relu {
+                v0 = _mm512_max_ps(v0, zero);
+                v1 = _mm512_max_ps(v1, zero);
+            }
+            let o = t.out.add(p * t.ostride);
+            _mm512_mask_storeu_ps(o, m0, v0);
+            _mm512_mask_storeu_ps(o.add(16), m1, v1);
+        }
+    }
+}
+
+/// The AVX2+FMA path: [`tile_lanes`] compiled for those features.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn tile_avx2<const P: usize>(t: &Tile) {
+    // SAFETY: forwarded from the caller.
+    unsafe { tile_lanes::<P, true>(t) }
+}
+
+/// The portable path.
+unsafe fn tile_portable<const P: usize>(t: &Tile) {
+    // SAFETY: forwarded from the caller.
+    unsafe { tile_lanes::<P, false>(t) }
+}
+
+/// The micro-kernel in plain Rust over `[f32; 32]` lanes, which the
+/// compiler vectorises for the enclosing function's features; `FMA` fuses
+/// each multiply-add (only where the CPU has FMA, or it becomes a call).
+#[inline(always)]
+unsafe fn tile_lanes<const P: usize, const FMA: bool>(t: &Tile) {
+    // SAFETY: as for `tile_avx512`; only `nch` channels are read from the
+    // residual and written.
+    unsafe {
+        let bias = &*(t.bias as *const [f32; BLOCK]);
+        let mut acc = [*bias; P];
+        for ky in 0..t.nky {
+            for kx in 0..t.nkx {
+                let ip = t.inp.add(ky * t.row + kx * t.tapx);
+                let wp = t.wgt.add(ky * t.wky + kx * t.wkx);
+                for ci in 0..t.cin {
+                    let w = &*(wp.add(ci * BLOCK) as *const [f32; BLOCK]);
+                    for (p, a) in acc.iter_mut().enumerate() {
+                        let x = *ip.add(p * t.px + ci);
+                        for (a, w) in a.iter_mut().zip(w) {
+                            *a = if FMA { x.mul_add(*w, *a) } else { *a + x * *w };
+                        }
+                    }
+                }
+            }
+        }
+        for (p, a) in acc.iter_mut().enumerate() {
+            let o = t.out.add(p * t.ostride);
+            if !t.res.is_null() {
+                let r = t.res.add(p * t.ostride);
+                for (j, a) in a.iter_mut().enumerate().take(t.nch) {
+                    *a += *r.add(j);
+                }
+            }
+            for (j, a) in a.iter().enumerate().take(t.nch) {
+                *o.add(j) = if t.relu { a.max(0.0) } else { *a };
+            }
+        }
+    }
+}

@@ -1,0 +1,72 @@
+//! Which instruction set the fast CPU kernels use, chosen at run time.
+
+/// An instruction-set path of the fast kernels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Isa {
+    /// AVX-512F intrinsics (x86-64 only).
+    Avx512,
+    /// Code auto-vectorised for AVX2 with FMA (x86-64 only).
+    Avx2Fma,
+    /// Plain Rust, vectorised by the compiler for the build's baseline
+    /// (SSE2 on x86-64, NEON on aarch64).
+    Portable,
+}
+
+impl Isa {
+    /// The fastest path this CPU supports: AVX-512, then AVX2+FMA, then
+    /// portable. `AUTOGRASP_CPU_ISA` (`avx512`, `avx2`, `portable`) caps it;
+    /// a value naming a path this CPU lacks, or an unknown one, is ignored.
+    pub fn detect() -> Self {
+        let best = Self::available()[0];
+        match std::env::var("AUTOGRASP_CPU_ISA").ok().as_deref() {
+            Some(name) => Self::from_name(name)
+                .filter(|isa| isa.is_available())
+                .unwrap_or(best),
+            None => best,
+        }
+    }
+
+    /// Every path this CPU can run, fastest first (always ends with
+    /// [`Isa::Portable`]).
+    pub fn available() -> Vec<Self> {
+        [Self::Avx512, Self::Avx2Fma, Self::Portable]
+            .into_iter()
+            .filter(|isa| isa.is_available())
+            .collect()
+    }
+
+    /// Whether this CPU can run the path.
+    pub fn is_available(self) -> bool {
+        match self {
+            Self::Portable => true,
+            #[cfg(target_arch = "x86_64")]
+            Self::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+            #[cfg(target_arch = "x86_64")]
+            Self::Avx2Fma => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
+    }
+
+    /// Parse `avx512`, `avx2` or `portable`.
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name.trim().to_ascii_lowercase().as_str() {
+            "avx512" => Some(Self::Avx512),
+            "avx2" => Some(Self::Avx2Fma),
+            "portable" => Some(Self::Portable),
+            _ => None,
+        }
+    }
+
+    /// The name [`Isa::from_name`] reads.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Avx512 => "avx512",
+            Self::Avx2Fma => "avx2",
+            Self::Portable => "portable",
+        }
+    }
+}

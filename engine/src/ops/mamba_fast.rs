@@ -1,0 +1,217 @@
+//! The fast twin of [`super::mamba`]: the same listing, with the four
+//! projections packed once at load for the [`super::conv2d_fast`] kernel
+//! (no per-call repacking of 65 MB of weights), the residual add fused into
+//! `out_proj`'s store, and the element-wise steps (conv1d+SiLU, softplus,
+//! the gate) split across threads and compiled for the selected
+//! instruction set.
+
+use autograsp_loaders::MambaParams;
+use rayon::prelude::*;
+
+use super::activation::{silu, softplus};
+use super::conv2d_fast::{PackedConv, linear_fast};
+use super::isa::Isa;
+use super::mamba::{MambaScratch, check_call};
+use super::selective_scan::{ScanInputs, selective_scan};
+use crate::error::EngineError;
+
+/// Tokens per task of the element-wise steps.
+const TOKENS_PER_TASK: usize = 8;
+
+/// One Mamba layer packed for the fast kernels.
+#[derive(Debug, Clone)]
+pub struct MambaFast {
+    /// d.
+    pub d_model: usize,
+    /// d_inner.
+    pub d_inner: usize,
+    /// N.
+    pub d_state: usize,
+    /// R.
+    pub dt_rank: usize,
+    in_proj: PackedConv,
+    conv_weight_t: Vec<f32>,
+    conv_bias: Vec<f32>,
+    x_proj: PackedConv,
+    dt_proj: PackedConv,
+    dt_bias_len: usize,
+    a: Vec<f32>,
+    d: Vec<f32>,
+    out_proj: PackedConv,
+}
+
+impl MambaFast {
+    /// Pack a loaded mixer.
+    pub fn from_params(p: &MambaParams) -> Self {
+        let d_inner = p.d.len();
+        Self {
+            d_model: p.in_proj.in_features(),
+            d_inner,
+            d_state: p.a_log.shape[1],
+            dt_rank: p.dt_proj.in_features(),
+            in_proj: PackedConv::from_linear(&p.in_proj),
+            conv_weight_t: super::conv1d::transpose_weight(&p.conv1d_weight.data, d_inner),
+            conv_bias: p.conv1d_bias.data.clone(),
+            x_proj: PackedConv::from_linear(&p.x_proj),
+            dt_proj: PackedConv::from_linear(&p.dt_proj),
+            dt_bias_len: p.dt_proj.bias.as_ref().map_or(0, |b| b.data.len()),
+            a: p.a_log.data.iter().map(|v| -v.exp()).collect(),
+            d: p.d.data.clone(),
+            out_proj: PackedConv::from_linear(&p.out_proj),
+        }
+    }
+
+    /// Multiply-adds of one call on `len` tokens, projections only.
+    pub fn projection_macs(&self, len: usize) -> usize {
+        let dbl = self.dt_rank + 2 * self.d_state;
+        len * (self.d_model * 2 * self.d_inner
+            + self.d_inner * dbl
+            + self.dt_rank * self.d_inner
+            + self.d_inner * self.d_model)
+    }
+}
+
+/// [`super::mamba::mamba_residual`] on the `isa` path: `residual +=
+/// Mamba(x)` for `len` tokens.
+pub fn mamba_residual_fast(
+    isa: Isa,
+    w: &MambaFast,
+    x: &[f32],
+    len: usize,
+    s: &mut MambaScratch,
+    residual: &mut [f32],
+) -> Result<(), EngineError> {
+    let (d, di, n, r) = (w.d_model, w.d_inner, w.d_state, w.dt_rank);
+    let dbl_w = r + 2 * n;
+    check_call(d, di, dbl_w, w.dt_bias_len, x, len, s, residual)?;
+    let xz = &mut s.xz[..len * 2 * di];
+    linear_fast(isa, x, len, d, &w.in_proj, xz, 2 * di, false)?;
+    let u = &mut s.u[..len * di];
+    conv1d_silu(isa, xz, 2 * di, len, &w.conv_weight_t, &w.conv_bias, u);
+    let x_dbl = &mut s.x_dbl[..len * dbl_w];
+    linear_fast(isa, u, len, di, &w.x_proj, x_dbl, dbl_w, false)?;
+    let delta = &mut s.delta[..len * di];
+    // Δ's rank-R part is the first R columns of each x_dbl row.
+    linear_fast(isa, x_dbl, len, dbl_w, &w.dt_proj, delta, di, false)?;
+    softplus_all(isa, delta);
+    let y = &mut s.y[..len * di];
+    let inputs = ScanInputs {
+        len,
+        channels: di,
+        n,
+        u,
+        delta,
+        a: &w.a,
+        b: &x_dbl[r..],
+        c: &x_dbl[r + n..],
+        bc_stride: dbl_w,
+        d: &w.d,
+    };
+    selective_scan(&inputs, &mut s.scan, y);
+    gate(isa, y, di, &xz[di..], 2 * di);
+    linear_fast(isa, y, len, di, &w.out_proj, residual, d, true)
+}
+
+/// Generate `$name(isa, args…)` that runs the `#[inline(always)]` body
+/// `$body` compiled for AVX-512F, AVX2+FMA or the baseline.
+macro_rules! dispatch {
+    ($name:ident, $body:ident, ($($arg:ident: $ty:ty),*)) => {
+        fn $name(isa: Isa, $($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                fn v4($($arg: $ty),*) {
+                    $body($($arg),*)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                fn v3($($arg: $ty),*) {
+                    $body($($arg),*)
+                }
+                match isa {
+                    // SAFETY: `Isa` values other than `Portable` are only
+                    // passed where the CPU has their features (checked by
+                    // the caller through `Isa::is_available`).
+                    Isa::Avx512 if isa.is_available() => return unsafe { v4($($arg),*) },
+                    // SAFETY: as above.
+                    Isa::Avx2Fma if isa.is_available() => return unsafe { v3($($arg),*) },
+                    _ => {}
+                }
+            }
+            let _ = isa;
+            $body($($arg),*)
+        }
+    };
+}
+
+dispatch!(softplus_chunk, softplus_body, (v: &mut [f32]));
+dispatch!(gate_chunk, gate_body, (y: &mut [f32], channels: usize, g: &[f32], g_stride: usize));
+dispatch!(
+    conv1d_chunk,
+    conv1d_body,
+    (x: &[f32], x_stride: usize, t0: usize, wt: &[f32], bias: &[f32], out: &mut [f32])
+);
+
+#[inline(always)]
+fn softplus_body(v: &mut [f32]) {
+    v.iter_mut().for_each(|v| *v = softplus(*v));
+}
+
+#[inline(always)]
+fn gate_body(y: &mut [f32], channels: usize, g: &[f32], g_stride: usize) {
+    for (t, row) in y.chunks_exact_mut(channels).enumerate() {
+        let gr = &g[t * g_stride..][..channels];
+        row.iter_mut().zip(gr).for_each(|(v, g)| *v *= silu(*g));
+    }
+}
+
+/// Rows `t0..` of [`super::conv1d::causal_conv1d_silu`] into `out`.
+#[inline(always)]
+fn conv1d_body(x: &[f32], x_stride: usize, t0: usize, wt: &[f32], bias: &[f32], out: &mut [f32]) {
+    let channels = bias.len();
+    let k = wt.len() / channels;
+    for (i, o) in out.chunks_exact_mut(channels).enumerate() {
+        let t = t0 + i;
+        o.copy_from_slice(bias);
+        for j in 0..k {
+            let Some(src_t) = (t + j + 1).checked_sub(k) else {
+                continue;
+            };
+            let src = &x[src_t * x_stride..][..channels];
+            let w = &wt[j * channels..(j + 1) * channels];
+            o.iter_mut()
+                .zip(src)
+                .zip(w)
+                .for_each(|((o, s), w)| *o += w * s);
+        }
+        o.iter_mut().for_each(|v| *v = silu(*v));
+    }
+}
+
+fn softplus_all(isa: Isa, v: &mut [f32]) {
+    v.par_chunks_mut(8192).for_each(|c| softplus_chunk(isa, c));
+}
+
+fn gate(isa: Isa, y: &mut [f32], channels: usize, g: &[f32], g_stride: usize) {
+    y.par_chunks_mut(channels * TOKENS_PER_TASK)
+        .enumerate()
+        .for_each(|(i, rows)| {
+            let g = &g[i * TOKENS_PER_TASK * g_stride..];
+            gate_chunk(isa, rows, channels, g, g_stride);
+        });
+}
+
+fn conv1d_silu(
+    isa: Isa,
+    x: &[f32],
+    x_stride: usize,
+    len: usize,
+    wt: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+) {
+    let channels = bias.len();
+    out[..len * channels]
+        .par_chunks_mut(channels * TOKENS_PER_TASK)
+        .enumerate()
+        .for_each(|(i, rows)| conv1d_chunk(isa, x, x_stride, i * TOKENS_PER_TASK, wt, bias, rows));
+}

@@ -1,0 +1,306 @@
+//! The fast CPU kernels against their reference ops, on every instruction
+//! set this CPU has (each path is forced through its `Isa` argument), on
+//! the paper model's shapes and on awkward ones. Tolerance: 1e-5 of the
+//! largest reference value.
+
+mod common;
+
+use autograsp_engine::ops::conv2d::{Conv2dWeights, conv2d};
+use autograsp_engine::ops::conv2d_fast::{PackedConv, conv2d_fast, linear_fast};
+use autograsp_engine::ops::isa::Isa;
+use autograsp_engine::ops::linear::{LinearWeights, linear, linear_accumulate};
+use autograsp_engine::ops::mamba::{MambaScratch, MambaWeights, mamba_residual};
+use autograsp_engine::ops::mamba_fast::{MambaFast, mamba_residual_fast};
+use autograsp_engine::{CpuDecoder, Policy, PolicyInput, Trace};
+use autograsp_loaders::init::random_weights;
+use autograsp_loaders::{DType, ModelConfig, ModelWeights};
+use common::{FixtureCase, Tolerance};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+const FAST: Tolerance = Tolerance { rel_to_max: 1e-5 };
+
+fn random(rng: &mut StdRng, n: usize, scale: f32) -> Vec<f32> {
+    (0..n).map(|_| rng.random_range(-scale..scale)).collect()
+}
+
+fn paths() -> Vec<Isa> {
+    let all = Isa::available();
+    assert_eq!(all.last(), Some(&Isa::Portable), "portable always runs");
+    all
+}
+
+/// One convolution case on every path: plain, and with residual + ReLU.
+#[allow(clippy::too_many_arguments)]
+fn check_conv(rng: &mut StdRng, h: usize, w: usize, cin: usize, cout: usize, k: usize, s: usize) {
+    let p = k / 2;
+    let x = random(rng, h * w * cin, 1.0);
+    let wt = random(rng, cout * cin * k * k, (2.0 / (cin * k * k) as f32).sqrt());
+    let b = random(rng, cout, 0.5);
+    let reference = Conv2dWeights::from_oihw(&wt, cout, cin, k, s, p, b.clone());
+    let packed = PackedConv::from_oihw(&wt, cout, cin, k, s, p, &b);
+    let (oh, ow) = (reference.out_size(h), reference.out_size(w));
+    let res = random(rng, oh * ow * cout, 1.0);
+    let mut scratch = Vec::new();
+    let mut want = vec![0.0; oh * ow * cout];
+    let mut want_fused = vec![0.0; oh * ow * cout];
+    conv2d(&x, h, w, &reference, None, false, &mut scratch, &mut want).unwrap();
+    conv2d(
+        &x,
+        h,
+        w,
+        &reference,
+        Some(&res),
+        true,
+        &mut scratch,
+        &mut want_fused,
+    )
+    .unwrap();
+    for isa in paths() {
+        let label = format!("{isa:?} conv {h}x{w}x{cin}->{cout} k{k}s{s}p{p}");
+        let mut got = vec![f32::NAN; oh * ow * cout];
+        let dims = conv2d_fast(isa, &x, h, w, &packed, None, false, &mut got).unwrap();
+        assert_eq!(dims, (oh, ow), "{label}");
+        FAST.check(&label, &got, &want);
+        got.fill(f32::NAN);
+        conv2d_fast(isa, &x, h, w, &packed, Some(&res), true, &mut got).unwrap();
+        FAST.check(&format!("{label} +res relu"), &got, &want_fused);
+    }
+}
+
+#[test]
+fn conv_fast_matches_reference_on_awkward_shapes() {
+    let mut rng = StdRng::seed_from_u64(11);
+    // (h, w, cin, cout, k, stride): 1×1 inputs, kernels wider than the
+    // input, channel counts that are not multiples of 32 (masked stores),
+    // rows shorter and longer than every tile size.
+    for (h, w, cin, cout, k, s) in [
+        (1, 1, 3, 5, 3, 1),
+        (1, 1, 2, 4, 7, 2),
+        (2, 3, 3, 33, 7, 2),
+        (5, 7, 3, 9, 7, 2),
+        (6, 5, 4, 7, 3, 2),
+        (7, 9, 5, 3, 3, 1),
+        (4, 3, 6, 10, 1, 2),
+        (3, 3, 2, 2, 1, 1),
+        (2, 9, 1, 1, 3, 1),
+        (3, 29, 16, 40, 3, 1),
+        (4, 31, 8, 64, 3, 2),
+        (2, 50, 9, 31, 1, 1),
+    ] {
+        check_conv(&mut rng, h, w, cin, cout, k, s);
+    }
+}
+
+#[test]
+fn conv_fast_matches_reference_on_paper_shapes() {
+    let mut rng = StdRng::seed_from_u64(12);
+    // The paper backbone's distinct convolutions (240×320 frames), with the
+    // larger maps cropped in height to keep the test short (widths, channels,
+    // kernels and strides as in the model).
+    for (h, w, cin, cout, k, s) in [
+        (13, 320, 3, 64, 7, 2),
+        (6, 80, 64, 64, 3, 1),
+        (6, 80, 64, 128, 3, 2),
+        (6, 80, 64, 128, 1, 2),
+        (5, 40, 128, 128, 3, 1),
+        (5, 40, 128, 256, 3, 2),
+        (4, 20, 256, 256, 3, 1),
+        (15, 20, 256, 512, 3, 2),
+        (8, 10, 512, 512, 3, 1),
+    ] {
+        check_conv(&mut rng, h, w, cin, cout, k, s);
+    }
+}
+
+#[test]
+fn linear_fast_matches_reference() {
+    let mut rng = StdRng::seed_from_u64(13);
+    // (rows, in, out): the paper Mamba projections at L1/L2 and awkward ones.
+    for (rows, inf, outf) in [
+        (111, 512, 2048),
+        (131, 1024, 64),
+        (131, 1024, 512),
+        (1, 7, 3),
+        (13, 33, 65),
+        (5, 1, 40),
+    ] {
+        let wt = random(&mut rng, outf * inf, 1.0 / (inf as f32).sqrt());
+        let b = random(&mut rng, outf, 0.5);
+        let x = random(&mut rng, rows * inf, 1.0);
+        let reference = LinearWeights::from_rows(&wt, outf, inf, Some(b.clone()));
+        let packed = PackedConv::from_linear_rows(&wt, outf, inf, Some(&b));
+        let mut want = vec![0.0; rows * outf];
+        linear(&x, rows, &reference, &mut want);
+        let start = random(&mut rng, rows * outf, 1.0);
+        let mut want_acc = start.clone();
+        linear_accumulate(&x, rows, &reference, &mut want_acc);
+        for isa in paths() {
+            let label = format!("{isa:?} linear {rows}x{inf}->{outf}");
+            let mut got = vec![f32::NAN; rows * outf];
+            linear_fast(isa, &x, rows, inf, &packed, &mut got, outf, false).unwrap();
+            FAST.check(&label, &got, &want);
+            let mut acc = start.clone();
+            linear_fast(isa, &x, rows, inf, &packed, &mut acc, outf, true).unwrap();
+            FAST.check(&format!("{label} accumulate"), &acc, &want_acc);
+        }
+    }
+    // Strided rows (Δ's rank-R columns of x_dbl): lda > in.
+    let (rows, inf, lda, outf) = (9, 4, 20, 37);
+    let wt = random(&mut rng, outf * inf, 0.5);
+    let x = random(&mut rng, rows * lda, 1.0);
+    let dense: Vec<f32> = x.chunks(lda).flat_map(|r| r[..inf].to_vec()).collect();
+    let mut want = vec![0.0; rows * outf];
+    linear(
+        &dense,
+        rows,
+        &LinearWeights::from_rows(&wt, outf, inf, None),
+        &mut want,
+    );
+    let packed = PackedConv::from_linear_rows(&wt, outf, inf, None);
+    for isa in paths() {
+        let mut got = vec![0.0; rows * outf];
+        linear_fast(isa, &x, rows, lda, &packed, &mut got, outf, false).unwrap();
+        FAST.check(&format!("{isa:?} strided linear"), &got, &want);
+    }
+}
+
+#[test]
+fn fast_kernels_reject_bad_shapes() {
+    let packed = PackedConv::from_oihw(&[0.5; 4 * 3 * 9], 4, 3, 3, 2, 1, &[0.0; 4]);
+    let x = vec![1.0; 5 * 5 * 3];
+    let mut out = vec![0.0; 3 * 3 * 4];
+    for isa in paths() {
+        assert!(conv2d_fast(isa, &x[..9], 5, 5, &packed, None, false, &mut out).is_err());
+        assert!(conv2d_fast(isa, &x, 5, 5, &packed, Some(&[1.0]), false, &mut out).is_err());
+        assert!(conv2d_fast(isa, &x, 5, 5, &packed, None, false, &mut out[..3]).is_err());
+        assert!(linear_fast(isa, &x, 5, 3, &packed, &mut out, 4, false).is_err());
+        let lin = PackedConv::from_linear_rows(&[1.0; 6], 2, 3, None);
+        assert!(linear_fast(isa, &x[..8], 3, 3, &lin, &mut out, 2, false).is_err());
+        assert!(linear_fast(isa, &x, 3, 2, &lin, &mut out, 2, false).is_err());
+        assert!(linear_fast(isa, &x, 3, 3, &lin, &mut out[..5], 2, false).is_err());
+    }
+}
+
+#[test]
+fn mamba_fast_matches_reference() {
+    // The paper layer width (d = 512, d_inner = 1024, N = 16, R = 32) at
+    // the paper's L2, and the tiny one.
+    for (cfg, len) in [
+        (ModelConfig::tiny(), 11),
+        (ModelConfig::paper(), ModelConfig::paper().l2()),
+    ] {
+        let cfg = ModelConfig {
+            n_encoder_layers: 1,
+            n_decoder_layers: 1,
+            image_height: 32,
+            image_width: 32,
+            ..cfg
+        };
+        let weights = random_weights(&cfg, 5, DType::F32).expect("random model");
+        let mixer = &weights.encoder[0].mixer;
+        let reference = MambaWeights::from_params(mixer);
+        let fast = MambaFast::from_params(mixer);
+        let d = cfg.d_model;
+        let mut rng = StdRng::seed_from_u64(14);
+        let x = random(&mut rng, len * d, 1.0);
+        let start = random(&mut rng, len * d, 1.0);
+        let mut s = MambaScratch::new(&reference, len);
+        let mut want = start.clone();
+        mamba_residual(&reference, &x, len, &mut s, &mut want).unwrap();
+        for isa in paths() {
+            let mut got = start.clone();
+            mamba_residual_fast(isa, &fast, &x, len, &mut s, &mut got).unwrap();
+            FAST.check(&format!("{isa:?} mamba d={d} L={len}"), &got, &want);
+        }
+        let mut short = vec![0.0; d];
+        assert!(mamba_residual_fast(Isa::Portable, &fast, &x, len, &mut s, &mut short).is_err());
+    }
+}
+
+/// The whole decoder on every path against the PyTorch fixtures (≤ 1e-4 at
+/// every stage), printing the error each stage reaches.
+#[test]
+fn decoder_on_every_path_matches_fixtures() {
+    for name in ["tiny", "paper256"] {
+        let case = FixtureCase::load(name);
+        let weights = ModelWeights::load(&case.checkpoint).expect("fixture checkpoint loads");
+        let input = PolicyInput {
+            frame: &case.image,
+            proprio: &case.proprio,
+            latent: &case.latent,
+        };
+        for isa in paths() {
+            let mut decoder = CpuDecoder::with_isa(&weights, isa);
+            let trace = decoder.infer_traced(&input).expect("forward pass");
+            for stage in Trace::NAMES {
+                let (_, expected) = case.expected(stage);
+                let got = &trace.get(stage).expect("stage traced").data;
+                let err =
+                    Tolerance::FIXTURE.check(&format!("{isa:?} {name}/{stage}"), got, &expected);
+                println!("{isa:?} {name}/{stage}: error {err:.2e}");
+            }
+        }
+    }
+}
+
+/// Every frame size runs on every path.
+#[test]
+fn decoder_on_every_path_runs_small_frames() {
+    for (h, w) in [(1, 1), (2, 40), (4, 4), (7, 9)] {
+        let cfg = ModelConfig {
+            image_height: h,
+            image_width: w,
+            ..ModelConfig::tiny()
+        };
+        let weights = random_weights(&cfg, 3, DType::F32).expect("random model");
+        let frame = vec![128u8; h * w * 3];
+        let proprio = vec![0.5; cfg.history * cfg.proprio_width()];
+        let latent = vec![0.0; cfg.latent_dim];
+        let input = PolicyInput {
+            frame: &frame,
+            proprio: &proprio,
+            latent: &latent,
+        };
+        let reference = CpuDecoder::with_isa(&weights, Isa::Portable)
+            .infer(&input)
+            .unwrap();
+        for isa in paths() {
+            let got = CpuDecoder::with_isa(&weights, isa).infer(&input).unwrap();
+            Tolerance::FIXTURE.check(&format!("{isa:?} {h}x{w}"), &got.values, &reference.values);
+        }
+    }
+}
+
+/// `bench --json` prints one object with the documented keys, and the text
+/// report gives GFLOP/s per stage.
+#[test]
+fn bench_json_reports_stages_and_gflops() {
+    let run = |extra: &[&str]| {
+        let mut args = vec![
+            "bench", "--device", "cpu", "--config", "tiny", "--steps", "2", "--warmup", "0",
+        ];
+        args.extend_from_slice(extra);
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_autograsp"))
+            .args(&args)
+            .output()
+            .expect("autograsp runs");
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8(o.stdout).expect("utf-8")
+    };
+    let text = run(&["--json"]);
+    let v: serde_json::Value = serde_json::from_str(text.trim()).expect("one JSON object");
+    assert!(v["device"].as_str().unwrap().starts_with("cpu"), "{v}");
+    assert_eq!(v["steps"], 2, "{v}");
+    let positive = |x: &serde_json::Value| x.as_f64().is_some_and(|x| x.is_finite() && x > 0.0);
+    for key in ["median_ms", "min_ms", "max_ms"] {
+        assert!(positive(&v[key]), "{key}: {v}");
+    }
+    for stage in ["backbone", "encoder", "decoder"] {
+        assert!(positive(&v["stages"][stage]), "stages.{stage}: {v}");
+        assert!(positive(&v["gflops"][stage]), "gflops.{stage}: {v}");
+    }
+    assert!(positive(&v["gflops"]["step"]), "{v}");
+    assert!(v["min_ms"].as_f64() <= v["median_ms"].as_f64(), "{v}");
+    assert!(run(&[]).contains("GFLOP/s:"), "text report has GFLOP/s");
+}
