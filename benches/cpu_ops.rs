@@ -7,7 +7,12 @@ use std::hint::black_box;
 use std::time::Instant;
 
 use autograsp_engine::ops::conv2d::{Conv2dWeights, conv2d};
+use autograsp_engine::ops::conv2d_fast::{PackedConv, conv2d_fast, linear_fast};
 use autograsp_engine::ops::gemm::matmul;
+use autograsp_engine::ops::isa::Isa;
+use autograsp_engine::ops::linear::{LinearWeights, linear};
+use autograsp_engine::ops::mamba::{MambaScratch, MambaWeights, mamba_residual};
+use autograsp_engine::ops::mamba_fast::{MambaFast, mamba_residual_fast};
 use autograsp_engine::ops::selective_scan::{ScanInputs, selective_scan};
 use autograsp_engine::{CpuDecoder, Policy, PolicyInput};
 use autograsp_loaders::{DType, ModelConfig};
@@ -40,7 +45,11 @@ fn report(name: &str, secs: f64, flops: f64) {
 }
 
 fn main() {
-    println!("threads: {}", rayon::current_num_threads());
+    println!(
+        "threads: {}, fast paths: {:?}",
+        rayon::current_num_threads(),
+        Isa::available()
+    );
     for (m, n, k) in [
         (111, 2048, 512),
         (131, 512, 1024),
@@ -94,11 +103,87 @@ fn main() {
             )
             .expect("bench shapes fit");
         });
-        report(
-            &format!("conv2d {h}x{w}x{cin}->{cout} k{k}/{st}"),
-            s,
-            2.0 * (oh * ow * cout * cin * k * k) as f64,
+        let flops = 2.0 * (oh * ow * cout * cin * k * k) as f64;
+        report(&format!("conv2d {h}x{w}x{cin}->{cout} k{k}/{st}"), s, flops);
+        let packed = PackedConv::from_oihw(
+            &vec![0.01; cout * cin * k * k],
+            cout,
+            cin,
+            k,
+            st,
+            p,
+            &vec![0.0; cout],
         );
+        for isa in Isa::available() {
+            let f = time(20, || {
+                conv2d_fast(isa, black_box(&x), h, w, &packed, None, true, &mut out)
+                    .expect("bench shapes fit");
+            });
+            report(&format!("  fast {:?} ({:.2}x)", isa, s / f), f, flops);
+        }
+    }
+    // The Mamba projections at L1 = 111 / L2 = 131 (paper): reference
+    // (gemm crate, packs per call) against the packed kernel.
+    for (rows, inf, outf) in [(111, 512, 2048), (131, 1024, 64), (131, 1024, 512)] {
+        let wt = vec![0.01f32; outf * inf];
+        let x = vec![0.5f32; rows * inf];
+        let mut out = vec![0.0f32; rows * outf];
+        let reference = LinearWeights::from_rows(&wt, outf, inf, None);
+        let packed = PackedConv::from_linear_rows(&wt, outf, inf, None);
+        let flops = 2.0 * (rows * inf * outf) as f64;
+        let s = time(30, || linear(black_box(&x), rows, &reference, &mut out));
+        report(&format!("linear {rows}x{inf}->{outf}"), s, flops);
+        for isa in Isa::available() {
+            let f = time(30, || {
+                linear_fast(
+                    isa,
+                    black_box(&x),
+                    rows,
+                    inf,
+                    &packed,
+                    &mut out,
+                    outf,
+                    false,
+                )
+                .expect("bench shapes fit");
+            });
+            report(&format!("  fast {:?} ({:.2}x)", isa, s / f), f, flops);
+        }
+    }
+    // One whole Mamba layer of the paper decoder (L2 tokens).
+    {
+        let cfg = ModelConfig {
+            n_encoder_layers: 1,
+            n_decoder_layers: 1,
+            ..ModelConfig::paper()
+        };
+        let weights =
+            autograsp_loaders::init::random_weights(&cfg, 0, DType::F32).expect("random model");
+        let mixer = &weights.encoder[0].mixer;
+        let (reference, fast) = (
+            MambaWeights::from_params(mixer),
+            MambaFast::from_params(mixer),
+        );
+        let len = cfg.l2();
+        let x = vec![0.1f32; len * cfg.d_model];
+        let mut res = vec![0.0f32; len * cfg.d_model];
+        let mut scratch = MambaScratch::new(&reference, len);
+        let s = time(20, || {
+            mamba_residual(&reference, black_box(&x), len, &mut scratch, &mut res).expect("fits")
+        });
+        let flops = 2.0 * fast.projection_macs(len) as f64;
+        report(
+            &format!("mamba layer L{len} (projections' GFLOP/s)"),
+            s,
+            flops,
+        );
+        for isa in Isa::available() {
+            let f = time(20, || {
+                mamba_residual_fast(isa, &fast, black_box(&x), len, &mut scratch, &mut res)
+                    .expect("fits")
+            });
+            report(&format!("  fast {:?} ({:.2}x)", isa, s / f), f, flops);
+        }
     }
     let (len, ch, n) = (131, 1024, 16);
     let u = vec![0.1f32; len * ch];
@@ -130,6 +215,7 @@ fn main() {
         let weights =
             autograsp_loaders::init::random_weights(&cfg, 0, DType::F32).expect("random model");
         let mut dec = CpuDecoder::new(&weights);
+        println!("decoder device: {}", dec.device());
         let frame = vec![128u8; cfg.image_height * cfg.image_width * 3];
         let proprio = vec![1.0f32; cfg.history * cfg.proprio_width()];
         let latent = vec![0.0f32; cfg.latent_dim];

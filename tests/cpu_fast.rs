@@ -11,6 +11,8 @@ use autograsp_engine::ops::isa::Isa;
 use autograsp_engine::ops::linear::{LinearWeights, linear, linear_accumulate};
 use autograsp_engine::ops::mamba::{MambaScratch, MambaWeights, mamba_residual};
 use autograsp_engine::ops::mamba_fast::{MambaFast, mamba_residual_fast};
+use autograsp_engine::ops::maxpool::maxpool_3x3_s2;
+use autograsp_engine::ops::maxpool_fast::maxpool_3x3_s2_fast;
 use autograsp_engine::{CpuDecoder, Policy, PolicyInput, Trace};
 use autograsp_loaders::init::random_weights;
 use autograsp_loaders::{DType, ModelConfig, ModelWeights};
@@ -162,6 +164,26 @@ fn linear_fast_matches_reference() {
         let mut got = vec![0.0; rows * outf];
         linear_fast(isa, &x, rows, lda, &packed, &mut got, outf, false).unwrap();
         FAST.check(&format!("{isa:?} strided linear"), &got, &want);
+    }
+}
+
+#[test]
+fn maxpool_fast_equals_reference() {
+    let mut rng = StdRng::seed_from_u64(15);
+    for (h, w, c) in [(1, 1, 3), (2, 5, 7), (7, 6, 16), (120, 160, 64), (3, 40, 1)] {
+        let x = random(&mut rng, h * w * c, 3.0);
+        let mut want = vec![0.0; h * w * c];
+        let dims = maxpool_3x3_s2(&x, h, w, c, &mut want).unwrap();
+        for isa in paths() {
+            let mut got = vec![f32::NAN; h * w * c];
+            assert_eq!(
+                maxpool_3x3_s2_fast(isa, &x, h, w, c, &mut got).unwrap(),
+                dims
+            );
+            let n = dims.0 * dims.1 * c;
+            assert_eq!(got[..n], want[..n], "{isa:?} maxpool {h}x{w}x{c}");
+        }
+        assert!(maxpool_3x3_s2_fast(Isa::Portable, &x[1..], h, w, c, &mut want).is_err());
     }
 }
 

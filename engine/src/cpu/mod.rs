@@ -16,7 +16,7 @@ use crate::ops::layer_norm::{NormParams, layer_norm, two_norm};
 use crate::ops::linear::LinearWeights;
 use crate::ops::mamba::MambaScratch;
 use crate::ops::mamba_fast::{MambaFast, mamba_residual_fast};
-use crate::ops::maxpool::maxpool_3x3_s2;
+use crate::ops::maxpool_fast::maxpool_3x3_s2_fast;
 use crate::ops::scan_order::central_aware_scan;
 use crate::ops::tokens::{TokenWeights, assemble_tokens, gather_scan, normalize_proprio};
 use crate::policy::{Actions, Policy, PolicyInput, StepTiming};
@@ -250,7 +250,7 @@ impl CpuDecoder {
         let isa = self.isa;
         let (sh, sw) = conv2d_fast(isa, &b.image, h, w, &self.stem, None, true, &mut b.t0)?;
         let mut c = self.stem.cout;
-        (h, w) = maxpool_3x3_s2(&b.t0[..sh * sw * c], sh, sw, c, &mut b.x)?;
+        (h, w) = maxpool_3x3_s2_fast(isa, &b.t0[..sh * sw * c], sh, sw, c, &mut b.x)?;
         for blk in &self.blocks {
             let x = &b.x[..h * w * c];
             let (oh, ow) = conv2d_fast(isa, x, h, w, &blk.conv1, None, true, &mut b.t0)?;

@@ -70,3 +70,35 @@ impl Isa {
         }
     }
 }
+
+/// Generate `$name(isa, args…)` that runs the `#[inline(always)]` body
+/// `$body` compiled for AVX-512F, AVX2+FMA or the baseline.
+macro_rules! dispatch {
+    ($name:ident, $body:ident, ($($arg:ident: $ty:ty),*)) => {
+        fn $name(isa: $crate::ops::isa::Isa, $($arg: $ty),*) {
+            use $crate::ops::isa::Isa;
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                fn v4($($arg: $ty),*) {
+                    $body($($arg),*)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                fn v3($($arg: $ty),*) {
+                    $body($($arg),*)
+                }
+                match isa {
+                    // SAFETY: the guard checks that the CPU has the
+                    // features `v4` is compiled for.
+                    Isa::Avx512 if isa.is_available() => return unsafe { v4($($arg),*) },
+                    // SAFETY: the guard checks the features of `v3`.
+                    Isa::Avx2Fma if isa.is_available() => return unsafe { v3($($arg),*) },
+                    _ => {}
+                }
+            }
+            let _ = isa;
+            $body($($arg),*)
+        }
+    };
+}
+pub(crate) use dispatch;

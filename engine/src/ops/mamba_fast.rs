@@ -10,7 +10,7 @@ use rayon::prelude::*;
 
 use super::activation::{silu, softplus};
 use super::conv2d_fast::{PackedConv, linear_fast};
-use super::isa::Isa;
+use super::isa::{Isa, dispatch};
 use super::mamba::{MambaScratch, check_call};
 use super::selective_scan::{ScanInputs, selective_scan};
 use crate::error::EngineError;
@@ -110,37 +110,6 @@ pub fn mamba_residual_fast(
     selective_scan(&inputs, &mut s.scan, y);
     gate(isa, y, di, &xz[di..], 2 * di);
     linear_fast(isa, y, len, di, &w.out_proj, residual, d, true)
-}
-
-/// Generate `$name(isa, args…)` that runs the `#[inline(always)]` body
-/// `$body` compiled for AVX-512F, AVX2+FMA or the baseline.
-macro_rules! dispatch {
-    ($name:ident, $body:ident, ($($arg:ident: $ty:ty),*)) => {
-        fn $name(isa: Isa, $($arg: $ty),*) {
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f")]
-                fn v4($($arg: $ty),*) {
-                    $body($($arg),*)
-                }
-                #[target_feature(enable = "avx2,fma")]
-                fn v3($($arg: $ty),*) {
-                    $body($($arg),*)
-                }
-                match isa {
-                    // SAFETY: `Isa` values other than `Portable` are only
-                    // passed where the CPU has their features (checked by
-                    // the caller through `Isa::is_available`).
-                    Isa::Avx512 if isa.is_available() => return unsafe { v4($($arg),*) },
-                    // SAFETY: as above.
-                    Isa::Avx2Fma if isa.is_available() => return unsafe { v3($($arg),*) },
-                    _ => {}
-                }
-            }
-            let _ = isa;
-            $body($($arg),*)
-        }
-    };
 }
 
 dispatch!(softplus_chunk, softplus_body, (v: &mut [f32]));

@@ -21,6 +21,7 @@ pub mod linear;
 pub mod mamba;
 pub mod mamba_fast;
 pub mod maxpool;
+pub mod maxpool_fast;
 pub mod scan_order;
 pub mod selective_scan;
 pub mod tokens;
