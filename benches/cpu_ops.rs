@@ -114,10 +114,21 @@ fn main() {
             p,
             &vec![0.0; cout],
         );
+        let mut padded = Vec::new();
         for isa in Isa::available() {
             let f = time(20, || {
-                conv2d_fast(isa, black_box(&x), h, w, &packed, None, true, &mut out)
-                    .expect("bench shapes fit");
+                conv2d_fast(
+                    isa,
+                    black_box(&x),
+                    h,
+                    w,
+                    &packed,
+                    None,
+                    true,
+                    &mut padded,
+                    &mut out,
+                )
+                .expect("bench shapes fit");
             });
             report(&format!("  fast {:?} ({:.2}x)", isa, s / f), f, flops);
         }

@@ -61,11 +61,33 @@ fn check_conv(rng: &mut StdRng, h: usize, w: usize, cin: usize, cout: usize, k: 
     for isa in paths() {
         let label = format!("{isa:?} conv {h}x{w}x{cin}->{cout} k{k}s{s}p{p}");
         let mut got = vec![f32::NAN; oh * ow * cout];
-        let dims = conv2d_fast(isa, &x, h, w, &packed, None, false, &mut got).unwrap();
+        let dims = conv2d_fast(
+            isa,
+            &x,
+            h,
+            w,
+            &packed,
+            None,
+            false,
+            &mut Vec::new(),
+            &mut got,
+        )
+        .unwrap();
         assert_eq!(dims, (oh, ow), "{label}");
         FAST.check(&label, &got, &want);
         got.fill(f32::NAN);
-        conv2d_fast(isa, &x, h, w, &packed, Some(&res), true, &mut got).unwrap();
+        conv2d_fast(
+            isa,
+            &x,
+            h,
+            w,
+            &packed,
+            Some(&res),
+            true,
+            &mut Vec::new(),
+            &mut got,
+        )
+        .unwrap();
         FAST.check(&format!("{label} +res relu"), &got, &want_fused);
     }
 }
@@ -193,9 +215,48 @@ fn fast_kernels_reject_bad_shapes() {
     let x = vec![1.0; 5 * 5 * 3];
     let mut out = vec![0.0; 3 * 3 * 4];
     for isa in paths() {
-        assert!(conv2d_fast(isa, &x[..9], 5, 5, &packed, None, false, &mut out).is_err());
-        assert!(conv2d_fast(isa, &x, 5, 5, &packed, Some(&[1.0]), false, &mut out).is_err());
-        assert!(conv2d_fast(isa, &x, 5, 5, &packed, None, false, &mut out[..3]).is_err());
+        assert!(
+            conv2d_fast(
+                isa,
+                &x[..9],
+                5,
+                5,
+                &packed,
+                None,
+                false,
+                &mut Vec::new(),
+                &mut out
+            )
+            .is_err()
+        );
+        assert!(
+            conv2d_fast(
+                isa,
+                &x,
+                5,
+                5,
+                &packed,
+                Some(&[1.0]),
+                false,
+                &mut Vec::new(),
+                &mut out
+            )
+            .is_err()
+        );
+        assert!(
+            conv2d_fast(
+                isa,
+                &x,
+                5,
+                5,
+                &packed,
+                None,
+                false,
+                &mut Vec::new(),
+                &mut out[..3]
+            )
+            .is_err()
+        );
         assert!(linear_fast(isa, &x, 5, 3, &packed, &mut out, 4, false).is_err());
         let lin = PackedConv::from_linear_rows(&[1.0; 6], 2, 3, None);
         assert!(linear_fast(isa, &x[..8], 3, 3, &lin, &mut out, 2, false).is_err());

@@ -67,6 +67,8 @@ struct Buffers {
     t0: Vec<f32>,
     t1: Vec<f32>,
     t2: Vec<f32>,
+    /// The padded copy of a convolution's input.
+    padded: Vec<f32>,
     gathered: Vec<f32>,
     hn: Vec<f32>,
     seq: Vec<f32>,
@@ -154,6 +156,7 @@ impl CpuDecoder {
             t0: vec![0.0; max_act],
             t1: vec![0.0; max_act],
             t2: vec![0.0; max_act],
+            padded: vec![0.0; sizes.max_padded],
             gathered: vec![0.0; cfg.image_tokens() * autograsp_loaders::layout::FEATURE_CHANNELS],
             hn: vec![0.0; cfg.history * cfg.proprio_width()],
             seq: vec![0.0; cfg.l2() * d],
@@ -248,22 +251,52 @@ impl CpuDecoder {
         let (mut h, mut w) = (self.cfg.image_height, self.cfg.image_width);
         normalize_imagenet(frame, &mut b.image);
         let isa = self.isa;
-        let (sh, sw) = conv2d_fast(isa, &b.image, h, w, &self.stem, None, true, &mut b.t0)?;
+        let (sh, sw) = conv2d_fast(
+            isa,
+            &b.image,
+            h,
+            w,
+            &self.stem,
+            None,
+            true,
+            &mut b.padded,
+            &mut b.t0,
+        )?;
         let mut c = self.stem.cout;
         (h, w) = maxpool_3x3_s2_fast(isa, &b.t0[..sh * sw * c], sh, sw, c, &mut b.x)?;
         for blk in &self.blocks {
             let x = &b.x[..h * w * c];
-            let (oh, ow) = conv2d_fast(isa, x, h, w, &blk.conv1, None, true, &mut b.t0)?;
+            let (oh, ow) = conv2d_fast(
+                isa,
+                x,
+                h,
+                w,
+                &blk.conv1,
+                None,
+                true,
+                &mut b.padded,
+                &mut b.t0,
+            )?;
             let co = blk.conv1.cout;
             let residual: &[f32] = match &blk.downsample {
                 Some(ds) => {
-                    conv2d_fast(isa, x, h, w, ds, None, false, &mut b.t1)?;
+                    conv2d_fast(isa, x, h, w, ds, None, false, &mut b.padded, &mut b.t1)?;
                     &b.t1[..oh * ow * co]
                 }
                 None => x,
             };
             let t0 = &b.t0[..oh * ow * co];
-            conv2d_fast(isa, t0, oh, ow, &blk.conv2, Some(residual), true, &mut b.t2)?;
+            conv2d_fast(
+                isa,
+                t0,
+                oh,
+                ow,
+                &blk.conv2,
+                Some(residual),
+                true,
+                &mut b.padded,
+                &mut b.t2,
+            )?;
             std::mem::swap(&mut b.x, &mut b.t2);
             (h, w, c) = (oh, ow, co);
         }
@@ -377,6 +410,8 @@ struct BackboneSizes {
     /// Values of the largest activation (any convolution's output, and the
     /// normalised frame).
     max_act: usize,
+    /// Values of the largest zero-bordered copy of a padded input.
+    max_padded: usize,
 }
 
 /// Walk the whole backbone for an `h×w` frame and record the largest
@@ -387,6 +422,7 @@ struct BackboneSizes {
 fn backbone_sizes(stem: &PackedConv, blocks: &[Block], h: usize, w: usize) -> BackboneSizes {
     let mut sizes = BackboneSizes {
         max_act: h.saturating_mul(w).saturating_mul(stem.cin),
+        max_padded: 0,
     };
     // `None` once a size cannot be computed; what was seen so far stays.
     let _ = walk_backbone(stem, blocks, h, w, &mut sizes);
@@ -406,6 +442,9 @@ fn walk_backbone(
             checked_out_size(w, c.kernel, c.stride, c.pad)?,
         );
         let positions = oh.checked_mul(ow)?;
+        let (ph, pw) = (h.checked_add(2 * c.pad)?, w.checked_add(2 * c.pad)?);
+        let padded = ph.checked_mul(pw)?.checked_mul(c.cin)?;
+        sizes.max_padded = sizes.max_padded.max(padded);
         sizes.max_act = sizes.max_act.max(positions.checked_mul(c.cout)?);
         Some((oh, ow))
     };

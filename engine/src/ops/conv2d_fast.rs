@@ -5,10 +5,11 @@
 //! pixels × 32 channels, with bias, residual and ReLU fused into the store.
 //! A linear layer is the same kernel as a 1×1 convolution over tokens.
 //!
-//! Taps that fall into the padding are skipped, not multiplied by zeros:
-//! rows of taps are clipped per output row, columns per output pixel (the
-//! pixels near the left and right borders run one at a time with their own
-//! clipped tap range, the interior in full tiles).
+//! A padded convolution reads a copy of its input with a zero border (one
+//! copy, not the k²-fold im2col), so every output row runs in full tiles.
+//! The kernel can also clip taps to the input (rows per output row, columns
+//! per border pixel, which then run one at a time); with the padded copy
+//! no tap needs clipping.
 //!
 //! Paths: AVX-512F intrinsics, the same kernel auto-vectorised for
 //! AVX2+FMA, and portable Rust ([`Isa`]). Each is tested against the
@@ -139,8 +140,11 @@ impl PackedConv {
     }
 }
 
-/// [`super::conv2d::conv2d`] without the scratch: `out = [relu](conv(input)
-/// + bias [+ residual])`, HWC, on the `isa` path. Returns `(oh, ow)`.
+/// [`super::conv2d::conv2d`] on the `isa` path, HWC:
+/// `out = [relu](conv(input) + bias [+ residual])`. Returns `(oh, ow)`. A padded convolution
+/// first copies `input` into `padded` (kept between calls) with a zero
+/// border, so every output pixel runs full tiles; only the border is
+/// written besides the copy.
 #[allow(clippy::too_many_arguments)]
 pub fn conv2d_fast(
     isa: Isa,
@@ -150,6 +154,7 @@ pub fn conv2d_fast(
     conv: &PackedConv,
     residual: Option<&[f32]>,
     relu: bool,
+    padded: &mut Vec<f32>,
     out: &mut [f32],
 ) -> Result<(usize, usize), EngineError> {
     let (oh, ow) = check_conv_shapes(
@@ -161,11 +166,19 @@ pub fn conv2d_fast(
         out.len(),
     )?;
     let isa = usable(isa);
+    let (input, h, w) = if conv.pad > 0 {
+        let p = conv.pad;
+        pad_into(input, h, w, conv.cin, p, padded);
+        (&padded[..], h + 2 * p, w + 2 * p)
+    } else {
+        (input, h, w)
+    };
     let plan = Plan {
         rows: oh,
         cols: ow,
         in_h: h,
         in_w: w,
+        pad: 0,
         in_px: conv.cin,
         in_row: w * conv.cin,
         out_px: conv.cout,
@@ -173,8 +186,9 @@ pub fn conv2d_fast(
     };
     let res = residual.map_or(std::ptr::null(), <[f32]>::as_ptr);
     // SAFETY: the shape check bounds every pixel the plan reads from
-    // `input` and `residual` and writes into `out`; `out` is borrowed
-    // exclusively, so nothing aliases it.
+    // `input` (or its padded copy, larger by the padding on each side) and
+    // `residual` and writes into `out`; `out` is borrowed exclusively, so
+    // nothing aliases it.
     unsafe {
         execute(
             isa,
@@ -187,6 +201,30 @@ pub fn conv2d_fast(
         )
     };
     Ok((oh, ow))
+}
+
+/// Copy `h×w×c` `input` into `dst` as `(h+2p)×(w+2p)×c` with a zero border.
+fn pad_into(input: &[f32], h: usize, w: usize, c: usize, p: usize, dst: &mut Vec<f32>) {
+    let (ph, pw) = (h + 2 * p, w + 2 * p);
+    if dst.len() < ph * pw * c {
+        dst.resize(ph * pw * c, 0.0);
+    }
+    let row = pw * c;
+    let dst = &mut dst[..ph * row];
+    let (top, rest) = dst.split_at_mut(p * row);
+    let (mid, bottom) = rest.split_at_mut(h * row);
+    top.fill(0.0);
+    bottom.fill(0.0);
+    let copy = |(y, r): (usize, &mut [f32])| {
+        r[..p * c].fill(0.0);
+        r[(p + w) * c..].fill(0.0);
+        r[p * c..(p + w) * c].copy_from_slice(&input[y * w * c..(y + 1) * w * c]);
+    };
+    if h * w * c >= 1 << 16 {
+        mid.par_chunks_mut(row).enumerate().for_each(copy);
+    } else {
+        mid.chunks_mut(row).enumerate().for_each(copy);
+    }
 }
 
 /// `out[r] = x[r] Wᵀ + b` (or `out[r] += …` when `accumulate`) for `rows`
@@ -233,6 +271,7 @@ pub fn linear_fast(
         cols: rows,
         in_h: 1,
         in_w: rows,
+        pad: 0,
         in_px: ldx,
         in_row: rows * ldx,
         out_px: ldo,
@@ -267,6 +306,8 @@ struct Plan {
     cols: usize,
     in_h: usize,
     in_w: usize,
+    /// Zero padding the kernel clips (0 once the input is a padded copy).
+    pad: usize,
     /// Between horizontally adjacent input pixels.
     in_px: usize,
     /// Between input rows.
@@ -411,7 +452,7 @@ unsafe fn run_row(
     ox0: usize,
     ox1: usize,
 ) {
-    let (k, s, pad) = (conv.kernel, conv.stride, conv.pad);
+    let (k, s, pad) = (conv.kernel, conv.stride, plan.pad);
     // Kernel rows inside the input for this output row.
     let iy0 = (oy * s) as isize - pad as isize;
     let ky_lo = (-iy0).clamp(0, k as isize) as usize;
