@@ -592,25 +592,67 @@ unsafe fn tile_avx512<const P: usize>(t: &Tile) {
     }
 }
 
-/// The AVX2+FMA path: [`tile_lanes`] compiled for those features.
+/// The AVX2+FMA micro-kernel: `P` pixels × 32 channels in `4·P` registers.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn tile_avx2<const P: usize>(t: &Tile) {
-    // SAFETY: forwarded from the caller.
-    unsafe { tile_lanes::<P, true>(t) }
+    use std::arch::x86_64::*;
+    // SAFETY: as for `tile_avx512`; stores of a partial block go through a
+    // stack copy so only `nch` channels are read and written.
+    unsafe {
+        let mut acc = [[_mm256_setzero_ps(); 4]; P];
+        for a in acc.iter_mut() {
+            for (q, v) in a.iter_mut().enumerate() {
+                *v = _mm256_loadu_ps(t.bias.add(8 * q));
+            }
+        }
+        for ky in 0..t.nky {
+            for kx in 0..t.nkx {
+                let ip = t.inp.add(ky * t.row + kx * t.tapx);
+                let wp = t.wgt.add(ky * t.wky + kx * t.wkx);
+                for ci in 0..t.cin {
+                    let w = wp.add(ci * BLOCK);
+                    let wv = [
+                        _mm256_loadu_ps(w),
+                        _mm256_loadu_ps(w.add(8)),
+                        _mm256_loadu_ps(w.add(16)),
+                        _mm256_loadu_ps(w.add(24)),
+                    ];
+                    for (p, a) in acc.iter_mut().enumerate() {
+                        let x = _mm256_set1_ps(*ip.add(p * t.px + ci));
+                        for q in 0..4 {
+                            a[q] = _mm256_fmadd_ps(x, wv[q], a[q]);
+                        }
+                    }
+                }
+            }
+        }
+        for (p, a) in acc.iter().enumerate() {
+            let o = t.out.add(p * t.ostride);
+            let mut v = [0.0f32; BLOCK];
+            for (q, a) in a.iter().enumerate() {
+                _mm256_storeu_ps(v.as_mut_ptr().add(8 * q), *a);
+            }
+            for (j, v) in v.iter_mut().enumerate().take(t.nch) {
+                if !t.res.is_null() {
+                    *v += *t.res.add(p * t.ostride + j);
+                }
+                *o.add(j) = if t.relu { v.max(0.0) } else { *v };
+            }
+        }
+    }
 }
 
 /// The portable path.
 unsafe fn tile_portable<const P: usize>(t: &Tile) {
     // SAFETY: forwarded from the caller.
-    unsafe { tile_lanes::<P, false>(t) }
+    unsafe { tile_lanes::<P>(t) }
 }
 
 /// The micro-kernel in plain Rust over `[f32; 32]` lanes, which the
-/// compiler vectorises for the enclosing function's features; `FMA` fuses
-/// each multiply-add (only where the CPU has FMA, or it becomes a call).
+/// compiler vectorises for the build's baseline.
 #[inline(always)]
-unsafe fn tile_lanes<const P: usize, const FMA: bool>(t: &Tile) {
+unsafe fn tile_lanes<const P: usize>(t: &Tile) {
     // SAFETY: as for `tile_avx512`; only `nch` channels are read from the
     // residual and written.
     unsafe {
@@ -621,11 +663,14 @@ unsafe fn tile_lanes<const P: usize, const FMA: bool>(t: &Tile) {
                 let ip = t.inp.add(ky * t.row + kx * t.tapx);
                 let wp = t.wgt.add(ky * t.wky + kx * t.wkx);
                 for ci in 0..t.cin {
-                    let w = &*(wp.add(ci * BLOCK) as *const [f32; BLOCK]);
-                    for (p, a) in acc.iter_mut().enumerate() {
-                        let x = *ip.add(p * t.px + ci);
+                    let w = *(wp.add(ci * BLOCK) as *const [f32; BLOCK]);
+                    let mut xs = [0.0f32; P];
+                    for (p, x) in xs.iter_mut().enumerate() {
+                        *x = *ip.add(p * t.px + ci);
+                    }
+                    for (a, x) in acc.iter_mut().zip(xs) {
                         for (a, w) in a.iter_mut().zip(w) {
-                            *a = if FMA { x.mul_add(*w, *a) } else { *a + x * *w };
+                            *a += x * w;
                         }
                     }
                 }
