@@ -518,18 +518,21 @@ unsafe fn run_row(
 /// `n` consecutive output pixels from `t`, in tiles of the path's sizes.
 unsafe fn run_pixels(isa: Isa, t: &Tile, n: usize) {
     let mut t = *t;
-    let mut left = n;
-    macro_rules! tiles {
+    let advance = |t: &mut Tile, p: usize| {
+        t.inp = t.inp.wrapping_add(p * t.px);
+        t.out = t.out.wrapping_add(p * t.ostride);
+        if !t.res.is_null() {
+            t.res = t.res.wrapping_add(p * t.ostride);
+        }
+    };
+    macro_rules! greedy {
         ($kernel:ident, $($p:literal),+) => {{
+            let mut left = n;
             $(
                 while left >= $p {
                     // SAFETY: the caller's tile covers these pixels.
                     unsafe { $kernel::<$p>(&t) };
-                    t.inp = t.inp.wrapping_add($p * t.px);
-                    t.out = t.out.wrapping_add($p * t.ostride);
-                    if !t.res.is_null() {
-                        t.res = t.res.wrapping_add($p * t.ostride);
-                    }
+                    advance(&mut t, $p);
                     left -= $p;
                 }
             )+
@@ -537,10 +540,28 @@ unsafe fn run_pixels(isa: Isa, t: &Tile, n: usize) {
     }
     match isa {
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => tiles!(tile_avx512, 12, 8, 4, 2, 1),
+        Isa::Avx512 => {
+            // Near-equal tiles of at most 12 (a row of 10 is one tile of
+            // 10, not 8 + 2; 20 is 10 + 10).
+            let count = n.div_ceil(12);
+            for i in 0..count {
+                let p = n / count + usize::from(i < n % count);
+                macro_rules! one {
+                    ($($k:literal),+) => {
+                        match p {
+                            // SAFETY: the caller's tile covers these pixels.
+                            $($k => unsafe { tile_avx512::<$k>(&t) },)+
+                            _ => unreachable!("tiles hold 1 to 12 pixels"),
+                        }
+                    };
+                }
+                one!(1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12);
+                advance(&mut t, p);
+            }
+        }
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx2Fma => tiles!(tile_avx2, 3, 2, 1),
-        _ => tiles!(tile_portable, 2, 1),
+        Isa::Avx2Fma => greedy!(tile_avx2, 3, 2, 1),
+        _ => greedy!(tile_portable, 2, 1),
     }
 }
 
