@@ -61,11 +61,23 @@ pub fn selective_scan(x: &ScanInputs<'_>, scratch: &mut Vec<f32>, y: &mut [f32])
 
 fn scan_block(x: &ScanInputs<'_>, c0: usize, out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU supports the features `scan_block_avx512` is compiled for.
+        unsafe { scan_block_avx512(x, c0, out) };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
         // SAFETY: the CPU supports the features `scan_block_avx2` is compiled for.
         unsafe { scan_block_avx2(x, c0, out) };
         return;
     }
+    scan_block_lanes(x, c0, out);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn scan_block_avx512(x: &ScanInputs<'_>, c0: usize, out: &mut [f32]) {
     scan_block_lanes(x, c0, out);
 }
 
