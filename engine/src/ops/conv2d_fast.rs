@@ -6,10 +6,8 @@
 //! A linear layer is the same kernel as a 1×1 convolution over tokens.
 //!
 //! A padded convolution reads a copy of its input with a zero border (one
-//! copy, not the k²-fold im2col), so every output row runs in full tiles.
-//! The kernel can also clip taps to the input (rows per output row, columns
-//! per border pixel, which then run one at a time); with the padded copy
-//! no tap needs clipping.
+//! copy, not the k²-fold im2col), so every tap of every output pixel is
+//! inside the input and every output row runs in full tiles.
 //!
 //! Paths: AVX-512F intrinsics, the same kernel auto-vectorised for
 //! AVX2+FMA, and portable Rust ([`Isa`]). Each is tested against the
@@ -166,19 +164,16 @@ pub fn conv2d_fast(
         out.len(),
     )?;
     let isa = usable(isa);
-    let (input, h, w) = if conv.pad > 0 {
+    let (input, w) = if conv.pad > 0 {
         let p = conv.pad;
         pad_into(input, h, w, conv.cin, p, padded);
-        (&padded[..], h + 2 * p, w + 2 * p)
+        (&padded[..], w + 2 * p)
     } else {
-        (input, h, w)
+        (input, w)
     };
     let plan = Plan {
         rows: oh,
         cols: ow,
-        in_h: h,
-        in_w: w,
-        pad: 0,
         in_px: conv.cin,
         in_row: w * conv.cin,
         out_px: conv.cout,
@@ -269,9 +264,6 @@ pub fn linear_fast(
     let plan = Plan {
         rows: 1,
         cols: rows,
-        in_h: 1,
-        in_w: rows,
-        pad: 0,
         in_px: ldx,
         in_row: rows * ldx,
         out_px: ldo,
@@ -304,10 +296,6 @@ fn usable(isa: Isa) -> Isa {
 struct Plan {
     rows: usize,
     cols: usize,
-    in_h: usize,
-    in_w: usize,
-    /// Zero padding the kernel clips (0 once the input is a padded copy).
-    pad: usize,
     /// Between horizontally adjacent input pixels.
     in_px: usize,
     /// Between input rows.
@@ -321,7 +309,7 @@ struct Plan {
 /// One micro-kernel call: `P` output pixels × one block of 32 channels.
 #[derive(Debug, Clone, Copy)]
 struct Tile {
-    /// Input at the tile's first pixel, first unclipped tap, channel 0.
+    /// Input at the tile's first pixel, first tap, channel 0.
     inp: *const f32,
     /// Input values between the tile's pixels.
     px: usize,
@@ -332,7 +320,7 @@ struct Tile {
     cin: usize,
     nky: usize,
     nkx: usize,
-    /// Weights at the first unclipped tap of the block.
+    /// Weights at the first tap of the block.
     wgt: *const f32,
     /// Weight values between kernel rows and columns.
     wky: usize,
@@ -452,67 +440,38 @@ unsafe fn run_row(
     ox0: usize,
     ox1: usize,
 ) {
-    let (k, s, pad) = (conv.kernel, conv.stride, plan.pad);
-    // Kernel rows inside the input for this output row.
-    let iy0 = (oy * s) as isize - pad as isize;
-    let ky_lo = (-iy0).clamp(0, k as isize) as usize;
-    let ky_hi = (plan.in_h as isize - iy0).clamp(0, k as isize) as usize;
-    let nky = ky_hi.saturating_sub(ky_lo);
-    // Output columns whose every kernel column is inside the input.
-    let ox_lo = pad.div_ceil(s).min(plan.cols);
-    let ox_hi = if plan.in_w + pad >= k {
-        ((plan.in_w + pad - k) / s + 1).min(plan.cols)
-    } else {
-        0
+    let (k, s) = (conv.kernel, conv.stride);
+    // The input has no padding left to clip: output pixel (oy, ox) reads
+    // input rows oy·s..oy·s+k and columns ox·s..ox·s+k, all inside it.
+    let off = oy * s * plan.in_row + ox0 * s * plan.in_px;
+    let o = oy * plan.out_row + ox0 * plan.out_px + blk * BLOCK;
+    let tile = Tile {
+        inp: inp.wrapping_add(off),
+        px: s * plan.in_px,
+        row: plan.in_row,
+        tapx: plan.in_px,
+        cin: conv.cin,
+        nky: k,
+        nkx: k,
+        wgt: conv
+            .weight
+            .as_ptr()
+            .wrapping_add(blk * k * k * conv.cin * BLOCK),
+        wky: k * conv.cin * BLOCK,
+        wkx: conv.cin * BLOCK,
+        bias: conv.bias.as_ptr().wrapping_add(blk * BLOCK),
+        out: out.wrapping_add(o),
+        res: if res.is_null() {
+            res
+        } else {
+            res.wrapping_add(o)
+        },
+        ostride: plan.out_px,
+        nch: (conv.cout - blk * BLOCK).min(BLOCK),
+        relu,
     };
-    let wblk = k * k * conv.cin * BLOCK;
-    let tile_at = |ox: usize, kx_lo: usize, kx_hi: usize| {
-        let ix = (ox * s) as isize - pad as isize + kx_lo as isize;
-        let iy = iy0 + ky_lo as isize;
-        let off = iy * plan.in_row as isize + ix * plan.in_px as isize;
-        let o = oy * plan.out_row + ox * plan.out_px + blk * BLOCK;
-        Tile {
-            inp: inp.wrapping_offset(off),
-            px: s * plan.in_px,
-            row: plan.in_row,
-            tapx: plan.in_px,
-            cin: conv.cin,
-            nky,
-            nkx: kx_hi.saturating_sub(kx_lo),
-            wgt: conv
-                .weight
-                .as_ptr()
-                .wrapping_add(blk * wblk + (ky_lo * k + kx_lo) * conv.cin * BLOCK),
-            wky: k * conv.cin * BLOCK,
-            wkx: conv.cin * BLOCK,
-            bias: conv.bias.as_ptr().wrapping_add(blk * BLOCK),
-            out: out.wrapping_add(o),
-            res: if res.is_null() {
-                res
-            } else {
-                res.wrapping_add(o)
-            },
-            ostride: plan.out_px,
-            nch: (conv.cout - blk * BLOCK).min(BLOCK),
-            relu,
-        }
-    };
-    let edge = |ox: usize| {
-        let x0 = (ox * s) as isize - pad as isize;
-        let kx_lo = (-x0).clamp(0, k as isize) as usize;
-        let kx_hi = (plan.in_w as isize - x0).clamp(0, k as isize) as usize;
-        // SAFETY: a single pixel with its taps clipped to the input.
-        unsafe { run_pixels(isa, &tile_at(ox, kx_lo, kx_hi.max(kx_lo)), 1) };
-    };
-    let (mid_lo, mid_hi) = (ox_lo.max(ox0), ox_hi.min(ox1));
-    if mid_lo >= mid_hi {
-        (ox0..ox1).for_each(edge);
-        return;
-    }
-    (ox0..mid_lo).for_each(edge);
-    // SAFETY: every pixel of mid_lo..mid_hi has all kernel columns inside.
-    unsafe { run_pixels(isa, &tile_at(mid_lo, 0, k), mid_hi - mid_lo) };
-    (mid_hi..ox1).for_each(edge);
+    // SAFETY: the caller's plan covers pixels ox0..ox1 of row oy.
+    unsafe { run_pixels(isa, &tile, ox1 - ox0) };
 }
 
 /// `n` consecutive output pixels from `t`, in tiles of the path's sizes.
