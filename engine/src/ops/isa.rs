@@ -14,16 +14,10 @@ pub enum Isa {
 
 impl Isa {
     /// The fastest path this CPU supports: AVX-512, then AVX2+FMA, then
-    /// portable. `AUTOGRASP_CPU_ISA` (`avx512`, `avx2`, `portable`) caps it;
-    /// a value naming a path this CPU lacks, or an unknown one, is ignored.
+    /// portable (the library reads no environment; a caller forces a path
+    /// with `CpuDecoder::with_isa`).
     pub fn detect() -> Self {
-        let best = Self::available()[0];
-        match std::env::var("AUTOGRASP_CPU_ISA").ok().as_deref() {
-            Some(name) => Self::from_name(name)
-                .filter(|isa| isa.is_available())
-                .unwrap_or(best),
-            None => best,
-        }
+        Self::available()[0]
     }
 
     /// Every path this CPU can run, fastest first (always ends with
