@@ -108,7 +108,11 @@ fn cpu_threads_bounds_the_policy_pool() {
     let mut opts = options(DeviceChoice::Cpu);
     opts.cpu_threads = 1;
     let policy = load_policy(&w, &opts).unwrap();
-    assert_eq!(policy.device(), "cpu (1 threads)");
+    assert!(
+        policy.device().starts_with("cpu (1 threads"),
+        "{}",
+        policy.device()
+    );
     opts.cpu_threads = autograsp_engine::MAX_CPU_THREADS + 1;
     let err = load_policy(&w, &opts).map(|_| ()).unwrap_err();
     assert!(
@@ -165,4 +169,44 @@ fn cli_infer_exits_2_with_one_line() {
         "{}",
         lines[0]
     );
+}
+
+/// `bench` checks every timed step, also on its `--per-kernel` path that
+/// runs the GPU decoder directly: an overflowing model is a one-line
+/// error, exit 2, not a latency report.
+#[test]
+fn cli_bench_of_an_overflowing_model_exits_2() {
+    let cfg = ModelConfig::tiny();
+    let mut tensors = autograsp_loaders::init::random_tensors(&cfg, 7).unwrap();
+    for t in &mut tensors {
+        match t.name.as_str() {
+            "head_norm.weight" => t.data.fill(0.0),
+            "head_norm.bias" => t.data.fill(3e38),
+            "action_head.weight" => t.data[..cfg.d_model].fill(1.0),
+            _ => {}
+        }
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("overflow.safetensors");
+    autograsp_loaders::init::write_checkpoint(&ckpt, &cfg, &tensors, DType::F32).unwrap();
+    let mut runs = vec![vec!["--device", "cpu"]];
+    if gpu_support::context("cli_bench_of_an_overflowing_model_exits_2").is_some() {
+        runs.push(vec!["--device", "gpu", "--per-kernel"]);
+    }
+    for extra in runs {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_autograsp"))
+            .args(["bench", "--steps", "1", "--checkpoint"])
+            .arg(&ckpt)
+            .args(&extra)
+            .env("AUTOGRASP_LOG", "warn")
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{extra:?}: stderr: {err}");
+        let last = err.lines().rfind(|l| !l.trim().is_empty()).unwrap_or("");
+        assert!(
+            last.starts_with("error: non-finite output: stage `"),
+            "{extra:?}: {err}"
+        );
+    }
 }

@@ -60,6 +60,18 @@ pub struct Actions {
 }
 
 impl Actions {
+    /// An error naming the first NaN or infinite value (for callers that
+    /// run an executor directly rather than through [`load_policy`]).
+    pub fn ensure_finite(&self) -> Result<(), EngineError> {
+        match self.values.iter().position(|v| !v.is_finite()) {
+            Some(index) => Err(EngineError::NonFiniteOutput {
+                stage: "actions",
+                index,
+            }),
+            None => Ok(()),
+        }
+    }
+
     /// Row `i` (the target for `i` steps ahead).
     pub fn row(&self, i: usize) -> &[f32] {
         &self.values[i * self.joints..(i + 1) * self.joints]

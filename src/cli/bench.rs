@@ -179,16 +179,19 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         a.warmup,
         a.steps
     );
+    // `--per-kernel` runs the GPU decoder itself, so every step's actions
+    // are checked here too: a non-finite result is an error, not a timing.
     for _ in 0..a.warmup {
-        policy.infer(&input)?;
+        policy.infer(&input)?.ensure_finite()?;
     }
     let mut totals = Vec::with_capacity(a.steps);
     let mut parts: Vec<StepTiming> = Vec::with_capacity(a.steps);
     let mut last_report = Instant::now();
     for i in 0..a.steps {
         let t = Instant::now();
-        policy.infer(&input)?;
+        let actions = policy.infer(&input)?;
         totals.push(t.elapsed().as_secs_f64());
+        actions.ensure_finite()?;
         if let Some(p) = policy.last_timing() {
             parts.push(p);
         }
