@@ -15,9 +15,10 @@
 //     v = max(v, 0)                    (RELU)
 //
 // Tiling is that of `gemm.wgsl` (`common/tile.wgsl`, appended by the host):
-// (4*WG_Y) x (4*WG_X) outputs per workgroup, 4x4 per invocation, BK = 16. `conv_vec4` needs Cin % 16 == 0 (a K tile
-// then lies in one input pixel: vec4 loads, no index arithmetic per
-// element); `conv_scalar` takes any Cin.
+// (4*WG_Y) x (4*WG_X) outputs per workgroup, 4x4 per invocation, BK = 16,
+// K split over SK k-groups inside the workgroup. `conv_vec4` needs
+// Cin % 16 == 0 (a K tile then lies in one input pixel: vec4 loads, no
+// index arithmetic per element); `conv_scalar` takes any Cin.
 
 struct Params {
     h: u32,
@@ -31,25 +32,18 @@ struct Params {
     pad: u32,
     m: u32,
     kdim: u32,
-    // Split-K (see gemm.wgsl): K range per split, tiles per split, splits.
-    k_chunk: u32,
-    tiles: u32,
-    splits: u32,
     _pad0: u32,
-    _pad1: u32,
-    _pad2: u32,
-    _pad3: u32,
 }
 
 // Invocations per workgroup along N and M (see common/tile.wgsl).
 override WG_X: u32 = 16u;
 override WG_Y: u32 = 16u;
+// k-groups splitting K inside the workgroup (split-K).
+override SK: u32 = 1u;
 // Bounds checks on M, N and K (spatial padding is always checked).
 override CHECK_BOUNDS: bool = true;
 override HAS_RES: bool = false;
 override RELU: bool = true;
-// Split-K partials instead of the output.
-override SPLIT: bool = false;
 
 const BK: u32 = 16u;
 override BM: u32 = 4u * WG_Y;
@@ -67,8 +61,8 @@ override BN: u32 = 4u * WG_X;
 
 // Input offset of A[m, kk] (ci of a group of four for the vec4 path), or
 // 0xffffffff where it falls into the zero padding or out of range.
-fn a_offset(m: u32, kk: u32, k_hi: u32) -> u32 {
-    if (CHECK_BOUNDS && (m >= p.m || kk >= k_hi)) {
+fn a_offset(m: u32, kk: u32) -> u32 {
+    if (CHECK_BOUNDS && (m >= p.m || kk >= p.kdim)) {
         return 0xffffffffu;
     }
     let oy = m / p.wo;
@@ -99,23 +93,24 @@ fn finish(row: u32, col: u32, acc: f32) {
 }
 
 // Most loads of a tile stay within one input pixel when Cin is a multiple
-// of BK: the K loop then runs over (ky, kx, channel chunk) with no integer
-// division at all, each invocation's tile rows decoded once up front.
+// of BK: a K tile is then (ky, kx, channel chunk), decoded once per tile,
+// with each invocation's tile rows decoded once up front.
 const MAX_ITEMS: u32 = 4u;
 
-@compute @workgroup_size(WG_X, WG_Y, 1)
+@compute @workgroup_size(WG_X, WG_Y, SK)
 fn conv_vec4(
     @builtin(local_invocation_id) lid3: vec3<u32>,
-    @builtin(local_invocation_index) lid: u32,
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let o = tile_origin(wid, nwg, p.m, p.cout, p.tiles, p.splits);
+    let o = tile_origin(wid, nwg, p.cout);
     let n0 = o.x;
     let m0 = o.y;
     if (m0 >= p.m) {
         return;
     }
+    let g = lid3.z;
+    let lid = lid3.x + lid3.y * WG_X;
     let nthreads = WG_X * WG_Y;
     let kq_per_row = BK / 4u;
     // The A rows this invocation loads: input origin (iy0, ix0) of each.
@@ -131,94 +126,82 @@ fn conv_vec4(
         iy0[j] = i32(oy * p.stride) - i32(p.pad);
         ix0[j] = i32(ox * p.stride) - i32(p.pad);
     }
-    let k_lo = o.z * p.k_chunk;
-    let k_hi = min(p.kdim, k_lo + p.k_chunk);
     var acc: array<vec4<f32>, 4>;
-    var kbase = 0u;
-    for (var ky = 0u; ky < p.kw; ky++) {
-        for (var kx = 0u; kx < p.kw; kx++) {
-            for (var ci0 = 0u; ci0 < p.cin; ci0 += BK) {
-                if (kbase < k_lo || kbase >= k_hi) {
-                    kbase += BK;
-                    continue;
+    let rounds = k_rounds(p.kdim);
+    for (var rd = 0u; rd < rounds; rd++) {
+        let kbase = (rd * SK + g) * BK;
+        let tile_live = kbase < p.kdim;
+        if (tile_live) {
+            let pix = kbase / p.cin;
+            let ci0 = kbase % p.cin;
+            let ky = pix / p.kw;
+            let kx = pix % p.kw;
+            for (var j = 0u; j < MAX_ITEMS; j++) {
+                let i = lid + j * nthreads;
+                if (i >= BM * kq_per_row) {
+                    break;
                 }
-                for (var j = 0u; j < MAX_ITEMS; j++) {
-                    let i = lid + j * nthreads;
-                    if (i >= BM * kq_per_row) {
-                        break;
-                    }
-                    let r = i / kq_per_row;
-                    let kq = i % kq_per_row;
-                    let iy = iy0[j] + i32(ky);
-                    let ix = ix0[j] + i32(kx);
-                    var v = vec4<f32>(0.0);
-                    if (live[j] && iy >= 0 && ix >= 0 && iy < i32(p.h) && ix < i32(p.w)) {
-                        v = x4[((u32(iy) * p.w + u32(ix)) * p.cin + ci0) / 4u + kq];
-                    }
-                    store_a4(r, kq * 4u, v);
+                let r = i / kq_per_row;
+                let kq = i % kq_per_row;
+                let iy = iy0[j] + i32(ky);
+                let ix = ix0[j] + i32(kx);
+                var v = vec4<f32>(0.0);
+                if (live[j] && iy >= 0 && ix >= 0 && iy < i32(p.h) && ix < i32(p.w)) {
+                    v = x4[((u32(iy) * p.w + u32(ix)) * p.cin + ci0) / 4u + kq];
                 }
-                load_b_vec4(n0, p.cout, p.kdim, kbase, k_hi, lid);
-                workgroupBarrier();
-                accumulate(lid3.x, lid3.y, &acc);
-                workgroupBarrier();
-                kbase += BK;
+                store_a4(g, r, kq * 4u, v);
             }
+            load_b_vec4(g, n0, p.cout, p.kdim, kbase, lid);
         }
+        workgroupBarrier();
+        if (tile_live) {
+            accumulate(g, lid3.x, lid3.y, &acc);
+        }
+        workgroupBarrier();
     }
-    epilogue(m0, n0, o.z, lid3.x, lid3.y, acc, p.m, p.cout);
+    reduce_k_groups(g, lid3.x, lid3.y, &acc);
+    epilogue(g, m0, n0, lid3.x, lid3.y, acc, p.m, p.cout);
 }
 
-@compute @workgroup_size(WG_X, WG_Y, 1)
+@compute @workgroup_size(WG_X, WG_Y, SK)
 fn conv_scalar(
     @builtin(local_invocation_id) lid3: vec3<u32>,
-    @builtin(local_invocation_index) lid: u32,
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let o = tile_origin(wid, nwg, p.m, p.cout, p.tiles, p.splits);
+    let o = tile_origin(wid, nwg, p.cout);
     let n0 = o.x;
     let m0 = o.y;
     if (m0 >= p.m) {
         return;
     }
+    let g = lid3.z;
+    let lid = lid3.x + lid3.y * WG_X;
     let nthreads = WG_X * WG_Y;
-    let k_lo = o.z * p.k_chunk;
-    let k_hi = min(p.kdim, k_lo + p.k_chunk);
     var acc: array<vec4<f32>, 4>;
-    for (var k0 = k_lo; k0 < k_hi; k0 += BK) {
-        for (var i = lid; i < BM * BK; i += nthreads) {
-            let r = i / BK;
-            let kk = i % BK;
-            let off = a_offset(m0 + r, k0 + kk, k_hi);
-            var v = 0.0;
-            if (off != 0xffffffffu) {
-                v = x[off];
+    let rounds = k_rounds(p.kdim);
+    for (var rd = 0u; rd < rounds; rd++) {
+        let k0 = (rd * SK + g) * BK;
+        let tile_live = k0 < p.kdim;
+        if (tile_live) {
+            for (var i = lid; i < BM * BK; i += nthreads) {
+                let r = i / BK;
+                let kk = i % BK;
+                let off = a_offset(m0 + r, k0 + kk);
+                var v = 0.0;
+                if (off != 0xffffffffu) {
+                    v = x[off];
+                }
+                store_a(g, r, kk, v);
             }
-            store_a(r, kk, v);
+            load_b_scalar(g, n0, p.cout, p.kdim, k0, lid);
         }
-        load_b_scalar(n0, p.cout, p.kdim, k0, k_hi, lid);
         workgroupBarrier();
-        accumulate(lid3.x, lid3.y, &acc);
+        if (tile_live) {
+            accumulate(g, lid3.x, lid3.y, &acc);
+        }
         workgroupBarrier();
     }
-    epilogue(m0, n0, o.z, lid3.x, lid3.y, acc, p.m, p.cout);
-}
-
-// Sum the split-K partials (bound in x's slot) and apply the epilogue.
-@compute @workgroup_size(256, 1, 1)
-fn splitk_reduce(
-    @builtin(local_invocation_index) lid: u32,
-    @builtin(workgroup_id) wid: vec3<u32>,
-    @builtin(num_workgroups) nwg: vec3<u32>,
-) {
-    let i = tile_index(wid, nwg) * 256u + lid;
-    let mn = p.m * p.cout;
-    if (i >= mn) {
-        return;
-    }
-    var v = 0.0;
-    for (var sp = 0u; sp < p.splits; sp++) {
-        v += x[sp * mn + i];
-    }
-    finish(i / p.cout, i % p.cout, v);
+    reduce_k_groups(g, lid3.x, lid3.y, &acc);
+    epilogue(g, m0, n0, lid3.x, lid3.y, acc, p.m, p.cout);
 }

@@ -13,11 +13,10 @@
 // - `gemm_scalar`: the same tiling with scalar loads (any K / lda).
 // - `matvec`: one row of A (M == 1): a group of MV_T invocations per output
 //   reduces a coalesced dot product in workgroup memory.
-// - `splitk_reduce`: sums the split-K partials (bound in A's slot), adds the
-//   bias (and C's previous contents) and writes C.
 //
 // The tiling (`common/tile.wgsl`, appended by the host) is shared with
-// conv2d.wgsl.
+// conv2d.wgsl; with SK > 1 a workgroup splits K over SK groups of
+// invocations and reduces them itself (one launch, no partials buffer).
 
 struct Params {
     m: u32,
@@ -27,25 +26,18 @@ struct Params {
     ldc: u32,
     a_off: u32,
     c_off: u32,
-    // Split-K: each split covers k_chunk of K (a multiple of BK) ...
-    k_chunk: u32,
-    // ... and the grid holds `splits` copies of the `tiles` output tiles.
-    tiles: u32,
-    splits: u32,
     _pad0: u32,
-    _pad1: u32,
 }
 
 // Invocations per workgroup along N and M (see common/tile.wgsl).
 override WG_X: u32 = 16u;
 override WG_Y: u32 = 16u;
+// k-groups splitting K inside the workgroup (split-K).
+override SK: u32 = 1u;
 override CHECK_BOUNDS: bool = true;
 override HAS_BIAS: bool = true;
 // Add the previous contents of C (in-place residual `x += f(x)`).
 override ACCUMULATE: bool = false;
-// Split-K partials instead of C (used when the output has too few tiles to
-// occupy the device).
-override SPLIT: bool = false;
 // Invocations cooperating on one output in `matvec`.
 override MV_T: u32 = 32u;
 override MV_WG: u32 = 256u;
@@ -78,7 +70,7 @@ fn finish(row: u32, col: u32, acc: f32) {
     out[o] = v;
 }
 
-fn load_a_vec4(m0: u32, k0: u32, k_hi: u32, lid: u32) {
+fn load_a_vec4(g: u32, m0: u32, k0: u32, lid: u32) {
     let nthreads = WG_X * WG_Y;
     let kq_per_row = BK / 4u;
     for (var i = lid; i < BM * kq_per_row; i += nthreads) {
@@ -87,73 +79,87 @@ fn load_a_vec4(m0: u32, k0: u32, k_hi: u32, lid: u32) {
         let row = m0 + r;
         let kk = k0 + kq * 4u;
         var v = vec4<f32>(0.0);
-        if (!CHECK_BOUNDS || (row < p.m && kk < k_hi)) {
+        if (!CHECK_BOUNDS || (row < p.m && kk < p.k)) {
             v = a4[(p.a_off + row * p.lda + kk) / 4u];
         }
-        store_a4(r, kq * 4u, v);
+        store_a4(g, r, kq * 4u, v);
     }
 }
 
-fn load_a_scalar(m0: u32, k0: u32, k_hi: u32, lid: u32) {
+fn load_a_scalar(g: u32, m0: u32, k0: u32, lid: u32) {
     let nthreads = WG_X * WG_Y;
     for (var i = lid; i < BM * BK; i += nthreads) {
         let r = i / BK;
         let kk = i % BK;
         let row = m0 + r;
         var v = 0.0;
-        if (!CHECK_BOUNDS || (row < p.m && k0 + kk < k_hi)) {
+        if (!CHECK_BOUNDS || (row < p.m && k0 + kk < p.k)) {
             v = a[p.a_off + row * p.lda + k0 + kk];
         }
-        store_a(r, kk, v);
+        store_a(g, r, kk, v);
     }
 }
 
-@compute @workgroup_size(WG_X, WG_Y, 1)
+@compute @workgroup_size(WG_X, WG_Y, SK)
 fn gemm_vec4(
     @builtin(local_invocation_id) lid3: vec3<u32>,
-    @builtin(local_invocation_index) lid: u32,
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let o = tile_origin(wid, nwg, p.m, p.n, p.tiles, p.splits);
+    let o = tile_origin(wid, nwg, p.n);
     if (o.y >= p.m) {
         return; // a whole padding workgroup of the folded grid (uniform)
     }
-    let k_lo = o.z * p.k_chunk;
-    let k_hi = min(p.k, k_lo + p.k_chunk);
+    let g = lid3.z;
+    let lid = lid3.x + lid3.y * WG_X;
     var acc: array<vec4<f32>, 4>;
-    for (var k0 = k_lo; k0 < k_hi; k0 += BK) {
-        load_a_vec4(o.y, k0, k_hi, lid);
-        load_b_vec4(o.x, p.n, p.k, k0, k_hi, lid);
+    let rounds = k_rounds(p.k);
+    for (var r = 0u; r < rounds; r++) {
+        let k0 = (r * SK + g) * BK;
+        let live = k0 < p.k;
+        if (live) {
+            load_a_vec4(g, o.y, k0, lid);
+            load_b_vec4(g, o.x, p.n, p.k, k0, lid);
+        }
         workgroupBarrier();
-        accumulate(lid3.x, lid3.y, &acc);
+        if (live) {
+            accumulate(g, lid3.x, lid3.y, &acc);
+        }
         workgroupBarrier();
     }
-    epilogue(o.y, o.x, o.z, lid3.x, lid3.y, acc, p.m, p.n);
+    reduce_k_groups(g, lid3.x, lid3.y, &acc);
+    epilogue(g, o.y, o.x, lid3.x, lid3.y, acc, p.m, p.n);
 }
 
-@compute @workgroup_size(WG_X, WG_Y, 1)
+@compute @workgroup_size(WG_X, WG_Y, SK)
 fn gemm_scalar(
     @builtin(local_invocation_id) lid3: vec3<u32>,
-    @builtin(local_invocation_index) lid: u32,
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let o = tile_origin(wid, nwg, p.m, p.n, p.tiles, p.splits);
+    let o = tile_origin(wid, nwg, p.n);
     if (o.y >= p.m) {
-        return;
+        return; // a whole padding workgroup of the folded grid (uniform)
     }
-    let k_lo = o.z * p.k_chunk;
-    let k_hi = min(p.k, k_lo + p.k_chunk);
+    let g = lid3.z;
+    let lid = lid3.x + lid3.y * WG_X;
     var acc: array<vec4<f32>, 4>;
-    for (var k0 = k_lo; k0 < k_hi; k0 += BK) {
-        load_a_scalar(o.y, k0, k_hi, lid);
-        load_b_scalar(o.x, p.n, p.k, k0, k_hi, lid);
+    let rounds = k_rounds(p.k);
+    for (var r = 0u; r < rounds; r++) {
+        let k0 = (r * SK + g) * BK;
+        let live = k0 < p.k;
+        if (live) {
+            load_a_scalar(g, o.y, k0, lid);
+            load_b_scalar(g, o.x, p.n, p.k, k0, lid);
+        }
         workgroupBarrier();
-        accumulate(lid3.x, lid3.y, &acc);
+        if (live) {
+            accumulate(g, lid3.x, lid3.y, &acc);
+        }
         workgroupBarrier();
     }
-    epilogue(o.y, o.x, o.z, lid3.x, lid3.y, acc, p.m, p.n);
+    reduce_k_groups(g, lid3.x, lid3.y, &acc);
+    epilogue(g, o.y, o.x, lid3.x, lid3.y, acc, p.m, p.n);
 }
 
 @compute @workgroup_size(MV_WG, 1, 1)
@@ -182,22 +188,4 @@ fn matvec(
     if (lane == 0u && col < p.n) {
         finish(0u, col, red[lid]);
     }
-}
-
-@compute @workgroup_size(MV_WG, 1, 1)
-fn splitk_reduce(
-    @builtin(local_invocation_index) lid: u32,
-    @builtin(workgroup_id) wid: vec3<u32>,
-    @builtin(num_workgroups) nwg: vec3<u32>,
-) {
-    let i = tile_index(wid, nwg) * MV_WG + lid;
-    let mn = p.m * p.n;
-    if (i >= mn) {
-        return;
-    }
-    var v = 0.0;
-    for (var sp = 0u; sp < p.splits; sp++) {
-        v += a[sp * mn + i];
-    }
-    finish(i / p.n, i % p.n, v);
 }

@@ -243,7 +243,7 @@ fn random_models_of_several_configs_gpu_equals_cpu() {
             let mut gpu = GpuDecoder::with_context(ctx, &w).unwrap();
             let splits = gpu
                 .dispatches()
-                .filter(|d| d.entries().contains(&"splitk_reduce"))
+                .filter(|d| d.constant("SK").is_some_and(|sk| sk > 1.0))
                 .count();
             eprintln!("{what}, split-K planning: {splits} split launches");
             assert!(splits > 0);
@@ -256,6 +256,53 @@ fn random_models_of_several_configs_gpu_equals_cpu() {
             );
         }
     }
+}
+
+/// The paper-size step as planned for a discrete GPU (split-K where grids
+/// are small) and for lavapipe: the same launches, each one dispatch, all
+/// in one submission, and the counts `bench --json` reports are the ones
+/// recorded.
+#[test]
+fn paper_step_is_one_submission_and_split_k_adds_no_launches() {
+    let test = "paper_step_is_one_submission_and_split_k_adds_no_launches";
+    let cfg = ModelConfig::paper();
+    let w = autograsp_loaders::init::random_weights(&cfg, 0, DType::F32).unwrap();
+    let (frame, proprio, latent) = random_input(&cfg, 5);
+    let input = PolicyInput {
+        frame: &frame,
+        proprio: &proprio,
+        latent: &latent,
+    };
+    let mut counts = Vec::new();
+    for target in [None, Some(256)] {
+        let Some(mut ctx) = context_with(test, &GpuOptions::default()) else {
+            return;
+        };
+        if let Some(t) = target {
+            ctx.set_split_k_target(t);
+        }
+        let mut gpu = GpuDecoder::with_context(ctx, &w).unwrap();
+        assert_eq!(gpu.dispatches_per_step(), 0, "no step yet");
+        let split: Vec<String> = gpu
+            .dispatches()
+            .filter(|d| d.constant("SK").is_some_and(|sk| sk > 1.0))
+            .map(|d| d.label.clone())
+            .collect();
+        gpu.infer(&input).unwrap();
+        eprintln!(
+            "paper step, split-K target {target:?}: {} dispatches, {} submissions, {} with split-K: {split:?}",
+            gpu.dispatches_per_step(),
+            gpu.submissions_per_step(),
+            split.len()
+        );
+        assert_eq!(gpu.dispatches_per_step(), gpu.dispatch_count());
+        assert_eq!(gpu.submissions_per_step(), 1);
+        if target.is_some() {
+            assert!(!split.is_empty(), "discrete planning splits small grids");
+        }
+        counts.push(gpu.dispatches_per_step());
+    }
+    assert_eq!(counts[0], counts[1], "split-K must not add launches");
 }
 
 #[test]

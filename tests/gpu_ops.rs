@@ -75,7 +75,7 @@ fn gemm_case(
         c_off: 0,
         pad: 0,
     };
-    let v = variant(&shape);
+    let v = variant(&shape, ctx.split_k_target());
     let d = linear(
         ctx,
         "gemm",
@@ -87,10 +87,11 @@ fn gemm_case(
         accumulate,
     )
     .unwrap();
-    let split = if d.entries().contains(&"splitk_reduce") {
-        " split-K"
+    assert_eq!(d.constant("SK").unwrap_or(1.0), v.k_groups as f64);
+    let split = if v.k_groups > 1 {
+        format!(" split-K x{}", v.k_groups)
     } else {
-        ""
+        String::new()
     };
     let got = ctx.run(&[d], &[(&c_buf, m * n)]).unwrap().remove(0);
 
@@ -203,7 +204,10 @@ fn conv_case(
         &o_buf,
     )
     .unwrap();
-    let entry = d.entries().join("+");
+    let entry = match d.constant("SK") {
+        Some(sk) if sk > 1.0 => format!("{} split-K x{sk}", d.entry),
+        _ => d.entry.to_string(),
+    };
     let got = ctx
         .run(&[d], &[(&o_buf, ho * wo * cout)])
         .unwrap()

@@ -1,4 +1,4 @@
-//! `conv2d.wgsl`: 2-D convolution as an implicit GEMM with the BatchNorm, residual and ReLU epilogue fused, and its split-K reduction.
+//! `conv2d.wgsl`: 2-D convolution as an implicit GEMM with the BatchNorm, residual and ReLU epilogue fused (split-K inside the workgroup).
 
 use crate::{Access, Kernel, KernelSpec, kernel_params};
 
@@ -27,25 +27,13 @@ kernel_params! {
         pub m: u32,
         /// The GEMM K: kw*kw*cin.
         pub kdim: u32,
-        /// Split-K: the K range of one split.
-        pub k_chunk: u32,
-        /// Output tiles per split.
-        pub tiles: u32,
-        /// Split-K splits (1 without split-K).
-        pub splits: u32,
         /// Padding to 16 bytes.
         pub _pad0: u32,
-        /// Padding to 16 bytes.
-        pub _pad1: u32,
-        /// Padding to 16 bytes.
-        pub _pad2: u32,
-        /// Padding to 16 bytes.
-        pub _pad3: u32,
     }
 }
 
 /// Entry points of `conv2d.wgsl`.
-pub const ENTRY_POINTS: &[&str] = &["conv_vec4", "conv_scalar", "splitk_reduce"];
+pub const ENTRY_POINTS: &[&str] = &["conv_vec4", "conv_scalar"];
 
 /// The declarations of `conv2d.wgsl`.
 pub static SPEC: KernelSpec = KernelSpec::new::<Params>(
@@ -59,8 +47,8 @@ pub static SPEC: KernelSpec = KernelSpec::new::<Params>(
     &[
         "WG_X",
         "WG_Y",
+        "SK",
         "CHECK_BOUNDS",
-        "SPLIT",
         "BM",
         "BN",
         "HAS_RES",

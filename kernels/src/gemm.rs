@@ -1,4 +1,4 @@
-//! `gemm.wgsl`: tiled GEMM / linear with bias, the matrix-vector kernel and the split-K reduction.
+//! `gemm.wgsl`: tiled GEMM / linear with bias (split-K inside the workgroup) and the matrix-vector kernel.
 
 use crate::{Access, Kernel, KernelSpec, kernel_params};
 
@@ -19,21 +19,13 @@ kernel_params! {
         pub a_off: u32,
         /// First element of C.
         pub c_off: u32,
-        /// Split-K: the K range of one split (a multiple of the K tile).
-        pub k_chunk: u32,
-        /// Output tiles per split.
-        pub tiles: u32,
-        /// Split-K splits (1 without split-K).
-        pub splits: u32,
         /// Padding to 16 bytes.
         pub _pad0: u32,
-        /// Padding to 16 bytes.
-        pub _pad1: u32,
     }
 }
 
 /// Entry points of `gemm.wgsl`.
-pub const ENTRY_POINTS: &[&str] = &["gemm_vec4", "gemm_scalar", "matvec", "splitk_reduce"];
+pub const ENTRY_POINTS: &[&str] = &["gemm_vec4", "gemm_scalar", "matvec"];
 
 /// The declarations of `gemm.wgsl`.
 pub static SPEC: KernelSpec = KernelSpec::new::<Params>(
@@ -47,8 +39,8 @@ pub static SPEC: KernelSpec = KernelSpec::new::<Params>(
     &[
         "WG_X",
         "WG_Y",
+        "SK",
         "CHECK_BOUNDS",
-        "SPLIT",
         "BM",
         "BN",
         "HAS_BIAS",

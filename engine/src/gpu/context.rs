@@ -235,8 +235,8 @@ pub struct GpuContext {
     pending_bytes: usize,
     poll_timeout: Duration,
     split_k_target: u32,
-    split_k_scratch: Option<(wgpu::Buffer, usize)>,
     f16_uploads: usize,
+    submissions: u64,
 }
 
 impl std::fmt::Debug for GpuContext {
@@ -323,8 +323,8 @@ impl GpuContext {
             pending_bytes: 0,
             poll_timeout: DEFAULT_POLL_TIMEOUT,
             split_k_target: default_split_k_target(summary.device_type),
-            split_k_scratch: None,
             f16_uploads: 0,
+            submissions: 0,
             summary,
         })
     }
@@ -355,30 +355,22 @@ impl GpuContext {
     }
 
     /// How many workgroups a GEMM or convolution should launch at least:
-    /// below it, K is split across workgroups and the partial sums are
-    /// reduced by a second launch.
+    /// below it, K is split over groups of invocations inside each
+    /// workgroup (reduced in workgroup memory, still one launch).
     pub fn split_k_target(&self) -> u32 {
         self.split_k_target
+    }
+
+    /// Queue submissions made through this context so far (upload flushes
+    /// included).
+    pub fn submissions(&self) -> u64 {
+        self.submissions
     }
 
     /// Change [`GpuContext::split_k_target`] for launches planned from now
     /// on (1 disables split-K).
     pub fn set_split_k_target(&mut self, workgroups: u32) {
         self.split_k_target = workgroups.max(1);
-    }
-
-    /// A scratch buffer of at least `floats` values for split-K partial
-    /// sums, shared by every split launch planned on this context (launches
-    /// of one pass run in order, so they can share it).
-    pub fn split_k_scratch(&mut self, floats: usize) -> wgpu::Buffer {
-        match &self.split_k_scratch {
-            Some((buf, len)) if *len >= floats => buf.clone(),
-            _ => {
-                let buf = self.storage_f32("split_k.partials", floats);
-                self.split_k_scratch = Some((buf.clone(), floats));
-                buf
-            }
-        }
     }
 
     /// Set how long a submission may run before it is reported as hung.
@@ -466,6 +458,7 @@ impl GpuContext {
         }
         self.pending_writes = 0;
         self.pending_bytes = 0;
+        self.submissions += 1;
         let index = self.queue.submit(std::iter::empty());
         self.wait(index, "upload")
     }
@@ -544,6 +537,7 @@ impl GpuContext {
         during: &str,
     ) -> Result<Vec<u8>, EngineError> {
         self.flush_uploads()?;
+        self.submissions += 1;
         let index = self.queue.submit([encoder.finish()]);
         let slot: Arc<Mutex<Option<Result<(), wgpu::BufferAsyncError>>>> = Arc::default();
         let s2 = slot.clone();

@@ -7,7 +7,7 @@ use autograsp_loaders::{ConvBn, DType};
 use crate::error::EngineError;
 use crate::gpu::context::{GpuContext, GpuWeight};
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
-use crate::gpu::gemm::{BK, split_k};
+use crate::gpu::gemm::{BK, Tiling, tiling};
 use autograsp_kernels::conv2d::Params;
 
 /// Input size and convolution geometry.
@@ -133,19 +133,17 @@ pub fn conv2d(
     let s = conv.shape(h, w);
     let m = (s.ho() * s.wo()) as u32;
     let kdim = (s.kernel * s.kernel * s.cin) as u32;
-    let tile_m: u32 = if m >= 1024 { 64 } else { 32 };
-    let tile_n: u32 = if s.cout >= 64 { 64 } else { 32 };
-    let check = !(m.is_multiple_of(tile_m)
-        && (s.cout as u32).is_multiple_of(tile_n)
+    let t = conv_tiling(&s, ctx.split_k_target());
+    let check = !(m.is_multiple_of(t.tile_m)
+        && (s.cout as u32).is_multiple_of(t.tile_n)
         && kdim.is_multiple_of(BK));
     // Four loads of A per invocation at most (tile rows × BK/4 ≤ 4 × threads).
-    let entry = if s.cin.is_multiple_of(BK as usize) && tile_n >= 16 {
+    let entry = if s.cin.is_multiple_of(BK as usize) && t.tile_n >= 16 {
         "conv_vec4"
     } else {
         "conv_scalar"
     };
-    let tiles = m.div_ceil(tile_m) * (s.cout as u32).div_ceil(tile_n);
-    let (k_chunk, splits) = split_k(tiles, kdim, ctx.split_k_target());
+    let tiles = m.div_ceil(t.tile_m) * (s.cout as u32).div_ceil(t.tile_n);
     let params = Params {
         h: h as u32,
         w: w as u32,
@@ -158,65 +156,39 @@ pub fn conv2d(
         pad: s.pad as u32,
         m,
         kdim,
-        k_chunk,
-        tiles,
-        splits,
         _pad0: 0,
-        _pad1: 0,
-        _pad2: 0,
-        _pad3: 0,
     };
     let flag = |b: bool| b as u8 as f64;
     let constants = [
-        ("WG_X", (tile_n / 4) as f64),
-        ("WG_Y", (tile_m / 4) as f64),
+        ("WG_X", (t.tile_n / 4) as f64),
+        ("WG_Y", (t.tile_m / 4) as f64),
+        ("SK", t.k_groups as f64),
         ("CHECK_BOUNDS", flag(check)),
         ("HAS_RES", flag(residual.is_some())),
         ("RELU", flag(relu)),
-        ("SPLIT", flag(splits > 1)),
     ];
     let res = residual.unwrap_or(&conv.scale_bias);
-    let label = label.into();
-    let spec = |entry, label, workgroups, constants| LaunchSpec {
-        entry,
-        dtype: conv.weight.dtype,
-        constants,
-        label,
-        workgroups,
-    };
-    if splits == 1 {
-        return Dispatch::new(
-            ctx,
-            spec(entry, label, tiles, &constants),
-            &params,
-            &[x, &conv.weight.buffer, &conv.scale_bias, res, out],
-        );
-    }
-    let partials = ctx.split_k_scratch((splits * m * s.cout as u32) as usize);
-    let first = Dispatch::new(
+    Dispatch::new(
         ctx,
-        spec(
+        LaunchSpec {
             entry,
-            format!("{label}.split{splits}"),
-            tiles * splits,
-            &constants,
-        ),
+            dtype: conv.weight.dtype,
+            constants: &constants,
+            label: label.into(),
+            workgroups: tiles,
+        },
         &params,
-        &[x, &conv.weight.buffer, &conv.scale_bias, res, &partials],
-    )?;
-    let reduce_constants = [("HAS_RES", flag(residual.is_some())), ("RELU", flag(relu))];
-    let reduce = Dispatch::new(
-        ctx,
-        spec(
-            "splitk_reduce",
-            format!("{label}.reduce"),
-            (m * s.cout as u32).div_ceil(256),
-            &reduce_constants,
-        ),
-        &params,
-        &[&partials, &conv.weight.buffer, &conv.scale_bias, res, out],
-    )?;
-    let mut d = first.followed_by(reduce);
-    d.label = label;
-    Ok(d)
+        &[x, &conv.weight.buffer, &conv.scale_bias, res, out],
+    )
+}
+
+/// The tiling of convolution `s` with split-K planned for about `target`
+/// workgroups (64-row tiles for large images, 32-column tiles for narrow
+/// outputs).
+pub fn conv_tiling(s: &Conv2dShape, target: u32) -> Tiling {
+    let m = (s.ho() * s.wo()) as u32;
+    let kdim = (s.kernel * s.kernel * s.cin) as u32;
+    let tile_m: u32 = if m >= 1024 { 64 } else { 32 };
+    let tile_n: u32 = if s.cout >= 64 { 64 } else { 32 };
+    tiling(m, s.cout as u32, kdim, tile_m, tile_n, target)
 }

@@ -55,9 +55,17 @@ pub struct GpuDecoder {
     encoded_map: IndexMap,
     timestamps: Option<Timestamps>,
     f16_weights: usize,
+    last_step: StepCounts,
     /// Weights and activations referenced only through bind groups.
     _keep: Vec<wgpu::Buffer>,
     _mixers: Vec<GpuMamba>,
+}
+
+/// What the last step recorded and submitted.
+#[derive(Debug, Clone, Copy, Default)]
+struct StepCounts {
+    dispatches: usize,
+    submissions: usize,
 }
 
 /// Timestamp query resources, created at load where supported.
@@ -376,6 +384,7 @@ impl GpuDecoder {
             encoded_map,
             timestamps,
             f16_weights,
+            last_step: StepCounts::default(),
             _keep: keep,
             _mixers: mixers,
         })
@@ -398,6 +407,20 @@ impl GpuDecoder {
     /// Number of kernel launches per step.
     pub fn dispatch_count(&self) -> usize {
         self.passes.iter().map(Vec::len).sum()
+    }
+
+    /// Compute dispatches the last step encoded, all of them (counted as
+    /// they are recorded; split-K reduces inside its workgroups, so it adds
+    /// none): what `bench --json` reports as `dispatches`. 0 before the
+    /// first step.
+    pub fn dispatches_per_step(&self) -> usize {
+        self.last_step.dispatches
+    }
+
+    /// Queue submissions the last step made (counted by the context): what
+    /// `bench --json` reports as `submissions`. 0 before the first step.
+    pub fn submissions_per_step(&self) -> usize {
+        self.last_step.submissions
     }
 
     /// Labels and kernels of every launch of a step, in order.
@@ -444,7 +467,7 @@ impl GpuDecoder {
 
     /// Encode one step. With `per_dispatch_timestamps`, every launch gets
     /// its own pass with begin/end timestamps.
-    fn encode(&self, readback: Readback, timestamps: bool) -> wgpu::CommandEncoder {
+    fn encode(&self, readback: Readback, timestamps: bool) -> (wgpu::CommandEncoder, usize) {
         let cfg = &self.cfg;
         let (d, l1, k, j) = (cfg.d_model, cfg.l1(), cfg.chunk, cfg.joints);
         let mut enc = self.ctx.encoder("step");
@@ -458,6 +481,7 @@ impl GpuDecoder {
         );
         let ts = self.timestamps.as_ref().filter(|_| timestamps);
         let mut query = 0u32;
+        let mut dispatches = 0usize;
         for (pi, pass) in self.passes.iter().enumerate() {
             match ts {
                 None => {
@@ -467,6 +491,7 @@ impl GpuDecoder {
                     });
                     for dsp in pass {
                         dsp.encode(&mut cp);
+                        dispatches += 1;
                     }
                 }
                 Some(t) => {
@@ -480,6 +505,7 @@ impl GpuDecoder {
                             }),
                         });
                         dsp.encode(&mut cp);
+                        dispatches += 1;
                         query += 2;
                     }
                 }
@@ -544,7 +570,25 @@ impl GpuDecoder {
             enc.resolve_query_set(&t.set, 0..query, &t.resolve, 0);
             enc.copy_buffer_to_buffer(&t.resolve, 0, &t.staging, 0, query as u64 * 8);
         }
-        enc
+        (enc, dispatches)
+    }
+
+    /// Submit a step encoded by [`Self::encode`] and read `bytes` of
+    /// `staging` back, recording what the step dispatched and submitted.
+    fn run_step(
+        &mut self,
+        (enc, dispatches): (wgpu::CommandEncoder, usize),
+        staging: &wgpu::Buffer,
+        bytes: usize,
+        during: &str,
+    ) -> Result<Vec<u8>, EngineError> {
+        let before = self.ctx.submissions();
+        let raw = self.ctx.submit_and_read(enc, staging, bytes, during)?;
+        self.last_step = StepCounts {
+            dispatches,
+            submissions: (self.ctx.submissions() - before) as usize,
+        };
+        Ok(raw)
     }
 
     fn actions_from(&self, values: Vec<f32>) -> Actions {
@@ -571,9 +615,7 @@ impl GpuDecoder {
         let bytes = self.dispatch_count() * 16;
         let staging = t.staging.clone();
         let period = t.period_ns;
-        let raw = self
-            .ctx
-            .submit_and_read(enc, &staging, bytes, "profiling step")?;
+        let raw = self.run_step(enc, &staging, bytes, "profiling step")?;
         let ticks: Vec<u64> = bytemuck::pod_collect_to_vec(&raw);
         let kernels = self
             .dispatches()
@@ -603,9 +645,7 @@ impl Policy for GpuDecoder {
         let enc = self.encode(Readback::Actions, false);
         let n = self.cfg.chunk * self.cfg.joints;
         let staging = self.actions_staging.clone();
-        let raw = self
-            .ctx
-            .submit_and_read(enc, &staging, n * 4, "inference step")?;
+        let raw = self.run_step(enc, &staging, n * 4, "inference step")?;
         Ok(self.actions_from(bytemuck::pod_collect_to_vec(&raw)))
     }
 
@@ -613,9 +653,8 @@ impl Policy for GpuDecoder {
         self.write_inputs(input)?;
         let enc = self.encode(Readback::Trace, false);
         let staging = self.trace_staging.clone();
-        let raw = self
-            .ctx
-            .submit_and_read(enc, &staging, self.trace.total, "traced step")?;
+        let total = self.trace.total;
+        let raw = self.run_step(enc, &staging, total, "traced step")?;
         let cfg = &self.cfg;
         let (d, l1, k, j) = (cfg.d_model, cfg.l1(), cfg.chunk, cfg.joints);
         let tl = self.trace;

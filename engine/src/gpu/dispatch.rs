@@ -10,7 +10,7 @@ use autograsp_kernels::KernelParams;
 use crate::gpu::pipeline::Kernel;
 
 /// A kernel launch ready to be encoded into a compute pass any number of
-/// times.
+/// times: exactly one `dispatch_workgroups`.
 #[derive(Debug)]
 pub struct Dispatch {
     /// What this launch computes, e.g. `encoder.2.in_proj`.
@@ -22,9 +22,8 @@ pub struct Dispatch {
     pipeline: Arc<wgpu::ComputePipeline>,
     bind_group: wgpu::BindGroup,
     groups: [u32; 3],
+    constants: Vec<(&'static str, f64)>,
     _params: wgpu::Buffer,
-    /// A launch that must follow in the same pass (the split-K reduction).
-    then: Option<Box<Dispatch>>,
 }
 
 /// Spread `total` workgroups over a grid whose dimensions stay within
@@ -101,24 +100,18 @@ impl Dispatch {
             pipeline,
             bind_group,
             groups: fold_workgroups(spec.workgroups, max),
+            constants: spec.constants.to_vec(),
             _params: uniform,
-            then: None,
         })
     }
 
-    /// This launch followed by `next` (encoded together, timed together).
-    pub fn followed_by(mut self, next: Dispatch) -> Self {
-        self.then = Some(Box::new(next));
-        self
-    }
-
-    /// Entry points of this launch and its follow-ups.
-    pub fn entries(&self) -> Vec<&'static str> {
-        let mut v = vec![self.entry];
-        if let Some(t) = &self.then {
-            v.extend(t.entries());
-        }
-        v
+    /// The value of override constant `name` this launch's pipeline was
+    /// specialised with (`None` where the kernel's default applies).
+    pub fn constant(&self, name: &str) -> Option<f64> {
+        self.constants
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map(|&(_, v)| v)
     }
 
     /// The (folded) workgroup grid.
@@ -131,9 +124,6 @@ impl Dispatch {
         pass.set_pipeline(&self.pipeline);
         pass.set_bind_group(0, &self.bind_group, &[]);
         pass.dispatch_workgroups(self.groups[0], self.groups[1], self.groups[2]);
-        if let Some(t) = &self.then {
-            t.encode(pass);
-        }
     }
 }
 

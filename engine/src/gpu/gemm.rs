@@ -57,19 +57,91 @@ pub struct GemmVariant {
     pub tile_m: u32,
     /// Tile columns (4 × workgroup width).
     pub tile_n: u32,
+    /// Groups of invocations splitting K inside one workgroup (1: no
+    /// split-K).
+    pub k_groups: u32,
     /// Whether bounds are checked (off only when the shape fits the tile).
     pub check_bounds: bool,
 }
 
-/// Pick the variant for `shape`: the matrix-vector kernel for one row, vec4
-/// loads when K, lda and the A offset are multiples of 4, bounds checks off
-/// when M, N and K are multiples of the tile.
-pub fn variant(shape: &GemmShape) -> GemmVariant {
+/// Tile and in-workgroup K split of one tiled launch (GEMM or conv).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Tiling {
+    /// Tile rows.
+    pub tile_m: u32,
+    /// Tile columns.
+    pub tile_n: u32,
+    /// k-groups per workgroup (`SK`).
+    pub k_groups: u32,
+}
+
+/// Largest k-group count of a split tile.
+pub const MAX_K_GROUPS: u32 = 4;
+
+impl Tiling {
+    /// Invocations of one workgroup.
+    pub fn invocations(&self) -> u32 {
+        (self.tile_m / 4) * (self.tile_n / 4) * self.k_groups
+    }
+
+    /// Workgroup memory of one workgroup in bytes (the k-groups' staged A
+    /// and B tiles, which the partial sums reuse).
+    pub fn workgroup_bytes(&self) -> u32 {
+        self.k_groups * BK * (self.tile_m + self.tile_n) * 4
+    }
+
+    /// Whether the kernel's invariants hold: the k-groups' partial sums
+    /// fit the staging memory, and the portable limits (256 invocations,
+    /// 16 KiB of workgroup memory) are kept.
+    pub fn is_valid(&self) -> bool {
+        let staged = self.k_groups * BK * (self.tile_m + self.tile_n);
+        let partials = (self.k_groups - 1) * self.tile_m * self.tile_n;
+        self.k_groups >= 1
+            && self.tile_m.is_multiple_of(4)
+            && self.tile_n.is_multiple_of(4)
+            && partials <= staged
+            && self.invocations() <= 256
+            && self.workgroup_bytes() <= 16 * 1024
+    }
+}
+
+/// The tiling of an `m × n` output over `k`: `tile_m × tile_n` tiles
+/// without split-K when they give at least `target` workgroups (or K is too
+/// short to split); otherwise 32×32 tiles with K split over 2 or 4 k-groups
+/// inside each workgroup (each k-group taking at least 4 K tiles), which
+/// multiplies the invocations at work without a second launch.
+pub fn tiling(m: u32, n: u32, k: u32, tile_m: u32, tile_n: u32, target: u32) -> Tiling {
+    let tiles = m.div_ceil(tile_m) * n.div_ceil(tile_n);
+    let k_tiles = k.div_ceil(BK);
+    if tiles >= target || k_tiles < 2 * 4 {
+        return Tiling {
+            tile_m,
+            tile_n,
+            k_groups: 1,
+        };
+    }
+    Tiling {
+        tile_m: 32,
+        tile_n: 32,
+        k_groups: if k_tiles >= MAX_K_GROUPS * 4 {
+            MAX_K_GROUPS
+        } else {
+            2
+        },
+    }
+}
+
+/// Pick the variant for `shape` (split-K planned for about `target`
+/// workgroups): the matrix-vector kernel for one row, vec4 loads when K,
+/// lda and the A offset are multiples of 4, bounds checks off when M, N
+/// and K are multiples of the tile.
+pub fn variant(shape: &GemmShape, target: u32) -> GemmVariant {
     if shape.m == 1 {
         return GemmVariant {
             entry: "matvec",
             tile_m: 1,
             tile_n: 8,
+            k_groups: 1,
             check_bounds: true,
         };
     }
@@ -78,14 +150,15 @@ pub fn variant(shape: &GemmShape) -> GemmVariant {
     // Short sequences (the Mamba layers' ~100 rows) get 32-row tiles so
     // that more workgroups share the work.
     let tile_m = if shape.m >= 1024 { 64 } else { 32 };
-    let tile_n = 64;
-    let check_bounds = !(shape.m.is_multiple_of(tile_m)
-        && shape.n.is_multiple_of(tile_n)
+    let t = tiling(shape.m, shape.n, shape.k, tile_m, 64, target);
+    let check_bounds = !(shape.m.is_multiple_of(t.tile_m)
+        && shape.n.is_multiple_of(t.tile_n)
         && shape.k.is_multiple_of(BK));
     GemmVariant {
         entry: if vec4 { "gemm_vec4" } else { "gemm_scalar" },
-        tile_m,
-        tile_n,
+        tile_m: t.tile_m,
+        tile_n: t.tile_n,
+        k_groups: t.k_groups,
         check_bounds,
     }
 }
@@ -110,7 +183,7 @@ pub fn linear(
             w.len, shape.n, shape.k
         )));
     }
-    let v = variant(&shape);
+    let v = variant(&shape, ctx.split_k_target());
     // An unused bias binding still needs a read-only buffer: the weight.
     let bias_buf = bias.unwrap_or(&w.buffer);
     let flag = |b: bool| b as u8 as f64;
@@ -131,71 +204,35 @@ pub fn linear(
                 label,
                 workgroups: shape.n.div_ceil(per_wg),
             },
-            &gemm_params(&shape, shape.k.max(1), 1, 1),
+            &gemm_params(&shape),
             &[a, &w.buffer, bias_buf, c],
         );
     }
     let tiles = shape.m.div_ceil(v.tile_m) * shape.n.div_ceil(v.tile_n);
-    let (k_chunk, splits) = split_k(tiles, shape.k, ctx.split_k_target());
-    let params = gemm_params(&shape, k_chunk, tiles, splits);
     let constants = [
         ("WG_X", (v.tile_n / 4) as f64),
         ("WG_Y", (v.tile_m / 4) as f64),
+        ("SK", v.k_groups as f64),
         ("CHECK_BOUNDS", flag(v.check_bounds)),
         ("HAS_BIAS", flag(bias.is_some())),
         ("ACCUMULATE", flag(accumulate)),
-        ("SPLIT", flag(splits > 1)),
     ];
-    if splits == 1 {
-        return Dispatch::new(
-            ctx,
-            LaunchSpec {
-                entry: v.entry,
-                dtype: w.dtype,
-                constants: &constants,
-                label,
-                workgroups: tiles,
-            },
-            &params,
-            &[a, &w.buffer, bias_buf, c],
-        );
-    }
-    let partials = ctx.split_k_scratch((splits * shape.m * shape.n) as usize);
-    let first = Dispatch::new(
+    Dispatch::new(
         ctx,
         LaunchSpec {
             entry: v.entry,
             dtype: w.dtype,
             constants: &constants,
-            label: format!("{label}.split{splits}"),
-            workgroups: tiles * splits,
+            label,
+            workgroups: tiles,
         },
-        &params,
-        &[a, &w.buffer, bias_buf, &partials],
-    )?;
-    let reduce = Dispatch::new(
-        ctx,
-        LaunchSpec {
-            entry: "splitk_reduce",
-            dtype: w.dtype,
-            constants: &[
-                ("MV_WG", 256.0),
-                ("HAS_BIAS", flag(bias.is_some())),
-                ("ACCUMULATE", flag(accumulate)),
-            ],
-            label: format!("{label}.reduce"),
-            workgroups: (shape.m * shape.n).div_ceil(256),
-        },
-        &params,
-        &[&partials, &w.buffer, bias_buf, c],
-    )?;
-    let mut d = first.followed_by(reduce);
-    d.label = label;
-    Ok(d)
+        &gemm_params(&shape),
+        &[a, &w.buffer, bias_buf, c],
+    )
 }
 
-/// The kernel's parameters for `s` split `splits` ways over `k_chunk`.
-fn gemm_params(s: &GemmShape, k_chunk: u32, tiles: u32, splits: u32) -> Params {
+/// The kernel's parameters for `s`.
+fn gemm_params(s: &GemmShape) -> Params {
     Params {
         m: s.m,
         n: s.n,
@@ -204,50 +241,38 @@ fn gemm_params(s: &GemmShape, k_chunk: u32, tiles: u32, splits: u32) -> Params {
         ldc: s.ldc,
         a_off: s.a_off,
         c_off: s.c_off,
-        k_chunk,
-        tiles,
-        splits,
         _pad0: 0,
-        _pad1: 0,
     }
-}
-
-/// Split-K for an output of `tiles` tiles over `k`: the K range per split
-/// (a multiple of [`BK`]) and the number of splits, so that about `target`
-/// workgroups run, each over at least 8 K tiles, at most 16 splits.
-pub fn split_k(tiles: u32, k: u32, target: u32) -> (u32, u32) {
-    let k = k.max(1);
-    let want = if tiles >= target {
-        1
-    } else {
-        target.div_ceil(tiles.max(1))
-    };
-    let by_k = (k / (8 * BK)).max(1);
-    let splits = want.min(by_k).clamp(1, 16);
-    let chunk = k.div_ceil(splits).div_ceil(BK) * BK;
-    (chunk, k.div_ceil(chunk))
 }
 
 #[cfg(test)]
 mod tests {
-    use super::{BK, split_k};
+    use super::{BK, MAX_K_GROUPS, tiling};
 
     #[test]
-    fn split_k_covers_k_in_tile_multiples() {
-        for (tiles, k, target) in [
-            (5, 1024, 256),
-            (1, 16, 256),
-            (300, 147, 256),
-            (24, 4608, 256),
-            (3, 100, 64),
+    fn tilings_keep_the_kernel_invariants_and_split_only_small_grids() {
+        for (m, n, k, tm, tn, target) in [
+            (131, 48, 1024, 32, 64, 256),
+            (131, 2048, 512, 32, 64, 256),
+            (1, 16, 16, 32, 64, 256),
+            (300, 147, 300, 32, 32, 256),
+            (20, 4608, 4608, 32, 64, 256),
+            (3, 100, 100, 32, 64, 64),
+            (19200, 64, 147, 64, 64, 256),
+            (80, 512, 4608, 32, 64, 1),
         ] {
-            let (chunk, splits) = split_k(tiles, k, target);
-            assert!(chunk % BK == 0 && chunk * splits >= k && chunk * (splits - 1) < k);
-            assert!((1..=16).contains(&splits));
-            if tiles >= target {
-                assert_eq!(splits, 1);
+            let t = tiling(m, n, k, tm, tn, target);
+            assert!(t.is_valid(), "{m}x{n}x{k}: {t:?}");
+            assert!((1..=MAX_K_GROUPS).contains(&t.k_groups));
+            let tiles = m.div_ceil(tm) * n.div_ceil(tn);
+            if tiles >= target || k < 8 * BK {
+                assert_eq!(t.k_groups, 1, "{m}x{n}x{k}");
+                assert_eq!((t.tile_m, t.tile_n), (tm, tn));
+            } else {
+                assert!(t.k_groups > 1, "{m}x{n}x{k}");
             }
         }
-        assert_eq!(split_k(5, 1024, 256).1, 8);
+        assert_eq!(tiling(131, 48, 1024, 32, 64, 256).k_groups, 4);
+        assert_eq!(tiling(131, 48, 160, 32, 64, 256).k_groups, 2);
     }
 }

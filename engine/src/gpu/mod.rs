@@ -17,8 +17,9 @@
 //! Weights: matmul and convolution weights stored as F16 stay F16 on the
 //! device where the adapter has `SHADER_F16` (arithmetic is F32), unless
 //! `AUTOGRASP_FORCE_F32=1`; everything else is F32. GEMMs and convolutions
-//! whose output has too few tiles to fill the device split K across
-//! workgroups ([`GpuContext::split_k_target`]).
+//! whose output has too few tiles to fill the device split K over groups
+//! of invocations inside each workgroup ([`GpuContext::split_k_target`]),
+//! so every launch is one dispatch.
 
 pub mod context;
 pub mod conv1d;
