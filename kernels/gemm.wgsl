@@ -17,6 +17,22 @@
 // The tiling (`common/tile.wgsl`, appended by the host) is shared with
 // conv2d.wgsl; with SK > 1 a workgroup splits K over SK groups of
 // invocations and reduces them itself (one launch, no partials buffer).
+//
+// Fused A prologues (`gemm_vec4` only), replacing the launch that produced
+// A (each applied to an A element as it is loaded, so A is never written):
+// - NORM_A: A = two_norm(X): row r of X (A's binding) normalised with its
+//   own mean and biased variance (Welford over the row, computed per tile
+//   before the K loop, see `norm_rows`) and gain/bias set 0 of `aux` when
+//   r < norm_split, set 1 otherwise (`aux` = [g0 | b0 | g1 | b1], K values
+//   each): in_proj's A-load doing the Mamba layer's (two-)norm
+//   (`engine/src/ops/layer_norm.rs`).
+// - CONV_A: A = silu(conv1d(X)): the causal depthwise conv of
+//   `conv1d.wgsl` over logical time, X = in_proj's output (row stride lda),
+//   `aux` = [weight^T (conv_k*K, tap-major) | bias (K)], physical row r
+//   holding logical token phys(r) (the index map is an involution); the
+//   workgroups of the first column tile also store A to `side4` (the
+//   scan's u): x_proj's A-load doing conv1d + SiLU
+//   (`engine/src/ops/conv1d.rs`).
 
 struct Params {
     m: u32,
@@ -26,7 +42,13 @@ struct Params {
     ldc: u32,
     a_off: u32,
     c_off: u32,
-    _pad0: u32,
+    // NORM_A: rows before norm_split use gain/bias set 0; the epsilon.
+    norm_split: u32,
+    norm_eps: f32,
+    // CONV_A: conv taps, and the index map (see conv1d.wgsl).
+    conv_k: u32,
+    l_rev: u32,
+    rev: u32,
 }
 
 // Invocations per workgroup along N and M (see common/tile.wgsl).
@@ -38,6 +60,9 @@ override CHECK_BOUNDS: bool = true;
 override HAS_BIAS: bool = true;
 // Add the previous contents of C (in-place residual `x += f(x)`).
 override ACCUMULATE: bool = false;
+// Fused A prologues (see the header).
+override NORM_A: bool = false;
+override CONV_A: bool = false;
 // Invocations cooperating on one output in `matvec`.
 override MV_T: u32 = 32u;
 override MV_WG: u32 = 256u;
@@ -54,6 +79,17 @@ override BN: u32 = 4u * WG_X;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 // C.
 @group(0) @binding(4) var<storage, read_write> out: array<f32>;
+// The prologue's parameters (NORM_A, CONV_A; unread otherwise).
+@group(0) @binding(5) var<storage, read> aux4: array<vec4<f32>>;
+// CONV_A's copy of A (the host binds C here otherwise; unwritten).
+@group(0) @binding(6) var<storage, read_write> side4: array<vec4<f32>>;
+
+// A-load items per invocation in `load_a_vec4` (BM*BK/4 over WG_X*WG_Y
+// invocations: at most 4 with WG_X >= 4).
+const MAX_A: u32 = 4u;
+// NORM_A: mean and 1/std of the row of each of this invocation's A items.
+var<private> a_mu: array<f32, MAX_A>;
+var<private> a_rstd: array<f32, MAX_A>;
 
 var<workgroup> red: array<f32, MV_WG>;
 
@@ -70,17 +106,110 @@ fn finish(row: u32, col: u32, acc: f32) {
     out[o] = v;
 }
 
-fn load_a_vec4(g: u32, m0: u32, k0: u32, lid: u32) {
+// NORM_A: the row statistics of the tile's BM rows, each row's Welford
+// split over nall/BM invocations and merged in workgroup memory (Chan et
+// al.), then copied to registers for the rows this invocation loads. Every
+// invocation calls it (barriers); it leaves tile_mem free.
+fn norm_rows(m0: u32, lin: u32) {
+    let nall = WG_X * WG_Y * SK;
+    let per_row = nall / BM;
+    let r = lin / per_row;
+    let q = lin % per_row;
+    let row = m0 + r;
+    var n = 0.0;
+    var mean = 0.0;
+    var m2 = 0.0;
+    if (row < p.m) {
+        // vec4 loads only (an entry point may use one view of a binding)
+        let base = (p.a_off + row * p.lda) / 4u;
+        for (var j = q; j < p.k / 4u; j += per_row) {
+            let v4 = a4[base + j];
+            for (var c = 0u; c < 4u; c++) {
+                let v = v4[c];
+                n += 1.0;
+                let delta = v - mean;
+                mean += delta / n;
+                m2 += delta * (v - mean);
+            }
+        }
+    }
+    tile_mem[lin] = vec4<f32>(n, mean, m2, 0.0);
+    workgroupBarrier();
+    if (q == 0u) {
+        var s = tile_mem[lin];
+        for (var h = 1u; h < per_row; h++) {
+            let o = tile_mem[lin + h];
+            let nab = s.x + o.x;
+            if (o.x > 0.0) {
+                let delta = o.y - s.y;
+                s.y = s.y + delta * (o.x / nab);
+                s.z = s.z + o.z + delta * delta * (s.x * o.x / nab);
+                s.x = nab;
+            }
+        }
+        tile_mem[nall + r] = vec4<f32>(s.y, inverseSqrt(s.z / f32(p.k) + p.norm_eps), 0.0, 0.0);
+    }
+    workgroupBarrier();
+    let nthreads = WG_X * WG_Y;
+    let lid = lin % nthreads;
+    for (var j = 0u; j < MAX_A; j++) {
+        let rr = min((lid + j * nthreads) / (BK / 4u), BM - 1u);
+        let st = tile_mem[nall + rr];
+        a_mu[j] = st.x;
+        a_rstd[j] = st.y;
+    }
+    workgroupBarrier();
+}
+
+fn conv_phys(t: u32) -> u32 {
+    if (p.rev != 0u && t < p.l_rev) {
+        return p.l_rev - 1u - t;
+    }
+    return t;
+}
+
+// CONV_A: silu(conv1d(X)) at physical row `row`, channels kk..kk+3.
+fn conv_a4(row: u32, kk: u32) -> vec4<f32> {
+    let t = conv_phys(row);
+    var acc = aux4[(p.k * p.conv_k + kk) / 4u];
+    for (var j = 0u; j < p.conv_k; j++) {
+        if (t + j + 1u >= p.conv_k) {
+            let src = conv_phys(t + j + 1u - p.conv_k);
+            let xv = a4[(p.a_off + src * p.lda + kk) / 4u];
+            acc += aux4[(j * p.k + kk) / 4u] * xv;
+        }
+    }
+    return acc / (vec4<f32>(1.0) + exp(-acc));
+}
+
+// k-group g's A tile of K range k0..k0+BK (lid: index within the k-group),
+// through the fused prologue.
+fn load_a_vec4(g: u32, m0: u32, n0: u32, k0: u32, lid: u32) {
     let nthreads = WG_X * WG_Y;
     let kq_per_row = BK / 4u;
-    for (var i = lid; i < BM * kq_per_row; i += nthreads) {
+    for (var j = 0u; j < MAX_A; j++) {
+        let i = lid + j * nthreads;
+        if (i >= BM * kq_per_row) {
+            break;
+        }
         let r = i / kq_per_row;
         let kq = i % kq_per_row;
         let row = m0 + r;
         let kk = k0 + kq * 4u;
         var v = vec4<f32>(0.0);
         if (!CHECK_BOUNDS || (row < p.m && kk < p.k)) {
-            v = a4[(p.a_off + row * p.lda + kk) / 4u];
+            if (CONV_A) {
+                v = conv_a4(row, kk);
+                if (n0 == 0u) {
+                    side4[(row * p.k + kk) / 4u] = v;
+                }
+            } else {
+                v = a4[(p.a_off + row * p.lda + kk) / 4u];
+            }
+            if (NORM_A) {
+                let ps = select(2u * p.k, 0u, row < p.norm_split);
+                v = (v - a_mu[j]) * a_rstd[j] * aux4[(ps + kk) / 4u] + aux4[(ps + p.k + kk) / 4u];
+            }
         }
         store_a4(g, r, kq * 4u, v);
     }
@@ -103,6 +232,7 @@ fn load_a_scalar(g: u32, m0: u32, k0: u32, lid: u32) {
 @compute @workgroup_size(WG_X, WG_Y, SK)
 fn gemm_vec4(
     @builtin(local_invocation_id) lid3: vec3<u32>,
+    @builtin(local_invocation_index) lin: u32,
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
@@ -112,13 +242,16 @@ fn gemm_vec4(
     }
     let g = lid3.z;
     let lid = lid3.x + lid3.y * WG_X;
+    if (NORM_A) {
+        norm_rows(o.y, lin);
+    }
     var acc: array<vec4<f32>, 4>;
     let rounds = k_rounds(p.k);
     for (var r = 0u; r < rounds; r++) {
         let k0 = (r * SK + g) * BK;
         let live = k0 < p.k;
         if (live) {
-            load_a_vec4(g, o.y, k0, lid);
+            load_a_vec4(g, o.y, o.x, k0, lid);
             load_b_vec4(g, o.x, p.n, p.k, k0, lid);
         }
         workgroupBarrier();

@@ -12,7 +12,9 @@ use autograsp_engine::gpu::GpuContext;
 use autograsp_engine::gpu::conv1d::conv1d_silu;
 use autograsp_engine::gpu::conv2d::{GpuConv, conv2d};
 use autograsp_engine::gpu::flip::IndexMap;
-use autograsp_engine::gpu::gemm::{GemmShape, linear, variant};
+use autograsp_engine::gpu::gemm::{
+    GemmShape, Prologue, conv_weights_tap_major, linear, linear_fused, variant,
+};
 use autograsp_engine::gpu::head;
 use autograsp_engine::gpu::image_norm::{image_norm, pack_bytes};
 use autograsp_engine::gpu::layer_norm::{self, two_norm};
@@ -461,6 +463,204 @@ fn conv1d_matches_cpu_in_both_orders() {
             &want,
             TOL,
         );
+    }
+}
+
+/// `ops::gemm` of `a` (`m×k`, rows `lda` apart) by the `n×k` weight `w`.
+fn cpu_matmul(a: &[f32], lda: usize, w: &[f32], (m, n, k): (usize, usize, usize)) -> Vec<f32> {
+    let wt = LinearWeights::from_rows(w, n, k, None).weight_t;
+    let mut c = vec![0.0; m * n];
+    ops::gemm::matmul_lda(m, n, k, a, lda, &wt, &mut c, false);
+    c
+}
+
+#[test]
+fn fused_norm_gemm_matches_cpu_two_norm_then_gemm() {
+    let Some(mut ctx) = context("fused_norm_gemm_matches_cpu_two_norm_then_gemm") else {
+        return;
+    };
+    let mut seed = 2000;
+    for target in [1, 256] {
+        // lavapipe planning, then discrete planning (split-K k-groups).
+        ctx.set_split_k_target(target);
+        for f16 in [false, true] {
+            for &(rows, d, n, split, offset) in &[
+                (2, 4, 8, 1, 0.0),           // smallest tiled shape
+                (3, 36, 72, 2, 0.0),         // ragged everything
+                (65, 20, 40, 65, 3.0),       // plain LN, one past the tile
+                (111, 512, 2048, 111, 0.0),  // encoder in_proj
+                (131, 512, 2048, 111, 50.0), // decoder in_proj, large mean
+            ] {
+                let x: Vec<f32> = random(seed, rows * d, 2.0)
+                    .iter()
+                    .map(|v| v + offset)
+                    .collect();
+                let (p0, p1) = (ln_params(seed + 1, d), ln_params(seed + 2, d));
+                let mut w = random(seed + 3, n * d, 1.0 / (d as f32).sqrt());
+                if f16 {
+                    w = to_f16_exact(&w);
+                }
+                seed += 10;
+                let xb = ctx.upload_f32("x", &x);
+                let pb = layer_norm::upload_params(&mut ctx, "ln", &p0, &p1);
+                let wb = ctx.upload_weight("w", &w, f16);
+                let cb = ctx.storage_f32("c", rows * n);
+                let shape = GemmShape::dense(rows, n, d);
+                let v = variant(&shape, ctx.split_k_target());
+                let dsp = linear_fused(
+                    &mut ctx,
+                    "norm+gemm",
+                    shape,
+                    &xb,
+                    &wb,
+                    None,
+                    &cb,
+                    false,
+                    Prologue::Norm {
+                        params: &pb,
+                        split: split as u32,
+                        eps: 1e-5,
+                    },
+                )
+                .unwrap();
+                let got = ctx.run(&[dsp], &[(&cb, rows * n)]).unwrap().remove(0);
+                fn np(p: &LayerNormParams) -> NormParams<'_> {
+                    NormParams {
+                        gamma: &p.weight.data,
+                        beta: &p.bias.data,
+                    }
+                }
+                let mut normed = vec![0.0; rows * d];
+                ops::layer_norm::two_norm(&x, rows, split, np(&p0), np(&p1), 1e-5, &mut normed);
+                let want = cpu_matmul(&normed, d, &w, (rows, n, d));
+                check(
+                    &format!(
+                        "two_norm+gemm {rows}x{n}x{d} split {split} mean {offset} {} [{}x{} SK {}]",
+                        if f16 { "f16" } else { "f32" },
+                        v.tile_m,
+                        v.tile_n,
+                        v.k_groups
+                    ),
+                    &got,
+                    &want,
+                    TOL,
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn fused_conv1d_gemm_matches_cpu_conv1d_then_gemm() {
+    let Some(mut ctx) = context("fused_conv1d_gemm_matches_cpu_conv1d_then_gemm") else {
+        return;
+    };
+    let mut seed = 3000;
+    for target in [1, 256] {
+        ctx.set_split_k_target(target);
+        for f16 in [false, true] {
+            for &(len, di, n, k, l_rev, rev) in &[
+                (2, 4, 6, 4, 2, true),          // shorter than the kernel
+                (7, 12, 10, 3, 7, false),       // ragged N, 3 taps
+                (16, 40, 48, 4, 11, true),      // conditional flip: prefix only
+                (111, 1024, 64, 4, 111, true),  // encoder x_proj (paper)
+                (131, 1024, 64, 4, 111, false), // decoder x_proj (paper)
+            ] {
+                let map = IndexMap {
+                    l_rev,
+                    reversed: rev,
+                };
+                let xz = random(seed, len * 2 * di, 1.5);
+                let wgt = random(seed + 1, di * k, 0.5);
+                let bias = random(seed + 2, di, 0.2);
+                let mut w = random(seed + 3, n * di, 1.0 / (di as f32).sqrt());
+                if f16 {
+                    w = to_f16_exact(&w);
+                }
+                seed += 10;
+                let xb = ctx.upload_f32("xz", &xz);
+                let wbb = ctx.upload_f32("wb", &conv_weights_tap_major(&wgt, &bias));
+                let wb = ctx.upload_weight("w", &w, f16);
+                let ub = ctx.storage_f32("u", len * di);
+                let cb = ctx.storage_f32("c", len * n);
+                let shape = GemmShape {
+                    lda: (2 * di) as u32,
+                    ..GemmShape::dense(len, n, di)
+                };
+                let v = variant(&shape, ctx.split_k_target());
+                let dsp = linear_fused(
+                    &mut ctx,
+                    "conv1d+gemm",
+                    shape,
+                    &xb,
+                    &wb,
+                    None,
+                    &cb,
+                    false,
+                    Prologue::Conv {
+                        wb: &wbb,
+                        taps: k as u32,
+                        map,
+                        u: &ub,
+                    },
+                )
+                .unwrap();
+                let mut got = ctx.run(&[dsp], &[(&cb, len * n), (&ub, len * di)]).unwrap();
+                let got_u = got.pop().unwrap();
+                let got_c = got.pop().unwrap();
+                let logical = reorder(map, &xz, 2 * di);
+                let mut u = vec![0.0; len * di];
+                ops::conv1d::causal_conv1d_silu(
+                    &logical,
+                    2 * di,
+                    len,
+                    &ops::conv1d::transpose_weight(&wgt, di),
+                    &bias,
+                    &mut u,
+                );
+                let u = reorder(map, &u, di);
+                let want = cpu_matmul(&u, di, &w, (len, n, di));
+                let what = format!(
+                    "L{len} di{di} N{n} K{k} rev {rev} (prefix {l_rev}) {} [{}x{} SK {}]",
+                    if f16 { "f16" } else { "f32" },
+                    v.tile_m,
+                    v.tile_n,
+                    v.k_groups
+                );
+                check(&format!("conv1d+gemm {what}"), &got_c, &want, TOL);
+                check(&format!("conv1d+gemm u {what}"), &got_u, &u, TOL);
+            }
+        }
+    }
+}
+
+#[test]
+fn fused_prologue_needs_the_vec4_tiled_kernel() {
+    let Some(mut ctx) = context("fused_prologue_needs_the_vec4_tiled_kernel") else {
+        return;
+    };
+    let xb = ctx.upload_f32("x", &[0.0; 8]);
+    let pb = ctx.upload_f32("ln", &[1.0; 4 * 7]);
+    let wb = ctx.upload_weight("w", &[0.0; 7 * 3], false);
+    let cb = ctx.storage_f32("c", 8);
+    for shape in [GemmShape::dense(1, 3, 7), GemmShape::dense(2, 3, 7)] {
+        let e = linear_fused(
+            &mut ctx,
+            "norm+gemm",
+            shape,
+            &xb,
+            &wb,
+            None,
+            &cb,
+            false,
+            Prologue::Norm {
+                params: &pb,
+                split: 1,
+                eps: 1e-5,
+            },
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("multiples of 4"), "{e}");
     }
 }
 

@@ -1,4 +1,4 @@
-//! `gemm.wgsl`: tiled GEMM / linear with bias (split-K inside the workgroup) and the matrix-vector kernel.
+//! `gemm.wgsl`: tiled GEMM / linear with bias (split-K inside the workgroup) the matrix-vector kernel, and fused A prologues (two-norm, conv1d + SiLU).
 
 use crate::{Access, Kernel, KernelSpec, kernel_params};
 
@@ -19,8 +19,16 @@ kernel_params! {
         pub a_off: u32,
         /// First element of C.
         pub c_off: u32,
-        /// Padding to 16 bytes.
-        pub _pad0: u32,
+        /// NORM_A: rows before this use gain/bias set 0, the rest set 1.
+        pub norm_split: u32,
+        /// NORM_A: the LayerNorm epsilon.
+        pub norm_eps: f32,
+        /// CONV_A: taps of the causal conv.
+        pub conv_k: u32,
+        /// CONV_A: length of the reversible prefix of the index map.
+        pub l_rev: u32,
+        /// CONV_A: whether the prefix is reversed (0 or 1).
+        pub rev: u32,
     }
 }
 
@@ -45,8 +53,17 @@ pub static SPEC: KernelSpec = KernelSpec::new::<Params>(
         "BN",
         "HAS_BIAS",
         "ACCUMULATE",
+        "NORM_A",
+        "CONV_A",
         "MV_T",
         "MV_WG",
     ],
-    &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+    &[
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+        Access::Read,
+        Access::ReadWrite,
+    ],
 );

@@ -237,6 +237,7 @@ pub struct GpuContext {
     split_k_target: u32,
     f16_uploads: usize,
     submissions: u64,
+    placeholders: [Option<wgpu::Buffer>; 2],
 }
 
 impl std::fmt::Debug for GpuContext {
@@ -325,6 +326,7 @@ impl GpuContext {
             split_k_target: default_split_k_target(summary.device_type),
             f16_uploads: 0,
             submissions: 0,
+            placeholders: [None, None],
             summary,
         })
     }
@@ -405,6 +407,28 @@ impl GpuContext {
                 | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         })
+    }
+
+    /// A 16-byte storage buffer for a binding the launch's pipeline never
+    /// touches (one read-only, one writable, created once per context, so
+    /// the two never alias).
+    pub fn placeholder(&mut self, writable: bool) -> wgpu::Buffer {
+        let slot = &mut self.placeholders[writable as usize];
+        if let Some(b) = slot {
+            return b.clone();
+        }
+        let b = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(if writable {
+                "placeholder.rw"
+            } else {
+                "placeholder.ro"
+            }),
+            size: 16,
+            usage: wgpu::BufferUsages::STORAGE,
+            mapped_at_creation: false,
+        });
+        self.placeholders[writable as usize] = Some(b.clone());
+        b
     }
 
     /// A storage buffer of `len` f32 values.

@@ -17,8 +17,8 @@ use crate::gpu::flip::IndexMap;
 use crate::gpu::gemm::{GemmShape, linear};
 use crate::gpu::head::{self, head};
 use crate::gpu::image_norm::image_norm;
-use crate::gpu::layer_norm::{self, two_norm};
-use crate::gpu::mamba::{GpuMamba, MambaBuffers};
+use crate::gpu::layer_norm;
+use crate::gpu::mamba::{BlockNorm, GpuMamba, MambaBuffers};
 use crate::gpu::maxpool::{maxpool3x3s2, pooled};
 use crate::gpu::profile::{KernelTime, Profile};
 use crate::gpu::tokens::{GpuTokenParams, tokens};
@@ -250,7 +250,6 @@ impl GpuDecoder {
         keep.extend([ip_w.buffer, ip_b, img_proj, tp.weights, tp.small, tp.scan]);
 
         // Encoder: x rows 0..L1, flipped after every block (index maps).
-        let normed = ctx.storage_f32("normed", l2 * d);
         let mb = MambaBuffers::new(&ctx, &cfg, l2);
         let mut pass1 = Vec::new();
         let mut mixers = Vec::new();
@@ -259,19 +258,14 @@ impl GpuDecoder {
             let label = format!("encoder.{i}");
             let lnp =
                 layer_norm::upload_params(&mut ctx, &format!("{label}.norm"), &blk.norm, &blk.norm);
-            pass1.push(two_norm(
-                &mut ctx,
-                format!("{label}.norm"),
-                l1,
-                d,
-                l1,
-                cfg.layer_norm_eps,
-                &x,
-                &lnp,
-                &normed,
-            )?);
+            let norm = BlockNorm {
+                params: &lnp,
+                split: l1,
+                eps: cfg.layer_norm_eps,
+                label: &format!("{label}.norm"),
+            };
             let m = GpuMamba::upload(&mut ctx, &format!("{label}.mixer"), &blk.mixer);
-            pass1.extend(m.dispatches(&mut ctx, &label, &cfg, l1, map, &normed, &mb, &x)?);
+            pass1.extend(m.dispatches(&mut ctx, &label, &cfg, l1, map, norm, &mb, &x)?);
             keep.push(lnp);
             mixers.push(m);
             map = map.flipped();
@@ -289,19 +283,14 @@ impl GpuDecoder {
                 &blk.norm_feat,
                 &blk.norm_act,
             );
-            pass2.push(two_norm(
-                &mut ctx,
-                format!("{label}.two_norm"),
-                l2,
-                d,
-                l1,
-                cfg.layer_norm_eps,
-                &x,
-                &lnp,
-                &normed,
-            )?);
+            let norm = BlockNorm {
+                params: &lnp,
+                split: l1,
+                eps: cfg.layer_norm_eps,
+                label: &format!("{label}.two_norm"),
+            };
             let m = GpuMamba::upload(&mut ctx, &format!("{label}.mixer"), &blk.mixer);
-            pass2.extend(m.dispatches(&mut ctx, &label, &cfg, l2, map, &normed, &mb, &x)?);
+            pass2.extend(m.dispatches(&mut ctx, &label, &cfg, l2, map, norm, &mb, &x)?);
             keep.push(lnp);
             mixers.push(m);
             map = map.flipped();
@@ -309,7 +298,7 @@ impl GpuDecoder {
         let hp = head::upload_params(&mut ctx, w);
         let head_out = ctx.storage_f32("head.out", 2 * k * j);
         pass2.push(head(&mut ctx, "head", &cfg, l1, &x, &hp, &head_out)?);
-        keep.extend([hp, normed, mb.xz, mb.u, mb.dbc, mb.y]);
+        keep.extend([hp, mb.normed, mb.xz, mb.u, mb.dbc, mb.y]);
 
         // Readback and trace staging.
         let actions_staging = ctx.staging("actions.staging", k * j * 4);

@@ -5,6 +5,7 @@
 use crate::error::EngineError;
 use crate::gpu::context::{GpuContext, GpuWeight};
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
+use crate::gpu::flip::IndexMap;
 use autograsp_kernels::gemm::Params;
 
 /// K-tile depth of the kernel.
@@ -79,6 +80,12 @@ pub struct Tiling {
 pub const MAX_K_GROUPS: u32 = 4;
 
 impl Tiling {
+    /// Whether a fused two-norm's row statistics (one vec4 per invocation
+    /// plus one per tile row) fit the staging memory.
+    pub fn fits_row_stats(&self) -> bool {
+        self.invocations() + self.tile_m <= self.k_groups * BK * (self.tile_m + self.tile_n) / 4
+    }
+
     /// Invocations of one workgroup.
     pub fn invocations(&self) -> u32 {
         (self.tile_m / 4) * (self.tile_n / 4) * self.k_groups
@@ -163,6 +170,61 @@ pub fn variant(shape: &GemmShape, target: u32) -> GemmVariant {
     }
 }
 
+/// An op fused into the GEMM's A-load (`gemm_vec4` only), replacing the
+/// launch that wrote A.
+#[derive(Debug, Clone, Copy)]
+pub enum Prologue<'a> {
+    /// A is read as it is.
+    None,
+    /// A = two_norm(X) (the twin of `ops::layer_norm::two_norm`): rows
+    /// before `split` use gain/bias set 0 of `params`
+    /// (`[g0 | b0 | g1 | b1]`, K values each), the rest set 1.
+    Norm {
+        /// `[g0 | b0 | g1 | b1]`.
+        params: &'a wgpu::Buffer,
+        /// First row of the second set.
+        split: u32,
+        /// LayerNorm epsilon.
+        eps: f32,
+    },
+    /// A = silu(causal_conv1d(X)) over logical time (the twin of
+    /// `ops::conv1d`), X the first K columns of rows `lda` apart; A is also
+    /// written to `u` (`[M, K]`, physical rows) for later launches.
+    Conv {
+        /// `[weightᵀ (taps × K, tap-major) | bias (K)]`, see
+        /// [`conv_weights_tap_major`].
+        wb: &'a wgpu::Buffer,
+        /// Conv taps.
+        taps: u32,
+        /// The layer's logical → physical token order.
+        map: IndexMap,
+        /// Where A is stored.
+        u: &'a wgpu::Buffer,
+    },
+}
+
+/// `[weightᵀ | bias]` for [`Prologue::Conv`]: PyTorch's `[channels, taps]`
+/// depthwise weight transposed to `[taps, channels]`, then the bias.
+pub fn conv_weights_tap_major(weight: &[f32], bias: &[f32]) -> Vec<f32> {
+    let channels = bias.len();
+    let taps = weight.len() / channels.max(1);
+    let mut out = Vec::with_capacity(weight.len() + channels);
+    for j in 0..taps {
+        out.extend((0..channels).map(|c| weight[c * taps + j]));
+    }
+    out.extend_from_slice(bias);
+    out
+}
+
+/// Whether `shape` can take a fused [`Prologue`]: it runs the vec4 tiled
+/// kernel (more than one row, K, lda and the A offset multiples of 4).
+pub fn prologue_fits(shape: &GemmShape) -> bool {
+    shape.m > 1
+        && shape.k.is_multiple_of(4)
+        && shape.lda.is_multiple_of(4)
+        && shape.a_off.is_multiple_of(4)
+}
+
 /// Prepare `c (+)= a · wᵀ + bias` for `shape`. With `accumulate`, C's
 /// previous contents are added (the residual `x += f(x)`, in place).
 #[allow(clippy::too_many_arguments)]
@@ -176,6 +238,23 @@ pub fn linear(
     c: &wgpu::Buffer,
     accumulate: bool,
 ) -> Result<Dispatch, EngineError> {
+    linear_fused(ctx, label, shape, a, w, bias, c, accumulate, Prologue::None)
+}
+
+/// [`linear`] with `prologue` fused into the A-load: one launch where the
+/// op that produced A took another. An error unless [`prologue_fits`].
+#[allow(clippy::too_many_arguments)]
+pub fn linear_fused(
+    ctx: &mut GpuContext,
+    label: impl Into<String>,
+    shape: GemmShape,
+    a: &wgpu::Buffer,
+    w: &GpuWeight,
+    bias: Option<&wgpu::Buffer>,
+    c: &wgpu::Buffer,
+    accumulate: bool,
+    prologue: Prologue<'_>,
+) -> Result<Dispatch, EngineError> {
     let label = label.into();
     if w.len != (shape.n as usize) * (shape.k as usize) {
         return Err(EngineError::Gpu(format!(
@@ -183,10 +262,38 @@ pub fn linear(
             w.len, shape.n, shape.k
         )));
     }
+    let fused = !matches!(prologue, Prologue::None);
+    if fused && !prologue_fits(&shape) {
+        return Err(EngineError::Gpu(format!(
+            "{label}: a fused A prologue needs M > 1 and K, lda, a_off multiples of 4, got M {} K {} lda {} a_off {}",
+            shape.m, shape.k, shape.lda, shape.a_off
+        )));
+    }
     let v = variant(&shape, ctx.split_k_target());
     // An unused bias binding still needs a read-only buffer: the weight.
     let bias_buf = bias.unwrap_or(&w.buffer);
     let flag = |b: bool| b as u8 as f64;
+    let mut params = gemm_params(&shape);
+    let ro = ctx.placeholder(false);
+    let rw = ctx.placeholder(true);
+    let (aux, side) = match prologue {
+        Prologue::None => (&ro, &rw),
+        Prologue::Norm {
+            params: gb,
+            split,
+            eps,
+        } => {
+            params.norm_split = split;
+            params.norm_eps = eps;
+            (gb, &rw)
+        }
+        Prologue::Conv { wb, taps, map, u } => {
+            params.conv_k = taps;
+            params.l_rev = map.l_rev as u32;
+            params.rev = map.reversed as u32;
+            (wb, u)
+        }
+    };
     if v.entry == "matvec" {
         let (mv_wg, mv_t) = (256.0, 32.0);
         let per_wg = (mv_wg / mv_t) as u32;
@@ -204,9 +311,20 @@ pub fn linear(
                 label,
                 workgroups: shape.n.div_ceil(per_wg),
             },
-            &gemm_params(&shape),
-            &[a, &w.buffer, bias_buf, c],
+            &params,
+            &[a, &w.buffer, bias_buf, c, aux, side],
         );
+    }
+    let t = Tiling {
+        tile_m: v.tile_m,
+        tile_n: v.tile_n,
+        k_groups: v.k_groups,
+    };
+    if matches!(prologue, Prologue::Norm { .. }) && !t.fits_row_stats() {
+        return Err(EngineError::Gpu(format!(
+            "{label}: the row statistics of a {}x{} tile with {} k-groups do not fit its workgroup memory",
+            t.tile_m, t.tile_n, t.k_groups
+        )));
     }
     let tiles = shape.m.div_ceil(v.tile_m) * shape.n.div_ceil(v.tile_n);
     let constants = [
@@ -216,6 +334,8 @@ pub fn linear(
         ("CHECK_BOUNDS", flag(v.check_bounds)),
         ("HAS_BIAS", flag(bias.is_some())),
         ("ACCUMULATE", flag(accumulate)),
+        ("NORM_A", flag(matches!(prologue, Prologue::Norm { .. }))),
+        ("CONV_A", flag(matches!(prologue, Prologue::Conv { .. }))),
     ];
     Dispatch::new(
         ctx,
@@ -226,8 +346,8 @@ pub fn linear(
             label,
             workgroups: tiles,
         },
-        &gemm_params(&shape),
-        &[a, &w.buffer, bias_buf, c],
+        &params,
+        &[a, &w.buffer, bias_buf, c, aux, side],
     )
 }
 
@@ -241,7 +361,11 @@ fn gemm_params(s: &GemmShape) -> Params {
         ldc: s.ldc,
         a_off: s.a_off,
         c_off: s.c_off,
-        _pad0: 0,
+        norm_split: 0,
+        norm_eps: 0.0,
+        conv_k: 0,
+        l_rev: 0,
+        rev: 0,
     }
 }
 
@@ -263,6 +387,7 @@ mod tests {
         ] {
             let t = tiling(m, n, k, tm, tn, target);
             assert!(t.is_valid(), "{m}x{n}x{k}: {t:?}");
+            assert!(t.fits_row_stats(), "{m}x{n}x{k}: {t:?}");
             assert!((1..=MAX_K_GROUPS).contains(&t.k_groups));
             let tiles = m.div_ceil(tm) * n.div_ceil(tn);
             if tiles >= target || k < 8 * BK {

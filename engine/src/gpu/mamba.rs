@@ -1,15 +1,19 @@
-//! One Mamba layer on the GPU (the twin of `ops::mamba`): five launches that
-//! take the normalised sequence and add the layer's output onto the
-//! residual stream in place.
+//! One Mamba block on the GPU (its (two-)norm, then the twin of
+//! `ops::mamba`): four launches that read the residual stream and add the
+//! layer's output onto it in place.
 //!
 //! ```text
-//! xz  = u_ln @ in_proj.wᵀ                    gemm
-//! u   = silu(conv1d(xz[:, :di]))             conv1d      (index map)
-//! dbc = u @ x_proj.wᵀ                        gemm
+//! xz  = two_norm(x) @ in_proj.wᵀ             gemm, norm fused into the A-load
+//! dbc = u @ x_proj.wᵀ,                       gemm, conv1d fused into the A-load,
+//!   u = silu(conv1d(xz[:, :di]))               u stored for the scan (index map)
 //! y   = scan(softplus(dbc[:, :R] @ dt_proj.wᵀ + b), A, B, C, D)·silu(g)
 //!                                            selective_scan (index map)
 //! x  += y @ out_proj.wᵀ                      gemm (accumulate)
 //! ```
+//!
+//! Where a width is not a multiple of 4 (or the sequence is one token) the
+//! fused A-load does not apply and the norm and the conv run as launches
+//! of their own (`layer_norm.wgsl`, `conv1d.wgsl`): six launches.
 
 use autograsp_loaders::{DType, MambaParams, ModelConfig, Param};
 
@@ -18,7 +22,10 @@ use crate::gpu::context::{GpuContext, GpuWeight};
 use crate::gpu::conv1d::conv1d_silu;
 use crate::gpu::dispatch::Dispatch;
 use crate::gpu::flip::IndexMap;
-use crate::gpu::gemm::{GemmShape, linear};
+use crate::gpu::gemm::{
+    GemmShape, Prologue, conv_weights_tap_major, linear, linear_fused, prologue_fits,
+};
+use crate::gpu::layer_norm::two_norm;
 use crate::gpu::selective_scan::{ScanBuffers, ScanShape, selective_scan};
 
 /// A Mamba mixer's weights on the device. The four projections keep their
@@ -28,16 +35,32 @@ use crate::gpu::selective_scan::{ScanBuffers, ScanShape, selective_scan};
 pub struct GpuMamba {
     in_proj: GpuWeight,
     conv_wb: wgpu::Buffer,
+    conv_tap_major: wgpu::Buffer,
     x_proj: GpuWeight,
     dt_proj: GpuWeight,
     a_log_d: wgpu::Buffer,
     out_proj: GpuWeight,
 }
 
+/// The block's input: the residual stream and its (two-)norm.
+#[derive(Debug, Clone, Copy)]
+pub struct BlockNorm<'a> {
+    /// `[gain0 | bias0 | gain1 | bias1]` (see `layer_norm::upload_params`).
+    pub params: &'a wgpu::Buffer,
+    /// Rows before this use the first set.
+    pub split: usize,
+    /// LayerNorm epsilon.
+    pub eps: f32,
+    /// Label of the norm (used where it runs as a launch of its own).
+    pub label: &'a str,
+}
+
 /// Scratch activations shared by every Mamba layer of a model, sized for
 /// the longest sequence.
 #[derive(Debug)]
 pub struct MambaBuffers {
+    /// `[L, d]`: the normalised sequence, where the norm is not fused.
+    pub normed: wgpu::Buffer,
     /// `[L, 2*d_inner]`.
     pub xz: wgpu::Buffer,
     /// `[L, d_inner]`.
@@ -53,6 +76,7 @@ impl MambaBuffers {
     pub fn new(ctx: &GpuContext, cfg: &ModelConfig, max_len: usize) -> Self {
         let di = cfg.d_inner();
         Self {
+            normed: ctx.storage_f32("normed", max_len * cfg.d_model),
             xz: ctx.storage_f32("mamba.xz", max_len * 2 * di),
             u: ctx.storage_f32("mamba.u", max_len * di),
             dbc: ctx.storage_f32("mamba.dbc", max_len * (cfg.dt_rank + 2 * cfg.d_state)),
@@ -92,6 +116,10 @@ impl GpuMamba {
         Self {
             in_proj: weight(ctx, &format!("{label}.in_proj"), &m.in_proj.weight),
             conv_wb: ctx.upload_f32(&format!("{label}.conv1d"), &conv_wb),
+            conv_tap_major: ctx.upload_f32(
+                &format!("{label}.conv1d.tap_major"),
+                &conv_weights_tap_major(&m.conv1d_weight.data, &m.conv1d_bias.data),
+            ),
             x_proj: weight(ctx, &format!("{label}.x_proj"), &m.x_proj.weight),
             dt_proj: weight(ctx, &format!("{label}.dt_proj"), &m.dt_proj.weight),
             a_log_d: ctx.upload_f32(&format!("{label}.A_log_D"), &a_log_d),
@@ -99,8 +127,8 @@ impl GpuMamba {
         }
     }
 
-    /// The launches of `x += Mamba(normed)` over `len` tokens in the order
-    /// given by `map`.
+    /// The launches of `x += Mamba(two_norm(x))` over `len` tokens in the
+    /// order given by `map`.
     #[allow(clippy::too_many_arguments)]
     pub fn dispatches(
         &self,
@@ -109,45 +137,99 @@ impl GpuMamba {
         cfg: &ModelConfig,
         len: usize,
         map: IndexMap,
-        normed: &wgpu::Buffer,
+        norm: BlockNorm<'_>,
         b: &MambaBuffers,
         x: &wgpu::Buffer,
     ) -> Result<Vec<Dispatch>, EngineError> {
         let (d, di, r, n) = (cfg.d_model, cfg.d_inner(), cfg.dt_rank, cfg.d_state);
         let ldbc = r + 2 * n;
-        let mut out = Vec::with_capacity(5);
-        out.push(linear(
-            ctx,
-            format!("{label}.in_proj"),
-            GemmShape::dense(len, 2 * di, d),
-            normed,
-            &self.in_proj,
-            None,
-            &b.xz,
-            false,
-        )?);
-        out.push(conv1d_silu(
-            ctx,
-            format!("{label}.conv1d"),
-            len,
-            di,
-            cfg.d_conv,
-            2 * di,
-            map,
-            &b.xz,
-            &self.conv_wb,
-            &b.u,
-        )?);
-        out.push(linear(
-            ctx,
-            format!("{label}.x_proj"),
-            GemmShape::dense(len, ldbc, di),
-            &b.u,
-            &self.x_proj,
-            None,
-            &b.dbc,
-            false,
-        )?);
+        let mut out = Vec::with_capacity(6);
+        let in_shape = GemmShape::dense(len, 2 * di, d);
+        if prologue_fits(&in_shape) {
+            out.push(linear_fused(
+                ctx,
+                format!("{label}.norm+in_proj"),
+                in_shape,
+                x,
+                &self.in_proj,
+                None,
+                &b.xz,
+                false,
+                Prologue::Norm {
+                    params: norm.params,
+                    split: norm.split as u32,
+                    eps: norm.eps,
+                },
+            )?);
+        } else {
+            out.push(two_norm(
+                ctx,
+                norm.label,
+                len,
+                d,
+                norm.split,
+                norm.eps,
+                x,
+                norm.params,
+                &b.normed,
+            )?);
+            out.push(linear(
+                ctx,
+                format!("{label}.in_proj"),
+                in_shape,
+                &b.normed,
+                &self.in_proj,
+                None,
+                &b.xz,
+                false,
+            )?);
+        }
+        // x_proj reads u = silu(conv1d(xz[:, :di])): rows 2*di apart.
+        let x_shape = GemmShape {
+            lda: (2 * di) as u32,
+            ..GemmShape::dense(len, ldbc, di)
+        };
+        if prologue_fits(&x_shape) {
+            out.push(linear_fused(
+                ctx,
+                format!("{label}.conv1d+x_proj"),
+                x_shape,
+                &b.xz,
+                &self.x_proj,
+                None,
+                &b.dbc,
+                false,
+                Prologue::Conv {
+                    wb: &self.conv_tap_major,
+                    taps: cfg.d_conv as u32,
+                    map,
+                    u: &b.u,
+                },
+            )?);
+        } else {
+            out.push(conv1d_silu(
+                ctx,
+                format!("{label}.conv1d"),
+                len,
+                di,
+                cfg.d_conv,
+                2 * di,
+                map,
+                &b.xz,
+                &self.conv_wb,
+                &b.u,
+            )?);
+            out.push(linear(
+                ctx,
+                format!("{label}.x_proj"),
+                GemmShape::dense(len, ldbc, di),
+                &b.u,
+                &self.x_proj,
+                None,
+                &b.dbc,
+                false,
+            )?);
+        }
         out.push(selective_scan(
             ctx,
             format!("{label}.scan"),
