@@ -18,7 +18,11 @@
 // (4*WG_Y) x (4*WG_X) outputs per workgroup, 4x4 per invocation, BK = 16,
 // K split over SK k-groups inside the workgroup. `conv_vec4` needs
 // Cin % 16 == 0 (a K tile then lies in one input pixel: vec4 loads, no
-// index arithmetic per element); `conv_scalar` takes any Cin.
+// index arithmetic per element); `conv_scalar` takes any Cin; `conv_rgb8`
+// is `conv_scalar` on an RGB8 frame (Cin == 3, bytes packed four to a
+// little-endian u32) with the ImageNet normalisation of
+// `image_norm.wgsl` fused into its A-load (the stem, one launch instead of
+// two; the zero padding stays zero, as after the separate normalisation).
 
 struct Params {
     h: u32,
@@ -52,6 +56,7 @@ override BN: u32 = 4u * WG_X;
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 @group(0) @binding(1) var<storage, read> x4: array<vec4<f32>>;
+@group(0) @binding(1) var<storage, read> xu: array<u32>;
 @group(0) @binding(2) var<storage, read> w: array<wt>;
 @group(0) @binding(2) var<storage, read> w4: array<vec4<wt>>;
 // scale[0..Cout] then bias[Cout..2*Cout].
@@ -191,6 +196,55 @@ fn conv_scalar(
                 var v = 0.0;
                 if (off != 0xffffffffu) {
                     v = x[off];
+                }
+                store_a(g, r, kk, v);
+            }
+            load_b_scalar(g, n0, p.cout, p.kdim, k0, lid);
+        }
+        workgroupBarrier();
+        if (tile_live) {
+            accumulate(g, lid3.x, lid3.y, &acc);
+        }
+        workgroupBarrier();
+    }
+    reduce_k_groups(g, lid3.x, lid3.y, &acc);
+    epilogue(g, m0, n0, lid3.x, lid3.y, acc, p.m, p.cout);
+}
+
+const MEAN = vec3<f32>(0.485, 0.456, 0.406);
+const STD = vec3<f32>(0.229, 0.224, 0.225);
+
+@compute @workgroup_size(WG_X, WG_Y, SK)
+fn conv_rgb8(
+    @builtin(local_invocation_id) lid3: vec3<u32>,
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+) {
+    let o = tile_origin(wid, nwg, p.cout);
+    let n0 = o.x;
+    let m0 = o.y;
+    if (m0 >= p.m) {
+        return;
+    }
+    let g = lid3.z;
+    let lid = lid3.x + lid3.y * WG_X;
+    let nthreads = WG_X * WG_Y;
+    var acc: array<vec4<f32>, 4>;
+    let rounds = k_rounds(p.kdim);
+    for (var rd = 0u; rd < rounds; rd++) {
+        let k0 = (rd * SK + g) * BK;
+        let tile_live = k0 < p.kdim;
+        if (tile_live) {
+            for (var i = lid; i < BM * BK; i += nthreads) {
+                let r = i / BK;
+                let kk = i % BK;
+                let off = a_offset(m0 + r, k0 + kk);
+                var v = 0.0;
+                if (off != 0xffffffffu) {
+                    // the byte of channel off % 3, normalised
+                    let byte = extractBits(xu[off / 4u], (off % 4u) * 8u, 8u);
+                    let c = off % 3u;
+                    v = (f32(byte) / 255.0 - MEAN[c]) / STD[c];
                 }
                 store_a(g, r, kk, v);
             }

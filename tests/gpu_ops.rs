@@ -10,7 +10,7 @@ mod gpu_support;
 
 use autograsp_engine::gpu::GpuContext;
 use autograsp_engine::gpu::conv1d::conv1d_silu;
-use autograsp_engine::gpu::conv2d::{GpuConv, conv2d};
+use autograsp_engine::gpu::conv2d::{GpuConv, conv2d, conv2d_rgb8};
 use autograsp_engine::gpu::flip::IndexMap;
 use autograsp_engine::gpu::gemm::{
     GemmShape, Prologue, conv_weights_tap_major, linear, linear_fused, variant,
@@ -272,6 +272,96 @@ fn conv2d_matches_cpu_with_fused_epilogues() {
         true,
         true,
     );
+}
+
+#[test]
+fn stem_on_rgb8_matches_cpu_image_norm_then_conv() {
+    let Some(mut ctx) = context("stem_on_rgb8_matches_cpu_image_norm_then_conv") else {
+        return;
+    };
+    let mut seed = 4000;
+    for target in [1, 256] {
+        ctx.set_split_k_target(target);
+        for f16 in [false, true] {
+            for &(h, w, cout, (k, stride, pad)) in &[
+                (1, 1, 1, (7, 2, 3)),      // one pixel: all padding but the centre
+                (5, 7, 10, (3, 1, 1)),     // H*W*3 not a multiple of 4, ragged N
+                (37, 45, 64, (7, 2, 3)),   // ragged M
+                (240, 320, 64, (7, 2, 3)), // the paper stem
+            ] {
+                let fan_in = 3 * k * k;
+                let mut weight = random(seed, cout * fan_in, (6.0 / fan_in as f32).sqrt());
+                if f16 {
+                    weight = to_f16_exact(&weight);
+                }
+                let gamma: Vec<f32> = random(seed + 1, cout, 0.5)
+                    .iter()
+                    .map(|v| v + 1.0)
+                    .collect();
+                let beta = random(seed + 2, cout, 0.2);
+                let mean = random(seed + 3, cout, 0.2);
+                let var: Vec<f32> = random(seed + 4, cout, 0.5)
+                    .iter()
+                    .map(|v| v + 1.0)
+                    .collect();
+                let dtype = if f16 { DType::F16 } else { DType::F32 };
+                let cb = fold_batch_norm(
+                    param(vec![cout, 3, k, k], weight, dtype),
+                    &gamma,
+                    &beta,
+                    &mean,
+                    &var,
+                    1e-5,
+                    stride,
+                    pad,
+                );
+                let frame: Vec<u8> = (0..h * w * 3)
+                    .map(|i| ((i as u64 * 2654435761 + seed) >> 5) as u8)
+                    .collect();
+                seed += 10;
+                let gc = GpuConv::upload(&mut ctx, "stem", &cb);
+                let shape = gc.shape(h, w);
+                let (ho, wo) = (shape.ho(), shape.wo());
+                let fb = ctx.upload_u32("frame", &pack_bytes(&frame));
+                let ob = ctx.storage_f32("out", ho * wo * cout);
+                let d = conv2d_rgb8(&mut ctx, "stem", &gc, h, w, &fb, true, &ob).unwrap();
+                assert_eq!(d.entry, "conv_rgb8");
+                let sk = d.constant("SK").unwrap_or(1.0);
+                let got = ctx.run(&[d], &[(&ob, ho * wo * cout)]).unwrap().remove(0);
+                let mut img = vec![0.0; h * w * 3];
+                ops::image_norm::normalize_imagenet(&frame, &mut img);
+                let cw = ops::conv2d::Conv2dWeights::from_conv_bn(&cb);
+                let mut want = vec![0.0; ho * wo * cout];
+                let mut scratch = Vec::new();
+                ops::conv2d::conv2d(&img, h, w, &cw, None, true, &mut scratch, &mut want);
+                check(
+                    &format!(
+                        "image_norm+conv {h}x{w}x3->{cout} k{k}/{stride} p{pad} relu {} [SK {sk}]",
+                        if f16 { "f16" } else { "f32" }
+                    ),
+                    &got,
+                    &want,
+                    TOL,
+                );
+            }
+        }
+    }
+    // Any other channel count is an error, not a misread frame.
+    let cb = fold_batch_norm(
+        param(vec![4, 2, 3, 3], vec![0.1; 72], DType::F32),
+        &[1.0; 4],
+        &[0.0; 4],
+        &[0.0; 4],
+        &[1.0; 4],
+        1e-5,
+        1,
+        1,
+    );
+    let gc = GpuConv::upload(&mut ctx, "two-channel", &cb);
+    let fb = ctx.upload_u32("frame", &[0; 4]);
+    let ob = ctx.storage_f32("out", 4 * 4);
+    let e = conv2d_rgb8(&mut ctx, "two-channel", &gc, 2, 2, &fb, true, &ob).unwrap_err();
+    assert!(e.to_string().contains("3 channels"), "{e}");
 }
 
 #[test]

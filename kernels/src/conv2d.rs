@@ -1,4 +1,4 @@
-//! `conv2d.wgsl`: 2-D convolution as an implicit GEMM with the BatchNorm, residual and ReLU epilogue fused (split-K inside the workgroup).
+//! `conv2d.wgsl`: 2-D convolution as an implicit GEMM with the BatchNorm, residual and ReLU epilogue fused (split-K inside the workgroup), and the stem on RGB8 frames with the image normalisation fused.
 
 use crate::{Access, Kernel, KernelSpec, kernel_params};
 
@@ -33,7 +33,7 @@ kernel_params! {
 }
 
 /// Entry points of `conv2d.wgsl`.
-pub const ENTRY_POINTS: &[&str] = &["conv_vec4", "conv_scalar"];
+pub const ENTRY_POINTS: &[&str] = &["conv_vec4", "conv_scalar", "conv_rgb8"];
 
 /// The declarations of `conv2d.wgsl`.
 pub static SPEC: KernelSpec = KernelSpec::new::<Params>(

@@ -130,6 +130,53 @@ pub fn conv2d(
     relu: bool,
     out: &wgpu::Buffer,
 ) -> Result<Dispatch, EngineError> {
+    let entry = if conv.cin.is_multiple_of(BK as usize) {
+        "conv_vec4"
+    } else {
+        "conv_scalar"
+    };
+    prepare(ctx, label.into(), conv, h, w, x, entry, residual, relu, out)
+}
+
+/// Prepare `out = [relu](conv(image_norm(frame))·scale + bias)`: the stem on
+/// the `h×w` RGB8 frame (bytes packed four to a little-endian u32, as
+/// `image_norm::pack_bytes`), the ImageNet normalisation fused into the
+/// A-load (the twin of `ops::image_norm` then `ops::conv2d`). An error
+/// unless the convolution takes 3 input channels.
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d_rgb8(
+    ctx: &mut GpuContext,
+    label: impl Into<String>,
+    conv: &GpuConv,
+    h: usize,
+    w: usize,
+    frame: &wgpu::Buffer,
+    relu: bool,
+    out: &wgpu::Buffer,
+) -> Result<Dispatch, EngineError> {
+    let label = label.into();
+    if conv.cin != 3 {
+        return Err(EngineError::Gpu(format!(
+            "{label}: an RGB8 frame has 3 channels, the convolution takes {}",
+            conv.cin
+        )));
+    }
+    prepare(ctx, label, conv, h, w, frame, "conv_rgb8", None, relu, out)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn prepare(
+    ctx: &mut GpuContext,
+    label: String,
+    conv: &GpuConv,
+    h: usize,
+    w: usize,
+    x: &wgpu::Buffer,
+    entry: &'static str,
+    residual: Option<&wgpu::Buffer>,
+    relu: bool,
+    out: &wgpu::Buffer,
+) -> Result<Dispatch, EngineError> {
     let s = conv.shape(h, w);
     let m = (s.ho() * s.wo()) as u32;
     let kdim = (s.kernel * s.kernel * s.cin) as u32;
@@ -138,10 +185,10 @@ pub fn conv2d(
         && (s.cout as u32).is_multiple_of(t.tile_n)
         && kdim.is_multiple_of(BK));
     // Four loads of A per invocation at most (tile rows × BK/4 ≤ 4 × threads).
-    let entry = if s.cin.is_multiple_of(BK as usize) && t.tile_n >= 16 {
-        "conv_vec4"
-    } else {
+    let entry = if entry == "conv_vec4" && t.tile_n < 16 {
         "conv_scalar"
+    } else {
+        entry
     };
     let tiles = m.div_ceil(t.tile_m) * (s.cout as u32).div_ceil(t.tile_n);
     let params = Params {
@@ -174,7 +221,7 @@ pub fn conv2d(
             entry,
             dtype: conv.weight.dtype,
             constants: &constants,
-            label: label.into(),
+            label,
             workgroups: tiles,
         },
         &params,

@@ -11,12 +11,11 @@ use autograsp_loaders::{DType, ModelConfig, ModelWeights};
 
 use crate::error::EngineError;
 use crate::gpu::context::GpuContext;
-use crate::gpu::conv2d::{GpuConv, conv2d};
+use crate::gpu::conv2d::{GpuConv, conv2d, conv2d_rgb8};
 use crate::gpu::dispatch::Dispatch;
 use crate::gpu::flip::IndexMap;
 use crate::gpu::gemm::{GemmShape, linear};
 use crate::gpu::head::{self, head};
-use crate::gpu::image_norm::image_norm;
 use crate::gpu::layer_norm;
 use crate::gpu::mamba::{BlockNorm, GpuMamba, MambaBuffers};
 use crate::gpu::maxpool::{maxpool3x3s2, pooled};
@@ -115,25 +114,17 @@ impl GpuDecoder {
         let stem = GpuConv::upload(&mut ctx, "backbone.conv1", &bb.conv1);
         let (h1, w1) = (stem.shape(h, wd).ho(), stem.shape(h, wd).wo());
         let biggest = (h1 * w1 * stem.cout).max(h * wd * 3);
-        let img = ctx.storage_f32("image", h * wd * 3);
         let act: Vec<wgpu::Buffer> = (0..4)
             .map(|i| ctx.storage_f32(&format!("backbone.act{i}"), biggest))
             .collect();
-        pass0.push(image_norm(
+        // The stem reads the frame's bytes, normalising them as it loads.
+        pass0.push(conv2d_rgb8(
             &mut ctx,
-            "image_norm",
-            h * wd * 3,
-            &frame,
-            &img,
-        )?);
-        pass0.push(conv2d(
-            &mut ctx,
-            "backbone.conv1",
+            "backbone.image_norm+conv1",
             &stem,
             h,
             wd,
-            &img,
-            None,
+            &frame,
             true,
             &act[0],
         )?);
@@ -217,7 +208,6 @@ impl GpuDecoder {
         let mut act = act;
         let features = act.swap_remove(cur);
         keep.extend(act);
-        keep.push(img);
 
         // Tokens: image_proj over every cell, then the gather/assembly.
         let cells = cfg.image_tokens();
