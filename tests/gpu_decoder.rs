@@ -329,8 +329,11 @@ fn repeated_steps_are_deterministic_and_bad_inputs_are_errors() {
         })
         .unwrap();
     assert_ne!(first.values, other.values, "the latent has no effect");
+    // Steps after the first run the commands encoded during the one before.
     let again = gpu.infer(&input).unwrap();
     assert_eq!(first.values, again.values, "steps are not repeatable");
+    assert_eq!(gpu.dispatches_per_step(), gpu.dispatch_count());
+    assert_eq!(gpu.submissions_per_step(), 1);
     assert_eq!(
         (first.chunk, first.joints),
         (w.config.chunk, w.config.joints)

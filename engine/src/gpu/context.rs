@@ -560,9 +560,29 @@ impl GpuContext {
         bytes: usize,
         during: &str,
     ) -> Result<Vec<u8>, EngineError> {
+        let index = self.submit(encoder.finish())?;
+        self.read_after(index, staging, bytes, during)
+    }
+
+    /// Submit `commands` (pending uploads first) without waiting.
+    pub fn submit(
+        &mut self,
+        commands: wgpu::CommandBuffer,
+    ) -> Result<wgpu::SubmissionIndex, EngineError> {
         self.flush_uploads()?;
         self.submissions += 1;
-        let index = self.queue.submit([encoder.finish()]);
+        Ok(self.queue.submit([commands]))
+    }
+
+    /// Wait for submission `index`, then map `staging` and return its first
+    /// `bytes` bytes.
+    pub fn read_after(
+        &mut self,
+        index: wgpu::SubmissionIndex,
+        staging: &wgpu::Buffer,
+        bytes: usize,
+        during: &str,
+    ) -> Result<Vec<u8>, EngineError> {
         let slot: Arc<Mutex<Option<Result<(), wgpu::BufferAsyncError>>>> = Arc::default();
         let s2 = slot.clone();
         let size = bytes.next_multiple_of(4) as u64;

@@ -55,6 +55,10 @@ pub struct GpuDecoder {
     timestamps: Option<Timestamps>,
     f16_weights: usize,
     last_step: StepCounts,
+    /// The next inference step's commands, encoded while the previous step
+    /// ran (a step's commands never change: bind groups are fixed and the
+    /// inputs travel by queue writes, which precede the next submission).
+    ready: Option<(wgpu::CommandBuffer, usize)>,
     /// Weights and activations referenced only through bind groups.
     _keep: Vec<wgpu::Buffer>,
     _mixers: Vec<GpuMamba>,
@@ -364,6 +368,7 @@ impl GpuDecoder {
             timestamps,
             f16_weights,
             last_step: StepCounts::default(),
+            ready: None,
             _keep: keep,
             _mixers: mixers,
         })
@@ -621,10 +626,27 @@ impl Policy for GpuDecoder {
 
     fn infer(&mut self, input: &PolicyInput<'_>) -> Result<Actions, EngineError> {
         self.write_inputs(input)?;
-        let enc = self.encode(Readback::Actions, false);
+        let (commands, dispatches) = match self.ready.take() {
+            Some(ready) => ready,
+            None => {
+                let (enc, n) = self.encode(Readback::Actions, false);
+                (enc.finish(), n)
+            }
+        };
         let n = self.cfg.chunk * self.cfg.joints;
         let staging = self.actions_staging.clone();
-        let raw = self.run_step(enc, &staging, n * 4, "inference step")?;
+        let before = self.ctx.submissions();
+        let index = self.ctx.submit(commands)?;
+        // Encode the next step while this one runs: off the critical path.
+        let (next, next_dispatches) = self.encode(Readback::Actions, false);
+        let raw = self
+            .ctx
+            .read_after(index, &staging, n * 4, "inference step")?;
+        self.ready = Some((next.finish(), next_dispatches));
+        self.last_step = StepCounts {
+            dispatches,
+            submissions: (self.ctx.submissions() - before) as usize,
+        };
         Ok(self.actions_from(bytemuck::pod_collect_to_vec(&raw)))
     }
 
