@@ -36,6 +36,12 @@ struct Params {
     pad: u32,
     m: u32,
     kdim: u32,
+    // HAS_DS: the residual block's input (ds_h x ds_w x ds_cin) and the
+    // downsample's stride (a 1x1 convolution, no padding).
+    ds_h: u32,
+    ds_w: u32,
+    ds_cin: u32,
+    ds_stride: u32,
     _pad0: u32,
 }
 
@@ -47,6 +53,8 @@ override SK: u32 = 1u;
 // Bounds checks on M, N and K (spatial padding is always checked).
 override CHECK_BOUNDS: bool = true;
 override HAS_RES: bool = false;
+// The residual is the block's downsample, computed here (`conv_vec4`).
+override HAS_DS: bool = false;
 override RELU: bool = true;
 
 const BK: u32 = 16u;
@@ -59,10 +67,19 @@ override BN: u32 = 4u * WG_X;
 @group(0) @binding(1) var<storage, read> xu: array<u32>;
 @group(0) @binding(2) var<storage, read> w: array<wt>;
 @group(0) @binding(2) var<storage, read> w4: array<vec4<wt>>;
-// scale[0..Cout] then bias[Cout..2*Cout].
+// scale[0..Cout] then bias[Cout..2*Cout] (HAS_DS: then the downsample's
+// scale and bias).
 @group(0) @binding(3) var<storage, read> sb: array<f32>;
 @group(0) @binding(4) var<storage, read> res: array<f32>;
 @group(0) @binding(5) var<storage, read_write> out: array<f32>;
+// HAS_DS: the block's input and the downsample's [Cout, ds_cin] weight
+// (the host binds placeholders otherwise).
+@group(0) @binding(6) var<storage, read> ds_x4: array<vec4<f32>>;
+@group(0) @binding(7) var<storage, read> ds_w4: array<vec4<wt>>;
+
+// HAS_DS: this invocation's 4x4 block of the downsample's sums (rows and
+// columns of a block are row % 4, col % 4: tiles start at multiples of 4).
+var<private> ds_acc: array<vec4<f32>, 4>;
 
 // Input offset of A[m, kk] (ci of a group of four for the vec4 path), or
 // 0xffffffff where it falls into the zero padding or out of range.
@@ -90,6 +107,9 @@ fn finish(row: u32, col: u32, acc: f32) {
     var v = acc * sb[col] + sb[p.cout + col];
     if (HAS_RES) {
         v += res[o];
+    }
+    if (HAS_DS) {
+        v += ds_acc[row % 4u][col % 4u] * sb[2u * p.cout + col] + sb[3u * p.cout + col];
     }
     if (RELU) {
         v = max(v, 0.0);
@@ -165,7 +185,56 @@ fn conv_vec4(
         workgroupBarrier();
     }
     reduce_k_groups(g, lid3.x, lid3.y, &acc);
+    if (HAS_DS) {
+        workgroupBarrier(); // k-group 0 has read the partials
+        downsample(g, m0, n0, lid3.x, lid3.y, lid);
+    }
     epilogue(g, m0, n0, lid3.x, lid3.y, acc, p.m, p.cout);
+}
+
+// HAS_DS: ds_acc = the 1x1, stride ds_stride convolution of the block's
+// input for this tile (the same k-group split and reduction as the main
+// loop; every invocation calls it).
+fn downsample(g: u32, m0: u32, n0: u32, tx: u32, ty: u32, lid: u32) {
+    let nthreads = WG_X * WG_Y;
+    let kq_per_row = BK / 4u;
+    var acc2: array<vec4<f32>, 4>;
+    let rounds = k_rounds(p.ds_cin);
+    for (var rd = 0u; rd < rounds; rd++) {
+        let k0 = (rd * SK + g) * BK;
+        let tile_live = k0 < p.ds_cin;
+        if (tile_live) {
+            for (var i = lid; i < BM * kq_per_row; i += nthreads) {
+                let r = i / kq_per_row;
+                let kq = i % kq_per_row;
+                let m = m0 + r;
+                var v = vec4<f32>(0.0);
+                if (m < p.m) {
+                    let iy = (m / p.wo) * p.ds_stride;
+                    let ix = (m % p.wo) * p.ds_stride;
+                    v = ds_x4[((iy * p.ds_w + ix) * p.ds_cin + k0) / 4u + kq];
+                }
+                store_a4(g, r, kq * 4u, v);
+            }
+            for (var i = lid; i < BN * kq_per_row; i += nthreads) {
+                let r = i / kq_per_row;
+                let kq = i % kq_per_row;
+                let col = n0 + r;
+                var v = vec4<f32>(0.0);
+                if (col < p.cout) {
+                    v = vec4<f32>(ds_w4[(col * p.ds_cin + k0) / 4u + kq]);
+                }
+                store_b4(g, r, kq * 4u, v);
+            }
+        }
+        workgroupBarrier();
+        if (tile_live) {
+            accumulate(g, tx, ty, &acc2);
+        }
+        workgroupBarrier();
+    }
+    reduce_k_groups(g, tx, ty, &acc2);
+    ds_acc = acc2;
 }
 
 @compute @workgroup_size(WG_X, WG_Y, SK)

@@ -217,6 +217,15 @@ fn random_models_of_several_configs_gpu_equals_cpu() {
             },
             DType::BF16,
         ),
+        (
+            "d 17, d_inner 34 (not multiples of 4: the norm and conv1d run unfused), N1 = 1, N2 = 1",
+            ModelConfig {
+                n_encoder_layers: 1,
+                n_decoder_layers: 1,
+                ..ModelConfig::tiny().with_d_model(17)
+            },
+            DType::F32,
+        ),
     ];
     for (i, (what, cfg, dtype)) in configs.into_iter().enumerate() {
         let dir = tempfile::tempdir().unwrap();
@@ -234,6 +243,16 @@ fn random_models_of_several_configs_gpu_equals_cpu() {
             return;
         };
         eprintln!("{what}: {} F16 tensors on device", gpu.f16_tensors());
+        // Fused prologues where widths are multiples of 4, own launches
+        // otherwise.
+        let unfused = gpu
+            .dispatches()
+            .filter(|d| ["layer_norm", "conv1d"].contains(&d.kernel.name()))
+            .count();
+        let layers = cfg.n_encoder_layers + cfg.n_decoder_layers;
+        let unaligned = |width: usize| usize::from(!width.is_multiple_of(4));
+        let expect = layers * (unaligned(cfg.d_model) + unaligned(cfg.d_inner()));
+        assert_eq!(unfused, expect, "{what}: unfused norm/conv1d launches");
         let trace = gpu.infer_traced(&input).unwrap();
         compare(&format!("init #{i} gpu vs cpu"), &trace, &cpu, STAGE_TOL);
         if i == 2 {

@@ -10,7 +10,10 @@ mod gpu_support;
 
 use autograsp_engine::gpu::GpuContext;
 use autograsp_engine::gpu::conv1d::conv1d_silu;
-use autograsp_engine::gpu::conv2d::{GpuConv, conv2d, conv2d_rgb8};
+use autograsp_engine::gpu::conv2d::{
+    FusedDownsample, GpuConv, block_scale_bias, conv2d, conv2d_downsampled, conv2d_rgb8,
+    downsample_fits,
+};
 use autograsp_engine::gpu::flip::IndexMap;
 use autograsp_engine::gpu::gemm::{
     GemmShape, Prologue, conv_weights_tap_major, linear, linear_fused, variant,
@@ -362,6 +365,131 @@ fn stem_on_rgb8_matches_cpu_image_norm_then_conv() {
     let ob = ctx.storage_f32("out", 4 * 4);
     let e = conv2d_rgb8(&mut ctx, "two-channel", &gc, 2, 2, &fb, true, &ob).unwrap_err();
     assert!(e.to_string().contains("3 channels"), "{e}");
+}
+
+/// A random conv + folded BN.
+fn random_conv_bn(
+    seed: u64,
+    (cout, cin): (usize, usize),
+    (k, stride, pad): (usize, usize, usize),
+    f16: bool,
+) -> autograsp_loaders::ConvBn {
+    let fan_in = cin * k * k;
+    let mut weight = random(seed, cout * fan_in, (6.0 / fan_in as f32).sqrt());
+    if f16 {
+        weight = to_f16_exact(&weight);
+    }
+    let gamma: Vec<f32> = random(seed + 1, cout, 0.5)
+        .iter()
+        .map(|v| v + 1.0)
+        .collect();
+    let var: Vec<f32> = random(seed + 4, cout, 0.5)
+        .iter()
+        .map(|v| v + 1.0)
+        .collect();
+    let dtype = if f16 { DType::F16 } else { DType::F32 };
+    fold_batch_norm(
+        param(vec![cout, cin, k, k], weight, dtype),
+        &gamma,
+        &random(seed + 2, cout, 0.2),
+        &random(seed + 3, cout, 0.2),
+        &var,
+        1e-5,
+        stride,
+        pad,
+    )
+}
+
+#[test]
+fn conv2_with_fused_downsample_matches_cpu_downsample_then_conv2() {
+    let Some(mut ctx) = context("conv2_with_fused_downsample_matches_cpu_downsample_then_conv2")
+    else {
+        return;
+    };
+    let mut seed = 5000;
+    for target in [1, 256] {
+        ctx.set_split_k_target(target);
+        for f16 in [false, true] {
+            // (block input h, w, cin), block width cout
+            let cases: [((usize, usize, usize), usize); 4] = [
+                ((7, 9, 16), 48),     // odd input, N not a multiple of the tile
+                ((2, 2, 16), 32),     // one output pixel
+                ((60, 80, 64), 128),  // layer2.0 (paper)
+                ((15, 20, 256), 512), // layer4.0 (paper)
+            ];
+            for ((bh, bw, cin), cout) in cases {
+                let ds = random_conv_bn(seed, (cout, cin), (1, 2, 0), f16);
+                let c2 = random_conv_bn(seed + 10, (cout, cout), (3, 1, 1), f16);
+                let (h, w) = (bh.div_ceil(2), bw.div_ceil(2));
+                let xb = random(seed + 20, bh * bw * cin, 1.0);
+                let t = random(seed + 21, h * w * cout, 1.0);
+                seed += 30;
+                let dsg = GpuConv::upload(&mut ctx, "ds", &ds);
+                let c2g = GpuConv::upload(&mut ctx, "conv2", &c2);
+                assert!(downsample_fits(&c2g, (h, w), &dsg, (bh, bw)));
+                let sb = block_scale_bias(&mut ctx, "sb", &c2, &ds);
+                let xbb = ctx.upload_f32("block_x", &xb);
+                let tb = ctx.upload_f32("t", &t);
+                let ob = ctx.storage_f32("out", h * w * cout);
+                let d = conv2d_downsampled(
+                    &mut ctx,
+                    "conv2+downsample",
+                    &c2g,
+                    h,
+                    w,
+                    &tb,
+                    FusedDownsample {
+                        conv: &dsg,
+                        scale_bias: &sb,
+                        x: &xbb,
+                        h: bh,
+                        w: bw,
+                    },
+                    true,
+                    &ob,
+                )
+                .unwrap();
+                let sk = d.constant("SK").unwrap_or(1.0);
+                let got = ctx.run(&[d], &[(&ob, h * w * cout)]).unwrap().remove(0);
+                let mut scratch = Vec::new();
+                let mut short = vec![0.0; h * w * cout];
+                let dsw = ops::conv2d::Conv2dWeights::from_conv_bn(&ds);
+                ops::conv2d::conv2d(&xb, bh, bw, &dsw, None, false, &mut scratch, &mut short);
+                let c2w = ops::conv2d::Conv2dWeights::from_conv_bn(&c2);
+                let mut want = vec![0.0; h * w * cout];
+                ops::conv2d::conv2d(&t, h, w, &c2w, Some(&short), true, &mut scratch, &mut want);
+                check(
+                    &format!(
+                        "conv2+downsample {bh}x{bw}x{cin}->{h}x{w}x{cout} {} [SK {sk}]",
+                        if f16 { "f16" } else { "f32" }
+                    ),
+                    &got,
+                    &want,
+                    TOL,
+                );
+            }
+        }
+    }
+    // A downsample that is not 1x1, or whose channels break the vec4 path,
+    // stays a launch of its own.
+    let c2 = GpuConv::upload(
+        &mut ctx,
+        "c2",
+        &random_conv_bn(1, (32, 32), (3, 1, 1), false),
+    );
+    let ds3 = GpuConv::upload(
+        &mut ctx,
+        "ds3",
+        &random_conv_bn(2, (32, 16), (3, 2, 1), false),
+    );
+    let ds_odd = GpuConv::upload(
+        &mut ctx,
+        "ds5",
+        &random_conv_bn(3, (32, 5), (1, 2, 0), false),
+    );
+    assert!(!downsample_fits(&c2, (4, 4), &ds3, (8, 8)));
+    assert!(!downsample_fits(&c2, (4, 4), &ds_odd, (8, 8)));
+    assert!(!downsample_fits(&c2, (3, 4), &ds_odd, (8, 8)));
 }
 
 #[test]

@@ -27,6 +27,14 @@ kernel_params! {
         pub m: u32,
         /// The GEMM K: kw*kw*cin.
         pub kdim: u32,
+        /// HAS_DS: the block input's height.
+        pub ds_h: u32,
+        /// HAS_DS: the block input's width.
+        pub ds_w: u32,
+        /// HAS_DS: the block input's channels.
+        pub ds_cin: u32,
+        /// HAS_DS: the downsample's stride.
+        pub ds_stride: u32,
         /// Padding to 16 bytes.
         pub _pad0: u32,
     }
@@ -52,6 +60,7 @@ pub static SPEC: KernelSpec = KernelSpec::new::<Params>(
         "BM",
         "BN",
         "HAS_RES",
+        "HAS_DS",
         "RELU",
     ],
     &[
@@ -60,5 +69,7 @@ pub static SPEC: KernelSpec = KernelSpec::new::<Params>(
         Access::Read,
         Access::Read,
         Access::ReadWrite,
+        Access::Read,
+        Access::Read,
     ],
 );

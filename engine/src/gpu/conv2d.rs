@@ -135,7 +135,122 @@ pub fn conv2d(
     } else {
         "conv_scalar"
     };
-    prepare(ctx, label.into(), conv, h, w, x, entry, residual, relu, out)
+    prepare(
+        ctx,
+        label.into(),
+        conv,
+        h,
+        w,
+        x,
+        entry,
+        residual,
+        None,
+        relu,
+        out,
+    )
+}
+
+/// A residual block's downsample fused into its conv2: the 1×1 convolution
+/// of the block input and the `[scale2 | bias2 | scale_ds | bias_ds]` the
+/// fused epilogue reads.
+#[derive(Debug)]
+pub struct FusedDownsample<'a> {
+    /// The downsample convolution (1×1, no padding).
+    pub conv: &'a GpuConv,
+    /// `[conv2 scale | conv2 bias | downsample scale | downsample bias]`,
+    /// see [`block_scale_bias`].
+    pub scale_bias: &'a wgpu::Buffer,
+    /// The block input (HWC).
+    pub x: &'a wgpu::Buffer,
+    /// Block input rows.
+    pub h: usize,
+    /// Block input columns.
+    pub w: usize,
+}
+
+/// Upload `[conv2 scale | conv2 bias | downsample scale | downsample bias]`
+/// for [`conv2d_downsampled`].
+pub fn block_scale_bias(
+    ctx: &mut GpuContext,
+    label: &str,
+    conv2: &ConvBn,
+    ds: &ConvBn,
+) -> wgpu::Buffer {
+    let v: Vec<f32> = [&conv2.scale, &conv2.bias, &ds.scale, &ds.bias]
+        .iter()
+        .flat_map(|p| p.iter().copied())
+        .collect();
+    ctx.upload_f32(label, &v)
+}
+
+/// Whether [`conv2d_downsampled`] takes `conv2` on an `h×w` input with
+/// downsample `ds` on an `ds_h×ds_w` block input: both run the vec4 path
+/// (channels multiples of 16), the downsample is 1×1 without padding, its
+/// weights have conv2's device dtype and its output conv2's size and
+/// channels.
+pub fn downsample_fits(
+    conv2: &GpuConv,
+    (h, w): (usize, usize),
+    ds: &GpuConv,
+    (ds_h, ds_w): (usize, usize),
+) -> bool {
+    let s = conv2.shape(h, w);
+    let d = ds.shape(ds_h, ds_w);
+    conv2.cin.is_multiple_of(BK as usize)
+        && ds.cin.is_multiple_of(BK as usize)
+        && ds.kernel == 1
+        && ds.pad == 0
+        && ds.cout == conv2.cout
+        && ds.weight.dtype == conv2.weight.dtype
+        && (d.ho(), d.wo()) == (s.ho(), s.wo())
+}
+
+/// Prepare `out = [relu](conv2(x)·scale2 + bias2 + ds(block)·scale_ds +
+/// bias_ds)`: a residual block's conv2 with its downsample shortcut
+/// computed in the same launch (the twin of `ops::conv2d` of the
+/// downsample, then of conv2 with that residual). An error unless
+/// [`downsample_fits`].
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d_downsampled(
+    ctx: &mut GpuContext,
+    label: impl Into<String>,
+    conv2: &GpuConv,
+    h: usize,
+    w: usize,
+    x: &wgpu::Buffer,
+    ds: FusedDownsample<'_>,
+    relu: bool,
+    out: &wgpu::Buffer,
+) -> Result<Dispatch, EngineError> {
+    let label = label.into();
+    if !downsample_fits(conv2, (h, w), ds.conv, (ds.h, ds.w)) {
+        return Err(EngineError::Gpu(format!(
+            "{label}: the downsample ({}->{} k{} p{}) cannot fuse into conv2 ({}->{}) on {}x{} / {}x{}",
+            ds.conv.cin,
+            ds.conv.cout,
+            ds.conv.kernel,
+            ds.conv.pad,
+            conv2.cin,
+            conv2.cout,
+            ds.h,
+            ds.w,
+            h,
+            w
+        )));
+    }
+    prepare(
+        ctx,
+        label,
+        conv2,
+        h,
+        w,
+        x,
+        "conv_vec4",
+        None,
+        Some(ds),
+        relu,
+        out,
+    )
 }
 
 /// Prepare `out = [relu](conv(image_norm(frame))·scale + bias)`: the stem on
@@ -161,7 +276,19 @@ pub fn conv2d_rgb8(
             conv.cin
         )));
     }
-    prepare(ctx, label, conv, h, w, frame, "conv_rgb8", None, relu, out)
+    prepare(
+        ctx,
+        label,
+        conv,
+        h,
+        w,
+        frame,
+        "conv_rgb8",
+        None,
+        None,
+        relu,
+        out,
+    )
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -174,6 +301,7 @@ fn prepare(
     x: &wgpu::Buffer,
     entry: &'static str,
     residual: Option<&wgpu::Buffer>,
+    ds: Option<FusedDownsample<'_>>,
     relu: bool,
     out: &wgpu::Buffer,
 ) -> Result<Dispatch, EngineError> {
@@ -190,6 +318,11 @@ fn prepare(
     } else {
         entry
     };
+    if ds.is_some() && entry != "conv_vec4" {
+        return Err(EngineError::Gpu(format!(
+            "{label}: a fused downsample needs the vec4 kernel, the tiling gives {entry}"
+        )));
+    }
     let tiles = m.div_ceil(t.tile_m) * (s.cout as u32).div_ceil(t.tile_n);
     let params = Params {
         h: h as u32,
@@ -203,6 +336,10 @@ fn prepare(
         pad: s.pad as u32,
         m,
         kdim,
+        ds_h: ds.as_ref().map_or(0, |d| d.h as u32),
+        ds_w: ds.as_ref().map_or(0, |d| d.w as u32),
+        ds_cin: ds.as_ref().map_or(0, |d| d.conv.cin as u32),
+        ds_stride: ds.as_ref().map_or(1, |d| d.conv.stride as u32),
         _pad0: 0,
     };
     let flag = |b: bool| b as u8 as f64;
@@ -212,9 +349,15 @@ fn prepare(
         ("SK", t.k_groups as f64),
         ("CHECK_BOUNDS", flag(check)),
         ("HAS_RES", flag(residual.is_some())),
+        ("HAS_DS", flag(ds.is_some())),
         ("RELU", flag(relu)),
     ];
     let res = residual.unwrap_or(&conv.scale_bias);
+    let ro = ctx.placeholder(false);
+    let (sb, ds_x, ds_w) = match &ds {
+        Some(d) => (d.scale_bias, d.x, &d.conv.weight.buffer),
+        None => (&conv.scale_bias, &ro, &ro),
+    };
     Dispatch::new(
         ctx,
         LaunchSpec {
@@ -225,7 +368,7 @@ fn prepare(
             workgroups: tiles,
         },
         &params,
-        &[x, &conv.weight.buffer, &conv.scale_bias, res, out],
+        &[x, &conv.weight.buffer, sb, res, out, ds_x, ds_w],
     )
 }
 

@@ -11,7 +11,10 @@ use autograsp_loaders::{DType, ModelConfig, ModelWeights};
 
 use crate::error::EngineError;
 use crate::gpu::context::GpuContext;
-use crate::gpu::conv2d::{GpuConv, conv2d, conv2d_rgb8};
+use crate::gpu::conv2d::{
+    FusedDownsample, GpuConv, block_scale_bias, conv2d, conv2d_downsampled, conv2d_rgb8,
+    downsample_fits,
+};
 use crate::gpu::dispatch::Dispatch;
 use crate::gpu::flip::IndexMap;
 use crate::gpu::gemm::{GemmShape, linear};
@@ -160,39 +163,80 @@ impl GpuDecoder {
                 true,
                 &act[t],
             )?);
-            let res = match &blk.downsample {
-                Some(ds) => {
-                    let dsw = GpuConv::upload(&mut ctx, &format!("{name}.downsample"), ds);
-                    let r = free(&[cur, t]);
+            let dsw = blk
+                .downsample
+                .as_ref()
+                .map(|ds| GpuConv::upload(&mut ctx, &format!("{name}.downsample"), ds));
+            let o = match (&dsw, &blk.downsample) {
+                // The shortcut computed inside conv2's launch.
+                (Some(dsc), Some(ds))
+                    if downsample_fits(&c2, (s1.ho(), s1.wo()), dsc, (ch, cw)) =>
+                {
+                    let sb = block_scale_bias(
+                        &mut ctx,
+                        &format!("{name}.conv2+downsample"),
+                        &blk.conv2,
+                        ds,
+                    );
+                    let o = free(&[cur, t]);
+                    pass0.push(conv2d_downsampled(
+                        &mut ctx,
+                        format!("{name}.conv2+downsample"),
+                        &c2,
+                        s1.ho(),
+                        s1.wo(),
+                        &act[t],
+                        FusedDownsample {
+                            conv: dsc,
+                            scale_bias: &sb,
+                            x: &act[cur],
+                            h: ch,
+                            w: cw,
+                        },
+                        true,
+                        &act[o],
+                    )?);
+                    keep.push(sb);
+                    o
+                }
+                _ => {
+                    let res = match &dsw {
+                        Some(dsc) => {
+                            let r = free(&[cur, t]);
+                            pass0.push(conv2d(
+                                &mut ctx,
+                                format!("{name}.downsample"),
+                                dsc,
+                                ch,
+                                cw,
+                                &act[cur],
+                                None,
+                                false,
+                                &act[r],
+                            )?);
+                            r
+                        }
+                        None => cur,
+                    };
+                    let o = free(&[cur, t, res]);
                     pass0.push(conv2d(
                         &mut ctx,
-                        format!("{name}.downsample"),
-                        &dsw,
-                        ch,
-                        cw,
-                        &act[cur],
-                        None,
-                        false,
-                        &act[r],
+                        format!("{name}.conv2"),
+                        &c2,
+                        s1.ho(),
+                        s1.wo(),
+                        &act[t],
+                        Some(&act[res]),
+                        true,
+                        &act[o],
                     )?);
-                    keep.push(dsw.weight.buffer);
-                    keep.push(dsw.scale_bias);
-                    r
+                    o
                 }
-                None => cur,
             };
-            let o = free(&[cur, t, res]);
-            pass0.push(conv2d(
-                &mut ctx,
-                format!("{name}.conv2"),
-                &c2,
-                s1.ho(),
-                s1.wo(),
-                &act[t],
-                Some(&act[res]),
-                true,
-                &act[o],
-            )?);
+            if let Some(dsc) = dsw {
+                keep.push(dsc.weight.buffer);
+                keep.push(dsc.scale_bias);
+            }
             (ch, cw, channels, cur) = (s1.ho(), s1.wo(), c2.cout, o);
             keep.extend([
                 c1.weight.buffer,
