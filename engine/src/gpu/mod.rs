@@ -11,10 +11,12 @@
 //!   [`gemm`], [`conv2d`], [`maxpool`], [`image_norm`], [`layer_norm`],
 //!   [`conv1d`], [`selective_scan`], [`tokens`], [`head`]; [`flip`] holds
 //!   the index maps that replace the sequence flips; [`mamba`] composes a
-//!   layer. A paper-size step is 64 launches: the (two-)norm, conv1d + SiLU
+//!   layer. A paper-size step is 61 launches: the (two-)norm, conv1d + SiLU
 //!   and the image normalisation run fused into the A-loads of in_proj,
-//!   x_proj and the stem conv ([`gemm::Prologue`], [`conv2d::conv2d_rgb8`]);
-//!   their own kernels remain for shapes the fused loads do not take.
+//!   x_proj and the stem conv ([`gemm::Prologue`], [`conv2d::conv2d_rgb8`]),
+//!   the residual blocks' downsample inside conv2
+//!   ([`conv2d::conv2d_downsampled`]); their own kernels remain for shapes
+//!   the fused forms do not take.
 //! - [`decoder`]: the [`GpuDecoder`]; [`profile`]: per-kernel timestamps.
 //!
 //! Weights: matmul and convolution weights stored as F16 stay F16 on the
