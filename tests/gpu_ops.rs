@@ -10,9 +10,14 @@ mod gpu_support;
 
 use autograsp_engine::gpu::GpuContext;
 use autograsp_engine::gpu::conv1d::conv1d_silu;
-use autograsp_engine::gpu::conv2d::{GpuConv, conv2d};
+use autograsp_engine::gpu::conv2d::{
+    FusedDownsample, GpuConv, block_scale_bias, conv2d, conv2d_downsampled, conv2d_rgb8,
+    downsample_fits,
+};
 use autograsp_engine::gpu::flip::IndexMap;
-use autograsp_engine::gpu::gemm::{GemmShape, linear, variant};
+use autograsp_engine::gpu::gemm::{
+    GemmShape, Prologue, conv_weights_tap_major, linear, linear_fused, variant,
+};
 use autograsp_engine::gpu::head;
 use autograsp_engine::gpu::image_norm::{image_norm, pack_bytes};
 use autograsp_engine::gpu::layer_norm::{self, two_norm};
@@ -75,7 +80,7 @@ fn gemm_case(
         c_off: 0,
         pad: 0,
     };
-    let v = variant(&shape);
+    let v = variant(&shape, ctx.split_k_target());
     let d = linear(
         ctx,
         "gemm",
@@ -87,10 +92,11 @@ fn gemm_case(
         accumulate,
     )
     .unwrap();
-    let split = if d.entries().contains(&"splitk_reduce") {
-        " split-K"
+    assert_eq!(d.constant("SK").unwrap_or(1.0), v.k_groups as f64);
+    let split = if v.k_groups > 1 {
+        format!(" split-K x{}", v.k_groups)
     } else {
-        ""
+        String::new()
     };
     let got = ctx.run(&[d], &[(&c_buf, m * n)]).unwrap().remove(0);
 
@@ -203,7 +209,10 @@ fn conv_case(
         &o_buf,
     )
     .unwrap();
-    let entry = d.entries().join("+");
+    let entry = match d.constant("SK") {
+        Some(sk) if sk > 1.0 => format!("{} split-K x{sk}", d.entry),
+        _ => d.entry.to_string(),
+    };
     let got = ctx
         .run(&[d], &[(&o_buf, ho * wo * cout)])
         .unwrap()
@@ -267,6 +276,221 @@ fn conv2d_matches_cpu_with_fused_epilogues() {
         true,
         true,
     );
+}
+
+#[test]
+fn stem_on_rgb8_matches_cpu_image_norm_then_conv() {
+    let Some(mut ctx) = context("stem_on_rgb8_matches_cpu_image_norm_then_conv") else {
+        return;
+    };
+    let mut seed = 4000;
+    for target in [1, 256] {
+        ctx.set_split_k_target(target);
+        for f16 in [false, true] {
+            for &(h, w, cout, (k, stride, pad)) in &[
+                (1, 1, 1, (7, 2, 3)),      // one pixel: all padding but the centre
+                (5, 7, 10, (3, 1, 1)),     // H*W*3 not a multiple of 4, ragged N
+                (37, 45, 64, (7, 2, 3)),   // ragged M
+                (240, 320, 64, (7, 2, 3)), // the paper stem
+            ] {
+                let fan_in = 3 * k * k;
+                let mut weight = random(seed, cout * fan_in, (6.0 / fan_in as f32).sqrt());
+                if f16 {
+                    weight = to_f16_exact(&weight);
+                }
+                let gamma: Vec<f32> = random(seed + 1, cout, 0.5)
+                    .iter()
+                    .map(|v| v + 1.0)
+                    .collect();
+                let beta = random(seed + 2, cout, 0.2);
+                let mean = random(seed + 3, cout, 0.2);
+                let var: Vec<f32> = random(seed + 4, cout, 0.5)
+                    .iter()
+                    .map(|v| v + 1.0)
+                    .collect();
+                let dtype = if f16 { DType::F16 } else { DType::F32 };
+                let cb = fold_batch_norm(
+                    param(vec![cout, 3, k, k], weight, dtype),
+                    &gamma,
+                    &beta,
+                    &mean,
+                    &var,
+                    1e-5,
+                    stride,
+                    pad,
+                );
+                let frame: Vec<u8> = (0..h * w * 3)
+                    .map(|i| ((i as u64 * 2654435761 + seed) >> 5) as u8)
+                    .collect();
+                seed += 10;
+                let gc = GpuConv::upload(&mut ctx, "stem", &cb);
+                let shape = gc.shape(h, w);
+                let (ho, wo) = (shape.ho(), shape.wo());
+                let fb = ctx.upload_u32("frame", &pack_bytes(&frame));
+                let ob = ctx.storage_f32("out", ho * wo * cout);
+                let d = conv2d_rgb8(&mut ctx, "stem", &gc, h, w, &fb, true, &ob).unwrap();
+                assert_eq!(d.entry, "conv_rgb8");
+                let sk = d.constant("SK").unwrap_or(1.0);
+                let got = ctx.run(&[d], &[(&ob, ho * wo * cout)]).unwrap().remove(0);
+                let mut img = vec![0.0; h * w * 3];
+                ops::image_norm::normalize_imagenet(&frame, &mut img);
+                let cw = ops::conv2d::Conv2dWeights::from_conv_bn(&cb);
+                let mut want = vec![0.0; ho * wo * cout];
+                let mut scratch = Vec::new();
+                ops::conv2d::conv2d(&img, h, w, &cw, None, true, &mut scratch, &mut want);
+                check(
+                    &format!(
+                        "image_norm+conv {h}x{w}x3->{cout} k{k}/{stride} p{pad} relu {} [SK {sk}]",
+                        if f16 { "f16" } else { "f32" }
+                    ),
+                    &got,
+                    &want,
+                    TOL,
+                );
+            }
+        }
+    }
+    // Any other channel count is an error, not a misread frame.
+    let cb = fold_batch_norm(
+        param(vec![4, 2, 3, 3], vec![0.1; 72], DType::F32),
+        &[1.0; 4],
+        &[0.0; 4],
+        &[0.0; 4],
+        &[1.0; 4],
+        1e-5,
+        1,
+        1,
+    );
+    let gc = GpuConv::upload(&mut ctx, "two-channel", &cb);
+    let fb = ctx.upload_u32("frame", &[0; 4]);
+    let ob = ctx.storage_f32("out", 4 * 4);
+    let e = conv2d_rgb8(&mut ctx, "two-channel", &gc, 2, 2, &fb, true, &ob).unwrap_err();
+    assert!(e.to_string().contains("3 channels"), "{e}");
+}
+
+/// A random conv + folded BN.
+fn random_conv_bn(
+    seed: u64,
+    (cout, cin): (usize, usize),
+    (k, stride, pad): (usize, usize, usize),
+    f16: bool,
+) -> autograsp_loaders::ConvBn {
+    let fan_in = cin * k * k;
+    let mut weight = random(seed, cout * fan_in, (6.0 / fan_in as f32).sqrt());
+    if f16 {
+        weight = to_f16_exact(&weight);
+    }
+    let gamma: Vec<f32> = random(seed + 1, cout, 0.5)
+        .iter()
+        .map(|v| v + 1.0)
+        .collect();
+    let var: Vec<f32> = random(seed + 4, cout, 0.5)
+        .iter()
+        .map(|v| v + 1.0)
+        .collect();
+    let dtype = if f16 { DType::F16 } else { DType::F32 };
+    fold_batch_norm(
+        param(vec![cout, cin, k, k], weight, dtype),
+        &gamma,
+        &random(seed + 2, cout, 0.2),
+        &random(seed + 3, cout, 0.2),
+        &var,
+        1e-5,
+        stride,
+        pad,
+    )
+}
+
+#[test]
+fn conv2_with_fused_downsample_matches_cpu_downsample_then_conv2() {
+    let Some(mut ctx) = context("conv2_with_fused_downsample_matches_cpu_downsample_then_conv2")
+    else {
+        return;
+    };
+    let mut seed = 5000;
+    for target in [1, 256] {
+        ctx.set_split_k_target(target);
+        for f16 in [false, true] {
+            // (block input h, w, cin), block width cout
+            let cases: [((usize, usize, usize), usize); 4] = [
+                ((7, 9, 16), 48),     // odd input, N not a multiple of the tile
+                ((2, 2, 16), 32),     // one output pixel
+                ((60, 80, 64), 128),  // layer2.0 (paper)
+                ((15, 20, 256), 512), // layer4.0 (paper)
+            ];
+            for ((bh, bw, cin), cout) in cases {
+                let ds = random_conv_bn(seed, (cout, cin), (1, 2, 0), f16);
+                let c2 = random_conv_bn(seed + 10, (cout, cout), (3, 1, 1), f16);
+                let (h, w) = (bh.div_ceil(2), bw.div_ceil(2));
+                let xb = random(seed + 20, bh * bw * cin, 1.0);
+                let t = random(seed + 21, h * w * cout, 1.0);
+                seed += 30;
+                let dsg = GpuConv::upload(&mut ctx, "ds", &ds);
+                let c2g = GpuConv::upload(&mut ctx, "conv2", &c2);
+                assert!(downsample_fits(&c2g, (h, w), &dsg, (bh, bw)));
+                let sb = block_scale_bias(&mut ctx, "sb", &c2, &ds);
+                let xbb = ctx.upload_f32("block_x", &xb);
+                let tb = ctx.upload_f32("t", &t);
+                let ob = ctx.storage_f32("out", h * w * cout);
+                let d = conv2d_downsampled(
+                    &mut ctx,
+                    "conv2+downsample",
+                    &c2g,
+                    h,
+                    w,
+                    &tb,
+                    FusedDownsample {
+                        conv: &dsg,
+                        scale_bias: &sb,
+                        x: &xbb,
+                        h: bh,
+                        w: bw,
+                    },
+                    true,
+                    &ob,
+                )
+                .unwrap();
+                let sk = d.constant("SK").unwrap_or(1.0);
+                let got = ctx.run(&[d], &[(&ob, h * w * cout)]).unwrap().remove(0);
+                let mut scratch = Vec::new();
+                let mut short = vec![0.0; h * w * cout];
+                let dsw = ops::conv2d::Conv2dWeights::from_conv_bn(&ds);
+                ops::conv2d::conv2d(&xb, bh, bw, &dsw, None, false, &mut scratch, &mut short);
+                let c2w = ops::conv2d::Conv2dWeights::from_conv_bn(&c2);
+                let mut want = vec![0.0; h * w * cout];
+                ops::conv2d::conv2d(&t, h, w, &c2w, Some(&short), true, &mut scratch, &mut want);
+                check(
+                    &format!(
+                        "conv2+downsample {bh}x{bw}x{cin}->{h}x{w}x{cout} {} [SK {sk}]",
+                        if f16 { "f16" } else { "f32" }
+                    ),
+                    &got,
+                    &want,
+                    TOL,
+                );
+            }
+        }
+    }
+    // A downsample that is not 1x1, or whose channels break the vec4 path,
+    // stays a launch of its own.
+    let c2 = GpuConv::upload(
+        &mut ctx,
+        "c2",
+        &random_conv_bn(1, (32, 32), (3, 1, 1), false),
+    );
+    let ds3 = GpuConv::upload(
+        &mut ctx,
+        "ds3",
+        &random_conv_bn(2, (32, 16), (3, 2, 1), false),
+    );
+    let ds_odd = GpuConv::upload(
+        &mut ctx,
+        "ds5",
+        &random_conv_bn(3, (32, 5), (1, 2, 0), false),
+    );
+    assert!(!downsample_fits(&c2, (4, 4), &ds3, (8, 8)));
+    assert!(!downsample_fits(&c2, (4, 4), &ds_odd, (8, 8)));
+    assert!(!downsample_fits(&c2, (3, 4), &ds_odd, (8, 8)));
 }
 
 #[test]
@@ -458,6 +682,204 @@ fn conv1d_matches_cpu_in_both_orders() {
             &want,
             TOL,
         );
+    }
+}
+
+/// `ops::gemm` of `a` (`m×k`, rows `lda` apart) by the `n×k` weight `w`.
+fn cpu_matmul(a: &[f32], lda: usize, w: &[f32], (m, n, k): (usize, usize, usize)) -> Vec<f32> {
+    let wt = LinearWeights::from_rows(w, n, k, None).weight_t;
+    let mut c = vec![0.0; m * n];
+    ops::gemm::matmul_lda(m, n, k, a, lda, &wt, &mut c, false);
+    c
+}
+
+#[test]
+fn fused_norm_gemm_matches_cpu_two_norm_then_gemm() {
+    let Some(mut ctx) = context("fused_norm_gemm_matches_cpu_two_norm_then_gemm") else {
+        return;
+    };
+    let mut seed = 2000;
+    for target in [1, 256] {
+        // lavapipe planning, then discrete planning (split-K k-groups).
+        ctx.set_split_k_target(target);
+        for f16 in [false, true] {
+            for &(rows, d, n, split, offset) in &[
+                (2, 4, 8, 1, 0.0),           // smallest tiled shape
+                (3, 36, 72, 2, 0.0),         // ragged everything
+                (65, 20, 40, 65, 3.0),       // plain LN, one past the tile
+                (111, 512, 2048, 111, 0.0),  // encoder in_proj
+                (131, 512, 2048, 111, 50.0), // decoder in_proj, large mean
+            ] {
+                let x: Vec<f32> = random(seed, rows * d, 2.0)
+                    .iter()
+                    .map(|v| v + offset)
+                    .collect();
+                let (p0, p1) = (ln_params(seed + 1, d), ln_params(seed + 2, d));
+                let mut w = random(seed + 3, n * d, 1.0 / (d as f32).sqrt());
+                if f16 {
+                    w = to_f16_exact(&w);
+                }
+                seed += 10;
+                let xb = ctx.upload_f32("x", &x);
+                let pb = layer_norm::upload_params(&mut ctx, "ln", &p0, &p1);
+                let wb = ctx.upload_weight("w", &w, f16);
+                let cb = ctx.storage_f32("c", rows * n);
+                let shape = GemmShape::dense(rows, n, d);
+                let v = variant(&shape, ctx.split_k_target());
+                let dsp = linear_fused(
+                    &mut ctx,
+                    "norm+gemm",
+                    shape,
+                    &xb,
+                    &wb,
+                    None,
+                    &cb,
+                    false,
+                    Prologue::Norm {
+                        params: &pb,
+                        split: split as u32,
+                        eps: 1e-5,
+                    },
+                )
+                .unwrap();
+                let got = ctx.run(&[dsp], &[(&cb, rows * n)]).unwrap().remove(0);
+                fn np(p: &LayerNormParams) -> NormParams<'_> {
+                    NormParams {
+                        gamma: &p.weight.data,
+                        beta: &p.bias.data,
+                    }
+                }
+                let mut normed = vec![0.0; rows * d];
+                ops::layer_norm::two_norm(&x, rows, split, np(&p0), np(&p1), 1e-5, &mut normed);
+                let want = cpu_matmul(&normed, d, &w, (rows, n, d));
+                check(
+                    &format!(
+                        "two_norm+gemm {rows}x{n}x{d} split {split} mean {offset} {} [{}x{} SK {}]",
+                        if f16 { "f16" } else { "f32" },
+                        v.tile_m,
+                        v.tile_n,
+                        v.k_groups
+                    ),
+                    &got,
+                    &want,
+                    TOL,
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn fused_conv1d_gemm_matches_cpu_conv1d_then_gemm() {
+    let Some(mut ctx) = context("fused_conv1d_gemm_matches_cpu_conv1d_then_gemm") else {
+        return;
+    };
+    let mut seed = 3000;
+    for target in [1, 256] {
+        ctx.set_split_k_target(target);
+        for f16 in [false, true] {
+            for &(len, di, n, k, l_rev, rev) in &[
+                (2, 4, 6, 4, 2, true),          // shorter than the kernel
+                (7, 12, 10, 3, 7, false),       // ragged N, 3 taps
+                (16, 40, 48, 4, 11, true),      // conditional flip: prefix only
+                (111, 1024, 64, 4, 111, true),  // encoder x_proj (paper)
+                (131, 1024, 64, 4, 111, false), // decoder x_proj (paper)
+            ] {
+                let map = IndexMap {
+                    l_rev,
+                    reversed: rev,
+                };
+                let xz = random(seed, len * 2 * di, 1.5);
+                let wgt = random(seed + 1, di * k, 0.5);
+                let bias = random(seed + 2, di, 0.2);
+                let mut w = random(seed + 3, n * di, 1.0 / (di as f32).sqrt());
+                if f16 {
+                    w = to_f16_exact(&w);
+                }
+                seed += 10;
+                let xb = ctx.upload_f32("xz", &xz);
+                let wbb = ctx.upload_f32("wb", &conv_weights_tap_major(&wgt, &bias));
+                let wb = ctx.upload_weight("w", &w, f16);
+                let ub = ctx.storage_f32("u", len * di);
+                let cb = ctx.storage_f32("c", len * n);
+                let shape = GemmShape {
+                    lda: (2 * di) as u32,
+                    ..GemmShape::dense(len, n, di)
+                };
+                let v = variant(&shape, ctx.split_k_target());
+                let dsp = linear_fused(
+                    &mut ctx,
+                    "conv1d+gemm",
+                    shape,
+                    &xb,
+                    &wb,
+                    None,
+                    &cb,
+                    false,
+                    Prologue::Conv {
+                        wb: &wbb,
+                        taps: k as u32,
+                        map,
+                        u: &ub,
+                    },
+                )
+                .unwrap();
+                let mut got = ctx.run(&[dsp], &[(&cb, len * n), (&ub, len * di)]).unwrap();
+                let got_u = got.pop().unwrap();
+                let got_c = got.pop().unwrap();
+                let logical = reorder(map, &xz, 2 * di);
+                let mut u = vec![0.0; len * di];
+                ops::conv1d::causal_conv1d_silu(
+                    &logical,
+                    2 * di,
+                    len,
+                    &ops::conv1d::transpose_weight(&wgt, di),
+                    &bias,
+                    &mut u,
+                );
+                let u = reorder(map, &u, di);
+                let want = cpu_matmul(&u, di, &w, (len, n, di));
+                let what = format!(
+                    "L{len} di{di} N{n} K{k} rev {rev} (prefix {l_rev}) {} [{}x{} SK {}]",
+                    if f16 { "f16" } else { "f32" },
+                    v.tile_m,
+                    v.tile_n,
+                    v.k_groups
+                );
+                check(&format!("conv1d+gemm {what}"), &got_c, &want, TOL);
+                check(&format!("conv1d+gemm u {what}"), &got_u, &u, TOL);
+            }
+        }
+    }
+}
+
+#[test]
+fn fused_prologue_needs_the_vec4_tiled_kernel() {
+    let Some(mut ctx) = context("fused_prologue_needs_the_vec4_tiled_kernel") else {
+        return;
+    };
+    let xb = ctx.upload_f32("x", &[0.0; 8]);
+    let pb = ctx.upload_f32("ln", &[1.0; 4 * 7]);
+    let wb = ctx.upload_weight("w", &[0.0; 7 * 3], false);
+    let cb = ctx.storage_f32("c", 8);
+    for shape in [GemmShape::dense(1, 3, 7), GemmShape::dense(2, 3, 7)] {
+        let e = linear_fused(
+            &mut ctx,
+            "norm+gemm",
+            shape,
+            &xb,
+            &wb,
+            None,
+            &cb,
+            false,
+            Prologue::Norm {
+                params: &pb,
+                split: 1,
+                eps: 1e-5,
+            },
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("multiples of 4"), "{e}");
     }
 }
 

@@ -1,4 +1,4 @@
-//! `conv2d.wgsl`: 2-D convolution as an implicit GEMM with the BatchNorm, residual and ReLU epilogue fused, and its split-K reduction.
+//! `conv2d.wgsl`: 2-D convolution as an implicit GEMM with the BatchNorm, residual and ReLU epilogue fused (split-K inside the workgroup), and the stem on RGB8 frames with the image normalisation fused.
 
 use crate::{Access, Kernel, KernelSpec, kernel_params};
 
@@ -27,25 +27,21 @@ kernel_params! {
         pub m: u32,
         /// The GEMM K: kw*kw*cin.
         pub kdim: u32,
-        /// Split-K: the K range of one split.
-        pub k_chunk: u32,
-        /// Output tiles per split.
-        pub tiles: u32,
-        /// Split-K splits (1 without split-K).
-        pub splits: u32,
+        /// HAS_DS: the block input's height.
+        pub ds_h: u32,
+        /// HAS_DS: the block input's width.
+        pub ds_w: u32,
+        /// HAS_DS: the block input's channels.
+        pub ds_cin: u32,
+        /// HAS_DS: the downsample's stride.
+        pub ds_stride: u32,
         /// Padding to 16 bytes.
         pub _pad0: u32,
-        /// Padding to 16 bytes.
-        pub _pad1: u32,
-        /// Padding to 16 bytes.
-        pub _pad2: u32,
-        /// Padding to 16 bytes.
-        pub _pad3: u32,
     }
 }
 
 /// Entry points of `conv2d.wgsl`.
-pub const ENTRY_POINTS: &[&str] = &["conv_vec4", "conv_scalar", "splitk_reduce"];
+pub const ENTRY_POINTS: &[&str] = &["conv_vec4", "conv_scalar", "conv_rgb8"];
 
 /// The declarations of `conv2d.wgsl`.
 pub static SPEC: KernelSpec = KernelSpec::new::<Params>(
@@ -59,11 +55,12 @@ pub static SPEC: KernelSpec = KernelSpec::new::<Params>(
     &[
         "WG_X",
         "WG_Y",
+        "SK",
         "CHECK_BOUNDS",
-        "SPLIT",
         "BM",
         "BN",
         "HAS_RES",
+        "HAS_DS",
         "RELU",
     ],
     &[
@@ -72,5 +69,7 @@ pub static SPEC: KernelSpec = KernelSpec::new::<Params>(
         Access::Read,
         Access::Read,
         Access::ReadWrite,
+        Access::Read,
+        Access::Read,
     ],
 );

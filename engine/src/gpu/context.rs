@@ -226,8 +226,9 @@ pub struct GpuContext {
     pending_bytes: usize,
     poll_timeout: Duration,
     split_k_target: u32,
-    split_k_scratch: Option<(wgpu::Buffer, usize)>,
     f16_uploads: usize,
+    submissions: u64,
+    placeholders: [Option<wgpu::Buffer>; 2],
 }
 
 impl std::fmt::Debug for GpuContext {
@@ -316,8 +317,9 @@ impl GpuContext {
             pending_bytes: 0,
             poll_timeout: DEFAULT_POLL_TIMEOUT,
             split_k_target: default_split_k_target(summary.device_type),
-            split_k_scratch: None,
             f16_uploads: 0,
+            submissions: 0,
+            placeholders: [None, None],
             summary,
         })
     }
@@ -348,30 +350,22 @@ impl GpuContext {
     }
 
     /// How many workgroups a GEMM or convolution should launch at least:
-    /// below it, K is split across workgroups and the partial sums are
-    /// reduced by a second launch.
+    /// below it, K is split over groups of invocations inside each
+    /// workgroup (reduced in workgroup memory, still one launch).
     pub fn split_k_target(&self) -> u32 {
         self.split_k_target
+    }
+
+    /// Queue submissions made through this context so far (upload flushes
+    /// included).
+    pub fn submissions(&self) -> u64 {
+        self.submissions
     }
 
     /// Change [`GpuContext::split_k_target`] for launches planned from now
     /// on (1 disables split-K).
     pub fn set_split_k_target(&mut self, workgroups: u32) {
         self.split_k_target = workgroups.max(1);
-    }
-
-    /// A scratch buffer of at least `floats` values for split-K partial
-    /// sums, shared by every split launch planned on this context (launches
-    /// of one pass run in order, so they can share it).
-    pub fn split_k_scratch(&mut self, floats: usize) -> wgpu::Buffer {
-        match &self.split_k_scratch {
-            Some((buf, len)) if *len >= floats => buf.clone(),
-            _ => {
-                let buf = self.storage_f32("split_k.partials", floats);
-                self.split_k_scratch = Some((buf.clone(), floats));
-                buf
-            }
-        }
     }
 
     /// Set how long a submission may run before it is reported as hung.
@@ -406,6 +400,28 @@ impl GpuContext {
                 | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         })
+    }
+
+    /// A 16-byte storage buffer for a binding the launch's pipeline never
+    /// touches (one read-only, one writable, created once per context, so
+    /// the two never alias).
+    pub fn placeholder(&mut self, writable: bool) -> wgpu::Buffer {
+        let slot = &mut self.placeholders[writable as usize];
+        if let Some(b) = slot {
+            return b.clone();
+        }
+        let b = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(if writable {
+                "placeholder.rw"
+            } else {
+                "placeholder.ro"
+            }),
+            size: 16,
+            usage: wgpu::BufferUsages::STORAGE,
+            mapped_at_creation: false,
+        });
+        self.placeholders[writable as usize] = Some(b.clone());
+        b
     }
 
     /// A storage buffer of `len` f32 values.
@@ -459,6 +475,7 @@ impl GpuContext {
         }
         self.pending_writes = 0;
         self.pending_bytes = 0;
+        self.submissions += 1;
         let index = self.queue.submit(std::iter::empty());
         self.wait(index, "upload")
     }
@@ -536,8 +553,29 @@ impl GpuContext {
         bytes: usize,
         during: &str,
     ) -> Result<Vec<u8>, EngineError> {
+        let index = self.submit(encoder.finish())?;
+        self.read_after(index, staging, bytes, during)
+    }
+
+    /// Submit `commands` (pending uploads first) without waiting.
+    pub fn submit(
+        &mut self,
+        commands: wgpu::CommandBuffer,
+    ) -> Result<wgpu::SubmissionIndex, EngineError> {
         self.flush_uploads()?;
-        let index = self.queue.submit([encoder.finish()]);
+        self.submissions += 1;
+        Ok(self.queue.submit([commands]))
+    }
+
+    /// Wait for submission `index`, then map `staging` and return its first
+    /// `bytes` bytes.
+    pub fn read_after(
+        &mut self,
+        index: wgpu::SubmissionIndex,
+        staging: &wgpu::Buffer,
+        bytes: usize,
+        during: &str,
+    ) -> Result<Vec<u8>, EngineError> {
         let slot: Arc<Mutex<Option<Result<(), wgpu::BufferAsyncError>>>> = Arc::default();
         let s2 = slot.clone();
         let size = bytes.next_multiple_of(4) as u64;

@@ -7,7 +7,7 @@ use autograsp_loaders::{ConvBn, DType};
 use crate::error::EngineError;
 use crate::gpu::context::{GpuContext, GpuWeight};
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
-use crate::gpu::gemm::{BK, split_k};
+use crate::gpu::gemm::{BK, Tiling, tiling};
 use autograsp_kernels::conv2d::Params;
 
 /// Input size and convolution geometry.
@@ -130,22 +130,200 @@ pub fn conv2d(
     relu: bool,
     out: &wgpu::Buffer,
 ) -> Result<Dispatch, EngineError> {
-    let s = conv.shape(h, w);
-    let m = (s.ho() * s.wo()) as u32;
-    let kdim = (s.kernel * s.kernel * s.cin) as u32;
-    let tile_m: u32 = if m >= 1024 { 64 } else { 32 };
-    let tile_n: u32 = if s.cout >= 64 { 64 } else { 32 };
-    let check = !(m.is_multiple_of(tile_m)
-        && (s.cout as u32).is_multiple_of(tile_n)
-        && kdim.is_multiple_of(BK));
-    // Four loads of A per invocation at most (tile rows × BK/4 ≤ 4 × threads).
-    let entry = if s.cin.is_multiple_of(BK as usize) && tile_n >= 16 {
+    let entry = if conv.cin.is_multiple_of(BK as usize) {
         "conv_vec4"
     } else {
         "conv_scalar"
     };
-    let tiles = m.div_ceil(tile_m) * (s.cout as u32).div_ceil(tile_n);
-    let (k_chunk, splits) = split_k(tiles, kdim, ctx.split_k_target());
+    prepare(
+        ctx,
+        label.into(),
+        conv,
+        h,
+        w,
+        x,
+        entry,
+        residual,
+        None,
+        relu,
+        out,
+    )
+}
+
+/// A residual block's downsample fused into its conv2: the 1×1 convolution
+/// of the block input and the `[scale2 | bias2 | scale_ds | bias_ds]` the
+/// fused epilogue reads.
+#[derive(Debug)]
+pub struct FusedDownsample<'a> {
+    /// The downsample convolution (1×1, no padding).
+    pub conv: &'a GpuConv,
+    /// `[conv2 scale | conv2 bias | downsample scale | downsample bias]`,
+    /// see [`block_scale_bias`].
+    pub scale_bias: &'a wgpu::Buffer,
+    /// The block input (HWC).
+    pub x: &'a wgpu::Buffer,
+    /// Block input rows.
+    pub h: usize,
+    /// Block input columns.
+    pub w: usize,
+}
+
+/// Upload `[conv2 scale | conv2 bias | downsample scale | downsample bias]`
+/// for [`conv2d_downsampled`].
+pub fn block_scale_bias(
+    ctx: &mut GpuContext,
+    label: &str,
+    conv2: &ConvBn,
+    ds: &ConvBn,
+) -> wgpu::Buffer {
+    let v: Vec<f32> = [&conv2.scale, &conv2.bias, &ds.scale, &ds.bias]
+        .iter()
+        .flat_map(|p| p.iter().copied())
+        .collect();
+    ctx.upload_f32(label, &v)
+}
+
+/// Whether [`conv2d_downsampled`] takes `conv2` on an `h×w` input with
+/// downsample `ds` on an `ds_h×ds_w` block input: both run the vec4 path
+/// (channels multiples of 16), the downsample is 1×1 without padding, its
+/// weights have conv2's device dtype and its output conv2's size and
+/// channels.
+pub fn downsample_fits(
+    conv2: &GpuConv,
+    (h, w): (usize, usize),
+    ds: &GpuConv,
+    (ds_h, ds_w): (usize, usize),
+) -> bool {
+    let s = conv2.shape(h, w);
+    let d = ds.shape(ds_h, ds_w);
+    conv2.cin.is_multiple_of(BK as usize)
+        && ds.cin.is_multiple_of(BK as usize)
+        && ds.kernel == 1
+        && ds.pad == 0
+        && ds.cout == conv2.cout
+        && ds.weight.dtype == conv2.weight.dtype
+        && (d.ho(), d.wo()) == (s.ho(), s.wo())
+}
+
+/// Prepare `out = [relu](conv2(x)·scale2 + bias2 + ds(block)·scale_ds +
+/// bias_ds)`: a residual block's conv2 with its downsample shortcut
+/// computed in the same launch (the twin of `ops::conv2d` of the
+/// downsample, then of conv2 with that residual). An error unless
+/// [`downsample_fits`].
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d_downsampled(
+    ctx: &mut GpuContext,
+    label: impl Into<String>,
+    conv2: &GpuConv,
+    h: usize,
+    w: usize,
+    x: &wgpu::Buffer,
+    ds: FusedDownsample<'_>,
+    relu: bool,
+    out: &wgpu::Buffer,
+) -> Result<Dispatch, EngineError> {
+    let label = label.into();
+    if !downsample_fits(conv2, (h, w), ds.conv, (ds.h, ds.w)) {
+        return Err(EngineError::Gpu(format!(
+            "{label}: the downsample ({}->{} k{} p{}) cannot fuse into conv2 ({}->{}) on {}x{} / {}x{}",
+            ds.conv.cin,
+            ds.conv.cout,
+            ds.conv.kernel,
+            ds.conv.pad,
+            conv2.cin,
+            conv2.cout,
+            ds.h,
+            ds.w,
+            h,
+            w
+        )));
+    }
+    prepare(
+        ctx,
+        label,
+        conv2,
+        h,
+        w,
+        x,
+        "conv_vec4",
+        None,
+        Some(ds),
+        relu,
+        out,
+    )
+}
+
+/// Prepare `out = [relu](conv(image_norm(frame))·scale + bias)`: the stem on
+/// the `h×w` RGB8 frame (bytes packed four to a little-endian u32, as
+/// `image_norm::pack_bytes`), the ImageNet normalisation fused into the
+/// A-load (the twin of `ops::image_norm` then `ops::conv2d`). An error
+/// unless the convolution takes 3 input channels.
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d_rgb8(
+    ctx: &mut GpuContext,
+    label: impl Into<String>,
+    conv: &GpuConv,
+    h: usize,
+    w: usize,
+    frame: &wgpu::Buffer,
+    relu: bool,
+    out: &wgpu::Buffer,
+) -> Result<Dispatch, EngineError> {
+    let label = label.into();
+    if conv.cin != 3 {
+        return Err(EngineError::Gpu(format!(
+            "{label}: an RGB8 frame has 3 channels, the convolution takes {}",
+            conv.cin
+        )));
+    }
+    prepare(
+        ctx,
+        label,
+        conv,
+        h,
+        w,
+        frame,
+        "conv_rgb8",
+        None,
+        None,
+        relu,
+        out,
+    )
+}
+
+#[allow(clippy::too_many_arguments)]
+fn prepare(
+    ctx: &mut GpuContext,
+    label: String,
+    conv: &GpuConv,
+    h: usize,
+    w: usize,
+    x: &wgpu::Buffer,
+    entry: &'static str,
+    residual: Option<&wgpu::Buffer>,
+    ds: Option<FusedDownsample<'_>>,
+    relu: bool,
+    out: &wgpu::Buffer,
+) -> Result<Dispatch, EngineError> {
+    let s = conv.shape(h, w);
+    let m = (s.ho() * s.wo()) as u32;
+    let kdim = (s.kernel * s.kernel * s.cin) as u32;
+    let t = conv_tiling(&s, ctx.split_k_target());
+    let check = !(m.is_multiple_of(t.tile_m)
+        && (s.cout as u32).is_multiple_of(t.tile_n)
+        && kdim.is_multiple_of(BK));
+    // Four loads of A per invocation at most (tile rows × BK/4 ≤ 4 × threads).
+    let entry = if entry == "conv_vec4" && t.tile_n < 16 {
+        "conv_scalar"
+    } else {
+        entry
+    };
+    if ds.is_some() && entry != "conv_vec4" {
+        return Err(EngineError::Gpu(format!(
+            "{label}: a fused downsample needs the vec4 kernel, the tiling gives {entry}"
+        )));
+    }
+    let tiles = m.div_ceil(t.tile_m) * (s.cout as u32).div_ceil(t.tile_n);
     let params = Params {
         h: h as u32,
         w: w as u32,
@@ -158,65 +336,49 @@ pub fn conv2d(
         pad: s.pad as u32,
         m,
         kdim,
-        k_chunk,
-        tiles,
-        splits,
+        ds_h: ds.as_ref().map_or(0, |d| d.h as u32),
+        ds_w: ds.as_ref().map_or(0, |d| d.w as u32),
+        ds_cin: ds.as_ref().map_or(0, |d| d.conv.cin as u32),
+        ds_stride: ds.as_ref().map_or(1, |d| d.conv.stride as u32),
         _pad0: 0,
-        _pad1: 0,
-        _pad2: 0,
-        _pad3: 0,
     };
     let flag = |b: bool| b as u8 as f64;
     let constants = [
-        ("WG_X", (tile_n / 4) as f64),
-        ("WG_Y", (tile_m / 4) as f64),
+        ("WG_X", (t.tile_n / 4) as f64),
+        ("WG_Y", (t.tile_m / 4) as f64),
+        ("SK", t.k_groups as f64),
         ("CHECK_BOUNDS", flag(check)),
         ("HAS_RES", flag(residual.is_some())),
+        ("HAS_DS", flag(ds.is_some())),
         ("RELU", flag(relu)),
-        ("SPLIT", flag(splits > 1)),
     ];
     let res = residual.unwrap_or(&conv.scale_bias);
-    let label = label.into();
-    let spec = |entry, label, workgroups, constants| LaunchSpec {
-        entry,
-        dtype: conv.weight.dtype,
-        constants,
-        label,
-        workgroups,
+    let ro = ctx.placeholder(false);
+    let (sb, ds_x, ds_w) = match &ds {
+        Some(d) => (d.scale_bias, d.x, &d.conv.weight.buffer),
+        None => (&conv.scale_bias, &ro, &ro),
     };
-    if splits == 1 {
-        return Dispatch::new(
-            ctx,
-            spec(entry, label, tiles, &constants),
-            &params,
-            &[x, &conv.weight.buffer, &conv.scale_bias, res, out],
-        );
-    }
-    let partials = ctx.split_k_scratch((splits * m * s.cout as u32) as usize);
-    let first = Dispatch::new(
+    Dispatch::new(
         ctx,
-        spec(
+        LaunchSpec {
             entry,
-            format!("{label}.split{splits}"),
-            tiles * splits,
-            &constants,
-        ),
+            dtype: conv.weight.dtype,
+            constants: &constants,
+            label,
+            workgroups: tiles,
+        },
         &params,
-        &[x, &conv.weight.buffer, &conv.scale_bias, res, &partials],
-    )?;
-    let reduce_constants = [("HAS_RES", flag(residual.is_some())), ("RELU", flag(relu))];
-    let reduce = Dispatch::new(
-        ctx,
-        spec(
-            "splitk_reduce",
-            format!("{label}.reduce"),
-            (m * s.cout as u32).div_ceil(256),
-            &reduce_constants,
-        ),
-        &params,
-        &[&partials, &conv.weight.buffer, &conv.scale_bias, res, out],
-    )?;
-    let mut d = first.followed_by(reduce);
-    d.label = label;
-    Ok(d)
+        &[x, &conv.weight.buffer, sb, res, out, ds_x, ds_w],
+    )
+}
+
+/// The tiling of convolution `s` with split-K planned for about `target`
+/// workgroups (64-row tiles for large images, 32-column tiles for narrow
+/// outputs).
+pub fn conv_tiling(s: &Conv2dShape, target: u32) -> Tiling {
+    let m = (s.ho() * s.wo()) as u32;
+    let kdim = (s.kernel * s.kernel * s.cin) as u32;
+    let tile_m: u32 = if m >= 1024 { 64 } else { 32 };
+    let tile_n: u32 = if s.cout >= 64 { 64 } else { 32 };
+    tiling(m, s.cout as u32, kdim, tile_m, tile_n, target)
 }

@@ -11,14 +11,16 @@ use autograsp_loaders::{DType, ModelConfig, ModelWeights};
 
 use crate::error::EngineError;
 use crate::gpu::context::GpuContext;
-use crate::gpu::conv2d::{GpuConv, conv2d};
+use crate::gpu::conv2d::{
+    FusedDownsample, GpuConv, block_scale_bias, conv2d, conv2d_downsampled, conv2d_rgb8,
+    downsample_fits,
+};
 use crate::gpu::dispatch::Dispatch;
 use crate::gpu::flip::IndexMap;
 use crate::gpu::gemm::{GemmShape, linear};
 use crate::gpu::head::{self, head};
-use crate::gpu::image_norm::image_norm;
-use crate::gpu::layer_norm::{self, two_norm};
-use crate::gpu::mamba::{GpuMamba, MambaBuffers};
+use crate::gpu::layer_norm;
+use crate::gpu::mamba::{BlockNorm, GpuMamba, MambaBuffers};
 use crate::gpu::maxpool::{maxpool3x3s2, pooled};
 use crate::gpu::profile::{KernelTime, Profile};
 use crate::gpu::tokens::{GpuTokenParams, tokens};
@@ -55,9 +57,21 @@ pub struct GpuDecoder {
     encoded_map: IndexMap,
     timestamps: Option<Timestamps>,
     f16_weights: usize,
+    last_step: StepCounts,
+    /// The next inference step's commands, encoded while the previous step
+    /// ran (a step's commands never change: bind groups are fixed and the
+    /// inputs travel by queue writes, which precede the next submission).
+    ready: Option<(wgpu::CommandBuffer, usize)>,
     /// Weights and activations referenced only through bind groups.
     _keep: Vec<wgpu::Buffer>,
     _mixers: Vec<GpuMamba>,
+}
+
+/// What the last step recorded and submitted.
+#[derive(Debug, Clone, Copy, Default)]
+struct StepCounts {
+    dispatches: usize,
+    submissions: usize,
 }
 
 /// Timestamp query resources, created at load where supported.
@@ -107,25 +121,17 @@ impl GpuDecoder {
         let stem = GpuConv::upload(&mut ctx, "backbone.conv1", &bb.conv1);
         let (h1, w1) = (stem.shape(h, wd).ho(), stem.shape(h, wd).wo());
         let biggest = (h1 * w1 * stem.cout).max(h * wd * 3);
-        let img = ctx.storage_f32("image", h * wd * 3);
         let act: Vec<wgpu::Buffer> = (0..4)
             .map(|i| ctx.storage_f32(&format!("backbone.act{i}"), biggest))
             .collect();
-        pass0.push(image_norm(
+        // The stem reads the frame's bytes, normalising them as it loads.
+        pass0.push(conv2d_rgb8(
             &mut ctx,
-            "image_norm",
-            h * wd * 3,
-            &frame,
-            &img,
-        )?);
-        pass0.push(conv2d(
-            &mut ctx,
-            "backbone.conv1",
+            "backbone.image_norm+conv1",
             &stem,
             h,
             wd,
-            &img,
-            None,
+            &frame,
             true,
             &act[0],
         )?);
@@ -157,39 +163,80 @@ impl GpuDecoder {
                 true,
                 &act[t],
             )?);
-            let res = match &blk.downsample {
-                Some(ds) => {
-                    let dsw = GpuConv::upload(&mut ctx, &format!("{name}.downsample"), ds);
-                    let r = free(&[cur, t]);
+            let dsw = blk
+                .downsample
+                .as_ref()
+                .map(|ds| GpuConv::upload(&mut ctx, &format!("{name}.downsample"), ds));
+            let o = match (&dsw, &blk.downsample) {
+                // The shortcut computed inside conv2's launch.
+                (Some(dsc), Some(ds))
+                    if downsample_fits(&c2, (s1.ho(), s1.wo()), dsc, (ch, cw)) =>
+                {
+                    let sb = block_scale_bias(
+                        &mut ctx,
+                        &format!("{name}.conv2+downsample"),
+                        &blk.conv2,
+                        ds,
+                    );
+                    let o = free(&[cur, t]);
+                    pass0.push(conv2d_downsampled(
+                        &mut ctx,
+                        format!("{name}.conv2+downsample"),
+                        &c2,
+                        s1.ho(),
+                        s1.wo(),
+                        &act[t],
+                        FusedDownsample {
+                            conv: dsc,
+                            scale_bias: &sb,
+                            x: &act[cur],
+                            h: ch,
+                            w: cw,
+                        },
+                        true,
+                        &act[o],
+                    )?);
+                    keep.push(sb);
+                    o
+                }
+                _ => {
+                    let res = match &dsw {
+                        Some(dsc) => {
+                            let r = free(&[cur, t]);
+                            pass0.push(conv2d(
+                                &mut ctx,
+                                format!("{name}.downsample"),
+                                dsc,
+                                ch,
+                                cw,
+                                &act[cur],
+                                None,
+                                false,
+                                &act[r],
+                            )?);
+                            r
+                        }
+                        None => cur,
+                    };
+                    let o = free(&[cur, t, res]);
                     pass0.push(conv2d(
                         &mut ctx,
-                        format!("{name}.downsample"),
-                        &dsw,
-                        ch,
-                        cw,
-                        &act[cur],
-                        None,
-                        false,
-                        &act[r],
+                        format!("{name}.conv2"),
+                        &c2,
+                        s1.ho(),
+                        s1.wo(),
+                        &act[t],
+                        Some(&act[res]),
+                        true,
+                        &act[o],
                     )?);
-                    keep.push(dsw.weight.buffer);
-                    keep.push(dsw.scale_bias);
-                    r
+                    o
                 }
-                None => cur,
             };
-            let o = free(&[cur, t, res]);
-            pass0.push(conv2d(
-                &mut ctx,
-                format!("{name}.conv2"),
-                &c2,
-                s1.ho(),
-                s1.wo(),
-                &act[t],
-                Some(&act[res]),
-                true,
-                &act[o],
-            )?);
+            if let Some(dsc) = dsw {
+                keep.push(dsc.weight.buffer);
+                keep.push(dsc.scale_bias);
+            }
             (ch, cw, channels, cur) = (s1.ho(), s1.wo(), c2.cout, o);
             keep.extend([
                 c1.weight.buffer,
@@ -209,7 +256,6 @@ impl GpuDecoder {
         let mut act = act;
         let features = act.swap_remove(cur);
         keep.extend(act);
-        keep.push(img);
 
         // Tokens: image_proj over every cell, then the gather/assembly.
         let cells = cfg.image_tokens();
@@ -242,7 +288,6 @@ impl GpuDecoder {
         keep.extend([ip_w.buffer, ip_b, img_proj, tp.weights, tp.small, tp.scan]);
 
         // Encoder: x rows 0..L1, flipped after every block (index maps).
-        let normed = ctx.storage_f32("normed", l2 * d);
         let mb = MambaBuffers::new(&ctx, &cfg, l2);
         let mut pass1 = Vec::new();
         let mut mixers = Vec::new();
@@ -251,19 +296,14 @@ impl GpuDecoder {
             let label = format!("encoder.{i}");
             let lnp =
                 layer_norm::upload_params(&mut ctx, &format!("{label}.norm"), &blk.norm, &blk.norm);
-            pass1.push(two_norm(
-                &mut ctx,
-                format!("{label}.norm"),
-                l1,
-                d,
-                l1,
-                cfg.layer_norm_eps,
-                &x,
-                &lnp,
-                &normed,
-            )?);
+            let norm = BlockNorm {
+                params: &lnp,
+                split: l1,
+                eps: cfg.layer_norm_eps,
+                label: &format!("{label}.norm"),
+            };
             let m = GpuMamba::upload(&mut ctx, &format!("{label}.mixer"), &blk.mixer);
-            pass1.extend(m.dispatches(&mut ctx, &label, &cfg, l1, map, &normed, &mb, &x)?);
+            pass1.extend(m.dispatches(&mut ctx, &label, &cfg, l1, map, norm, &mb, &x)?);
             keep.push(lnp);
             mixers.push(m);
             map = map.flipped();
@@ -281,19 +321,14 @@ impl GpuDecoder {
                 &blk.norm_feat,
                 &blk.norm_act,
             );
-            pass2.push(two_norm(
-                &mut ctx,
-                format!("{label}.two_norm"),
-                l2,
-                d,
-                l1,
-                cfg.layer_norm_eps,
-                &x,
-                &lnp,
-                &normed,
-            )?);
+            let norm = BlockNorm {
+                params: &lnp,
+                split: l1,
+                eps: cfg.layer_norm_eps,
+                label: &format!("{label}.two_norm"),
+            };
             let m = GpuMamba::upload(&mut ctx, &format!("{label}.mixer"), &blk.mixer);
-            pass2.extend(m.dispatches(&mut ctx, &label, &cfg, l2, map, &normed, &mb, &x)?);
+            pass2.extend(m.dispatches(&mut ctx, &label, &cfg, l2, map, norm, &mb, &x)?);
             keep.push(lnp);
             mixers.push(m);
             map = map.flipped();
@@ -301,7 +336,7 @@ impl GpuDecoder {
         let hp = head::upload_params(&mut ctx, w);
         let head_out = ctx.storage_f32("head.out", 2 * k * j);
         pass2.push(head(&mut ctx, "head", &cfg, l1, &x, &hp, &head_out)?);
-        keep.extend([hp, normed, mb.xz, mb.u, mb.dbc, mb.y]);
+        keep.extend([hp, mb.normed, mb.xz, mb.u, mb.dbc, mb.y]);
 
         // Readback and trace staging.
         let actions_staging = ctx.staging("actions.staging", k * j * 4);
@@ -376,6 +411,8 @@ impl GpuDecoder {
             encoded_map,
             timestamps,
             f16_weights,
+            last_step: StepCounts::default(),
+            ready: None,
             _keep: keep,
             _mixers: mixers,
         })
@@ -398,6 +435,20 @@ impl GpuDecoder {
     /// Number of kernel launches per step.
     pub fn dispatch_count(&self) -> usize {
         self.passes.iter().map(Vec::len).sum()
+    }
+
+    /// Compute dispatches the last step encoded, all of them (counted as
+    /// they are recorded; split-K reduces inside its workgroups, so it adds
+    /// none): what `bench --json` reports as `dispatches`. 0 before the
+    /// first step.
+    pub fn dispatches_per_step(&self) -> usize {
+        self.last_step.dispatches
+    }
+
+    /// Queue submissions the last step made (counted by the context): what
+    /// `bench --json` reports as `submissions`. 0 before the first step.
+    pub fn submissions_per_step(&self) -> usize {
+        self.last_step.submissions
     }
 
     /// Labels and kernels of every launch of a step, in order.
@@ -444,7 +495,7 @@ impl GpuDecoder {
 
     /// Encode one step. With `per_dispatch_timestamps`, every launch gets
     /// its own pass with begin/end timestamps.
-    fn encode(&self, readback: Readback, timestamps: bool) -> wgpu::CommandEncoder {
+    fn encode(&self, readback: Readback, timestamps: bool) -> (wgpu::CommandEncoder, usize) {
         let cfg = &self.cfg;
         let (d, l1, k, j) = (cfg.d_model, cfg.l1(), cfg.chunk, cfg.joints);
         let mut enc = self.ctx.encoder("step");
@@ -458,6 +509,7 @@ impl GpuDecoder {
         );
         let ts = self.timestamps.as_ref().filter(|_| timestamps);
         let mut query = 0u32;
+        let mut dispatches = 0usize;
         for (pi, pass) in self.passes.iter().enumerate() {
             match ts {
                 None => {
@@ -467,6 +519,7 @@ impl GpuDecoder {
                     });
                     for dsp in pass {
                         dsp.encode(&mut cp);
+                        dispatches += 1;
                     }
                 }
                 Some(t) => {
@@ -480,6 +533,7 @@ impl GpuDecoder {
                             }),
                         });
                         dsp.encode(&mut cp);
+                        dispatches += 1;
                         query += 2;
                     }
                 }
@@ -544,7 +598,25 @@ impl GpuDecoder {
             enc.resolve_query_set(&t.set, 0..query, &t.resolve, 0);
             enc.copy_buffer_to_buffer(&t.resolve, 0, &t.staging, 0, query as u64 * 8);
         }
-        enc
+        (enc, dispatches)
+    }
+
+    /// Submit a step encoded by [`Self::encode`] and read `bytes` of
+    /// `staging` back, recording what the step dispatched and submitted.
+    fn run_step(
+        &mut self,
+        (enc, dispatches): (wgpu::CommandEncoder, usize),
+        staging: &wgpu::Buffer,
+        bytes: usize,
+        during: &str,
+    ) -> Result<Vec<u8>, EngineError> {
+        let before = self.ctx.submissions();
+        let raw = self.ctx.submit_and_read(enc, staging, bytes, during)?;
+        self.last_step = StepCounts {
+            dispatches,
+            submissions: (self.ctx.submissions() - before) as usize,
+        };
+        Ok(raw)
     }
 
     fn actions_from(&self, values: Vec<f32>) -> Actions {
@@ -571,9 +643,7 @@ impl GpuDecoder {
         let bytes = self.dispatch_count() * 16;
         let staging = t.staging.clone();
         let period = t.period_ns;
-        let raw = self
-            .ctx
-            .submit_and_read(enc, &staging, bytes, "profiling step")?;
+        let raw = self.run_step(enc, &staging, bytes, "profiling step")?;
         let ticks: Vec<u64> = bytemuck::pod_collect_to_vec(&raw);
         let kernels = self
             .dispatches()
@@ -600,12 +670,27 @@ impl Policy for GpuDecoder {
 
     fn infer(&mut self, input: &PolicyInput<'_>) -> Result<Actions, EngineError> {
         self.write_inputs(input)?;
-        let enc = self.encode(Readback::Actions, false);
+        let (commands, dispatches) = match self.ready.take() {
+            Some(ready) => ready,
+            None => {
+                let (enc, n) = self.encode(Readback::Actions, false);
+                (enc.finish(), n)
+            }
+        };
         let n = self.cfg.chunk * self.cfg.joints;
         let staging = self.actions_staging.clone();
+        let before = self.ctx.submissions();
+        let index = self.ctx.submit(commands)?;
+        // Encode the next step while this one runs: off the critical path.
+        let (next, next_dispatches) = self.encode(Readback::Actions, false);
         let raw = self
             .ctx
-            .submit_and_read(enc, &staging, n * 4, "inference step")?;
+            .read_after(index, &staging, n * 4, "inference step")?;
+        self.ready = Some((next.finish(), next_dispatches));
+        self.last_step = StepCounts {
+            dispatches,
+            submissions: (self.ctx.submissions() - before) as usize,
+        };
         Ok(self.actions_from(bytemuck::pod_collect_to_vec(&raw)))
     }
 
@@ -613,9 +698,8 @@ impl Policy for GpuDecoder {
         self.write_inputs(input)?;
         let enc = self.encode(Readback::Trace, false);
         let staging = self.trace_staging.clone();
-        let raw = self
-            .ctx
-            .submit_and_read(enc, &staging, self.trace.total, "traced step")?;
+        let total = self.trace.total;
+        let raw = self.run_step(enc, &staging, total, "traced step")?;
         let cfg = &self.cfg;
         let (d, l1, k, j) = (cfg.d_model, cfg.l1(), cfg.chunk, cfg.joints);
         let tl = self.trace;

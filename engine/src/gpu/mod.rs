@@ -11,14 +11,20 @@
 //!   [`gemm`], [`conv2d`], [`maxpool`], [`image_norm`], [`layer_norm`],
 //!   [`conv1d`], [`selective_scan`], [`tokens`], [`head`]; [`flip`] holds
 //!   the index maps that replace the sequence flips; [`mamba`] composes a
-//!   layer.
+//!   layer. A paper-size step is 61 launches: the (two-)norm, conv1d + SiLU
+//!   and the image normalisation run fused into the A-loads of in_proj,
+//!   x_proj and the stem conv ([`gemm::Prologue`], [`conv2d::conv2d_rgb8`]),
+//!   the residual blocks' downsample inside conv2
+//!   ([`conv2d::conv2d_downsampled`]); their own kernels remain for shapes
+//!   the fused forms do not take.
 //! - [`decoder`]: the [`GpuDecoder`]; [`profile`]: per-kernel timestamps.
 //!
 //! Weights: matmul and convolution weights stored as F16 stay F16 on the
 //! device where the adapter has `SHADER_F16` (arithmetic is F32), unless
 //! `AUTOGRASP_FORCE_F32=1`; everything else is F32. GEMMs and convolutions
-//! whose output has too few tiles to fill the device split K across
-//! workgroups ([`GpuContext::split_k_target`]).
+//! whose output has too few tiles to fill the device split K over groups
+//! of invocations inside each workgroup ([`GpuContext::split_k_target`]),
+//! so every launch is one dispatch.
 
 pub mod context;
 pub mod conv1d;
