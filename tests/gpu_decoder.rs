@@ -573,4 +573,20 @@ fn cli_devices_infer_and_bench_on_the_gpu() {
         "{stdout}"
     );
     eprintln!("{stdout}");
+
+    // bench --json on the GPU counts the step's launches (within the
+    // issue's 64) and its one submission.
+    let out = autograsp(&[
+        "bench", "--device", "gpu", "--config", "tiny", "--steps", "1", "--warmup", "0", "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let dispatches = v["dispatches"].as_u64().expect("dispatches");
+    assert!((1..=64).contains(&dispatches), "{v}");
+    assert_eq!(v["submissions"], 1, "{v}");
+    assert!(v["median_ms"].as_f64().is_some_and(|t| t > 0.0), "{v}");
 }

@@ -337,7 +337,7 @@ fn stem_on_rgb8_matches_cpu_image_norm_then_conv() {
                 let cw = ops::conv2d::Conv2dWeights::from_conv_bn(&cb);
                 let mut want = vec![0.0; ho * wo * cout];
                 let mut scratch = Vec::new();
-                ops::conv2d::conv2d(&img, h, w, &cw, None, true, &mut scratch, &mut want);
+                ops::conv2d::conv2d(&img, h, w, &cw, None, true, &mut scratch, &mut want).unwrap();
                 check(
                     &format!(
                         "image_norm+conv {h}x{w}x3->{cout} k{k}/{stride} p{pad} relu {} [SK {sk}]",
@@ -455,10 +455,12 @@ fn conv2_with_fused_downsample_matches_cpu_downsample_then_conv2() {
                 let mut scratch = Vec::new();
                 let mut short = vec![0.0; h * w * cout];
                 let dsw = ops::conv2d::Conv2dWeights::from_conv_bn(&ds);
-                ops::conv2d::conv2d(&xb, bh, bw, &dsw, None, false, &mut scratch, &mut short);
+                ops::conv2d::conv2d(&xb, bh, bw, &dsw, None, false, &mut scratch, &mut short)
+                    .unwrap();
                 let c2w = ops::conv2d::Conv2dWeights::from_conv_bn(&c2);
                 let mut want = vec![0.0; h * w * cout];
-                ops::conv2d::conv2d(&t, h, w, &c2w, Some(&short), true, &mut scratch, &mut want);
+                ops::conv2d::conv2d(&t, h, w, &c2w, Some(&short), true, &mut scratch, &mut want)
+                    .unwrap();
                 check(
                     &format!(
                         "conv2+downsample {bh}x{bw}x{cin}->{h}x{w}x{cout} {} [SK {sk}]",

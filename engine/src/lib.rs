@@ -28,7 +28,7 @@ pub use cpu::CpuDecoder;
 pub use ensemble::{EnsembleError, TemporalEnsemble};
 pub use error::EngineError;
 pub use policy::{
-    Actions, DeviceChoice, EngineOptions, MAX_CPU_THREADS, Policy, PolicyInput, StepTiming,
-    load_policy,
+    Actions, DeviceChoice, EngineOptions, MAX_CPU_THREADS, Policy, PolicyInput, StepLaunches,
+    StepTiming, load_policy,
 };
 pub use trace::{Stage, Trace};

@@ -92,6 +92,20 @@ pub trait Policy: Send {
     fn last_timing(&self) -> Option<StepTiming> {
         None
     }
+    /// The device work the last step launched, for executors that launch
+    /// kernels (the GPU path); `None` on the CPU.
+    fn last_launches(&self) -> Option<StepLaunches> {
+        None
+    }
+}
+
+/// Kernel launches and queue submissions of one step.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct StepLaunches {
+    /// Compute dispatches, all of them.
+    pub dispatches: usize,
+    /// Queue submissions.
+    pub submissions: usize,
 }
 
 /// Wall time of one step's parts, in seconds.
@@ -301,6 +315,10 @@ impl Policy for CpuPolicy {
     fn last_timing(&self) -> Option<StepTiming> {
         self.decoder.last_timing()
     }
+
+    fn last_launches(&self) -> Option<StepLaunches> {
+        self.decoder.last_launches()
+    }
 }
 
 /// The one place both executors' steps are checked: inputs validated before
@@ -378,5 +396,9 @@ impl Policy for CheckedPolicy {
 
     fn last_timing(&self) -> Option<StepTiming> {
         self.inner.last_timing()
+    }
+
+    fn last_launches(&self) -> Option<StepLaunches> {
+        self.inner.last_launches()
     }
 }

@@ -253,6 +253,10 @@ fn report_json(
             "decoder": work.decoder / 1e9,
         },
     });
+    if let Some(l) = policy.last_launches() {
+        out["dispatches"] = l.dispatches.into();
+        out["submissions"] = l.submissions.into();
+    }
     if let Some((b, e, d)) = stage_medians(parts) {
         out["stages"] = serde_json::json!({ "backbone": b, "encoder": e, "decoder": d });
         out["gflops"]["backbone"] = gflops(work.backbone, b).into();
@@ -272,6 +276,12 @@ fn report(policy: &dyn Policy, totals: &mut [f64], parts: &[StepTiming], work: &
         s.max,
         totals.len()
     );
+    if let Some(l) = policy.last_launches() {
+        println!(
+            "launches: {} dispatches in {} submission(s) a step",
+            l.dispatches, l.submissions
+        );
+    }
     if let Some((b, e, d)) = stage_medians(parts) {
         println!(
             "stages:   backbone {b:.2} ms   encoder {e:.2} ms   decoder {d:.2} ms   (medians)"

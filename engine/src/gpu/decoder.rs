@@ -668,6 +668,13 @@ impl Policy for GpuDecoder {
         format!("{} ({:?})", a.name, a.backend)
     }
 
+    fn last_launches(&self) -> Option<crate::policy::StepLaunches> {
+        Some(crate::policy::StepLaunches {
+            dispatches: self.dispatches_per_step(),
+            submissions: self.submissions_per_step(),
+        })
+    }
+
     fn infer(&mut self, input: &PolicyInput<'_>) -> Result<Actions, EngineError> {
         self.write_inputs(input)?;
         let (commands, dispatches) = match self.ready.take() {
