@@ -349,3 +349,25 @@ fn auto_device_skips_a_software_adapter_unless_named() {
         );
     }
 }
+
+/// `init --out` never replaces a file or writes through a symbolic link
+/// (dangling or not): the target keeps its bytes and the error says why.
+#[test]
+fn init_never_writes_over_a_file_or_through_a_link() {
+    let dir = tempfile::tempdir().unwrap();
+    let victim = dir.path().join("victim.txt");
+    std::fs::write(&victim, b"keep me").unwrap();
+    let link = dir.path().join("link.safetensors");
+    std::os::unix::fs::symlink(&victim, &link).unwrap();
+    let dangling = dir.path().join("dangling.safetensors");
+    std::os::unix::fs::symlink(dir.path().join("nowhere"), &dangling).unwrap();
+    for out in [&victim, &link, &dangling] {
+        let o = autograsp(&["init", "--config", "tiny", "--out", out.to_str().unwrap()]);
+        assert_fails(&o, &["already exists"]);
+    }
+    assert_eq!(std::fs::read(&victim).unwrap(), b"keep me");
+    assert!(
+        !dir.path().join("nowhere").exists(),
+        "nothing created through the dangling link"
+    );
+}

@@ -142,10 +142,39 @@ pub fn write_checkpoint(
 ) -> Result<(), LoadError> {
     let path = path.as_ref();
     let bytes = serialize_checkpoint(path, cfg, tensors, dtype)?;
-    std::fs::write(path, bytes).map_err(|e| LoadError::Write {
+    write_new_file(path, &bytes)
+}
+
+/// Write `bytes` to a file that does not exist yet: an existing name (a
+/// file, or a symbolic link, dangling or not) is refused, so nothing is
+/// written through a link or over a file this program did not create. A
+/// failed write removes the partial file it created.
+fn write_new_file(path: &Path, bytes: &[u8]) -> Result<(), LoadError> {
+    use std::io::Write;
+    let write_err = |e: std::io::Error| LoadError::Write {
         path: path.to_path_buf(),
         reason: e.to_string(),
-    })
+    };
+    let mut file = match std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(path)
+    {
+        Ok(f) => f,
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+            return Err(LoadError::Write {
+                path: path.to_path_buf(),
+                reason: "it already exists (a checkpoint is never written over an existing file or through a link; remove it or choose another name)".into(),
+            });
+        }
+        Err(e) => return Err(write_err(e)),
+    };
+    if let Err(e) = file.write_all(bytes).and_then(|()| file.sync_all()) {
+        drop(file);
+        let _ = std::fs::remove_file(path);
+        return Err(write_err(e));
+    }
+    Ok(())
 }
 
 /// The safetensors bytes of a checkpoint (see [`write_checkpoint`]); `path`
