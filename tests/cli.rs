@@ -278,7 +278,11 @@ fn bench_reports_latency_and_stage_split() {
 #[test]
 fn usage_errors_exit_2() {
     let o = autograsp(&["infer", "--checkpoint"]);
-    assert_eq!(o.status.code(), Some(2));
+    assert_fails(&o, &["--checkpoint", "--help"]);
+    let o = autograsp(&["bench", "--steps", "100000000000000000000"]);
+    assert_fails(&o, &["--steps"]);
+    let o = autograsp(&["no-such-command"]);
+    assert_fails(&o, &["no-such-command"]);
     let o = autograsp(&["--help"]);
     assert!(o.status.success());
     for cmd in ["infer", "inspect", "init", "bench", "demo"] {
