@@ -6,7 +6,7 @@ use std::io::Write as _;
 use std::path::PathBuf;
 
 use anyhow::Context;
-use autograsp_engine::{CpuDecoder, Policy, PolicyInput, Trace, load_policy};
+use autograsp_engine::{PolicyInput, Trace, load_policy};
 use autograsp_hand::scene::SyntheticScene;
 use autograsp_loaders::{ModelConfig, csv, frame};
 use clap::{Args, ValueEnum};
@@ -394,7 +394,9 @@ pub fn run(a: VerifyArgs) -> anyhow::Result<()> {
     };
     let mut candidate = load_policy(&weights, &super::common::engine_options(device))
         .context("verify needs a usable GPU adapter")?;
-    let mut reference = CpuDecoder::new(&weights);
+    // Through load_policy like the candidate, so a non-finite stage on
+    // either side is the same error (exit 2), not a comparison.
+    let mut reference = load_policy(&weights, &super::common::engine_options(DeviceArg::Cpu))?;
     drop(weights);
     tracing::info!(
         "reference {} | candidate {}",
