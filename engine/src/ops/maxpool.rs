@@ -12,27 +12,7 @@ pub fn maxpool_3x3_s2(
     c: usize,
     out: &mut [f32],
 ) -> Result<(usize, usize), EngineError> {
-    let size = |n| super::conv2d::checked_out_size(n, 3, 2, 1);
-    let bad = |name, expected, actual| EngineError::InputShape {
-        name,
-        expected,
-        actual,
-    };
-    let (Some(oh), Some(ow)) = (size(h), size(w)) else {
-        return Err(bad("maxpool input side", 1, h.min(w)));
-    };
-    let in_len = h.checked_mul(w).and_then(|p| p.checked_mul(c));
-    if in_len != Some(input.len()) {
-        return Err(bad(
-            "maxpool input",
-            in_len.unwrap_or(usize::MAX),
-            input.len(),
-        ));
-    }
-    let out_len = oh * ow * c;
-    if out.len() < out_len {
-        return Err(bad("maxpool output buffer", out_len, out.len()));
-    }
+    let (oh, ow, out_len) = checked_shape(input.len(), h, w, c, out.len())?;
     let out = &mut out[..out_len];
     out.fill(f32::NEG_INFINITY);
     for oy in 0..oh {
@@ -55,4 +35,38 @@ pub fn maxpool_3x3_s2(
         }
     }
     Ok((oh, ow))
+}
+
+/// The output `(oh, ow, oh·ow·c)` of ResNet's 3×3/2 pad-1 max pool on an
+/// `h×w×c` input of `input_len` values, or an error naming the input, its
+/// side or the output buffer (shared by the reference and the fast pool).
+pub(crate) fn checked_shape(
+    input_len: usize,
+    h: usize,
+    w: usize,
+    c: usize,
+    out_len: usize,
+) -> Result<(usize, usize, usize), EngineError> {
+    let size = |n| super::conv2d::checked_out_size(n, 3, 2, 1);
+    let bad = |name, expected, actual| EngineError::InputShape {
+        name,
+        expected,
+        actual,
+    };
+    let (Some(oh), Some(ow)) = (size(h), size(w)) else {
+        return Err(bad("maxpool input side", 1, h.min(w)));
+    };
+    let in_len = h.checked_mul(w).and_then(|p| p.checked_mul(c));
+    if in_len != Some(input_len) {
+        return Err(bad(
+            "maxpool input",
+            in_len.unwrap_or(usize::MAX),
+            input_len,
+        ));
+    }
+    let needed = oh * ow * c;
+    if out_len < needed {
+        return Err(bad("maxpool output buffer", needed, out_len));
+    }
+    Ok((oh, ow, needed))
 }

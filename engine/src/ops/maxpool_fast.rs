@@ -16,27 +16,7 @@ pub fn maxpool_3x3_s2_fast(
     c: usize,
     out: &mut [f32],
 ) -> Result<(usize, usize), EngineError> {
-    let size = |n| super::conv2d::checked_out_size(n, 3, 2, 1);
-    let bad = |name, expected, actual| EngineError::InputShape {
-        name,
-        expected,
-        actual,
-    };
-    let (Some(oh), Some(ow)) = (size(h), size(w)) else {
-        return Err(bad("maxpool input side", 1, h.min(w)));
-    };
-    let in_len = h.checked_mul(w).and_then(|p| p.checked_mul(c));
-    if in_len != Some(input.len()) {
-        return Err(bad(
-            "maxpool input",
-            in_len.unwrap_or(usize::MAX),
-            input.len(),
-        ));
-    }
-    let out_len = oh * ow * c;
-    if out.len() < out_len {
-        return Err(bad("maxpool output buffer", out_len, out.len()));
-    }
+    let (oh, ow, out_len) = super::maxpool::checked_shape(input.len(), h, w, c, out.len())?;
     if c == 0 {
         return Ok((oh, ow));
     }
