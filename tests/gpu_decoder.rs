@@ -450,12 +450,27 @@ fn profile_times_every_launch() {
             .iter()
             .all(|k| k.nanos.is_finite() && k.nanos >= 0.0)
     );
+    // Every launch carries the work and traffic its planner estimated.
+    assert!(
+        p.kernels.iter().all(|k| k.flops > 0.0 && k.bytes > 0.0),
+        "{:?}",
+        p.kernels
+    );
+    let cfg = w.config.clone();
+    let ip = p.kernels.iter().find(|k| k.label == "image_proj").unwrap();
+    let kk = autograsp_loaders::layout::FEATURE_CHANNELS as f64;
+    let (m, n) = (cfg.image_tokens() as f64, cfg.d_model as f64);
+    assert_eq!(ip.flops, 2.0 * m * n * kk + m * n, "GEMM with bias");
+    let summed: f64 = p.by_kernel().iter().map(|s| s.flops).sum();
+    assert_eq!(summed, p.total_cost().flops);
     for s in p.by_kernel() {
         eprintln!(
-            "  {:<16} {:>3} launches {:>10.1} us",
+            "  {:<16} {:>3} launches {:>10.1} us {:>9.3} GFLOP {:>9.3} MB",
             s.kernel,
             s.launches,
-            s.nanos / 1e3
+            s.nanos / 1e3,
+            s.flops / 1e9,
+            s.bytes / 1e6
         );
     }
     // Profiling does not disturb the results of normal steps.

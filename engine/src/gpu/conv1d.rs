@@ -5,6 +5,7 @@ use crate::error::EngineError;
 use crate::gpu::context::{DeviceDType, GpuContext};
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
 use crate::gpu::flip::IndexMap;
+use crate::gpu::profile::{Cost, F32_BYTES, SILU_FLOPS};
 use autograsp_kernels::conv1d::Params;
 
 const WG: u32 = 256;
@@ -45,4 +46,12 @@ pub fn conv1d_silu(
         },
         &[xz, wb, u],
     )
+    .map(|dsp| {
+        // k multiply-adds, the bias and a SiLU per output; xi read once,
+        // the weights and bias, u written.
+        let values = (len * d_inner) as f64;
+        let flops = (2.0 * k as f64 + 1.0 + SILU_FLOPS) * values;
+        let bytes = (2.0 * values + ((k + 1) * d_inner) as f64) * F32_BYTES;
+        dsp.with_cost(Cost::new(flops, bytes))
+    })
 }

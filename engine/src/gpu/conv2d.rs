@@ -8,6 +8,7 @@ use crate::error::EngineError;
 use crate::gpu::context::{GpuContext, GpuWeight};
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
 use crate::gpu::gemm::{BK, Tiling, tiling};
+use crate::gpu::profile::{Cost, F32_BYTES};
 use autograsp_kernels::conv2d::Params;
 
 /// Input size and convolution geometry.
@@ -352,6 +353,7 @@ fn prepare(
         ("HAS_DS", flag(ds.is_some())),
         ("RELU", flag(relu)),
     ];
+    let cost = conv_cost(&s, conv, entry, residual.is_some(), ds.as_ref(), relu);
     let res = residual.unwrap_or(&conv.scale_bias);
     let ro = ctx.placeholder(false);
     let (sb, ds_x, ds_w) = match &ds {
@@ -370,6 +372,44 @@ fn prepare(
         &params,
         &[x, &conv.weight.buffer, sb, res, out, ds_x, ds_w],
     )
+    .map(|d| d.with_cost(cost))
+}
+
+/// The work and minimum traffic of one convolution launch (an implicit
+/// GEMM of `M = ho·wo`, `N = cout`, `K = k²·cin`): `2·M·N·K`, then `2·M·N`
+/// for the BatchNorm, `M·N` each for a residual and the ReLU; the fused
+/// downsample adds its own product and BatchNorm and the RGB8 stem two
+/// operations per frame value. The weights once in their device dtype, the
+/// input once (bytes for the RGB8 frame), the scale/bias, the output, the
+/// residual, and the downsample's weights and block input.
+fn conv_cost(
+    s: &Conv2dShape,
+    conv: &GpuConv,
+    entry: &str,
+    residual: bool,
+    ds: Option<&FusedDownsample<'_>>,
+    relu: bool,
+) -> Cost {
+    let m = (s.ho() * s.wo()) as f64;
+    let n = s.cout as f64;
+    let kdim = (s.kernel * s.kernel * s.cin) as f64;
+    let input = (s.h * s.w * s.cin) as f64;
+    let wsize = conv.weight.dtype.size() as f64;
+    let flag = |b: bool| b as u8 as f64;
+    let mut flops = 2.0 * m * n * kdim + (2.0 + flag(residual) + flag(relu)) * m * n;
+    let mut bytes = n * kdim * wsize + (2.0 * n + m * n * (1.0 + flag(residual))) * F32_BYTES;
+    if entry == "conv_rgb8" {
+        flops += 2.0 * input;
+        bytes += input;
+    } else {
+        bytes += input * F32_BYTES;
+    }
+    if let Some(d) = ds {
+        let dk = d.conv.cin as f64;
+        flops += 2.0 * m * n * dk + 2.0 * m * n;
+        bytes += n * dk * wsize + (2.0 * n + (d.h * d.w * d.conv.cin) as f64) * F32_BYTES;
+    }
+    Cost::new(flops, bytes)
 }
 
 /// The tiling of convolution `s` with split-K planned for about `target`

@@ -652,6 +652,8 @@ impl GpuDecoder {
                 label: dsp.label.clone(),
                 kernel: dsp.kernel.name(),
                 nanos: pair[1].saturating_sub(pair[0]) as f64 * period,
+                flops: dsp.cost().flops,
+                bytes: dsp.cost().bytes,
             })
             .collect();
         Ok(Profile { kernels })

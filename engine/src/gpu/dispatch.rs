@@ -8,6 +8,7 @@ use crate::gpu::context::{DeviceDType, GpuContext};
 use autograsp_kernels::KernelParams;
 
 use crate::gpu::pipeline::Kernel;
+use crate::gpu::profile::Cost;
 
 /// A kernel launch ready to be encoded into a compute pass any number of
 /// times: exactly one `dispatch_workgroups`.
@@ -23,6 +24,7 @@ pub struct Dispatch {
     bind_group: wgpu::BindGroup,
     groups: [u32; 3],
     constants: Vec<(&'static str, f64)>,
+    cost: Cost,
     _params: wgpu::Buffer,
 }
 
@@ -101,6 +103,7 @@ impl Dispatch {
             bind_group,
             groups: fold_workgroups(spec.workgroups, max),
             constants: spec.constants.to_vec(),
+            cost: Cost::default(),
             _params: uniform,
         })
     }
@@ -112,6 +115,18 @@ impl Dispatch {
             .iter()
             .find(|(n, _)| *n == name)
             .map(|&(_, v)| v)
+    }
+
+    /// This launch with its arithmetic work and minimum traffic set (as
+    /// the planner that knows its shapes estimates them).
+    pub fn with_cost(self, cost: Cost) -> Self {
+        Self { cost, ..self }
+    }
+
+    /// The launch's arithmetic work and minimum memory traffic (zero
+    /// where its planner set none).
+    pub fn cost(&self) -> Cost {
+        self.cost
     }
 
     /// The (folded) workgroup grid.

@@ -6,6 +6,7 @@ use crate::error::EngineError;
 use crate::gpu::context::{GpuContext, GpuWeight};
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
 use crate::gpu::flip::IndexMap;
+use crate::gpu::profile::{Cost, F32_BYTES, NORM_FLOPS_PER_ELEMENT, SILU_FLOPS};
 use autograsp_kernels::gemm::Params;
 
 /// K-tile depth of the kernel.
@@ -294,6 +295,7 @@ pub fn linear_fused(
             (wb, u)
         }
     };
+    let cost = gemm_cost(&shape, w, bias.is_some(), accumulate, &prologue);
     if v.entry == "matvec" {
         let (mv_wg, mv_t) = (256.0, 32.0);
         let per_wg = (mv_wg / mv_t) as u32;
@@ -313,7 +315,8 @@ pub fn linear_fused(
             },
             &params,
             &[a, &w.buffer, bias_buf, c, aux, side],
-        );
+        )
+        .map(|d| d.with_cost(cost));
     }
     let t = Tiling {
         tile_m: v.tile_m,
@@ -349,6 +352,40 @@ pub fn linear_fused(
         &params,
         &[a, &w.buffer, bias_buf, c, aux, side],
     )
+    .map(|d| d.with_cost(cost))
+}
+
+/// The work and minimum traffic of `c (+)= prologue(a) · wᵀ + bias`:
+/// `2·M·N·K` for the product, `M·N` each for the bias and the accumulation,
+/// plus the prologue's own (a norm per A element, a `taps`-tap conv and a
+/// SiLU per A element); W once in its device dtype, A once, C written (and
+/// read when accumulating), the prologue's parameters, and `u` where the
+/// conv prologue stores it.
+pub fn gemm_cost(
+    shape: &GemmShape,
+    w: &GpuWeight,
+    bias: bool,
+    accumulate: bool,
+    prologue: &Prologue<'_>,
+) -> Cost {
+    let (m, n, k) = (shape.m as f64, shape.n as f64, shape.k as f64);
+    let flag = |b: bool| b as u8 as f64;
+    let mut flops = 2.0 * m * n * k + (flag(bias) + flag(accumulate)) * m * n;
+    let mut bytes = n * k * w.dtype.size() as f64
+        + (m * k + m * n * (1.0 + flag(accumulate)) + n * flag(bias)) * F32_BYTES;
+    match prologue {
+        Prologue::None => {}
+        Prologue::Norm { .. } => {
+            flops += NORM_FLOPS_PER_ELEMENT * m * k;
+            bytes += 4.0 * k * F32_BYTES;
+        }
+        Prologue::Conv { taps, .. } => {
+            let taps = *taps as f64;
+            flops += (2.0 * taps + SILU_FLOPS) * m * k;
+            bytes += ((taps + 1.0) * k + m * k) * F32_BYTES;
+        }
+    }
+    Cost::new(flops, bytes)
 }
 
 /// The kernel's parameters for `s`.

@@ -7,6 +7,7 @@ use crate::error::EngineError;
 use crate::gpu::context::{DeviceDType, GpuContext};
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
 use crate::gpu::pipeline::Kernel;
+use crate::gpu::profile::{Cost, F32_BYTES, NORM_FLOPS_PER_ELEMENT};
 use autograsp_kernels::head::Params;
 
 /// Upload `head_norm gain | bias | action_head.weight | bias | action_mean
@@ -67,4 +68,15 @@ pub fn head(
         },
         &[x, params, out],
     )
+    .map(|dsp| dsp.with_cost(head_cost(cfg)))
+}
+
+/// The work and minimum traffic of the head on `k` action tokens: a
+/// LayerNorm per row, the `J×d` action head and its bias, then
+/// `a = a_norm·std + mean`; the k rows, every parameter and both outputs.
+pub fn head_cost(cfg: &ModelConfig) -> Cost {
+    let (k, d, j) = (cfg.chunk as f64, cfg.d_model as f64, cfg.joints as f64);
+    let flops = k * (NORM_FLOPS_PER_ELEMENT * d + (2.0 * d + 1.0) * j + 2.0 * j);
+    let values = k * d + (2.0 * d + j * d + 3.0 * j) + 2.0 * k * j;
+    Cost::new(flops, values * F32_BYTES)
 }

@@ -5,6 +5,7 @@
 use crate::error::EngineError;
 use crate::gpu::context::{DeviceDType, GpuContext};
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
+use crate::gpu::profile::{Cost, F32_BYTES};
 use autograsp_kernels::image_norm::Params;
 
 const WG: u32 = 256;
@@ -47,4 +48,6 @@ pub fn image_norm(
         },
         &[frame, out],
     )
+    // A subtraction and a multiplication per value; bytes in, f32 out.
+    .map(|d| d.with_cost(Cost::new(2.0 * len as f64, len as f64 * (1.0 + F32_BYTES))))
 }

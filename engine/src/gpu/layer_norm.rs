@@ -6,6 +6,7 @@ use autograsp_loaders::LayerNormParams;
 use crate::error::EngineError;
 use crate::gpu::context::{DeviceDType, GpuContext};
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
+use crate::gpu::profile::{Cost, F32_BYTES, NORM_FLOPS_PER_ELEMENT};
 use autograsp_kernels::layer_norm::Params;
 
 /// Upload `[gain0 | bias0 | gain1 | bias1]`: rows before the split use the
@@ -65,4 +66,10 @@ pub fn two_norm(
         },
         &[x, params, out],
     )
+    .map(|dsp| {
+        // Rows read and written once, and both gain/bias sets.
+        let values = (rows * d) as f64;
+        let bytes = (2.0 * values + 4.0 * d as f64) * F32_BYTES;
+        dsp.with_cost(Cost::new(NORM_FLOPS_PER_ELEMENT * values, bytes))
+    })
 }

@@ -26,6 +26,7 @@ use crate::gpu::gemm::{
     GemmShape, Prologue, conv_weights_tap_major, linear, linear_fused, prologue_fits,
 };
 use crate::gpu::layer_norm::two_norm;
+use crate::gpu::profile::{Cost, F32_BYTES, SILU_FLOPS};
 use crate::gpu::selective_scan::{ScanBuffers, ScanShape, selective_scan};
 
 /// A Mamba mixer's weights on the device. The four projections keep their
@@ -230,25 +231,29 @@ impl GpuMamba {
                 false,
             )?);
         }
-        out.push(selective_scan(
-            ctx,
-            format!("{label}.scan"),
-            ScanShape {
-                len,
-                d_inner: di,
-                n_state: n,
-                dt_rank: r,
-            },
-            map,
-            ScanBuffers {
-                xz: &b.xz,
-                u: &b.u,
-                dt_w: &self.dt_proj,
-                dbc: &b.dbc,
-                a_log_d: &self.a_log_d,
-                out: &b.y,
-            },
-        )?);
+        let scan_shape = ScanShape {
+            len,
+            d_inner: di,
+            n_state: n,
+            dt_rank: r,
+        };
+        out.push(
+            selective_scan(
+                ctx,
+                format!("{label}.scan"),
+                scan_shape,
+                map,
+                ScanBuffers {
+                    xz: &b.xz,
+                    u: &b.u,
+                    dt_w: &self.dt_proj,
+                    dbc: &b.dbc,
+                    a_log_d: &self.a_log_d,
+                    out: &b.y,
+                },
+            )?
+            .with_cost(scan_cost(&scan_shape, &self.dt_proj)),
+        );
         out.push(linear(
             ctx,
             format!("{label}.out_proj"),
@@ -261,4 +266,25 @@ impl GpuMamba {
         )?);
         Ok(out)
     }
+}
+
+/// The work and minimum traffic of the fused scan: per token and channel
+/// Δ (`2·R` for the projection, its bias and a softplus of three
+/// operations), `8·N` for the recurrence (`exp(Δ·A)`, `Δ·B·u`, the state
+/// update and `y += s·C`, two each), the D skip and the `silu(g)` gate;
+/// `exp(A_log)` once per channel and state. u, the gate half of xz, dbc,
+/// `dt_proj.weight` in its device dtype, `[A_log | D | dt bias]` and the
+/// output, each once.
+pub fn scan_cost(s: &ScanShape, dt_w: &GpuWeight) -> Cost {
+    let (l, di, n, r) = (
+        s.len as f64,
+        s.d_inner as f64,
+        s.n_state as f64,
+        s.dt_rank as f64,
+    );
+    let per_value = 2.0 * r + 4.0 + 8.0 * n + 2.0 + SILU_FLOPS + 1.0;
+    let flops = l * di * per_value + 2.0 * di * n;
+    let values = 3.0 * l * di + l * (r + 2.0 * n) + di * n + 2.0 * di;
+    let bytes = values * F32_BYTES + di * r * dt_w.dtype.size() as f64;
+    Cost::new(flops, bytes)
 }

@@ -3,6 +3,7 @@
 use crate::error::EngineError;
 use crate::gpu::context::GpuContext;
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
+use crate::gpu::profile::{Cost, F32_BYTES};
 use autograsp_kernels::maxpool::Params;
 
 const WG: u32 = 256;
@@ -43,4 +44,9 @@ pub fn maxpool3x3s2(
         &params,
         &[x, out],
     )
+    .map(|d| {
+        // Eight comparisons per output; the input read once, the output written.
+        let (input, output) = ((h * w * c) as f64, (ho * wo * c) as f64);
+        d.with_cost(Cost::new(8.0 * output, (input + output) * F32_BYTES))
+    })
 }

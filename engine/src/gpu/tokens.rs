@@ -8,6 +8,7 @@ use autograsp_loaders::{ModelConfig, ModelWeights};
 use crate::error::EngineError;
 use crate::gpu::context::{DeviceDType, GpuContext};
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
+use crate::gpu::profile::{Cost, F32_BYTES};
 use autograsp_kernels::tokens::Params;
 
 const WG: u32 = 256;
@@ -100,4 +101,24 @@ pub fn tokens(
         &params,
         &[inputs, &p.weights, &p.small, &p.scan, img, out],
     )
+    .map(|dsp| dsp.with_cost(tokens_cost(cfg)))
+}
+
+/// The work and minimum traffic of token assembly: the latent projection
+/// (`2·d·Z` and the bias), the proprio projections of every history row
+/// (normalisation `2·(J+F)`, `2·d·(J+F)` and the bias each) and `pos_embed`
+/// added to every row; the inputs, both projection weights, the small
+/// parameters, the scan order, the gathered image rows and the output.
+pub fn tokens_cost(cfg: &ModelConfig) -> Cost {
+    let d = cfg.d_model as f64;
+    let (z, pw, hist) = (
+        cfg.latent_dim as f64,
+        cfg.proprio_width() as f64,
+        cfg.history as f64,
+    );
+    let (l1, cells) = (cfg.l1() as f64, cfg.image_tokens() as f64);
+    let flops = (2.0 * z + 1.0) * d + hist * (2.0 * pw + (2.0 * pw + 1.0) * d) + l1 * d;
+    let values =
+        (z + hist * pw) + d * (z + pw) + (2.0 * d + 2.0 * pw + l1 * d) + cells + cells * d + l1 * d;
+    Cost::new(flops, values * F32_BYTES)
 }
