@@ -12,8 +12,8 @@ mod gpu_support;
 
 use std::path::PathBuf;
 
-use autograsp_engine::gpu::GpuDecoder;
 use autograsp_engine::gpu::context::GpuOptions;
+use autograsp_engine::gpu::{GpuDecoder, ProfileMode};
 use autograsp_engine::{CpuDecoder, EngineError, Policy, PolicyInput, Trace};
 use autograsp_loaders::{DType, ModelConfig, ModelWeights};
 use gpu_support::{check, context_with, rel_err};
@@ -472,6 +472,32 @@ fn profile_times_every_launch() {
             s.flops / 1e9,
             s.bytes / 1e6
         );
+    }
+    // Timestamps go inside the step's own passes where the adapter allows
+    // it; otherwise (or when chosen) one pass per launch. Either way every
+    // launch gets one time, in the same order.
+    let inside = gpu.context().timestamps_inside_passes();
+    eprintln!("  profile mode {:?}", gpu.profile_mode());
+    if inside {
+        assert_eq!(gpu.profile_mode(), Some(ProfileMode::InsidePasses));
+    } else {
+        assert_eq!(gpu.profile_mode(), Some(ProfileMode::PassPerDispatch));
+        assert!(gpu.set_profile_mode(ProfileMode::InsidePasses).is_err());
+    }
+    gpu.set_profile_mode(ProfileMode::PassPerDispatch).unwrap();
+    let apart = gpu.profile(&input).unwrap();
+    let labels = |p: &autograsp_engine::gpu::Profile| -> Vec<String> {
+        p.kernels.iter().map(|k| k.label.clone()).collect()
+    };
+    assert_eq!(labels(&apart), labels(&p));
+    assert!(
+        apart
+            .kernels
+            .iter()
+            .all(|k| k.nanos.is_finite() && k.nanos >= 0.0)
+    );
+    if inside {
+        gpu.set_profile_mode(ProfileMode::InsidePasses).unwrap();
     }
     // Profiling does not disturb the results of normal steps.
     let a = gpu.infer(&input).unwrap();

@@ -219,6 +219,7 @@ pub struct GpuContext {
     summary: AdapterSummary,
     f16: bool,
     timestamps: bool,
+    timestamps_inside_passes: bool,
     errors: Arc<Mutex<Vec<String>>>,
     lost: Arc<Mutex<Option<String>>>,
     pub(crate) pipelines: PipelineCache,
@@ -257,12 +258,18 @@ impl GpuContext {
         let (adapter, summary) = select_adapter(&inst, opts.adapter.as_deref())?;
         let f16 = allow_f16 && summary.features.contains(wgpu::Features::SHADER_F16);
         let timestamps = summary.features.contains(wgpu::Features::TIMESTAMP_QUERY);
+        let inside_passes =
+            wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES;
+        let timestamps_inside_passes = summary.features.contains(inside_passes);
         let mut features = wgpu::Features::empty();
         if f16 {
             features |= wgpu::Features::SHADER_F16;
         }
         if timestamps {
             features |= wgpu::Features::TIMESTAMP_QUERY;
+        }
+        if timestamps_inside_passes {
+            features |= inside_passes;
         }
         // The portable defaults (8 storage buffers per stage, 256
         // invocations, 16 KiB workgroup memory, 65535 workgroups per
@@ -303,6 +310,7 @@ impl GpuContext {
             adapter = %summary.describe(),
             f16,
             timestamps,
+            timestamps_inside_passes,
             "opened GPU device"
         );
         Ok(Self {
@@ -310,6 +318,7 @@ impl GpuContext {
             queue,
             f16,
             timestamps,
+            timestamps_inside_passes,
             errors,
             lost,
             pipelines: PipelineCache::default(),
@@ -337,6 +346,13 @@ impl GpuContext {
     /// Whether per-pass timestamp queries are available.
     pub fn timestamps(&self) -> bool {
         self.timestamps
+    }
+
+    /// Whether timestamps can also be written between the launches of one
+    /// pass (`TIMESTAMP_QUERY_INSIDE_PASSES`, requested where the adapter
+    /// has it).
+    pub fn timestamps_inside_passes(&self) -> bool {
+        self.timestamps_inside_passes
     }
 
     /// Number of weight tensors uploaded as F16 so far.
@@ -615,8 +631,10 @@ impl GpuContext {
     }
 
     /// Copy `buffers` (buffer, element count) into one staging buffer after
-    /// the work in `encoder`, submit, and return each as f32 values. Meant
-    /// for tests and one-off reads; the decoder keeps its staging buffers.
+    /// the work in `encoder`, submit, and return each as f32 values. For
+    /// the kernel tests (engine feature `testing`); the decoder keeps its
+    /// staging buffers.
+    #[cfg(any(test, feature = "testing"))]
     pub fn read_f32s(
         &mut self,
         mut encoder: wgpu::CommandEncoder,
@@ -647,7 +665,9 @@ impl GpuContext {
             .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) })
     }
 
-    /// Run `dispatches` in one compute pass and return `outputs` as f32.
+    /// Run `dispatches` in one compute pass and return `outputs` as f32
+    /// (for the kernel tests: engine feature `testing`).
+    #[cfg(any(test, feature = "testing"))]
     pub fn run(
         &mut self,
         dispatches: &[crate::gpu::dispatch::Dispatch],

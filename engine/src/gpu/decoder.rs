@@ -1,30 +1,22 @@
 //! The whole VTM-VAE decoder on the GPU, planned once at load: every weight
 //! uploaded, every activation buffer, uniform block, pipeline and bind group
-//! created in [`GpuDecoder::new`]. A step writes the frame and the
-//! proprio/latent inputs, encodes three compute passes (backbone + tokens,
-//! encoder, decoder + head) into one command buffer, submits it once and
-//! reads back the `k×J` actions (plus the traced stages when asked).
+//! created in [`GpuDecoder::new`] (the parts are in [`crate::gpu::planner`]).
+//! A step writes the frame and the proprio/latent inputs, encodes three
+//! compute passes (one per [`PassStage`]: backbone + tokens, encoder,
+//! decoder + head) into one command buffer, submits it once and reads back
+//! the `k×J` actions (plus the traced stages when asked).
 
 use std::time::Instant;
 
-use autograsp_loaders::{DType, ModelConfig, ModelWeights};
+use autograsp_loaders::layout::FEATURE_CHANNELS;
+use autograsp_loaders::{ModelConfig, ModelWeights};
 
 use crate::error::EngineError;
 use crate::gpu::context::GpuContext;
-use crate::gpu::conv2d::{
-    FusedDownsample, GpuConv, block_scale_bias, conv2d, conv2d_downsampled, conv2d_rgb8,
-    downsample_fits,
-};
 use crate::gpu::dispatch::Dispatch;
 use crate::gpu::flip::IndexMap;
-use crate::gpu::gemm::{GemmShape, linear};
-use crate::gpu::head::{self, head};
-use crate::gpu::layer_norm;
-use crate::gpu::mamba::{BlockNorm, GpuMamba, MambaBuffers};
-use crate::gpu::maxpool::{maxpool3x3s2, pooled};
-use crate::gpu::profile::{KernelTime, Profile};
-use crate::gpu::tokens::{GpuTokenParams, tokens};
-use crate::ops::scan_order::central_aware_scan;
+use crate::gpu::planner::{Activations, DeviceWeights, Features, PassStage, Recorder};
+use crate::gpu::profile::{KernelTime, Profile, ProfileMode, QueryPlan};
 use crate::policy::{Actions, Policy, PolicyInput};
 use crate::trace::Trace;
 
@@ -39,18 +31,41 @@ struct TraceLayout {
     total: usize,
 }
 
+impl TraceLayout {
+    /// The stages of `cfg` one after another: the features, the tokens,
+    /// the encoded prefix, the action tokens and the head's two outputs.
+    fn new(cfg: &ModelConfig) -> Self {
+        let (d, l1, k, j) = (cfg.d_model, cfg.l1(), cfg.chunk, cfg.joints);
+        let sizes = [
+            cfg.image_tokens() * FEATURE_CHANNELS,
+            l1 * d,
+            l1 * d,
+            k * d,
+            2 * k * j,
+        ];
+        let mut offsets = [0usize; 6];
+        for (i, n) in sizes.iter().enumerate() {
+            offsets[i + 1] = offsets[i] + n * 4;
+        }
+        Self {
+            features: offsets[0],
+            tokens: offsets[1],
+            encoded: offsets[2],
+            action_tokens: offsets[3],
+            head: offsets[4],
+            total: offsets[5],
+        }
+    }
+}
+
 /// The decoder on a wgpu device.
 pub struct GpuDecoder {
     ctx: GpuContext,
     cfg: ModelConfig,
-    /// The three passes of a step, in order.
+    /// The passes of a step, indexed by [`PassStage::index`].
     passes: [Vec<Dispatch>; 3],
-    frame: wgpu::Buffer,
-    inputs: wgpu::Buffer,
-    features: wgpu::Buffer,
-    x: wgpu::Buffer,
-    queries: wgpu::Buffer,
-    head_out: wgpu::Buffer,
+    acts: Activations,
+    features: Features,
     actions_staging: wgpu::Buffer,
     trace_staging: wgpu::Buffer,
     trace: TraceLayout,
@@ -62,9 +77,8 @@ pub struct GpuDecoder {
     /// ran (a step's commands never change: bind groups are fixed and the
     /// inputs travel by queue writes, which precede the next submission).
     ready: Option<(wgpu::CommandBuffer, usize)>,
-    /// Weights and activations referenced only through bind groups.
-    _keep: Vec<wgpu::Buffer>,
-    _mixers: Vec<GpuMamba>,
+    /// Weights referenced only through bind groups.
+    weights: DeviceWeights,
 }
 
 /// What the last step recorded and submitted.
@@ -74,12 +88,48 @@ struct StepCounts {
     submissions: usize,
 }
 
-/// Timestamp query resources, created at load where supported.
+/// Timestamp query resources, created at load where supported; sized for
+/// either [`ProfileMode`].
 struct Timestamps {
     set: wgpu::QuerySet,
     resolve: wgpu::Buffer,
     staging: wgpu::Buffer,
     period_ns: f64,
+    mode: ProfileMode,
+}
+
+impl Timestamps {
+    /// Queries for `launches` launches over `passes` passes, where the
+    /// context has timestamp queries; inside the passes where it can.
+    fn new(ctx: &GpuContext, launches: usize, passes: usize) -> Option<Self> {
+        if !ctx.timestamps() {
+            return None;
+        }
+        let count = (2 * launches).max(launches + passes) as u32;
+        let set = ctx.device.create_query_set(&wgpu::QuerySetDescriptor {
+            label: Some("timestamps"),
+            ty: wgpu::QueryType::Timestamp,
+            count,
+        });
+        let resolve = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("timestamps.resolve"),
+            size: count as u64 * 8,
+            usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        });
+        let mode = if ctx.timestamps_inside_passes() {
+            ProfileMode::InsidePasses
+        } else {
+            ProfileMode::PassPerDispatch
+        };
+        Some(Self {
+            set,
+            resolve,
+            staging: ctx.staging("timestamps.staging", count as usize * 8),
+            period_ns: ctx.queue.get_timestamp_period() as f64,
+            mode,
+        })
+    }
 }
 
 impl std::fmt::Debug for GpuDecoder {
@@ -95,6 +145,36 @@ fn f32_bytes(n: usize) -> u64 {
     (n * 4) as u64
 }
 
+/// Every launch of a step, by pass, and the token order the encoder
+/// leaves x's L1 prefix in.
+struct Recorded {
+    passes: [Vec<Dispatch>; 3],
+    features: Features,
+    encoded_map: IndexMap,
+}
+
+/// Record the three passes of a step on `acts`.
+fn record_passes(
+    ctx: &mut GpuContext,
+    cfg: &ModelConfig,
+    wts: &DeviceWeights,
+    acts: &Activations,
+) -> Result<Recorded, EngineError> {
+    let mut rec = Recorder::new(ctx, cfg, acts);
+    let features = rec.backbone_tokens(wts)?;
+    let backbone = rec.finish();
+    let mut rec = Recorder::new(ctx, cfg, acts);
+    let encoded_map = rec.encoder(wts)?;
+    let encoder = rec.finish();
+    let mut rec = Recorder::new(ctx, cfg, acts);
+    rec.decoder_head(wts, encoded_map)?;
+    Ok(Recorded {
+        passes: [backbone, encoder, rec.finish()],
+        features,
+        encoded_map,
+    })
+}
+
 impl GpuDecoder {
     /// Plan the decoder for `weights` on the adapter chosen by
     /// [`GpuContext::new`] (the best adapter, F16 weights kept F16; use
@@ -103,318 +183,45 @@ impl GpuDecoder {
         Self::with_context(GpuContext::new()?, weights)
     }
 
-    /// Plan the decoder on an already opened context.
+    /// Plan the decoder on an already opened context: upload the weights,
+    /// allocate the activations, record every pass, lay out the trace and
+    /// set up the timestamp queries.
     pub fn with_context(mut ctx: GpuContext, w: &ModelWeights) -> Result<Self, EngineError> {
         let started = Instant::now();
         let cfg = w.config.clone();
-        let (h, wd) = (cfg.image_height, cfg.image_width);
-        let (d, l1, l2, k, j) = (cfg.d_model, cfg.l1(), cfg.l2(), cfg.chunk, cfg.joints);
-        let mut keep = Vec::new();
-        let mut pass0 = Vec::new();
-
-        // Per-step inputs.
-        let frame = ctx.storage("frame", (h * wd * 3).next_multiple_of(4));
-        let inputs = ctx.storage_f32("inputs", cfg.latent_dim + cfg.history * cfg.proprio_width());
-
-        // Backbone.
-        let bb = &w.backbone;
-        let stem = GpuConv::upload(&mut ctx, "backbone.conv1", &bb.conv1);
-        let (h1, w1) = (stem.shape(h, wd).ho(), stem.shape(h, wd).wo());
-        let biggest = (h1 * w1 * stem.cout).max(h * wd * 3);
-        let act: Vec<wgpu::Buffer> = (0..4)
-            .map(|i| ctx.storage_f32(&format!("backbone.act{i}"), biggest))
-            .collect();
-        // The stem reads the frame's bytes, normalising them as it loads.
-        pass0.push(conv2d_rgb8(
-            &mut ctx,
-            "backbone.image_norm+conv1",
-            &stem,
-            h,
-            wd,
-            &frame,
-            true,
-            &act[0],
-        )?);
-        let (mut ch, mut cw) = pooled(h1, w1);
-        pass0.push(maxpool3x3s2(
-            &mut ctx,
-            "backbone.maxpool",
-            (h1, w1, stem.cout),
-            &act[0],
-            &act[1],
-        )?);
-        let mut cur = 1usize;
-        let mut channels = stem.cout;
-        let free = |used: &[usize]| (0..4).find(|i| !used.contains(i)).expect("4 buffers");
-        for (bi, blk) in bb.blocks.iter().enumerate() {
-            let name = format!("backbone.layer{}.{}", bi / 2 + 1, bi % 2);
-            let c1 = GpuConv::upload(&mut ctx, &format!("{name}.conv1"), &blk.conv1);
-            let c2 = GpuConv::upload(&mut ctx, &format!("{name}.conv2"), &blk.conv2);
-            let t = free(&[cur]);
-            let s1 = c1.shape(ch, cw);
-            pass0.push(conv2d(
-                &mut ctx,
-                format!("{name}.conv1"),
-                &c1,
-                ch,
-                cw,
-                &act[cur],
-                None,
-                true,
-                &act[t],
-            )?);
-            let dsw = blk
-                .downsample
-                .as_ref()
-                .map(|ds| GpuConv::upload(&mut ctx, &format!("{name}.downsample"), ds));
-            let o = match (&dsw, &blk.downsample) {
-                // The shortcut computed inside conv2's launch.
-                (Some(dsc), Some(ds))
-                    if downsample_fits(&c2, (s1.ho(), s1.wo()), dsc, (ch, cw)) =>
-                {
-                    let sb = block_scale_bias(
-                        &mut ctx,
-                        &format!("{name}.conv2+downsample"),
-                        &blk.conv2,
-                        ds,
-                    );
-                    let o = free(&[cur, t]);
-                    pass0.push(conv2d_downsampled(
-                        &mut ctx,
-                        format!("{name}.conv2+downsample"),
-                        &c2,
-                        s1.ho(),
-                        s1.wo(),
-                        &act[t],
-                        FusedDownsample {
-                            conv: dsc,
-                            scale_bias: &sb,
-                            x: &act[cur],
-                            h: ch,
-                            w: cw,
-                        },
-                        true,
-                        &act[o],
-                    )?);
-                    keep.push(sb);
-                    o
-                }
-                _ => {
-                    let res = match &dsw {
-                        Some(dsc) => {
-                            let r = free(&[cur, t]);
-                            pass0.push(conv2d(
-                                &mut ctx,
-                                format!("{name}.downsample"),
-                                dsc,
-                                ch,
-                                cw,
-                                &act[cur],
-                                None,
-                                false,
-                                &act[r],
-                            )?);
-                            r
-                        }
-                        None => cur,
-                    };
-                    let o = free(&[cur, t, res]);
-                    pass0.push(conv2d(
-                        &mut ctx,
-                        format!("{name}.conv2"),
-                        &c2,
-                        s1.ho(),
-                        s1.wo(),
-                        &act[t],
-                        Some(&act[res]),
-                        true,
-                        &act[o],
-                    )?);
-                    o
-                }
-            };
-            if let Some(dsc) = dsw {
-                keep.push(dsc.weight.buffer);
-                keep.push(dsc.scale_bias);
-            }
-            (ch, cw, channels, cur) = (s1.ho(), s1.wo(), c2.cout, o);
-            keep.extend([
-                c1.weight.buffer,
-                c1.scale_bias,
-                c2.weight.buffer,
-                c2.scale_bias,
-            ]);
-        }
-        keep.extend([stem.weight.buffer, stem.scale_bias]);
-        if (ch, cw) != (cfg.feat_h(), cfg.feat_w()) {
-            return Err(EngineError::Gpu(format!(
-                "backbone output {ch}×{cw} disagrees with the configuration's {}×{}",
-                cfg.feat_h(),
-                cfg.feat_w()
-            )));
-        }
-        let mut act = act;
-        let features = act.swap_remove(cur);
-        keep.extend(act);
-
-        // Tokens: image_proj over every cell, then the gather/assembly.
-        let cells = cfg.image_tokens();
-        let ip = &w.image_proj;
-        let ip_w = ctx.upload_weight("image_proj", &ip.weight.data, ip.weight.dtype == DType::F16);
-        let ip_b = ctx.upload_f32(
-            "image_proj.bias",
-            &ip.bias
-                .as_ref()
-                .map(|b| b.data.clone())
-                .unwrap_or_else(|| vec![0.0; d]),
-        );
-        let img_proj = ctx.storage_f32("image_proj.out", cells * d);
-        pass0.push(linear(
-            &mut ctx,
-            "image_proj",
-            GemmShape::dense(cells, d, channels),
-            &features,
-            &ip_w,
-            Some(&ip_b),
-            &img_proj,
-            false,
-        )?);
-        let scan = central_aware_scan(cfg.feat_h(), cfg.feat_w());
-        let tp = GpuTokenParams::upload(&mut ctx, w, &scan)?;
-        let x = ctx.storage_f32("x", l2 * d);
-        pass0.push(tokens(
-            &mut ctx, "tokens", &cfg, &tp, &inputs, &img_proj, &x,
-        )?);
-        keep.extend([ip_w.buffer, ip_b, img_proj, tp.weights, tp.small, tp.scan]);
-
-        // Encoder: x rows 0..L1, flipped after every block (index maps).
-        let mb = MambaBuffers::new(&ctx, &cfg, l2);
-        let mut pass1 = Vec::new();
-        let mut mixers = Vec::new();
-        let mut map = IndexMap::identity(l1);
-        for (i, blk) in w.encoder.iter().enumerate() {
-            let label = format!("encoder.{i}");
-            let lnp =
-                layer_norm::upload_params(&mut ctx, &format!("{label}.norm"), &blk.norm, &blk.norm);
-            let norm = BlockNorm {
-                params: &lnp,
-                split: l1,
-                eps: cfg.layer_norm_eps,
-                label: &format!("{label}.norm"),
-            };
-            let m = GpuMamba::upload(&mut ctx, &format!("{label}.mixer"), &blk.mixer);
-            pass1.extend(m.dispatches(&mut ctx, &label, &cfg, l1, map, norm, &mb, &x)?);
-            keep.push(lnp);
-            mixers.push(m);
-            map = map.flipped();
-        }
-        let encoded_map = map;
-
-        // Decoder: [x ++ action queries], two-norm, conditional flips.
-        let queries = ctx.upload_f32("action_queries", &w.action_queries.data);
-        let mut pass2 = Vec::new();
-        for (jd, blk) in w.decoder.iter().enumerate() {
-            let label = format!("decoder.{jd}");
-            let lnp = layer_norm::upload_params(
-                &mut ctx,
-                &format!("{label}.norm"),
-                &blk.norm_feat,
-                &blk.norm_act,
-            );
-            let norm = BlockNorm {
-                params: &lnp,
-                split: l1,
-                eps: cfg.layer_norm_eps,
-                label: &format!("{label}.two_norm"),
-            };
-            let m = GpuMamba::upload(&mut ctx, &format!("{label}.mixer"), &blk.mixer);
-            pass2.extend(m.dispatches(&mut ctx, &label, &cfg, l2, map, norm, &mb, &x)?);
-            keep.push(lnp);
-            mixers.push(m);
-            map = map.flipped();
-        }
-        let hp = head::upload_params(&mut ctx, w);
-        let head_out = ctx.storage_f32("head.out", 2 * k * j);
-        pass2.push(head(&mut ctx, "head", &cfg, l1, &x, &hp, &head_out)?);
-        keep.extend([hp, mb.normed, mb.xz, mb.u, mb.dbc, mb.y]);
-
-        // Readback and trace staging.
-        let actions_staging = ctx.staging("actions.staging", k * j * 4);
-        let mut off = 0;
-        let mut take = |n: usize| {
-            let o = off;
-            off += n * 4;
-            o
-        };
-        let trace = TraceLayout {
-            features: take(cells * channels),
-            tokens: take(l1 * d),
-            encoded: take(l1 * d),
-            action_tokens: take(k * d),
-            head: take(2 * k * j),
-            total: 0,
-        };
-        let trace = TraceLayout {
-            total: off,
-            ..trace
-        };
-        let trace_staging = ctx.staging("trace.staging", trace.total);
-
-        let n_dispatch = pass0.len() + pass1.len() + pass2.len();
-        let timestamps = if ctx.timestamps() {
-            let count = (2 * n_dispatch) as u32;
-            let set = ctx.device.create_query_set(&wgpu::QuerySetDescriptor {
-                label: Some("timestamps"),
-                ty: wgpu::QueryType::Timestamp,
-                count,
-            });
-            let resolve = ctx.device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("timestamps.resolve"),
-                size: count as u64 * 8,
-                usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
-                mapped_at_creation: false,
-            });
-            let staging = ctx.staging("timestamps.staging", count as usize * 8);
-            Some(Timestamps {
-                set,
-                resolve,
-                staging,
-                period_ns: ctx.queue.get_timestamp_period() as f64,
-            })
-        } else {
-            None
-        };
+        let weights = DeviceWeights::upload(&mut ctx, w)?;
+        let acts = Activations::allocate(&ctx, &cfg, &weights);
+        let rec = record_passes(&mut ctx, &cfg, &weights, &acts)?;
+        let trace = TraceLayout::new(&cfg);
+        let launches = rec.passes.iter().map(Vec::len).sum();
+        let timestamps = Timestamps::new(&ctx, launches, rec.passes.len());
         ctx.flush_uploads()?;
         ctx.check("planning the decoder")?;
         let f16_weights = ctx.f16_uploads();
         tracing::info!(
             device = %ctx.adapter().describe(),
-            dispatches = n_dispatch,
+            dispatches = launches,
             pipelines = ctx.pipelines.len(),
             f16_tensors = f16_weights,
+            profile_mode = ?timestamps.as_ref().map(|t| t.mode),
             seconds = started.elapsed().as_secs_f64(),
             "GPU decoder planned"
         );
         Ok(Self {
+            actions_staging: ctx.staging("actions.staging", cfg.chunk * cfg.joints * 4),
+            trace_staging: ctx.staging("trace.staging", trace.total),
             ctx,
             cfg,
-            passes: [pass0, pass1, pass2],
-            frame,
-            inputs,
-            features,
-            x,
-            queries,
-            head_out,
-            actions_staging,
-            trace_staging,
+            passes: rec.passes,
+            acts,
+            features: rec.features,
             trace,
-            encoded_map,
+            encoded_map: rec.encoded_map,
             timestamps,
             f16_weights,
             last_step: StepCounts::default(),
             ready: None,
-            _keep: keep,
-            _mixers: mixers,
+            weights,
         })
     }
 }
@@ -475,130 +282,149 @@ impl GpuDecoder {
         // frame goes up as packed bytes; writes must be 4-byte multiples, so
         // a ragged tail of H·W·3 is padded on its own.
         let queue = &self.ctx.queue;
+        let (frame, inputs) = (&self.acts.frame, &self.acts.inputs);
         let aligned = input.frame.len() / 4 * 4;
         if aligned > 0 {
-            queue.write_buffer(&self.frame, 0, &input.frame[..aligned]);
+            queue.write_buffer(frame, 0, &input.frame[..aligned]);
         }
         if aligned < input.frame.len() {
             let mut tail = [0u8; 4];
             tail[..input.frame.len() - aligned].copy_from_slice(&input.frame[aligned..]);
-            queue.write_buffer(&self.frame, aligned as u64, &tail);
+            queue.write_buffer(frame, aligned as u64, &tail);
         }
-        queue.write_buffer(&self.inputs, 0, bytemuck::cast_slice(input.latent));
+        queue.write_buffer(inputs, 0, bytemuck::cast_slice(input.latent));
         queue.write_buffer(
-            &self.inputs,
+            inputs,
             f32_bytes(input.latent.len()),
             bytemuck::cast_slice(input.proprio),
         );
         Ok(())
     }
 
-    /// Encode one step. With `per_dispatch_timestamps`, every launch gets
-    /// its own pass with begin/end timestamps.
+    /// The launches of one pass.
+    fn pass(&self, stage: PassStage) -> &[Dispatch] {
+        &self.passes[stage.index()]
+    }
+
+    /// Launches per pass, in order.
+    fn pass_lens(&self) -> Vec<usize> {
+        self.passes.iter().map(Vec::len).collect()
+    }
+
+    /// Encode one step. With `timestamps` (and timestamp queries on the
+    /// device), every launch's begin and end are timed as
+    /// [`Timestamps::mode`] says. Returns the encoder and the dispatches it
+    /// records.
     fn encode(&self, readback: Readback, timestamps: bool) -> (wgpu::CommandEncoder, usize) {
         let cfg = &self.cfg;
-        let (d, l1, k, j) = (cfg.d_model, cfg.l1(), cfg.chunk, cfg.joints);
+        let (d, l1, k) = (cfg.d_model, cfg.l1(), cfg.chunk);
         let mut enc = self.ctx.encoder("step");
         // The action queries take rows L1.. of the residual stream afresh.
-        enc.copy_buffer_to_buffer(
-            &self.queries,
-            0,
-            &self.x,
-            f32_bytes(l1 * d),
-            f32_bytes(k * d),
-        );
+        let (x, queries) = (&self.acts.x, &self.weights.queries);
+        enc.copy_buffer_to_buffer(queries, 0, x, f32_bytes(l1 * d), f32_bytes(k * d));
         let ts = self.timestamps.as_ref().filter(|_| timestamps);
-        let mut query = 0u32;
-        let mut dispatches = 0usize;
-        for (pi, pass) in self.passes.iter().enumerate() {
-            match ts {
-                None => {
-                    let mut cp = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                        label: Some(["backbone+tokens", "encoder", "decoder+head"][pi]),
-                        timestamp_writes: None,
-                    });
-                    for dsp in pass {
-                        dsp.encode(&mut cp);
-                        dispatches += 1;
-                    }
+        let plan = ts.map(|t| QueryPlan::new(t.mode, &self.pass_lens()));
+        let mut launch = 0usize;
+        for stage in PassStage::ALL {
+            match (ts, &plan) {
+                (Some(t), Some(q)) if t.mode == ProfileMode::PassPerDispatch => {
+                    self.record_pass_per_dispatch(&mut enc, stage, t, &q.pairs[launch..]);
                 }
-                Some(t) => {
-                    for dsp in pass {
-                        let mut cp = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                            label: Some(&dsp.label),
-                            timestamp_writes: Some(wgpu::ComputePassTimestampWrites {
-                                query_set: &t.set,
-                                beginning_of_pass_write_index: Some(query),
-                                end_of_pass_write_index: Some(query + 1),
-                            }),
-                        });
-                        dsp.encode(&mut cp);
-                        dispatches += 1;
-                        query += 2;
-                    }
+                (Some(t), Some(q)) => {
+                    self.record_pass(&mut enc, stage, Some((t, &q.pairs[launch..])))
                 }
+                _ => self.record_pass(&mut enc, stage, None),
             }
+            launch += self.pass(stage).len();
             if readback == Readback::Trace {
-                let tl = &self.trace;
-                let st = &self.trace_staging;
-                match pi {
-                    0 => {
-                        let cells = cfg.image_tokens() * 512;
-                        enc.copy_buffer_to_buffer(
-                            &self.features,
-                            0,
-                            st,
-                            tl.features as u64,
-                            f32_bytes(cells),
-                        );
-                        enc.copy_buffer_to_buffer(
-                            &self.x,
-                            0,
-                            st,
-                            tl.tokens as u64,
-                            f32_bytes(l1 * d),
-                        );
-                    }
-                    1 => enc.copy_buffer_to_buffer(
-                        &self.x,
-                        0,
-                        st,
-                        tl.encoded as u64,
-                        f32_bytes(l1 * d),
-                    ),
-                    _ => {
-                        enc.copy_buffer_to_buffer(
-                            &self.x,
-                            f32_bytes(l1 * d),
-                            st,
-                            tl.action_tokens as u64,
-                            f32_bytes(k * d),
-                        );
-                        enc.copy_buffer_to_buffer(
-                            &self.head_out,
-                            0,
-                            st,
-                            tl.head as u64,
-                            f32_bytes(2 * k * j),
-                        );
-                    }
-                }
+                self.copy_trace(&mut enc, stage);
             }
         }
         if readback == Readback::Actions {
-            enc.copy_buffer_to_buffer(
-                &self.head_out,
-                f32_bytes(k * j),
-                &self.actions_staging,
-                0,
-                f32_bytes(k * j),
-            );
+            let n = cfg.chunk * cfg.joints;
+            let (head, staging) = (&self.acts.head_out, &self.actions_staging);
+            enc.copy_buffer_to_buffer(head, f32_bytes(n), staging, 0, f32_bytes(n));
         }
-        if let Some(t) = ts {
-            enc.resolve_query_set(&t.set, 0..query, &t.resolve, 0);
-            enc.copy_buffer_to_buffer(&t.resolve, 0, &t.staging, 0, query as u64 * 8);
+        if let (Some(t), Some(q)) = (ts, &plan) {
+            enc.resolve_query_set(&t.set, 0..q.count, &t.resolve, 0);
+            enc.copy_buffer_to_buffer(&t.resolve, 0, &t.staging, 0, q.count as u64 * 8);
         }
-        (enc, dispatches)
+        (enc, launch)
+    }
+
+    /// Record `stage` as one compute pass; with `timed`, a timestamp before
+    /// its first launch and after each (`pairs` the launches' queries,
+    /// [`ProfileMode::InsidePasses`]).
+    fn record_pass(
+        &self,
+        enc: &mut wgpu::CommandEncoder,
+        stage: PassStage,
+        timed: Option<(&Timestamps, &[(u32, u32)])>,
+    ) {
+        let mut cp = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+            label: Some(stage.label()),
+            timestamp_writes: None,
+        });
+        for (i, dsp) in self.pass(stage).iter().enumerate() {
+            if let Some((t, pairs)) = timed {
+                if i == 0 {
+                    cp.write_timestamp(&t.set, pairs[0].0);
+                }
+                dsp.encode(&mut cp);
+                cp.write_timestamp(&t.set, pairs[i].1);
+            } else {
+                dsp.encode(&mut cp);
+            }
+        }
+    }
+
+    /// Record `stage` as one pass per launch, each with begin and end
+    /// timestamps at `pairs` ([`ProfileMode::PassPerDispatch`]).
+    fn record_pass_per_dispatch(
+        &self,
+        enc: &mut wgpu::CommandEncoder,
+        stage: PassStage,
+        t: &Timestamps,
+        pairs: &[(u32, u32)],
+    ) {
+        for (dsp, &(begin, end)) in self.pass(stage).iter().zip(pairs) {
+            let mut cp = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some(&dsp.label),
+                timestamp_writes: Some(wgpu::ComputePassTimestampWrites {
+                    query_set: &t.set,
+                    beginning_of_pass_write_index: Some(begin),
+                    end_of_pass_write_index: Some(end),
+                }),
+            });
+            dsp.encode(&mut cp);
+        }
+    }
+
+    /// Copy the traced stages `stage` ends into the trace staging buffer.
+    fn copy_trace(&self, enc: &mut wgpu::CommandEncoder, stage: PassStage) {
+        let cfg = &self.cfg;
+        let (d, l1, k, j) = (cfg.d_model, cfg.l1(), cfg.chunk, cfg.joints);
+        let (tl, st, x) = (&self.trace, &self.trace_staging, &self.acts.x);
+        let mut copy = |src: &wgpu::Buffer, from: usize, to: usize, values: usize| {
+            enc.copy_buffer_to_buffer(src, f32_bytes(from), st, to as u64, f32_bytes(values));
+        };
+        match stage {
+            PassStage::BackboneTokens => {
+                let features = self.acts.features(self.features);
+                copy(
+                    features,
+                    0,
+                    tl.features,
+                    cfg.image_tokens() * FEATURE_CHANNELS,
+                );
+                copy(x, 0, tl.tokens, l1 * d);
+            }
+            PassStage::Encoder => copy(x, 0, tl.encoded, l1 * d),
+            PassStage::DecoderHead => {
+                copy(x, l1 * d, tl.action_tokens, k * d);
+                copy(&self.acts.head_out, 0, tl.head, 2 * k * j);
+            }
+        }
     }
 
     /// Submit a step encoded by [`Self::encode`] and read `bytes` of
@@ -627,31 +453,55 @@ impl GpuDecoder {
         }
     }
 
-    /// Run one step with a timestamp pair around every launch and return
-    /// the GPU time of each (the actions of the step are discarded). An
-    /// error where the adapter lacks `TIMESTAMP_QUERY`.
+    /// How [`GpuDecoder::profile`] takes its timestamps (`None` where the
+    /// adapter lacks `TIMESTAMP_QUERY`).
+    pub fn profile_mode(&self) -> Option<ProfileMode> {
+        self.timestamps.as_ref().map(|t| t.mode)
+    }
+
+    /// Choose how [`GpuDecoder::profile`] takes its timestamps (to compare
+    /// the two, or to keep the pass-per-dispatch figures of older runs).
+    /// An error where the adapter lacks timestamp queries, or lacks
+    /// `TIMESTAMP_QUERY_INSIDE_PASSES` and `mode` needs it.
+    pub fn set_profile_mode(&mut self, mode: ProfileMode) -> Result<(), EngineError> {
+        let inside = self.ctx.timestamps_inside_passes();
+        let describe = self.ctx.adapter().describe();
+        let t = self.timestamps.as_mut().ok_or_else(|| {
+            EngineError::DeviceUnavailable(format!("{describe} does not support timestamp queries"))
+        })?;
+        if mode == ProfileMode::InsidePasses && !inside {
+            return Err(EngineError::DeviceUnavailable(format!(
+                "{describe} does not support timestamps inside passes (TIMESTAMP_QUERY_INSIDE_PASSES)"
+            )));
+        }
+        t.mode = mode;
+        Ok(())
+    }
+
+    /// Run one step with its launches timed (see [`GpuDecoder::profile_mode`])
+    /// and return the GPU time, work and traffic of each (the actions of
+    /// the step are discarded). An error where the adapter lacks
+    /// `TIMESTAMP_QUERY`.
     pub fn profile(&mut self, input: &PolicyInput<'_>) -> Result<Profile, EngineError> {
-        if self.timestamps.is_none() {
+        let Some(t) = self.timestamps.as_ref() else {
             return Err(EngineError::DeviceUnavailable(format!(
                 "{} does not support timestamp queries; per-kernel times are unavailable",
                 self.ctx.adapter().describe()
             )));
-        }
+        };
+        let plan = QueryPlan::new(t.mode, &self.pass_lens());
+        let (staging, period) = (t.staging.clone(), t.period_ns);
         self.write_inputs(input)?;
         let enc = self.encode(Readback::Actions, true);
-        let t = self.timestamps.as_ref().expect("checked above");
-        let bytes = self.dispatch_count() * 16;
-        let staging = t.staging.clone();
-        let period = t.period_ns;
-        let raw = self.run_step(enc, &staging, bytes, "profiling step")?;
+        let raw = self.run_step(enc, &staging, plan.count as usize * 8, "profiling step")?;
         let ticks: Vec<u64> = bytemuck::pod_collect_to_vec(&raw);
         let kernels = self
             .dispatches()
-            .zip(ticks.chunks_exact(2))
-            .map(|(dsp, pair)| KernelTime {
+            .zip(plan.nanos(&ticks, period))
+            .map(|(dsp, nanos)| KernelTime {
                 label: dsp.label.clone(),
                 kernel: dsp.kernel.name(),
-                nanos: pair[1].saturating_sub(pair[0]) as f64 * period,
+                nanos,
                 flops: dsp.cost().flops,
                 bytes: dsp.cost().bytes,
             })
@@ -718,8 +568,8 @@ impl Policy for GpuDecoder {
         let mut trace = Trace::default();
         trace.push(
             "features",
-            vec![cfg.feat_h(), cfg.feat_w(), 512],
-            slice(tl.features, cfg.image_tokens() * 512),
+            vec![cfg.feat_h(), cfg.feat_w(), FEATURE_CHANNELS],
+            slice(tl.features, cfg.image_tokens() * FEATURE_CHANNELS),
         );
         trace.push("tokens", vec![l1, d], slice(tl.tokens, l1 * d));
         let encoded = self.encoded_map.to_logical(&slice(tl.encoded, l1 * d), d);

@@ -17,7 +17,9 @@
 //!   the residual blocks' downsample inside conv2
 //!   ([`conv2d::conv2d_downsampled`]); their own kernels remain for shapes
 //!   the fused forms do not take.
-//! - [`decoder`]: the [`GpuDecoder`]; [`profile`]: per-kernel timestamps.
+//! - [`decoder`]: the [`GpuDecoder`]; [`planner`]: its plan-time parts
+//!   (weights, activations, the launches of each [`PassStage`]);
+//!   [`profile`]: per-launch timestamps, FLOPs and bytes.
 //!
 //! Weights: matmul and convolution weights stored as F16 stay F16 on the
 //! device where the adapter has `SHADER_F16` (arithmetic is F32), unless
@@ -39,12 +41,14 @@ pub mod layer_norm;
 pub mod mamba;
 pub mod maxpool;
 pub mod pipeline;
+pub mod planner;
 pub mod profile;
 pub mod selective_scan;
 pub mod tokens;
 
 pub use context::{AdapterSummary, GpuContext, GpuOptions, list_adapters};
 pub use decoder::GpuDecoder;
-pub use profile::{KernelSummary, KernelTime, Profile};
+pub use planner::PassStage;
+pub use profile::{Cost, KernelSummary, KernelTime, Profile, ProfileMode};
 /// The wgpu version the engine is built on (for adapter features and limits).
 pub use wgpu;

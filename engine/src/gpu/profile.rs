@@ -57,6 +57,66 @@ pub const SILU_FLOPS: f64 = 4.0;
 /// Bytes of one F32 value.
 pub const F32_BYTES: f64 = 4.0;
 
+/// How a profiled step takes its timestamps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ProfileMode {
+    /// The step's own passes (one per stage), a timestamp written before
+    /// the first launch of each and after every launch
+    /// (`ComputePass::write_timestamp`, where the adapter has
+    /// `TIMESTAMP_QUERY_INSIDE_PASSES`): the step is recorded as it runs
+    /// unprofiled.
+    InsidePasses,
+    /// One pass per launch with begin and end timestamps (the fallback
+    /// with `TIMESTAMP_QUERY` alone): every launch pays a pass's overhead
+    /// and loses its overlap with its neighbours, so the times run high.
+    PassPerDispatch,
+}
+
+/// Where each launch's begin and end timestamps go in the query set.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct QueryPlan {
+    /// `(begin, end)` query index of every launch, in execution order.
+    pub pairs: Vec<(u32, u32)>,
+    /// Queries written in all.
+    pub count: u32,
+}
+
+impl QueryPlan {
+    /// The queries of a step whose passes hold `pass_lens` launches:
+    /// inside passes, a pass of n launches writes n + 1 timestamps and
+    /// launch i runs between timestamps i and i + 1; one pass per launch
+    /// writes two per launch.
+    pub fn new(mode: ProfileMode, pass_lens: &[usize]) -> Self {
+        let mut pairs = Vec::with_capacity(pass_lens.iter().sum());
+        let mut next = 0u32;
+        for &n in pass_lens {
+            match mode {
+                ProfileMode::InsidePasses => {
+                    pairs.extend((0..n as u32).map(|i| (next + i, next + i + 1)));
+                    next += n as u32 + 1;
+                }
+                ProfileMode::PassPerDispatch => {
+                    pairs.extend((0..n as u32).map(|i| (next + 2 * i, next + 2 * i + 1)));
+                    next += 2 * n as u32;
+                }
+            }
+        }
+        Self { pairs, count: next }
+    }
+
+    /// Nanoseconds of every launch from the resolved `ticks`
+    /// (`period_ns` per tick; a pair that runs backwards reads 0).
+    pub fn nanos(&self, ticks: &[u64], period_ns: f64) -> Vec<f64> {
+        self.pairs
+            .iter()
+            .map(|&(b, e)| {
+                let (b, e) = (ticks[b as usize], ticks[e as usize]);
+                e.saturating_sub(b) as f64 * period_ns
+            })
+            .collect()
+    }
+}
+
 /// The timed launches of one step.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Profile {
@@ -116,7 +176,22 @@ impl Profile {
 
 #[cfg(test)]
 mod tests {
-    use super::{KernelTime, Profile};
+    use super::{KernelTime, Profile, ProfileMode, QueryPlan};
+
+    #[test]
+    fn query_plans_pair_every_launch_once() {
+        let inside = QueryPlan::new(ProfileMode::InsidePasses, &[2, 0, 3]);
+        assert_eq!(inside.pairs, vec![(0, 1), (1, 2), (4, 5), (5, 6), (6, 7)]);
+        assert_eq!(inside.count, 8);
+        let apart = QueryPlan::new(ProfileMode::PassPerDispatch, &[2, 0, 3]);
+        assert_eq!(apart.pairs, vec![(0, 1), (2, 3), (4, 5), (6, 7), (8, 9)]);
+        assert_eq!(apart.count, 10);
+        let ticks = [10, 14, 20, 0, 30, 31, 33, 40];
+        assert_eq!(inside.nanos(&ticks, 2.0), vec![8.0, 12.0, 2.0, 4.0, 14.0]);
+        // A pair that runs backwards reads 0, not a wrapped huge time.
+        let back = QueryPlan::new(ProfileMode::InsidePasses, &[1]);
+        assert_eq!(back.nanos(&[5, 3], 1.0), vec![0.0]);
+    }
 
     fn launch(kernel: &'static str, nanos: f64, flops: f64, bytes: f64) -> KernelTime {
         KernelTime {
