@@ -325,24 +325,7 @@ fn prepare(
         )));
     }
     let tiles = m.div_ceil(t.tile_m) * (s.cout as u32).div_ceil(t.tile_n);
-    let params = Params {
-        h: h as u32,
-        w: w as u32,
-        cin: s.cin as u32,
-        ho: s.ho() as u32,
-        wo: s.wo() as u32,
-        cout: s.cout as u32,
-        kw: s.kernel as u32,
-        stride: s.stride as u32,
-        pad: s.pad as u32,
-        m,
-        kdim,
-        ds_h: ds.as_ref().map_or(0, |d| d.h as u32),
-        ds_w: ds.as_ref().map_or(0, |d| d.w as u32),
-        ds_cin: ds.as_ref().map_or(0, |d| d.conv.cin as u32),
-        ds_stride: ds.as_ref().map_or(1, |d| d.conv.stride as u32),
-        _pad0: 0,
-    };
+    let params = conv_params(&s, ds.as_ref());
     let flag = |b: bool| b as u8 as f64;
     let constants = [
         ("WG_X", (t.tile_n / 4) as f64),
@@ -373,6 +356,28 @@ fn prepare(
         &[x, &conv.weight.buffer, sb, res, out, ds_x, ds_w],
     )
     .map(|d| d.with_cost(cost))
+}
+
+/// The kernel's parameters for convolution `s` (and a fused downsample).
+fn conv_params(s: &Conv2dShape, ds: Option<&FusedDownsample<'_>>) -> Params {
+    Params {
+        h: s.h as u32,
+        w: s.w as u32,
+        cin: s.cin as u32,
+        ho: s.ho() as u32,
+        wo: s.wo() as u32,
+        cout: s.cout as u32,
+        kw: s.kernel as u32,
+        stride: s.stride as u32,
+        pad: s.pad as u32,
+        m: (s.ho() * s.wo()) as u32,
+        kdim: (s.kernel * s.kernel * s.cin) as u32,
+        ds_h: ds.map_or(0, |d| d.h as u32),
+        ds_w: ds.map_or(0, |d| d.w as u32),
+        ds_cin: ds.map_or(0, |d| d.conv.cin as u32),
+        ds_stride: ds.map_or(1, |d| d.conv.stride as u32),
+        _pad0: 0,
+    }
 }
 
 /// The work and minimum traffic of one convolution launch (an implicit

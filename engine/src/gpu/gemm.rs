@@ -257,28 +257,67 @@ pub fn linear_fused(
     prologue: Prologue<'_>,
 ) -> Result<Dispatch, EngineError> {
     let label = label.into();
+    check_linear(&label, &shape, w, &prologue)?;
+    let v = variant(&shape, ctx.split_k_target());
+    let mut params = gemm_params(&shape);
+    let (aux, side) = prologue_bindings(ctx, &prologue, &mut params);
+    let epilogue = Epilogue {
+        bias: bias.is_some(),
+        accumulate,
+    };
+    let (constants, workgroups) = if v.entry == "matvec" {
+        matvec_launch(&shape, epilogue)
+    } else {
+        tiled_launch(&label, &shape, &v, epilogue, &prologue)?
+    };
+    let cost = gemm_cost(&shape, w, bias.is_some(), accumulate, &prologue);
+    // An unused bias binding still needs a read-only buffer: the weight.
+    let bias_buf = bias.unwrap_or(&w.buffer);
+    let spec = LaunchSpec {
+        entry: v.entry,
+        dtype: w.dtype,
+        constants: &constants,
+        label,
+        workgroups,
+    };
+    let buffers = [a, &w.buffer, bias_buf, c, &aux, &side];
+    Ok(Dispatch::new(ctx, spec, &params, &buffers)?.with_cost(cost))
+}
+
+/// The caller's shapes checked: W holds `N·K` values, and a fused
+/// prologue gets a shape it takes ([`prologue_fits`]).
+fn check_linear(
+    label: &str,
+    shape: &GemmShape,
+    w: &GpuWeight,
+    prologue: &Prologue<'_>,
+) -> Result<(), EngineError> {
     if w.len != (shape.n as usize) * (shape.k as usize) {
         return Err(EngineError::Gpu(format!(
             "{label}: weight has {} values, shape needs {}x{}",
             w.len, shape.n, shape.k
         )));
     }
-    let fused = !matches!(prologue, Prologue::None);
-    if fused && !prologue_fits(&shape) {
+    if !matches!(prologue, Prologue::None) && !prologue_fits(shape) {
         return Err(EngineError::Gpu(format!(
             "{label}: a fused A prologue needs M > 1 and K, lda, a_off multiples of 4, got M {} K {} lda {} a_off {}",
             shape.m, shape.k, shape.lda, shape.a_off
         )));
     }
-    let v = variant(&shape, ctx.split_k_target());
-    // An unused bias binding still needs a read-only buffer: the weight.
-    let bias_buf = bias.unwrap_or(&w.buffer);
-    let flag = |b: bool| b as u8 as f64;
-    let mut params = gemm_params(&shape);
-    let ro = ctx.placeholder(false);
+    Ok(())
+}
+
+/// The prologue's parameters written into `params`, and the buffers bound
+/// at its two bindings (its parameters, and where the conv prologue
+/// stores A; placeholders where unused).
+fn prologue_bindings(
+    ctx: &mut GpuContext,
+    prologue: &Prologue<'_>,
+    params: &mut Params,
+) -> (wgpu::Buffer, wgpu::Buffer) {
     let rw = ctx.placeholder(true);
-    let (aux, side) = match prologue {
-        Prologue::None => (&ro, &rw),
+    match *prologue {
+        Prologue::None => (ctx.placeholder(false), rw),
         Prologue::Norm {
             params: gb,
             split,
@@ -286,73 +325,77 @@ pub fn linear_fused(
         } => {
             params.norm_split = split;
             params.norm_eps = eps;
-            (gb, &rw)
+            (gb.clone(), rw)
         }
         Prologue::Conv { wb, taps, map, u } => {
             params.conv_k = taps;
             params.l_rev = map.l_rev as u32;
             params.rev = map.reversed as u32;
-            (wb, u)
+            (wb.clone(), u.clone())
         }
-    };
-    let cost = gemm_cost(&shape, w, bias.is_some(), accumulate, &prologue);
-    if v.entry == "matvec" {
-        let (mv_wg, mv_t) = (256.0, 32.0);
-        let per_wg = (mv_wg / mv_t) as u32;
-        return Dispatch::new(
-            ctx,
-            LaunchSpec {
-                entry: v.entry,
-                dtype: w.dtype,
-                constants: &[
-                    ("MV_WG", mv_wg),
-                    ("MV_T", mv_t),
-                    ("HAS_BIAS", flag(bias.is_some())),
-                    ("ACCUMULATE", flag(accumulate)),
-                ],
-                label,
-                workgroups: shape.n.div_ceil(per_wg),
-            },
-            &params,
-            &[a, &w.buffer, bias_buf, c, aux, side],
-        )
-        .map(|d| d.with_cost(cost));
     }
+}
+
+/// What the epilogue adds to the product.
+#[derive(Debug, Clone, Copy)]
+struct Epilogue {
+    bias: bool,
+    accumulate: bool,
+}
+
+fn flag(b: bool) -> f64 {
+    b as u8 as f64
+}
+
+type Launch = (Vec<(&'static str, f64)>, u32);
+
+/// The matrix-vector kernel's constants and workgroups: 256 invocations,
+/// 32 per output column.
+fn matvec_launch(shape: &GemmShape, e: Epilogue) -> Launch {
+    let (mv_wg, mv_t) = (256.0, 32.0);
+    let per_wg = (mv_wg / mv_t) as u32;
+    let constants = vec![
+        ("MV_WG", mv_wg),
+        ("MV_T", mv_t),
+        ("HAS_BIAS", flag(e.bias)),
+        ("ACCUMULATE", flag(e.accumulate)),
+    ];
+    (constants, shape.n.div_ceil(per_wg))
+}
+
+/// The tiled kernel's constants and workgroups for variant `v`; an error
+/// where a fused norm's row statistics do not fit the tile's memory.
+fn tiled_launch(
+    label: &str,
+    shape: &GemmShape,
+    v: &GemmVariant,
+    e: Epilogue,
+    prologue: &Prologue<'_>,
+) -> Result<Launch, EngineError> {
     let t = Tiling {
         tile_m: v.tile_m,
         tile_n: v.tile_n,
         k_groups: v.k_groups,
     };
-    if matches!(prologue, Prologue::Norm { .. }) && !t.fits_row_stats() {
+    let norm = matches!(prologue, Prologue::Norm { .. });
+    if norm && !t.fits_row_stats() {
         return Err(EngineError::Gpu(format!(
             "{label}: the row statistics of a {}x{} tile with {} k-groups do not fit its workgroup memory",
             t.tile_m, t.tile_n, t.k_groups
         )));
     }
     let tiles = shape.m.div_ceil(v.tile_m) * shape.n.div_ceil(v.tile_n);
-    let constants = [
+    let constants = vec![
         ("WG_X", (v.tile_n / 4) as f64),
         ("WG_Y", (v.tile_m / 4) as f64),
         ("SK", v.k_groups as f64),
         ("CHECK_BOUNDS", flag(v.check_bounds)),
-        ("HAS_BIAS", flag(bias.is_some())),
-        ("ACCUMULATE", flag(accumulate)),
-        ("NORM_A", flag(matches!(prologue, Prologue::Norm { .. }))),
+        ("HAS_BIAS", flag(e.bias)),
+        ("ACCUMULATE", flag(e.accumulate)),
+        ("NORM_A", flag(norm)),
         ("CONV_A", flag(matches!(prologue, Prologue::Conv { .. }))),
     ];
-    Dispatch::new(
-        ctx,
-        LaunchSpec {
-            entry: v.entry,
-            dtype: w.dtype,
-            constants: &constants,
-            label,
-            workgroups: tiles,
-        },
-        &params,
-        &[a, &w.buffer, bias_buf, c, aux, side],
-    )
-    .map(|d| d.with_cost(cost))
+    Ok((constants, tiles))
 }
 
 /// The work and minimum traffic of `c (+)= prologue(a) · wᵀ + bias`:
@@ -369,7 +412,6 @@ pub fn gemm_cost(
     prologue: &Prologue<'_>,
 ) -> Cost {
     let (m, n, k) = (shape.m as f64, shape.n as f64, shape.k as f64);
-    let flag = |b: bool| b as u8 as f64;
     let mut flops = 2.0 * m * n * k + (flag(bias) + flag(accumulate)) * m * n;
     let mut bytes = n * k * w.dtype.size() as f64
         + (m * k + m * n * (1.0 + flag(accumulate)) + n * flag(bias)) * F32_BYTES;

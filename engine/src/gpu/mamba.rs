@@ -142,122 +142,22 @@ impl GpuMamba {
         b: &MambaBuffers,
         x: &wgpu::Buffer,
     ) -> Result<Vec<Dispatch>, EngineError> {
-        let (d, di, r, n) = (cfg.d_model, cfg.d_inner(), cfg.dt_rank, cfg.d_state);
-        let ldbc = r + 2 * n;
-        let mut out = Vec::with_capacity(6);
-        let in_shape = GemmShape::dense(len, 2 * di, d);
-        if prologue_fits(&in_shape) {
-            out.push(linear_fused(
-                ctx,
-                format!("{label}.norm+in_proj"),
-                in_shape,
-                x,
-                &self.in_proj,
-                None,
-                &b.xz,
-                false,
-                Prologue::Norm {
-                    params: norm.params,
-                    split: norm.split as u32,
-                    eps: norm.eps,
-                },
-            )?);
-        } else {
-            out.push(two_norm(
-                ctx,
-                norm.label,
-                len,
-                d,
-                norm.split,
-                norm.eps,
-                x,
-                norm.params,
-                &b.normed,
-            )?);
-            out.push(linear(
-                ctx,
-                format!("{label}.in_proj"),
-                in_shape,
-                &b.normed,
-                &self.in_proj,
-                None,
-                &b.xz,
-                false,
-            )?);
-        }
-        // x_proj reads u = silu(conv1d(xz[:, :di])): rows 2*di apart.
-        let x_shape = GemmShape {
-            lda: (2 * di) as u32,
-            ..GemmShape::dense(len, ldbc, di)
-        };
-        if prologue_fits(&x_shape) {
-            out.push(linear_fused(
-                ctx,
-                format!("{label}.conv1d+x_proj"),
-                x_shape,
-                &b.xz,
-                &self.x_proj,
-                None,
-                &b.dbc,
-                false,
-                Prologue::Conv {
-                    wb: &self.conv_tap_major,
-                    taps: cfg.d_conv as u32,
-                    map,
-                    u: &b.u,
-                },
-            )?);
-        } else {
-            out.push(conv1d_silu(
-                ctx,
-                format!("{label}.conv1d"),
-                len,
-                di,
-                cfg.d_conv,
-                2 * di,
-                map,
-                &b.xz,
-                &self.conv_wb,
-                &b.u,
-            )?);
-            out.push(linear(
-                ctx,
-                format!("{label}.x_proj"),
-                GemmShape::dense(len, ldbc, di),
-                &b.u,
-                &self.x_proj,
-                None,
-                &b.dbc,
-                false,
-            )?);
-        }
-        let scan_shape = ScanShape {
+        let run = LayerRun {
+            label,
+            cfg,
             len,
-            d_inner: di,
-            n_state: n,
-            dt_rank: r,
+            map,
+            b,
         };
-        out.push(
-            selective_scan(
-                ctx,
-                format!("{label}.scan"),
-                scan_shape,
-                map,
-                ScanBuffers {
-                    xz: &b.xz,
-                    u: &b.u,
-                    dt_w: &self.dt_proj,
-                    dbc: &b.dbc,
-                    a_log_d: &self.a_log_d,
-                    out: &b.y,
-                },
-            )?
-            .with_cost(scan_cost(&scan_shape, &self.dt_proj)),
-        );
+        let mut out = Vec::with_capacity(6);
+        self.norm_in_proj(ctx, &run, norm, x, &mut out)?;
+        self.conv_x_proj(ctx, &run, &mut out)?;
+        out.push(self.scan(ctx, &run)?);
+        let di = cfg.d_inner();
         out.push(linear(
             ctx,
             format!("{label}.out_proj"),
-            GemmShape::dense(len, d, di),
+            GemmShape::dense(len, cfg.d_model, di),
             &b.y,
             &self.out_proj,
             None,
@@ -266,6 +166,155 @@ impl GpuMamba {
         )?);
         Ok(out)
     }
+
+    /// `xz = two_norm(x) @ in_proj.wᵀ`: one launch with the norm fused into
+    /// the A-load where the shape takes it, else the norm's own launch and
+    /// the GEMM.
+    fn norm_in_proj(
+        &self,
+        ctx: &mut GpuContext,
+        run: &LayerRun<'_>,
+        norm: BlockNorm<'_>,
+        x: &wgpu::Buffer,
+        out: &mut Vec<Dispatch>,
+    ) -> Result<(), EngineError> {
+        let (label, b, d) = (run.label, run.b, run.cfg.d_model);
+        let shape = GemmShape::dense(run.len, 2 * run.cfg.d_inner(), d);
+        if prologue_fits(&shape) {
+            let prologue = Prologue::Norm {
+                params: norm.params,
+                split: norm.split as u32,
+                eps: norm.eps,
+            };
+            let label = format!("{label}.norm+in_proj");
+            out.push(linear_fused(
+                ctx,
+                label,
+                shape,
+                x,
+                &self.in_proj,
+                None,
+                &b.xz,
+                false,
+                prologue,
+            )?);
+            return Ok(());
+        }
+        let (split, eps) = (norm.split, norm.eps);
+        out.push(two_norm(
+            ctx,
+            norm.label,
+            run.len,
+            d,
+            split,
+            eps,
+            x,
+            norm.params,
+            &b.normed,
+        )?);
+        let label = format!("{label}.in_proj");
+        out.push(linear(
+            ctx,
+            label,
+            shape,
+            &b.normed,
+            &self.in_proj,
+            None,
+            &b.xz,
+            false,
+        )?);
+        Ok(())
+    }
+
+    /// `dbc = u @ x_proj.wᵀ` with `u = silu(conv1d(xz[:, :di]))` (rows
+    /// `2·di` apart) stored for the scan: one launch with the conv fused
+    /// into the A-load where the shape takes it, else the conv's own launch
+    /// and the GEMM.
+    fn conv_x_proj(
+        &self,
+        ctx: &mut GpuContext,
+        run: &LayerRun<'_>,
+        out: &mut Vec<Dispatch>,
+    ) -> Result<(), EngineError> {
+        let (label, b, cfg) = (run.label, run.b, run.cfg);
+        let di = cfg.d_inner();
+        let ldbc = cfg.dt_rank + 2 * cfg.d_state;
+        let shape = GemmShape {
+            lda: (2 * di) as u32,
+            ..GemmShape::dense(run.len, ldbc, di)
+        };
+        if prologue_fits(&shape) {
+            let prologue = Prologue::Conv {
+                wb: &self.conv_tap_major,
+                taps: cfg.d_conv as u32,
+                map: run.map,
+                u: &b.u,
+            };
+            let label = format!("{label}.conv1d+x_proj");
+            let w = &self.x_proj;
+            out.push(linear_fused(
+                ctx, label, shape, &b.xz, w, None, &b.dbc, false, prologue,
+            )?);
+            return Ok(());
+        }
+        out.push(conv1d_silu(
+            ctx,
+            format!("{label}.conv1d"),
+            run.len,
+            di,
+            cfg.d_conv,
+            2 * di,
+            run.map,
+            &b.xz,
+            &self.conv_wb,
+            &b.u,
+        )?);
+        let shape = GemmShape::dense(run.len, ldbc, di);
+        let label = format!("{label}.x_proj");
+        out.push(linear(
+            ctx,
+            label,
+            shape,
+            &b.u,
+            &self.x_proj,
+            None,
+            &b.dbc,
+            false,
+        )?);
+        Ok(())
+    }
+
+    /// The fused Δ projection, scan and gate into `y`, with its cost.
+    fn scan(&self, ctx: &mut GpuContext, run: &LayerRun<'_>) -> Result<Dispatch, EngineError> {
+        let (cfg, b) = (run.cfg, run.b);
+        let shape = ScanShape {
+            len: run.len,
+            d_inner: cfg.d_inner(),
+            n_state: cfg.d_state,
+            dt_rank: cfg.dt_rank,
+        };
+        let buffers = ScanBuffers {
+            xz: &b.xz,
+            u: &b.u,
+            dt_w: &self.dt_proj,
+            dbc: &b.dbc,
+            a_log_d: &self.a_log_d,
+            out: &b.y,
+        };
+        let label = format!("{}.scan", run.label);
+        let d = selective_scan(ctx, label, shape, run.map, buffers)?;
+        Ok(d.with_cost(scan_cost(&shape, &self.dt_proj)))
+    }
+}
+
+/// What every launch of one layer shares: its label, the model, the
+/// sequence length and token order, and the scratch buffers.
+struct LayerRun<'a> {
+    label: &'a str,
+    cfg: &'a ModelConfig,
+    len: usize,
+    map: IndexMap,
+    b: &'a MambaBuffers,
 }
 
 /// The work and minimum traffic of the fused scan: per token and channel
