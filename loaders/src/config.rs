@@ -5,7 +5,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use crate::error::{ConfigError, LoadError};
-use crate::layout::{FEATURE_CHANNELS, STAGE_CHANNELS};
+use crate::plan::{self, BackbonePlan, BufferPlan, Dims};
 
 /// Largest `image_height` and `image_width` (rows and columns of the model
 /// input frame). Real cameras give at most 4K; the paper uses 240×320.
@@ -152,56 +152,6 @@ pub struct DerivedSizes {
     pub activation_bytes: usize,
 }
 
-/// `a·b`, or an overflow error naming `what` and its inputs.
-fn mul(
-    what: &'static str,
-    inputs: &dyn Fn() -> String,
-    a: usize,
-    b: usize,
-) -> Result<usize, ConfigError> {
-    a.checked_mul(b).ok_or_else(|| ConfigError::Overflow {
-        what,
-        inputs: inputs(),
-    })
-}
-
-/// `a+b`, or an overflow error naming `what` and its inputs.
-fn add(
-    what: &'static str,
-    inputs: &dyn Fn() -> String,
-    a: usize,
-    b: usize,
-) -> Result<usize, ConfigError> {
-    a.checked_add(b).ok_or_else(|| ConfigError::Overflow {
-        what,
-        inputs: inputs(),
-    })
-}
-
-/// Sum of products, checked: `Σ Π factors`.
-fn sum_of_products(
-    what: &'static str,
-    inputs: &dyn Fn() -> String,
-    terms: &[&[usize]],
-) -> Result<usize, ConfigError> {
-    let mut total = 0usize;
-    for factors in terms {
-        let mut p = 1usize;
-        for &f in *factors {
-            p = mul(what, inputs, p, f)?;
-        }
-        total = add(what, inputs, total, p)?;
-    }
-    Ok(total)
-}
-
-/// Output size of a convolution or pooling window along one axis.
-/// Saturating, so that it never panics on an unvalidated size; exact for
-/// `n ≥ 1` (every window of ResNet-18 has `2·pad + 1 ≥ kernel`).
-fn conv_out(n: usize, kernel: usize, stride: usize, pad: usize) -> usize {
-    n.saturating_add(2 * pad).saturating_sub(kernel) / stride + 1
-}
-
 impl ModelConfig {
     /// The paper's model: 240×320 frames, d = 512, 4 + 6 blocks, p = 30, k = 20.
     pub fn paper() -> Self {
@@ -264,14 +214,15 @@ impl ModelConfig {
     // other values they saturate instead of wrapping, so an unchecked size
     // can never come out small; [`ModelConfig::derived`] is the checked form.
 
-    /// ResNet-18 output rows, `ceil(H/32)`.
+    /// ResNet-18 output rows, `ceil(H/32)` (the backbone plan's output
+    /// side, [`BackbonePlan::output_side`]).
     pub fn feat_h(&self) -> usize {
-        self.image_height.div_ceil(32)
+        BackbonePlan::output_side(self.image_height)
     }
 
-    /// ResNet-18 output columns, `ceil(W/32)`.
+    /// ResNet-18 output columns, `ceil(W/32)` (see [`ModelConfig::feat_h`]).
     pub fn feat_w(&self) -> usize {
-        self.image_width.div_ceil(32)
+        BackbonePlan::output_side(self.image_width)
     }
 
     /// Number of image tokens, `Hf*Wf`.
@@ -371,7 +322,7 @@ impl ModelConfig {
     }
 
     /// Every key and value, `key = value, …`, for error messages.
-    fn describe(&self) -> String {
+    pub(crate) fn describe(&self) -> String {
         INT_KEYS
             .iter()
             .zip(self.int_values())
@@ -380,130 +331,28 @@ impl ModelConfig {
             .join(", ")
     }
 
-    /// Every derived size, with checked arithmetic: an overflow is an error
-    /// naming the size and the keys it comes from. Does not check limits
-    /// (see [`ModelConfig::validate`]).
+    /// Every derived size, read off the model plan's parts with checked
+    /// arithmetic: an overflow is an error naming the size and the keys it
+    /// comes from. Does not check limits (see [`ModelConfig::validate`]),
+    /// and builds nothing per block, so it is safe on any value.
     pub fn derived(&self) -> Result<DerivedSizes, ConfigError> {
         let all = || self.describe();
-        let frame = || {
-            format!(
-                "image_height = {}, image_width = {}",
-                self.image_height, self.image_width
-            )
-        };
-        let (feat_h, feat_w) = (self.feat_h(), self.feat_w());
-        let image_tokens = mul("the image token count Hf·Wf", &frame, feat_h, feat_w)?;
-        let d_inner = mul(
-            "d_inner = expand·d_model",
-            &|| format!("expand = {}, d_model = {}", self.expand, self.d_model),
-            self.expand,
-            self.d_model,
-        )?;
-        let proprio_width = add(
-            "the proprioception width J+F",
-            &|| format!("joints = {}, forces = {}", self.joints, self.forces),
-            self.joints,
-            self.forces,
-        )?;
-        let seq = || {
-            format!(
-                "history = {}, chunk = {}, {}",
-                self.history,
-                self.chunk,
-                frame()
-            )
-        };
-        let l1 = add("L1 = 1 + p + Hf·Wf", &seq, 1, self.history)
-            .and_then(|v| add("L1 = 1 + p + Hf·Wf", &seq, v, image_tokens))?;
-        let l2 = add("L2 = L1 + k", &seq, l1, self.chunk)?;
-        let (d, n, r, k) = (self.d_model, self.d_state, self.dt_rank, self.d_conv);
-        let dbl = add(
-            "the x_proj width R + 2N",
-            &all,
-            r,
-            mul("the x_proj width R + 2N", &all, 2, n)?,
-        )?;
-        let params = "the parameter count";
-        let mamba = sum_of_products(
-            params,
-            &all,
-            &[
-                &[2, d_inner, d],
-                &[d_inner, k],
-                &[d_inner],
-                &[dbl, d_inner],
-                &[d_inner, r],
-                &[d_inner],
-                &[d_inner, n],
-                &[d_inner],
-                &[d, d_inner],
-            ],
-        )?;
-        let encoder_block = add(params, &all, mul(params, &all, 2, d)?, mamba)?;
-        let decoder_block = add(params, &all, mul(params, &all, 4, d)?, mamba)?;
-        let rest = sum_of_products(
-            params,
-            &all,
-            &[
-                &[backbone_parameters()],
-                &[d, FEATURE_CHANNELS],
-                &[d],
-                &[d, proprio_width],
-                &[d],
-                &[d, self.latent_dim],
-                &[d],
-                &[l1, d],
-                &[self.chunk, d],
-                &[self.n_encoder_layers, encoder_block],
-                &[self.n_decoder_layers, decoder_block],
-                &[2, d],
-                &[self.joints, d],
-                &[self.joints],
-                &[2, proprio_width],
-                &[2, self.joints],
-            ],
-        )?;
-        let largest_backbone_activation = backbone_activations(self.image_height, self.image_width)
-            .into_iter()
-            .try_fold(0usize, |m, (c, h, w)| {
-                Ok::<_, ConfigError>(m.max(sum_of_products(
-                    "a backbone activation",
-                    &frame,
-                    &[&[c, h, w]],
-                )?))
-            })?;
-        let acts = "the planned activation floats";
-        let activation_floats = sum_of_products(
-            acts,
-            &all,
-            &[
-                // The frame and four backbone buffers of the largest stage.
-                &[self.image_height, self.image_width, 3],
-                &[4, largest_backbone_activation],
-                // Gathered features, normalised history, token sequences.
-                &[image_tokens, FEATURE_CHANNELS],
-                &[self.history, proprio_width],
-                &[2, l2, d],
-                // One Mamba layer's scratch: xz, u, Δ, y, scan, x_dbl.
-                &[l2, 6, d_inner],
-                &[l2, dbl],
-                // Normalised and de-normalised actions.
-                &[2, self.chunk, self.joints],
-            ],
-        )?;
-        let activation_bytes = mul(acts, &all, activation_floats, 4)?;
+        let backbone = BackbonePlan::new(self.image_height, self.image_width)?;
+        let dims = Dims::new(self, &backbone)?;
+        let parameters = plan::parameter_count(&dims, &backbone, &all)?;
+        let buffers = BufferPlan::new(&dims, &backbone, &all)?;
         Ok(DerivedSizes {
-            feat_h,
-            feat_w,
-            image_tokens,
-            d_inner,
-            proprio_width,
-            l1,
-            l2,
-            parameters: rest,
-            largest_backbone_activation,
-            activation_floats,
-            activation_bytes,
+            feat_h: dims.feat_h,
+            feat_w: dims.feat_w,
+            image_tokens: dims.image_tokens,
+            d_inner: dims.d_inner,
+            proprio_width: dims.proprio_width,
+            l1: dims.l1,
+            l2: dims.l2,
+            parameters,
+            largest_backbone_activation: buffers.largest_activation,
+            activation_floats: buffers.activation_floats,
+            activation_bytes: buffers.activation_bytes,
         })
     }
 
@@ -627,41 +476,6 @@ impl ModelConfig {
         );
         meta
     }
-}
-
-/// Parameters of ResNet-18 up to layer4 (running statistics included),
-/// which do not depend on the configuration.
-fn backbone_parameters() -> usize {
-    let bn = |c: usize| 4 * c;
-    let mut n = 64 * 3 * 7 * 7 + bn(64);
-    let mut cin = 64;
-    for (stage, &c) in STAGE_CHANNELS.iter().enumerate() {
-        for block in 0..2 {
-            let block_in = if block == 0 { cin } else { c };
-            n += c * block_in * 9 + bn(c) + c * c * 9 + bn(c);
-            if block == 0 && stage > 0 {
-                n += c * cin + bn(c);
-            }
-        }
-        cin = c;
-    }
-    n
-}
-
-/// `(channels, rows, columns)` of every backbone activation for an `h×w`
-/// frame (`h, w ≥ 1`): the stem, the max-pool and each stage's output.
-fn backbone_activations(h: usize, w: usize) -> Vec<(usize, usize, usize)> {
-    let (mut h, mut w) = (conv_out(h, 7, 2, 3), conv_out(w, 7, 2, 3));
-    let mut out = vec![(64, h, w)];
-    (h, w) = (conv_out(h, 3, 2, 1), conv_out(w, 3, 2, 1));
-    out.push((64, h, w));
-    for (stage, &c) in STAGE_CHANNELS.iter().enumerate() {
-        if stage > 0 {
-            (h, w) = (conv_out(h, 3, 2, 1), conv_out(w, 3, 2, 1));
-        }
-        out.push((c, h, w));
-    }
-    out
 }
 
 #[cfg(test)]

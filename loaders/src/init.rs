@@ -16,7 +16,8 @@ use safetensors::tensor::TensorView;
 use crate::checkpoint::DType;
 use crate::config::ModelConfig;
 use crate::error::{ConfigError, LoadError};
-use crate::layout::{self, TensorSpec};
+use crate::layout;
+use crate::plan::{TensorRole, TensorSpec};
 
 /// One named tensor of a checkpoint being written, values in F32.
 #[derive(Debug, Clone)]
@@ -36,9 +37,13 @@ pub fn random_tensors(cfg: &ModelConfig, seed: u64) -> Result<Vec<NamedTensor>, 
     let mut rng = StdRng::seed_from_u64(seed);
     Ok(layout::expected_tensors(cfg)?
         .into_iter()
-        .map(|TensorSpec { name, shape }| {
-            let data = random_values(&name, &shape, cfg, &mut rng);
-            NamedTensor { name, shape, data }
+        .map(|spec| {
+            let data = random_values(&spec, cfg, &mut rng);
+            NamedTensor {
+                name: spec.name,
+                shape: spec.shape,
+                data,
+            }
         })
         .collect())
 }
@@ -64,57 +69,53 @@ fn normal(rng: &mut StdRng, n: usize, mean: f32, std: f32) -> Vec<f32> {
     (0..n).map(|_| dist.sample(rng)).collect()
 }
 
-fn random_values(name: &str, shape: &[usize], cfg: &ModelConfig, rng: &mut StdRng) -> Vec<f32> {
+/// Values for one tensor, chosen by its role in the plan.
+fn random_values(spec: &TensorSpec, cfg: &ModelConfig, rng: &mut StdRng) -> Vec<f32> {
+    let shape = &spec.shape;
     let n: usize = shape.iter().product();
-    let leaf = name.rsplit('.').next().unwrap_or(name);
     let fan_in = shape
         .get(1..)
         .map(|s| s.iter().product::<usize>())
         .unwrap_or(1)
         .max(1);
-    if name.starts_with("backbone.") {
-        let second_bn = name.contains(".bn2.");
-        return match leaf {
-            "weight" if shape.len() == 4 => normal(rng, n, 0.0, (2.0 / fan_in as f32).sqrt()),
-            // Smaller gains on the residual branch keep the stack's variance bounded.
-            "weight" => (0..n)
-                .map(|_| rng.random_range(if second_bn { 0.2..0.5 } else { 0.5..1.0 }))
-                .collect(),
-            "bias" => normal(rng, n, 0.0, 0.1),
-            "running_mean" => normal(rng, n, 0.0, 0.2),
-            "running_var" => (0..n).map(|_| rng.random_range(0.5..2.0)).collect(),
-            _ => normal(rng, n, 0.0, 0.1),
-        };
-    }
     let (di, ns) = (cfg.d_inner(), cfg.d_state);
-    match (name, leaf) {
-        ("pos_embed", _) => normal(rng, n, 0.0, 0.02),
-        ("action_queries", _) => normal(rng, n, 0.0, 1.0),
-        ("norm.proprio_mean", _) => (0..n)
+    match spec.role {
+        TensorRole::ConvWeight => normal(rng, n, 0.0, (2.0 / fan_in as f32).sqrt()),
+        // Smaller gains on the residual branch keep the stack's variance bounded.
+        TensorRole::BnWeight { residual_branch } => (0..n)
+            .map(|_| rng.random_range(if residual_branch { 0.2..0.5 } else { 0.5..1.0 }))
+            .collect(),
+        TensorRole::BnBias => normal(rng, n, 0.0, 0.1),
+        TensorRole::BnMean => normal(rng, n, 0.0, 0.2),
+        TensorRole::BnVar => (0..n).map(|_| rng.random_range(0.5..2.0)).collect(),
+        TensorRole::PosEmbed => normal(rng, n, 0.0, 0.02),
+        TensorRole::ActionQueries => normal(rng, n, 0.0, 1.0),
+        TensorRole::ProprioMean => (0..n)
             .map(|i| if i < cfg.joints { 30.0 } else { 200.0 })
             .collect(),
-        ("norm.proprio_std", _) => (0..n)
+        TensorRole::ProprioStd => (0..n)
             .map(|i| if i < cfg.joints { 20.0 } else { 150.0 })
             .collect(),
-        ("norm.action_mean", _) => (0..n).map(|i| if i == 5 { -30.0 } else { 30.0 }).collect(),
-        ("norm.action_std", _) => vec![20.0; n],
-        (_, "A_log") => (0..di)
+        TensorRole::ActionMean => (0..n).map(|i| if i == 5 { -30.0 } else { 30.0 }).collect(),
+        TensorRole::ActionStd => vec![20.0; n],
+        TensorRole::ALog => (0..di)
             .flat_map(|_| (1..=ns).map(|s| (s as f32).ln()))
             .collect(),
-        (_, "D") => vec![1.0; n],
-        (_, "bias") if name.ends_with("dt_proj.bias") => (0..n)
+        TensorRole::Skip => vec![1.0; n],
+        TensorRole::DtProjBias => (0..n)
             .map(|_| {
                 // dt log-uniform in [1e-3, 1e-1]; bias = softplus⁻¹(dt).
                 let dt = (rng.random_range(1e-3f32.ln()..1e-1f32.ln())).exp();
                 dt + (-(-dt).exp_m1()).ln()
             })
             .collect(),
-        (_, "weight") if name.contains("norm") => normal(rng, n, 1.0, 0.05),
-        (_, "bias") if name.contains("norm") => normal(rng, n, 0.0, 0.02),
-        (_, "weight") if name.ends_with("dt_proj.weight") => {
-            uniform(rng, n, (cfg.dt_rank as f32).powf(-0.5))
-        }
-        _ => uniform(rng, n, 1.0 / (fan_in as f32).sqrt()),
+        TensorRole::NormWeight => normal(rng, n, 1.0, 0.05),
+        TensorRole::NormBias => normal(rng, n, 0.0, 0.02),
+        TensorRole::DtProjWeight => uniform(rng, n, (cfg.dt_rank as f32).powf(-0.5)),
+        TensorRole::LinearWeight
+        | TensorRole::LinearBias
+        | TensorRole::Conv1dWeight
+        | TensorRole::Conv1dBias => uniform(rng, n, 1.0 / (fan_in as f32).sqrt()),
     }
 }
 

@@ -3,13 +3,8 @@
 
 use crate::config::ModelConfig;
 use crate::error::ConfigError;
-
-/// Output channels of ResNet-18's four stages.
-pub const STAGE_CHANNELS: [usize; 4] = [64, 128, 256, 512];
-/// Width of the backbone's output features.
-pub const FEATURE_CHANNELS: usize = 512;
-/// The four BatchNorm parameter suffixes.
-pub const BN_PARTS: [&str; 4] = ["weight", "bias", "running_mean", "running_var"];
+use crate::plan::ModelPlan;
+pub use crate::plan::{BN_PARTS, FEATURE_CHANNELS, STAGE_CHANNELS, TensorRole, TensorSpec};
 
 /// Which part of the model a tensor belongs to (for `inspect`'s counts).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
@@ -55,101 +50,12 @@ impl Part {
     }
 }
 
-/// One expected tensor: its key and shape.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct TensorSpec {
-    /// The safetensors key.
-    pub name: String,
-    /// The PyTorch shape.
-    pub shape: Vec<usize>,
-}
-
-/// Every tensor the contract requires for `cfg`, in a stable order. The
-/// configuration is validated first ([`ModelConfig::validate`]), so the list
-/// is never built from an out-of-range size.
+/// Every tensor the contract requires for `cfg`, in a stable order: the
+/// model plan's list ([`ModelPlan::tensors`]). The configuration is
+/// validated first ([`ModelConfig::validate`]), so the list is never built
+/// from an out-of-range size.
 pub fn expected_tensors(cfg: &ModelConfig) -> Result<Vec<TensorSpec>, ConfigError> {
-    cfg.validate()?;
-    // 116 fixed tensors, 11 per encoder block and 13 per decoder block.
-    let mut out = Vec::with_capacity(128 + 11 * cfg.n_encoder_layers + 13 * cfg.n_decoder_layers);
-    let mut push = |name: String, shape: &[usize]| {
-        out.push(TensorSpec {
-            name,
-            shape: shape.to_vec(),
-        })
-    };
-    let bn = |push: &mut dyn FnMut(String, &[usize]), prefix: &str, c: usize| {
-        for part in BN_PARTS {
-            push(format!("{prefix}.{part}"), &[c]);
-        }
-    };
-    push("backbone.conv1.weight".into(), &[64, 3, 7, 7]);
-    bn(&mut push, "backbone.bn1", 64);
-    let mut cin = 64;
-    for (stage, &c) in STAGE_CHANNELS.iter().enumerate() {
-        for block in 0..2 {
-            let p = format!("backbone.layer{}.{block}", stage + 1);
-            let block_in = if block == 0 { cin } else { c };
-            push(format!("{p}.conv1.weight"), &[c, block_in, 3, 3]);
-            bn(&mut push, &format!("{p}.bn1"), c);
-            push(format!("{p}.conv2.weight"), &[c, c, 3, 3]);
-            bn(&mut push, &format!("{p}.bn2"), c);
-            if block == 0 && stage > 0 {
-                push(format!("{p}.downsample.0.weight"), &[c, cin, 1, 1]);
-                bn(&mut push, &format!("{p}.downsample.1"), c);
-            }
-        }
-        cin = c;
-    }
-    let d = cfg.d_model;
-    push("image_proj.weight".into(), &[d, FEATURE_CHANNELS]);
-    push("image_proj.bias".into(), &[d]);
-    push("proprio_proj.weight".into(), &[d, cfg.proprio_width()]);
-    push("proprio_proj.bias".into(), &[d]);
-    push("latent_proj.weight".into(), &[d, cfg.latent_dim]);
-    push("latent_proj.bias".into(), &[d]);
-    push("pos_embed".into(), &[cfg.l1(), d]);
-    push("action_queries".into(), &[cfg.chunk, d]);
-    for i in 0..cfg.n_encoder_layers {
-        push(format!("encoder.{i}.norm.weight"), &[d]);
-        push(format!("encoder.{i}.norm.bias"), &[d]);
-        mamba(&mut push, &format!("encoder.{i}.mixer"), cfg);
-    }
-    for j in 0..cfg.n_decoder_layers {
-        for norm in ["norm_feat", "norm_act"] {
-            push(format!("decoder.{j}.{norm}.weight"), &[d]);
-            push(format!("decoder.{j}.{norm}.bias"), &[d]);
-        }
-        mamba(&mut push, &format!("decoder.{j}.mixer"), cfg);
-    }
-    push("head_norm.weight".into(), &[d]);
-    push("head_norm.bias".into(), &[d]);
-    push("action_head.weight".into(), &[cfg.joints, d]);
-    push("action_head.bias".into(), &[cfg.joints]);
-    let pw = cfg.proprio_width();
-    push("norm.proprio_mean".into(), &[pw]);
-    push("norm.proprio_std".into(), &[pw]);
-    push("norm.action_mean".into(), &[cfg.joints]);
-    push("norm.action_std".into(), &[cfg.joints]);
-    Ok(out)
-}
-
-fn mamba(push: &mut dyn FnMut(String, &[usize]), p: &str, cfg: &ModelConfig) {
-    let (d, di, n, r, k) = (
-        cfg.d_model,
-        cfg.d_inner(),
-        cfg.d_state,
-        cfg.dt_rank,
-        cfg.d_conv,
-    );
-    push(format!("{p}.in_proj.weight"), &[2 * di, d]);
-    push(format!("{p}.conv1d.weight"), &[di, 1, k]);
-    push(format!("{p}.conv1d.bias"), &[di]);
-    push(format!("{p}.x_proj.weight"), &[r + 2 * n, di]);
-    push(format!("{p}.dt_proj.weight"), &[di, r]);
-    push(format!("{p}.dt_proj.bias"), &[di]);
-    push(format!("{p}.A_log"), &[di, n]);
-    push(format!("{p}.D"), &[di]);
-    push(format!("{p}.out_proj.weight"), &[d, di]);
+    Ok(ModelPlan::new(cfg)?.tensors())
 }
 
 /// Suffix of PyTorch's BatchNorm counters, which the loader checks and then

@@ -12,12 +12,14 @@ pub mod error;
 pub mod frame;
 pub mod init;
 pub mod layout;
+pub mod plan;
 pub mod weights;
 
 pub use checkpoint::{Checkpoint, DType};
 pub use config::ModelConfig;
 pub use error::{ConfigError, LoadError};
 pub use frame::RgbFrame;
+pub use plan::ModelPlan;
 pub use weights::{
     BasicBlock, ConvBn, DecoderBlock, EncoderBlock, LayerNormParams, Linear, MambaParams,
     ModelWeights, Normalization, Param, ResNet18,
