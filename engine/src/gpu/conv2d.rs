@@ -2,6 +2,7 @@
 //! with inference BatchNorm, optional residual and optional ReLU fused (the
 //! GPU twin of `ops::conv2d`), plus the weight repacking it needs.
 
+use autograsp_loaders::plan::window_out_size;
 use autograsp_loaders::{ConvBn, DType};
 
 use crate::error::EngineError;
@@ -31,14 +32,15 @@ pub struct Conv2dShape {
 }
 
 impl Conv2dShape {
-    /// Output rows.
+    /// Output rows ([`window_out_size`]; 0 where the window does not fit).
     pub fn ho(&self) -> usize {
-        (self.h + 2 * self.pad - self.kernel) / self.stride + 1
+        window_out_size(self.h, self.kernel, self.stride, self.pad).unwrap_or(0)
     }
 
-    /// Output columns.
+    /// Output columns ([`window_out_size`]; 0 where the window does not
+    /// fit).
     pub fn wo(&self) -> usize {
-        (self.w + 2 * self.pad - self.kernel) / self.stride + 1
+        window_out_size(self.w, self.kernel, self.stride, self.pad).unwrap_or(0)
     }
 
     /// Output values, `ho*wo*cout`.

@@ -8,8 +8,8 @@
 
 use std::time::Instant;
 
-use autograsp_loaders::layout::FEATURE_CHANNELS;
-use autograsp_loaders::{ModelConfig, ModelWeights};
+use autograsp_loaders::plan::Phase;
+use autograsp_loaders::{ConfigError, ModelConfig, ModelPlan, ModelWeights};
 
 use crate::error::EngineError;
 use crate::gpu::context::GpuContext;
@@ -20,48 +20,88 @@ use crate::gpu::profile::{KernelTime, Profile, ProfileMode, QueryPlan};
 use crate::policy::{Actions, Policy, PolicyInput};
 use crate::trace::Trace;
 
-/// Byte offsets of the traced stages inside the trace staging buffer.
-#[derive(Debug, Clone, Copy)]
+/// Where a traced stage's values are on the device at the end of its pass.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Source {
+    /// The backbone's output buffer.
+    Features,
+    /// Rows of the residual stream from `first_row`; `encoded_order`: in
+    /// the order the encoder left the L1 prefix (mapped back when read).
+    X {
+        first_row: usize,
+        encoded_order: bool,
+    },
+    /// The head's output from value `first`.
+    Head { first: usize },
+}
+
+/// One traced stage of the plan: its name, shape and values, the pass
+/// that ends it, where it is read from, and its byte offset in the trace
+/// staging buffer.
+#[derive(Debug, Clone)]
+struct TracedStage {
+    name: &'static str,
+    shape: Vec<usize>,
+    len: usize,
+    pass: PassStage,
+    source: Source,
+    offset: usize,
+}
+
+/// The plan's traced stages one after another in the trace staging buffer.
+#[derive(Debug, Clone)]
 struct TraceLayout {
-    features: usize,
-    tokens: usize,
-    encoded: usize,
-    action_tokens: usize,
-    head: usize,
+    stages: Vec<TracedStage>,
     total: usize,
 }
 
 impl TraceLayout {
-    /// The stages of `cfg` one after another: the features, the tokens,
-    /// the encoded prefix, the action tokens and the head's two outputs.
-    fn new(cfg: &ModelConfig) -> Self {
-        let (d, l1, k, j) = (cfg.d_model, cfg.l1(), cfg.chunk, cfg.joints);
-        let sizes = [
-            cfg.image_tokens() * FEATURE_CHANNELS,
-            l1 * d,
-            l1 * d,
-            k * d,
-            2 * k * j,
-        ];
-        let mut offsets = [0usize; 6];
-        for (i, n) in sizes.iter().enumerate() {
-            offsets[i + 1] = offsets[i] + n * 4;
+    /// Lay out every stage of `plan`; an error for a stage this decoder
+    /// has no buffer for.
+    fn new(plan: &ModelPlan) -> Result<Self, EngineError> {
+        let d = &plan.dims;
+        let mut offset = 0;
+        let mut stages = Vec::with_capacity(plan.stages.len());
+        for st in &plan.stages {
+            let source = match st.name {
+                "features" => Source::Features,
+                "tokens" | "encoded" | "action_tokens" => Source::X {
+                    first_row: if st.phase == Phase::Decoder { d.l1 } else { 0 },
+                    encoded_order: st.phase == Phase::Encoder,
+                },
+                "actions_norm" => Source::Head { first: 0 },
+                "actions" => Source::Head {
+                    first: d.chunk * d.joints,
+                },
+                other => {
+                    return Err(EngineError::Gpu(format!(
+                        "the GPU decoder has no buffer for traced stage `{other}`"
+                    )));
+                }
+            };
+            stages.push(TracedStage {
+                name: st.name,
+                shape: st.shape.clone(),
+                len: st.len(),
+                pass: PassStage::of(st.phase),
+                source,
+                offset,
+            });
+            offset += st.len() * 4;
         }
-        Self {
-            features: offsets[0],
-            tokens: offsets[1],
-            encoded: offsets[2],
-            action_tokens: offsets[3],
-            head: offsets[4],
-            total: offsets[5],
-        }
+        Ok(Self {
+            stages,
+            total: offset,
+        })
     }
 }
 
 /// The decoder on a wgpu device.
 pub struct GpuDecoder {
     ctx: GpuContext,
-    cfg: ModelConfig,
+    /// The model plan the launches were recorded from (its configuration
+    /// included).
+    plan: ModelPlan,
     /// The passes of a step, indexed by [`PassStage::index`].
     passes: [Vec<Dispatch>; 3],
     acts: Activations,
@@ -145,6 +185,12 @@ fn f32_bytes(n: usize) -> u64 {
     (n * 4) as u64
 }
 
+/// A configuration the model plan refuses (one assembled in code: a loaded
+/// checkpoint's is validated at load).
+fn plan_error(e: ConfigError) -> EngineError {
+    EngineError::Gpu(format!("no model plan for this configuration: {e}"))
+}
+
 /// Every launch of a step, by pass, and the token order the encoder
 /// leaves x's L1 prefix in.
 struct Recorded {
@@ -153,20 +199,20 @@ struct Recorded {
     encoded_map: IndexMap,
 }
 
-/// Record the three passes of a step on `acts`.
+/// Record the three passes of a step of `plan` on `acts`.
 fn record_passes(
     ctx: &mut GpuContext,
-    cfg: &ModelConfig,
+    plan: &ModelPlan,
     wts: &DeviceWeights,
     acts: &Activations,
 ) -> Result<Recorded, EngineError> {
-    let mut rec = Recorder::new(ctx, cfg, acts);
+    let mut rec = Recorder::new(ctx, plan, acts);
     let features = rec.backbone_tokens(wts)?;
     let backbone = rec.finish();
-    let mut rec = Recorder::new(ctx, cfg, acts);
+    let mut rec = Recorder::new(ctx, plan, acts);
     let encoded_map = rec.encoder(wts)?;
     let encoder = rec.finish();
-    let mut rec = Recorder::new(ctx, cfg, acts);
+    let mut rec = Recorder::new(ctx, plan, acts);
     rec.decoder_head(wts, encoded_map)?;
     Ok(Recorded {
         passes: [backbone, encoder, rec.finish()],
@@ -188,11 +234,11 @@ impl GpuDecoder {
     /// set up the timestamp queries.
     pub fn with_context(mut ctx: GpuContext, w: &ModelWeights) -> Result<Self, EngineError> {
         let started = Instant::now();
-        let cfg = w.config.clone();
-        let weights = DeviceWeights::upload(&mut ctx, w)?;
-        let acts = Activations::allocate(&ctx, &cfg, &weights);
-        let rec = record_passes(&mut ctx, &cfg, &weights, &acts)?;
-        let trace = TraceLayout::new(&cfg);
+        let plan = ModelPlan::new(&w.config).map_err(plan_error)?;
+        let weights = DeviceWeights::upload(&mut ctx, w, &plan)?;
+        let acts = Activations::allocate(&ctx, &plan);
+        let rec = record_passes(&mut ctx, &plan, &weights, &acts)?;
+        let trace = TraceLayout::new(&plan)?;
         let launches = rec.passes.iter().map(Vec::len).sum();
         let timestamps = Timestamps::new(&ctx, launches, rec.passes.len());
         ctx.flush_uploads()?;
@@ -208,10 +254,10 @@ impl GpuDecoder {
             "GPU decoder planned"
         );
         Ok(Self {
-            actions_staging: ctx.staging("actions.staging", cfg.chunk * cfg.joints * 4),
+            actions_staging: ctx.staging("actions.staging", plan.buffers.actions * 4),
             trace_staging: ctx.staging("trace.staging", trace.total),
             ctx,
-            cfg,
+            plan,
             passes: rec.passes,
             acts,
             features: rec.features,
@@ -276,7 +322,7 @@ impl GpuDecoder {
     }
 
     fn write_inputs(&mut self, input: &PolicyInput<'_>) -> Result<(), EngineError> {
-        input.validate(&self.cfg)?;
+        input.validate(&self.plan.config)?;
         // Direct queue writes straight from the caller's slices (no per-step
         // staging vectors): they travel with the step's one submission. The
         // frame goes up as packed bytes; writes must be 4-byte multiples, so
@@ -316,8 +362,8 @@ impl GpuDecoder {
     /// [`Timestamps::mode`] says. Returns the encoder and the dispatches it
     /// records.
     fn encode(&self, readback: Readback, timestamps: bool) -> (wgpu::CommandEncoder, usize) {
-        let cfg = &self.cfg;
-        let (d, l1, k) = (cfg.d_model, cfg.l1(), cfg.chunk);
+        let dims = &self.plan.dims;
+        let (d, l1, k) = (dims.d_model, dims.l1, dims.chunk);
         let mut enc = self.ctx.encoder("step");
         // The action queries take rows L1.. of the residual stream afresh.
         let (x, queries) = (&self.acts.x, &self.weights.queries);
@@ -341,7 +387,7 @@ impl GpuDecoder {
             }
         }
         if readback == Readback::Actions {
-            let n = cfg.chunk * cfg.joints;
+            let n = self.plan.buffers.actions;
             let (head, staging) = (&self.acts.head_out, &self.actions_staging);
             enc.copy_buffer_to_buffer(head, f32_bytes(n), staging, 0, f32_bytes(n));
         }
@@ -400,30 +446,18 @@ impl GpuDecoder {
         }
     }
 
-    /// Copy the traced stages `stage` ends into the trace staging buffer.
-    fn copy_trace(&self, enc: &mut wgpu::CommandEncoder, stage: PassStage) {
-        let cfg = &self.cfg;
-        let (d, l1, k, j) = (cfg.d_model, cfg.l1(), cfg.chunk, cfg.joints);
-        let (tl, st, x) = (&self.trace, &self.trace_staging, &self.acts.x);
-        let mut copy = |src: &wgpu::Buffer, from: usize, to: usize, values: usize| {
-            enc.copy_buffer_to_buffer(src, f32_bytes(from), st, to as u64, f32_bytes(values));
-        };
-        match stage {
-            PassStage::BackboneTokens => {
-                let features = self.acts.features(self.features);
-                copy(
-                    features,
-                    0,
-                    tl.features,
-                    cfg.image_tokens() * FEATURE_CHANNELS,
-                );
-                copy(x, 0, tl.tokens, l1 * d);
-            }
-            PassStage::Encoder => copy(x, 0, tl.encoded, l1 * d),
-            PassStage::DecoderHead => {
-                copy(x, l1 * d, tl.action_tokens, k * d);
-                copy(&self.acts.head_out, 0, tl.head, 2 * k * j);
-            }
+    /// Copy the traced stages `pass` ends into the trace staging buffer.
+    fn copy_trace(&self, enc: &mut wgpu::CommandEncoder, pass: PassStage) {
+        let d = self.plan.dims.d_model;
+        let st = &self.trace_staging;
+        for ts in self.trace.stages.iter().filter(|t| t.pass == pass) {
+            let (src, from) = match ts.source {
+                Source::Features => (self.acts.features(self.features), 0),
+                Source::X { first_row, .. } => (&self.acts.x, first_row * d),
+                Source::Head { first } => (&self.acts.head_out, first),
+            };
+            let (to, bytes) = (ts.offset as u64, f32_bytes(ts.len));
+            enc.copy_buffer_to_buffer(src, f32_bytes(from), st, to, bytes);
         }
     }
 
@@ -447,8 +481,8 @@ impl GpuDecoder {
 
     fn actions_from(&self, values: Vec<f32>) -> Actions {
         Actions {
-            chunk: self.cfg.chunk,
-            joints: self.cfg.joints,
+            chunk: self.plan.dims.chunk,
+            joints: self.plan.dims.joints,
             values,
         }
     }
@@ -512,7 +546,7 @@ impl GpuDecoder {
 
 impl Policy for GpuDecoder {
     fn config(&self) -> &ModelConfig {
-        &self.cfg
+        &self.plan.config
     }
 
     fn device(&self) -> String {
@@ -536,7 +570,7 @@ impl Policy for GpuDecoder {
                 (enc.finish(), n)
             }
         };
-        let n = self.cfg.chunk * self.cfg.joints;
+        let n = self.plan.buffers.actions;
         let staging = self.actions_staging.clone();
         let before = self.ctx.submissions();
         let index = self.ctx.submit(commands)?;
@@ -559,25 +593,20 @@ impl Policy for GpuDecoder {
         let staging = self.trace_staging.clone();
         let total = self.trace.total;
         let raw = self.run_step(enc, &staging, total, "traced step")?;
-        let cfg = &self.cfg;
-        let (d, l1, k, j) = (cfg.d_model, cfg.l1(), cfg.chunk, cfg.joints);
-        let tl = self.trace;
-        let slice = |off: usize, n: usize| -> Vec<f32> {
-            bytemuck::pod_collect_to_vec(&raw[off..off + n * 4])
-        };
+        let d = self.plan.dims.d_model;
         let mut trace = Trace::default();
-        trace.push(
-            "features",
-            vec![cfg.feat_h(), cfg.feat_w(), FEATURE_CHANNELS],
-            slice(tl.features, cfg.image_tokens() * FEATURE_CHANNELS),
-        );
-        trace.push("tokens", vec![l1, d], slice(tl.tokens, l1 * d));
-        let encoded = self.encoded_map.to_logical(&slice(tl.encoded, l1 * d), d);
-        trace.push("encoded", vec![l1, d], encoded);
-        trace.push("action_tokens", vec![k, d], slice(tl.action_tokens, k * d));
-        let head = slice(tl.head, 2 * k * j);
-        trace.push("actions_norm", vec![k, j], head[..k * j].to_vec());
-        trace.push("actions", vec![k, j], head[k * j..].to_vec());
+        for ts in &self.trace.stages {
+            let bytes = &raw[ts.offset..ts.offset + ts.len * 4];
+            let values: Vec<f32> = bytemuck::pod_collect_to_vec(bytes);
+            let values = match ts.source {
+                Source::X {
+                    encoded_order: true,
+                    ..
+                } => self.encoded_map.to_logical(&values, d),
+                _ => values,
+            };
+            trace.push(ts.name, ts.shape.clone(), values);
+        }
         Ok(trace)
     }
 

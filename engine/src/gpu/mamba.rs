@@ -15,6 +15,7 @@
 //! fused A-load does not apply and the norm and the conv run as launches
 //! of their own (`layer_norm.wgsl`, `conv1d.wgsl`): six launches.
 
+use autograsp_loaders::plan::BufferPlan;
 use autograsp_loaders::{DType, MambaParams, ModelConfig, Param};
 
 use crate::error::EngineError;
@@ -73,15 +74,15 @@ pub struct MambaBuffers {
 }
 
 impl MambaBuffers {
-    /// Allocate for sequences of up to `max_len` tokens.
-    pub fn new(ctx: &GpuContext, cfg: &ModelConfig, max_len: usize) -> Self {
-        let di = cfg.d_inner();
+    /// Allocate the sizes the model plan gives (every layer's scratch for
+    /// the longest sequence, L2 tokens).
+    pub fn from_plan(ctx: &GpuContext, b: &BufferPlan) -> Self {
         Self {
-            normed: ctx.storage_f32("normed", max_len * cfg.d_model),
-            xz: ctx.storage_f32("mamba.xz", max_len * 2 * di),
-            u: ctx.storage_f32("mamba.u", max_len * di),
-            dbc: ctx.storage_f32("mamba.dbc", max_len * (cfg.dt_rank + 2 * cfg.d_state)),
-            y: ctx.storage_f32("mamba.y", max_len * di),
+            normed: ctx.storage_f32("normed", b.sequence),
+            xz: ctx.storage_f32("mamba.xz", b.mamba.xz),
+            u: ctx.storage_f32("mamba.u", b.mamba.u),
+            dbc: ctx.storage_f32("mamba.dbc", b.mamba.x_dbl),
+            y: ctx.storage_f32("mamba.y", b.mamba.y),
         }
     }
 }

@@ -1,5 +1,7 @@
 //! Host side of `kernels/maxpool.wgsl` (the GPU twin of `ops::maxpool`).
 
+use autograsp_loaders::plan::POOL_WINDOW;
+
 use crate::error::EngineError;
 use crate::gpu::context::GpuContext;
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
@@ -8,12 +10,8 @@ use autograsp_kernels::maxpool::Params;
 
 const WG: u32 = 256;
 
-/// Output size of ResNet's 3×3/2 pad-1 max pool on `h×w`.
-pub fn pooled(h: usize, w: usize) -> (usize, usize) {
-    ((h + 2 - 3) / 2 + 1, (w + 2 - 3) / 2 + 1)
-}
-
-/// Prepare the 3×3, stride 2, padding 1 max pool of an `h×w×c` HWC input.
+/// Prepare the 3×3, stride 2, padding 1 max pool ([`POOL_WINDOW`]) of an
+/// `h×w×c` HWC input.
 pub fn maxpool3x3s2(
     ctx: &mut GpuContext,
     label: impl Into<String>,
@@ -21,7 +19,12 @@ pub fn maxpool3x3s2(
     x: &wgpu::Buffer,
     out: &wgpu::Buffer,
 ) -> Result<Dispatch, EngineError> {
-    let (ho, wo) = pooled(h, w);
+    let label = label.into();
+    let (ho, wo) = POOL_WINDOW.out_hw(h, w).ok_or_else(|| {
+        EngineError::Gpu(format!(
+            "{label}: a {h}×{w} map is empty for the 3×3/2 max-pool"
+        ))
+    })?;
     let params = Params {
         h: h as u32,
         w: w as u32,
@@ -38,7 +41,7 @@ pub fn maxpool3x3s2(
             entry: "main",
             dtype: crate::gpu::context::DeviceDType::F32,
             constants: &[("WG", WG as f64)],
-            label: label.into(),
+            label,
             workgroups: ((ho * wo * c) as u32).div_ceil(WG),
         },
         &params,

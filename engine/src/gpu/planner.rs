@@ -1,12 +1,13 @@
 //! The decoder's plan-time parts, in the order [`crate::gpu::GpuDecoder`]
-//! runs them: upload the weights ([`DeviceWeights::upload`]), allocate the
-//! activations ([`Activations::allocate`]), then record each stage's
-//! launches ([`record_backbone_tokens`], [`record_encoder`],
-//! [`record_decoder_head`]), one compute pass per [`PassStage`].
+//! runs them, each taking its shapes, sizes and names from the model plan
+//! ([`ModelPlan`]): upload the weights ([`DeviceWeights::upload`]),
+//! allocate the activations ([`Activations::allocate`]), then record each
+//! stage's launches ([`Recorder::backbone_tokens`], [`Recorder::encoder`],
+//! [`Recorder::decoder_head`]), one compute pass per [`PassStage`].
 
-use autograsp_loaders::layout::FEATURE_CHANNELS;
+use autograsp_loaders::plan::{BlockStep, ConvStep, MapShape, Phase};
 use autograsp_loaders::{
-    BasicBlock, ConvBn, DType, LayerNormParams, MambaParams, ModelConfig, ModelWeights,
+    BasicBlock, ConvBn, DType, LayerNormParams, MambaParams, ModelConfig, ModelPlan, ModelWeights,
 };
 
 use crate::error::EngineError;
@@ -21,7 +22,7 @@ use crate::gpu::gemm::{GemmShape, linear};
 use crate::gpu::head::{self, head};
 use crate::gpu::layer_norm;
 use crate::gpu::mamba::{BlockNorm, GpuMamba, MambaBuffers};
-use crate::gpu::maxpool::{maxpool3x3s2, pooled};
+use crate::gpu::maxpool::maxpool3x3s2;
 use crate::gpu::tokens::{GpuTokenParams, tokens};
 use crate::ops::scan_order::central_aware_scan;
 
@@ -44,12 +45,31 @@ impl PassStage {
         PassStage::DecoderHead,
     ];
 
-    /// The pass's label (wgpu debug label and profile grouping).
+    /// The model plan's phases this pass runs, in order.
+    pub fn phases(self) -> &'static [Phase] {
+        match self {
+            PassStage::BackboneTokens => &[Phase::Backbone, Phase::Tokens],
+            PassStage::Encoder => &[Phase::Encoder],
+            PassStage::DecoderHead => &[Phase::Decoder, Phase::Head],
+        }
+    }
+
+    /// The pass's label (wgpu debug label): its phases' labels joined by
+    /// `+`.
     pub fn label(self) -> &'static str {
         match self {
             PassStage::BackboneTokens => "backbone+tokens",
             PassStage::Encoder => "encoder",
             PassStage::DecoderHead => "decoder+head",
+        }
+    }
+
+    /// The pass that runs `phase`.
+    pub fn of(phase: Phase) -> PassStage {
+        match phase {
+            Phase::Backbone | Phase::Tokens => PassStage::BackboneTokens,
+            Phase::Encoder => PassStage::Encoder,
+            Phase::Decoder | Phase::Head => PassStage::DecoderHead,
         }
     }
 
@@ -71,9 +91,10 @@ fn free_slot(used: &[usize]) -> usize {
         .expect("a residual block holds at most three of the four backbone buffers")
 }
 
-/// A residual block's weights on the device.
+/// A residual block's weights on the device, with the plan's step.
 #[derive(Debug)]
 struct BlockWeights {
+    step: BlockStep,
     name: String,
     conv1: GpuConv,
     conv2: GpuConv,
@@ -82,24 +103,47 @@ struct BlockWeights {
     downsample: Option<(GpuConv, wgpu::Buffer)>,
 }
 
-/// One Mamba block's weights on the device: its (two-)norm's
-/// `[gain0 | bias0 | gain1 | bias1]` and the mixer.
+/// One Mamba block on the device: its (two-)norm's
+/// `[gain0 | bias0 | gain1 | bias1]` and the mixer, with the plan's label,
+/// length and norm split.
 #[derive(Debug)]
 pub struct MambaLayer {
+    /// `encoder.{i}` or `decoder.{j}`.
+    label: String,
+    /// Its norm's launch label where the norm runs on its own.
+    norm_label: String,
+    /// Tokens it runs over.
+    len: usize,
+    /// Rows before this take the first gain/bias set.
+    split: usize,
     norm: wgpu::Buffer,
     mixer: GpuMamba,
+}
+
+/// Where a Mamba block sits in the plan: its label, its norm launch's
+/// name, its length and its norm split.
+struct LayerPlace {
+    label: String,
+    norm_label: String,
+    len: usize,
+    split: usize,
 }
 
 impl MambaLayer {
     fn upload(
         ctx: &mut GpuContext,
-        label: &str,
+        at: LayerPlace,
         norms: (&LayerNormParams, &LayerNormParams),
         mixer: &MambaParams,
     ) -> Self {
+        let label = at.label;
         Self {
             norm: layer_norm::upload_params(ctx, &format!("{label}.norm"), norms.0, norms.1),
             mixer: GpuMamba::upload(ctx, &format!("{label}.mixer"), mixer),
+            norm_label: at.norm_label,
+            len: at.len,
+            split: at.split,
+            label,
         }
     }
 }
@@ -119,60 +163,135 @@ pub struct DeviceWeights {
     head: wgpu::Buffer,
 }
 
-fn upload_block(ctx: &mut GpuContext, name: String, blk: &BasicBlock) -> BlockWeights {
+/// A planned size the weights or the configuration disagree with: the
+/// caller's mistake, not a device failure.
+fn mismatch(op: &str, operand: &str, expected: usize, actual: usize) -> EngineError {
+    EngineError::Gpu(format!(
+        "{op}: {operand}: expected {expected}, got {actual}"
+    ))
+}
+
+/// Check that `conv`'s weights have the geometry of the plan's `step`.
+fn check_conv(name: &str, step: &ConvStep, conv: &GpuConv) -> Result<(), EngineError> {
+    let w = step.window;
+    let pairs = [
+        ("input channels", step.cin, conv.cin),
+        ("output channels", step.cout, conv.cout),
+        ("kernel", w.kernel, conv.kernel),
+        ("stride", w.stride, conv.stride),
+        ("padding", w.pad, conv.pad),
+    ];
+    match pairs.iter().find(|(_, want, got)| want != got) {
+        Some(&(what, want, got)) => Err(mismatch(name, what, want, got)),
+        None => Ok(()),
+    }
+}
+
+/// Check that `layers` holds as many blocks as the plan's `planned`.
+fn check_count(what: &str, planned: usize, layers: usize) -> Result<(), EngineError> {
+    match planned == layers {
+        true => Ok(()),
+        false => Err(mismatch("model plan", what, planned, layers)),
+    }
+}
+
+fn upload_block(
+    ctx: &mut GpuContext,
+    step: &BlockStep,
+    blk: &BasicBlock,
+) -> Result<BlockWeights, EngineError> {
+    let name = step.id.prefix();
     let downsample = blk.downsample.as_ref().map(|ds: &ConvBn| {
         let conv = GpuConv::upload(ctx, &format!("{name}.downsample"), ds);
         let sb = block_scale_bias(ctx, &format!("{name}.conv2+downsample"), &blk.conv2, ds);
         (conv, sb)
     });
-    BlockWeights {
+    let b = BlockWeights {
+        step: *step,
         conv1: GpuConv::upload(ctx, &format!("{name}.conv1"), &blk.conv1),
         conv2: GpuConv::upload(ctx, &format!("{name}.conv2"), &blk.conv2),
         downsample,
         name,
+    };
+    check_conv(&format!("{}.conv1", b.name), &step.conv1, &b.conv1)?;
+    check_conv(&format!("{}.conv2", b.name), &step.conv2, &b.conv2)?;
+    match (&step.downsample, &b.downsample) {
+        (Some(s), Some((c, _))) => check_conv(&format!("{}.downsample", b.name), s, c)?,
+        (None, None) => {}
+        (s, _) => {
+            let what = format!("{}.downsample", b.name);
+            let (want, got) = (s.is_some() as usize, b.downsample.is_some() as usize);
+            return Err(mismatch(&what, "shortcut convolutions", want, got));
+        }
     }
+    Ok(b)
 }
 
 impl DeviceWeights {
     /// Upload every weight of `w` (matmul and conv weights F16 where the
-    /// context keeps F16).
-    pub fn upload(ctx: &mut GpuContext, w: &ModelWeights) -> Result<Self, EngineError> {
-        let cfg = &w.config;
+    /// context keeps F16), named and checked by `plan`.
+    pub fn upload(
+        ctx: &mut GpuContext,
+        w: &ModelWeights,
+        plan: &ModelPlan,
+    ) -> Result<Self, EngineError> {
+        let d = &plan.dims;
         let bb = &w.backbone;
-        let blocks = bb
+        check_count(
+            "residual blocks",
+            plan.backbone.blocks.len(),
+            bb.blocks.len(),
+        )?;
+        check_count("encoder blocks", plan.encoder.len(), w.encoder.len())?;
+        check_count("decoder blocks", plan.decoder.len(), w.decoder.len())?;
+        let stem = GpuConv::upload(ctx, "backbone.conv1", &bb.conv1);
+        check_conv("backbone.conv1", &plan.backbone.stem, &stem)?;
+        let blocks = plan
+            .backbone
             .blocks
             .iter()
-            .enumerate()
-            .map(|(bi, blk)| {
-                upload_block(ctx, format!("backbone.layer{}.{}", bi / 2 + 1, bi % 2), blk)
-            })
-            .collect();
+            .zip(&bb.blocks)
+            .map(|(step, blk)| upload_block(ctx, step, blk))
+            .collect::<Result<_, _>>()?;
         let ip = &w.image_proj;
         let ip_bias = ip
             .bias
             .as_ref()
             .map(|b| b.data.clone())
-            .unwrap_or_else(|| vec![0.0; cfg.d_model]);
-        let scan = central_aware_scan(cfg.feat_h(), cfg.feat_w());
-        let encoder = w
+            .unwrap_or_else(|| vec![0.0; d.d_model]);
+        let scan = central_aware_scan(d.feat_h, d.feat_w);
+        let encoder = plan
             .encoder
             .iter()
-            .enumerate()
-            .map(|(i, b)| {
-                MambaLayer::upload(ctx, &format!("encoder.{i}"), (&b.norm, &b.norm), &b.mixer)
+            .zip(&w.encoder)
+            .map(|(s, b)| {
+                let label = format!("encoder.{}", s.index);
+                let at = LayerPlace {
+                    norm_label: format!("{label}.norm"),
+                    label,
+                    len: s.len,
+                    split: s.len,
+                };
+                MambaLayer::upload(ctx, at, (&b.norm, &b.norm), &b.mixer)
             })
             .collect();
-        let decoder = w
+        let decoder = plan
             .decoder
             .iter()
-            .enumerate()
-            .map(|(i, b)| {
-                let norms = (&b.norm_feat, &b.norm_act);
-                MambaLayer::upload(ctx, &format!("decoder.{i}"), norms, &b.mixer)
+            .zip(&w.decoder)
+            .map(|(s, b)| {
+                let label = format!("decoder.{}", s.index);
+                let at = LayerPlace {
+                    norm_label: format!("{label}.two_norm"),
+                    label,
+                    len: s.len,
+                    split: s.prefix_len,
+                };
+                MambaLayer::upload(ctx, at, (&b.norm_feat, &b.norm_act), &b.mixer)
             })
             .collect();
         Ok(Self {
-            stem: GpuConv::upload(ctx, "backbone.conv1", &bb.conv1),
+            stem,
             blocks,
             image_proj: ctx.upload_weight(
                 "image_proj",
@@ -208,21 +327,22 @@ pub struct Activations {
 }
 
 impl Activations {
-    /// Allocate for `cfg`; the backbone's buffers take the largest of the
-    /// frame and the stem's output.
-    pub fn allocate(ctx: &GpuContext, cfg: &ModelConfig, weights: &DeviceWeights) -> Self {
-        let (h, w) = (cfg.image_height, cfg.image_width);
-        let biggest = weights.stem.shape(h, w).out_len().max(h * w * 3);
+    /// Allocate the buffers `plan` sizes: the backbone's hold the largest
+    /// of the frame and any activation map.
+    pub fn allocate(ctx: &GpuContext, plan: &ModelPlan) -> Self {
+        let b = &plan.buffers;
+        let biggest = b.largest_activation.max(b.frame);
         Self {
-            frame: ctx.storage("frame", (h * w * 3).next_multiple_of(4)),
-            inputs: ctx.storage_f32("inputs", cfg.latent_dim + cfg.history * cfg.proprio_width()),
+            frame: ctx.storage("frame", b.frame.next_multiple_of(4)),
+            inputs: ctx.storage_f32("inputs", plan.dims.latent_dim + b.history),
             backbone: (0..BACKBONE_SLOTS)
                 .map(|i| ctx.storage_f32(&format!("backbone.act{i}"), biggest))
                 .collect(),
-            image_proj: ctx.storage_f32("image_proj.out", cfg.image_tokens() * cfg.d_model),
-            x: ctx.storage_f32("x", cfg.l2() * cfg.d_model),
-            mamba: MambaBuffers::new(ctx, cfg, cfg.l2()),
-            head_out: ctx.storage_f32("head.out", 2 * cfg.chunk * cfg.joints),
+            image_proj: ctx
+                .storage_f32("image_proj.out", plan.dims.image_tokens * plan.dims.d_model),
+            x: ctx.storage_f32("x", b.sequence),
+            mamba: MambaBuffers::from_plan(ctx, b),
+            head_out: ctx.storage_f32("head.out", 2 * b.actions),
         }
     }
 }
@@ -231,17 +351,19 @@ impl Activations {
 /// on, the activations, and the pass being recorded.
 pub struct Recorder<'a> {
     ctx: &'a mut GpuContext,
+    plan: &'a ModelPlan,
     cfg: &'a ModelConfig,
     acts: &'a Activations,
     pass: Vec<Dispatch>,
 }
 
 impl<'a> Recorder<'a> {
-    /// Record a new pass over `acts`.
-    pub fn new(ctx: &'a mut GpuContext, cfg: &'a ModelConfig, acts: &'a Activations) -> Self {
+    /// Record a new pass of `plan`'s launches over `acts`.
+    pub fn new(ctx: &'a mut GpuContext, plan: &'a ModelPlan, acts: &'a Activations) -> Self {
         Self {
             ctx,
-            cfg,
+            plan,
+            cfg: &plan.config,
             acts,
             pass: Vec::new(),
         }
@@ -266,7 +388,8 @@ impl Activations {
     }
 }
 
-/// A feature map's place while the backbone is recorded.
+/// A feature map's place while the backbone is recorded: its buffer and
+/// the plan's shape.
 #[derive(Debug, Clone, Copy)]
 struct Map {
     slot: usize,
@@ -274,28 +397,37 @@ struct Map {
     w: usize,
 }
 
+impl Map {
+    fn at(slot: usize, shape: MapShape) -> Self {
+        Self {
+            slot,
+            h: shape.h,
+            w: shape.w,
+        }
+    }
+}
+
 impl Recorder<'_> {
     /// Stage 1: the stem on the frame (normalised as it loads), the max
     /// pool, every residual block, then image_proj and token assembly.
     pub fn backbone_tokens(&mut self, wts: &DeviceWeights) -> Result<Features, EngineError> {
-        let cfg = self.cfg;
-        let (h, w) = (cfg.image_height, cfg.image_width);
+        let bb = &self.plan.backbone;
         let acts = self.acts;
         let a = &acts.backbone;
-        let stem = &wts.stem;
-        let s = stem.shape(h, w);
+        let (frame, stem) = (bb.stem.input, &wts.stem);
         let d = conv2d_rgb8(
             self.ctx,
             "backbone.image_norm+conv1",
             stem,
-            h,
-            w,
+            frame.h,
+            frame.w,
             &acts.frame,
             true,
             &a[0],
         )?;
         self.pass.push(d);
-        let dims = (s.ho(), s.wo(), stem.cout);
+        let pool = bb.pool.input;
+        let dims = (pool.h, pool.w, pool.c);
         self.pass.push(maxpool3x3s2(
             self.ctx,
             "backbone.maxpool",
@@ -303,37 +435,22 @@ impl Recorder<'_> {
             &a[0],
             &a[1],
         )?);
-        let (ph, pw) = pooled(s.ho(), s.wo());
-        let mut map = Map {
-            slot: 1,
-            h: ph,
-            w: pw,
-        };
+        let mut map = Map::at(1, bb.pool.output);
         for blk in &wts.blocks {
             map = self.block(blk, map)?;
-        }
-        if (map.h, map.w) != (cfg.feat_h(), cfg.feat_w()) {
-            return Err(EngineError::Gpu(format!(
-                "backbone output {}×{} disagrees with the configuration's {}×{}",
-                map.h,
-                map.w,
-                cfg.feat_h(),
-                cfg.feat_w()
-            )));
         }
         let features = Features { slot: map.slot };
         self.tokens(wts, features)?;
         Ok(features)
     }
 
-    /// One residual block on `x`: conv1, then conv2 with the shortcut
+    /// One residual block on `x` (the plan's block input): conv1, then conv2 with the shortcut
     /// (computed inside conv2's launch where it fits, else as a launch of
     /// its own or the identity).
     fn block(&mut self, blk: &BlockWeights, x: Map) -> Result<Map, EngineError> {
         let acts = self.acts;
         let a = &acts.backbone;
         let name = &blk.name;
-        let s1 = blk.conv1.shape(x.h, x.w);
         let t = free_slot(&[x.slot]);
         let c1 = conv2d(
             self.ctx,
@@ -347,11 +464,7 @@ impl Recorder<'_> {
             &a[t],
         )?;
         self.pass.push(c1);
-        let mid = Map {
-            slot: t,
-            h: s1.ho(),
-            w: s1.wo(),
-        };
+        let mid = Map::at(t, blk.step.conv1.output);
         let out = free_slot(&[x.slot, t]);
         match &blk.downsample {
             Some((ds, sb)) if downsample_fits(&blk.conv2, (mid.h, mid.w), ds, (x.h, x.w)) => {
@@ -410,22 +523,13 @@ impl Recorder<'_> {
     }
 }
 
-/// The Mamba blocks of one stage: where their labels start, what their
-/// norm launch is called where it runs on its own, and how many tokens
-/// they see.
-#[derive(Debug, Clone, Copy)]
-struct MambaStack {
-    prefix: &'static str,
-    norm: &'static str,
-    len: usize,
-}
-
 impl Recorder<'_> {
     /// Stage 1, continued: image_proj over every feature cell, then the
     /// gather and token assembly into rows 0..L1 of x.
     fn tokens(&mut self, wts: &DeviceWeights, features: Features) -> Result<(), EngineError> {
         let (cfg, acts) = (self.cfg, self.acts);
-        let shape = GemmShape::dense(cfg.image_tokens(), cfg.d_model, FEATURE_CHANNELS);
+        let ip = &self.plan.tokens.image_proj;
+        let shape = GemmShape::dense(ip.rows, ip.out_features, ip.in_features);
         let ip = linear(
             self.ctx,
             "image_proj",
@@ -450,29 +554,26 @@ impl Recorder<'_> {
         Ok(())
     }
 
-    /// `layers` over the first `stack.len` rows of x, starting from token
-    /// order `map` and flipping the L1 prefix after every block; returns
-    /// the order they leave x in.
+    /// `layers` over x, starting from token order `map` and flipping the
+    /// L1 prefix after every block; returns the order they leave x in.
     fn mamba_stack(
         &mut self,
-        stack: MambaStack,
         layers: &[MambaLayer],
         mut map: IndexMap,
     ) -> Result<IndexMap, EngineError> {
         let (cfg, acts) = (self.cfg, self.acts);
-        for (i, layer) in layers.iter().enumerate() {
-            let label = format!("{}.{i}", stack.prefix);
+        for layer in layers {
             let norm = BlockNorm {
                 params: &layer.norm,
-                split: cfg.l1(),
+                split: layer.split,
                 eps: cfg.layer_norm_eps,
-                label: &format!("{label}.{}", stack.norm),
+                label: &layer.norm_label,
             };
             let launches = layer.mixer.dispatches(
                 self.ctx,
-                &label,
+                &layer.label,
                 cfg,
-                stack.len,
+                layer.len,
                 map,
                 norm,
                 &acts.mamba,
@@ -487,39 +588,45 @@ impl Recorder<'_> {
     /// Stage 2: the encoder over x's rows 0..L1 (identity order at
     /// first); returns the order it leaves them in.
     pub fn encoder(&mut self, wts: &DeviceWeights) -> Result<IndexMap, EngineError> {
-        let stack = MambaStack {
-            prefix: "encoder",
-            norm: "norm",
-            len: self.cfg.l1(),
-        };
-        self.mamba_stack(stack, &wts.encoder, IndexMap::identity(self.cfg.l1()))
+        self.mamba_stack(&wts.encoder, IndexMap::identity(self.plan.dims.l1))
     }
 
     /// Stage 3: the decoder over all L2 rows (the L1 prefix in order
     /// `encoded`, the action queries after it), then the head on the k
-    /// action rows.
+    /// action rows after the prefix.
     pub fn decoder_head(
         &mut self,
         wts: &DeviceWeights,
         encoded: IndexMap,
     ) -> Result<(), EngineError> {
         let (cfg, acts) = (self.cfg, self.acts);
-        let stack = MambaStack {
-            prefix: "decoder",
-            norm: "two_norm",
-            len: cfg.l2(),
-        };
-        self.mamba_stack(stack, &wts.decoder, encoded)?;
+        self.mamba_stack(&wts.decoder, encoded)?;
+        let first_row = self.plan.dims.l1;
         let h = head(
             self.ctx,
             "head",
             cfg,
-            cfg.l1(),
+            first_row,
             &acts.x,
             &wts.head,
             &acts.head_out,
         )?;
         self.pass.push(h);
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::PassStage;
+
+    #[test]
+    fn pass_labels_are_their_plan_phases_and_every_phase_has_its_pass() {
+        for stage in PassStage::ALL {
+            let joined: Vec<&str> = stage.phases().iter().map(|p| p.label()).collect();
+            assert_eq!(stage.label(), joined.join("+"));
+            assert!(stage.phases().iter().all(|&p| PassStage::of(p) == stage));
+            assert_eq!(PassStage::ALL[stage.index()], stage);
+        }
     }
 }
