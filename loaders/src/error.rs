@@ -168,3 +168,18 @@ pub enum ConfigError {
         inputs: String,
     },
 }
+
+/// A [`crate::ModelWeights`] whose tensors disagree with the model plan of
+/// its own configuration (weights built or edited in code rather than
+/// loaded, which checks every shape): an executor refuses them before
+/// packing anything.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("tensor `{tensor}`: the plan needs {expected}, the weights hold {actual}")]
+pub struct WeightsMismatch {
+    /// The checkpoint key of the tensor (or the part) that disagrees.
+    pub tensor: String,
+    /// What the plan needs (a shape, a length or a count).
+    pub expected: String,
+    /// What the weights hold.
+    pub actual: String,
+}

@@ -17,7 +17,7 @@ pub mod weights;
 
 pub use checkpoint::{Checkpoint, DType};
 pub use config::ModelConfig;
-pub use error::{ConfigError, LoadError};
+pub use error::{ConfigError, LoadError, WeightsMismatch};
 pub use frame::RgbFrame;
 pub use plan::ModelPlan;
 pub use weights::{

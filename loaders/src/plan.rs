@@ -707,6 +707,13 @@ impl LinearStep {
         }
     }
 
+    /// Multiply-adds of one step, `rows·in·out` (saturating).
+    pub fn macs(&self) -> usize {
+        self.rows
+            .saturating_mul(self.in_features)
+            .saturating_mul(self.out_features)
+    }
+
     /// The weight `[out, in]` and, with a bias, the bias `[out]`.
     pub fn tensors(&self) -> Vec<TensorSpec> {
         let mut out = vec![TensorSpec::new(

@@ -9,8 +9,12 @@ use std::path::Path;
 
 use crate::checkpoint::{Checkpoint, DType};
 use crate::config::ModelConfig;
-use crate::error::LoadError;
-use crate::layout::{self, STAGE_CHANNELS};
+use crate::error::{LoadError, WeightsMismatch};
+use crate::layout;
+use crate::plan::{
+    BackbonePlan, ConvStep, LayerNormStep, LinearStep, MambaStep, ModelPlan, TensorRole,
+    TensorSpec, Window,
+};
 
 /// One tensor widened to F32, remembering the dtype it was stored in (the
 /// GPU path keeps F16 weights as F16: widening F16 to F32 and back is exact).
@@ -203,131 +207,333 @@ impl ModelWeights {
         Self::from_checkpoint(&Checkpoint::open(path)?)
     }
 
-    /// Validate every key of `ckpt` against the contract and build the model.
+    /// Validate every key of `ckpt` against the contract (the model plan's
+    /// tensor list) and build the model from the plan.
     pub fn from_checkpoint(ckpt: &Checkpoint) -> Result<Self, LoadError> {
         let path = ckpt.path();
         let config = ModelConfig::from_metadata(path, ckpt.metadata())?;
-        let expected = layout::expected_tensors(&config).map_err(|error| LoadError::Config {
+        let plan = ModelPlan::new(&config).map_err(|error| LoadError::Config {
             path: path.to_path_buf(),
             error,
         })?;
-        let known: HashSet<&str> = expected.iter().map(|t| t.name.as_str()).collect();
-        for name in ckpt.names() {
-            if known.contains(name.as_str()) {
-                continue;
-            }
-            if let Some(prefix) = layout::counter_prefix(&name) {
-                check_counter(ckpt, &name, prefix, &known)?;
-                continue;
-            }
-            let shape = ckpt
-                .raw(&name)
-                .map(|r| r.shape.to_vec())
-                .unwrap_or_default();
-            return Err(LoadError::UnknownTensor {
-                path: path.to_path_buf(),
-                key: name,
-                shape,
-            });
-        }
-        let mut tensors: HashMap<String, Param> = HashMap::with_capacity(expected.len());
-        let mut parts: HashMap<layout::Part, usize> = HashMap::new();
-        let mut dtypes: HashMap<DType, usize> = HashMap::new();
-        for spec in &expected {
-            let raw = ckpt
-                .raw(&spec.name)
-                .ok_or_else(|| LoadError::MissingTensor {
-                    path: path.to_path_buf(),
-                    key: spec.name.clone(),
-                    expected: spec.shape.clone(),
-                })?;
-            if raw.shape != spec.shape.as_slice() {
-                return Err(LoadError::ShapeMismatch {
-                    path: path.to_path_buf(),
-                    key: spec.name.clone(),
-                    expected: spec.shape.clone(),
-                    actual: raw.shape.to_vec(),
-                });
-            }
-            let (data, dtype) = ckpt.read_f32(&spec.name)?.expect("present");
-            if spec.name.starts_with("norm.") && dtype != DType::F32 {
-                return Err(LoadError::UnsupportedDtype {
-                    path: path.to_path_buf(),
-                    key: spec.name.clone(),
-                    expected: "F32 (normalisation statistics are always F32)".into(),
-                    actual: dtype.to_string(),
-                });
-            }
-            if let Some((index, &value)) = data.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-                return Err(LoadError::NonFinite {
-                    path: path.to_path_buf(),
-                    key: spec.name.clone(),
-                    index,
-                    value,
-                });
-            }
-            if spec.name.ends_with("_std")
-                && let Some((index, &value)) = data.iter().enumerate().find(|(_, v)| **v <= 0.0)
-            {
-                return Err(LoadError::NonPositiveStd {
-                    path: path.to_path_buf(),
-                    key: spec.name.clone(),
-                    index,
-                    value,
-                });
-            }
-            *parts.entry(layout::Part::of(&spec.name)).or_default() += data.len();
-            *dtypes.entry(dtype).or_default() += 1;
-            tensors.insert(
-                spec.name.clone(),
-                Param {
-                    shape: spec.shape.clone(),
-                    data,
-                    dtype,
-                },
-            );
-        }
+        let expected = plan.tensors();
+        check_names(ckpt, &expected)?;
+        let loaded = read_tensors(ckpt, &expected)?;
         let mut b = Builder {
-            tensors,
+            tensors: loaded.tensors,
             eps: config.batch_norm_eps,
+            path,
         };
-        let mut parameter_counts: Vec<_> = parts.into_iter().collect();
-        parameter_counts.sort();
-        let mut dtype_counts: Vec<_> = dtypes.into_iter().collect();
-        dtype_counts.sort_by_key(|(d, _)| d.to_string());
         Ok(Self {
-            backbone: b.resnet(),
-            image_proj: b.linear("image_proj", true),
-            proprio_proj: b.linear("proprio_proj", true),
-            latent_proj: b.linear("latent_proj", true),
-            pos_embed: b.take("pos_embed"),
-            action_queries: b.take("action_queries"),
-            encoder: (0..config.n_encoder_layers)
-                .map(|i| EncoderBlock {
-                    norm: b.layer_norm(&format!("encoder.{i}.norm")),
-                    mixer: b.mamba(&format!("encoder.{i}.mixer")),
+            backbone: b.resnet(&plan.backbone)?,
+            image_proj: b.linear(&plan.tokens.image_proj)?,
+            proprio_proj: b.linear(&plan.tokens.proprio_proj)?,
+            latent_proj: b.linear(&plan.tokens.latent_proj)?,
+            pos_embed: b.take("pos_embed")?,
+            action_queries: b.take("action_queries")?,
+            encoder: plan
+                .encoder
+                .iter()
+                .map(|e| {
+                    Ok(EncoderBlock {
+                        norm: b.layer_norm(&e.norm)?,
+                        mixer: b.mamba(&e.mixer)?,
+                    })
                 })
-                .collect(),
-            decoder: (0..config.n_decoder_layers)
-                .map(|j| DecoderBlock {
-                    norm_feat: b.layer_norm(&format!("decoder.{j}.norm_feat")),
-                    norm_act: b.layer_norm(&format!("decoder.{j}.norm_act")),
-                    mixer: b.mamba(&format!("decoder.{j}.mixer")),
+                .collect::<Result<_, LoadError>>()?,
+            decoder: plan
+                .decoder
+                .iter()
+                .map(|d| {
+                    Ok(DecoderBlock {
+                        norm_feat: b.layer_norm(&d.norm_feat)?,
+                        norm_act: b.layer_norm(&d.norm_act)?,
+                        mixer: b.mamba(&d.mixer)?,
+                    })
                 })
-                .collect(),
-            head_norm: b.layer_norm("head_norm"),
-            action_head: b.linear("action_head", true),
+                .collect::<Result<_, LoadError>>()?,
+            head_norm: b.layer_norm(&plan.head.norm)?,
+            action_head: b.linear(&plan.head.action_head)?,
             norm: Normalization {
-                proprio_mean: b.take("norm.proprio_mean").data,
-                proprio_std: b.take("norm.proprio_std").data,
-                action_mean: b.take("norm.action_mean").data,
-                action_std: b.take("norm.action_std").data,
+                proprio_mean: b.take("norm.proprio_mean")?.data,
+                proprio_std: b.take("norm.proprio_std")?.data,
+                action_mean: b.take("norm.action_mean")?.data,
+                action_std: b.take("norm.action_std")?.data,
             },
-            parameter_counts,
-            dtype_counts,
+            parameter_counts: loaded.parameter_counts,
+            dtype_counts: loaded.dtype_counts,
             config,
         })
     }
+}
+
+impl ModelWeights {
+    /// Check every tensor against `plan` (which should be the plan of
+    /// [`ModelWeights::config`]): shapes, lengths, biases where the plan
+    /// has them, each convolution's window and the block structure. A
+    /// loaded model always passes; weights assembled in code may not.
+    pub fn check_plan(&self, plan: &ModelPlan) -> Result<(), WeightsMismatch> {
+        let bad = |tensor: &str, expected: String, actual: String| {
+            Err(WeightsMismatch {
+                tensor: tensor.to_string(),
+                expected,
+                actual,
+            })
+        };
+        if self.config != plan.config {
+            return bad(
+                "config",
+                format!("{:?}", plan.config),
+                format!("{:?}", self.config),
+            );
+        }
+        let bb = &plan.backbone;
+        let blocks = &self.backbone.blocks;
+        if blocks.len() != bb.blocks.len() {
+            let (e, a) = (bb.blocks.len(), blocks.len());
+            return bad("backbone", format!("{e} blocks"), format!("{a} blocks"));
+        }
+        check_conv(&self.backbone.conv1, &bb.stem)?;
+        for (b, step) in blocks.iter().zip(&bb.blocks) {
+            check_conv(&b.conv1, &step.conv1)?;
+            check_conv(&b.conv2, &step.conv2)?;
+            match (&b.downsample, &step.downsample) {
+                (Some(c), Some(s)) => check_conv(c, s)?,
+                (None, None) => {}
+                (have, _) => {
+                    let what = |p: bool| if p { "a shortcut" } else { "no shortcut" };
+                    let name = format!("{}.downsample", step.id.prefix());
+                    return bad(
+                        &name,
+                        what(have.is_none()).into(),
+                        what(have.is_some()).into(),
+                    );
+                }
+            }
+        }
+        let specs: Vec<TensorSpec> = plan
+            .tensors()
+            .into_iter()
+            .filter(|t| !t.name.starts_with("backbone."))
+            .collect();
+        let held = self.params_in_order();
+        if specs.len() != held.len() {
+            let (e, a) = (specs.len(), held.len());
+            return bad("decoder", format!("{e} tensors"), format!("{a} tensors"));
+        }
+        for (spec, (shape, len)) in specs.iter().zip(held) {
+            let want = spec.checked_len();
+            if shape.is_some_and(|s| s != spec.shape.as_slice()) || want != len {
+                let actual = match (shape, len) {
+                    (Some(s), Some(n)) => format!("shape {s:?} with {n} values"),
+                    (None, Some(n)) => format!("{n} values"),
+                    _ => "no tensor".into(),
+                };
+                return bad(&spec.name, format!("shape {:?}", spec.shape), actual);
+            }
+        }
+        Ok(())
+    }
+
+    /// Every tensor after the backbone in checkpoint order, as its shape
+    /// (`None` for the statistics, held as plain vectors) and length
+    /// (`None` for an absent bias).
+    fn params_in_order(&self) -> Vec<Held<'_>> {
+        fn param(p: &Param) -> Held<'_> {
+            (Some(p.shape.as_slice()), Some(p.data.len()))
+        }
+        fn linear<'a>(l: &'a Linear, out: &mut Vec<Held<'a>>, bias: bool) {
+            out.push(param(&l.weight));
+            match (&l.bias, bias) {
+                (Some(b), _) => out.push(param(b)),
+                (None, true) => out.push((None, None)),
+                (None, false) => {}
+            }
+        }
+        let mut out = Vec::new();
+        for l in [&self.image_proj, &self.proprio_proj, &self.latent_proj] {
+            linear(l, &mut out, true);
+        }
+        out.push(param(&self.pos_embed));
+        out.push(param(&self.action_queries));
+        fn mamba<'a>(m: &'a MambaParams, out: &mut Vec<Held<'a>>) {
+            linear(&m.in_proj, out, false);
+            out.push(param(&m.conv1d_weight));
+            out.push(param(&m.conv1d_bias));
+            linear(&m.x_proj, out, false);
+            linear(&m.dt_proj, out, true);
+            out.extend([param(&m.a_log), param(&m.d)]);
+            linear(&m.out_proj, out, false);
+        }
+        for e in &self.encoder {
+            out.extend([param(&e.norm.weight), param(&e.norm.bias)]);
+            mamba(&e.mixer, &mut out);
+        }
+        for d in &self.decoder {
+            out.extend([param(&d.norm_feat.weight), param(&d.norm_feat.bias)]);
+            out.extend([param(&d.norm_act.weight), param(&d.norm_act.bias)]);
+            mamba(&d.mixer, &mut out);
+        }
+        out.extend([param(&self.head_norm.weight), param(&self.head_norm.bias)]);
+        linear(&self.action_head, &mut out, true);
+        let n = &self.norm;
+        for v in [
+            &n.proprio_mean,
+            &n.proprio_std,
+            &n.action_mean,
+            &n.action_std,
+        ] {
+            out.push((None, Some(v.len())));
+        }
+        out
+    }
+}
+
+/// A held tensor's shape (`None` for a statistics vector) and length
+/// (`None` for an absent bias).
+type Held<'a> = (Option<&'a [usize]>, Option<usize>);
+
+/// One folded convolution against its plan step: window, channels and
+/// every vector's length.
+fn check_conv(c: &ConvBn, step: &ConvStep) -> Result<(), WeightsMismatch> {
+    let shape = step.weight_shape();
+    let n = shape.iter().product::<usize>();
+    let planned = (step.cout, step.cin, step.window);
+    let held = (c.cout, c.cin, Window::new(c.kernel, c.stride, c.pad));
+    let lens = [
+        c.weight.data.len(),
+        c.folded_weight.len(),
+        c.scale.len(),
+        c.bias.len(),
+    ];
+    if planned != held || c.weight.shape != shape || lens != [n, n, step.cout, step.cout] {
+        return Err(WeightsMismatch {
+            tensor: format!("{}.weight", step.conv_prefix()),
+            expected: format!(
+                "shape {shape:?}, stride {}, pad {}, {} folded values and {} BN channels",
+                step.window.stride, step.window.pad, n, step.cout
+            ),
+            actual: format!(
+                "shape {:?}, stride {}, pad {}, {} folded values and {}/{} BN scales/biases",
+                c.weight.shape, c.stride, c.pad, lens[1], lens[2], lens[3]
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// Every key of `ckpt` is in `expected`, or a BatchNorm counter of the
+/// contract ([`check_counter`]); anything else is an unknown tensor.
+fn check_names(ckpt: &Checkpoint, expected: &[TensorSpec]) -> Result<(), LoadError> {
+    let known: HashSet<&str> = expected.iter().map(|t| t.name.as_str()).collect();
+    for name in ckpt.names() {
+        if known.contains(name.as_str()) {
+            continue;
+        }
+        if let Some(prefix) = layout::counter_prefix(&name) {
+            check_counter(ckpt, &name, prefix, &known)?;
+            continue;
+        }
+        let shape = ckpt
+            .raw(&name)
+            .map(|r| r.shape.to_vec())
+            .unwrap_or_default();
+        return Err(LoadError::UnknownTensor {
+            path: ckpt.path().to_path_buf(),
+            key: name,
+            shape,
+        });
+    }
+    Ok(())
+}
+
+/// The checked tensors of a checkpoint and what they hold.
+struct Loaded {
+    tensors: HashMap<String, Param>,
+    parameter_counts: Vec<(layout::Part, usize)>,
+    dtype_counts: Vec<(DType, usize)>,
+}
+
+/// Read and check every tensor of `expected` ([`read_tensor`]), counting
+/// parameters per part and tensors per stored dtype.
+fn read_tensors(ckpt: &Checkpoint, expected: &[TensorSpec]) -> Result<Loaded, LoadError> {
+    let mut tensors: HashMap<String, Param> = HashMap::with_capacity(expected.len());
+    let mut parts: HashMap<layout::Part, usize> = HashMap::new();
+    let mut dtypes: HashMap<DType, usize> = HashMap::new();
+    for spec in expected {
+        let param = read_tensor(ckpt, spec)?;
+        *parts.entry(layout::Part::of(&spec.name)).or_default() += param.len();
+        *dtypes.entry(param.dtype).or_default() += 1;
+        tensors.insert(spec.name.clone(), param);
+    }
+    let mut parameter_counts: Vec<_> = parts.into_iter().collect();
+    parameter_counts.sort();
+    let mut dtype_counts: Vec<_> = dtypes.into_iter().collect();
+    dtype_counts.sort_by_key(|(d, _)| d.to_string());
+    Ok(Loaded {
+        tensors,
+        parameter_counts,
+        dtype_counts,
+    })
+}
+
+/// One tensor of the contract: present, of the expected shape, F32 for the
+/// `norm.*` statistics, finite, and positive for a `std`.
+fn read_tensor(ckpt: &Checkpoint, spec: &TensorSpec) -> Result<Param, LoadError> {
+    let path = ckpt.path();
+    let missing = || LoadError::MissingTensor {
+        path: path.to_path_buf(),
+        key: spec.name.clone(),
+        expected: spec.shape.clone(),
+    };
+    let raw = ckpt.raw(&spec.name).ok_or_else(missing)?;
+    if raw.shape != spec.shape.as_slice() {
+        return Err(LoadError::ShapeMismatch {
+            path: path.to_path_buf(),
+            key: spec.name.clone(),
+            expected: spec.shape.clone(),
+            actual: raw.shape.to_vec(),
+        });
+    }
+    let (data, dtype) = ckpt.read_f32(&spec.name)?.ok_or_else(missing)?;
+    let statistic = matches!(
+        spec.role,
+        TensorRole::ProprioMean
+            | TensorRole::ProprioStd
+            | TensorRole::ActionMean
+            | TensorRole::ActionStd
+    );
+    if statistic && dtype != DType::F32 {
+        return Err(LoadError::UnsupportedDtype {
+            path: path.to_path_buf(),
+            key: spec.name.clone(),
+            expected: "F32 (normalisation statistics are always F32)".into(),
+            actual: dtype.to_string(),
+        });
+    }
+    if let Some((index, &value)) = data.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+        return Err(LoadError::NonFinite {
+            path: path.to_path_buf(),
+            key: spec.name.clone(),
+            index,
+            value,
+        });
+    }
+    if matches!(spec.role, TensorRole::ProprioStd | TensorRole::ActionStd)
+        && let Some((index, &value)) = data.iter().enumerate().find(|(_, v)| **v <= 0.0)
+    {
+        return Err(LoadError::NonPositiveStd {
+            path: path.to_path_buf(),
+            key: spec.name.clone(),
+            index,
+            value,
+        });
+    }
+    Ok(Param {
+        shape: spec.shape.clone(),
+        data,
+        dtype,
+    })
 }
 
 /// A `<prefix>.num_batches_tracked` key is accepted (and then ignored) only
@@ -367,76 +573,90 @@ fn check_counter(
     Ok(())
 }
 
-/// Moves validated tensors into the typed structures. Every name it asks
-/// for is in `layout::expected_tensors`, which was checked to be present.
-struct Builder {
+/// Moves checked tensors into the typed structures, walking the same plan
+/// whose tensor list was read, so every name it asks for is present.
+struct Builder<'a> {
     tensors: HashMap<String, Param>,
     eps: f32,
+    path: &'a Path,
 }
 
-impl Builder {
-    fn take(&mut self, name: &str) -> Param {
+impl Builder<'_> {
+    fn take(&mut self, name: &str) -> Result<Param, LoadError> {
         self.tensors
             .remove(name)
-            .unwrap_or_else(|| panic!("layout and builder disagree on `{name}`"))
+            .ok_or_else(|| LoadError::MissingTensor {
+                path: self.path.to_path_buf(),
+                key: name.to_string(),
+                expected: Vec::new(),
+            })
     }
 
-    fn linear(&mut self, prefix: &str, bias: bool) -> Linear {
-        Linear {
-            weight: self.take(&format!("{prefix}.weight")),
-            bias: bias.then(|| self.take(&format!("{prefix}.bias"))),
-        }
+    fn linear(&mut self, step: &LinearStep) -> Result<Linear, LoadError> {
+        self.linear_named(&step.name, step.bias)
     }
 
-    fn layer_norm(&mut self, prefix: &str) -> LayerNormParams {
-        LayerNormParams {
-            weight: self.take(&format!("{prefix}.weight")),
-            bias: self.take(&format!("{prefix}.bias")),
-        }
+    fn linear_named(&mut self, prefix: &str, bias: bool) -> Result<Linear, LoadError> {
+        Ok(Linear {
+            weight: self.take(&format!("{prefix}.weight"))?,
+            bias: match bias {
+                true => Some(self.take(&format!("{prefix}.bias"))?),
+                false => None,
+            },
+        })
     }
 
-    fn mamba(&mut self, p: &str) -> MambaParams {
-        MambaParams {
-            in_proj: self.linear(&format!("{p}.in_proj"), false),
-            conv1d_weight: self.take(&format!("{p}.conv1d.weight")),
-            conv1d_bias: self.take(&format!("{p}.conv1d.bias")),
-            x_proj: self.linear(&format!("{p}.x_proj"), false),
-            dt_proj: self.linear(&format!("{p}.dt_proj"), true),
-            a_log: self.take(&format!("{p}.A_log")),
-            d: self.take(&format!("{p}.D")),
-            out_proj: self.linear(&format!("{p}.out_proj"), false),
-        }
+    fn layer_norm(&mut self, step: &LayerNormStep) -> Result<LayerNormParams, LoadError> {
+        Ok(LayerNormParams {
+            weight: self.take(&format!("{}.weight", step.name))?,
+            bias: self.take(&format!("{}.bias", step.name))?,
+        })
     }
 
-    fn conv_bn(&mut self, conv: &str, bn: &str, stride: usize, pad: usize) -> ConvBn {
-        let weight = self.take(&format!("{conv}.weight"));
-        let [gamma, beta, mean, var] =
-            layout::BN_PARTS.map(|part| self.take(&format!("{bn}.{part}")).data);
-        fold_batch_norm(weight, &gamma, &beta, &mean, &var, self.eps, stride, pad)
+    fn mamba(&mut self, step: &MambaStep) -> Result<MambaParams, LoadError> {
+        let p = &step.name;
+        Ok(MambaParams {
+            in_proj: self.linear_named(&format!("{p}.in_proj"), false)?,
+            conv1d_weight: self.take(&format!("{p}.conv1d.weight"))?,
+            conv1d_bias: self.take(&format!("{p}.conv1d.bias"))?,
+            x_proj: self.linear_named(&format!("{p}.x_proj"), false)?,
+            dt_proj: self.linear_named(&format!("{p}.dt_proj"), true)?,
+            a_log: self.take(&format!("{p}.A_log"))?,
+            d: self.take(&format!("{p}.D"))?,
+            out_proj: self.linear_named(&format!("{p}.out_proj"), false)?,
+        })
     }
 
-    fn resnet(&mut self) -> ResNet18 {
-        let conv1 = self.conv_bn("backbone.conv1", "backbone.bn1", 2, 3);
-        let mut blocks = Vec::with_capacity(8);
-        for stage in 0..STAGE_CHANNELS.len() {
-            for block in 0..2 {
-                let p = format!("backbone.layer{}.{block}", stage + 1);
-                let stride = if block == 0 && stage > 0 { 2 } else { 1 };
-                blocks.push(BasicBlock {
-                    conv1: self.conv_bn(&format!("{p}.conv1"), &format!("{p}.bn1"), stride, 1),
-                    conv2: self.conv_bn(&format!("{p}.conv2"), &format!("{p}.bn2"), 1, 1),
-                    downsample: (stride == 2).then(|| {
-                        self.conv_bn(
-                            &format!("{p}.downsample.0"),
-                            &format!("{p}.downsample.1"),
-                            2,
-                            0,
-                        )
-                    }),
-                });
-            }
-        }
-        ResNet18 { conv1, blocks }
+    fn conv_bn(&mut self, step: &ConvStep) -> Result<ConvBn, LoadError> {
+        let weight = self.take(&format!("{}.weight", step.conv_prefix()))?;
+        let bn = step.bn_prefix();
+        let mut part = |name: &str| self.take(&format!("{bn}.{name}")).map(|p| p.data);
+        let [gamma, beta, mean, var] = [
+            part(layout::BN_PARTS[0])?,
+            part(layout::BN_PARTS[1])?,
+            part(layout::BN_PARTS[2])?,
+            part(layout::BN_PARTS[3])?,
+        ];
+        let Window { stride, pad, .. } = step.window;
+        Ok(fold_batch_norm(
+            weight, &gamma, &beta, &mean, &var, self.eps, stride, pad,
+        ))
+    }
+
+    fn resnet(&mut self, plan: &BackbonePlan) -> Result<ResNet18, LoadError> {
+        let conv1 = self.conv_bn(&plan.stem)?;
+        let blocks = plan
+            .blocks
+            .iter()
+            .map(|b| {
+                Ok(BasicBlock {
+                    conv1: self.conv_bn(&b.conv1)?,
+                    conv2: self.conv_bn(&b.conv2)?,
+                    downsample: b.downsample.as_ref().map(|d| self.conv_bn(d)).transpose()?,
+                })
+            })
+            .collect::<Result<_, LoadError>>()?;
+        Ok(ResNet18 { conv1, blocks })
     }
 }
 
