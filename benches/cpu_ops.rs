@@ -225,7 +225,7 @@ fn main() {
     ] {
         let weights =
             autograsp_loaders::init::random_weights(&cfg, 0, DType::F32).expect("random model");
-        let mut dec = CpuDecoder::new(&weights);
+        let mut dec = CpuDecoder::new(&weights).expect("decoder");
         println!("decoder device: {}", dec.device());
         let frame = vec![128u8; cfg.image_height * cfg.image_width * 3];
         let proprio = vec![1.0f32; cfg.history * cfg.proprio_width()];

@@ -314,7 +314,7 @@ fn decoder_on_every_path_matches_fixtures() {
             latent: &case.latent,
         };
         for isa in paths() {
-            let mut decoder = CpuDecoder::with_isa(&weights, isa);
+            let mut decoder = CpuDecoder::with_isa(&weights, isa).expect("decoder");
             let trace = decoder.infer_traced(&input).expect("forward pass");
             for stage in Trace::NAMES {
                 let (_, expected) = case.expected(stage);
@@ -346,10 +346,14 @@ fn decoder_on_every_path_runs_small_frames() {
             latent: &latent,
         };
         let reference = CpuDecoder::with_isa(&weights, Isa::Portable)
+            .expect("decoder")
             .infer(&input)
             .unwrap();
         for isa in paths() {
-            let got = CpuDecoder::with_isa(&weights, isa).infer(&input).unwrap();
+            let got = CpuDecoder::with_isa(&weights, isa)
+                .expect("decoder")
+                .infer(&input)
+                .unwrap();
             Tolerance::FIXTURE.check(&format!("{isa:?} {h}x{w}"), &got.values, &reference.values);
         }
     }

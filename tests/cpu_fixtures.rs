@@ -10,7 +10,7 @@ use common::{FixtureCase, Tolerance};
 fn check_fixture(name: &str) {
     let case = FixtureCase::load(name);
     let weights = ModelWeights::load(&case.checkpoint).expect("fixture checkpoint loads");
-    let mut decoder = CpuDecoder::new(&weights);
+    let mut decoder = CpuDecoder::new(&weights).expect("decoder");
     let input = PolicyInput {
         frame: &case.image,
         proprio: &case.proprio,

@@ -404,7 +404,7 @@ fn cpu_decoder_runs_small_and_odd_frames() {
             ..ModelConfig::tiny()
         };
         let weights = random_weights(&cfg, 7, DType::F32).expect("valid random model");
-        let mut decoder = CpuDecoder::new(&weights);
+        let mut decoder = CpuDecoder::new(&weights).expect("decoder");
         let frame: Vec<u8> = (0..h * w * 3).map(|i| (i * 37 % 256) as u8).collect();
         let proprio = vec![0.5; cfg.history * cfg.proprio_width()];
         let latent = vec![0.1; cfg.latent_dim];
@@ -441,8 +441,8 @@ fn cpu_ops_report_bad_shapes_as_errors() {
     let mut scratch = Vec::new();
     let shape_err = |r: Result<(usize, usize), EngineError>| {
         assert!(
-            matches!(r, Err(EngineError::InputShape { .. })),
-            "expected an InputShape error, got {r:?}"
+            matches!(r, Err(EngineError::Shape { .. })),
+            "expected a Shape error, got {r:?}"
         )
     };
     // Input shorter than h×w×cin.

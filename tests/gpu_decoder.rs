@@ -88,7 +88,7 @@ fn compare(label: &str, got: &Trace, want: &[(String, Vec<f32>)], tol: f32) -> f
 }
 
 fn cpu_trace(w: &ModelWeights, input: &PolicyInput<'_>) -> Vec<(String, Vec<f32>)> {
-    let mut cpu = CpuDecoder::new(w);
+    let mut cpu = CpuDecoder::new(w).expect("cpu decoder");
     cpu.infer_traced(input)
         .unwrap()
         .stages

@@ -533,8 +533,8 @@ fn maxpool_and_image_norm_match_cpu() {
     for (i, &(h, w, c)) in [(1, 1, 3), (15, 21, 7), (120, 160, 64)].iter().enumerate() {
         let x = random(200 + i as u64, h * w * c, 2.0);
         let (ho, wo) = (
-            ops::conv2d::conv_out_size(h, 3, 2, 1),
-            ops::conv2d::conv_out_size(w, 3, 2, 1),
+            autograsp_engine::plan::POOL_WINDOW.out(h).unwrap(),
+            autograsp_engine::plan::POOL_WINDOW.out(w).unwrap(),
         );
         let xb = ctx.upload_f32("x", &x);
         let ob = ctx.storage_f32("o", ho * wo * c);

@@ -3,13 +3,37 @@
 /// What can go wrong while preparing or running the decoder.
 #[derive(Debug, thiserror::Error)]
 pub enum EngineError {
-    /// An input whose size disagrees with the model configuration.
+    /// A caller's input whose size disagrees with the model configuration.
     #[error("input `{name}`: expected {expected} values, got {actual}")]
     InputShape {
         name: &'static str,
         expected: usize,
         actual: usize,
     },
+    /// An op or a planned step called with operands of the wrong size (a
+    /// buffer, a weight or a map that disagrees with the model plan). Both
+    /// executors report the same mistake with this variant: it is a bug in
+    /// the caller or inconsistent weights, never bad user input (that is
+    /// [`EngineError::InputShape`]).
+    #[error("{op}: {operand}: expected {expected}, got {actual}")]
+    Shape {
+        /// The op or step, e.g. `conv2d`, `mamba`, `backbone`.
+        op: &'static str,
+        /// The operand or size that disagrees, e.g. `input values`.
+        operand: &'static str,
+        /// The size it needs (`usize::MAX` where that size overflows).
+        expected: usize,
+        /// The size it has.
+        actual: usize,
+    },
+    /// Weights that disagree with the model plan of their configuration
+    /// (assembled in code rather than loaded): refused before packing.
+    #[error("weights disagree with the model plan: {0}")]
+    Weights(#[from] autograsp_loaders::WeightsMismatch),
+    /// A configuration outside the loaders' limits (one not read from a
+    /// checkpoint, which validates it): no plan exists for it.
+    #[error("model configuration: {0}")]
+    Config(#[from] autograsp_loaders::ConfigError),
     /// An input that contains NaN or infinity.
     #[error("input `{name}`: non-finite value at index {index}")]
     NonFiniteInput { name: &'static str, index: usize },
@@ -58,4 +82,16 @@ pub enum EngineError {
         /// The validation message.
         message: String,
     },
+}
+
+impl EngineError {
+    /// [`EngineError::Shape`] for `op`'s `operand`.
+    pub fn shape(op: &'static str, operand: &'static str, expected: usize, actual: usize) -> Self {
+        Self::Shape {
+            op,
+            operand,
+            expected,
+            actual,
+        }
+    }
 }

@@ -24,6 +24,8 @@ pub mod ops;
 pub mod policy;
 pub mod trace;
 
+/// The model plan ([`autograsp_loaders::plan`]) both executors walk.
+pub use autograsp_loaders::plan;
 pub use cpu::CpuDecoder;
 pub use ensemble::{EnsembleError, TemporalEnsemble};
 pub use error::EngineError;

@@ -264,7 +264,7 @@ impl CpuPolicy {
         if threads == 0 {
             return Ok(Self {
                 pool: None,
-                decoder: crate::cpu::CpuDecoder::new(weights),
+                decoder: crate::cpu::CpuDecoder::new(weights)?,
             });
         }
         let pool = rayon::ThreadPoolBuilder::new()
@@ -277,7 +277,7 @@ impl CpuPolicy {
             })?;
         // Built inside the pool, so anything sized by the thread count sees
         // this pool's.
-        let decoder = pool.install(|| crate::cpu::CpuDecoder::new(weights));
+        let decoder = pool.install(|| crate::cpu::CpuDecoder::new(weights))?;
         Ok(Self {
             pool: Some(pool),
             decoder,

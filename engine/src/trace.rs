@@ -20,15 +20,8 @@ pub struct Trace {
 }
 
 impl Trace {
-    /// The names of the stages, in order.
-    pub const NAMES: [&'static str; 6] = [
-        "features",
-        "tokens",
-        "encoded",
-        "action_tokens",
-        "actions_norm",
-        "actions",
-    ];
+    /// The names of the stages, in order (the model plan's).
+    pub const NAMES: [&'static str; 6] = autograsp_loaders::plan::STAGE_NAMES;
 
     /// The stage called `name`, if traced.
     pub fn get(&self, name: &str) -> Option<&Stage> {

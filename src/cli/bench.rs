@@ -4,6 +4,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use autograsp_engine::gpu::GpuDecoder;
+use autograsp_engine::plan::{LinearStep, MambaStep, ModelPlan};
 use autograsp_engine::{Policy, PolicyInput, StepTiming, load_policy};
 use clap::Args;
 
@@ -56,37 +57,25 @@ struct Work {
 }
 
 impl Work {
-    fn of(weights: &autograsp_loaders::ModelWeights) -> Self {
-        let cfg = &weights.config;
-        let conv = |c: &autograsp_loaders::ConvBn, h: usize, w: usize| {
-            let size = |n: usize| (n + 2 * c.pad).saturating_sub(c.kernel) / c.stride.max(1) + 1;
-            let (oh, ow) = (size(h), size(w));
-            let macs = oh * ow * c.cout * c.kernel * c.kernel * c.cin;
-            (macs as f64, oh, ow)
+    /// The work of the model plan's steps.
+    fn of(plan: &ModelPlan) -> Self {
+        let macs: usize = plan.backbone.convs().map(|c| c.macs()).sum();
+        let dm = &plan.dims;
+        let (d, di, n, r) = (dm.d_model, dm.d_inner, dm.d_state, dm.dt_rank);
+        let mamba = |m: &MambaStep| {
+            let per_token = d * 2 * di + di * (r + 2 * n) + r * di + di * d + di * dm.d_conv;
+            (m.len * (per_token + 2 * di * n)) as f64
         };
-        let bb = &weights.backbone;
-        let (mut macs, sh, sw) = conv(&bb.conv1, cfg.image_height, cfg.image_width);
-        let (mut h, mut w) = (sh.div_ceil(2), sw.div_ceil(2));
-        for blk in &bb.blocks {
-            let (m1, oh, ow) = conv(&blk.conv1, h, w);
-            let (m2, _, _) = conv(&blk.conv2, oh, ow);
-            let m3 = blk.downsample.as_ref().map_or(0.0, |d| conv(d, h, w).0);
-            macs += m1 + m2 + m3;
-            (h, w) = (oh, ow);
-        }
-        let (d, di, n, r) = (cfg.d_model, cfg.d_inner(), cfg.d_state, cfg.dt_rank);
-        let mamba = |len: usize| {
-            let per_token = d * 2 * di + di * (r + 2 * n) + r * di + di * d + di * cfg.d_conv;
-            (len * (per_token + 2 * di * n)) as f64
-        };
-        let tokens = cfg.latent_dim * d
-            + cfg.history * cfg.proprio_width() * d
-            + cfg.image_tokens() * autograsp_loaders::layout::FEATURE_CHANNELS * d;
-        let encoder = tokens as f64 + cfg.n_encoder_layers as f64 * mamba(cfg.l1());
-        let decoder =
-            cfg.n_decoder_layers as f64 * mamba(cfg.l2()) + (cfg.chunk * d * cfg.joints) as f64;
+        let t = &plan.tokens;
+        let tokens = [&t.latent_proj, &t.proprio_proj, &t.image_proj]
+            .map(LinearStep::macs)
+            .iter()
+            .sum::<usize>();
+        let encoder = tokens as f64 + plan.encoder.iter().map(|e| mamba(&e.mixer)).sum::<f64>();
+        let decoder = plan.decoder.iter().map(|b| mamba(&b.mixer)).sum::<f64>()
+            + plan.head.action_head.macs() as f64;
         Self {
-            backbone: 2.0 * macs,
+            backbone: 2.0 * macs as f64,
             encoder: 2.0 * encoder,
             decoder: 2.0 * decoder,
         }
@@ -155,7 +144,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         (None, Some(b)) => b.as_mut(),
         (None, None) => unreachable!("one of the two is built above"),
     };
-    let work = Work::of(&weights);
+    let work = Work::of(&ModelPlan::new(&weights.config)?);
     drop(weights);
     // Mid-approach of the synthetic scene: an object near the camera centre.
     let frame = SyntheticScene::new(cfg.image_width, cfg.image_height, 30.0)

@@ -1,12 +1,13 @@
 //! The CPU decoder: MODEL.md's forward pass composed from [`crate::ops`],
-//! with weights packed once and every buffer allocated once per model.
+//! walking the model plan ([`ModelPlan`]), with weights packed once and
+//! every buffer allocated once per model at the plan's sizes.
 
 use std::time::Instant;
 
+use autograsp_loaders::plan::{ConvStep, MapShape, ModelPlan};
 use autograsp_loaders::{LayerNormParams, ModelConfig, ModelWeights, Normalization};
 
 use crate::error::EngineError;
-use crate::ops::conv2d::checked_out_size;
 use crate::ops::conv2d_fast::{PackedConv, conv2d_fast};
 use crate::ops::flip::{conditional_flip, flip};
 use crate::ops::head::{action_head, unnormalize_actions};
@@ -85,7 +86,7 @@ struct Buffers {
 /// the pool the decoder is called from; each is tested against its
 /// reference op in `crate::ops`.
 pub struct CpuDecoder {
-    cfg: ModelConfig,
+    plan: ModelPlan,
     isa: Isa,
     stem: PackedConv,
     blocks: Vec<Block>,
@@ -104,22 +105,49 @@ pub struct CpuDecoder {
     timing: StepTiming,
 }
 
+impl Buffers {
+    /// Every buffer at the size the plan gives it.
+    fn new(plan: &ModelPlan) -> Self {
+        let b = &plan.buffers;
+        // The backbone's ping-pong buffers also hold the normalised frame.
+        let act = b.largest_activation.max(b.frame);
+        Self {
+            image: vec![0.0; b.frame],
+            x: vec![0.0; act],
+            t0: vec![0.0; act],
+            t1: vec![0.0; act],
+            t2: vec![0.0; act],
+            padded: vec![0.0; b.largest_padded_input],
+            gathered: vec![0.0; b.features],
+            hn: vec![0.0; b.history],
+            seq: vec![0.0; b.sequence],
+            normed: vec![0.0; b.sequence],
+            mamba: MambaScratch::from_plan(&b.mamba),
+            a_norm: vec![0.0; b.actions],
+            actions: vec![0.0; b.actions],
+        }
+    }
+}
+
 impl CpuDecoder {
     /// Pack `weights` for the CPU and allocate every buffer; the kernels
     /// use the fastest instruction set this CPU has ([`Isa::detect`]).
-    pub fn new(weights: &ModelWeights) -> Self {
+    /// Weights that disagree with the plan of their configuration are an
+    /// [`EngineError::Weights`] (a loaded model always agrees).
+    pub fn new(weights: &ModelWeights) -> Result<Self, EngineError> {
         Self::with_isa(weights, Isa::detect())
     }
 
     /// [`CpuDecoder::new`] on a chosen instruction-set path (one this CPU
     /// lacks runs the portable path).
-    pub fn with_isa(weights: &ModelWeights, isa: Isa) -> Self {
+    pub fn with_isa(weights: &ModelWeights, isa: Isa) -> Result<Self, EngineError> {
         let isa = if isa.is_available() {
             isa
         } else {
             Isa::Portable
         };
-        let cfg = weights.config.clone();
+        let plan = ModelPlan::new(&weights.config)?;
+        weights.check_plan(&plan)?;
         let bb = &weights.backbone;
         let blocks: Vec<Block> = bb
             .blocks
@@ -130,7 +158,6 @@ impl CpuDecoder {
                 downsample: b.downsample.as_ref().map(PackedConv::from_conv_bn),
             })
             .collect();
-        let stem = PackedConv::from_conv_bn(&bb.conv1);
         let encoder: Vec<(Norm, MambaFast)> = weights
             .encoder
             .iter()
@@ -145,29 +172,10 @@ impl CpuDecoder {
                 mixer: MambaFast::from_params(&b.mixer),
             })
             .collect();
-
-        let (h, w) = (cfg.image_height, cfg.image_width);
-        let sizes = backbone_sizes(&stem, &blocks, h, w);
-        let max_act = sizes.max_act;
-        let d = cfg.d_model;
-        let buf = Buffers {
-            image: vec![0.0; h * w * 3],
-            x: vec![0.0; max_act],
-            t0: vec![0.0; max_act],
-            t1: vec![0.0; max_act],
-            t2: vec![0.0; max_act],
-            padded: vec![0.0; sizes.max_padded],
-            gathered: vec![0.0; cfg.image_tokens() * autograsp_loaders::layout::FEATURE_CHANNELS],
-            hn: vec![0.0; cfg.history * cfg.proprio_width()],
-            seq: vec![0.0; cfg.l2() * d],
-            normed: vec![0.0; cfg.l2() * d],
-            mamba: MambaScratch::with_dims(cfg.d_inner(), cfg.dt_rank, cfg.d_state, cfg.l2()),
-            a_norm: vec![0.0; cfg.chunk * cfg.joints],
-            actions: vec![0.0; cfg.chunk * cfg.joints],
-        };
-        Self {
+        let (hf, wf) = plan.tokens.grid;
+        Ok(Self {
             isa,
-            stem,
+            stem: PackedConv::from_conv_bn(&bb.conv1),
             blocks,
             latent_proj: LinearWeights::from_params(&weights.latent_proj),
             proprio_proj: LinearWeights::from_params(&weights.proprio_proj),
@@ -179,62 +187,42 @@ impl CpuDecoder {
             head_norm: Norm::new(&weights.head_norm),
             action_head: LinearWeights::from_params(&weights.action_head),
             norm: weights.norm.clone(),
-            scan_order: central_aware_scan(cfg.feat_h(), cfg.feat_w()),
-            buf,
+            scan_order: central_aware_scan(hf, wf),
+            buf: Buffers::new(&plan),
             timing: StepTiming::default(),
-            cfg,
-        }
+            plan,
+        })
     }
 
-    /// The forward pass; with `trace`, every stage is copied out as well.
+    /// The model plan this decoder walks.
+    pub fn plan(&self) -> &ModelPlan {
+        &self.plan
+    }
+
+    /// The forward pass; with `trace`, every stage of the plan is copied
+    /// out as well.
     fn forward(
         &mut self,
         input: &PolicyInput<'_>,
         mut trace: Option<&mut Trace>,
     ) -> Result<(), EngineError> {
-        input.validate(&self.cfg)?;
+        input.validate(&self.plan.config)?;
+        let tr = &mut trace;
         let t0 = Instant::now();
-        let (hf, wf) = self.backbone(input.frame)?;
-        if hf * wf != self.cfg.image_tokens() {
-            return Err(EngineError::InputShape {
-                name: "backbone feature map (image tokens)",
-                expected: self.cfg.image_tokens(),
-                actual: hf * wf,
-            });
-        }
-        let c = autograsp_loaders::layout::FEATURE_CHANNELS;
-        if let Some(tr) = trace.as_deref_mut() {
-            tr.push(
-                "features",
-                vec![hf, wf, c],
-                self.buf.x[..hf * wf * c].to_vec(),
-            );
-        }
+        self.backbone(input.frame)?;
+        record(tr, &self.plan, 0, &self.buf.x);
         let t1 = Instant::now();
-        self.tokens(input, hf, wf);
-        let (l1, d) = (self.cfg.l1(), self.cfg.d_model);
-        if let Some(tr) = trace.as_deref_mut() {
-            tr.push("tokens", vec![l1, d], self.buf.seq[..l1 * d].to_vec());
-        }
+        self.tokens(input)?;
+        record(tr, &self.plan, 1, &self.buf.seq);
         self.encode()?;
-        if let Some(tr) = trace.as_deref_mut() {
-            tr.push("encoded", vec![l1, d], self.buf.seq[..l1 * d].to_vec());
-        }
+        record(tr, &self.plan, 2, &self.buf.seq);
         let t2 = Instant::now();
         self.decode()?;
-        let (l2, k, j) = (self.cfg.l2(), self.cfg.chunk, self.cfg.joints);
-        if let Some(tr) = trace.as_deref_mut() {
-            tr.push(
-                "action_tokens",
-                vec![k, d],
-                self.buf.seq[l1 * d..l2 * d].to_vec(),
-            );
-        }
+        let actions_from = self.plan.dims.l1 * self.plan.dims.d_model;
+        record(tr, &self.plan, 3, &self.buf.seq[actions_from..]);
         self.head();
-        if let Some(tr) = trace {
-            tr.push("actions_norm", vec![k, j], self.buf.a_norm.clone());
-            tr.push("actions", vec![k, j], self.buf.actions.clone());
-        }
+        record(tr, &self.plan, 4, &self.buf.a_norm);
+        record(tr, &self.plan, 5, &self.buf.actions);
         let t3 = Instant::now();
         self.timing = StepTiming {
             backbone: (t1 - t0).as_secs_f64(),
@@ -244,73 +232,65 @@ impl CpuDecoder {
         Ok(())
     }
 
-    /// Steps 1–2: normalise the frame and run ResNet-18; the features end up
-    /// in `buf.x` as `Hf×Wf×512`. Returns `(Hf, Wf)`.
-    fn backbone(&mut self, frame: &[u8]) -> Result<(usize, usize), EngineError> {
-        let b = &mut self.buf;
-        let (mut h, mut w) = (self.cfg.image_height, self.cfg.image_width);
+    /// Steps 1–2: normalise the frame and walk the backbone plan; the
+    /// features end up in `buf.x` as `Hf×Wf×512`.
+    fn backbone(&mut self, frame: &[u8]) -> Result<(), EngineError> {
+        let (b, plan, isa) = (&mut self.buf, &self.plan.backbone, self.isa);
         normalize_imagenet(frame, &mut b.image);
-        let isa = self.isa;
-        let (sh, sw) = conv2d_fast(
+        run_conv(
             isa,
-            &b.image,
-            h,
-            w,
             &self.stem,
+            &plan.stem,
+            &b.image,
             None,
-            true,
             &mut b.padded,
             &mut b.t0,
         )?;
-        let mut c = self.stem.cout;
-        (h, w) = maxpool_3x3_s2_fast(isa, &b.t0[..sh * sw * c], sh, sw, c, &mut b.x)?;
-        for blk in &self.blocks {
-            let x = &b.x[..h * w * c];
-            let (oh, ow) = conv2d_fast(
+        let p = &plan.pool;
+        let (i, o) = (p.input, p.output);
+        let got = maxpool_3x3_s2_fast(isa, &b.t0[..i.len()], i.h, i.w, i.c, &mut b.x)?;
+        check_side("maxpool", got, o)?;
+        for (blk, step) in self.blocks.iter().zip(&plan.blocks) {
+            let x = &b.x[..step.input.len()];
+            run_conv(
                 isa,
-                x,
-                h,
-                w,
                 &blk.conv1,
+                &step.conv1,
+                x,
                 None,
-                true,
                 &mut b.padded,
                 &mut b.t0,
             )?;
-            let co = blk.conv1.cout;
-            let residual: &[f32] = match &blk.downsample {
-                Some(ds) => {
-                    conv2d_fast(isa, x, h, w, ds, None, false, &mut b.padded, &mut b.t1)?;
-                    &b.t1[..oh * ow * co]
+            let residual: &[f32] = match (&blk.downsample, &step.downsample) {
+                (Some(ds), Some(s)) => {
+                    run_conv(isa, ds, s, x, None, &mut b.padded, &mut b.t1)?;
+                    &b.t1[..s.output.len()]
                 }
-                None => x,
+                _ => x,
             };
-            let t0 = &b.t0[..oh * ow * co];
-            conv2d_fast(
+            let t0 = &b.t0[..step.conv1.output.len()];
+            run_conv(
                 isa,
-                t0,
-                oh,
-                ow,
                 &blk.conv2,
+                &step.conv2,
+                t0,
                 Some(residual),
-                true,
                 &mut b.padded,
                 &mut b.t2,
             )?;
             std::mem::swap(&mut b.x, &mut b.t2);
-            (h, w, c) = (oh, ow, co);
         }
-        Ok((h, w))
+        Ok(())
     }
 
     /// Steps 3–4: scan order, projections and `pos_embed` into `buf.seq`.
-    fn tokens(&mut self, input: &PolicyInput<'_>, hf: usize, wf: usize) {
-        let b = &mut self.buf;
-        let c = autograsp_loaders::layout::FEATURE_CHANNELS;
+    fn tokens(&mut self, input: &PolicyInput<'_>) -> Result<(), EngineError> {
+        let (b, plan) = (&mut self.buf, &self.plan);
+        let features = plan.backbone.output;
         gather_scan(
-            &b.x[..hf * wf * c],
-            wf,
-            c,
+            &b.x[..features.len()],
+            features.w,
+            features.c,
             &self.scan_order,
             &mut b.gathered,
         );
@@ -326,25 +306,27 @@ impl CpuDecoder {
             image_proj: &self.image_proj,
             pos_embed: &self.pos_embed,
         };
-        let l1 = self.cfg.l1();
+        let [l1, d] = plan.tokens.output;
         assemble_tokens(
             &weights,
             input.latent,
             &b.hn,
-            self.cfg.history,
+            plan.dims.history,
             &b.gathered,
-            &mut b.seq[..l1 * self.cfg.d_model],
+            &mut b.seq[..l1 * d],
         );
+        Ok(())
     }
 
     /// Step 5: N1 bidirectional blocks, `x = flip(x + Mamba(LN(x)))`.
     fn encode(&mut self) -> Result<(), EngineError> {
-        let (l1, d, eps) = (self.cfg.l1(), self.cfg.d_model, self.cfg.layer_norm_eps);
-        let b = &mut self.buf;
-        for (norm, mixer) in &self.encoder {
-            layer_norm(&b.seq, l1, &norm.gamma, &norm.beta, eps, &mut b.normed);
-            mamba_residual_fast(self.isa, mixer, &b.normed, l1, &mut b.mamba, &mut b.seq)?;
-            flip(&mut b.seq[..l1 * d], l1, d);
+        let (b, plan) = (&mut self.buf, &self.plan);
+        let (d, eps) = (plan.dims.d_model, plan.config.layer_norm_eps);
+        for ((norm, mixer), step) in self.encoder.iter().zip(&plan.encoder) {
+            let len = step.len;
+            layer_norm(&b.seq, len, &norm.gamma, &norm.beta, eps, &mut b.normed);
+            mamba_residual_fast(self.isa, mixer, &b.normed, len, &mut b.mamba, &mut b.seq)?;
+            flip(&mut b.seq[..len * d], len, d);
         }
         Ok(())
     }
@@ -352,45 +334,43 @@ impl CpuDecoder {
     /// Step 6: append the action queries, then N2 prefix-bidirectional
     /// blocks, `x = cond_flip(x + Mamba(two_norm(x)))`.
     fn decode(&mut self) -> Result<(), EngineError> {
-        let (l1, l2, d, eps) = (
-            self.cfg.l1(),
-            self.cfg.l2(),
-            self.cfg.d_model,
-            self.cfg.layer_norm_eps,
-        );
-        let b = &mut self.buf;
+        let (b, plan) = (&mut self.buf, &self.plan);
+        let (l1, l2, d) = (plan.dims.l1, plan.dims.l2, plan.dims.d_model);
+        let eps = plan.config.layer_norm_eps;
         b.seq[l1 * d..l2 * d].copy_from_slice(&self.action_queries);
-        for layer in &self.decoder {
+        for (layer, step) in self.decoder.iter().zip(&plan.decoder) {
             two_norm(
                 &b.seq,
-                l2,
-                l1,
+                step.len,
+                step.prefix_len,
                 layer.norm_feat.params(),
                 layer.norm_act.params(),
                 eps,
                 &mut b.normed,
             );
             let mixer = &layer.mixer;
-            mamba_residual_fast(self.isa, mixer, &b.normed, l2, &mut b.mamba, &mut b.seq)?;
-            conditional_flip(&mut b.seq, l1, d);
+            mamba_residual_fast(
+                self.isa,
+                mixer,
+                &b.normed,
+                step.len,
+                &mut b.mamba,
+                &mut b.seq,
+            )?;
+            conditional_flip(&mut b.seq, step.prefix_len, d);
         }
         Ok(())
     }
 
     /// Step 7: head and un-normalisation into `buf.actions`.
     fn head(&mut self) {
-        let (l1, l2, d, k) = (
-            self.cfg.l1(),
-            self.cfg.l2(),
-            self.cfg.d_model,
-            self.cfg.chunk,
-        );
-        let b = &mut self.buf;
+        let (b, plan) = (&mut self.buf, &self.plan);
+        let (l1, l2, d) = (plan.dims.l1, plan.dims.l2, plan.dims.d_model);
         action_head(
             &b.seq[l1 * d..l2 * d],
-            k,
+            plan.head.norm.rows,
             self.head_norm.params(),
-            self.cfg.layer_norm_eps,
+            plan.config.layer_norm_eps,
             &self.action_head,
             &mut b.normed,
             &mut b.a_norm,
@@ -404,70 +384,55 @@ impl CpuDecoder {
     }
 }
 
-/// The largest buffer the backbone needs at some layer.
-#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
-struct BackboneSizes {
-    /// Values of the largest activation (any convolution's output, and the
-    /// normalised frame).
-    max_act: usize,
-    /// Values of the largest zero-bordered copy of a padded input.
-    max_padded: usize,
-}
-
-/// Walk the whole backbone for an `h×w` frame and record the largest
-/// activation and im2col matrix of any layer (the stem's output is not the
-/// largest for small frames: a 1×1 frame ends with a 1×1×512 map).
-/// Sizes that cannot be computed (a side smaller than a padded kernel) stop
-/// the walk; the forward pass then reports the error from the op.
-fn backbone_sizes(stem: &PackedConv, blocks: &[Block], h: usize, w: usize) -> BackboneSizes {
-    let mut sizes = BackboneSizes {
-        max_act: h.saturating_mul(w).saturating_mul(stem.cin),
-        max_padded: 0,
-    };
-    // `None` once a size cannot be computed; what was seen so far stays.
-    let _ = walk_backbone(stem, blocks, h, w, &mut sizes);
-    sizes
-}
-
-fn walk_backbone(
-    stem: &PackedConv,
-    blocks: &[Block],
-    h: usize,
-    w: usize,
-    sizes: &mut BackboneSizes,
-) -> Option<()> {
-    let mut visit = |c: &PackedConv, h: usize, w: usize| -> Option<(usize, usize)> {
-        let (oh, ow) = (
-            checked_out_size(h, c.kernel, c.stride, c.pad)?,
-            checked_out_size(w, c.kernel, c.stride, c.pad)?,
+/// Copy stage `i` of the plan (its first `len` values of `data`) into the
+/// trace, when there is one.
+fn record(trace: &mut Option<&mut Trace>, plan: &ModelPlan, i: usize, data: &[f32]) {
+    if let (Some(tr), Some(stage)) = (trace.as_deref_mut(), plan.stages.get(i)) {
+        tr.push(
+            stage.name,
+            stage.shape.clone(),
+            data[..stage.len()].to_vec(),
         );
-        let positions = oh.checked_mul(ow)?;
-        let (ph, pw) = (h.checked_add(2 * c.pad)?, w.checked_add(2 * c.pad)?);
-        let padded = ph.checked_mul(pw)?.checked_mul(c.cin)?;
-        sizes.max_padded = sizes.max_padded.max(padded);
-        sizes.max_act = sizes.max_act.max(positions.checked_mul(c.cout)?);
-        Some((oh, ow))
-    };
-    let (sh, sw) = visit(stem, h, w)?;
-    // The max-pool's output is smaller than its input: nothing to record.
-    let (mut h, mut w) = (
-        checked_out_size(sh, 3, 2, 1)?,
-        checked_out_size(sw, 3, 2, 1)?,
-    );
-    for blk in blocks {
-        let (oh, ow) = visit(&blk.conv1, h, w)?;
-        if let Some(ds) = &blk.downsample {
-            visit(ds, h, w)?;
-        }
-        visit(&blk.conv2, oh, ow)?;
-        (h, w) = (oh, ow);
     }
-    Some(())
+}
+
+/// One planned convolution: `out = [relu](conv(input) + bias [+ residual])`
+/// at the step's sizes, its output checked against the plan.
+#[allow(clippy::too_many_arguments)]
+fn run_conv(
+    isa: Isa,
+    conv: &PackedConv,
+    step: &ConvStep,
+    input: &[f32],
+    residual: Option<&[f32]>,
+    padded: &mut Vec<f32>,
+    out: &mut [f32],
+) -> Result<(), EngineError> {
+    let (h, w) = (step.input.h, step.input.w);
+    let got = conv2d_fast(isa, input, h, w, conv, residual, step.relu(), padded, out)?;
+    check_side("conv2d", got, step.output)
+}
+
+/// An op's `(rows, columns)` against the planned map.
+fn check_side(
+    op: &'static str,
+    (h, w): (usize, usize),
+    planned: MapShape,
+) -> Result<(), EngineError> {
+    if (h, w) == (planned.h, planned.w) {
+        return Ok(());
+    }
+    Err(EngineError::shape(
+        op,
+        "output positions (the plan's rows × columns)",
+        planned.h.saturating_mul(planned.w),
+        h.saturating_mul(w),
+    ))
 }
 
 impl Policy for CpuDecoder {
     fn config(&self) -> &ModelConfig {
-        &self.cfg
+        &self.plan.config
     }
 
     fn device(&self) -> String {
@@ -481,8 +446,8 @@ impl Policy for CpuDecoder {
     fn infer(&mut self, input: &PolicyInput<'_>) -> Result<Actions, EngineError> {
         self.forward(input, None)?;
         Ok(Actions {
-            chunk: self.cfg.chunk,
-            joints: self.cfg.joints,
+            chunk: self.plan.dims.chunk,
+            joints: self.plan.dims.joints,
             values: self.buf.actions.clone(),
         })
     }

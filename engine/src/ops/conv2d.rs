@@ -4,6 +4,7 @@
 //! additive terms.
 
 use autograsp_loaders::ConvBn;
+use autograsp_loaders::plan::window_out_size;
 use rayon::prelude::*;
 
 use super::gemm::matmul;
@@ -73,21 +74,18 @@ impl Conv2dWeights {
         }
     }
 
-    /// Output size along one axis for an input of `n`.
+    /// Output size along one axis for an input of `n`
+    /// ([`window_out_size`]); 0 where the padded input is smaller than the
+    /// kernel.
     pub fn out_size(&self, n: usize) -> usize {
-        conv_out_size(n, self.kernel, self.stride, self.pad)
+        window_out_size(n, self.kernel, self.stride, self.pad).unwrap_or(0)
     }
-}
-
-/// `floor((n + 2·pad - k) / stride) + 1`.
-pub fn conv_out_size(n: usize, kernel: usize, stride: usize, pad: usize) -> usize {
-    (n + 2 * pad - kernel) / stride + 1
 }
 
 /// Convolve `input` (`h×w×Cin`, HWC) into `out` (`oh×ow×Cout`):
 /// `out = [relu](conv(input) + bias [+ residual])`. `scratch` holds the
 /// im2col matrix and keeps its capacity between calls. Returns `(oh, ow)`,
-/// or [`EngineError::InputShape`] when `input`, `residual` or `out` does not
+/// or [`EngineError::Shape`] when `input`, `residual` or `out` does not
 /// hold the sizes the convolution needs (nothing is written then).
 #[allow(clippy::too_many_arguments)]
 pub fn conv2d(
@@ -168,44 +166,37 @@ pub fn check_conv_shapes(
     res_len: Option<usize>,
     out_len: usize,
 ) -> Result<(usize, usize), EngineError> {
-    let err = |name: &'static str, expected: Option<usize>, actual: usize| {
-        Err(EngineError::InputShape {
-            name,
-            expected: expected.unwrap_or(usize::MAX),
+    let err = |operand: &'static str, expected: Option<usize>, actual: usize| {
+        Err(EngineError::shape(
+            "conv2d",
+            operand,
+            expected.unwrap_or(usize::MAX),
             actual,
-        })
+        ))
     };
-    let size = |n: usize| checked_out_size(n, kernel, stride, pad);
+    let size = |n: usize| window_out_size(n, kernel, stride, pad);
     let (Some(oh), Some(ow)) = (size(h), size(w)) else {
         // The padded input is smaller than the kernel (or the stride is 0).
         return err(
-            "conv2d input side (padded, at least the kernel)",
+            "input side (padded, at least the kernel)",
             Some(kernel),
             h.min(w).saturating_add(pad.saturating_mul(2)),
         );
     };
     let want_in = h.checked_mul(w).and_then(|p| p.checked_mul(cin));
     if want_in != Some(in_len) {
-        return err("conv2d input", want_in, in_len);
+        return err("input values", want_in, in_len);
     }
     let want_out = oh.checked_mul(ow).and_then(|p| p.checked_mul(cout));
     if let Some(r) = res_len
         && want_out != Some(r)
     {
-        return err("conv2d residual", want_out, r);
+        return err("residual values", want_out, r);
     }
     match want_out {
         Some(n) if n <= out_len => Ok((oh, ow)),
-        _ => err("conv2d output buffer", want_out, out_len),
+        _ => err("output buffer values (at least)", want_out, out_len),
     }
-}
-
-/// [`conv_out_size`] that is `None` where the padded input is smaller than
-/// the kernel, the stride is 0 or the sum overflows.
-pub fn checked_out_size(n: usize, kernel: usize, stride: usize, pad: usize) -> Option<usize> {
-    let padded = n.checked_add(pad.checked_mul(2)?)?;
-    let span = padded.checked_sub(kernel)?;
-    span.checked_div(stride)?.checked_add(1)
 }
 
 /// Rows of `cols` are output positions; each holds the `(ky, kx, ci)` patch
@@ -251,7 +242,9 @@ fn im2col(
 }
 
 /// The textbook direct convolution (HWC, weight `[Cout, Cin, k, k]`), for
-/// tests of the packed path.
+/// tests of the packed path (cargo feature `testing`). A padded input
+/// smaller than the kernel gives an empty output.
+#[cfg(any(test, feature = "testing"))]
 #[allow(clippy::too_many_arguments)]
 pub fn conv2d_naive(
     input: &[f32],
@@ -265,10 +258,8 @@ pub fn conv2d_naive(
     stride: usize,
     pad: usize,
 ) -> (Vec<f32>, usize, usize) {
-    let (oh, ow) = (
-        conv_out_size(h, kernel, stride, pad),
-        conv_out_size(w, kernel, stride, pad),
-    );
+    let size = |n| window_out_size(n, kernel, stride, pad).unwrap_or(0);
+    let (oh, ow) = (size(h), size(w));
     let mut out = vec![0.0; oh * ow * cout];
     for oy in 0..oh {
         for ox in 0..ow {

@@ -14,6 +14,7 @@
 //! reference op.
 
 use autograsp_loaders::ConvBn;
+use autograsp_loaders::plan::window_out_size;
 use rayon::prelude::*;
 
 use super::conv2d::check_conv_shapes;
@@ -123,9 +124,11 @@ impl PackedConv {
         )
     }
 
-    /// Output size along one axis for an input of `n`.
+    /// Output size along one axis for an input of `n`
+    /// ([`window_out_size`]); 0 where the padded input is smaller than the
+    /// kernel.
     pub fn out_size(&self, n: usize) -> usize {
-        super::conv2d::conv_out_size(n, self.kernel, self.stride, self.pad)
+        window_out_size(n, self.kernel, self.stride, self.pad).unwrap_or(0)
     }
 
     /// Multiply-adds of one call on an `h×w` input.
@@ -235,29 +238,31 @@ pub fn linear_fast(
     ldo: usize,
     accumulate: bool,
 ) -> Result<(), EngineError> {
-    let need = |name: &'static str, ld: usize, width: usize, actual: usize| {
+    let need = |operand: &'static str, ld: usize, width: usize, actual: usize| {
         let expected = match rows {
             0 => Some(0),
             r => (r - 1).checked_mul(ld).and_then(|v| v.checked_add(width)),
         };
         match expected {
             Some(e) if ld >= width && actual >= e => Ok(()),
-            e => Err(EngineError::InputShape {
-                name,
-                expected: e.unwrap_or(usize::MAX),
+            e => Err(EngineError::shape(
+                "linear",
+                operand,
+                e.unwrap_or(usize::MAX),
                 actual,
-            }),
+            )),
         }
     };
     if w.kernel != 1 || w.stride != 1 || w.pad != 0 {
-        return Err(EngineError::InputShape {
-            name: "linear_fast kernel size (a 1×1 packing)",
-            expected: 1,
-            actual: w.kernel,
-        });
+        return Err(EngineError::shape(
+            "linear",
+            "kernel size (a 1×1 packing)",
+            1,
+            w.kernel,
+        ));
     }
-    need("linear input", ldx, w.cin, x.len())?;
-    need("linear output", ldo, w.cout, out.len())?;
+    need("input values", ldx, w.cin, x.len())?;
+    need("output values", ldo, w.cout, out.len())?;
     if rows == 0 {
         return Ok(());
     }

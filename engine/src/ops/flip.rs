@@ -17,8 +17,10 @@ pub fn conditional_flip(x: &mut [f32], l1: usize, d: usize) {
     flip(&mut x[..l1 * d], l1, d);
 }
 
-/// Where token `i` of a flipped sequence of `rows` came from (the index map
-/// kernels use instead of copying).
+/// Where token `i < rows` of a flipped sequence of `rows` came from (the
+/// index map kernels use instead of copying), for tests (cargo feature
+/// `testing`).
+#[cfg(any(test, feature = "testing"))]
 pub fn flipped_index(i: usize, rows: usize) -> usize {
     rows - 1 - i
 }

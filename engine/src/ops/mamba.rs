@@ -11,6 +11,7 @@
 //! ```
 
 use autograsp_loaders::MambaParams;
+use autograsp_loaders::plan::MambaBuffers;
 
 use crate::error::EngineError;
 
@@ -89,6 +90,18 @@ impl MambaScratch {
         Self::with_dims(w.d_inner, w.dt_rank, w.d_state, max_len)
     }
 
+    /// The buffers a model plan sizes ([`MambaBuffers`]).
+    pub fn from_plan(b: &MambaBuffers) -> Self {
+        Self {
+            xz: vec![0.0; b.xz],
+            u: vec![0.0; b.u],
+            x_dbl: vec![0.0; b.x_dbl],
+            delta: vec![0.0; b.delta],
+            y: vec![0.0; b.y],
+            scan: vec![0.0; b.scan],
+        }
+    }
+
     /// Buffers for sequences up to `max_len` tokens of layers with inner
     /// width `d_inner`, Δ rank `dt_rank` and state size `d_state`.
     pub fn with_dims(d_inner: usize, dt_rank: usize, d_state: usize, max_len: usize) -> Self {
@@ -107,7 +120,7 @@ impl MambaScratch {
 /// `residual += Mamba(x)` for `len` tokens of `x` (`len×d`): the block's
 /// residual add is fused into `out_proj`'s GEMM. A call whose `x`,
 /// `residual` or scratch is too small for `len` tokens, or a layer without
-/// `dt_proj.bias`, is an [`EngineError::InputShape`] (nothing is written).
+/// `dt_proj.bias`, is an [`EngineError::Shape`] (nothing is written).
 pub fn mamba_residual(
     w: &MambaWeights,
     x: &[f32],
@@ -164,31 +177,28 @@ pub(super) fn check_call(
     s: &MambaScratch,
     residual: &[f32],
 ) -> Result<(), EngineError> {
-    let at_least = |name: &'static str, per_token: usize, actual: usize| {
+    let at_least = |operand: &'static str, per_token: usize, actual: usize| {
         let expected = len.saturating_mul(per_token);
         if actual >= expected {
             Ok(())
         } else {
-            Err(EngineError::InputShape {
-                name,
-                expected,
-                actual,
-            })
+            Err(EngineError::shape("mamba", operand, expected, actual))
         }
     };
-    at_least("mamba input", d, x.len())?;
-    at_least("mamba residual", d, residual.len())?;
-    at_least("mamba scratch xz", 2 * di, s.xz.len())?;
-    at_least("mamba scratch u", di, s.u.len())?;
-    at_least("mamba scratch x_dbl", dbl_w, s.x_dbl.len())?;
-    at_least("mamba scratch delta", di, s.delta.len())?;
-    at_least("mamba scratch y", di, s.y.len())?;
+    at_least("input values (at least)", d, x.len())?;
+    at_least("residual values (at least)", d, residual.len())?;
+    at_least("scratch xz values (at least)", 2 * di, s.xz.len())?;
+    at_least("scratch u values (at least)", di, s.u.len())?;
+    at_least("scratch x_dbl values (at least)", dbl_w, s.x_dbl.len())?;
+    at_least("scratch delta values (at least)", di, s.delta.len())?;
+    at_least("scratch y values (at least)", di, s.y.len())?;
     if dt_bias_len != di {
-        return Err(EngineError::InputShape {
-            name: "mamba dt_proj.bias",
-            expected: di,
-            actual: dt_bias_len,
-        });
+        return Err(EngineError::shape(
+            "mamba",
+            "dt_proj.bias values",
+            di,
+            dt_bias_len,
+        ));
     }
     Ok(())
 }

@@ -1,9 +1,11 @@
 //! Step 2's pooling: 3×3 max-pool, stride 2, padding 1 (ResNet's stem), HWC.
 
+use autograsp_loaders::plan::{MapShape, POOL_WINDOW};
+
 use crate::error::EngineError;
 
 /// Pool `input` (`h×w×c`) into `out`; padding never wins the max (it is
-/// -∞, as in PyTorch). Returns `(oh, ow)`, or [`EngineError::InputShape`]
+/// -∞, as in PyTorch). Returns `(oh, ow)`, or [`EngineError::Shape`]
 /// when `input` or `out` does not hold the sizes the call needs.
 pub fn maxpool_3x3_s2(
     input: &[f32],
@@ -47,26 +49,17 @@ pub(crate) fn checked_shape(
     c: usize,
     out_len: usize,
 ) -> Result<(usize, usize, usize), EngineError> {
-    let size = |n| super::conv2d::checked_out_size(n, 3, 2, 1);
-    let bad = |name, expected, actual| EngineError::InputShape {
-        name,
-        expected,
-        actual,
-    };
-    let (Some(oh), Some(ow)) = (size(h), size(w)) else {
-        return Err(bad("maxpool input side", 1, h.min(w)));
+    let bad = |operand, expected, actual| EngineError::shape("maxpool", operand, expected, actual);
+    let Some((oh, ow)) = POOL_WINDOW.out_hw(h, w) else {
+        return Err(bad("input side (at least)", 1, h.min(w)));
     };
     let in_len = h.checked_mul(w).and_then(|p| p.checked_mul(c));
     if in_len != Some(input_len) {
-        return Err(bad(
-            "maxpool input",
-            in_len.unwrap_or(usize::MAX),
-            input_len,
-        ));
+        return Err(bad("input values", in_len.unwrap_or(usize::MAX), input_len));
     }
-    let needed = oh * ow * c;
+    let needed = MapShape::new(oh, ow, c).checked_len().unwrap_or(usize::MAX);
     if out_len < needed {
-        return Err(bad("maxpool output buffer", needed, out_len));
+        return Err(bad("output buffer values (at least)", needed, out_len));
     }
     Ok((oh, ow, needed))
 }
