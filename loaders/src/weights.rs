@@ -311,6 +311,14 @@ impl ModelWeights {
                 }
             }
         }
+        for (part, planned, held) in [
+            ("encoder", plan.encoder.len(), self.encoder.len()),
+            ("decoder", plan.decoder.len(), self.decoder.len()),
+        ] {
+            if planned != held {
+                return bad(part, format!("{planned} blocks"), format!("{held} blocks"));
+            }
+        }
         let specs: Vec<TensorSpec> = plan
             .tensors()
             .into_iter()
@@ -319,7 +327,7 @@ impl ModelWeights {
         let held = self.params_in_order();
         if specs.len() != held.len() {
             let (e, a) = (specs.len(), held.len());
-            return bad("decoder", format!("{e} tensors"), format!("{a} tensors"));
+            return bad("model", format!("{e} tensors"), format!("{a} tensors"));
         }
         for (spec, (shape, len)) in specs.iter().zip(held) {
             let want = spec.checked_len();

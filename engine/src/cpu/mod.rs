@@ -462,3 +462,60 @@ impl Policy for CpuDecoder {
         Some(self.timing)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use autograsp_loaders::init::random_weights;
+    use autograsp_loaders::{ConfigError, DType};
+
+    /// The tensor a refused decoder names.
+    fn refused(w: &ModelWeights) -> String {
+        match CpuDecoder::new(w) {
+            Err(EngineError::Weights(m)) => m.tensor,
+            Err(e) => panic!("expected a weights error, got {e}"),
+            Ok(_) => panic!("weights that disagree with the plan were accepted"),
+        }
+    }
+
+    #[test]
+    fn weights_that_disagree_with_the_plan_are_refused() {
+        let w = random_weights(&ModelConfig::tiny(), 3, DType::F32).unwrap();
+        let dec = CpuDecoder::new(&w).unwrap();
+        assert_eq!(dec.plan().backbone.blocks.len(), w.backbone.blocks.len());
+
+        let mut bad = w.clone();
+        bad.image_proj.weight.shape = vec![bad.config.d_model, 511];
+        assert_eq!(refused(&bad), "image_proj.weight");
+        let mut bad = w.clone();
+        bad.backbone.blocks.pop();
+        assert_eq!(refused(&bad), "backbone");
+        let mut bad = w.clone();
+        bad.backbone.blocks[2].conv1.stride = 1;
+        assert_eq!(refused(&bad), "backbone.layer2.0.conv1.weight");
+        let mut bad = w.clone();
+        bad.backbone.blocks[4].downsample = None;
+        assert_eq!(refused(&bad), "backbone.layer3.0.downsample");
+        let mut bad = w.clone();
+        bad.decoder[1].mixer.dt_proj.bias = None;
+        assert_eq!(refused(&bad), "decoder.1.mixer.dt_proj.bias");
+        let mut bad = w.clone();
+        bad.encoder[0].mixer.a_log.data.pop();
+        assert_eq!(refused(&bad), "encoder.0.mixer.A_log");
+        let mut bad = w.clone();
+        bad.norm.action_std.pop();
+        assert_eq!(refused(&bad), "norm.action_std");
+        let mut bad = w.clone();
+        bad.encoder.pop();
+        assert_eq!(refused(&bad), "encoder");
+        let mut bad = w;
+        bad.config.n_encoder_layers = 0;
+        assert!(matches!(
+            CpuDecoder::new(&bad),
+            Err(EngineError::Config(ConfigError::OutOfRange {
+                key: "n_encoder_layers",
+                ..
+            }))
+        ));
+    }
+}
