@@ -88,7 +88,7 @@ fn compare(label: &str, got: &Trace, want: &[(String, Vec<f32>)], tol: f32) -> f
 }
 
 fn cpu_trace(w: &ModelWeights, input: &PolicyInput<'_>) -> Vec<(String, Vec<f32>)> {
-    let mut cpu = CpuDecoder::new(w);
+    let mut cpu = CpuDecoder::new(w).expect("cpu decoder");
     cpu.infer_traced(input)
         .unwrap()
         .stages
@@ -322,6 +322,35 @@ fn paper_step_is_one_submission_and_split_k_adds_no_launches() {
         counts.push(gpu.dispatches_per_step());
     }
     assert_eq!(counts[0], counts[1], "split-K must not add launches");
+}
+
+#[test]
+fn weights_that_disagree_with_the_plan_get_the_cpu_decoders_typed_error() {
+    let test = "weights_that_disagree_with_the_plan_get_the_cpu_decoders_typed_error";
+    let w = autograsp_loaders::init::random_weights(&ModelConfig::tiny(), 3, DType::F32).unwrap();
+    let Some(ctx) = context_with(test, &GpuOptions::default()) else {
+        return;
+    };
+    let mut bad = w.clone();
+    bad.backbone.blocks[2].conv1.stride = 1;
+    let Err(cpu) = CpuDecoder::new(&bad) else {
+        panic!("the CPU decoder accepted weights that disagree with the plan");
+    };
+    let gpu = GpuDecoder::with_context(ctx, &bad).unwrap_err();
+    match (&cpu, &gpu) {
+        (EngineError::Weights(c), EngineError::Weights(g)) => {
+            assert_eq!(g.tensor, "backbone.layer2.0.conv1.weight");
+            assert_eq!(c.to_string(), g.to_string());
+        }
+        _ => panic!("expected the same weights error, got CPU {cpu:?} and GPU {gpu:?}"),
+    }
+    let Some(ctx) = context_with(test, &GpuOptions::default()) else {
+        return;
+    };
+    let mut bad = w;
+    bad.config.n_encoder_layers = 0;
+    let gpu = GpuDecoder::with_context(ctx, &bad).unwrap_err();
+    assert!(matches!(gpu, EngineError::Config(_)), "{gpu:?}");
 }
 
 #[test]

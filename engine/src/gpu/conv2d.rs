@@ -197,15 +197,43 @@ pub fn downsample_fits(
     ds: &GpuConv,
     (ds_h, ds_w): (usize, usize),
 ) -> bool {
-    let s = conv2.shape(h, w);
-    let d = ds.shape(ds_h, ds_w);
-    conv2.cin.is_multiple_of(BK as usize)
-        && ds.cin.is_multiple_of(BK as usize)
-        && ds.kernel == 1
-        && ds.pad == 0
-        && ds.cout == conv2.cout
-        && ds.weight.dtype == conv2.weight.dtype
-        && (d.ho(), d.wo()) == (s.ho(), s.wo())
+    downsample_misfit(conv2, (h, w), ds, (ds_h, ds_w)).is_none()
+}
+
+/// The first condition of [`downsample_fits`] that fails, as an
+/// [`EngineError::Shape`] operand with what it needs and what it got.
+fn downsample_misfit(
+    conv2: &GpuConv,
+    (h, w): (usize, usize),
+    ds: &GpuConv,
+    (ds_h, ds_w): (usize, usize),
+) -> Option<(&'static str, usize, usize)> {
+    let (s, d) = (conv2.shape(h, w), ds.shape(ds_h, ds_w));
+    let bk = BK as usize;
+    [
+        (
+            "conv2 input channels (a multiple of 16)",
+            conv2.cin.next_multiple_of(bk),
+            conv2.cin,
+        ),
+        (
+            "downsample input channels (a multiple of 16)",
+            ds.cin.next_multiple_of(bk),
+            ds.cin,
+        ),
+        ("downsample kernel", 1, ds.kernel),
+        ("downsample padding", 0, ds.pad),
+        ("downsample output channels", conv2.cout, ds.cout),
+        (
+            "downsample weight bytes per value",
+            conv2.weight.dtype.size(),
+            ds.weight.dtype.size(),
+        ),
+        ("downsample output rows", s.ho(), d.ho()),
+        ("downsample output columns", s.wo(), d.wo()),
+    ]
+    .into_iter()
+    .find(|&(_, want, got)| want != got)
 }
 
 /// Prepare `out = [relu](conv2(x)·scale2 + bias2 + ds(block)·scale_ds +
@@ -226,20 +254,9 @@ pub fn conv2d_downsampled(
     out: &wgpu::Buffer,
 ) -> Result<Dispatch, EngineError> {
     let label = label.into();
-    if !downsample_fits(conv2, (h, w), ds.conv, (ds.h, ds.w)) {
-        return Err(EngineError::Gpu(format!(
-            "{label}: the downsample ({}->{} k{} p{}) cannot fuse into conv2 ({}->{}) on {}x{} / {}x{}",
-            ds.conv.cin,
-            ds.conv.cout,
-            ds.conv.kernel,
-            ds.conv.pad,
-            conv2.cin,
-            conv2.cout,
-            ds.h,
-            ds.w,
-            h,
-            w
-        )));
+    if let Some((operand, want, got)) = downsample_misfit(conv2, (h, w), ds.conv, (ds.h, ds.w)) {
+        tracing::debug!("{label}: the downsample cannot fuse into conv2");
+        return Err(EngineError::shape("conv2d+downsample", operand, want, got));
     }
     prepare(
         ctx,
@@ -274,10 +291,12 @@ pub fn conv2d_rgb8(
 ) -> Result<Dispatch, EngineError> {
     let label = label.into();
     if conv.cin != 3 {
-        return Err(EngineError::Gpu(format!(
-            "{label}: an RGB8 frame has 3 channels, the convolution takes {}",
-            conv.cin
-        )));
+        return Err(EngineError::shape(
+            "conv2d_rgb8",
+            "input channels (an RGB8 frame has 3 channels)",
+            3,
+            conv.cin,
+        ));
     }
     prepare(
         ctx,

@@ -9,7 +9,7 @@
 use std::time::Instant;
 
 use autograsp_loaders::plan::Phase;
-use autograsp_loaders::{ConfigError, ModelConfig, ModelPlan, ModelWeights};
+use autograsp_loaders::{ModelConfig, ModelPlan, ModelWeights};
 
 use crate::error::EngineError;
 use crate::gpu::context::GpuContext;
@@ -185,12 +185,6 @@ fn f32_bytes(n: usize) -> u64 {
     (n * 4) as u64
 }
 
-/// A configuration the model plan refuses (one assembled in code: a loaded
-/// checkpoint's is validated at load).
-fn plan_error(e: ConfigError) -> EngineError {
-    EngineError::Gpu(format!("no model plan for this configuration: {e}"))
-}
-
 /// Every launch of a step, by pass, and the token order the encoder
 /// leaves x's L1 prefix in.
 struct Recorded {
@@ -234,7 +228,10 @@ impl GpuDecoder {
     /// set up the timestamp queries.
     pub fn with_context(mut ctx: GpuContext, w: &ModelWeights) -> Result<Self, EngineError> {
         let started = Instant::now();
-        let plan = ModelPlan::new(&w.config).map_err(plan_error)?;
+        // The same plan and the same checks as the CPU decoder, so both
+        // refuse inconsistent weights with the same typed error.
+        let plan = ModelPlan::new(&w.config)?;
+        w.check_plan(&plan)?;
         let weights = DeviceWeights::upload(&mut ctx, w, &plan)?;
         let acts = Activations::allocate(&ctx, &plan);
         let rec = record_passes(&mut ctx, &plan, &weights, &acts)?;

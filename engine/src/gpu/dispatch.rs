@@ -67,12 +67,14 @@ impl Dispatch {
         let kernel = P::KERNEL;
         let expected = kernel.storage_bindings();
         if buffers.len() != expected {
-            return Err(EngineError::Gpu(format!(
-                "{}: {} buffers bound, kernel {} takes {expected}",
-                spec.label,
+            tracing::debug!("{}: {} buffers bound", spec.label, buffers.len());
+            let operand = "storage buffers bound";
+            return Err(EngineError::shape(
+                kernel.name(),
+                operand,
+                expected,
                 buffers.len(),
-                kernel.name()
-            )));
+            ));
         }
         let pipeline =
             ctx.pipelines

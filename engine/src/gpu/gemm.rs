@@ -284,27 +284,44 @@ pub fn linear_fused(
     Ok(Dispatch::new(ctx, spec, &params, &buffers)?.with_cost(cost))
 }
 
-/// The caller's shapes checked: W holds `N·K` values, and a fused
-/// prologue gets a shape it takes ([`prologue_fits`]).
+/// The caller's shapes checked ([`EngineError::Shape`], as the CPU ops
+/// report them): W holds `N·K` values, and a fused prologue gets a shape
+/// it takes ([`prologue_fits`]).
 fn check_linear(
     label: &str,
     shape: &GemmShape,
     w: &GpuWeight,
     prologue: &Prologue<'_>,
 ) -> Result<(), EngineError> {
-    if w.len != (shape.n as usize) * (shape.k as usize) {
-        return Err(EngineError::Gpu(format!(
-            "{label}: weight has {} values, shape needs {}x{}",
-            w.len, shape.n, shape.k
-        )));
+    let needed = (shape.n as usize) * (shape.k as usize);
+    if w.len != needed {
+        tracing::debug!("{label}: weight of {} values for {shape:?}", w.len);
+        return Err(EngineError::shape("gemm", "weight values", needed, w.len));
     }
-    if !matches!(prologue, Prologue::None) && !prologue_fits(shape) {
-        return Err(EngineError::Gpu(format!(
-            "{label}: a fused A prologue needs M > 1 and K, lda, a_off multiples of 4, got M {} K {} lda {} a_off {}",
-            shape.m, shape.k, shape.lda, shape.a_off
-        )));
+    if matches!(prologue, Prologue::None) || prologue_fits(shape) {
+        return Ok(());
     }
-    Ok(())
+    tracing::debug!("{label}: no fused A prologue for {shape:?}");
+    let four = |v: u32| (v.next_multiple_of(4) as usize, v as usize);
+    let (operand, (expected, actual)) = if shape.m <= 1 {
+        (
+            "rows, at least (a fused A prologue needs M > 1 and K, lda, a_off multiples of 4)",
+            (2, shape.m as usize),
+        )
+    } else if !shape.k.is_multiple_of(4) {
+        ("K (a fused A prologue needs multiples of 4)", four(shape.k))
+    } else if !shape.lda.is_multiple_of(4) {
+        (
+            "lda (a fused A prologue needs multiples of 4)",
+            four(shape.lda),
+        )
+    } else {
+        (
+            "a_off (a fused A prologue needs multiples of 4)",
+            four(shape.a_off),
+        )
+    };
+    Err(EngineError::shape("gemm", operand, expected, actual))
 }
 
 /// The prologue's parameters written into `params`, and the buffers bound

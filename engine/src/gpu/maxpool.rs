@@ -20,11 +20,9 @@ pub fn maxpool3x3s2(
     out: &wgpu::Buffer,
 ) -> Result<Dispatch, EngineError> {
     let label = label.into();
-    let (ho, wo) = POOL_WINDOW.out_hw(h, w).ok_or_else(|| {
-        EngineError::Gpu(format!(
-            "{label}: a {h}×{w} map is empty for the 3×3/2 max-pool"
-        ))
-    })?;
+    let (ho, wo) = POOL_WINDOW
+        .out_hw(h, w)
+        .ok_or_else(|| EngineError::shape("maxpool", "input side (at least)", 1, h.min(w)))?;
     let params = Params {
         h: h as u32,
         w: w as u32,

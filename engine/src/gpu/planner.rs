@@ -5,7 +5,7 @@
 //! stage's launches ([`Recorder::backbone_tokens`], [`Recorder::encoder`],
 //! [`Recorder::decoder_head`]), one compute pass per [`PassStage`].
 
-use autograsp_loaders::plan::{BlockStep, ConvStep, MapShape, Phase};
+use autograsp_loaders::plan::{BlockStep, MapShape, Phase};
 use autograsp_loaders::{
     BasicBlock, ConvBn, DType, LayerNormParams, MambaParams, ModelConfig, ModelPlan, ModelWeights,
 };
@@ -163,73 +163,26 @@ pub struct DeviceWeights {
     head: wgpu::Buffer,
 }
 
-/// A planned size the weights or the configuration disagree with: the
-/// caller's mistake, not a device failure.
-fn mismatch(op: &str, operand: &str, expected: usize, actual: usize) -> EngineError {
-    EngineError::Gpu(format!(
-        "{op}: {operand}: expected {expected}, got {actual}"
-    ))
-}
-
-/// Check that `conv`'s weights have the geometry of the plan's `step`.
-fn check_conv(name: &str, step: &ConvStep, conv: &GpuConv) -> Result<(), EngineError> {
-    let w = step.window;
-    let pairs = [
-        ("input channels", step.cin, conv.cin),
-        ("output channels", step.cout, conv.cout),
-        ("kernel", w.kernel, conv.kernel),
-        ("stride", w.stride, conv.stride),
-        ("padding", w.pad, conv.pad),
-    ];
-    match pairs.iter().find(|(_, want, got)| want != got) {
-        Some(&(what, want, got)) => Err(mismatch(name, what, want, got)),
-        None => Ok(()),
-    }
-}
-
-/// Check that `layers` holds as many blocks as the plan's `planned`.
-fn check_count(what: &str, planned: usize, layers: usize) -> Result<(), EngineError> {
-    match planned == layers {
-        true => Ok(()),
-        false => Err(mismatch("model plan", what, planned, layers)),
-    }
-}
-
-fn upload_block(
-    ctx: &mut GpuContext,
-    step: &BlockStep,
-    blk: &BasicBlock,
-) -> Result<BlockWeights, EngineError> {
+fn upload_block(ctx: &mut GpuContext, step: &BlockStep, blk: &BasicBlock) -> BlockWeights {
     let name = step.id.prefix();
     let downsample = blk.downsample.as_ref().map(|ds: &ConvBn| {
         let conv = GpuConv::upload(ctx, &format!("{name}.downsample"), ds);
         let sb = block_scale_bias(ctx, &format!("{name}.conv2+downsample"), &blk.conv2, ds);
         (conv, sb)
     });
-    let b = BlockWeights {
+    BlockWeights {
         step: *step,
         conv1: GpuConv::upload(ctx, &format!("{name}.conv1"), &blk.conv1),
         conv2: GpuConv::upload(ctx, &format!("{name}.conv2"), &blk.conv2),
         downsample,
         name,
-    };
-    check_conv(&format!("{}.conv1", b.name), &step.conv1, &b.conv1)?;
-    check_conv(&format!("{}.conv2", b.name), &step.conv2, &b.conv2)?;
-    match (&step.downsample, &b.downsample) {
-        (Some(s), Some((c, _))) => check_conv(&format!("{}.downsample", b.name), s, c)?,
-        (None, None) => {}
-        (s, _) => {
-            let what = format!("{}.downsample", b.name);
-            let (want, got) = (s.is_some() as usize, b.downsample.is_some() as usize);
-            return Err(mismatch(&what, "shortcut convolutions", want, got));
-        }
     }
-    Ok(b)
 }
 
 impl DeviceWeights {
     /// Upload every weight of `w` (matmul and conv weights F16 where the
-    /// context keeps F16), named and checked by `plan`.
+    /// context keeps F16), named by `plan`, which `w` has been checked
+    /// against (`ModelWeights::check_plan`).
     pub fn upload(
         ctx: &mut GpuContext,
         w: &ModelWeights,
@@ -237,22 +190,14 @@ impl DeviceWeights {
     ) -> Result<Self, EngineError> {
         let d = &plan.dims;
         let bb = &w.backbone;
-        check_count(
-            "residual blocks",
-            plan.backbone.blocks.len(),
-            bb.blocks.len(),
-        )?;
-        check_count("encoder blocks", plan.encoder.len(), w.encoder.len())?;
-        check_count("decoder blocks", plan.decoder.len(), w.decoder.len())?;
         let stem = GpuConv::upload(ctx, "backbone.conv1", &bb.conv1);
-        check_conv("backbone.conv1", &plan.backbone.stem, &stem)?;
         let blocks = plan
             .backbone
             .blocks
             .iter()
             .zip(&bb.blocks)
             .map(|(step, blk)| upload_block(ctx, step, blk))
-            .collect::<Result<_, _>>()?;
+            .collect();
         let ip = &w.image_proj;
         let ip_bias = ip
             .bias

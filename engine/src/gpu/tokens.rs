@@ -34,11 +34,8 @@ impl GpuTokenParams {
     ) -> Result<Self, EngineError> {
         let cfg = &w.config;
         if scan_order.len() != cfg.image_tokens() {
-            return Err(EngineError::Gpu(format!(
-                "scan order has {} cells, the feature grid {}",
-                scan_order.len(),
-                cfg.image_tokens()
-            )));
+            let (want, got) = (cfg.image_tokens(), scan_order.len());
+            return Err(EngineError::shape("tokens", "scan-order cells", want, got));
         }
         let weights: Vec<f32> = w
             .latent_proj
