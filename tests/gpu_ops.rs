@@ -366,6 +366,18 @@ fn stem_on_rgb8_matches_cpu_image_norm_then_conv() {
     let ob = ctx.storage_f32("out", 4 * 4);
     let e = conv2d_rgb8(&mut ctx, "two-channel", &gc, 2, 2, &fb, true, &ob).unwrap_err();
     assert!(e.to_string().contains("3 channels"), "{e}");
+    // A caller's shape mistake is typed, as on the CPU path.
+    assert!(
+        matches!(
+            e,
+            autograsp_engine::EngineError::Shape {
+                expected: 3,
+                actual: 2,
+                ..
+            }
+        ),
+        "{e:?}"
+    );
 }
 
 /// A random conv + folded BN.
@@ -533,8 +545,8 @@ fn maxpool_and_image_norm_match_cpu() {
     for (i, &(h, w, c)) in [(1, 1, 3), (15, 21, 7), (120, 160, 64)].iter().enumerate() {
         let x = random(200 + i as u64, h * w * c, 2.0);
         let (ho, wo) = (
-            ops::conv2d::conv_out_size(h, 3, 2, 1),
-            ops::conv2d::conv_out_size(w, 3, 2, 1),
+            autograsp_engine::plan::POOL_WINDOW.out(h).unwrap(),
+            autograsp_engine::plan::POOL_WINDOW.out(w).unwrap(),
         );
         let xb = ctx.upload_f32("x", &x);
         let ob = ctx.storage_f32("o", ho * wo * c);
@@ -882,6 +894,10 @@ fn fused_prologue_needs_the_vec4_tiled_kernel() {
         )
         .unwrap_err();
         assert!(e.to_string().contains("multiples of 4"), "{e}");
+        assert!(
+            matches!(e, autograsp_engine::EngineError::Shape { op: "gemm", .. }),
+            "{e:?}"
+        );
     }
 }
 
