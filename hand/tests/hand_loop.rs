@@ -205,20 +205,24 @@ fn end_to_end_with_recording() {
     let run = run_loop(sim, TestPolicy::new(80.0), cfg, |_, _| {});
     let s = run.result.expect("run");
     assert_eq!(s.stop_reason, StopReason::Duration);
-    assert!((45..=62).contains(&s.steps), "{} steps in 2 s", s.steps);
+    assert!(
+        (45..=62).contains(&s.counts.steps),
+        "{} steps in 2 s",
+        s.counts.steps
+    );
     assert_rate(&s, 30.0);
     assert!(s.command_interval_max_ms < 120.0, "{s}");
-    assert_eq!(s.commands_sent, s.steps);
-    assert!(s.inferences >= s.steps * 8 / 10, "{s}");
-    assert!(s.deadline_misses <= s.steps / 5, "{s}");
-    assert_eq!(s.link_losses, 0);
+    assert_eq!(s.counts.commands_sent, s.counts.steps);
+    assert!(s.counts.inferences >= s.counts.steps * 8 / 10, "{s}");
+    assert!(s.counts.deadline_misses <= s.counts.steps / 5, "{s}");
+    assert_eq!(s.counts.link_losses, 0);
     assert!(s.opened_at_end);
     assert_eq!(s.link.decoder.bad_checksum, 0);
     // Calibration removed the sensors' drift.
     assert!(s.calibration.samples >= 5);
     assert!(s.calibration.offsets.iter().all(|o| (o - 25.0).abs() < 0.5));
     assert_valid_and_opened(&run.sim);
-    assert!(run.sim.control_frames >= s.commands_sent);
+    assert!(run.sim.control_frames >= s.counts.commands_sent);
     assert!(!run.statuses.is_empty(), "status lines");
     assert!(run.statuses.iter().all(|l| l.link.to_string() == "up"));
 
@@ -226,8 +230,8 @@ fn end_to_end_with_recording() {
     // reacting to the replies: fingers close to the object (contact at
     // 50°) and the calibrated forces rise from 0.
     let lines = read_lines(&rec);
-    assert_eq!(lines.len() as u64, s.steps);
-    assert_eq!(s.recorded_steps, s.steps);
+    assert_eq!(lines.len() as u64, s.counts.steps);
+    assert_eq!(s.counts.recorded_steps, s.counts.steps);
     let meta: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(rec.join("meta.json")).unwrap()).unwrap();
     assert_eq!(meta["format"], "autograsp-recording");
@@ -243,7 +247,7 @@ fn end_to_end_with_recording() {
         assert_eq!(cmd.len(), 6);
     }
     let chunks = lines.iter().filter(|l| !l["chunk"].is_null()).count();
-    assert!(chunks as u64 >= s.inferences.saturating_sub(2));
+    assert!(chunks as u64 >= s.counts.inferences.saturating_sub(2));
     let first_chunk = lines.iter().find(|l| !l["chunk"].is_null()).unwrap();
     assert_eq!(first_chunk["chunk"]["values"].as_array().unwrap().len(), 20);
     let first = &lines[0]["proprio"];
@@ -283,11 +287,11 @@ fn garbage_and_corrupted_replies() {
     let run = run_loop(sim, TestPolicy::new(40.0), config(1500), |_, _| {});
     let s = run.result.expect("run");
     assert_rate(&s, 30.0);
-    assert_eq!(s.link_losses, 0, "{s}");
+    assert_eq!(s.counts.link_losses, 0, "{s}");
     assert!(run.sim.garbage_bursts > 5 && run.sim.replies_corrupted > 2);
     let d = s.link.decoder;
     assert!(d.bad_checksum + d.bad_escape + d.short_skipped > 0, "{d:?}");
-    assert!(s.stale_proprio_steps > 0);
+    assert!(s.counts.stale_proprio_steps > 0);
     assert_valid_and_opened(&run.sim);
 }
 
@@ -304,7 +308,7 @@ fn dropped_replies() {
     let run = run_loop(sim, TestPolicy::new(40.0), config(1500), |_, _| {});
     let s = run.result.expect("run");
     assert_rate(&s, 30.0);
-    assert!(s.stale_proprio_steps > s.steps / 5, "{s}");
+    assert!(s.counts.stale_proprio_steps > s.counts.steps / 5, "{s}");
     assert!(run.sim.replies_dropped > 5);
     assert_valid_and_opened(&run.sim);
 }
@@ -326,7 +330,7 @@ fn stalled_hand() {
     assert!(
         run.sim.positions_deg[0] < run.sim.positions_deg[2] - 5.0 || run.sim.positions_deg[2] < 1.0
     );
-    assert_eq!(s.link_losses, 0);
+    assert_eq!(s.counts.link_losses, 0);
     assert_valid_and_opened(&run.sim);
 }
 
@@ -347,14 +351,14 @@ fn disconnect_then_reconnect() {
         sim.disconnect(Some(Duration::from_millis(500)));
     });
     let s = run.result.expect("run");
-    assert!(s.link_losses >= 1, "{s}");
+    assert!(s.counts.link_losses >= 1, "{s}");
     assert!(
-        s.reconnects >= 1 && s.reconnect_attempts >= s.reconnects,
+        s.counts.reconnects >= 1 && s.counts.reconnect_attempts >= s.counts.reconnects,
         "{s}"
     );
-    assert!(s.steps_without_link >= 5, "{s}");
+    assert!(s.counts.steps_without_link >= 5, "{s}");
     // Commanding resumed after the reconnect.
-    assert!(s.commands_sent + s.steps_without_link >= s.steps - 2);
+    assert!(s.counts.commands_sent + s.counts.steps_without_link >= s.counts.steps - 2);
     assert!(run.sim.ptys_opened == 2 && run.sim.connected);
     assert!(run.sim.control_frames > 5);
     assert!(s.opened_at_end);
@@ -380,10 +384,10 @@ fn disconnect_for_good() {
     });
     let s = run.result.expect("the loop survives a lost hand");
     assert_eq!(s.stop_reason, StopReason::Duration);
-    assert_eq!(s.link_losses, 1, "{s}");
-    assert_eq!(s.reconnects, 0);
-    assert!(s.reconnect_attempts >= 3, "{s}");
-    assert!(s.steps_without_link > 10);
+    assert_eq!(s.counts.link_losses, 1, "{s}");
+    assert_eq!(s.counts.reconnects, 0);
+    assert!(s.counts.reconnect_attempts >= 3, "{s}");
+    assert!(s.counts.steps_without_link > 10);
     assert!(!s.opened_at_end, "nothing to open through");
     assert!(!run.sim.connected);
 }
@@ -402,13 +406,13 @@ fn slow_inference_keeps_the_command_rate() {
     let run = run_loop(sim, policy, cfg, |_, _| {});
     let s = run.result.expect("run");
     assert_rate(&s, 30.0);
-    assert!(s.deadline_misses >= s.steps / 2, "{s}");
-    assert!(s.inferences <= s.steps / 2, "{s}");
-    assert!(s.inferences >= 5);
-    assert!(s.inferences_skipped > 0);
+    assert!(s.counts.deadline_misses >= s.counts.steps / 2, "{s}");
+    assert!(s.counts.inferences <= s.counts.steps / 2, "{s}");
+    assert!(s.counts.inferences >= 5);
+    assert!(s.counts.inferences_skipped > 0);
     assert!(s.infer_p50_ms >= 95.0, "{s}");
-    assert!(s.clamped_steps > 0, "{s}");
-    assert!(s.rate_limited_steps > 0, "{s}");
+    assert!(s.counts.clamped_steps > 0, "{s}");
+    assert!(s.counts.rate_limited_steps > 0, "{s}");
     // Every command in range and within the rate limit (300°/s at 30 Hz).
     let lines = read_lines(&rec);
     let mut prev: Option<Vec<f64>> = None;
@@ -429,7 +433,8 @@ fn slow_inference_keeps_the_command_rate() {
         prev = Some(c);
     }
     assert!(
-        lines.iter().filter(|l| l["deadline_miss"] == true).count() as u64 == s.deadline_misses
+        lines.iter().filter(|l| l["deadline_miss"] == true).count() as u64
+            == s.counts.deadline_misses
     );
     assert_valid_and_opened(&run.sim);
 }
@@ -444,7 +449,7 @@ fn policy_slower_than_its_horizon_holds_the_final_target() {
     let run = run_loop(sim, policy, config(2500), |_, _| {});
     let s = run.result.expect("run");
     assert_rate(&s, 30.0);
-    assert!(s.empty_ensemble_steps > s.steps / 3, "{s}");
+    assert!(s.counts.empty_ensemble_steps > s.counts.steps / 3, "{s}");
     let last = s.last_command.unwrap();
     assert!(
         (last[0] - 60.0).abs() < 1.0,
@@ -485,10 +490,10 @@ fn fatal_policy_error_opens_the_hand() {
                 }
                 other => panic!("expected InferenceFailures, got {other}"),
             }
-            assert_eq!(summary.inference_failures, 30);
+            assert_eq!(summary.counts.inference_failures, 30);
             assert_eq!(summary.stop_reason, StopReason::Fatal);
             assert!(summary.opened_at_end);
-            assert!(summary.steps >= 39);
+            assert!(summary.counts.steps >= 39);
         }
         other => panic!("expected an abort, got {other:?}"),
     }
@@ -542,9 +547,12 @@ fn inference_errors_are_failed_steps_and_control_goes_on() {
     let run = run_loop(sim, policy, config(1500), |_, _| {});
     let s = run.result.expect("failed inferences do not end the run");
     assert_eq!(s.stop_reason, StopReason::Duration);
-    assert!(s.inference_failures > 0, "{s}");
-    assert!(s.inferences > 0, "{s}");
-    assert_eq!(s.commands_sent, s.steps, "every step still commanded");
+    assert!(s.counts.inference_failures > 0, "{s}");
+    assert!(s.counts.inferences > 0, "{s}");
+    assert_eq!(
+        s.counts.commands_sent, s.counts.steps,
+        "every step still commanded"
+    );
     assert_valid_and_opened(&run.sim);
 }
 
@@ -561,8 +569,8 @@ fn non_finite_actions_are_failed_steps() {
     };
     let run = run_loop(sim, policy, cfg, |_, _| {});
     let s = run.result.expect("run");
-    assert!(s.inference_failures > 0, "{s}");
-    assert!(s.inferences > 0, "{s}");
+    assert!(s.counts.inference_failures > 0, "{s}");
+    assert!(s.counts.inferences > 0, "{s}");
     // No recorded chunk holds a NaN (serde writes it as null) and every
     // command is a finite number.
     for l in read_lines(&rec) {
@@ -625,8 +633,11 @@ fn replies_without_touch_once_running_are_counted_not_zeros() {
         sim.set_faults(Faults::default());
     });
     let s = run.result.expect("run");
-    assert!(s.replies_without_touch > 0, "{s}");
-    assert!(s.stale_proprio_steps >= s.replies_without_touch, "{s}");
+    assert!(s.counts.replies_without_touch > 0, "{s}");
+    assert!(
+        s.counts.stale_proprio_steps >= s.counts.replies_without_touch,
+        "{s}"
+    );
     // While the hand pressed on the object no step saw forces drop to 0
     // because of a reply without touch data.
     let lines = read_lines(&rec);
@@ -700,8 +711,8 @@ fn a_stalled_frame_source_does_not_stop_the_commands() {
     let s = run.result.expect("run");
     let during = counts.lock().unwrap().expect("measured");
     assert!(during > 0, "no command while the frame source was blocked");
-    assert!(s.frames_reused > 0, "{s}");
-    assert_eq!(s.commands_sent, s.steps);
+    assert!(s.counts.frames_reused > 0, "{s}");
+    assert_eq!(s.counts.commands_sent, s.counts.steps);
     assert_valid_and_opened(&run.sim);
 }
 
@@ -729,7 +740,7 @@ fn a_corrupt_frame_is_skipped_and_counted() {
     );
     let s = run.result.expect("a corrupt frame does not abort the run");
     assert_eq!(s.stop_reason, StopReason::FramesExhausted);
-    assert_eq!(s.frames_failed, 1, "{s}");
+    assert_eq!(s.counts.frames_failed, 1, "{s}");
     assert!(s.opened_at_end);
     assert_valid_and_opened(&run.sim);
 }
@@ -794,9 +805,12 @@ fn a_full_disk_stops_the_recording_and_control_goes_on() {
     std::thread::sleep(Duration::from_millis(50));
     let snap = sim.shutdown().unwrap();
     assert_eq!(s.stop_reason, StopReason::Duration);
-    assert_eq!(s.record_errors, 1, "{s}");
-    assert!(s.recorded_steps > 0 && s.recorded_steps < s.steps, "{s}");
-    assert_eq!(s.commands_sent, s.steps, "control went on");
+    assert_eq!(s.counts.record_errors, 1, "{s}");
+    assert!(
+        s.counts.recorded_steps > 0 && s.counts.recorded_steps < s.counts.steps,
+        "{s}"
+    );
+    assert_eq!(s.counts.commands_sent, s.counts.steps, "control went on");
     assert!(s.opened_at_end);
     // What was written is consistent: every line names a complete frame.
     for l in read_lines(&rec) {

@@ -41,7 +41,7 @@
 //!
 //! - A failed inference (an engine error, a non-finite or misshapen chunk)
 //!   is a failed step: nothing from it is sent, it is counted
-//!   ([`RunSummary::inference_failures`]); only
+//!   ([`RunCounts::inference_failures`]); only
 //!   [`ControlConfig::max_inference_failures_in_a_row`] failures in a row
 //!   end the run.
 //! - A frame that fails to load or decode is skipped and counted; frames
@@ -57,6 +57,7 @@ mod phases;
 pub mod proprio;
 pub mod record;
 pub mod safety;
+mod summary;
 
 use std::fmt;
 use std::path::PathBuf;
@@ -71,13 +72,14 @@ use tracing::{debug, info, warn};
 use crate::ensemble::EnsembleError;
 use crate::protocol::{Command, NUM_JOINTS, NUM_TOUCH, OPEN_POSITION_DEG, Reply, ReplyVariant};
 use crate::scene::{FrameSource, SceneError};
-use crate::transport::{HandLink, LinkError, LinkState, LinkStats};
+use crate::transport::{HandLink, LinkError, LinkState};
 
 pub use proprio::{ForceCalibration, PROPRIO_WIDTH, ProprioHistory};
 pub use record::{
     FsStorage, RecordCounts, RecordError, RecordStorage, Recorder, RecordingMeta, StepRecord,
 };
 pub use safety::{Limited, SafetyLimits};
+pub use summary::{RunCounts, RunSummary};
 
 /// `error: cause: cause` on one line: an error and its `source()` chain,
 /// each cause once (the `Display` impls of this crate leave their source
@@ -472,7 +474,7 @@ pub enum ControlError {
     Record(#[from] RecordError),
     /// A fatal error ended a run that had started; the hand was commanded
     /// open and `summary` tells what happened until then.
-    #[error("control loop aborted after {} steps", summary.steps)]
+    #[error("control loop aborted after {} steps", summary.counts.steps)]
     Aborted {
         /// The error.
         #[source]
@@ -560,209 +562,6 @@ impl fmt::Display for StatusLine {
             self.link
         )
     }
-}
-
-/// What a run did.
-#[derive(Debug, Clone, PartialEq)]
-pub struct RunSummary {
-    /// Why it ended.
-    pub stop_reason: StopReason,
-    /// Control steps run.
-    pub steps: u64,
-    /// Wall time of the loop (calibration excluded).
-    pub duration: Duration,
-    /// Position commands sent during the loop (open commands excluded).
-    pub commands_sent: u64,
-    /// `commands_sent / duration`.
-    pub command_rate_hz: f64,
-    /// Shortest interval between consecutive commands, ms.
-    pub command_interval_min_ms: f64,
-    /// Longest interval between consecutive commands, ms.
-    pub command_interval_max_ms: f64,
-    /// 99th percentile of how late a step started after its tick, ms.
-    pub tick_late_p99_ms: f64,
-    /// Steps that started more than a period late.
-    pub overruns: u64,
-    /// Valid replies used during the loop.
-    pub replies: u64,
-    /// Steps whose proprio sample was not refreshed by a reply.
-    pub stale_proprio_steps: u64,
-    /// Inferences finished.
-    pub inferences: u64,
-    /// Jobs replaced before the worker started them.
-    pub inferences_skipped: u64,
-    /// Median inference time, ms (NaN if none).
-    pub infer_p50_ms: f64,
-    /// 99th percentile inference time, ms.
-    pub infer_p99_ms: f64,
-    /// Longest inference, ms.
-    pub infer_max_ms: f64,
-    /// Steps whose own inference was not in by the deadline.
-    pub deadline_misses: u64,
-    /// Steps for which no chunk covered the step (the newest chunk's final
-    /// target, or before any chunk the previous command, was held).
-    pub empty_ensemble_steps: u64,
-    /// Steps where a target had to be clamped to the joint ranges.
-    pub clamped_steps: u64,
-    /// Steps where the rate limit reduced a change.
-    pub rate_limited_steps: u64,
-    /// Times the link went from up to lost.
-    pub link_losses: u64,
-    /// Steps with no command because the link was lost.
-    pub steps_without_link: u64,
-    /// Reconnect attempts after I/O errors.
-    pub reconnect_attempts: u64,
-    /// Successful reconnects.
-    pub reconnects: u64,
-    /// Link counters at the end.
-    pub link: LinkStats,
-    /// Calibration offsets (raw counts) and the replies they came from.
-    pub calibration: ForceCalibration,
-    /// The last command sent during the loop, degrees.
-    pub last_command: Option<[f32; NUM_JOINTS]>,
-    /// Whether the open command at the end was sent.
-    pub opened_at_end: bool,
-    /// Steps written to the recording.
-    pub recorded_steps: u64,
-    /// Recording write errors (the first one stops the recording).
-    pub record_errors: u64,
-    /// Steps not recorded because the recording thread was behind.
-    pub record_dropped: u64,
-    /// Inferences that failed (engine error, non-finite or misshapen
-    /// chunk); nothing from them was sent.
-    pub inference_failures: u64,
-    /// Frames that failed to load or decode (skipped).
-    pub frames_failed: u64,
-    /// Steps that had no new frame in time and kept the previous one (or,
-    /// before any frame, ran no inference).
-    pub frames_reused: u64,
-    /// Replies without touch data (not used as proprioception).
-    pub replies_without_touch: u64,
-    /// The policy's device.
-    pub device: String,
-}
-
-impl RunSummary {
-    /// An empty summary for a run on `device` with `calibration`.
-    fn new(device: String, calibration: ForceCalibration) -> Self {
-        RunSummary {
-            stop_reason: StopReason::Duration,
-            steps: 0,
-            duration: Duration::ZERO,
-            commands_sent: 0,
-            command_rate_hz: 0.0,
-            command_interval_min_ms: f64::NAN,
-            command_interval_max_ms: f64::NAN,
-            tick_late_p99_ms: f64::NAN,
-            overruns: 0,
-            replies: 0,
-            stale_proprio_steps: 0,
-            inferences: 0,
-            inferences_skipped: 0,
-            infer_p50_ms: f64::NAN,
-            infer_p99_ms: f64::NAN,
-            infer_max_ms: f64::NAN,
-            deadline_misses: 0,
-            empty_ensemble_steps: 0,
-            clamped_steps: 0,
-            rate_limited_steps: 0,
-            link_losses: 0,
-            steps_without_link: 0,
-            reconnect_attempts: 0,
-            reconnects: 0,
-            link: LinkStats::default(),
-            calibration,
-            last_command: None,
-            opened_at_end: false,
-            recorded_steps: 0,
-            record_errors: 0,
-            record_dropped: 0,
-            inference_failures: 0,
-            frames_failed: 0,
-            frames_reused: 0,
-            replies_without_touch: 0,
-            device,
-        }
-    }
-}
-
-impl fmt::Display for RunSummary {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        writeln!(
-            f,
-            "run ended ({}) after {} steps in {:.2} s on {}",
-            self.stop_reason,
-            self.steps,
-            self.duration.as_secs_f64(),
-            self.device
-        )?;
-        writeln!(
-            f,
-            "  commands: {} sent, {:.2} Hz, interval {:.1}..{:.1} ms, tick late p99 {:.2} ms, {} overruns",
-            self.commands_sent,
-            self.command_rate_hz,
-            self.command_interval_min_ms,
-            self.command_interval_max_ms,
-            self.tick_late_p99_ms,
-            self.overruns
-        )?;
-        writeln!(
-            f,
-            "  inference: {} done, {} failed, {} skipped, p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms, {} deadline misses, {} steps with an empty ensemble",
-            self.inferences,
-            self.inference_failures,
-            self.inferences_skipped,
-            self.infer_p50_ms,
-            self.infer_p99_ms,
-            self.infer_max_ms,
-            self.deadline_misses,
-            self.empty_ensemble_steps
-        )?;
-        writeln!(
-            f,
-            "  frames: {} failed (skipped), {} steps kept the previous frame",
-            self.frames_failed, self.frames_reused
-        )?;
-        writeln!(
-            f,
-            "  safety: {} steps clamped, {} rate-limited",
-            self.clamped_steps, self.rate_limited_steps
-        )?;
-        writeln!(
-            f,
-            "  link: {} replies ({} without touch data), {} stale steps, {} losses, {} steps without link, {}/{} reconnects, {} bad checksums",
-            self.replies,
-            self.replies_without_touch,
-            self.stale_proprio_steps,
-            self.link_losses,
-            self.steps_without_link,
-            self.reconnects,
-            self.reconnect_attempts,
-            self.link.decoder.bad_checksum
-        )?;
-        write!(
-            f,
-            "  hand {} at the end; {} steps recorded, {} record errors, {} steps not recorded (queue full)",
-            if self.opened_at_end {
-                "commanded open"
-            } else {
-                "NOT commanded open"
-            },
-            self.recorded_steps,
-            self.record_errors,
-            self.record_dropped
-        )
-    }
-}
-
-/// Percentile `q` (0..1) of `values` (sorted here), NaN when empty.
-fn percentile(values: &mut [f64], q: f64) -> f64 {
-    if values.is_empty() {
-        return f64::NAN;
-    }
-    values.sort_by(f64::total_cmp);
-    let idx = ((values.len() - 1) as f64 * q).round() as usize;
-    values[idx.min(values.len() - 1)]
 }
 
 type StatusCallback<'a> = Box<dyn FnMut(&StatusLine) + 'a>;

@@ -12,10 +12,10 @@ use tracing::{debug, error, info, warn};
 use super::frames::{FramePump, Polled};
 use super::inference::{Done, InferenceWorker, Job};
 use super::record::{RecordJob, RecordPump, RecordedChunk, RecordingUnits};
+use super::summary::{Metrics, RunCounts, percentile};
 use super::{
     ControlError, ControlLoop, ForceCalibration, PROPRIO_WIDTH, ProprioHistory, Recorder,
-    RecordingMeta, RunSummary, StatusLine, StepRecord, StopReason, error_chain, percentile,
-    sleep_until,
+    RecordingMeta, RunSummary, StatusLine, StepRecord, StopReason, error_chain, sleep_until,
 };
 use crate::ensemble::TemporalEnsemble;
 use crate::protocol::{Command, NUM_JOINTS, Reply};
@@ -24,37 +24,6 @@ use crate::transport::LinkState;
 /// How long the end of a run waits for the recording thread to write what
 /// is queued.
 const RECORD_DRAIN_WAIT: Duration = Duration::from_millis(300);
-
-/// What the phases measure; the summary is built from it.
-struct Metrics {
-    summary: RunSummary,
-    intervals_ms: Vec<f64>,
-    late_ms: Vec<f64>,
-    infer_ms: Vec<f64>,
-    window_infer_ms: Vec<f64>,
-    window_commands: u64,
-    failures_in_a_row: u32,
-}
-
-impl Metrics {
-    /// Fills the summary's derived figures.
-    fn finish(mut self) -> RunSummary {
-        let s = &mut self.summary;
-        s.command_rate_hz = if s.duration > Duration::ZERO {
-            s.commands_sent as f64 / s.duration.as_secs_f64()
-        } else {
-            0.0
-        };
-        let fold = |v: &[f64], f: fn(f64, f64) -> f64| v.iter().copied().fold(f64::NAN, f);
-        s.command_interval_min_ms = fold(&self.intervals_ms, f64::min);
-        s.command_interval_max_ms = fold(&self.intervals_ms, f64::max);
-        s.tick_late_p99_ms = percentile(&mut self.late_ms, 0.99);
-        s.infer_p50_ms = percentile(&mut self.infer_ms, 0.5);
-        s.infer_p99_ms = percentile(&mut self.infer_ms, 0.99);
-        s.infer_max_ms = fold(&self.infer_ms, f64::max);
-        self.summary
-    }
-}
 
 /// Mutable state of a run.
 struct RunState {
@@ -100,45 +69,11 @@ pub(super) fn run_calibrated(
     first: Reply,
 ) -> Result<RunSummary, ControlError> {
     let model = policy.config().clone();
-    let device = policy.device();
-    let mut summary = RunSummary::new(device.clone(), calibration.clone());
-    // The calibration only returns a reply with touch data.
-    let initial = calibration.sample(&first);
+    let metrics = Metrics::new(policy.device(), calibration.clone());
     let latent = vec![0.0; model.latent_dim];
-    let start = RecordingStart {
-        model: &model,
-        calibration: &calibration,
-        device: &device,
-        latent: &latent,
-        initial_proprio: initial.map(|s| s.to_vec()).unwrap_or_default(),
-    };
-    let record = lp.start_recording(recorder, &start, &mut summary);
-    let mut history = ProprioHistory::new(model.history);
-    if let Some(sample) = initial {
-        history.push(sample);
-    }
-    let ensemble = TemporalEnsemble::new(lp.config.ensemble_m, model.chunk, NUM_JOINTS)?;
+    let mut st = lp.start_state(metrics, &model, &latent, recorder, &first)?;
     let worker = InferenceWorker::spawn(policy, latent)
         .map_err(|e| ControlError::InferenceThread(e.to_string()))?;
-    let mut st = RunState {
-        m: Metrics {
-            summary,
-            intervals_ms: Vec::new(),
-            late_ms: Vec::new(),
-            infer_ms: Vec::new(),
-            window_infer_ms: Vec::new(),
-            window_commands: 0,
-            failures_in_a_row: 0,
-        },
-        history,
-        ensemble,
-        previous: first.positions_deg(),
-        link_up: true,
-        next_retry: Instant::now(),
-        last_send: None,
-        record,
-        frame: None,
-    };
     let frame_len = model.image_width * model.image_height * 3;
     if let Polled::Frame(f) = pump.first(lp.config.first_frame_timeout, &lp.stop)
         && f.data.len() == frame_len
@@ -146,34 +81,35 @@ pub(super) fn run_calibrated(
         st.frame = Some(Arc::new(f.data));
     }
     let result = lp.main_loop(&worker, &calibration, &model, &mut pump, &mut st);
-    st.m.summary.opened_at_end = lp.open_hand();
+    st.m.opened_at_end = lp.open_hand();
     worker.shutdown();
-    let counts = st.record.take().map(|r| r.finish(RECORD_DRAIN_WAIT));
-    st.m.summary.link = lp.link.stats();
-    st.m.summary.frames_failed = pump.failed;
-    if let Some(c) = counts {
-        st.m.summary.recorded_steps = c.written;
-        st.m.summary.record_errors += c.errors;
-        st.m.summary.record_dropped = c.dropped;
-    }
-    let mut s = st.m.finish();
+    lp.finish_metrics(&pump, &mut st);
+    end_of_run(&st.m, result)
+}
+
+/// The summary of a run that ended with `result`, logged: `Ok` for a run
+/// that stopped, [`ControlError::Aborted`] (with the summary) for a fatal
+/// error.
+fn end_of_run(
+    m: &Metrics,
+    result: Result<StopReason, ControlError>,
+) -> Result<RunSummary, ControlError> {
     match result {
         Ok(reason) => {
-            s.stop_reason = reason;
+            let s = m.summary(reason);
             info!(
-                steps = s.steps,
-                commands = s.commands_sent,
+                steps = s.counts.steps,
+                commands = s.counts.commands_sent,
                 rate_hz = format!("{:.2}", s.command_rate_hz),
                 "control loop finished: {reason}"
             );
             Ok(s)
         }
         Err(e) => {
-            s.stop_reason = StopReason::Fatal;
             error!("control loop aborted: {}", error_chain(&e));
             Err(ControlError::Aborted {
                 error: Box::new(e),
-                summary: Box::new(s),
+                summary: Box::new(m.summary(StopReason::Fatal)),
             })
         }
     }
@@ -191,13 +127,65 @@ struct RecordingStart<'a> {
 }
 
 impl ControlLoop<'_> {
+    /// The state a run starts from: the recording started (its meta data
+    /// written), the history holding the calibration's last sample, an
+    /// empty ensemble, and `first`'s positions as the previous command.
+    fn start_state(
+        &self,
+        mut m: Metrics,
+        model: &ModelConfig,
+        latent: &[f32],
+        recorder: Option<Recorder>,
+        first: &Reply,
+    ) -> Result<RunState, ControlError> {
+        // The calibration only returns a reply with touch data.
+        let initial = m.calibration.sample(first);
+        let start = RecordingStart {
+            model,
+            calibration: &m.calibration,
+            device: &m.device,
+            latent,
+            initial_proprio: initial.map(|s| s.to_vec()).unwrap_or_default(),
+        };
+        let record = self.start_recording(recorder, &start, &mut m.counts);
+        let mut history = ProprioHistory::new(model.history);
+        if let Some(sample) = initial {
+            history.push(sample);
+        }
+        let ensemble = TemporalEnsemble::new(self.config.ensemble_m, model.chunk, NUM_JOINTS)?;
+        Ok(RunState {
+            m,
+            history,
+            ensemble,
+            previous: first.positions_deg(),
+            link_up: true,
+            next_retry: Instant::now(),
+            last_send: None,
+            record,
+            frame: None,
+        })
+    }
+
+    /// Takes what the threads and the link counted into the metrics once
+    /// the loop is over (the recording thread gets a short while to write
+    /// what is queued).
+    fn finish_metrics(&self, pump: &FramePump, st: &mut RunState) {
+        if let Some(c) = st.record.take().map(|r| r.finish(RECORD_DRAIN_WAIT)) {
+            st.m.counts.recorded_steps = c.written;
+            st.m.counts.record_errors += c.errors;
+            st.m.counts.record_dropped = c.dropped;
+        }
+        st.m.link = self.link.stats();
+        st.m.counts.frames_failed = pump.failed;
+    }
+
     /// Writes `meta.json` and moves the recorder onto its thread; a failure
     /// is logged once and counted, and the run goes on unrecorded.
     fn start_recording(
         &self,
         recorder: Option<Recorder>,
         start: &RecordingStart<'_>,
-        summary: &mut RunSummary,
+        counts: &mut RunCounts,
     ) -> Option<RecordPump> {
         let rec = recorder?;
         let (model, calibration, device) = (start.model, start.calibration, start.device);
@@ -235,7 +223,7 @@ impl ControlLoop<'_> {
             Ok(pump) => Some(pump),
             Err(msg) => {
                 error!("{msg}; recording stopped, control goes on");
-                summary.record_errors += 1;
+                counts.record_errors += 1;
                 None
             }
         }
@@ -282,8 +270,8 @@ impl ControlLoop<'_> {
                 self.config
                     .safety
                     .apply(&target, &st.previous, period.as_secs_f32());
-            st.m.summary.clamped_steps += u64::from(limited.clamped);
-            st.m.summary.rate_limited_steps += u64::from(limited.rate_limited);
+            st.m.counts.clamped_steps += u64::from(limited.clamped);
+            st.m.counts.rate_limited_steps += u64::from(limited.rate_limited);
             let (state, sent) = self.phase_link(command, st);
             let fresh = self.phase_replies(&clock, calibration, sent, st);
             let outcome = StepOutcome {
@@ -297,11 +285,11 @@ impl ControlLoop<'_> {
             phase_record(step, outcome, model, st);
             self.phase_status(&mut clock, step, st);
             step += 1;
-            st.m.summary.steps = step;
-            st.m.summary.duration = clock.start.elapsed();
+            st.m.counts.steps = step;
+            st.m.duration = clock.start.elapsed();
             clock.tick += period;
         };
-        st.m.summary.duration = clock.start.elapsed();
+        st.m.duration = clock.start.elapsed();
         Ok(reason)
     }
 
@@ -313,7 +301,7 @@ impl ControlLoop<'_> {
         let late = step_start.saturating_duration_since(clock.tick);
         st.m.late_ms.push(late.as_secs_f64() * 1e3);
         if late > clock.period {
-            st.m.summary.overruns += 1;
+            st.m.counts.overruns += 1;
             clock.tick = step_start;
         }
         (step_start, step_start.duration_since(clock.start))
@@ -354,7 +342,7 @@ impl ControlLoop<'_> {
             frame,
             proprio,
         }) {
-            st.m.summary.inferences_skipped += 1;
+            st.m.counts.inferences_skipped += 1;
         }
         let mut on_time = false;
         loop {
@@ -374,7 +362,7 @@ impl ControlLoop<'_> {
             }
         }
         if !on_time {
-            st.m.summary.deadline_misses += 1;
+            st.m.counts.deadline_misses += 1;
         }
         Ok(on_time)
     }
@@ -405,9 +393,9 @@ impl ControlLoop<'_> {
         let actions = match used {
             Ok(a) => a,
             Err(e) => {
-                st.m.summary.inference_failures += 1;
+                st.m.counts.inference_failures += 1;
                 st.m.failures_in_a_row += 1;
-                if st.m.summary.inference_failures == 1 {
+                if st.m.counts.inference_failures == 1 {
                     warn!("failed step, nothing sent from it: {}", error_chain(&e));
                 } else {
                     debug!("failed step: {}", error_chain(&e));
@@ -422,7 +410,7 @@ impl ControlLoop<'_> {
             }
         };
         st.m.failures_in_a_row = 0;
-        st.m.summary.inferences += 1;
+        st.m.counts.inferences += 1;
         if st.record.is_some() {
             *arrived = Some(RecordedChunk {
                 from_step: done.step,
@@ -467,10 +455,10 @@ impl ControlLoop<'_> {
             st.m.intervals_ms
                 .push(t.duration_since(prev).as_secs_f64() * 1e3);
         }
-        st.m.summary.commands_sent += 1;
+        st.m.counts.commands_sent += 1;
         st.m.window_commands += 1;
         st.previous = command;
-        st.m.summary.last_command = Some(command);
+        st.m.last_command = Some(command);
         (state, Some(command))
     }
 
@@ -478,19 +466,19 @@ impl ControlLoop<'_> {
         if st.link_up {
             warn!(link = %self.link.name(), state = %state, "hand link lost: commanding stopped");
             st.link_up = false;
-            st.m.summary.link_losses += 1;
+            st.m.counts.link_losses += 1;
             st.last_send = None;
         }
-        st.m.summary.steps_without_link += 1;
+        st.m.counts.steps_without_link += 1;
         if now < st.next_retry {
             return;
         }
         st.next_retry = now + self.config.retry_interval;
         if state == LinkState::Disconnected {
-            st.m.summary.reconnect_attempts += 1;
+            st.m.counts.reconnect_attempts += 1;
             match self.link.reconnect() {
                 Ok(()) => {
-                    st.m.summary.reconnects += 1;
+                    st.m.counts.reconnects += 1;
                     info!(link = %self.link.name(), "reconnected");
                 }
                 Err(e) => debug!("reconnect failed: {}", error_chain(&e)),
@@ -525,7 +513,7 @@ impl ControlLoop<'_> {
             match self.link.recv(wait) {
                 Ok(Some(r)) => {
                     newest = Some(r);
-                    st.m.summary.replies += 1;
+                    st.m.counts.replies += 1;
                     wait = Duration::ZERO;
                 }
                 Ok(None) => break,
@@ -547,8 +535,8 @@ impl ControlLoop<'_> {
                 true
             }
             Some((variant, None)) => {
-                st.m.summary.replies_without_touch += 1;
-                if st.m.summary.replies_without_touch == 1 {
+                st.m.counts.replies_without_touch += 1;
+                if st.m.counts.replies_without_touch == 1 {
                     warn!(
                         "the hand answered with a {variant:?} reply, without touch data: not used"
                     );
@@ -577,10 +565,10 @@ impl ControlLoop<'_> {
             elapsed: now.duration_since(clock.start),
             steps: step + 1,
             command_rate_hz: st.m.window_commands as f64 / window,
-            inferences: st.m.summary.inferences,
+            inferences: st.m.counts.inferences,
             infer_p50_ms: percentile(&mut st.m.window_infer_ms, 0.5),
             infer_p99_ms: percentile(&mut st.m.window_infer_ms, 0.99),
-            deadline_misses: st.m.summary.deadline_misses,
+            deadline_misses: st.m.counts.deadline_misses,
             link: self.link.state(now),
         };
         info!("{line}");
@@ -596,7 +584,7 @@ impl ControlLoop<'_> {
 
 /// A step without a fresh sample repeats the newest one.
 fn repeat_latest(st: &mut RunState) {
-    st.m.summary.stale_proprio_steps += 1;
+    st.m.counts.stale_proprio_steps += 1;
     if let Some(last) = st.history.latest().copied() {
         st.history.push(last);
     }
@@ -610,13 +598,13 @@ fn phase_frame(pump: &mut FramePump, frame_len: usize, st: &mut RunState) -> boo
         Polled::Frame(f) if f.data.len() == frame_len => st.frame = Some(Arc::new(f.data)),
         Polled::Frame(f) => {
             pump.count_failure(&ControlError::FrameSize {
-                step: st.m.summary.steps,
+                step: st.m.counts.steps,
                 expected: frame_len,
                 got: f.data.len(),
             });
-            st.m.summary.frames_reused += 1;
+            st.m.counts.frames_reused += 1;
         }
-        Polled::Nothing => st.m.summary.frames_reused += 1,
+        Polled::Nothing => st.m.counts.frames_reused += 1,
         Polled::End => return false,
     }
     true
@@ -630,7 +618,7 @@ fn phase_command(step: u64, st: &mut RunState) -> [f32; NUM_JOINTS] {
     match st.ensemble.command(step) {
         Some(v) => t.copy_from_slice(&v),
         None => {
-            st.m.summary.empty_ensemble_steps += 1;
+            st.m.counts.empty_ensemble_steps += 1;
             if let Some(v) = st.ensemble.last_target() {
                 t.copy_from_slice(v);
             }
