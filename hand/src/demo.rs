@@ -8,10 +8,7 @@ use std::time::Duration;
 use autograsp_engine::Policy;
 use thiserror::Error;
 
-use crate::control::{
-    ControlConfig, ControlError, ControlLoop, DEFAULT_ENSEMBLE_M, DEFAULT_HZ, RunSummary,
-    StatusLine, StopFlag,
-};
+use crate::control::{ControlConfig, ControlError, ControlLoop, RunSummary, StatusLine, StopFlag};
 use crate::scene::SyntheticScene;
 use crate::sim::{SimConfig, SimError, SimHand, SimSnapshot, VirtualObject};
 use crate::transport::{LinkError, SerialConfig, SerialLink};
@@ -35,33 +32,48 @@ pub const DEFAULT_DEMO_SECONDS: f64 = 10.0;
 /// Default size of the simulated object between the fingers, mm.
 pub const DEFAULT_OBJECT_MM: f32 = 60.0;
 
-/// Settings of the demo.
+/// Settings of the demo: the control loop's own settings (the library's
+/// defaults, [`ControlConfig::default`], with the demo's length as the
+/// duration) and the simulated object.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DemoOptions {
-    /// How long the loop runs.
-    pub duration: Duration,
-    /// Control rate in Hz.
-    pub hz: f64,
-    /// Temporal ensemble decay m.
-    pub ensemble_m: f32,
-    /// Size of the virtual object between the fingers, mm (≤ 0: none).
+    /// The control loop's settings; `control.duration` is how long the
+    /// demo runs (None: until stopped).
+    pub control: ControlConfig,
+    /// Size of the virtual object between the fingers, 0 to 1000 mm (0:
+    /// none).
     pub object_mm: f32,
-    /// Recording directory, if any.
-    pub record_dir: Option<PathBuf>,
-    /// SHA-256 (hex) of the checkpoint file, for the recording.
-    pub checkpoint_sha256: Option<String>,
 }
 
 impl Default for DemoOptions {
     fn default() -> Self {
         DemoOptions {
-            duration: Duration::from_secs_f64(DEFAULT_DEMO_SECONDS),
-            hz: DEFAULT_HZ,
-            ensemble_m: DEFAULT_ENSEMBLE_M,
+            control: ControlConfig {
+                duration: Some(Duration::from_secs_f64(DEFAULT_DEMO_SECONDS)),
+                ..ControlConfig::default()
+            },
             object_mm: DEFAULT_OBJECT_MM,
-            record_dir: None,
-            checkpoint_sha256: None,
         }
+    }
+}
+
+impl DemoOptions {
+    /// The simulated hand's settings: the defaults with the object.
+    pub fn sim_config(&self) -> SimConfig {
+        SimConfig {
+            object: (self.object_mm != 0.0).then_some(VirtualObject {
+                size_mm: self.object_mm,
+            }),
+            ..SimConfig::default()
+        }
+    }
+
+    /// Checks the loop's and the simulated hand's settings; the error names
+    /// the bad setting.
+    pub fn validate(&self) -> Result<(), DemoError> {
+        self.control.validate()?;
+        self.sim_config().validate()?;
+        Ok(())
     }
 }
 
@@ -77,7 +89,7 @@ pub struct DemoReport {
 }
 
 /// Runs the demo: starts the simulated hand, drives it with `policy` on the
-/// synthetic scene for `options.duration` (or until `stop`), commands it
+/// synthetic scene for `options.control.duration` (or until `stop`), commands it
 /// open and returns both sides' figures. `on_status` gets each status line.
 pub fn run_demo(
     policy: Box<dyn Policy>,
@@ -86,27 +98,13 @@ pub fn run_demo(
     on_status: &mut dyn FnMut(&StatusLine),
 ) -> Result<DemoReport, DemoError> {
     let model = policy.config();
-    let config = ControlConfig {
-        hz: options.hz,
-        ensemble_m: options.ensemble_m,
-        duration: Some(options.duration),
-        record_dir: options.record_dir.clone(),
-        checkpoint_sha256: options.checkpoint_sha256.clone(),
-        ..ControlConfig::default()
-    };
     // Settings first: a bad one fails before anything starts.
-    config.validate()?;
-    let object = (options.object_mm > 0.0).then_some(VirtualObject {
-        size_mm: options.object_mm,
-    });
-    let sim = SimHand::spawn(SimConfig {
-        object,
-        ..SimConfig::default()
-    })?;
+    options.validate()?;
+    let sim = SimHand::spawn(options.sim_config())?;
     let pty = sim.path();
     let mut link = SerialLink::open(SerialConfig::new(pty.to_string_lossy()))?;
-    let scene = SyntheticScene::new(model.image_width, model.image_height, options.hz);
-    let summary = ControlLoop::new(config, policy, &mut link, Box::new(scene))
+    let scene = SyntheticScene::new(model.image_width, model.image_height, options.control.hz);
+    let summary = ControlLoop::new(options.control.clone(), policy, &mut link, Box::new(scene))
         .with_stop_flag(stop.clone())
         .on_status(|line| on_status(line))
         .run()?;

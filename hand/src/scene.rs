@@ -9,6 +9,8 @@ use std::time::Duration;
 use autograsp_loaders::RgbFrame;
 use thiserror::Error;
 
+use crate::control::DEFAULT_HZ;
+
 /// Errors from a frame source.
 #[derive(Debug, Error)]
 pub enum SceneError {
@@ -69,13 +71,14 @@ pub struct SyntheticScene {
 }
 
 impl SyntheticScene {
-    /// A scene rendering `width×height` frames, stepping at `hz`.
+    /// A scene rendering `width×height` frames, stepping at `hz` (the
+    /// control loop's default rate when `hz` is not positive).
     pub fn new(width: usize, height: usize, hz: f64) -> Self {
         SyntheticScene {
             width,
             height,
             cycle: Duration::from_secs(10),
-            hz: if hz > 0.0 { hz } else { 30.0 },
+            hz: if hz > 0.0 { hz } else { DEFAULT_HZ },
         }
     }
 

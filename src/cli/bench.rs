@@ -9,6 +9,7 @@ use clap::Args;
 
 use super::common::{ConfigArg, DeviceArg, model_weights};
 use super::demo::resting_proprio;
+use autograsp_hand::control::DEFAULT_HZ;
 use autograsp_hand::scene::SyntheticScene;
 
 /// Measure the decoder's step latency (median/min/max after warm-up) and the
@@ -158,7 +159,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
     let work = Work::of(&weights);
     drop(weights);
     // Mid-approach of the synthetic scene: an object near the camera centre.
-    let frame = SyntheticScene::new(cfg.image_width, cfg.image_height, 30.0)
+    let frame = SyntheticScene::new(cfg.image_width, cfg.image_height, DEFAULT_HZ)
         .render(1.5)
         .data;
     let proprio = resting_proprio(&cfg);

@@ -61,19 +61,16 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
     // Every setting is checked before the model is built.
     let duration = run_duration("--duration", a.duration)?;
     let defaults = DemoOptions::default();
-    ControlConfig {
-        hz: a.hz,
-        ensemble_m: defaults.ensemble_m,
-        duration: Some(duration),
-        record_dir: a.record.clone(),
-        ..ControlConfig::default()
-    }
-    .validate()?;
-    autograsp_hand::sim::SimConfig {
-        object: Some(autograsp_hand::sim::VirtualObject { size_mm: a.object }),
-        ..Default::default()
-    }
-    .validate()?;
+    let mut options = DemoOptions {
+        control: ControlConfig {
+            hz: a.hz,
+            duration: Some(duration),
+            record_dir: a.record.clone(),
+            ..defaults.control
+        },
+        object_mm: a.object,
+    };
+    options.validate()?;
     let stop = StopFlag::new();
     crate::exit::install_stop_signals(stop.clone())?;
     let t = Instant::now();
@@ -90,14 +87,8 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
             "random weights make random grasps: this shows the engine and the loop working, not a trained policy"
         );
     }
-    let options = DemoOptions {
-        duration,
-        hz: a.hz,
-        object_mm: a.object,
-        record_dir: a.record.clone(),
-        checkpoint_sha256: super::recording::digest_for_record(a.checkpoint.as_ref(), &a.record)?,
-        ..defaults
-    };
+    options.control.checkpoint_sha256 =
+        super::recording::digest_for_record(a.checkpoint.as_ref(), &a.record)?;
     // The loop logs its once-a-second status line itself.
     let report = run_demo(policy, &options, &stop, &mut |_| {})?;
     println!("simulated hand on {}", report.pty.display());

@@ -7,6 +7,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use autograsp_engine::{PolicyInput, Trace, load_policy};
+use autograsp_hand::control::DEFAULT_HZ;
 use autograsp_hand::scene::SyntheticScene;
 use autograsp_loaders::{ModelConfig, csv, frame};
 use clap::{Args, ValueEnum};
@@ -326,7 +327,7 @@ pub fn compare_traces(
 /// The deterministic synthetic inputs: the synthetic scene mid-approach, a
 /// closing hand with growing contact forces, and a fixed latent draw.
 fn synthetic_inputs(cfg: &ModelConfig) -> (Vec<u8>, Vec<f32>, Vec<f32>) {
-    let frame = SyntheticScene::new(cfg.image_width, cfg.image_height, 30.0)
+    let frame = SyntheticScene::new(cfg.image_width, cfg.image_height, DEFAULT_HZ)
         .render(1.5)
         .data;
     let p = cfg.history;
