@@ -812,109 +812,166 @@ fn answer(
     replies
 }
 
-/// The simulator thread.
+/// The simulator thread: one [`SimThread::tick`] per loop until stopped.
 fn run(cfg: SimConfig, master: TTYPort, shared: Arc<Shared>) {
-    let mut port: Option<TTYPort> = Some(master);
-    let mut reopen_at: Option<Instant> = None;
-    let mut model = HandModel::new(&cfg);
-    model.snap.ptys_opened = 1;
-    let mut decoder = FrameDecoder::for_commands();
-    let mut frames = Vec::new();
-    let mut rng = StdRng::seed_from_u64(cfg.seed);
-    let mut last = Instant::now();
-    let mut buf = [0u8; 1024];
-    let mut out = Vec::with_capacity(256);
-    let mut bad_base = 0u64;
+    let mut sim = SimThread::new(cfg, master, shared);
+    while !sim.shared.stop.load(Ordering::SeqCst) {
+        sim.tick();
+    }
+    debug!("simulated hand thread stopped");
+}
 
-    while !shared.stop.load(Ordering::SeqCst) {
-        let request = shared.lock().requests.pop_front();
-        if let Some(Request::Disconnect { reopen_after }) = request {
-            model.snap.connected = false;
-            shared.lock().snapshot.connected = false;
-            if port.take().is_some() {
-                info!("simulated hand: pty closed (disconnect)");
-            }
-            // The pty number will be reused by the next pty anyone opens:
-            // leave no link pointing at it.
-            if let Some(link) = &cfg.link_path {
-                let target = shared.lock().path.clone();
-                remove_our_link(link, Some(&target));
-            }
-            bad_base += decoder.stats().bad_checksum;
-            decoder = FrameDecoder::for_commands();
-            reopen_at = reopen_after.map(|d| Instant::now() + d);
+/// The simulator thread's state.
+struct SimThread {
+    cfg: SimConfig,
+    shared: Arc<Shared>,
+    /// The pty's master side; None while disconnected.
+    port: Option<TTYPort>,
+    /// When a disconnected pty reopens (None: not scheduled).
+    reopen_at: Option<Instant>,
+    model: HandModel,
+    decoder: FrameDecoder,
+    frames: Vec<Vec<u8>>,
+    rng: StdRng,
+    /// When the model last stepped.
+    last: Instant,
+    buf: [u8; 1024],
+    out: Vec<u8>,
+    /// Bad checksums counted by decoders of earlier ptys.
+    bad_base: u64,
+}
+
+impl SimThread {
+    fn new(cfg: SimConfig, master: TTYPort, shared: Arc<Shared>) -> Self {
+        let mut model = HandModel::new(&cfg);
+        model.snap.ptys_opened = 1;
+        SimThread {
+            rng: StdRng::seed_from_u64(cfg.seed),
+            cfg,
+            shared,
+            port: Some(master),
+            reopen_at: None,
+            model,
+            decoder: FrameDecoder::for_commands(),
+            frames: Vec::new(),
+            last: Instant::now(),
+            buf: [0u8; 1024],
+            out: Vec::with_capacity(256),
+            bad_base: 0,
         }
-        if port.is_none() {
-            if reopen_at.is_some_and(|t| Instant::now() >= t) {
-                match open_pty(cfg.link_path.as_deref()) {
-                    Ok((p, path)) => {
-                        info!(path = %path.display(), "simulated hand: pty reopened");
-                        port = Some(p);
-                        reopen_at = None;
-                        model.snap.connected = true;
-                        model.snap.ptys_opened += 1;
-                        shared.lock().path = path;
-                    }
-                    Err(e) => warn!(error = %e, "simulated hand: reopen failed, retrying"),
-                }
-            }
+    }
+
+    /// One pass: requests, reopening, input, the model's step, the
+    /// replies.
+    fn tick(&mut self) {
+        let request = self.shared.lock().requests.pop_front();
+        if let Some(Request::Disconnect { reopen_after }) = request {
+            self.disconnect(reopen_after);
+        }
+        if self.port.is_none() {
+            self.reopen_if_due();
             std::thread::sleep(Duration::from_millis(2));
         }
-
-        // Read whatever the client sent (waits at most 1 ms).
-        let mut n = 0;
-        if let Some(p) = port.as_mut() {
-            match p.read(&mut buf) {
-                Ok(k) => n = k,
-                Err(e) if matches!(e.kind(), ErrorKind::TimedOut | ErrorKind::WouldBlock) => {}
-                Err(_) => {
-                    // No client has the slave open (hang-up): wait for one.
-                    std::thread::sleep(Duration::from_millis(2));
-                }
-            }
-        }
-        frames.clear();
-        decoder.push(&buf[..n], &mut frames);
+        let n = self.read_input();
+        self.frames.clear();
+        self.decoder.push(&self.buf[..n], &mut self.frames);
         // Faults and object as they are now, after the wait for input: a
         // change made before a frame was sent applies to that frame.
         let (faults, object) = {
-            let inner = shared.lock();
+            let inner = self.shared.lock();
             (inner.faults.clone(), inner.object)
         };
-
         let now = Instant::now();
-        let dt = now.saturating_duration_since(last).as_secs_f32();
-        last = now;
+        let dt = now.saturating_duration_since(self.last).as_secs_f32();
+        self.last = now;
         if dt > 0.0 {
-            model.step(dt, &cfg, object, &faults);
+            self.model.step(dt, &self.cfg, object, &faults);
         }
-
-        out.clear();
+        self.out.clear();
         let replies = answer(
-            &mut frames,
-            &mut model,
-            &cfg,
+            &mut self.frames,
+            &mut self.model,
+            &self.cfg,
             &faults,
             now,
-            &mut rng,
-            &mut out,
+            &mut self.rng,
+            &mut self.out,
         );
-        model.check_timeout(now, &cfg);
-        model.snap.bad_checksums = bad_base + decoder.stats().bad_checksum;
-        model.snap.replies_sent += replies;
+        self.model.check_timeout(now, &self.cfg);
+        self.publish_and_reply(replies);
+    }
+
+    /// Closes the pty (a simulated unplug); it reopens after
+    /// `reopen_after`, or never.
+    fn disconnect(&mut self, reopen_after: Option<Duration>) {
+        self.model.snap.connected = false;
+        self.shared.lock().snapshot.connected = false;
+        if self.port.take().is_some() {
+            info!("simulated hand: pty closed (disconnect)");
+        }
+        // The pty number will be reused by the next pty anyone opens:
+        // leave no link pointing at it.
+        if let Some(link) = &self.cfg.link_path {
+            let target = self.shared.lock().path.clone();
+            remove_our_link(link, Some(&target));
+        }
+        self.bad_base += self.decoder.stats().bad_checksum;
+        self.decoder = FrameDecoder::for_commands();
+        self.reopen_at = reopen_after.map(|d| Instant::now() + d);
+    }
+
+    /// Opens a new pty once the reopen time has come.
+    fn reopen_if_due(&mut self) {
+        if !self.reopen_at.is_some_and(|t| Instant::now() >= t) {
+            return;
+        }
+        match open_pty(self.cfg.link_path.as_deref()) {
+            Ok((p, path)) => {
+                info!(path = %path.display(), "simulated hand: pty reopened");
+                self.port = Some(p);
+                self.reopen_at = None;
+                self.model.snap.connected = true;
+                self.model.snap.ptys_opened += 1;
+                self.shared.lock().path = path;
+            }
+            Err(e) => warn!(error = %e, "simulated hand: reopen failed, retrying"),
+        }
+    }
+
+    /// Reads whatever the client sent into `buf` (waits at most 1 ms);
+    /// returns the byte count.
+    fn read_input(&mut self) -> usize {
+        let Some(p) = self.port.as_mut() else {
+            return 0;
+        };
+        match p.read(&mut self.buf) {
+            Ok(k) => k,
+            Err(e) if matches!(e.kind(), ErrorKind::TimedOut | ErrorKind::WouldBlock) => 0,
+            Err(_) => {
+                // No client has the slave open (hang-up): wait for one.
+                std::thread::sleep(Duration::from_millis(2));
+                0
+            }
+        }
+    }
+
+    /// Publishes the state, then writes the `replies` in `out`.
+    fn publish_and_reply(&mut self, replies: u64) {
+        let snap = &mut self.model.snap;
+        snap.bad_checksums = self.bad_base + self.decoder.stats().bad_checksum;
+        snap.replies_sent += replies;
         // Publish the state before the replies go out, so that a client that
         // has a reply in hand sees a snapshot at least as new as it.
-        shared.lock().snapshot = model.snap.clone();
+        self.shared.lock().snapshot = snap.clone();
         if replies > 0
-            && let Some(p) = port.as_mut()
-            && let Err(e) = p.write_all(&out)
+            && let Some(p) = self.port.as_mut()
+            && let Err(e) = p.write_all(&self.out)
         {
-            model.snap.replies_sent -= replies;
-            model.snap.write_failures += replies;
+            snap.replies_sent -= replies;
+            snap.write_failures += replies;
             debug!(error = %e, "simulated hand: reply write failed");
         }
     }
-    debug!("simulated hand thread stopped");
 }
 
 #[cfg(test)]
