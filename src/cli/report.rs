@@ -367,56 +367,14 @@ fn draw_grid(
     let cols = moments.len();
     let col_w = w / cols as u32;
     let (ox, oy) = (area.get_base_pixel().0, area.get_base_pixel().1);
-    let k = rec
-        .meta
-        .chunk
-        .or_else(|| {
-            rec.steps
-                .iter()
-                .find_map(|s| s.chunk.as_ref().map(|c| c.values.len()))
-        })
-        .unwrap_or(20)
-        .clamp(1, 4096);
+    let k = chunk_rows(rec);
     for (c, &m) in moments.iter().enumerate() {
         let col = area
             .clone()
             .shrink(((c as u32) * col_w, 0), (col_w, GRID_H));
         let rows = col.split_by_breakpoints([] as [u32; 0], [185, 390, 595]);
-        let t = rec.step(m).map_or(f64::NAN, |s| s.t);
-        // a) the wrist image.
-        let img_area = &rows[0];
-        img_area
-            .draw(&Text::new(
-                format!("a) wrist camera, step {m} (t = {t:.2} s)"),
-                (8, 4),
-                (FONT, 15).into_font(),
-            ))
-            .map_err(draw_err)?;
-        let (bx, by, bw, bh) = (8, 24, col_w.saturating_sub(16), 155u32);
-        img_area
-            .draw(&Rectangle::new(
-                [(bx - 1, by - 1), (bx + bw as i32, by + bh as i32)],
-                BLACK.mix(0.3),
-            ))
-            .map_err(draw_err)?;
-        let frame_ok = rec.step(m).is_some_and(|s| rec.frame_path(s).is_file());
-        if frame_ok {
-            blits.push(Blit {
-                step: m,
-                x: ox + (c as u32 * col_w) as i32 + bx,
-                y: oy + by,
-                w: bw,
-                h: bh,
-            });
-        } else {
-            img_area
-                .draw(&Text::new(
-                    "frame missing",
-                    (bx + 10, by + 60),
-                    (FONT, 15).into_font(),
-                ))
-                .map_err(draw_err)?;
-        }
+        let origin = (ox + (c as u32 * col_w) as i32, oy);
+        draw_wrist(&rows[0], rec, m, (origin, col_w), blits)?;
         // The recorded samples of the 30 steps up to the moment (x = 0).
         let window: Vec<(f64, &[f32])> = (m.saturating_sub(BEFORE - 1)..=m)
             .filter_map(|s| {
@@ -424,112 +382,186 @@ fn draw_grid(
                     .map(|l| (s as f64 - m as f64, l.proprio.as_slice()))
             })
             .collect();
-        let x_hist = -(BEFORE as f64 - 1.0)..0.0;
-        // b) forces.
-        let (_, hi) = bounds(window.iter().flat_map(|(_, r)| r[JOINTS..].iter()));
-        let mut ch = ChartBuilder::on(&rows[1])
-            .caption("b) fingertip forces (30 sites)", (FONT, 15))
-            .margin(6)
-            .x_label_area_size(30)
-            .y_label_area_size(46)
-            .build_cartesian_2d(x_hist.clone(), 0.0..(hi * 1.08).max(1.0))
-            .map_err(draw_err)?;
-        ch.configure_mesh()
-            .x_desc("steps before the moment")
-            .y_desc("counts")
-            .label_style((FONT, 12))
-            .axis_desc_style((FONT, 13))
-            .x_labels(4)
-            .x_label_formatter(&|x| format!("{x:.0}"))
-            .y_labels(5)
-            .max_light_lines(0)
-            .draw()
-            .map_err(draw_err)?;
-        for site in 0..FORCES {
-            let color = COLORS[(site / 6).min(4)];
-            ch.draw_series(LineSeries::new(
-                window
-                    .iter()
-                    .map(|(x, r)| (*x, f64::from(r[JOINTS + site]))),
-                color.mix(0.8).stroke_width(1),
-            ))
-            .map_err(draw_err)?;
-        }
-        // c) joints.
-        let (lo, hi) = bounds(window.iter().flat_map(|(_, r)| r[..JOINTS].iter()));
-        let mut ch = ChartBuilder::on(&rows[2])
-            .caption("c) joint positions (measured)", (FONT, 15))
-            .margin(6)
-            .x_label_area_size(30)
-            .y_label_area_size(46)
-            .build_cartesian_2d(x_hist, padded(lo, hi))
-            .map_err(draw_err)?;
-        ch.configure_mesh()
-            .x_desc("steps before the moment")
-            .y_desc("degrees")
-            .label_style((FONT, 12))
-            .axis_desc_style((FONT, 13))
-            .x_labels(4)
-            .x_label_formatter(&|x| format!("{x:.0}"))
-            .y_labels(5)
-            .max_light_lines(0)
-            .draw()
-            .map_err(draw_err)?;
-        for (j, color) in COLORS.iter().enumerate() {
-            ch.draw_series(LineSeries::new(
-                window.iter().map(|(x, r)| (*x, f64::from(r[j]))),
-                color.stroke_width(2),
-            ))
-            .map_err(draw_err)?;
-        }
-        // d) the chunk predicted from this moment (or the newest before it).
-        let chunk = rec.chunk_from(m).map(|c| (m, c)).or_else(|| {
+        draw_forces(&rows[1], &window)?;
+        draw_joints(&rows[2], &window)?;
+        draw_chunk(&rows[3], rec, m, k)?;
+    }
+    Ok(())
+}
+
+/// Rows of a predicted chunk: the recorded `chunk`, or the first recorded
+/// chunk's length, or 20.
+fn chunk_rows(rec: &Recording) -> usize {
+    rec.meta
+        .chunk
+        .or_else(|| {
             rec.steps
                 .iter()
-                .take_while(|s| s.step <= m)
-                .filter_map(|s| s.chunk.as_ref())
-                .max_by_key(|c| c.from_step)
-                .map(|c| (c.from_step, c))
+                .find_map(|s| s.chunk.as_ref().map(|c| c.values.len()))
+        })
+        .unwrap_or(20)
+        .clamp(1, 4096)
+}
+
+/// `{x:.0}`: an axis label without decimals.
+fn whole(v: &f64) -> String {
+    format!("{v:.0}")
+}
+
+/// A chart of one moment's panel, axes drawn.
+fn moment_chart<'a, 'b>(
+    area: &'a Area<'b>,
+    caption: impl AsRef<str>,
+    (x, x_desc, x_labels): (Range<f64>, &str, usize),
+    (y, y_desc): (Range<f64>, &str),
+) -> anyhow::Result<Chart<'a, 'b>> {
+    let mut ch = ChartBuilder::on(area)
+        .caption(caption, (FONT, 15))
+        .margin(6)
+        .x_label_area_size(30)
+        .y_label_area_size(46)
+        .build_cartesian_2d(x, y)
+        .map_err(draw_err)?;
+    ch.configure_mesh()
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .label_style((FONT, 12))
+        .axis_desc_style((FONT, 13))
+        .x_labels(x_labels)
+        .x_label_formatter(&whole)
+        .y_labels(5)
+        .max_light_lines(0)
+        .draw()
+        .map_err(draw_err)?;
+    Ok(ch)
+}
+
+/// a) The wrist image: its caption and frame box now, the frame itself
+/// queued in `blits` (drawn once plotters is done). `origin` is the
+/// column's top-left pixel in the picture, `col_w` its width.
+fn draw_wrist(
+    area: &Area<'_>,
+    rec: &Recording,
+    m: u64,
+    (origin, col_w): ((i32, i32), u32),
+    blits: &mut Vec<Blit>,
+) -> anyhow::Result<()> {
+    let t = rec.step(m).map_or(f64::NAN, |s| s.t);
+    area.draw(&Text::new(
+        format!("a) wrist camera, step {m} (t = {t:.2} s)"),
+        (8, 4),
+        (FONT, 15).into_font(),
+    ))
+    .map_err(draw_err)?;
+    let (bx, by, bw, bh) = (8, 24, col_w.saturating_sub(16), 155u32);
+    area.draw(&Rectangle::new(
+        [(bx - 1, by - 1), (bx + bw as i32, by + bh as i32)],
+        BLACK.mix(0.3),
+    ))
+    .map_err(draw_err)?;
+    let frame_ok = rec.step(m).is_some_and(|s| rec.frame_path(s).is_file());
+    if frame_ok {
+        blits.push(Blit {
+            step: m,
+            x: origin.0 + bx,
+            y: origin.1 + by,
+            w: bw,
+            h: bh,
         });
-        let caption = match chunk {
-            Some((from, _)) if from == m => "d) predicted chunk from this step".to_string(),
-            Some((from, _)) => format!("d) chunk from step {from} (none from {m})"),
-            None => "d) no chunk predicted yet".to_string(),
-        };
-        let pts: Vec<(f64, [f32; JOINTS])> = chunk.map_or(Vec::new(), |(from, c)| {
-            c.values
+    } else {
+        area.draw(&Text::new(
+            "frame missing",
+            (bx + 10, by + 60),
+            (FONT, 15).into_font(),
+        ))
+        .map_err(draw_err)?;
+    }
+    Ok(())
+}
+
+/// The x range of the history panels: the 30 steps up to the moment.
+fn history_x() -> Range<f64> {
+    -(BEFORE as f64 - 1.0)..0.0
+}
+
+/// b) The 30 force traces before the moment.
+fn draw_forces(area: &Area<'_>, window: &[(f64, &[f32])]) -> anyhow::Result<()> {
+    let (_, hi) = bounds(window.iter().flat_map(|(_, r)| r[JOINTS..].iter()));
+    let mut ch = moment_chart(
+        area,
+        "b) fingertip forces (30 sites)",
+        (history_x(), "steps before the moment", 4),
+        (0.0..(hi * 1.08).max(1.0), "counts"),
+    )?;
+    for site in 0..FORCES {
+        let color = COLORS[(site / 6).min(4)];
+        ch.draw_series(LineSeries::new(
+            window
                 .iter()
-                .enumerate()
-                .map(|(i, r)| ((from + i as u64) as f64 - m as f64, *r))
-                .filter(|(x, _)| *x >= 0.0)
-                .collect()
-        });
-        let (lo, hi) = bounds(pts.iter().flat_map(|(_, r)| r.iter()));
-        let mut ch = ChartBuilder::on(&rows[3])
-            .caption(caption, (FONT, 15))
-            .margin(6)
-            .x_label_area_size(30)
-            .y_label_area_size(46)
-            .build_cartesian_2d(0.0..(k as f64 - 1.0).max(1.0), padded(lo, hi))
-            .map_err(draw_err)?;
-        ch.configure_mesh()
-            .x_desc("steps ahead")
-            .y_desc("target, degrees")
-            .label_style((FONT, 12))
-            .axis_desc_style((FONT, 13))
-            .x_labels(5)
-            .x_label_formatter(&|x| format!("{x:.0}"))
-            .y_labels(5)
-            .max_light_lines(0)
-            .draw()
-            .map_err(draw_err)?;
-        for (j, color) in COLORS.iter().enumerate() {
-            ch.draw_series(LineSeries::new(
-                pts.iter().map(|(x, r)| (*x, f64::from(r[j]))),
-                color.stroke_width(2),
-            ))
-            .map_err(draw_err)?;
-        }
+                .map(|(x, r)| (*x, f64::from(r[JOINTS + site]))),
+            color.mix(0.8).stroke_width(1),
+        ))
+        .map_err(draw_err)?;
+    }
+    Ok(())
+}
+
+/// c) The 6 joint positions before the moment.
+fn draw_joints(area: &Area<'_>, window: &[(f64, &[f32])]) -> anyhow::Result<()> {
+    let (lo, hi) = bounds(window.iter().flat_map(|(_, r)| r[..JOINTS].iter()));
+    let mut ch = moment_chart(
+        area,
+        "c) joint positions (measured)",
+        (history_x(), "steps before the moment", 4),
+        (padded(lo, hi), "degrees"),
+    )?;
+    for (j, color) in COLORS.iter().enumerate() {
+        ch.draw_series(LineSeries::new(
+            window.iter().map(|(x, r)| (*x, f64::from(r[j]))),
+            color.stroke_width(2),
+        ))
+        .map_err(draw_err)?;
+    }
+    Ok(())
+}
+
+/// d) The chunk predicted from the moment (or the newest before it), from
+/// the moment on; `k` rows wide.
+fn draw_chunk(area: &Area<'_>, rec: &Recording, m: u64, k: usize) -> anyhow::Result<()> {
+    let chunk = rec.chunk_from(m).map(|c| (m, c)).or_else(|| {
+        rec.steps
+            .iter()
+            .take_while(|s| s.step <= m)
+            .filter_map(|s| s.chunk.as_ref())
+            .max_by_key(|c| c.from_step)
+            .map(|c| (c.from_step, c))
+    });
+    let caption = match chunk {
+        Some((from, _)) if from == m => "d) predicted chunk from this step".to_string(),
+        Some((from, _)) => format!("d) chunk from step {from} (none from {m})"),
+        None => "d) no chunk predicted yet".to_string(),
+    };
+    let pts: Vec<(f64, [f32; JOINTS])> = chunk.map_or(Vec::new(), |(from, c)| {
+        c.values
+            .iter()
+            .enumerate()
+            .map(|(i, r)| ((from + i as u64) as f64 - m as f64, *r))
+            .filter(|(x, _)| *x >= 0.0)
+            .collect()
+    });
+    let (lo, hi) = bounds(pts.iter().flat_map(|(_, r)| r.iter()));
+    let mut ch = moment_chart(
+        area,
+        caption,
+        (0.0..(k as f64 - 1.0).max(1.0), "steps ahead", 5),
+        (padded(lo, hi), "target, degrees"),
+    )?;
+    for (j, color) in COLORS.iter().enumerate() {
+        ch.draw_series(LineSeries::new(
+            pts.iter().map(|(x, r)| (*x, f64::from(r[j]))),
+            color.stroke_width(2),
+        ))
+        .map_err(draw_err)?;
     }
     Ok(())
 }
@@ -541,7 +573,6 @@ fn draw_timeline(area: &Area<'_>, rec: &Recording, moments: &[u64]) -> anyhow::R
         _ => (0.0, 1.0),
     };
     let dt = rec.hz().map_or(0.0, |h| 1.0 / h);
-    let xr = t0..(t1 + dt);
     let (title, rest) = area.split_vertically(34);
     title
         .draw(&Text::new(
@@ -551,155 +582,193 @@ fn draw_timeline(area: &Area<'_>, rec: &Recording, moments: &[u64]) -> anyhow::R
         ))
         .map_err(draw_err)?;
     let panels = rest.split_by_breakpoints([1460], [290, 500, 650]);
-    // Joints: commanded (thick) and measured (thin).
-    let (lo, hi) = bounds(
-        steps
-            .iter()
-            .flat_map(|s| s.joints().iter().chain(s.command.iter().flatten())),
-    );
-    let yr = padded(lo, hi);
-    let mut ch = ChartBuilder::on(&panels[0])
-        .caption(
-            "Joint positions: commanded (thick) and measured (thin)",
-            (FONT, 16),
-        )
-        .margin(8)
-        .x_label_area_size(32)
-        .y_label_area_size(56)
-        .build_cartesian_2d(xr.clone(), yr.clone())
-        .map_err(draw_err)?;
-    ch.configure_mesh()
-        .x_desc("time, s")
-        .y_desc("degrees")
-        .label_style((FONT, 13))
-        .axis_desc_style((FONT, 14))
-        .max_light_lines(0)
-        .draw()
-        .map_err(draw_err)?;
-    mark(&mut ch, rec, moments, &yr)?;
-    for (j, color) in COLORS.iter().enumerate() {
-        for seg in segments(steps, |s| s.command.map(|c| c[j])) {
-            ch.draw_series(LineSeries::new(seg, color.stroke_width(3)))
-                .map_err(draw_err)?;
-        }
-        for seg in segments(steps, |s| Some(s.proprio[j])) {
-            ch.draw_series(LineSeries::new(seg, color.mix(0.9).stroke_width(1)))
-                .map_err(draw_err)?;
-        }
-    }
+    let tl = Timeline {
+        rec,
+        moments,
+        x: t0..(t1 + dt),
+    };
+    tl.joints(&panels[0])?;
     legend(&panels[1], &JOINT_LABELS, "joints")?;
-    // Summed force per finger.
-    let sums: Vec<(f64, [f64; 5])> = steps
-        .iter()
-        .map(|s| {
-            let mut f = [0f64; 5];
-            for (i, v) in s.forces().iter().enumerate() {
-                f[(i / 6).min(4)] += f64::from(*v);
-            }
-            (s.t, f)
-        })
-        .collect();
-    let hi = sums
-        .iter()
-        .flat_map(|(_, f)| f.iter())
-        .fold(0f64, |m, v| m.max(*v));
-    let yr = 0.0..(hi * 1.08).max(1.0);
-    let mut ch = ChartBuilder::on(&panels[2])
-        .caption("Summed force per finger (6 sites each)", (FONT, 16))
-        .margin(8)
-        .x_label_area_size(32)
-        .y_label_area_size(56)
-        .build_cartesian_2d(xr.clone(), yr.clone())
-        .map_err(draw_err)?;
-    ch.configure_mesh()
-        .x_desc("time, s")
-        .y_desc("counts")
-        .label_style((FONT, 13))
-        .axis_desc_style((FONT, 14))
-        .max_light_lines(0)
-        .draw()
-        .map_err(draw_err)?;
-    mark(&mut ch, rec, moments, &yr)?;
-    for (f, color) in COLORS.iter().take(5).enumerate() {
-        ch.draw_series(LineSeries::new(
-            sums.iter().map(|(t, s)| (*t, s[f])),
-            color.stroke_width(2),
-        ))
-        .map_err(draw_err)?;
-    }
+    tl.forces(&panels[2])?;
     legend(&panels[3], &FINGERS, "fingers")?;
-    // Chunk provenance.
-    let lags: Vec<(f64, f64)> = steps
-        .iter()
-        .filter_map(|s| {
-            s.chunk
-                .as_ref()
-                .map(|c| (s.t, (s.step - c.from_step) as f64))
-        })
-        .collect();
-    let hi = lags.iter().fold(0f64, |m, (_, l)| m.max(*l));
-    let yr = -0.5..(hi + 0.5).max(1.5);
-    let mut ch = ChartBuilder::on(&panels[4])
-        .caption(
-            "Chunk provenance: steps from the observation to the chunk's arrival (0 = the step's own chunk)",
-            (FONT, 16),
-        )
-        .margin(8)
-        .x_label_area_size(32)
-        .y_label_area_size(56)
-        .build_cartesian_2d(xr.clone(), yr.clone())
-        .map_err(draw_err)?;
-    ch.configure_mesh()
-        .x_desc("time, s")
-        .y_desc("steps")
-        .label_style((FONT, 13))
-        .axis_desc_style((FONT, 14))
-        .y_labels(4)
-        .y_label_formatter(&|y| format!("{y:.0}"))
-        .max_light_lines(0)
-        .draw()
-        .map_err(draw_err)?;
-    mark(&mut ch, rec, moments, &yr)?;
-    ch.draw_series(
-        lags.iter()
-            .map(|p| Circle::new(*p, 3, RGBColor(31, 119, 180).filled())),
-    )
-    .map_err(draw_err)?;
-    // Bands: deadline misses, link state, stale proprio, missing steps.
-    let rows = ["missing", "stale proprio", "link", "deadline miss"];
-    let mut ch = ChartBuilder::on(&panels[6])
-        .caption(
-            "Bands: deadline miss (red), link silent (orange) / disconnected (black) / up (green), stale proprio (grey), step not recorded (purple)",
-            (FONT, 16),
-        )
-        .margin(8)
-        .x_label_area_size(32)
-        .y_label_area_size(110)
-        .build_cartesian_2d(xr, 0.0..rows.len() as f64)
-        .map_err(draw_err)?;
-    ch.configure_mesh()
-        .x_desc("time, s")
-        .label_style((FONT, 13))
-        .axis_desc_style((FONT, 14))
-        .y_labels(rows.len() * 2 + 1)
-        .y_label_formatter(&|y| {
-            let i = (y - 0.5).round();
-            if (y - 0.5 - i).abs() < 1e-6 && (0.0..rows.len() as f64).contains(&i) {
-                rows[i as usize].to_string()
-            } else {
-                String::new()
-            }
-        })
-        .disable_y_mesh()
-        .draw()
-        .map_err(draw_err)?;
+    tl.provenance(&panels[4])?;
     let w = if dt > 0.0 {
         dt
     } else {
         (t1 - t0) / steps.len().max(1) as f64
     };
-    // One rectangle per run of consecutive steps in the same state, so a
-    // long trial draws as many rectangles as it has changes.
+    tl.bands(&panels[6], w)
+}
+
+/// The timeline's panels: the whole trial on one time axis `x`, seconds,
+/// with the moments marked.
+struct Timeline<'r> {
+    rec: &'r Recording,
+    moments: &'r [u64],
+    x: Range<f64>,
+}
+
+impl Timeline<'_> {
+    /// A panel's chart over `y`, axes and moments drawn; `whole_y` labels
+    /// the y axis with that many whole numbers.
+    fn chart<'a, 'b>(
+        &self,
+        area: &'a Area<'b>,
+        caption: &str,
+        (y, y_desc): (Range<f64>, &str),
+        whole_y: Option<usize>,
+    ) -> anyhow::Result<Chart<'a, 'b>> {
+        let mut ch = ChartBuilder::on(area)
+            .caption(caption, (FONT, 16))
+            .margin(8)
+            .x_label_area_size(32)
+            .y_label_area_size(56)
+            .build_cartesian_2d(self.x.clone(), y.clone())
+            .map_err(draw_err)?;
+        let mut mesh = ch.configure_mesh();
+        mesh.x_desc("time, s")
+            .y_desc(y_desc)
+            .label_style((FONT, 13))
+            .axis_desc_style((FONT, 14))
+            .max_light_lines(0);
+        if let Some(n) = whole_y {
+            mesh.y_labels(n).y_label_formatter(&whole);
+        }
+        mesh.draw().map_err(draw_err)?;
+        mark(&mut ch, self.rec, self.moments, &y)?;
+        Ok(ch)
+    }
+
+    /// Joints: commanded (thick) and measured (thin).
+    fn joints(&self, area: &Area<'_>) -> anyhow::Result<()> {
+        let steps = &self.rec.steps;
+        let (lo, hi) = bounds(
+            steps
+                .iter()
+                .flat_map(|s| s.joints().iter().chain(s.command.iter().flatten())),
+        );
+        let mut ch = self.chart(
+            area,
+            "Joint positions: commanded (thick) and measured (thin)",
+            (padded(lo, hi), "degrees"),
+            None,
+        )?;
+        for (j, color) in COLORS.iter().enumerate() {
+            for seg in segments(steps, |s| s.command.map(|c| c[j])) {
+                ch.draw_series(LineSeries::new(seg, color.stroke_width(3)))
+                    .map_err(draw_err)?;
+            }
+            for seg in segments(steps, |s| Some(s.proprio[j])) {
+                ch.draw_series(LineSeries::new(seg, color.mix(0.9).stroke_width(1)))
+                    .map_err(draw_err)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Summed force per finger.
+    fn forces(&self, area: &Area<'_>) -> anyhow::Result<()> {
+        let sums: Vec<(f64, [f64; 5])> = self
+            .rec
+            .steps
+            .iter()
+            .map(|s| {
+                let mut f = [0f64; 5];
+                for (i, v) in s.forces().iter().enumerate() {
+                    f[(i / 6).min(4)] += f64::from(*v);
+                }
+                (s.t, f)
+            })
+            .collect();
+        let hi = sums
+            .iter()
+            .flat_map(|(_, f)| f.iter())
+            .fold(0f64, |m, v| m.max(*v));
+        let mut ch = self.chart(
+            area,
+            "Summed force per finger (6 sites each)",
+            (0.0..(hi * 1.08).max(1.0), "counts"),
+            None,
+        )?;
+        for (f, color) in COLORS.iter().take(5).enumerate() {
+            ch.draw_series(LineSeries::new(
+                sums.iter().map(|(t, s)| (*t, s[f])),
+                color.stroke_width(2),
+            ))
+            .map_err(draw_err)?;
+        }
+        Ok(())
+    }
+
+    /// Chunk provenance: how many steps each fresh chunk took to arrive.
+    fn provenance(&self, area: &Area<'_>) -> anyhow::Result<()> {
+        let lags: Vec<(f64, f64)> = self
+            .rec
+            .steps
+            .iter()
+            .filter_map(|s| {
+                s.chunk
+                    .as_ref()
+                    .map(|c| (s.t, (s.step - c.from_step) as f64))
+            })
+            .collect();
+        let hi = lags.iter().fold(0f64, |m, (_, l)| m.max(*l));
+        let mut ch = self.chart(
+            area,
+            "Chunk provenance: steps from the observation to the chunk's arrival (0 = the step's own chunk)",
+            (-0.5..(hi + 0.5).max(1.5), "steps"),
+            Some(4),
+        )?;
+        ch.draw_series(
+            lags.iter()
+                .map(|p| Circle::new(*p, 3, RGBColor(31, 119, 180).filled())),
+        )
+        .map_err(draw_err)?;
+        Ok(())
+    }
+
+    /// Bands: deadline misses, link state, stale proprio, missing steps;
+    /// each step `w` seconds wide.
+    fn bands(&self, area: &Area<'_>, w: f64) -> anyhow::Result<()> {
+        let rows = BAND_ROWS;
+        let mut ch = ChartBuilder::on(area)
+            .caption(
+                "Bands: deadline miss (red), link silent (orange) / disconnected (black) / up (green), stale proprio (grey), step not recorded (purple)",
+                (FONT, 16),
+            )
+            .margin(8)
+            .x_label_area_size(32)
+            .y_label_area_size(110)
+            .build_cartesian_2d(self.x.clone(), 0.0..rows.len() as f64)
+            .map_err(draw_err)?;
+        ch.configure_mesh()
+            .x_desc("time, s")
+            .label_style((FONT, 13))
+            .axis_desc_style((FONT, 14))
+            .y_labels(rows.len() * 2 + 1)
+            .y_label_formatter(&|y| {
+                let i = (y - 0.5).round();
+                if (y - 0.5 - i).abs() < 1e-6 && (0.0..rows.len() as f64).contains(&i) {
+                    rows[i as usize].to_string()
+                } else {
+                    String::new()
+                }
+            })
+            .disable_y_mesh()
+            .draw()
+            .map_err(draw_err)?;
+        ch.draw_series(band_rects(&self.rec.steps, w))
+            .map_err(draw_err)?;
+        Ok(())
+    }
+}
+
+/// The band rows, bottom to top.
+const BAND_ROWS: [&str; 4] = ["missing", "stale proprio", "link", "deadline miss"];
+
+/// One rectangle per run of consecutive steps in the same state, so a
+/// long trial draws as many rectangles as it has changes.
+fn band_rects(steps: &[Step], w: f64) -> Vec<Rectangle<(f64, f64)>> {
     let mut rects: Vec<Rectangle<(f64, f64)>> = Vec::new();
     let mut runs: [Option<(f64, f64, RGBColor)>; 4] = [None; 4];
     let flush = |row: usize, run: Option<(f64, f64, RGBColor)>, rects: &mut Vec<_>| {
@@ -712,19 +781,8 @@ fn draw_timeline(area: &Area<'_>, rec: &Recording, moments: &[u64]) -> anyhow::R
     };
     let mut prev: Option<&Step> = None;
     for s in steps {
-        let link = match s.link.as_str() {
-            "up" => RGBColor(120, 200, 120),
-            "silent" => RGBColor(255, 160, 40),
-            _ => RGBColor(30, 30, 30),
-        };
         let gap = prev.is_some_and(|p| p.step + 1 != s.step);
-        let states: [Option<RGBColor>; 4] = [
-            None,
-            (!s.proprio_fresh).then_some(RGBColor(150, 150, 150)),
-            Some(link),
-            s.deadline_miss.then_some(RGBColor(214, 39, 40)),
-        ];
-        for (row, state) in states.into_iter().enumerate().skip(1) {
+        for (row, state) in band_states(s).into_iter().enumerate().skip(1) {
             let cur = &mut runs[row];
             match (state, *cur) {
                 (Some(c), Some((a, _, rc))) if rc == c && !gap => *cur = Some((a, s.t + w, c)),
@@ -747,8 +805,23 @@ fn draw_timeline(area: &Area<'_>, rec: &Recording, moments: &[u64]) -> anyhow::R
     for (row, run) in runs.into_iter().enumerate() {
         flush(row, run, &mut rects);
     }
-    ch.draw_series(rects).map_err(draw_err)?;
-    Ok(())
+    rects
+}
+
+/// A step's colour in each band row (None: not shown); the first row,
+/// steps not recorded, comes from the gaps between steps.
+fn band_states(s: &Step) -> [Option<RGBColor>; 4] {
+    let link = match s.link.as_str() {
+        "up" => RGBColor(120, 200, 120),
+        "silent" => RGBColor(255, 160, 40),
+        _ => RGBColor(30, 30, 30),
+    };
+    [
+        None,
+        (!s.proprio_fresh).then_some(RGBColor(150, 150, 150)),
+        Some(link),
+        s.deadline_miss.then_some(RGBColor(214, 39, 40)),
+    ]
 }
 
 type Chart<'a, 'b> =
