@@ -1,11 +1,11 @@
 //! `autograsp replay`: re-run the policy on a recording's observations and
 //! compare every recomputed chunk with the recorded one.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use autograsp_engine::{PolicyInput, load_policy};
-use autograsp_loaders::ModelWeights;
+use autograsp_engine::{Policy, PolicyInput, load_policy};
+use autograsp_loaders::{ModelConfig, ModelWeights};
 use clap::Args;
 
 use super::common::DeviceArg;
@@ -41,34 +41,92 @@ struct Worst {
     joint: usize,
 }
 
+/// What the replay of every recorded chunk found.
+#[derive(Debug, Default)]
+struct Replayed {
+    /// The largest difference (None: no chunk replayed).
+    worst: Option<Worst>,
+    /// Chunks replayed.
+    chunks: usize,
+    /// Chunks that could not be replayed (their inputs are missing).
+    skipped: usize,
+}
+
 /// Run `replay`.
 pub fn run(a: ReplayArgs) -> anyhow::Result<()> {
     let rec = Recording::open(&a.dir)?;
     if let Some(p) = &rec.meta_problem {
         anyhow::bail!("replay needs the recording's meta.json: {p}");
     }
-    let meta = &rec.meta;
-    let digest = sha256_file(&a.checkpoint)?;
-    let checkpoint_matches = match meta.checkpoint_sha256.as_deref() {
+    let checkpoint_matches = checkpoint_matches(&rec, &a.checkpoint)?;
+    let weights = ModelWeights::load(&a.checkpoint)?;
+    let cfg = weights.config.clone();
+    let latent = recorded_latent(&rec, &cfg)?;
+    let mut policy = load_policy(&weights, &super::common::engine_options(a.device))?;
+    drop(weights);
+    let r = replay_chunks(&rec, policy.as_mut(), &cfg, &latent)?;
+    let Some(worst) = r.worst else {
+        anyhow::bail!(
+            "{}: no recorded chunk could be replayed ({} steps, {} chunks skipped)",
+            a.dir.display(),
+            rec.steps.len(),
+            r.skipped
+        );
+    };
+    anyhow::ensure!(
+        worst.diff.is_finite(),
+        "the policy produced a non-finite action at step {}",
+        worst.step
+    );
+    let device = policy.device();
+    if a.json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "steps": rec.steps.len(),
+                "chunks": r.chunks,
+                "skipped_chunks": r.skipped,
+                "max_abs_diff_deg": worst.diff,
+                "worst_step": worst.step,
+                "device": device,
+                "recorded_device": rec.meta.device,
+                "checkpoint_matches": checkpoint_matches,
+            })
+        );
+    } else {
+        print_report(&rec, &device, &r, &worst, checkpoint_matches);
+    }
+    Ok(())
+}
+
+/// Whether `checkpoint` is the one the recording names (None: it names
+/// none); a mismatch or a missing digest is a warning.
+fn checkpoint_matches(rec: &Recording, checkpoint: &Path) -> anyhow::Result<Option<bool>> {
+    let digest = sha256_file(checkpoint)?;
+    Ok(match rec.meta.checkpoint_sha256.as_deref() {
         Some(d) if d.eq_ignore_ascii_case(&digest) => Some(true),
         Some(d) => {
             tracing::warn!(
                 "{} (sha256 {digest}) is not the checkpoint this recording was made with (sha256 {d}): expect large differences",
-                a.checkpoint.display()
+                checkpoint.display()
             );
             Some(false)
         }
         None => {
             tracing::warn!(
                 "meta.json names no checkpoint digest: cannot tell whether {} is the recorded model",
-                a.checkpoint.display()
+                checkpoint.display()
             );
             None
         }
-    };
-    let weights = ModelWeights::load(&a.checkpoint)?;
-    let cfg = weights.config.clone();
-    let meta_path = a.dir.join("meta.json");
+    })
+}
+
+/// Checks that the recording's sizes are the model's, and returns the
+/// latent z it recorded.
+fn recorded_latent(rec: &Recording, cfg: &ModelConfig) -> anyhow::Result<Vec<f32>> {
+    let meta = &rec.meta;
+    let meta_path = rec.dir.join("meta.json");
     for (key, recorded, model) in [
         ("history", meta.history, cfg.history),
         ("chunk", meta.chunk, cfg.chunk),
@@ -101,15 +159,19 @@ pub fn run(a: ReplayArgs) -> anyhow::Result<()> {
         latent.len(),
         cfg.latent_dim
     );
-    let mut policy = load_policy(&weights, &super::common::engine_options(a.device))?;
-    drop(weights);
-    let (w, h) = (cfg.image_width, cfg.image_height);
-    let mut worst: Option<Worst> = None;
-    let mut chunks = 0usize;
-    let mut skipped = 0usize;
+    Ok(latent)
+}
+
+/// Re-runs `policy` on the inputs of every recorded chunk and compares.
+fn replay_chunks(
+    rec: &Recording,
+    policy: &mut dyn Policy,
+    cfg: &ModelConfig,
+    latent: &[f32],
+) -> anyhow::Result<Replayed> {
+    let mut r = Replayed::default();
     for line in &rec.steps {
         let Some(chunk) = &line.chunk else { continue };
-        let from = chunk.from_step;
         if chunk.values.len() != cfg.chunk {
             tracing::warn!(
                 "step {}: recorded chunk has {} rows, expected {}; skipped",
@@ -117,35 +179,17 @@ pub fn run(a: ReplayArgs) -> anyhow::Result<()> {
                 chunk.values.len(),
                 cfg.chunk
             );
-            skipped += 1;
+            r.skipped += 1;
             continue;
         }
-        let window = match rec.policy_window(from, cfg.history) {
-            Ok(w) => w,
-            Err(e) => {
-                tracing::warn!(
-                    "chunk from step {from}: cannot rebuild its proprio window ({e}); skipped"
-                );
-                skipped += 1;
-                continue;
-            }
-        };
-        let Some(frame) = rec
-            .step(from)
-            .and_then(|s| load_frame(&rec.frame_path(s), w as u32, h as u32))
-            .filter(|f| f.dimensions() == (w as u32, h as u32))
-        else {
-            tracing::warn!(
-                "chunk from step {from}: its {w}×{h} frame is missing or unreadable; skipped"
-            );
-            skipped += 1;
+        let Some((frame, proprio)) = chunk_inputs(rec, chunk.from_step, cfg) else {
+            r.skipped += 1;
             continue;
         };
-        let proprio: Vec<f32> = window.iter().flatten().copied().collect();
         let actions = policy.infer(&PolicyInput {
             frame: frame.as_raw(),
             proprio: &proprio,
-            latent: &latent,
+            latent,
         })?;
         for (row, want) in chunk.values.iter().enumerate() {
             for (joint, (got, want)) in actions.row(row).iter().zip(want).enumerate() {
@@ -154,67 +198,81 @@ pub fn run(a: ReplayArgs) -> anyhow::Result<()> {
                 } else {
                     f32::INFINITY
                 };
-                if worst.is_none_or(|w| diff > w.diff) {
-                    worst = Some(Worst {
+                if r.worst.is_none_or(|w| diff > w.diff) {
+                    r.worst = Some(Worst {
                         diff,
-                        step: from,
+                        step: chunk.from_step,
                         row,
                         joint,
                     });
                 }
             }
         }
-        chunks += 1;
+        r.chunks += 1;
     }
-    let Some(worst) = worst else {
-        anyhow::bail!(
-            "{}: no recorded chunk could be replayed ({} steps, {skipped} chunks skipped)",
-            a.dir.display(),
-            rec.steps.len()
-        );
-    };
-    anyhow::ensure!(
-        worst.diff.is_finite(),
-        "the policy produced a non-finite action at step {}",
-        worst.step
-    );
-    if a.json {
-        println!(
-            "{}",
-            serde_json::json!({
-                "steps": rec.steps.len(),
-                "chunks": chunks,
-                "skipped_chunks": skipped,
-                "max_abs_diff_deg": worst.diff,
-                "worst_step": worst.step,
-                "device": policy.device(),
-                "recorded_device": meta.device,
-                "checkpoint_matches": checkpoint_matches,
-            })
-        );
-    } else {
-        println!(
-            "replayed {chunks} chunks of {} steps on {} (recorded on {}){}",
-            rec.steps.len(),
-            policy.device(),
-            meta.device.as_deref().unwrap_or("?"),
-            if skipped > 0 {
-                format!(", {skipped} chunks skipped")
-            } else {
-                String::new()
-            }
-        );
-        println!(
-            "largest difference: {:.6} degrees, chunk from step {}, row {} ({} steps ahead), joint {}",
-            worst.diff,
-            worst.step,
-            worst.row,
-            worst.row,
-            autograsp_hand::protocol::JOINT_NAMES[worst.joint]
-        );
-        if checkpoint_matches == Some(false) {
-            println!("WARNING: a different checkpoint than the recorded one");
+    Ok(r)
+}
+
+/// The frame and the proprio window the chunk from step `from` was
+/// computed on, rebuilt from the recording (None, with a warning, when
+/// they cannot be).
+fn chunk_inputs(
+    rec: &Recording,
+    from: u64,
+    cfg: &ModelConfig,
+) -> Option<(image::RgbImage, Vec<f32>)> {
+    let (w, h) = (cfg.image_width, cfg.image_height);
+    let window = match rec.policy_window(from, cfg.history) {
+        Ok(w) => w,
+        Err(e) => {
+            tracing::warn!(
+                "chunk from step {from}: cannot rebuild its proprio window ({e}); skipped"
+            );
+            return None;
         }
+    };
+    let Some(frame) = rec
+        .step(from)
+        .and_then(|s| load_frame(&rec.frame_path(s), w as u32, h as u32))
+        .filter(|f| f.dimensions() == (w as u32, h as u32))
+    else {
+        tracing::warn!(
+            "chunk from step {from}: its {w}×{h} frame is missing or unreadable; skipped"
+        );
+        return None;
+    };
+    Some((frame, window.iter().flatten().copied().collect()))
+}
+
+/// The text report.
+fn print_report(
+    rec: &Recording,
+    device: &str,
+    r: &Replayed,
+    worst: &Worst,
+    checkpoint_matches: Option<bool>,
+) {
+    println!(
+        "replayed {} chunks of {} steps on {} (recorded on {}){}",
+        r.chunks,
+        rec.steps.len(),
+        device,
+        rec.meta.device.as_deref().unwrap_or("?"),
+        if r.skipped > 0 {
+            format!(", {} chunks skipped", r.skipped)
+        } else {
+            String::new()
+        }
+    );
+    println!(
+        "largest difference: {:.6} degrees, chunk from step {}, row {} ({} steps ahead), joint {}",
+        worst.diff,
+        worst.step,
+        worst.row,
+        worst.row,
+        autograsp_hand::protocol::JOINT_NAMES[worst.joint]
+    );
+    if checkpoint_matches == Some(false) {
+        println!("WARNING: a different checkpoint than the recorded one");
     }
-    Ok(())
 }
