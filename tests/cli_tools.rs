@@ -1,6 +1,7 @@
 //! The tools for the people who run autograsp: `verify` (CPU reference vs
-//! GPU on the same inputs), `report` (a picture of a recorded trial) and
-//! `replay` (the policy re-run on a recording).
+//! GPU on the same inputs), `report` (a picture of a recorded trial),
+//! `replay` (the policy re-run on a recording) and `bench --compare` (both
+//! executors side by side).
 
 mod common;
 mod gpu_support;
@@ -417,4 +418,120 @@ fn replay_of_a_recording_without_its_inputs_is_a_clear_error() {
     assert_eq!(o.status.code(), Some(2));
     let err = stderr(&o);
     assert!(err.contains("meta.json: no `latent`"), "{err}");
+}
+
+/// `bench --compare cpu,gpu --json` on the tiny model: one usual bench
+/// object per executor, in the order asked.
+fn bench_compare_json() -> Vec<serde_json::Value> {
+    let o = autograsp(&[
+        "bench",
+        "--config",
+        "tiny",
+        "--steps",
+        "2",
+        "--warmup",
+        "1",
+        "--compare",
+        "cpu,gpu",
+        "--json",
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(stdout(&o).trim()).expect("one JSON object");
+    assert_eq!(v.as_object().unwrap().len(), 1, "{v}");
+    v["compare"].as_array().expect("a compare array").clone()
+}
+
+#[test]
+fn bench_compare_runs_both_executors_side_by_side() {
+    if !have_gpu("bench_compare_runs_both_executors_side_by_side") {
+        return;
+    }
+    let list = bench_compare_json();
+    assert_eq!(list.len(), 2, "{list:?}");
+    let (cpu, gpu) = (&list[0], &list[1]);
+    assert!(cpu["device"].as_str().unwrap().starts_with("cpu"), "{cpu}");
+    assert!(!gpu["device"].as_str().unwrap().starts_with("cpu"), "{gpu}");
+    for e in &list {
+        assert_eq!(e["steps"], 2, "{e}");
+        let (min, med, max) = (
+            e["min_ms"].as_f64().unwrap(),
+            e["median_ms"].as_f64().unwrap(),
+            e["max_ms"].as_f64().unwrap(),
+        );
+        assert!(0.0 < min && min <= med && med <= max, "{e}");
+        assert!(e["gflops"]["step"].as_f64().unwrap() > 0.0, "{e}");
+    }
+    // The same model: the same work on both sides.
+    assert_eq!(cpu["work_gflop"], gpu["work_gflop"]);
+    // The GPU side counts its launches; the CPU has none to count.
+    assert!(gpu["dispatches"].as_u64().unwrap() >= 1, "{gpu}");
+    assert!(cpu.get("dispatches").is_none(), "{cpu}");
+    // Each entry is the usual `bench --json` object, not a second format.
+    let o = autograsp(&[
+        "bench", "--device", "cpu", "--config", "tiny", "--steps", "1", "--warmup", "0", "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let single: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+    let keys = |v: &serde_json::Value| {
+        let mut k: Vec<String> = v.as_object().unwrap().keys().cloned().collect();
+        k.sort();
+        k
+    };
+    assert_eq!(keys(cpu), keys(&single));
+
+    // The table names both devices and gives their ratio.
+    let o = autograsp(&[
+        "bench",
+        "--config",
+        "tiny",
+        "--steps",
+        "2",
+        "--warmup",
+        "0",
+        "--compare",
+        "cpu,gpu",
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let out = stdout(&o);
+    let header = out.lines().nth(1).unwrap_or("");
+    assert!(
+        header.contains(cpu["device"].as_str().unwrap())
+            && header.contains(gpu["device"].as_str().unwrap()),
+        "{out}"
+    );
+    for row in ["median ms", "min ms", "max ms", "GFLOP/s", "dispatches"] {
+        assert!(
+            out.lines().any(|l| l.starts_with(row)),
+            "no {row} row: {out}"
+        );
+    }
+    let ratio = out
+        .lines()
+        .find(|l| l.starts_with("ratio:"))
+        .unwrap_or_else(|| panic!("no ratio line in {out}"));
+    assert!(ratio.contains("faster than"), "{ratio}");
+}
+
+#[test]
+fn bench_compare_without_a_usable_gpu_is_a_clear_error() {
+    let o = Command::new(env!("CARGO_BIN_EXE_autograsp"))
+        .args(["bench", "--config", "tiny", "--compare", "cpu,gpu"])
+        .env("AUTOGRASP_LOG", "warn")
+        .env("AUTOGRASP_ADAPTER", "no-such-adapter-anywhere")
+        .output()
+        .unwrap();
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.starts_with("error: bench --compare needs a usable GPU adapter"),
+        "{err}"
+    );
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(stdout(&o).is_empty(), "nothing timed: {}", stdout(&o));
+    // One executor, or the same twice, is not a comparison.
+    for list in ["cpu", "gpu,gpu"] {
+        let o = autograsp(&["bench", "--config", "tiny", "--compare", list]);
+        assert_eq!(o.status.code(), Some(2), "{list}");
+        assert!(stderr(&o).contains("--compare"), "{}", stderr(&o));
+    }
 }

@@ -3,9 +3,10 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
+use anyhow::Context;
 use autograsp_engine::gpu::GpuDecoder;
-use autograsp_engine::{Policy, PolicyInput, StepTiming, load_policy};
-use clap::Args;
+use autograsp_engine::{Policy, PolicyInput, StepLaunches, StepTiming, load_policy};
+use clap::{Args, ValueEnum};
 
 use super::common::{ConfigArg, DeviceArg, model_weights};
 use super::demo::resting_proprio;
@@ -40,9 +41,40 @@ pub struct BenchArgs {
     #[arg(long)]
     per_kernel: bool,
     /// Print one JSON object (device, steps, median/min/max ms, per-stage
-    /// medians, achieved GFLOP/s) on stdout instead of the text report.
+    /// medians, achieved GFLOP/s) on stdout instead of the text report;
+    /// with --compare, `{"compare": [one such object per device]}`.
     #[arg(long, conflicts_with = "per_kernel")]
     json: bool,
+    /// Benchmark these executors on the same model and inputs, one after
+    /// the other, and print them side by side with the ratio of their
+    /// medians (e.g. `cpu,gpu`). Needs a usable GPU adapter (exit 2
+    /// without one).
+    #[arg(
+        long,
+        value_enum,
+        value_name = "cpu,gpu",
+        value_delimiter = ',',
+        conflicts_with_all = ["device", "per_kernel"]
+    )]
+    compare: Vec<CompareArg>,
+}
+
+/// An executor of `--compare`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum CompareArg {
+    /// The CPU reference path.
+    Cpu,
+    /// The best GPU adapter (AUTOGRASP_ADAPTER=<substring> picks one).
+    Gpu,
+}
+
+impl From<CompareArg> for DeviceArg {
+    fn from(c: CompareArg) -> Self {
+        match c {
+            CompareArg::Cpu => DeviceArg::Cpu,
+            CompareArg::Gpu => DeviceArg::Gpu,
+        }
+    }
 }
 
 /// Floating-point work of one step per stage, in FLOP: two per
@@ -128,47 +160,155 @@ fn stats(samples: &mut [f64]) -> Stats {
 /// Run `bench`.
 pub fn run(a: BenchArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.steps > 0, "--steps must be at least 1");
+    check_compare(&a.compare)?;
     let weights = model_weights(a.checkpoint.as_ref(), a.config, 0)?;
-    let cfg = weights.config.clone();
     anyhow::ensure!(
         !a.per_kernel || a.device == DeviceArg::Gpu,
         "--per-kernel needs --device gpu"
     );
-    let mut gpu = if a.per_kernel {
-        Some(GpuDecoder::with_context(
-            autograsp_engine::gpu::GpuContext::with_options(
-                &super::common::engine_options(a.device).gpu_options(),
-            )?,
-            &weights,
-        )?)
-    } else {
-        None
-    };
-    let mut boxed = match gpu {
-        Some(_) => None,
-        None => Some(load_policy(
-            &weights,
-            &super::common::engine_options(a.device),
-        )?),
-    };
-    let policy: &mut dyn Policy = match (gpu.as_mut(), boxed.as_mut()) {
-        (Some(g), _) => g,
-        (None, Some(b)) => b.as_mut(),
-        (None, None) => unreachable!("one of the two is built above"),
-    };
+    if !a.compare.is_empty() {
+        return compare(&a, &weights);
+    }
+    let mut exec = Executor::open(&weights, a.device, a.per_kernel)?;
     let work = Work::of(&weights);
+    let inputs = Inputs::synthetic(&weights.config);
     drop(weights);
-    // Mid-approach of the synthetic scene: an object near the camera centre.
-    let frame = SyntheticScene::new(cfg.image_width, cfg.image_height, DEFAULT_HZ)
-        .render(1.5)
-        .data;
-    let proprio = resting_proprio(&cfg);
-    let latent = vec![0.0; cfg.latent_dim];
-    let input = PolicyInput {
-        frame: &frame,
-        proprio: &proprio,
-        latent: &latent,
-    };
+    let input = inputs.input();
+    let m = measure(exec.policy(), &input, &a)?;
+    if a.json {
+        println!("{}", report_json(&m, &work));
+    } else {
+        report(&m, &work);
+    }
+    if let Executor::Profiled(g) = &mut exec {
+        super::per_kernel::print_per_kernel(g, &input, a.steps.min(10))?;
+    }
+    Ok(())
+}
+
+/// `--compare`: every executor on the same model and inputs, one after the
+/// other; all are built before the first is timed, so a missing GPU fails
+/// at once.
+fn compare(a: &BenchArgs, weights: &autograsp_loaders::ModelWeights) -> anyhow::Result<()> {
+    let mut policies = Vec::with_capacity(a.compare.len());
+    for &d in &a.compare {
+        let p = load_policy(weights, &super::common::engine_options(d.into()));
+        policies.push(match d {
+            CompareArg::Gpu => p.context("bench --compare needs a usable GPU adapter")?,
+            CompareArg::Cpu => p?,
+        });
+    }
+    let work = Work::of(weights);
+    let inputs = Inputs::synthetic(&weights.config);
+    let input = inputs.input();
+    let measured = policies
+        .iter_mut()
+        .map(|p| measure(p.as_mut(), &input, a))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    if a.json {
+        let list: Vec<serde_json::Value> = measured.iter().map(|m| report_json(m, &work)).collect();
+        println!("{}", serde_json::json!({ "compare": list }));
+    } else {
+        report_side_by_side(&measured, &work, a);
+    }
+    Ok(())
+}
+
+/// `--compare`, when given, names at least two different executors.
+fn check_compare(list: &[CompareArg]) -> anyhow::Result<()> {
+    let mut seen = list.to_vec();
+    seen.sort_by_key(|d| *d as u8);
+    seen.dedup();
+    anyhow::ensure!(
+        list.is_empty() || (list.len() >= 2 && seen.len() == list.len()),
+        "--compare takes two different executors, e.g. --compare cpu,gpu"
+    );
+    Ok(())
+}
+
+/// The executor `bench` times: the GPU decoder itself for `--per-kernel`
+/// (which profiles it afterwards), else whatever `load_policy` gives.
+enum Executor {
+    /// The GPU decoder, for `--per-kernel`.
+    Profiled(GpuDecoder),
+    /// A policy of `--device`.
+    Policy(Box<dyn Policy>),
+}
+
+impl Executor {
+    fn open(
+        weights: &autograsp_loaders::ModelWeights,
+        device: DeviceArg,
+        per_kernel: bool,
+    ) -> anyhow::Result<Self> {
+        let options = super::common::engine_options(device);
+        Ok(if per_kernel {
+            Executor::Profiled(GpuDecoder::with_context(
+                autograsp_engine::gpu::GpuContext::with_options(&options.gpu_options())?,
+                weights,
+            )?)
+        } else {
+            Executor::Policy(load_policy(weights, &options)?)
+        })
+    }
+
+    fn policy(&mut self) -> &mut dyn Policy {
+        match self {
+            Executor::Profiled(g) => g,
+            Executor::Policy(p) => p.as_mut(),
+        }
+    }
+}
+
+/// The synthetic inputs every step gets.
+struct Inputs {
+    frame: Vec<u8>,
+    proprio: Vec<f32>,
+    latent: Vec<f32>,
+}
+
+impl Inputs {
+    /// Mid-approach of the synthetic scene (an object near the camera
+    /// centre), an open hand at rest, a zero latent.
+    fn synthetic(cfg: &autograsp_loaders::ModelConfig) -> Self {
+        Inputs {
+            frame: SyntheticScene::new(cfg.image_width, cfg.image_height, DEFAULT_HZ)
+                .render(1.5)
+                .data,
+            proprio: resting_proprio(cfg),
+            latent: vec![0.0; cfg.latent_dim],
+        }
+    }
+
+    fn input(&self) -> PolicyInput<'_> {
+        PolicyInput {
+            frame: &self.frame,
+            proprio: &self.proprio,
+            latent: &self.latent,
+        }
+    }
+}
+
+/// What the timed steps of one executor gave.
+struct Measured {
+    /// The executor's device.
+    device: String,
+    /// Wall time of each step, seconds.
+    totals: Vec<f64>,
+    /// The per-stage split of each step, where the executor reports one.
+    parts: Vec<StepTiming>,
+    /// The device work of the last step, where known.
+    launches: Option<StepLaunches>,
+}
+
+/// Warms `policy` up and times `a.steps` steps. Every step's actions are
+/// checked: a non-finite result is an error, not a timing.
+fn measure(
+    policy: &mut dyn Policy,
+    input: &PolicyInput<'_>,
+    a: &BenchArgs,
+) -> anyhow::Result<Measured> {
+    let cfg = policy.config().clone();
     eprintln!(
         "bench: {} | d = {}, {}×{} frames, L1 = {}, L2 = {} | {} warm-up + {} steps",
         policy.device(),
@@ -180,17 +320,15 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         a.warmup,
         a.steps
     );
-    // `--per-kernel` runs the GPU decoder itself, so every step's actions
-    // are checked here too: a non-finite result is an error, not a timing.
     for _ in 0..a.warmup {
-        policy.infer(&input)?.ensure_finite()?;
+        policy.infer(input)?.ensure_finite()?;
     }
     let mut totals = Vec::with_capacity(a.steps);
     let mut parts: Vec<StepTiming> = Vec::with_capacity(a.steps);
     let mut last_report = Instant::now();
     for i in 0..a.steps {
         let t = Instant::now();
-        let actions = policy.infer(&input)?;
+        let actions = policy.infer(input)?;
         totals.push(t.elapsed().as_secs_f64());
         actions.ensure_finite()?;
         if let Some(p) = policy.last_timing() {
@@ -201,15 +339,12 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
             last_report = Instant::now();
         }
     }
-    if a.json {
-        println!("{}", report_json(policy, &mut totals, &parts, &work));
-    } else {
-        report(policy, &mut totals, &parts, &work);
-    }
-    if let Some(g) = gpu.as_mut() {
-        super::devices::print_per_kernel(g, &input, a.steps.min(10))?;
-    }
-    Ok(())
+    Ok(Measured {
+        device: policy.device(),
+        totals,
+        parts,
+        launches: policy.last_launches(),
+    })
 }
 
 /// Median per-stage milliseconds `(backbone, encoder, decoder)`.
@@ -228,18 +363,14 @@ fn stage_medians(parts: &[StepTiming]) -> Option<(f64, f64, f64)> {
     ))
 }
 
-/// The `--json` object. Its keys are the stable part of the format; later
-/// fields (for example GPU dispatch counts) are added beside them.
-fn report_json(
-    policy: &dyn Policy,
-    totals: &mut [f64],
-    parts: &[StepTiming],
-    work: &Work,
-) -> serde_json::Value {
-    let s = stats(totals);
+/// The `--json` object of one executor (also each entry of `--compare
+/// --json`). Its keys are the stable part of the format; later fields (for
+/// example GPU dispatch counts) are added beside them.
+fn report_json(m: &Measured, work: &Work) -> serde_json::Value {
+    let s = stats(&mut m.totals.clone());
     let mut out = serde_json::json!({
-        "device": policy.device(),
-        "steps": totals.len(),
+        "device": m.device,
+        "steps": m.totals.len(),
         "median_ms": s.median,
         "min_ms": s.min,
         "max_ms": s.max,
@@ -254,11 +385,11 @@ fn report_json(
             "decoder": work.decoder / 1e9,
         },
     });
-    if let Some(l) = policy.last_launches() {
+    if let Some(l) = m.launches {
         out["dispatches"] = l.dispatches.into();
         out["submissions"] = l.submissions.into();
     }
-    if let Some((b, e, d)) = stage_medians(parts) {
+    if let Some((b, e, d)) = stage_medians(&m.parts) {
         out["stages"] = serde_json::json!({ "backbone": b, "encoder": e, "decoder": d });
         out["gflops"]["backbone"] = gflops(work.backbone, b).into();
         out["gflops"]["encoder"] = gflops(work.encoder, e).into();
@@ -267,23 +398,23 @@ fn report_json(
     out
 }
 
-fn report(policy: &dyn Policy, totals: &mut [f64], parts: &[StepTiming], work: &Work) {
-    let s = stats(totals);
-    println!("device:   {}", policy.device());
+fn report(m: &Measured, work: &Work) {
+    let s = stats(&mut m.totals.clone());
+    println!("device:   {}", m.device);
     println!(
         "step:     median {:.2} ms   min {:.2} ms   max {:.2} ms   ({} steps)",
         s.median,
         s.min,
         s.max,
-        totals.len()
+        m.totals.len()
     );
-    if let Some(l) = policy.last_launches() {
+    if let Some(l) = m.launches {
         println!(
             "launches: {} dispatches in {} submission(s) a step",
             l.dispatches, l.submissions
         );
     }
-    if let Some((b, e, d)) = stage_medians(parts) {
+    if let Some((b, e, d)) = stage_medians(&m.parts) {
         println!(
             "stages:   backbone {b:.2} ms   encoder {e:.2} ms   decoder {d:.2} ms   (medians)"
         );
@@ -295,5 +426,78 @@ fn report(policy: &dyn Policy, totals: &mut [f64], parts: &[StepTiming], work: &
             gflops(work.decoder, d),
             work.total() / 1e9
         );
+    }
+}
+
+/// `--compare`'s table: one column per executor, then the ratio of each
+/// median to the first's.
+fn report_side_by_side(measured: &[Measured], work: &Work, a: &BenchArgs) {
+    let width = measured
+        .iter()
+        .map(|m| m.device.chars().count())
+        .max()
+        .unwrap_or(0)
+        .max(12)
+        + 2;
+    let row = |label: &str, cells: Vec<String>| {
+        let cells: String = cells.iter().map(|c| format!("{c:>width$}")).collect();
+        println!("{label:<20}{cells}");
+    };
+    let fmt2 = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.2}"));
+    let all_stats: Vec<Stats> = measured
+        .iter()
+        .map(|m| stats(&mut m.totals.clone()))
+        .collect();
+    let stages: Vec<_> = measured.iter().map(|m| stage_medians(&m.parts)).collect();
+    println!(
+        "bench --compare: the same model and inputs, {} warm-up + {} steps each ({:.2} GFLOP a step)",
+        a.warmup,
+        a.steps,
+        work.total() / 1e9
+    );
+    row("", measured.iter().map(|m| m.device.clone()).collect());
+    row(
+        "median ms",
+        all_stats.iter().map(|s| fmt2(Some(s.median))).collect(),
+    );
+    row(
+        "min ms",
+        all_stats.iter().map(|s| fmt2(Some(s.min))).collect(),
+    );
+    row(
+        "max ms",
+        all_stats.iter().map(|s| fmt2(Some(s.max))).collect(),
+    );
+    let step_gflops = all_stats.iter().map(|s| gflops(work.total(), s.median));
+    row("GFLOP/s", step_gflops.map(|g| format!("{g:.1}")).collect());
+    let dispatches = measured.iter().map(|m| m.launches.map(|l| l.dispatches));
+    row(
+        "dispatches",
+        dispatches
+            .map(|d| d.map_or("-".into(), |d| d.to_string()))
+            .collect(),
+    );
+    for (i, name) in ["backbone ms", "encoder ms", "decoder ms"]
+        .iter()
+        .enumerate()
+    {
+        let pick = |s: &Option<(f64, f64, f64)>| s.map(|(b, e, d)| [b, e, d][i]);
+        row(name, stages.iter().map(|s| fmt2(pick(s))).collect());
+    }
+    let base = all_stats[0].median;
+    row(
+        "median / first",
+        all_stats
+            .iter()
+            .map(|s| format!("{:.3}", s.median / base))
+            .collect(),
+    );
+    for (m, s) in measured.iter().zip(&all_stats).skip(1) {
+        let (fast, slow, x) = if s.median <= base {
+            (&m.device, &measured[0].device, base / s.median)
+        } else {
+            (&measured[0].device, &m.device, s.median / base)
+        };
+        println!("ratio:    {fast} is {x:.2}× faster than {slow} (median step)");
     }
 }

@@ -7,6 +7,7 @@ mod devices;
 mod infer;
 mod init;
 mod inspect;
+mod per_kernel;
 mod recording;
 mod replay;
 mod report;
