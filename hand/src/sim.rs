@@ -922,7 +922,7 @@ impl SimThread {
 
     /// Opens a new pty once the reopen time has come.
     fn reopen_if_due(&mut self) {
-        if !self.reopen_at.is_some_and(|t| Instant::now() >= t) {
+        if self.reopen_at.is_none_or(|t| Instant::now() < t) {
             return;
         }
         match open_pty(self.cfg.link_path.as_deref()) {

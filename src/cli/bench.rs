@@ -230,7 +230,7 @@ fn check_compare(list: &[CompareArg]) -> anyhow::Result<()> {
 /// (which profiles it afterwards), else whatever `load_policy` gives.
 enum Executor {
     /// The GPU decoder, for `--per-kernel`.
-    Profiled(GpuDecoder),
+    Profiled(Box<GpuDecoder>),
     /// A policy of `--device`.
     Policy(Box<dyn Policy>),
 }
@@ -243,10 +243,10 @@ impl Executor {
     ) -> anyhow::Result<Self> {
         let options = super::common::engine_options(device);
         Ok(if per_kernel {
-            Executor::Profiled(GpuDecoder::with_context(
+            Executor::Profiled(Box::new(GpuDecoder::with_context(
                 autograsp_engine::gpu::GpuContext::with_options(&options.gpu_options())?,
                 weights,
-            )?)
+            )?))
         } else {
             Executor::Policy(load_policy(weights, &options)?)
         })
@@ -254,7 +254,7 @@ impl Executor {
 
     fn policy(&mut self) -> &mut dyn Policy {
         match self {
-            Executor::Profiled(g) => g,
+            Executor::Profiled(g) => g.as_mut(),
             Executor::Policy(p) => p.as_mut(),
         }
     }
