@@ -12,8 +12,8 @@ mod gpu_support;
 
 use std::path::PathBuf;
 
-use autograsp_engine::gpu::GpuDecoder;
 use autograsp_engine::gpu::context::GpuOptions;
+use autograsp_engine::gpu::{GpuDecoder, ProfileMode};
 use autograsp_engine::{CpuDecoder, EngineError, Policy, PolicyInput, Trace};
 use autograsp_loaders::{DType, ModelConfig, ModelWeights};
 use gpu_support::{check, context_with, rel_err};
@@ -88,7 +88,7 @@ fn compare(label: &str, got: &Trace, want: &[(String, Vec<f32>)], tol: f32) -> f
 }
 
 fn cpu_trace(w: &ModelWeights, input: &PolicyInput<'_>) -> Vec<(String, Vec<f32>)> {
-    let mut cpu = CpuDecoder::new(w);
+    let mut cpu = CpuDecoder::new(w).expect("cpu decoder");
     cpu.infer_traced(input)
         .unwrap()
         .stages
@@ -325,6 +325,35 @@ fn paper_step_is_one_submission_and_split_k_adds_no_launches() {
 }
 
 #[test]
+fn weights_that_disagree_with_the_plan_get_the_cpu_decoders_typed_error() {
+    let test = "weights_that_disagree_with_the_plan_get_the_cpu_decoders_typed_error";
+    let w = autograsp_loaders::init::random_weights(&ModelConfig::tiny(), 3, DType::F32).unwrap();
+    let Some(ctx) = context_with(test, &GpuOptions::default()) else {
+        return;
+    };
+    let mut bad = w.clone();
+    bad.backbone.blocks[2].conv1.stride = 1;
+    let Err(cpu) = CpuDecoder::new(&bad) else {
+        panic!("the CPU decoder accepted weights that disagree with the plan");
+    };
+    let gpu = GpuDecoder::with_context(ctx, &bad).unwrap_err();
+    match (&cpu, &gpu) {
+        (EngineError::Weights(c), EngineError::Weights(g)) => {
+            assert_eq!(g.tensor, "backbone.layer2.0.conv1.weight");
+            assert_eq!(c.to_string(), g.to_string());
+        }
+        _ => panic!("expected the same weights error, got CPU {cpu:?} and GPU {gpu:?}"),
+    }
+    let Some(ctx) = context_with(test, &GpuOptions::default()) else {
+        return;
+    };
+    let mut bad = w;
+    bad.config.n_encoder_layers = 0;
+    let gpu = GpuDecoder::with_context(ctx, &bad).unwrap_err();
+    assert!(matches!(gpu, EngineError::Config(_)), "{gpu:?}");
+}
+
+#[test]
 fn repeated_steps_are_deterministic_and_bad_inputs_are_errors() {
     let test = "repeated_steps_are_deterministic_and_bad_inputs_are_errors";
     let Some((w, case)) = load_case("tiny") else {
@@ -450,13 +479,54 @@ fn profile_times_every_launch() {
             .iter()
             .all(|k| k.nanos.is_finite() && k.nanos >= 0.0)
     );
+    // Every launch carries the work and traffic its planner estimated.
+    assert!(
+        p.kernels.iter().all(|k| k.flops > 0.0 && k.bytes > 0.0),
+        "{:?}",
+        p.kernels
+    );
+    let cfg = w.config.clone();
+    let ip = p.kernels.iter().find(|k| k.label == "image_proj").unwrap();
+    let kk = autograsp_loaders::layout::FEATURE_CHANNELS as f64;
+    let (m, n) = (cfg.image_tokens() as f64, cfg.d_model as f64);
+    assert_eq!(ip.flops, 2.0 * m * n * kk + m * n, "GEMM with bias");
+    let summed: f64 = p.by_kernel().iter().map(|s| s.flops).sum();
+    assert_eq!(summed, p.total_cost().flops);
     for s in p.by_kernel() {
         eprintln!(
-            "  {:<16} {:>3} launches {:>10.1} us",
+            "  {:<16} {:>3} launches {:>10.1} us {:>9.3} GFLOP {:>9.3} MB",
             s.kernel,
             s.launches,
-            s.nanos / 1e3
+            s.nanos / 1e3,
+            s.flops / 1e9,
+            s.bytes / 1e6
         );
+    }
+    // Timestamps go inside the step's own passes where the adapter allows
+    // it; otherwise (or when chosen) one pass per launch. Either way every
+    // launch gets one time, in the same order.
+    let inside = gpu.context().timestamps_inside_passes();
+    eprintln!("  profile mode {:?}", gpu.profile_mode());
+    if inside {
+        assert_eq!(gpu.profile_mode(), Some(ProfileMode::InsidePasses));
+    } else {
+        assert_eq!(gpu.profile_mode(), Some(ProfileMode::PassPerDispatch));
+        assert!(gpu.set_profile_mode(ProfileMode::InsidePasses).is_err());
+    }
+    gpu.set_profile_mode(ProfileMode::PassPerDispatch).unwrap();
+    let apart = gpu.profile(&input).unwrap();
+    let labels = |p: &autograsp_engine::gpu::Profile| -> Vec<String> {
+        p.kernels.iter().map(|k| k.label.clone()).collect()
+    };
+    assert_eq!(labels(&apart), labels(&p));
+    assert!(
+        apart
+            .kernels
+            .iter()
+            .all(|k| k.nanos.is_finite() && k.nanos >= 0.0)
+    );
+    if inside {
+        gpu.set_profile_mode(ProfileMode::InsidePasses).unwrap();
     }
     // Profiling does not disturb the results of normal steps.
     let a = gpu.infer(&input).unwrap();

@@ -2,12 +2,14 @@
 //! with inference BatchNorm, optional residual and optional ReLU fused (the
 //! GPU twin of `ops::conv2d`), plus the weight repacking it needs.
 
+use autograsp_loaders::plan::window_out_size;
 use autograsp_loaders::{ConvBn, DType};
 
 use crate::error::EngineError;
 use crate::gpu::context::{GpuContext, GpuWeight};
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
 use crate::gpu::gemm::{BK, Tiling, tiling};
+use crate::gpu::profile::{Cost, F32_BYTES};
 use autograsp_kernels::conv2d::Params;
 
 /// Input size and convolution geometry.
@@ -30,14 +32,15 @@ pub struct Conv2dShape {
 }
 
 impl Conv2dShape {
-    /// Output rows.
+    /// Output rows ([`window_out_size`]; 0 where the window does not fit).
     pub fn ho(&self) -> usize {
-        (self.h + 2 * self.pad - self.kernel) / self.stride + 1
+        window_out_size(self.h, self.kernel, self.stride, self.pad).unwrap_or(0)
     }
 
-    /// Output columns.
+    /// Output columns ([`window_out_size`]; 0 where the window does not
+    /// fit).
     pub fn wo(&self) -> usize {
-        (self.w + 2 * self.pad - self.kernel) / self.stride + 1
+        window_out_size(self.w, self.kernel, self.stride, self.pad).unwrap_or(0)
     }
 
     /// Output values, `ho*wo*cout`.
@@ -194,15 +197,43 @@ pub fn downsample_fits(
     ds: &GpuConv,
     (ds_h, ds_w): (usize, usize),
 ) -> bool {
-    let s = conv2.shape(h, w);
-    let d = ds.shape(ds_h, ds_w);
-    conv2.cin.is_multiple_of(BK as usize)
-        && ds.cin.is_multiple_of(BK as usize)
-        && ds.kernel == 1
-        && ds.pad == 0
-        && ds.cout == conv2.cout
-        && ds.weight.dtype == conv2.weight.dtype
-        && (d.ho(), d.wo()) == (s.ho(), s.wo())
+    downsample_misfit(conv2, (h, w), ds, (ds_h, ds_w)).is_none()
+}
+
+/// The first condition of [`downsample_fits`] that fails, as an
+/// [`EngineError::Shape`] operand with what it needs and what it got.
+fn downsample_misfit(
+    conv2: &GpuConv,
+    (h, w): (usize, usize),
+    ds: &GpuConv,
+    (ds_h, ds_w): (usize, usize),
+) -> Option<(&'static str, usize, usize)> {
+    let (s, d) = (conv2.shape(h, w), ds.shape(ds_h, ds_w));
+    let bk = BK as usize;
+    [
+        (
+            "conv2 input channels (a multiple of 16)",
+            conv2.cin.next_multiple_of(bk),
+            conv2.cin,
+        ),
+        (
+            "downsample input channels (a multiple of 16)",
+            ds.cin.next_multiple_of(bk),
+            ds.cin,
+        ),
+        ("downsample kernel", 1, ds.kernel),
+        ("downsample padding", 0, ds.pad),
+        ("downsample output channels", conv2.cout, ds.cout),
+        (
+            "downsample weight bytes per value",
+            conv2.weight.dtype.size(),
+            ds.weight.dtype.size(),
+        ),
+        ("downsample output rows", s.ho(), d.ho()),
+        ("downsample output columns", s.wo(), d.wo()),
+    ]
+    .into_iter()
+    .find(|&(_, want, got)| want != got)
 }
 
 /// Prepare `out = [relu](conv2(x)·scale2 + bias2 + ds(block)·scale_ds +
@@ -223,20 +254,9 @@ pub fn conv2d_downsampled(
     out: &wgpu::Buffer,
 ) -> Result<Dispatch, EngineError> {
     let label = label.into();
-    if !downsample_fits(conv2, (h, w), ds.conv, (ds.h, ds.w)) {
-        return Err(EngineError::Gpu(format!(
-            "{label}: the downsample ({}->{} k{} p{}) cannot fuse into conv2 ({}->{}) on {}x{} / {}x{}",
-            ds.conv.cin,
-            ds.conv.cout,
-            ds.conv.kernel,
-            ds.conv.pad,
-            conv2.cin,
-            conv2.cout,
-            ds.h,
-            ds.w,
-            h,
-            w
-        )));
+    if let Some((operand, want, got)) = downsample_misfit(conv2, (h, w), ds.conv, (ds.h, ds.w)) {
+        tracing::debug!("{label}: the downsample cannot fuse into conv2");
+        return Err(EngineError::shape("conv2d+downsample", operand, want, got));
     }
     prepare(
         ctx,
@@ -271,10 +291,12 @@ pub fn conv2d_rgb8(
 ) -> Result<Dispatch, EngineError> {
     let label = label.into();
     if conv.cin != 3 {
-        return Err(EngineError::Gpu(format!(
-            "{label}: an RGB8 frame has 3 channels, the convolution takes {}",
-            conv.cin
-        )));
+        return Err(EngineError::shape(
+            "conv2d_rgb8",
+            "input channels (an RGB8 frame has 3 channels)",
+            3,
+            conv.cin,
+        ));
     }
     prepare(
         ctx,
@@ -324,24 +346,7 @@ fn prepare(
         )));
     }
     let tiles = m.div_ceil(t.tile_m) * (s.cout as u32).div_ceil(t.tile_n);
-    let params = Params {
-        h: h as u32,
-        w: w as u32,
-        cin: s.cin as u32,
-        ho: s.ho() as u32,
-        wo: s.wo() as u32,
-        cout: s.cout as u32,
-        kw: s.kernel as u32,
-        stride: s.stride as u32,
-        pad: s.pad as u32,
-        m,
-        kdim,
-        ds_h: ds.as_ref().map_or(0, |d| d.h as u32),
-        ds_w: ds.as_ref().map_or(0, |d| d.w as u32),
-        ds_cin: ds.as_ref().map_or(0, |d| d.conv.cin as u32),
-        ds_stride: ds.as_ref().map_or(1, |d| d.conv.stride as u32),
-        _pad0: 0,
-    };
+    let params = conv_params(&s, ds.as_ref());
     let flag = |b: bool| b as u8 as f64;
     let constants = [
         ("WG_X", (t.tile_n / 4) as f64),
@@ -352,6 +357,7 @@ fn prepare(
         ("HAS_DS", flag(ds.is_some())),
         ("RELU", flag(relu)),
     ];
+    let cost = conv_cost(&s, conv, entry, residual.is_some(), ds.as_ref(), relu);
     let res = residual.unwrap_or(&conv.scale_bias);
     let ro = ctx.placeholder(false);
     let (sb, ds_x, ds_w) = match &ds {
@@ -370,6 +376,66 @@ fn prepare(
         &params,
         &[x, &conv.weight.buffer, sb, res, out, ds_x, ds_w],
     )
+    .map(|d| d.with_cost(cost))
+}
+
+/// The kernel's parameters for convolution `s` (and a fused downsample).
+fn conv_params(s: &Conv2dShape, ds: Option<&FusedDownsample<'_>>) -> Params {
+    Params {
+        h: s.h as u32,
+        w: s.w as u32,
+        cin: s.cin as u32,
+        ho: s.ho() as u32,
+        wo: s.wo() as u32,
+        cout: s.cout as u32,
+        kw: s.kernel as u32,
+        stride: s.stride as u32,
+        pad: s.pad as u32,
+        m: (s.ho() * s.wo()) as u32,
+        kdim: (s.kernel * s.kernel * s.cin) as u32,
+        ds_h: ds.map_or(0, |d| d.h as u32),
+        ds_w: ds.map_or(0, |d| d.w as u32),
+        ds_cin: ds.map_or(0, |d| d.conv.cin as u32),
+        ds_stride: ds.map_or(1, |d| d.conv.stride as u32),
+        _pad0: 0,
+    }
+}
+
+/// The work and minimum traffic of one convolution launch (an implicit
+/// GEMM of `M = ho·wo`, `N = cout`, `K = k²·cin`): `2·M·N·K`, then `2·M·N`
+/// for the BatchNorm, `M·N` each for a residual and the ReLU; the fused
+/// downsample adds its own product and BatchNorm and the RGB8 stem two
+/// operations per frame value. The weights once in their device dtype, the
+/// input once (bytes for the RGB8 frame), the scale/bias, the output, the
+/// residual, and the downsample's weights and block input.
+fn conv_cost(
+    s: &Conv2dShape,
+    conv: &GpuConv,
+    entry: &str,
+    residual: bool,
+    ds: Option<&FusedDownsample<'_>>,
+    relu: bool,
+) -> Cost {
+    let m = (s.ho() * s.wo()) as f64;
+    let n = s.cout as f64;
+    let kdim = (s.kernel * s.kernel * s.cin) as f64;
+    let input = (s.h * s.w * s.cin) as f64;
+    let wsize = conv.weight.dtype.size() as f64;
+    let flag = |b: bool| b as u8 as f64;
+    let mut flops = 2.0 * m * n * kdim + (2.0 + flag(residual) + flag(relu)) * m * n;
+    let mut bytes = n * kdim * wsize + (2.0 * n + m * n * (1.0 + flag(residual))) * F32_BYTES;
+    if entry == "conv_rgb8" {
+        flops += 2.0 * input;
+        bytes += input;
+    } else {
+        bytes += input * F32_BYTES;
+    }
+    if let Some(d) = ds {
+        let dk = d.conv.cin as f64;
+        flops += 2.0 * m * n * dk + 2.0 * m * n;
+        bytes += n * dk * wsize + (2.0 * n + (d.h * d.w * d.conv.cin) as f64) * F32_BYTES;
+    }
+    Cost::new(flops, bytes)
 }
 
 /// The tiling of convolution `s` with split-K planned for about `target`

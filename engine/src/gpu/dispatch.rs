@@ -8,6 +8,7 @@ use crate::gpu::context::{DeviceDType, GpuContext};
 use autograsp_kernels::KernelParams;
 
 use crate::gpu::pipeline::Kernel;
+use crate::gpu::profile::Cost;
 
 /// A kernel launch ready to be encoded into a compute pass any number of
 /// times: exactly one `dispatch_workgroups`.
@@ -23,6 +24,7 @@ pub struct Dispatch {
     bind_group: wgpu::BindGroup,
     groups: [u32; 3],
     constants: Vec<(&'static str, f64)>,
+    cost: Cost,
     _params: wgpu::Buffer,
 }
 
@@ -65,12 +67,14 @@ impl Dispatch {
         let kernel = P::KERNEL;
         let expected = kernel.storage_bindings();
         if buffers.len() != expected {
-            return Err(EngineError::Gpu(format!(
-                "{}: {} buffers bound, kernel {} takes {expected}",
-                spec.label,
+            tracing::debug!("{}: {} buffers bound", spec.label, buffers.len());
+            let operand = "storage buffers bound";
+            return Err(EngineError::shape(
+                kernel.name(),
+                operand,
+                expected,
                 buffers.len(),
-                kernel.name()
-            )));
+            ));
         }
         let pipeline =
             ctx.pipelines
@@ -101,6 +105,7 @@ impl Dispatch {
             bind_group,
             groups: fold_workgroups(spec.workgroups, max),
             constants: spec.constants.to_vec(),
+            cost: Cost::default(),
             _params: uniform,
         })
     }
@@ -112,6 +117,18 @@ impl Dispatch {
             .iter()
             .find(|(n, _)| *n == name)
             .map(|&(_, v)| v)
+    }
+
+    /// This launch with its arithmetic work and minimum traffic set (as
+    /// the planner that knows its shapes estimates them).
+    pub fn with_cost(self, cost: Cost) -> Self {
+        Self { cost, ..self }
+    }
+
+    /// The launch's arithmetic work and minimum memory traffic (zero
+    /// where its planner set none).
+    pub fn cost(&self) -> Cost {
+        self.cost
     }
 
     /// The (folded) workgroup grid.

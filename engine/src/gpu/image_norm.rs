@@ -5,12 +5,15 @@
 use crate::error::EngineError;
 use crate::gpu::context::{DeviceDType, GpuContext};
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
+use crate::gpu::profile::{Cost, F32_BYTES};
 use autograsp_kernels::image_norm::Params;
 
 const WG: u32 = 256;
 
 /// The frame bytes packed four to a little-endian u32 (zero padded), the
-/// form `frame` takes on the device.
+/// form `frame` takes on the device; for tests (cargo feature `testing`;
+/// the decoder writes the bytes as they are).
+#[cfg(any(test, feature = "testing"))]
 pub fn pack_bytes(bytes: &[u8]) -> Vec<u32> {
     bytes
         .chunks(4)
@@ -47,4 +50,6 @@ pub fn image_norm(
         },
         &[frame, out],
     )
+    // A subtraction and a multiplication per value; bytes in, f32 out.
+    .map(|d| d.with_cost(Cost::new(2.0 * len as f64, len as f64 * (1.0 + F32_BYTES))))
 }
