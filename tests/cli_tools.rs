@@ -535,3 +535,78 @@ fn bench_compare_without_a_usable_gpu_is_a_clear_error() {
         assert!(stderr(&o).contains("--compare"), "{}", stderr(&o));
     }
 }
+
+#[test]
+fn bench_per_kernel_json_lists_every_kernel() {
+    let Some(ctx) = gpu_support::context("bench_per_kernel_json_lists_every_kernel") else {
+        return;
+    };
+    let timestamps = ctx
+        .adapter()
+        .features
+        .contains(autograsp_engine::gpu::wgpu::Features::TIMESTAMP_QUERY);
+    drop(ctx);
+    let o = autograsp(&[
+        "bench",
+        "--device",
+        "gpu",
+        "--config",
+        "tiny",
+        "--steps",
+        "2",
+        "--warmup",
+        "1",
+        "--per-kernel",
+        "--json",
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(stdout(&o).trim()).expect("one JSON object");
+    // The usual bench object, with the kernels beside its keys.
+    assert!(v["median_ms"].as_f64().is_some_and(|t| t > 0.0), "{v}");
+    let dispatches = v["dispatches"].as_u64().expect("dispatches");
+    if !timestamps {
+        assert!(v["kernels"].is_null(), "{v}");
+        eprintln!("SKIPPED the kernels checks: the adapter has no TIMESTAMP_QUERY");
+        return;
+    }
+    let kernels = v["kernels"].as_array().expect("a kernels array");
+    assert!(!kernels.is_empty(), "{v}");
+    let mut names: Vec<&str> = Vec::new();
+    let mut launches = 0;
+    for k in kernels {
+        let name = k["name"].as_str().unwrap();
+        assert!(!name.is_empty() && !names.contains(&name), "{k}");
+        names.push(name);
+        let n = k["launches"].as_u64().unwrap();
+        assert!(n >= 1, "{k}");
+        launches += n;
+        // serde_json writes a non-finite number as null: as_f64 is None.
+        let num = |key: &str| {
+            let x = k[key].as_f64().unwrap_or_else(|| panic!("{key} in {k}"));
+            assert!(x.is_finite() && x >= 0.0, "{key} in {k}");
+            x
+        };
+        let (ms, flops, bytes) = (num("gpu_ms"), num("flops"), num("bytes"));
+        let (gflops, gbps) = (num("gflops"), num("gbps"));
+        if ms > 0.0 {
+            let rate = |x: f64| x / (ms * 1e6);
+            assert!(
+                (gflops - rate(flops)).abs() <= 1e-9 * rate(flops).max(1.0),
+                "{k}"
+            );
+            assert!(
+                (gbps - rate(bytes)).abs() <= 1e-9 * rate(bytes).max(1.0),
+                "{k}"
+            );
+        }
+        assert!(bytes > 0.0, "every launch moves data: {k}");
+    }
+    assert_eq!(launches, dispatches, "{v}");
+    assert!(
+        names.contains(&"conv2d") && names.contains(&"gemm"),
+        "{names:?}"
+    );
+    // The convolutions are most of the model's work.
+    let conv = kernels.iter().find(|k| k["name"] == "conv2d").unwrap();
+    assert!(conv["flops"].as_f64().unwrap() > 0.0, "{conv}");
+}

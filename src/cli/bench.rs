@@ -38,13 +38,15 @@ pub struct BenchArgs {
     /// Warm-up steps (not measured).
     #[arg(long, default_value_t = 3)]
     warmup: usize,
-    /// Also list GPU time per kernel from timestamp queries (needs --device gpu).
+    /// Also list GPU time, GFLOP/s and GB/s per kernel from timestamp
+    /// queries (needs --device gpu).
     #[arg(long)]
     per_kernel: bool,
     /// Print one JSON object (device, steps, median/min/max ms, per-stage
     /// medians, achieved GFLOP/s) on stdout instead of the text report;
-    /// with --compare, `{"compare": [one such object per device]}`.
-    #[arg(long, conflicts_with = "per_kernel")]
+    /// with --per-kernel it holds a `kernels` array too, with --compare
+    /// the object is `{"compare": [one such object per executor]}`.
+    #[arg(long)]
     json: bool,
     /// Benchmark these executors on the same model and inputs, one after
     /// the other, and print them side by side with the ratio of their
@@ -164,13 +166,22 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
     drop(weights);
     let input = inputs.input();
     let m = measure(exec.policy(), &input, &a)?;
+    let profiled = match &mut exec {
+        Executor::Profiled(g) => Some(g.as_mut()),
+        Executor::Policy(_) => None,
+    };
+    let profile_steps = a.steps.min(10);
     if a.json {
-        println!("{}", report_json(&m, &work));
+        let mut out = report_json(&m, &work);
+        if let Some(g) = profiled {
+            out["kernels"] = super::per_kernel::kernels_json(g, &input, profile_steps)?;
+        }
+        println!("{out}");
     } else {
         report(&m, &work);
-    }
-    if let Executor::Profiled(g) = &mut exec {
-        super::per_kernel::print_per_kernel(g, &input, a.steps.min(10))?;
+        if let Some(g) = profiled {
+            super::per_kernel::print_per_kernel(g, &input, profile_steps)?;
+        }
     }
     Ok(())
 }

@@ -1,5 +1,7 @@
 //! `bench --per-kernel`: GPU time per kernel and per launch from timestamp
-//! queries, as a table.
+//! queries, with each kernel's achieved GFLOP/s and GB/s (from the work and
+//! minimum traffic the engine estimates for each launch), as a table or as
+//! the `kernels` array of `bench --json`.
 
 use autograsp_engine::PolicyInput;
 use autograsp_engine::gpu::GpuDecoder;
@@ -20,6 +22,40 @@ pub struct KernelRow {
     pub launches: usize,
     /// Median GPU time a step over all its launches, ns.
     pub nanos: f64,
+    /// Floating-point operations a step over all its launches.
+    pub flops: f64,
+    /// Minimum memory traffic a step over all its launches, bytes.
+    pub bytes: f64,
+}
+
+/// `x` per nanosecond (= G`x`/s), 0 for no time.
+fn per_ns(x: f64, ns: f64) -> f64 {
+    if ns > 0.0 { x / ns } else { 0.0 }
+}
+
+impl KernelRow {
+    /// Achieved GFLOP/s.
+    pub fn gflops(&self) -> f64 {
+        per_ns(self.flops, self.nanos)
+    }
+
+    /// Achieved GB/s of the minimum traffic.
+    pub fn gbps(&self) -> f64 {
+        per_ns(self.bytes, self.nanos)
+    }
+
+    /// One entry of `bench --per-kernel --json`'s `kernels` array.
+    pub fn json(&self) -> serde_json::Value {
+        serde_json::json!({
+            "name": self.kernel,
+            "launches": self.launches,
+            "gpu_ms": self.nanos / 1e6,
+            "flops": self.flops,
+            "bytes": self.bytes,
+            "gflops": self.gflops(),
+            "gbps": self.gbps(),
+        })
+    }
 }
 
 /// Timestamp profiles of several steps of one decoder.
@@ -64,6 +100,8 @@ impl PerKernel {
             .map(|k| KernelRow {
                 kernel: k.kernel,
                 launches: k.launches,
+                flops: k.flops,
+                bytes: k.bytes,
                 nanos: median(
                     self.profiles
                         .iter()
@@ -129,11 +167,13 @@ impl PerKernel {
         );
         for k in self.kernels() {
             println!(
-                "  {:<16} {:>4} launches {:>10.1} us  {:>5.1} %",
+                "  {:<16} {:>4} launches {:>10.1} us  {:>5.1} %  {:>8.2} GFLOP/s {:>8.2} GB/s",
                 k.kernel,
                 k.launches,
                 k.nanos / 1e3,
-                100.0 * k.nanos / total.max(1.0)
+                100.0 * k.nanos / total.max(1.0),
+                k.gflops(),
+                k.gbps()
             );
         }
         println!(
@@ -156,7 +196,15 @@ impl PerKernel {
     }
 }
 
-/// `bench --per-kernel`: profile `steps` steps with a timestamp pair around
+/// Why there is no per-kernel time on `gpu`'s adapter.
+fn unavailable(gpu: &GpuDecoder) -> String {
+    format!(
+        "per-kernel: unavailable ({} has no TIMESTAMP_QUERY)",
+        gpu.context().adapter().describe()
+    )
+}
+
+/// `bench --per-kernel`: profile `steps` steps with timestamps around
 /// every launch and print the median GPU time per kernel and per launch.
 pub fn print_per_kernel(
     gpu: &mut GpuDecoder,
@@ -165,10 +213,24 @@ pub fn print_per_kernel(
 ) -> anyhow::Result<()> {
     match PerKernel::measure(gpu, input, steps)? {
         Some(p) => p.print(gpu.dispatch_count()),
-        None => println!(
-            "per-kernel: unavailable ({} has no TIMESTAMP_QUERY)",
-            gpu.context().adapter().describe()
-        ),
+        None => println!("{}", unavailable(gpu)),
     }
     Ok(())
+}
+
+/// `bench --per-kernel --json`: the `kernels` array of `steps` profiled
+/// steps, most expensive first; null (and a warning) where the adapter
+/// has no timestamp queries.
+pub fn kernels_json(
+    gpu: &mut GpuDecoder,
+    input: &PolicyInput<'_>,
+    steps: usize,
+) -> anyhow::Result<serde_json::Value> {
+    Ok(match PerKernel::measure(gpu, input, steps)? {
+        Some(p) => p.kernels().iter().map(KernelRow::json).collect(),
+        None => {
+            tracing::warn!("{}", unavailable(gpu));
+            serde_json::Value::Null
+        }
+    })
 }
