@@ -22,7 +22,9 @@ use autograsp_engine::gpu::head;
 use autograsp_engine::gpu::image_norm::{image_norm, pack_bytes};
 use autograsp_engine::gpu::layer_norm::{self, two_norm};
 use autograsp_engine::gpu::maxpool::maxpool3x3s2;
-use autograsp_engine::gpu::selective_scan::{ScanBuffers, ScanShape, selective_scan};
+use autograsp_engine::gpu::selective_scan::{
+    Reduction, ScanBuffers, ScanPlan, ScanShape, selective_scan, selective_scan_planned,
+};
 use autograsp_engine::gpu::tokens::{GpuTokenParams, tokens};
 use autograsp_engine::ops;
 use autograsp_engine::ops::layer_norm::NormParams;
@@ -909,9 +911,203 @@ fn fused_selective_scan_matches_cpu_dt_proj_scan_and_gate() {
                     reversed: rev,
                 },
                 f16,
+                None,
             );
             seed += 10;
         }
+    }
+}
+
+/// Powers of two from 1 to `max`.
+fn pow2_upto(max: u32) -> impl Iterator<Item = u32> {
+    (0..=max.max(1).ilog2()).map(|e| 1u32 << e)
+}
+
+/// The plans to test for `shape`: the subgroup reduction at every
+/// invocations-per-channel count the context's subgroups allow (the
+/// kernel's butterfly width, up to the smallest subgroup size and 32, so
+/// from a fraction of a subgroup to a whole one), and the workgroup tree at
+/// 1, 16 and N rounded up (where they hold at most 32 entries each).
+fn scan_plans(ctx: &GpuContext, shape: ScanShape) -> Vec<ScanPlan> {
+    let p = (shape.n_state as u32).next_power_of_two();
+    let mut plans = Vec::new();
+    if let Some((min_sg, _)) = ctx.subgroup_sizes() {
+        for lanes in pow2_upto(p.min(min_sg).min(32)) {
+            if let Ok(plan) = ScanPlan::new(ctx, shape, Reduction::Subgroup, lanes) {
+                plans.push(plan);
+            }
+        }
+    }
+    let mut tree = vec![1, p.min(16), p];
+    tree.dedup();
+    for lanes in tree {
+        if let Ok(plan) = ScanPlan::new(ctx, shape, Reduction::Workgroup, lanes) {
+            plans.push(plan);
+        }
+    }
+    plans
+}
+
+#[test]
+fn scan_reductions_match_cpu_at_every_subgroup_width_and_in_the_tree() {
+    let test = "scan_reductions_match_cpu_at_every_subgroup_width_and_in_the_tree";
+    let Some(mut ctx) = context(test) else {
+        return;
+    };
+    let has_subgroups = ctx
+        .adapter()
+        .features
+        .contains(autograsp_engine::gpu::wgpu::Features::SUBGROUP);
+    let sizes = ctx.subgroup_sizes();
+    assert_eq!(
+        sizes.is_some(),
+        has_subgroups,
+        "subgroups requested where offered"
+    );
+    match sizes {
+        Some((lo, hi)) if lo == hi => eprintln!(
+            "  subgroup size {lo} only (the adapter reports one size; wgpu cannot pick another)"
+        ),
+        Some((lo, hi)) => eprintln!(
+            "  subgroup sizes {lo}..={hi} (the driver picks; the plans keep channels within {lo} lanes)"
+        ),
+        None => eprintln!("  no subgroups on this adapter: the tree reduction only"),
+    }
+    let mut seed = 900;
+    let mut subgroup_widths = std::collections::BTreeSet::new();
+    // Tokens 1, 17, 131; d_state 1, 16, 17, 256; channels that are not a
+    // multiple of any workgroup's channel count; both orders; both dtypes.
+    for &(len, di, n, r, l_rev, rev, f16) in &[
+        (1, 5, 1, 1, 1, false, false),
+        (17, 70, 16, 2, 17, true, false),
+        (131, 37, 17, 3, 111, true, true),
+        (131, 70, 16, 32, 111, false, false),
+        (17, 19, 256, 4, 11, true, false),
+        (131, 3, 256, 2, 131, true, true),
+    ] {
+        let shape = ScanShape {
+            len,
+            d_inner: di,
+            n_state: n,
+            dt_rank: r,
+        };
+        let plans = scan_plans(&ctx, shape);
+        assert!(
+            plans.iter().any(|p| p.reduction == Reduction::Workgroup),
+            "{shape:?}: no tree plan"
+        );
+        // At 8 lanes or more a channel of 256 holds at most 32 entries each.
+        if sizes.is_some_and(|(lo, _)| lo >= 8) {
+            assert!(
+                plans.iter().any(|p| p.reduction == Reduction::Subgroup),
+                "{shape:?}: no subgroup plan"
+            );
+        }
+        for plan in plans {
+            if plan.reduction == Reduction::Subgroup {
+                subgroup_widths.insert(plan.lanes);
+            }
+            scan_case(
+                &mut ctx,
+                seed,
+                (len, di, n, r),
+                IndexMap {
+                    l_rev,
+                    reversed: rev,
+                },
+                f16,
+                Some(plan),
+            );
+            seed += 10;
+        }
+    }
+    if let Some((lo, _)) = sizes {
+        // Every width from 1 to the smallest subgroup size (at most 32;
+        // N = 17 rounds up to 32).
+        let want: std::collections::BTreeSet<u32> = pow2_upto(lo.min(32)).collect();
+        assert_eq!(subgroup_widths, want, "subgroup widths tested");
+    }
+}
+
+#[test]
+fn scan_falls_back_to_the_tree_when_subgroups_are_off() {
+    let test = "scan_falls_back_to_the_tree_when_subgroups_are_off";
+    let Some(mut ctx) = context(test) else {
+        return;
+    };
+    let shape = ScanShape {
+        len: 131,
+        d_inner: 70,
+        n_state: 16,
+        dt_rank: 3,
+    };
+    let auto = ScanPlan::choose(&ctx, shape).unwrap();
+    if ctx.subgroup_sizes().is_some() {
+        assert_eq!(auto.reduction, Reduction::Subgroup, "{auto:?}");
+    }
+    ctx.set_subgroups(false);
+    assert_eq!(ctx.subgroup_sizes(), None);
+    let forced = ScanPlan::choose(&ctx, shape).unwrap();
+    assert_eq!(forced.reduction, Reduction::Workgroup, "{forced:?}");
+    let e = ScanPlan::new(&ctx, shape, Reduction::Subgroup, 1).unwrap_err();
+    assert!(e.to_string().contains("subgroups"), "{e}");
+    // The automatic plan of the model shapes, forced onto the tree.
+    let mut seed = 1300;
+    for &(len, di, n, r, l_rev, rev) in &[
+        (17, 70, 8, 2, 17, true),
+        (131, 512, 16, 16, 111, true),
+        (131, 1024, 16, 32, 111, false),
+    ] {
+        scan_case(
+            &mut ctx,
+            seed,
+            (len, di, n, r),
+            IndexMap {
+                l_rev,
+                reversed: rev,
+            },
+            false,
+            None,
+        );
+        seed += 10;
+    }
+    ctx.set_subgroups(true);
+    assert_eq!(
+        ctx.subgroup_sizes().is_some(),
+        ctx.adapter()
+            .features
+            .contains(autograsp_engine::gpu::wgpu::Features::SUBGROUP)
+    );
+}
+
+#[test]
+fn scan_plans_reject_what_the_kernels_cannot_run() {
+    let Some(ctx) = context("scan_plans_reject_what_the_kernels_cannot_run") else {
+        return;
+    };
+    let shape = |n_state| ScanShape {
+        len: 17,
+        d_inner: 8,
+        n_state,
+        dt_rank: 2,
+    };
+    for n in [0, 257] {
+        let e = ScanPlan::choose(&ctx, shape(n)).unwrap_err();
+        assert!(e.to_string().contains("outside 1..=256"), "{e}");
+    }
+    // Not a power of two, above N's power of two, over 32 entries each.
+    for (n, lanes, what) in [
+        (16, 3, "power of two"),
+        (16, 32, "power of two"),
+        (256, 4, "at most 32"),
+    ] {
+        let e = ScanPlan::new(&ctx, shape(n), Reduction::Workgroup, lanes).unwrap_err();
+        assert!(e.to_string().contains(what), "N {n} lanes {lanes}: {e}");
+    }
+    if let Some((min_sg, _)) = ctx.subgroup_sizes() {
+        let e =
+            ScanPlan::new(&ctx, shape(256), Reduction::Subgroup, 2 * min_sg.min(32)).unwrap_err();
+        assert!(e.to_string().contains("smallest subgroup size"), "{e}");
     }
 }
 
@@ -921,6 +1117,7 @@ fn scan_case(
     (len, di, n, r): (usize, usize, usize, usize),
     map: IndexMap,
     f16: bool,
+    plan: Option<ScanPlan>,
 ) {
     let ld = r + 2 * n;
     let xz = random(seed, len * 2 * di, 2.0);
@@ -947,26 +1144,26 @@ fn scan_case(
         ctx.storage_f32("y", len * di),
     ];
     let w = ctx.upload_weight("dt_w", &dt_w, f16);
-    let dsp = selective_scan(
-        ctx,
-        "scan",
-        ScanShape {
-            len,
-            d_inner: di,
-            n_state: n,
-            dt_rank: r,
-        },
-        map,
-        ScanBuffers {
-            xz: &bufs[0],
-            u: &bufs[1],
-            dt_w: &w,
-            dbc: &bufs[2],
-            a_log_d: &bufs[3],
-            out: &bufs[4],
-        },
-    )
+    let shape = ScanShape {
+        len,
+        d_inner: di,
+        n_state: n,
+        dt_rank: r,
+    };
+    let buffers = ScanBuffers {
+        xz: &bufs[0],
+        u: &bufs[1],
+        dt_w: &w,
+        dbc: &bufs[2],
+        a_log_d: &bufs[3],
+        out: &bufs[4],
+    };
+    let dsp = match plan {
+        None => selective_scan(ctx, "scan", shape, map, buffers),
+        Some(plan) => selective_scan_planned(ctx, "scan", shape, map, buffers, plan),
+    }
     .unwrap();
+    let plan = plan.unwrap_or_else(|| ScanPlan::choose(ctx, shape).unwrap());
     let got = ctx.run(&[dsp], &[(&bufs[4], len * di)]).unwrap().remove(0);
 
     // CPU: dt_proj on the rank-R slice, softplus, scan, gate — in logical order.
@@ -995,10 +1192,14 @@ fn scan_case(
     let want = reorder(map, &want, di);
     check(
         &format!(
-            "dt_proj+scan+gate L{len} di{di} N{n} R{r} rev {} (prefix {}) {}",
+            "dt_proj+scan+gate L{len} di{di} N{n} R{r} rev {} (prefix {}) {} {:?}x{} wg{} tch{}",
             map.reversed,
             map.l_rev,
-            if f16 { "f16" } else { "f32" }
+            if f16 { "f16" } else { "f32" },
+            plan.reduction,
+            plan.lanes,
+            plan.workgroup,
+            plan.chunk
         ),
         &got,
         &want,

@@ -146,6 +146,9 @@ pub enum Kernel {
     Conv1d,
     /// `selective_scan.wgsl`: scan with softplus, D skip and gate fused.
     SelectiveScan,
+    /// `selective_scan_subgroup.wgsl`: the same scan reducing over the
+    /// state with subgroup operations.
+    SelectiveScanSubgroup,
     /// `tokens.wgsl`: token assembly.
     Tokens,
     /// `head.wgsl`: head LayerNorm, action head, un-normalisation.
@@ -154,7 +157,7 @@ pub enum Kernel {
 
 impl Kernel {
     /// Every kernel.
-    pub const ALL: [Kernel; 9] = [
+    pub const ALL: [Kernel; 10] = [
         Kernel::Gemm,
         Kernel::Conv2d,
         Kernel::Maxpool,
@@ -162,6 +165,7 @@ impl Kernel {
         Kernel::LayerNorm,
         Kernel::Conv1d,
         Kernel::SelectiveScan,
+        Kernel::SelectiveScanSubgroup,
         Kernel::Tokens,
         Kernel::Head,
     ];
@@ -176,6 +180,7 @@ impl Kernel {
             Kernel::LayerNorm => &layer_norm::SPEC,
             Kernel::Conv1d => &conv1d::SPEC,
             Kernel::SelectiveScan => &selective_scan::SPEC,
+            Kernel::SelectiveScanSubgroup => &selective_scan::SUBGROUP_SPEC,
             Kernel::Tokens => &tokens::SPEC,
             Kernel::Head => &head::SPEC,
         }

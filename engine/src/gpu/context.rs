@@ -43,6 +43,8 @@ pub struct AdapterSummary {
     pub features: wgpu::Features,
     /// Supported limits.
     pub limits: wgpu::Limits,
+    /// Smallest and largest subgroup size the driver may pick.
+    pub subgroup_sizes: (u32, u32),
 }
 
 impl AdapterSummary {
@@ -61,6 +63,7 @@ impl AdapterSummary {
                 .contains(wgpu::DownlevelFlags::COMPUTE_SHADERS),
             features: adapter.features(),
             limits: adapter.limits(),
+            subgroup_sizes: (info.subgroup_min_size, info.subgroup_max_size),
         }
     }
 
@@ -219,6 +222,8 @@ pub struct GpuContext {
     summary: AdapterSummary,
     f16: bool,
     timestamps: bool,
+    subgroup_feature: bool,
+    subgroups: bool,
     errors: Arc<Mutex<Vec<String>>>,
     lost: Arc<Mutex<Option<String>>>,
     pub(crate) pipelines: PipelineCache,
@@ -264,13 +269,25 @@ impl GpuContext {
         if timestamps {
             features |= wgpu::Features::TIMESTAMP_QUERY;
         }
+        // Subgroup operations where the adapter has them (the selective
+        // scan's reduction; the kernels keep a fallback without).
+        let subgroups = summary.features.contains(wgpu::Features::SUBGROUP);
+        if subgroups {
+            features |= wgpu::Features::SUBGROUP;
+        }
         // The portable defaults (8 storage buffers per stage, 256
-        // invocations, 16 KiB workgroup memory, 65535 workgroups per
-        // dimension), with the adapter's buffer sizes.
+        // invocations, 65535 workgroups per dimension), with the adapter's
+        // buffer sizes and its workgroup memory where above 16 KiB (the
+        // scan stages whole sequences there).
+        let portable = wgpu::Limits::default();
         let limits = wgpu::Limits {
             max_buffer_size: summary.limits.max_buffer_size,
             max_storage_buffer_binding_size: summary.limits.max_storage_buffer_binding_size,
-            ..wgpu::Limits::default()
+            max_compute_workgroup_storage_size: summary
+                .limits
+                .max_compute_workgroup_storage_size
+                .max(portable.max_compute_workgroup_storage_size),
+            ..portable
         };
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("autograsp"),
@@ -303,6 +320,7 @@ impl GpuContext {
             adapter = %summary.describe(),
             f16,
             timestamps,
+            subgroups,
             "opened GPU device"
         );
         Ok(Self {
@@ -310,6 +328,8 @@ impl GpuContext {
             queue,
             f16,
             timestamps,
+            subgroup_feature: subgroups,
+            subgroups,
             errors,
             lost,
             pipelines: PipelineCache::default(),
@@ -337,6 +357,20 @@ impl GpuContext {
     /// Whether per-pass timestamp queries are available.
     pub fn timestamps(&self) -> bool {
         self.timestamps
+    }
+
+    /// The smallest and largest subgroup size kernels planned now may rely
+    /// on, or `None` where the device has no `SUBGROUP` or
+    /// [`GpuContext::set_subgroups`] turned them off.
+    pub fn subgroup_sizes(&self) -> Option<(u32, u32)> {
+        self.subgroups.then_some(self.summary.subgroup_sizes)
+    }
+
+    /// Let launches planned from now on use subgroup operations where the
+    /// device has them (`true`, the default), or build their fallbacks
+    /// (`false`, e.g. to test those on a device with subgroups).
+    pub fn set_subgroups(&mut self, enabled: bool) {
+        self.subgroups = enabled && self.subgroup_feature;
     }
 
     /// Number of weight tensors uploaded as F16 so far.
