@@ -1071,6 +1071,25 @@ fn scan_falls_back_to_the_tree_when_subgroups_are_off() {
         );
         seed += 10;
     }
+    // And the GPU's tree of 16 lanes on the paper decoder's shape.
+    let shape = ScanShape {
+        len: 131,
+        d_inner: 1024,
+        n_state: 16,
+        dt_rank: 32,
+    };
+    let plan = ScanPlan::new(&ctx, shape, Reduction::Workgroup, 16).unwrap();
+    scan_case(
+        &mut ctx,
+        seed,
+        (131, 1024, 16, 32),
+        IndexMap {
+            l_rev: 111,
+            reversed: true,
+        },
+        true,
+        Some(plan),
+    );
     ctx.set_subgroups(true);
     assert_eq!(
         ctx.subgroup_sizes().is_some(),

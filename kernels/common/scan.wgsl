@@ -65,6 +65,8 @@ override CPW: u32 = WG / LANES;
 // the host keeps KPL within it).
 const MAX_KPL: u32 = 32u;
 const LOG2E: f32 = 1.4426950408889634;
+// dt_proj weights an invocation holds in registers at a time.
+const MAX_R: u32 = 32u;
 
 var<workgroup> s_b: array<f32, TCH * N_STATE>;
 var<workgroup> s_c: array<f32, TCH * N_STATE>;
@@ -118,20 +120,44 @@ fn stage(lid: u32, t0: u32, steps: u32) {
     }
 }
 
-// Phase 2: Δ and Δ·u once per (token, channel) of the workgroup.
+// Phase 2: Δ and Δ·u once per (token, channel) of the workgroup. An
+// invocation always serves the same channel slot (WG is a multiple of
+// CPW), so it reads that channel's dt_proj row into registers once per
+// block of MAX_R and reuses it for all its tokens, accumulating in s_delta.
 fn deltas(lid: u32, c0: u32, t0: u32, steps: u32) {
+    let ch = c0 + lid % CPW;
+    let live = ch < p.d_inner;
+    for (var k0 = 0u; k0 < DT_RANK; k0 += MAX_R) {
+        var w: array<f32, MAX_R>;
+        if (live) {
+            for (var k = 0u; k < MAX_R; k++) {
+                if (k0 + k < DT_RANK) {
+                    w[k] = f32(dtw[ch * DT_RANK + k0 + k]);
+                }
+            }
+        }
+        for (var q = lid; q < steps * CPW; q += WG) {
+            let row = (q / CPW) * XW + k0;
+            var v = 0.0;
+            if (k0 == 0u) {
+                v = ad[p.d_inner * (N_STATE + 1u) + min(ch, p.d_inner - 1u)];
+            } else {
+                v = s_delta[q];
+            }
+            for (var k = 0u; k < MAX_R; k++) {
+                if (k0 + k < DT_RANK) {
+                    v += s_x[row + k] * w[k];
+                }
+            }
+            s_delta[q] = v;
+        }
+    }
     for (var q = lid; q < steps * CPW; q += WG) {
-        let tt = q / CPW;
-        let ch = c0 + q % CPW;
         var delta = 0.0;
         var du = 0.0;
-        if (ch < p.d_inner) {
-            var v = ad[p.d_inner * (N_STATE + 1u) + ch];
-            for (var k = 0u; k < DT_RANK; k++) {
-                v += s_x[tt * XW + k] * f32(dtw[ch * DT_RANK + k]);
-            }
-            delta = softplus(v);
-            du = delta * u[phys(t0 + tt) * p.d_inner + ch];
+        if (live) {
+            delta = softplus(s_delta[q]);
+            du = delta * u[phys(t0 + q / CPW) * p.d_inner + ch];
         }
         s_delta[q] = delta;
         s_du[q] = du;

@@ -87,19 +87,29 @@ pub struct ScanPlan {
 
 impl ScanPlan {
     /// The plan [`selective_scan`] uses: the subgroup reduction where the
-    /// context allows it, with as many invocations per channel as the
-    /// next power of two of N, at most the smallest subgroup size and 32;
-    /// otherwise the workgroup-memory tree with at most 16.
+    /// context allows it, otherwise the workgroup-memory tree. On a GPU,
+    /// as many invocations per channel as the next power of two of N, at
+    /// most the smallest subgroup size and 32 (at most 16 for the tree):
+    /// the lanes are what keeps a GPU busy. On a CPU adapter (lavapipe),
+    /// which runs invocations as SIMD lanes, the fewest that hold the
+    /// state (one up to N = 32): there every invocation repeats the
+    /// per-token work, and one lane per channel measured fastest.
     pub fn choose(ctx: &GpuContext, shape: ScanShape) -> Result<Self, EngineError> {
         let p = state_pow2(shape.n_state)?;
+        let fewest = (shape.n_state as u32)
+            .div_ceil(MAX_ENTRIES_PER_INVOCATION)
+            .next_power_of_two();
+        let cpu = ctx.adapter().device_type == wgpu::DeviceType::Cpu;
         if let Some((min_sg, _)) = ctx.subgroup_sizes() {
-            let lanes = p.min(min_sg).min(MAX_SUBGROUP_LANES);
-            if entries(shape.n_state, lanes) <= MAX_ENTRIES_PER_INVOCATION {
+            let most = p.min(min_sg).min(MAX_SUBGROUP_LANES);
+            let lanes = if cpu { fewest } else { most };
+            if lanes >= fewest && lanes <= most {
                 return Self::new(ctx, shape, Reduction::Subgroup, lanes);
             }
         }
-        // At most 16 entries per invocation (N <= 256).
-        Self::new(ctx, shape, Reduction::Workgroup, p.min(TREE_LANES))
+        // At most 16 entries per invocation (N <= 256) on a GPU.
+        let lanes = if cpu { fewest } else { p.min(TREE_LANES) };
+        Self::new(ctx, shape, Reduction::Workgroup, lanes)
     }
 
     /// A plan with `reduction` and `lanes` invocations per channel, checked
