@@ -10,7 +10,8 @@ use autograsp_kernels::image_norm::Params;
 const WG: u32 = 256;
 
 /// The frame bytes packed four to a little-endian u32 (zero padded), the
-/// form `frame` takes on the device; for tests (cargo feature `testing`).
+/// form `frame` takes on the device (for the kernel tests: engine feature
+/// `testing`; the decoder writes the bytes as they are).
 #[cfg(any(test, feature = "testing"))]
 pub fn pack_bytes(bytes: &[u8]) -> Vec<u32> {
     bytes
