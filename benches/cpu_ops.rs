@@ -61,7 +61,7 @@ fn main() {
         let b = vec![0.25f32; k * n];
         let mut c = vec![0.0f32; m * n];
         let s = time(30, || {
-            matmul(m, n, k, black_box(&a), black_box(&b), &mut c, false)
+            matmul(m, n, k, black_box(&a), black_box(&b), &mut c, false).unwrap()
         });
         report(
             &format!("matmul {m}x{k} · {k}x{n}"),
@@ -142,7 +142,9 @@ fn main() {
         let reference = LinearWeights::from_rows(&wt, outf, inf, None);
         let packed = PackedConv::from_linear_rows(&wt, outf, inf, None);
         let flops = 2.0 * (rows * inf * outf) as f64;
-        let s = time(30, || linear(black_box(&x), rows, &reference, &mut out));
+        let s = time(30, || {
+            linear(black_box(&x), rows, &reference, &mut out).unwrap()
+        });
         report(&format!("linear {rows}x{inf}->{outf}"), s, flops);
         for isa in Isa::available() {
             let f = time(30, || {
@@ -216,7 +218,9 @@ fn main() {
         bc_stride: 32 + 2 * n,
         d: &d,
     };
-    let s = time(30, || selective_scan(black_box(&x), &mut scratch, &mut y));
+    let s = time(30, || {
+        selective_scan(black_box(&x), &mut scratch, &mut y).unwrap()
+    });
     report(&format!("selective_scan L{len} C{ch} N{n}"), s, 0.0);
 
     for (name, cfg) in [

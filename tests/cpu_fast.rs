@@ -155,10 +155,10 @@ fn linear_fast_matches_reference() {
         let reference = LinearWeights::from_rows(&wt, outf, inf, Some(b.clone()));
         let packed = PackedConv::from_linear_rows(&wt, outf, inf, Some(&b));
         let mut want = vec![0.0; rows * outf];
-        linear(&x, rows, &reference, &mut want);
+        linear(&x, rows, &reference, &mut want).unwrap();
         let start = random(&mut rng, rows * outf, 1.0);
         let mut want_acc = start.clone();
-        linear_accumulate(&x, rows, &reference, &mut want_acc);
+        linear_accumulate(&x, rows, &reference, &mut want_acc).unwrap();
         for isa in paths() {
             let label = format!("{isa:?} linear {rows}x{inf}->{outf}");
             let mut got = vec![f32::NAN; rows * outf];
@@ -180,7 +180,8 @@ fn linear_fast_matches_reference() {
         rows,
         &LinearWeights::from_rows(&wt, outf, inf, None),
         &mut want,
-    );
+    )
+    .unwrap();
     let packed = PackedConv::from_linear_rows(&wt, outf, inf, None);
     for isa in paths() {
         let mut got = vec![0.0; rows * outf];

@@ -252,7 +252,7 @@ fn selective_scan_matches_triple_loop() {
         };
         let want = selective_scan_naive(&x);
         let mut y = vec![f32::NAN; len * ch];
-        selective_scan(&x, &mut Vec::new(), &mut y);
+        selective_scan(&x, &mut Vec::new(), &mut y).unwrap();
         Tolerance { rel_to_max: 2e-5 }.check(&format!("scan L{len} C{ch} N{n}"), &y, &want);
     }
 }
@@ -263,20 +263,20 @@ fn flip_twice_is_identity_and_conditional_flip_keeps_the_tail() {
     for (rows, d) in [(1, 4), (2, 3), (111, 8), (131, 5)] {
         let x = random(&mut rng, rows * d, 1.0);
         let mut y = x.clone();
-        flip(&mut y, rows, d);
+        flip(&mut y, rows, d).unwrap();
         for i in 0..rows {
             assert_eq!(
                 &y[i * d..(i + 1) * d],
                 &x[flipped_index(i, rows) * d..][..d]
             );
         }
-        flip(&mut y, rows, d);
+        flip(&mut y, rows, d).unwrap();
         assert_eq!(x, y);
         let l1 = rows.div_ceil(2);
-        conditional_flip(&mut y, l1, d);
+        conditional_flip(&mut y, l1, d).unwrap();
         assert_eq!(&y[l1 * d..], &x[l1 * d..], "tokens after L1 stay");
         assert_eq!(&y[..d], &x[(l1 - 1) * d..l1 * d]);
-        conditional_flip(&mut y, l1, d);
+        conditional_flip(&mut y, l1, d).unwrap();
         assert_eq!(x, y);
     }
 }
@@ -319,7 +319,8 @@ fn layer_norm_and_two_norm_match_f64() {
         },
         1e-5,
         &mut out,
-    );
+    )
+    .unwrap();
     let want: Vec<f32> = x
         .chunks(d)
         .enumerate()
@@ -332,7 +333,7 @@ fn layer_norm_and_two_norm_match_f64() {
         })
         .collect();
     Tolerance { rel_to_max: 1e-5 }.check("two_norm", &out, &want);
-    layer_norm(&x, 1, &g1, &b1, 1e-5, &mut out);
+    layer_norm(&x, 1, &g1, &b1, 1e-5, &mut out).unwrap();
     Tolerance { rel_to_max: 1e-5 }.check(
         "layer_norm 1 row",
         &out[..d],
@@ -349,7 +350,7 @@ fn causal_conv1d_matches_naive() {
         let w = random(&mut rng, ch * k, 1.0);
         let b = random(&mut rng, ch, 1.0);
         let mut out = vec![0.0; len * ch];
-        causal_conv1d_silu(&x, stride, len, &transpose_weight(&w, ch), &b, &mut out);
+        causal_conv1d_silu(&x, stride, len, &transpose_weight(&w, ch), &b, &mut out).unwrap();
         let mut want = vec![0.0; len * ch];
         for t in 0..len {
             for c in 0..ch {
@@ -376,7 +377,7 @@ fn linear_matches_naive() {
         let b = random(&mut rng, outf, 1.0);
         let lw = LinearWeights::from_rows(&w, outf, inf, Some(b.clone()));
         let mut out = vec![0.0; rows * outf];
-        linear(&x, rows, &lw, &mut out);
+        linear(&x, rows, &lw, &mut out).unwrap();
         let want: Vec<f32> = (0..rows * outf)
             .map(|i| {
                 let (r, o) = (i / outf, i % outf);

@@ -104,7 +104,7 @@ fn gemm_case(
     let mut want: Vec<f32> = (0..m * n)
         .map(|i| (if accumulate { c0[i] } else { 0.0 }) + if with_bias { bias[i % n] } else { 0.0 })
         .collect();
-    ops::gemm::matmul_lda(m, n, k, &a[a_off..], lda, &wt, &mut want, true);
+    ops::gemm::matmul_lda(m, n, k, &a[a_off..], lda, &wt, &mut want, true).unwrap();
     check(
         &format!(
             "gemm {m}x{n}x{k} lda {lda} off {a_off} {} {}{}{} [{} {}x{}{}]",
@@ -333,7 +333,7 @@ fn stem_on_rgb8_matches_cpu_image_norm_then_conv() {
                 let sk = d.constant("SK").unwrap_or(1.0);
                 let got = ctx.run(&[d], &[(&ob, ho * wo * cout)]).unwrap().remove(0);
                 let mut img = vec![0.0; h * w * 3];
-                ops::image_norm::normalize_imagenet(&frame, &mut img);
+                ops::image_norm::normalize_imagenet(&frame, &mut img).unwrap();
                 let cw = ops::conv2d::Conv2dWeights::from_conv_bn(&cb);
                 let mut want = vec![0.0; ho * wo * cout];
                 let mut scratch = Vec::new();
@@ -553,7 +553,7 @@ fn maxpool_and_image_norm_match_cpu() {
         let d = image_norm(&mut ctx, "norm", h * w * 3, &fb, &ob).unwrap();
         let got = ctx.run(&[d], &[(&ob, h * w * 3)]).unwrap().remove(0);
         let mut want = vec![0.0; h * w * 3];
-        ops::image_norm::normalize_imagenet(&frame, &mut want);
+        ops::image_norm::normalize_imagenet(&frame, &mut want).unwrap();
         check(&format!("image_norm {h}x{w}"), &got, &want, 1e-6);
     }
 }
@@ -580,7 +580,7 @@ fn dispatches_beyond_65535_workgroups_fold_onto_2d() {
     assert!(y > 1 && x <= max && y <= max && z == 1);
     let got = ctx.run(&[d], &[(&ob, len)]).unwrap().remove(0);
     let mut want = vec![0.0; len];
-    ops::image_norm::normalize_imagenet(&frame, &mut want);
+    ops::image_norm::normalize_imagenet(&frame, &mut want).unwrap();
     check("image_norm 2400x2400 (folded grid)", &got, &want, 1e-6);
 }
 
@@ -625,7 +625,7 @@ fn layer_norm_and_two_norm_match_cpu() {
                 beta: &p.bias.data,
             }
         }
-        ops::layer_norm::two_norm(&x, rows, split, np(&p0), np(&p1), 1e-5, &mut want);
+        ops::layer_norm::two_norm(&x, rows, split, np(&p0), np(&p1), 1e-5, &mut want).unwrap();
         check(
             &format!("two_norm {rows}x{d} split {split} (mean {offset})"),
             &got,
@@ -676,7 +676,8 @@ fn conv1d_matches_cpu_in_both_orders() {
             &ops::conv1d::transpose_weight(&wgt, di),
             &bias,
             &mut want,
-        );
+        )
+        .unwrap();
         let want = reorder(map, &want, di);
         check(
             &format!("conv1d L{len} di{di} K{k} rev {rev} (prefix {l_rev})"),
@@ -691,7 +692,7 @@ fn conv1d_matches_cpu_in_both_orders() {
 fn cpu_matmul(a: &[f32], lda: usize, w: &[f32], (m, n, k): (usize, usize, usize)) -> Vec<f32> {
     let wt = LinearWeights::from_rows(w, n, k, None).weight_t;
     let mut c = vec![0.0; m * n];
-    ops::gemm::matmul_lda(m, n, k, a, lda, &wt, &mut c, false);
+    ops::gemm::matmul_lda(m, n, k, a, lda, &wt, &mut c, false).unwrap();
     c
 }
 
@@ -752,7 +753,8 @@ fn fused_norm_gemm_matches_cpu_two_norm_then_gemm() {
                     }
                 }
                 let mut normed = vec![0.0; rows * d];
-                ops::layer_norm::two_norm(&x, rows, split, np(&p0), np(&p1), 1e-5, &mut normed);
+                ops::layer_norm::two_norm(&x, rows, split, np(&p0), np(&p1), 1e-5, &mut normed)
+                    .unwrap();
                 let want = cpu_matmul(&normed, d, &w, (rows, n, d));
                 check(
                     &format!(
@@ -838,7 +840,8 @@ fn fused_conv1d_gemm_matches_cpu_conv1d_then_gemm() {
                     &ops::conv1d::transpose_weight(&wgt, di),
                     &bias,
                     &mut u,
-                );
+                )
+                .unwrap();
                 let u = reorder(map, &u, di);
                 let want = cpu_matmul(&u, di, &w, (len, n, di));
                 let what = format!(
@@ -974,7 +977,7 @@ fn scan_case(
     let dbc_l = reorder(map, &dbc, ld);
     let dtp = LinearWeights::from_rows(&dt_w, di, r, None);
     let mut dt: Vec<f32> = (0..len * di).map(|i| dt_b[i % di]).collect();
-    ops::gemm::matmul_lda(len, di, r, &dbc_l, ld, &dtp.weight_t, &mut dt, true);
+    ops::gemm::matmul_lda(len, di, r, &dbc_l, ld, &dtp.weight_t, &mut dt, true).unwrap();
     let delta: Vec<f32> = dt.iter().map(|&v| ops::activation::softplus(v)).collect();
     let a: Vec<f32> = a_log.iter().map(|v| -v.exp()).collect();
     let inputs = ops::selective_scan::ScanInputs {
@@ -990,8 +993,8 @@ fn scan_case(
         d: &dskip,
     };
     let mut want = vec![0.0; len * di];
-    ops::selective_scan::selective_scan(&inputs, &mut Vec::new(), &mut want);
-    ops::gate::gate_silu(&mut want, di, &xz_l[di..], 2 * di);
+    ops::selective_scan::selective_scan(&inputs, &mut Vec::new(), &mut want).unwrap();
+    ops::gate::gate_silu(&mut want, di, &xz_l[di..], 2 * di).unwrap();
     let want = reorder(map, &want, di);
     check(
         &format!(
@@ -1087,9 +1090,10 @@ fn tokens_and_head_match_cpu() {
         let pro = LinearWeights::from_params(&w.proprio_proj);
         let imw = LinearWeights::from_params(&w.image_proj);
         let mut hn = vec![0.0; h.len()];
-        ops::tokens::normalize_proprio(&h, &w.norm.proprio_mean, &w.norm.proprio_std, &mut hn);
+        ops::tokens::normalize_proprio(&h, &w.norm.proprio_mean, &w.norm.proprio_std, &mut hn)
+            .unwrap();
         let mut gathered = vec![0.0; cells * 512];
-        ops::tokens::gather_scan(&feats, cfg.feat_w(), 512, &scan, &mut gathered);
+        ops::tokens::gather_scan(&feats, cfg.feat_w(), 512, &scan, &mut gathered).unwrap();
         let mut want = vec![0.0; l1 * d];
         let tw = ops::tokens::TokenWeights {
             latent_proj: &lat,
@@ -1097,7 +1101,7 @@ fn tokens_and_head_match_cpu() {
             image_proj: &imw,
             pos_embed: &w.pos_embed.data,
         };
-        ops::tokens::assemble_tokens(&tw, &z, &hn, cfg.history, &gathered, &mut want);
+        ops::tokens::assemble_tokens(&tw, &z, &hn, cfg.history, &gathered, &mut want).unwrap();
         check(&format!("tokens L1 {l1} d {d} {dtype}"), &got, &want, TOL);
 
         // Head on rows L1.. of a random residual stream.
@@ -1122,9 +1126,11 @@ fn tokens_and_head_match_cpu() {
             &hw,
             &mut normed,
             &mut a_norm,
-        );
+        )
+        .unwrap();
         let mut a = vec![0.0; k * j];
-        ops::head::unnormalize_actions(&a_norm, &w.norm.action_mean, &w.norm.action_std, &mut a);
+        ops::head::unnormalize_actions(&a_norm, &w.norm.action_mean, &w.norm.action_std, &mut a)
+            .unwrap();
         check(
             &format!("actions_norm k {k} d {d}"),
             &got[..k * j],

@@ -220,7 +220,7 @@ impl CpuDecoder {
         self.decode()?;
         let actions_from = self.plan.dims.l1 * self.plan.dims.d_model;
         record(tr, &self.plan, 3, &self.buf.seq[actions_from..]);
-        self.head();
+        self.head()?;
         record(tr, &self.plan, 4, &self.buf.a_norm);
         record(tr, &self.plan, 5, &self.buf.actions);
         let t3 = Instant::now();
@@ -236,7 +236,7 @@ impl CpuDecoder {
     /// features end up in `buf.x` as `Hf×Wf×512`.
     fn backbone(&mut self, frame: &[u8]) -> Result<(), EngineError> {
         let (b, plan, isa) = (&mut self.buf, &self.plan.backbone, self.isa);
-        normalize_imagenet(frame, &mut b.image);
+        normalize_imagenet(frame, &mut b.image)?;
         run_conv(
             isa,
             &self.stem,
@@ -293,13 +293,13 @@ impl CpuDecoder {
             features.c,
             &self.scan_order,
             &mut b.gathered,
-        );
+        )?;
         normalize_proprio(
             input.proprio,
             &self.norm.proprio_mean,
             &self.norm.proprio_std,
             &mut b.hn,
-        );
+        )?;
         let weights = TokenWeights {
             latent_proj: &self.latent_proj,
             proprio_proj: &self.proprio_proj,
@@ -314,7 +314,7 @@ impl CpuDecoder {
             plan.dims.history,
             &b.gathered,
             &mut b.seq[..l1 * d],
-        );
+        )?;
         Ok(())
     }
 
@@ -324,9 +324,9 @@ impl CpuDecoder {
         let (d, eps) = (plan.dims.d_model, plan.config.layer_norm_eps);
         for ((norm, mixer), step) in self.encoder.iter().zip(&plan.encoder) {
             let len = step.len;
-            layer_norm(&b.seq, len, &norm.gamma, &norm.beta, eps, &mut b.normed);
+            layer_norm(&b.seq, len, &norm.gamma, &norm.beta, eps, &mut b.normed)?;
             mamba_residual_fast(self.isa, mixer, &b.normed, len, &mut b.mamba, &mut b.seq)?;
-            flip(&mut b.seq[..len * d], len, d);
+            flip(&mut b.seq[..len * d], len, d)?;
         }
         Ok(())
     }
@@ -347,7 +347,7 @@ impl CpuDecoder {
                 layer.norm_act.params(),
                 eps,
                 &mut b.normed,
-            );
+            )?;
             let mixer = &layer.mixer;
             mamba_residual_fast(
                 self.isa,
@@ -357,13 +357,13 @@ impl CpuDecoder {
                 &mut b.mamba,
                 &mut b.seq,
             )?;
-            conditional_flip(&mut b.seq, step.prefix_len, d);
+            conditional_flip(&mut b.seq, step.prefix_len, d)?;
         }
         Ok(())
     }
 
     /// Step 7: head and un-normalisation into `buf.actions`.
-    fn head(&mut self) {
+    fn head(&mut self) -> Result<(), EngineError> {
         let (b, plan) = (&mut self.buf, &self.plan);
         let (l1, l2, d) = (plan.dims.l1, plan.dims.l2, plan.dims.d_model);
         action_head(
@@ -374,13 +374,14 @@ impl CpuDecoder {
             &self.action_head,
             &mut b.normed,
             &mut b.a_norm,
-        );
+        )?;
         unnormalize_actions(
             &b.a_norm,
             &self.norm.action_mean,
             &self.norm.action_std,
             &mut b.actions,
-        );
+        )?;
+        Ok(())
     }
 }
 

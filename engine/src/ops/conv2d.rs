@@ -126,7 +126,7 @@ pub fn conv2d(
             .par_chunks_mut(cout)
             .for_each(|o| o.copy_from_slice(&conv.bias)),
     }
-    matmul(positions, cout, patch, cols, &conv.weight, out, true);
+    matmul(positions, cout, patch, cols, &conv.weight, out, true)?;
     if relu {
         out.par_chunks_mut(4096)
             .for_each(|c| c.iter_mut().for_each(|v| *v = v.max(0.0)));

@@ -2,10 +2,29 @@
 //! decoder's two-norm: separate LayerNorms for the first L1 tokens and the
 //! last k.
 
-/// `out[r] = (x[r] - mean) / sqrt(var + eps) * gamma + beta` for each row.
-pub fn layer_norm(x: &[f32], rows: usize, gamma: &[f32], beta: &[f32], eps: f32, out: &mut [f32]) {
+use super::{need, same};
+use crate::error::EngineError;
+
+/// `out[r] = (x[r] - mean) / sqrt(var + eps) * gamma + beta` for each of
+/// `rows` rows of `d = gamma.len()` features. An empty gain, a bias of
+/// another width or operands too small for `rows` are an
+/// [`EngineError::Shape`] (nothing is written).
+pub fn layer_norm(
+    x: &[f32],
+    rows: usize,
+    gamma: &[f32],
+    beta: &[f32],
+    eps: f32,
+    out: &mut [f32],
+) -> Result<(), EngineError> {
     let d = gamma.len();
-    for (xr, or) in x[..rows * d].chunks_exact(d).zip(out.chunks_exact_mut(d)) {
+    need("layer_norm", "gain values (at least)", Some(1), d)?;
+    same("layer_norm", "bias values (the gain's)", d, beta.len())?;
+    let n = rows.checked_mul(d);
+    need("layer_norm", "input values (at least)", n, x.len())?;
+    need("layer_norm", "output values (at least)", n, out.len())?;
+    let n = n.unwrap_or(0);
+    for (xr, or) in x[..n].chunks_exact(d).zip(out[..n].chunks_exact_mut(d)) {
         let mean = xr.iter().sum::<f32>() / d as f32;
         let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
         let inv = 1.0 / (var + eps).sqrt();
@@ -13,6 +32,7 @@ pub fn layer_norm(x: &[f32], rows: usize, gamma: &[f32], beta: &[f32], eps: f32,
             or[j] = (xr[j] - mean) * inv * gamma[j] + beta[j];
         }
     }
+    Ok(())
 }
 
 /// One LayerNorm's gain and bias.
@@ -24,7 +44,8 @@ pub struct NormParams<'a> {
     pub beta: &'a [f32],
 }
 
-/// `u = [LN_feat(x[..l1]) ++ LN_act(x[l1..])]` over `rows` tokens.
+/// `u = [LN_feat(x[..l1]) ++ LN_act(x[l1..])]` over `rows` tokens, with
+/// the checks of [`layer_norm`] (and `l1 ≤ rows`, both norms `d` wide).
 pub fn two_norm(
     x: &[f32],
     rows: usize,
@@ -33,22 +54,15 @@ pub fn two_norm(
     act: NormParams<'_>,
     eps: f32,
     out: &mut [f32],
-) {
+) -> Result<(), EngineError> {
     let d = feat.gamma.len();
-    layer_norm(
-        &x[..l1 * d],
-        l1,
-        feat.gamma,
-        feat.beta,
-        eps,
-        &mut out[..l1 * d],
-    );
-    layer_norm(
-        &x[l1 * d..rows * d],
-        rows - l1,
-        act.gamma,
-        act.beta,
-        eps,
-        &mut out[l1 * d..rows * d],
-    );
+    need("two_norm", "rows (at least the prefix)", Some(l1), rows)?;
+    same("two_norm", "action norm width", d, act.gamma.len())?;
+    let n = rows.checked_mul(d);
+    need("two_norm", "input values (at least)", n, x.len())?;
+    need("two_norm", "output values (at least)", n, out.len())?;
+    let (split, n) = (l1 * d, n.unwrap_or(0));
+    let (of, oa) = out[..n].split_at_mut(split);
+    layer_norm(&x[..split], l1, feat.gamma, feat.beta, eps, of)?;
+    layer_norm(&x[split..n], rows - l1, act.gamma, act.beta, eps, oa)
 }

@@ -4,6 +4,8 @@
 use autograsp_loaders::Linear;
 
 use super::gemm::matmul;
+use super::{need, same};
+use crate::error::EngineError;
 
 /// A linear layer packed for the CPU: `weight_t` is `[in, out]`.
 #[derive(Debug, Clone)]
@@ -53,8 +55,15 @@ impl LinearWeights {
 }
 
 /// `out[r] = x[r] Wᵀ + b` for `rows` rows of `x` (`rows×in` → `rows×out`).
-pub fn linear(x: &[f32], rows: usize, w: &LinearWeights, out: &mut [f32]) {
-    let out = &mut out[..rows * w.out_features];
+/// Operands too small for `rows`, or a bias of another width, are an
+/// [`EngineError::Shape`] (nothing is written).
+pub fn linear(
+    x: &[f32],
+    rows: usize,
+    w: &LinearWeights,
+    out: &mut [f32],
+) -> Result<(), EngineError> {
+    let out = check(x, rows, w, out)?;
     match &w.bias {
         Some(b) => {
             for row in out.chunks_exact_mut(w.out_features) {
@@ -71,12 +80,18 @@ pub fn linear(x: &[f32], rows: usize, w: &LinearWeights, out: &mut [f32]) {
         &w.weight_t,
         out,
         true,
-    );
+    )
 }
 
-/// `out[r] += x[r] Wᵀ (+ b)`: a linear layer added onto `out` (residuals).
-pub fn linear_accumulate(x: &[f32], rows: usize, w: &LinearWeights, out: &mut [f32]) {
-    let out = &mut out[..rows * w.out_features];
+/// `out[r] += x[r] Wᵀ (+ b)`: a linear layer added onto `out` (residuals),
+/// with the checks of [`linear`].
+pub fn linear_accumulate(
+    x: &[f32],
+    rows: usize,
+    w: &LinearWeights,
+    out: &mut [f32],
+) -> Result<(), EngineError> {
+    let out = check(x, rows, w, out)?;
     if let Some(b) = &w.bias {
         for row in out.chunks_exact_mut(w.out_features) {
             row.iter_mut().zip(b).for_each(|(o, b)| *o += b);
@@ -90,5 +105,35 @@ pub fn linear_accumulate(x: &[f32], rows: usize, w: &LinearWeights, out: &mut [f
         &w.weight_t,
         out,
         true,
-    );
+    )
+}
+
+/// The first `rows·out` values of `out`, after checking every operand of a
+/// linear call.
+fn check<'o>(
+    x: &[f32],
+    rows: usize,
+    w: &LinearWeights,
+    out: &'o mut [f32],
+) -> Result<&'o mut [f32], EngineError> {
+    let (i, o) = (w.in_features, w.out_features);
+    let weights = i.saturating_mul(o);
+    same(
+        "linear",
+        "weight values (in × out)",
+        weights,
+        w.weight_t.len(),
+    )?;
+    if let Some(b) = &w.bias {
+        same("linear", "bias values", o, b.len())?;
+    }
+    need(
+        "linear",
+        "input values (at least)",
+        rows.checked_mul(i),
+        x.len(),
+    )?;
+    let n = rows.checked_mul(o);
+    need("linear", "output values (at least)", n, out.len())?;
+    Ok(&mut out[..n.unwrap_or(0)])
 }

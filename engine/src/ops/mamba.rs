@@ -133,16 +133,16 @@ pub fn mamba_residual(
     let dt_bias = w.dt_proj.bias.as_deref().unwrap_or(&[]);
     check_call(w.d_model, di, dbl_w, dt_bias.len(), x, len, s, residual)?;
     let xz = &mut s.xz[..len * 2 * di];
-    linear(x, len, &w.in_proj, xz);
+    linear(x, len, &w.in_proj, xz)?;
     let u = &mut s.u[..len * di];
-    causal_conv1d_silu(xz, 2 * di, len, &w.conv_weight_t, &w.conv_bias, u);
+    causal_conv1d_silu(xz, 2 * di, len, &w.conv_weight_t, &w.conv_bias, u)?;
     let x_dbl = &mut s.x_dbl[..len * dbl_w];
-    linear(u, len, &w.x_proj, x_dbl);
+    linear(u, len, &w.x_proj, x_dbl)?;
     let delta = &mut s.delta[..len * di];
     for row in delta.chunks_exact_mut(di) {
         row.copy_from_slice(dt_bias);
     }
-    matmul_lda(len, di, r, x_dbl, dbl_w, &w.dt_proj.weight_t, delta, true);
+    matmul_lda(len, di, r, x_dbl, dbl_w, &w.dt_proj.weight_t, delta, true)?;
     delta.iter_mut().for_each(|v| *v = softplus(*v));
     let y = &mut s.y[..len * di];
     let inputs = ScanInputs {
@@ -157,9 +157,9 @@ pub fn mamba_residual(
         bc_stride: dbl_w,
         d: &w.d,
     };
-    selective_scan(&inputs, &mut s.scan, y);
-    gate_silu(y, di, &xz[di..], 2 * di);
-    linear_accumulate(y, len, &w.out_proj, residual);
+    selective_scan(&inputs, &mut s.scan, y)?;
+    gate_silu(y, di, &xz[di..], 2 * di)?;
+    linear_accumulate(y, len, &w.out_proj, residual)?;
     Ok(())
 }
 

@@ -107,7 +107,7 @@ pub fn mamba_residual_fast(
         bc_stride: dbl_w,
         d: &w.d,
     };
-    selective_scan(&inputs, &mut s.scan, y);
+    selective_scan(&inputs, &mut s.scan, y)?;
     gate(isa, y, di, &xz[di..], 2 * di);
     linear_fast(isa, y, len, di, &w.out_proj, residual, d, true)
 }

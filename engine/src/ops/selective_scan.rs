@@ -5,6 +5,8 @@
 use rayon::prelude::*;
 
 use super::activation::exp_approx;
+use super::need;
+use crate::error::EngineError;
 
 /// Channels scanned together as SIMD lanes (one task each).
 const LANES: usize = 16;
@@ -40,8 +42,14 @@ pub struct ScanInputs<'a> {
 /// task scans a block of [`LANES`] channels as SIMD lanes (the sum over the
 /// state runs per lane, in order, so it vectorises without reassociation).
 /// `scratch` (kept between calls) holds each block's `len×LANES` result
-/// before it is copied into `y`.
-pub fn selective_scan(x: &ScanInputs<'_>, scratch: &mut Vec<f32>, y: &mut [f32]) {
+/// before it is copied into `y`. Operands too small for `len`, `channels`
+/// and `n` are an [`EngineError::Shape`] (nothing is written).
+pub fn selective_scan(
+    x: &ScanInputs<'_>,
+    scratch: &mut Vec<f32>,
+    y: &mut [f32],
+) -> Result<(), EngineError> {
+    x.check(y.len())?;
     let (len, ch) = (x.len, x.channels);
     let blocks = ch.div_ceil(LANES);
     scratch.resize(blocks * len * LANES, 0.0);
@@ -56,6 +64,30 @@ pub fn selective_scan(x: &ScanInputs<'_>, scratch: &mut Vec<f32>, y: &mut [f32])
             y[t * ch + c0..t * ch + c0 + count]
                 .copy_from_slice(&scratch[(blk * len + t) * LANES..][..count]);
         }
+    }
+    Ok(())
+}
+
+impl ScanInputs<'_> {
+    /// Every operand holds what `len`, `channels` and `n` need, and an
+    /// output of `y_len` values holds `len×channels`.
+    pub fn check(&self, y_len: usize) -> Result<(), EngineError> {
+        let op = "selective_scan";
+        let (len, ch, n) = (self.len, self.channels, self.n);
+        let per_token = len.checked_mul(ch);
+        need(op, "u values (at least)", per_token, self.u.len())?;
+        need(op, "delta values (at least)", per_token, self.delta.len())?;
+        need(op, "A values (at least)", ch.checked_mul(n), self.a.len())?;
+        need(op, "D values (at least)", Some(ch), self.d.len())?;
+        let bc = match len {
+            0 => Some(0),
+            l => (l - 1)
+                .checked_mul(self.bc_stride)
+                .and_then(|v| v.checked_add(n)),
+        };
+        need(op, "B values (at least)", bc, self.b.len())?;
+        need(op, "C values (at least)", bc, self.c.len())?;
+        need(op, "output values (at least)", per_token, y_len)
     }
 }
 

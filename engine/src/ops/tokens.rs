@@ -2,29 +2,85 @@
 //! plus `pos_embed`.
 
 use super::linear::{LinearWeights, linear};
+use super::{need, same};
+use crate::error::EngineError;
 
-/// `hn = (h - mean) / std`, row by row over `width` columns.
-pub fn normalize_proprio(h: &[f32], mean: &[f32], std: &[f32], out: &mut [f32]) {
+/// `hn = (h - mean) / std`, row by row over `width = mean.len()` columns.
+/// An empty or mismatched `mean`/`std`, a history that is not whole rows or
+/// a short `out` is an [`EngineError::Shape`] (nothing is written).
+pub fn normalize_proprio(
+    h: &[f32],
+    mean: &[f32],
+    std: &[f32],
+    out: &mut [f32],
+) -> Result<(), EngineError> {
     let width = mean.len();
+    need(
+        "normalize_proprio",
+        "mean values (at least)",
+        Some(1),
+        width,
+    )?;
+    same(
+        "normalize_proprio",
+        "std values (the mean's)",
+        width,
+        std.len(),
+    )?;
+    same(
+        "normalize_proprio",
+        "history values (whole rows)",
+        0,
+        h.len() % width,
+    )?;
+    need(
+        "normalize_proprio",
+        "output values (at least)",
+        Some(h.len()),
+        out.len(),
+    )?;
     for (row, o) in h.chunks_exact(width).zip(out.chunks_exact_mut(width)) {
         for j in 0..width {
             o[j] = (row[j] - mean[j]) / std[j];
         }
     }
+    Ok(())
 }
 
 /// Copy the feature vectors of `features` (`rows×cols×c`, HWC) in scan
-/// order into `out` (`order.len()×c`).
+/// order into `out` (`order.len()×c`). A cell outside the map or a short
+/// `out` is an [`EngineError::Shape`] (nothing is written).
 pub fn gather_scan(
     features: &[f32],
     cols: usize,
     c: usize,
     order: &[(usize, usize)],
     out: &mut [f32],
-) {
+) -> Result<(), EngineError> {
+    let n = order.len().checked_mul(c);
+    need("gather_scan", "output values (at least)", n, out.len())?;
+    for &(r, col) in order {
+        need(
+            "gather_scan",
+            "columns (beyond a cell's)",
+            col.checked_add(1),
+            cols,
+        )?;
+        let end = r
+            .checked_mul(cols)
+            .and_then(|v| v.checked_add(col + 1))
+            .and_then(|v| v.checked_mul(c));
+        need(
+            "gather_scan",
+            "feature values (at least)",
+            end,
+            features.len(),
+        )?;
+    }
     for (s, &(r, col)) in order.iter().enumerate() {
         out[s * c..(s + 1) * c].copy_from_slice(&features[(r * cols + col) * c..][..c]);
     }
+    Ok(())
 }
 
 /// The projections and positional embedding of step 4.
@@ -41,7 +97,9 @@ pub struct TokenWeights<'a> {
 
 /// Fill `out` (`L1×d`) with the projected tokens plus `pos_embed`, from the
 /// latent `z`, the normalised history `hn` (`p` rows) and the scan-ordered
-/// image features (`Hf·Wf` rows of 512).
+/// image features (`Hf·Wf` rows of 512). Projections of different widths,
+/// image features that are not whole rows, or an `out` or `pos_embed` that
+/// is not `(1 + p + Hf·Wf)×d` are an [`EngineError::Shape`].
 pub fn assemble_tokens(
     w: &TokenWeights<'_>,
     z: &[f32],
@@ -49,13 +107,24 @@ pub fn assemble_tokens(
     p: usize,
     image: &[f32],
     out: &mut [f32],
-) {
+) -> Result<(), EngineError> {
+    let op = "assemble_tokens";
     let d = w.latent_proj.out_features;
-    let n_img = image.len() / w.image_proj.in_features;
+    same(op, "proprio_proj width", d, w.proprio_proj.out_features)?;
+    same(op, "image_proj width", d, w.image_proj.out_features)?;
+    let feat = w.image_proj.in_features;
+    need(op, "image_proj input features (at least)", Some(1), feat)?;
+    same(op, "image values (whole rows)", 0, image.len() % feat)?;
+    let n_img = image.len() / feat;
+    let tokens = p.checked_add(1).and_then(|v| v.checked_add(n_img));
+    let values = tokens.and_then(|t| t.checked_mul(d)).unwrap_or(usize::MAX);
+    same(op, "output values", values, out.len())?;
+    same(op, "pos_embed values", values, w.pos_embed.len())?;
     let (head, rest) = out.split_at_mut(d);
-    linear(z, 1, w.latent_proj, head);
+    linear(z, 1, w.latent_proj, head)?;
     let (prop, img) = rest.split_at_mut(p * d);
-    linear(hn, p, w.proprio_proj, prop);
-    linear(image, n_img, w.image_proj, img);
+    linear(hn, p, w.proprio_proj, prop)?;
+    linear(image, n_img, w.image_proj, img)?;
     out.iter_mut().zip(w.pos_embed).for_each(|(o, e)| *o += e);
+    Ok(())
 }
