@@ -3,6 +3,11 @@
 //!
 //! Everything here validates strictly and reports a [`LoadError`] that names
 //! the file, the key and the expected and actual value.
+//!
+//! [`plan`] describes the model once from a [`ModelConfig`]
+//! ([`ModelPlan`]): the tensor layout, the derived sizes and limits, random
+//! initialisation, the weight builder and the engine's executors all read
+//! it.
 
 pub mod bounded;
 pub mod checkpoint;
