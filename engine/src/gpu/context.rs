@@ -237,6 +237,65 @@ pub struct GpuContext {
     placeholders: [Option<wgpu::Buffer>; 2],
 }
 
+/// The optional features a context asks for, and the request itself.
+struct DeviceFeatures {
+    f16: bool,
+    timestamps: bool,
+    timestamps_inside_passes: bool,
+    subgroups: bool,
+    features: wgpu::Features,
+}
+
+impl DeviceFeatures {
+    /// `SHADER_F16` (where allowed), timestamp queries (also inside
+    /// passes) and subgroup operations (the selective scan's reduction; the
+    /// kernels keep a fallback without), each where the adapter has it.
+    fn wanted(summary: &AdapterSummary, allow_f16: bool) -> Self {
+        let has = |f: wgpu::Features| summary.features.contains(f);
+        let inside_passes =
+            wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES;
+        let f16 = allow_f16 && has(wgpu::Features::SHADER_F16);
+        let timestamps = has(wgpu::Features::TIMESTAMP_QUERY);
+        let timestamps_inside_passes = has(inside_passes);
+        let subgroups = has(wgpu::Features::SUBGROUP);
+        let mut features = wgpu::Features::empty();
+        for (on, f) in [
+            (f16, wgpu::Features::SHADER_F16),
+            (timestamps, wgpu::Features::TIMESTAMP_QUERY),
+            (timestamps_inside_passes, inside_passes),
+            (subgroups, wgpu::Features::SUBGROUP),
+        ] {
+            if on {
+                features |= f;
+            }
+        }
+        Self {
+            f16,
+            timestamps,
+            timestamps_inside_passes,
+            subgroups,
+            features,
+        }
+    }
+}
+
+/// The portable defaults (8 storage buffers per stage, 256 invocations,
+/// 65535 workgroups per dimension), with the adapter's buffer sizes and its
+/// workgroup memory where above 16 KiB (the scan stages whole sequences
+/// there).
+fn wanted_limits(summary: &AdapterSummary) -> wgpu::Limits {
+    let portable = wgpu::Limits::default();
+    wgpu::Limits {
+        max_buffer_size: summary.limits.max_buffer_size,
+        max_storage_buffer_binding_size: summary.limits.max_storage_buffer_binding_size,
+        max_compute_workgroup_storage_size: summary
+            .limits
+            .max_compute_workgroup_storage_size
+            .max(portable.max_compute_workgroup_storage_size),
+        ..portable
+    }
+}
+
 impl std::fmt::Debug for GpuContext {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("GpuContext")
@@ -261,41 +320,14 @@ impl GpuContext {
         let allow_f16 = opts.allow_f16;
         let inst = instance();
         let (adapter, summary) = select_adapter(&inst, opts.adapter.as_deref())?;
-        let f16 = allow_f16 && summary.features.contains(wgpu::Features::SHADER_F16);
-        let timestamps = summary.features.contains(wgpu::Features::TIMESTAMP_QUERY);
-        let inside_passes =
-            wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES;
-        let timestamps_inside_passes = summary.features.contains(inside_passes);
-        let mut features = wgpu::Features::empty();
-        if f16 {
-            features |= wgpu::Features::SHADER_F16;
-        }
-        if timestamps {
-            features |= wgpu::Features::TIMESTAMP_QUERY;
-        }
-        if timestamps_inside_passes {
-            features |= inside_passes;
-        }
-        // Subgroup operations where the adapter has them (the selective
-        // scan's reduction; the kernels keep a fallback without).
-        let subgroups = summary.features.contains(wgpu::Features::SUBGROUP);
-        if subgroups {
-            features |= wgpu::Features::SUBGROUP;
-        }
-        // The portable defaults (8 storage buffers per stage, 256
-        // invocations, 65535 workgroups per dimension), with the adapter's
-        // buffer sizes and its workgroup memory where above 16 KiB (the
-        // scan stages whole sequences there).
-        let portable = wgpu::Limits::default();
-        let limits = wgpu::Limits {
-            max_buffer_size: summary.limits.max_buffer_size,
-            max_storage_buffer_binding_size: summary.limits.max_storage_buffer_binding_size,
-            max_compute_workgroup_storage_size: summary
-                .limits
-                .max_compute_workgroup_storage_size
-                .max(portable.max_compute_workgroup_storage_size),
-            ..portable
-        };
+        let DeviceFeatures {
+            f16,
+            timestamps,
+            timestamps_inside_passes,
+            subgroups,
+            features,
+        } = DeviceFeatures::wanted(&summary, allow_f16);
+        let limits = wanted_limits(&summary);
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("autograsp"),
             required_features: features,
