@@ -14,6 +14,8 @@ use autograsp_engine::ops::linear::{LinearWeights, linear};
 use autograsp_engine::ops::mamba::{MambaScratch, MambaWeights, mamba_residual};
 use autograsp_engine::ops::mamba_fast::{MambaFast, mamba_residual_fast};
 use autograsp_engine::ops::selective_scan::{ScanInputs, selective_scan};
+use autograsp_engine::ops::selective_scan_fast::{Delta, ScanFast, pack_a, selective_scan_fast};
+use autograsp_engine::ops::winograd::{WinogradConv, conv2d_winograd};
 use autograsp_engine::{CpuDecoder, Policy, PolicyInput};
 use autograsp_loaders::{DType, ModelConfig};
 
@@ -132,6 +134,26 @@ fn main() {
             });
             report(&format!("  fast {:?} ({:.2}x)", isa, s / f), f, flops);
         }
+        // Winograd F(2,3) where the decoder uses it (layers 1–3); GFLOP/s
+        // counted as the direct convolution's work.
+        let Some(wino) = WinogradConv::from_oihw(
+            &vec![0.01; cout * cin * k * k],
+            cout,
+            cin,
+            k,
+            st,
+            p,
+            &vec![0.0; cout],
+        ) else {
+            continue;
+        };
+        for isa in Isa::available() {
+            let f = time(20, || {
+                conv2d_winograd(isa, black_box(&x), h, w, &wino, None, true, &mut out)
+                    .expect("bench shapes fit");
+            });
+            report(&format!("  winograd {:?} ({:.2}x)", isa, s / f), f, flops);
+        }
     }
     // The Mamba projections at L1 = 111 / L2 = 131 (paper): reference
     // (gemm crate, packs per call) against the packed kernel.
@@ -218,6 +240,26 @@ fn main() {
     };
     let s = time(30, || selective_scan(black_box(&x), &mut scratch, &mut y));
     report(&format!("selective_scan L{len} C{ch} N{n}"), s, 0.0);
+    let a2 = pack_a(&a, ch, n);
+    let fast = ScanFast {
+        len,
+        channels: ch,
+        n,
+        u: &u,
+        delta: Delta::Given(&delta),
+        a2: &a2,
+        b: &bc[32..],
+        c: &bc[32 + n..],
+        bc_stride: 32 + 2 * n,
+        d: &d,
+        gate: None,
+    };
+    for isa in Isa::available() {
+        let f = time(30, || {
+            selective_scan_fast(isa, black_box(&fast), &mut y).expect("bench shapes fit")
+        });
+        report(&format!("  fast {:?} ({:.2}x)", isa, s / f), f, 0.0);
+    }
 
     for (name, cfg) in [
         ("tiny", ModelConfig::tiny()),

@@ -13,6 +13,9 @@ use autograsp_engine::ops::mamba::{MambaScratch, MambaWeights, mamba_residual};
 use autograsp_engine::ops::mamba_fast::{MambaFast, mamba_residual_fast};
 use autograsp_engine::ops::maxpool::maxpool_3x3_s2;
 use autograsp_engine::ops::maxpool_fast::maxpool_3x3_s2_fast;
+use autograsp_engine::ops::selective_scan::{ScanInputs, selective_scan, selective_scan_naive};
+use autograsp_engine::ops::selective_scan_fast::{Delta, ScanFast, pack_a, selective_scan_fast};
+use autograsp_engine::ops::winograd::{WinogradConv, conv2d_winograd};
 use autograsp_engine::{CpuDecoder, Policy, PolicyInput, Trace};
 use autograsp_loaders::init::random_weights;
 use autograsp_loaders::{DType, ModelConfig, ModelWeights};
@@ -134,6 +137,315 @@ fn conv_fast_matches_reference_on_paper_shapes() {
         (8, 10, 512, 512, 3, 1),
     ] {
         check_conv(&mut rng, h, w, cin, cout, k, s);
+    }
+}
+
+/// One 3×3 stride-1 convolution through Winograd F(2,3) on every path
+/// against the reference op: plain, and with residual + ReLU. Returns the
+/// worst error reached.
+fn check_winograd(rng: &mut StdRng, h: usize, w: usize, cin: usize, cout: usize) -> f32 {
+    let x = random(rng, h * w * cin, 1.0);
+    let wt = random(rng, cout * cin * 9, (2.0 / (cin * 9) as f32).sqrt());
+    let b = random(rng, cout, 0.5);
+    let reference = Conv2dWeights::from_oihw(&wt, cout, cin, 3, 1, 1, b.clone());
+    let wino = WinogradConv::from_oihw(&wt, cout, cin, 3, 1, 1, &b).expect("eligible");
+    let res = random(rng, h * w * cout, 1.0);
+    let mut scratch = Vec::new();
+    let mut want = vec![0.0; h * w * cout];
+    let mut want_fused = vec![0.0; h * w * cout];
+    conv2d(&x, h, w, &reference, None, false, &mut scratch, &mut want).unwrap();
+    conv2d(
+        &x,
+        h,
+        w,
+        &reference,
+        Some(&res),
+        true,
+        &mut scratch,
+        &mut want_fused,
+    )
+    .unwrap();
+    let mut worst = 0f32;
+    for isa in paths() {
+        let label = format!("{isa:?} winograd {h}x{w}x{cin}->{cout}");
+        let mut got = vec![f32::NAN; h * w * cout];
+        let dims = conv2d_winograd(isa, &x, h, w, &wino, None, false, &mut got).unwrap();
+        assert_eq!(dims, (h, w), "{label}");
+        worst = worst.max(FAST.check(&label, &got, &want));
+        got.fill(f32::NAN);
+        conv2d_winograd(isa, &x, h, w, &wino, Some(&res), true, &mut got).unwrap();
+        worst = worst.max(FAST.check(&format!("{label} +res relu"), &got, &want_fused));
+    }
+    worst
+}
+
+#[test]
+fn winograd_matches_reference_on_awkward_shapes() {
+    let mut rng = StdRng::seed_from_u64(21);
+    // Odd sides (partial tiles), sides of 1, channel counts that are not
+    // multiples of 16 or 32, a single channel, more tiles than one task.
+    for (h, w, cin, cout) in [
+        (1, 1, 3, 5),
+        (1, 7, 2, 33),
+        (9, 1, 17, 9),
+        (2, 2, 1, 1),
+        (3, 5, 5, 31),
+        (7, 9, 16, 40),
+        (13, 11, 33, 65),
+        (31, 29, 20, 24),
+    ] {
+        check_winograd(&mut rng, h, w, cin, cout);
+    }
+}
+
+#[test]
+fn winograd_matches_reference_on_paper_shapes() {
+    let mut rng = StdRng::seed_from_u64(22);
+    // Layers 1–3 of the paper backbone (240×320 frames); layer 1's map is
+    // cropped in height to keep the test short.
+    let mut worst = 0f32;
+    for (h, w, c) in [(12, 80, 64), (30, 40, 128), (15, 20, 256)] {
+        worst = worst.max(check_winograd(&mut rng, h, w, c, c));
+    }
+    println!("winograd worst error on paper shapes: {worst:.2e}");
+}
+
+#[test]
+fn winograd_takes_only_eligible_convolutions() {
+    let w = vec![0.1; 4 * 2 * 9];
+    let b = vec![0.0; 4];
+    assert!(WinogradConv::from_oihw(&w, 4, 2, 3, 1, 1, &b).is_some());
+    assert!(
+        WinogradConv::from_oihw(&w, 4, 2, 3, 2, 1, &b).is_none(),
+        "stride 2"
+    );
+    assert!(
+        WinogradConv::from_oihw(&w, 4, 2, 3, 1, 0, &b).is_none(),
+        "no padding"
+    );
+    assert!(
+        WinogradConv::from_oihw(&w[..9], 4, 2, 3, 1, 1, &b).is_none(),
+        "short weight"
+    );
+    let big = vec![0.0; 512 * 9];
+    assert!(
+        WinogradConv::from_oihw(&big, 512, 1, 3, 1, 1, &[0.0; 512]).is_none(),
+        "layer 4 stays direct"
+    );
+    let wino = WinogradConv::from_oihw(&w, 4, 2, 3, 1, 1, &b).unwrap();
+    let x = vec![1.0; 5 * 5 * 2];
+    let mut out = vec![0.0; 5 * 5 * 4];
+    for isa in paths() {
+        assert!(conv2d_winograd(isa, &x[..9], 5, 5, &wino, None, false, &mut out).is_err());
+        assert!(conv2d_winograd(isa, &x, 5, 5, &wino, Some(&[1.0]), false, &mut out).is_err());
+        assert!(conv2d_winograd(isa, &x, 5, 5, &wino, None, false, &mut out[..99]).is_err());
+        assert!(conv2d_winograd(isa, &x, 0, 5, &wino, None, false, &mut out).is_err());
+    }
+}
+
+/// Scan operands: `x_dbl`-like rows holding Δ's rank part, B and C.
+struct ScanCase {
+    len: usize,
+    ch: usize,
+    n: usize,
+    rank: usize,
+    u: Vec<f32>,
+    delta: Vec<f32>,
+    a: Vec<f32>,
+    rows: Vec<f32>,
+    d: Vec<f32>,
+    dt_w_t: Vec<f32>,
+    dt_bias: Vec<f32>,
+    gate: Vec<f32>,
+}
+
+impl ScanCase {
+    fn new(rng: &mut StdRng, len: usize, ch: usize, n: usize, rank: usize) -> Self {
+        let stride = rank + 2 * n;
+        Self {
+            len,
+            ch,
+            n,
+            rank,
+            u: random(rng, len * ch, 1.0),
+            // Δ as softplus gives it: positive, mostly small, some large.
+            delta: (0..len * ch)
+                .map(|i| {
+                    if i % 97 == 0 {
+                        3.0
+                    } else {
+                        rng.random_range(1e-3..0.3)
+                    }
+                })
+                .collect(),
+            // A = -exp(A_log) with A_log = ln(1..=n) as at init, jittered.
+            a: (0..ch * n)
+                .map(|i| -((i % n + 1) as f32) * rng.random_range(0.8..1.2))
+                .collect(),
+            rows: random(rng, len * stride, 1.0),
+            d: random(rng, ch, 1.0),
+            dt_w_t: random(rng, rank * ch, 0.5),
+            dt_bias: random(rng, ch, 2.0),
+            gate: random(rng, len * 2 * ch, 3.0),
+        }
+    }
+
+    fn stride(&self) -> usize {
+        self.rank + 2 * self.n
+    }
+
+    fn reference(&self, delta: &[f32]) -> Vec<f32> {
+        let x = ScanInputs {
+            len: self.len,
+            channels: self.ch,
+            n: self.n,
+            u: &self.u,
+            delta,
+            a: &self.a,
+            b: &self.rows[self.rank..],
+            c: &self.rows[self.rank + self.n..],
+            bc_stride: self.stride(),
+            d: &self.d,
+        };
+        let mut y = vec![0.0; self.len * self.ch];
+        selective_scan(&x, &mut Vec::new(), &mut y);
+        // The reference op itself against the textbook recurrence.
+        FAST.check("reference scan vs naive", &y, &selective_scan_naive(&x));
+        y
+    }
+
+    fn fast<'a>(&'a self, a2: &'a [f32], delta: Delta<'a>, gate: bool) -> ScanFast<'a> {
+        ScanFast {
+            len: self.len,
+            channels: self.ch,
+            n: self.n,
+            u: &self.u,
+            delta,
+            a2,
+            b: &self.rows[self.rank..],
+            c: &self.rows[self.rank + self.n..],
+            bc_stride: self.stride(),
+            d: &self.d,
+            gate: gate.then_some((&self.gate[self.ch..], 2 * self.ch)),
+        }
+    }
+}
+
+#[test]
+fn scan_fast_matches_reference() {
+    let mut rng = StdRng::seed_from_u64(23);
+    let mut worst = 0f32;
+    // (len, channels, N, R): the paper's L2 × d_inner × N, the tiny model's,
+    // and awkward ones (one token, one channel, N past one register chunk,
+    // channels not a multiple of 16).
+    for (len, ch, n, rank) in [
+        (131, 1024, 16, 32),
+        (11, 64, 8, 2),
+        (1, 1, 1, 1),
+        (7, 17, 5, 3),
+        (40, 33, 17, 4),
+        (3, 16, 33, 1),
+    ] {
+        let case = ScanCase::new(&mut rng, len, ch, n, rank);
+        let a2 = pack_a(&case.a, ch, n);
+        let want = case.reference(&case.delta);
+        // Δ projected in the scan: the reference gets it from the plain
+        // formula.
+        let projected: Vec<f32> = (0..len * ch)
+            .map(|i| {
+                let (t, c) = (i / ch, i % ch);
+                let row = &case.rows[t * case.stride()..][..rank];
+                let v = case.dt_bias[c]
+                    + (0..rank)
+                        .map(|r| row[r] * case.dt_w_t[r * ch + c])
+                        .sum::<f32>();
+                if v > 20.0 {
+                    v
+                } else {
+                    (v as f64).exp().ln_1p() as f32
+                }
+            })
+            .collect();
+        let want_projected = case.reference(&projected);
+        let gated: Vec<f32> = want_projected
+            .iter()
+            .enumerate()
+            .map(|(i, y)| {
+                let g = case.gate[(i / ch) * 2 * ch + ch + i % ch] as f64;
+                (*y as f64 * g / (1.0 + (-g).exp())) as f32
+            })
+            .collect();
+        let dt = Delta::Projected {
+            x: &case.rows,
+            stride: case.stride(),
+            rank,
+            weight_t: &case.dt_w_t,
+            bias: &case.dt_bias,
+        };
+        for isa in paths() {
+            let label = format!("{isa:?} scan L{len} C{ch} N{n} R{rank}");
+            let mut got = vec![f32::NAN; len * ch];
+            let given = case.fast(&a2, Delta::Given(&case.delta), false);
+            selective_scan_fast(isa, &given, &mut got).unwrap();
+            worst = worst.max(FAST.check(&label, &got, &want));
+            got.fill(f32::NAN);
+            selective_scan_fast(isa, &case.fast(&a2, dt, false), &mut got).unwrap();
+            worst = worst.max(FAST.check(&format!("{label} projected"), &got, &want_projected));
+            got.fill(f32::NAN);
+            selective_scan_fast(isa, &case.fast(&a2, dt, true), &mut got).unwrap();
+            worst = worst.max(FAST.check(&format!("{label} projected gated"), &got, &gated));
+        }
+    }
+    println!("fast scan worst error: {worst:.2e}");
+}
+
+#[test]
+fn scan_fast_rejects_short_operands() {
+    let mut rng = StdRng::seed_from_u64(24);
+    let case = ScanCase::new(&mut rng, 5, 20, 4, 2);
+    let a2 = pack_a(&case.a, 20, 4);
+    let mut y = vec![0.0; 5 * 20];
+    let ok = case.fast(&a2, Delta::Given(&case.delta), true);
+    for isa in paths() {
+        assert!(selective_scan_fast(isa, &ok, &mut y).is_ok());
+        assert!(selective_scan_fast(isa, &ok, &mut y[..99]).is_err());
+        let bad = [
+            ScanFast {
+                u: &case.u[1..],
+                ..ok
+            },
+            ScanFast { a2: &a2[1..], ..ok },
+            ScanFast {
+                d: &case.d[1..],
+                ..ok
+            },
+            ScanFast {
+                b: &case.rows[case.rows.len() - 3..],
+                ..ok
+            },
+            ScanFast { bc_stride: 3, ..ok },
+            ScanFast {
+                delta: Delta::Given(&case.delta[1..]),
+                ..ok
+            },
+            ScanFast {
+                gate: Some((&case.gate, 19)),
+                ..ok
+            },
+            ScanFast {
+                delta: Delta::Projected {
+                    x: &case.rows,
+                    stride: case.stride(),
+                    rank: 2,
+                    weight_t: &case.dt_w_t[1..],
+                    bias: &case.dt_bias,
+                },
+                ..ok
+            },
+        ];
+        for (i, x) in bad.iter().enumerate() {
+            assert!(selective_scan_fast(isa, x, &mut y).is_err(), "case {i}");
+        }
     }
 }
 

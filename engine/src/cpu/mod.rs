@@ -19,6 +19,7 @@ use crate::ops::mamba_fast::{MambaFast, mamba_residual_fast};
 use crate::ops::maxpool_fast::maxpool_3x3_s2_fast;
 use crate::ops::scan_order::central_aware_scan;
 use crate::ops::tokens::{TokenWeights, assemble_tokens, gather_scan, normalize_proprio};
+use crate::ops::winograd::{WinogradConv, conv2d_auto};
 use crate::policy::{Actions, Policy, PolicyInput, StepTiming};
 use crate::trace::Trace;
 
@@ -50,6 +51,8 @@ struct Block {
     conv1: PackedConv,
     conv2: PackedConv,
     downsample: Option<PackedConv>,
+    /// conv1 and conv2 for Winograd, where eligible (layers 1–3).
+    wino: [Option<WinogradConv>; 2],
 }
 
 #[derive(Debug, Clone)]
@@ -87,6 +90,7 @@ struct Buffers {
 pub struct CpuDecoder {
     cfg: ModelConfig,
     isa: Isa,
+    winograd: bool,
     stem: PackedConv,
     blocks: Vec<Block>,
     latent_proj: LinearWeights,
@@ -128,6 +132,7 @@ impl CpuDecoder {
                 conv1: PackedConv::from_conv_bn(&b.conv1),
                 conv2: PackedConv::from_conv_bn(&b.conv2),
                 downsample: b.downsample.as_ref().map(PackedConv::from_conv_bn),
+                wino: [&b.conv1, &b.conv2].map(WinogradConv::from_conv_bn),
             })
             .collect();
         let stem = PackedConv::from_conv_bn(&bb.conv1);
@@ -167,6 +172,7 @@ impl CpuDecoder {
         };
         Self {
             isa,
+            winograd: true,
             stem,
             blocks,
             latent_proj: LinearWeights::from_params(&weights.latent_proj),
@@ -184,6 +190,13 @@ impl CpuDecoder {
             timing: StepTiming::default(),
             cfg,
         }
+    }
+
+    /// Run the eligible 3×3 convolutions (layers 1–3) through Winograd
+    /// F(2,3) (`true`, the default) or the direct kernel.
+    pub fn with_winograd(mut self, on: bool) -> Self {
+        self.winograd = on;
+        self
     }
 
     /// The forward pass; with `trace`, every stage is copied out as well.
@@ -266,12 +279,13 @@ impl CpuDecoder {
         (h, w) = maxpool_3x3_s2_fast(isa, &b.t0[..sh * sw * c], sh, sw, c, &mut b.x)?;
         for blk in &self.blocks {
             let x = &b.x[..h * w * c];
-            let (oh, ow) = conv2d_fast(
+            let (oh, ow) = conv2d_auto(
                 isa,
                 x,
                 h,
                 w,
                 &blk.conv1,
+                blk.wino[0].as_ref().filter(|_| self.winograd),
                 None,
                 true,
                 &mut b.padded,
@@ -286,12 +300,13 @@ impl CpuDecoder {
                 None => x,
             };
             let t0 = &b.t0[..oh * ow * co];
-            conv2d_fast(
+            conv2d_auto(
                 isa,
                 t0,
                 oh,
                 ow,
                 &blk.conv2,
+                blk.wino[1].as_ref().filter(|_| self.winograd),
                 Some(residual),
                 true,
                 &mut b.padded,

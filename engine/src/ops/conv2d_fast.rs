@@ -306,36 +306,37 @@ struct Plan {
     out_row: usize,
 }
 
-/// One micro-kernel call: `P` output pixels × one block of 32 channels.
+/// One micro-kernel call: `P` output pixels × one block of 32 channels
+/// (also the GEMM step of [`super::winograd`], as a 1×1 tap).
 #[derive(Debug, Clone, Copy)]
-struct Tile {
+pub(super) struct Tile {
     /// Input at the tile's first pixel, first tap, channel 0.
-    inp: *const f32,
+    pub(super) inp: *const f32,
     /// Input values between the tile's pixels.
-    px: usize,
+    pub(super) px: usize,
     /// Input values between kernel rows.
-    row: usize,
+    pub(super) row: usize,
     /// Input values between kernel columns.
-    tapx: usize,
-    cin: usize,
-    nky: usize,
-    nkx: usize,
+    pub(super) tapx: usize,
+    pub(super) cin: usize,
+    pub(super) nky: usize,
+    pub(super) nkx: usize,
     /// Weights at the first tap of the block.
-    wgt: *const f32,
+    pub(super) wgt: *const f32,
     /// Weight values between kernel rows and columns.
-    wky: usize,
-    wkx: usize,
+    pub(super) wky: usize,
+    pub(super) wkx: usize,
     /// The block's 32 bias values.
-    bias: *const f32,
+    pub(super) bias: *const f32,
     /// Output at the tile's first pixel, the block's first channel.
-    out: *mut f32,
+    pub(super) out: *mut f32,
     /// Residual laid out as `out`, or null.
-    res: *const f32,
+    pub(super) res: *const f32,
     /// Output values between the tile's pixels.
-    ostride: usize,
+    pub(super) ostride: usize,
     /// Valid channels of the block (≤ 32).
-    nch: usize,
-    relu: bool,
+    pub(super) nch: usize,
+    pub(super) relu: bool,
 }
 
 /// A pointer that may cross into rayon tasks (each task touches its own
@@ -475,7 +476,10 @@ unsafe fn run_row(
 }
 
 /// `n` consecutive output pixels from `t`, in tiles of the path's sizes.
-unsafe fn run_pixels(isa: Isa, t: &Tile, n: usize) {
+///
+/// # Safety
+/// `t`'s pointers must cover `n` pixels from the tile's first one.
+pub(super) unsafe fn run_pixels(isa: Isa, t: &Tile, n: usize) {
     let mut t = *t;
     let advance = |t: &mut Tile, p: usize| {
         t.inp = t.inp.wrapping_add(p * t.px);

@@ -69,14 +69,17 @@ impl Isa {
 /// `$body` compiled for AVX-512F, AVX2+FMA or the baseline.
 macro_rules! dispatch {
     ($name:ident, $body:ident, ($($arg:ident: $ty:ty),*)) => {
+        #[allow(clippy::too_many_arguments)]
         fn $name(isa: $crate::ops::isa::Isa, $($arg: $ty),*) {
             use $crate::ops::isa::Isa;
             #[cfg(target_arch = "x86_64")]
             {
+                #[allow(clippy::too_many_arguments)]
                 #[target_feature(enable = "avx512f")]
                 fn v4($($arg: $ty),*) {
                     $body($($arg),*)
                 }
+                #[allow(clippy::too_many_arguments)]
                 #[target_feature(enable = "avx2,fma")]
                 fn v3($($arg: $ty),*) {
                     $body($($arg),*)

@@ -1,18 +1,18 @@
 //! The fast twin of [`super::mamba`]: the same listing, with the four
 //! projections packed once at load for the [`super::conv2d_fast`] kernel
 //! (no per-call repacking of 65 MB of weights), the residual add fused into
-//! `out_proj`'s store, and the element-wise steps (conv1d+SiLU, softplus,
-//! the gate) split across threads and compiled for the selected
-//! instruction set.
+//! `out_proj`'s store, conv1d+SiLU split across threads and compiled for
+//! the selected instruction set, and `dt_proj`, softplus, the scan and the
+//! gate in one pass ([`super::selective_scan_fast`]).
 
 use autograsp_loaders::MambaParams;
 use rayon::prelude::*;
 
-use super::activation::{silu, softplus};
+use super::activation::silu;
 use super::conv2d_fast::{PackedConv, linear_fast};
 use super::isa::{Isa, dispatch};
 use super::mamba::{MambaScratch, check_call};
-use super::selective_scan::{ScanInputs, selective_scan};
+use super::selective_scan_fast::{Delta, ScanFast, pack_a, selective_scan_fast};
 use crate::error::EngineError;
 
 /// Tokens per task of the element-wise steps.
@@ -33,9 +33,11 @@ pub struct MambaFast {
     conv_weight_t: Vec<f32>,
     conv_bias: Vec<f32>,
     x_proj: PackedConv,
-    dt_proj: PackedConv,
-    dt_bias_len: usize,
-    a: Vec<f32>,
+    /// `dt_proj.weight` transposed to `[R, d_inner]`.
+    dt_weight_t: Vec<f32>,
+    dt_bias: Vec<f32>,
+    /// `A·log₂e` packed for the fast scan.
+    a2: Vec<f32>,
     d: Vec<f32>,
     out_proj: PackedConv,
 }
@@ -53,9 +55,17 @@ impl MambaFast {
             conv_weight_t: super::conv1d::transpose_weight(&p.conv1d_weight.data, d_inner),
             conv_bias: p.conv1d_bias.data.clone(),
             x_proj: PackedConv::from_linear(&p.x_proj),
-            dt_proj: PackedConv::from_linear(&p.dt_proj),
-            dt_bias_len: p.dt_proj.bias.as_ref().map_or(0, |b| b.data.len()),
-            a: p.a_log.data.iter().map(|v| -v.exp()).collect(),
+            dt_weight_t: transpose(&p.dt_proj.weight.data, d_inner, p.dt_proj.in_features()),
+            dt_bias: p
+                .dt_proj
+                .bias
+                .as_ref()
+                .map_or_else(Vec::new, |b| b.data.clone()),
+            a2: pack_a(
+                &p.a_log.data.iter().map(|v| -v.exp()).collect::<Vec<_>>(),
+                d_inner,
+                p.a_log.shape[1],
+            ),
             d: p.d.data.clone(),
             out_proj: PackedConv::from_linear(&p.out_proj),
         }
@@ -83,55 +93,43 @@ pub fn mamba_residual_fast(
 ) -> Result<(), EngineError> {
     let (d, di, n, r) = (w.d_model, w.d_inner, w.d_state, w.dt_rank);
     let dbl_w = r + 2 * n;
-    check_call(d, di, dbl_w, w.dt_bias_len, x, len, s, residual)?;
+    check_call(d, di, dbl_w, w.dt_bias.len(), x, len, s, residual)?;
     let xz = &mut s.xz[..len * 2 * di];
     linear_fast(isa, x, len, d, &w.in_proj, xz, 2 * di, false)?;
     let u = &mut s.u[..len * di];
     conv1d_silu(isa, xz, 2 * di, len, &w.conv_weight_t, &w.conv_bias, u);
     let x_dbl = &mut s.x_dbl[..len * dbl_w];
     linear_fast(isa, u, len, di, &w.x_proj, x_dbl, dbl_w, false)?;
-    let delta = &mut s.delta[..len * di];
-    // Δ's rank-R part is the first R columns of each x_dbl row.
-    linear_fast(isa, x_dbl, len, dbl_w, &w.dt_proj, delta, di, false)?;
-    softplus_all(isa, delta);
     let y = &mut s.y[..len * di];
-    let inputs = ScanInputs {
+    let inputs = ScanFast {
         len,
         channels: di,
         n,
         u,
-        delta,
-        a: &w.a,
+        // Δ's rank-R part is the first R columns of each x_dbl row.
+        delta: Delta::Projected {
+            x: x_dbl,
+            stride: dbl_w,
+            rank: r,
+            weight_t: &w.dt_weight_t,
+            bias: &w.dt_bias,
+        },
+        a2: &w.a2,
         b: &x_dbl[r..],
         c: &x_dbl[r + n..],
         bc_stride: dbl_w,
         d: &w.d,
+        gate: Some((&xz[di..], 2 * di)),
     };
-    selective_scan(&inputs, &mut s.scan, y);
-    gate(isa, y, di, &xz[di..], 2 * di);
+    selective_scan_fast(isa, &inputs, y)?;
     linear_fast(isa, y, len, di, &w.out_proj, residual, d, true)
 }
 
-dispatch!(softplus_chunk, softplus_body, (v: &mut [f32]));
-dispatch!(gate_chunk, gate_body, (y: &mut [f32], channels: usize, g: &[f32], g_stride: usize));
 dispatch!(
     conv1d_chunk,
     conv1d_body,
     (x: &[f32], x_stride: usize, t0: usize, wt: &[f32], bias: &[f32], out: &mut [f32])
 );
-
-#[inline(always)]
-fn softplus_body(v: &mut [f32]) {
-    v.iter_mut().for_each(|v| *v = softplus(*v));
-}
-
-#[inline(always)]
-fn gate_body(y: &mut [f32], channels: usize, g: &[f32], g_stride: usize) {
-    for (t, row) in y.chunks_exact_mut(channels).enumerate() {
-        let gr = &g[t * g_stride..][..channels];
-        row.iter_mut().zip(gr).for_each(|(v, g)| *v *= silu(*g));
-    }
-}
 
 /// Rows `t0..` of [`super::conv1d::causal_conv1d_silu`] into `out`.
 #[inline(always)]
@@ -156,19 +154,6 @@ fn conv1d_body(x: &[f32], x_stride: usize, t0: usize, wt: &[f32], bias: &[f32], 
     }
 }
 
-fn softplus_all(isa: Isa, v: &mut [f32]) {
-    v.par_chunks_mut(8192).for_each(|c| softplus_chunk(isa, c));
-}
-
-fn gate(isa: Isa, y: &mut [f32], channels: usize, g: &[f32], g_stride: usize) {
-    y.par_chunks_mut(channels * TOKENS_PER_TASK)
-        .enumerate()
-        .for_each(|(i, rows)| {
-            let g = &g[i * TOKENS_PER_TASK * g_stride..];
-            gate_chunk(isa, rows, channels, g, g_stride);
-        });
-}
-
 fn conv1d_silu(
     isa: Isa,
     x: &[f32],
@@ -183,4 +168,15 @@ fn conv1d_silu(
         .par_chunks_mut(channels * TOKENS_PER_TASK)
         .enumerate()
         .for_each(|(i, rows)| conv1d_chunk(isa, x, x_stride, i * TOKENS_PER_TASK, wt, bias, rows));
+}
+
+/// Row-major `[rows, cols]` to `[cols, rows]`.
+fn transpose(m: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    let mut t = vec![0.0; rows * cols];
+    for r in 0..rows {
+        for c in 0..cols {
+            t[c * rows + r] = m[r * cols + c];
+        }
+    }
+    t
 }

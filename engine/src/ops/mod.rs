@@ -24,4 +24,6 @@ pub mod maxpool;
 pub mod maxpool_fast;
 pub mod scan_order;
 pub mod selective_scan;
+pub mod selective_scan_fast;
 pub mod tokens;
+pub mod winograd;

@@ -1,0 +1,411 @@
+//! The fast twin of [`super::selective_scan`]: the same recurrence,
+//!
+//! - with each task's 16 channels as SIMD lanes and 16 states kept in
+//!   registers across the whole sequence (a state size above 16 runs in
+//!   chunks of 16 states, each chunk's outputs summed);
+//! - `exp(Δ·A)` as `2^(Δ·A·log₂e)` with `A·log₂e` packed at load: range
+//!   reduction to `f ∈ [-½, ½]` and a degree-7 polynomial (AVX-512:
+//!   `roundscale` and `scalef`, which also flushes underflow to 0);
+//! - Δ computed once per (token, channel) inside the task, either read or
+//!   as `softplus(x_dbl[t, ..R] · dt_projᵀ + bias)` ([`Delta::Projected`]),
+//!   so the Mamba layer needs no Δ buffer and no separate softplus pass;
+//! - the gate `y · silu(g)` applied on the scan's output, written straight
+//!   into `y` (each task writes its own columns).
+
+use rayon::prelude::*;
+
+use super::activation::{silu, softplus};
+use super::isa::{Isa, dispatch};
+use crate::error::EngineError;
+
+/// Channels per task, as SIMD lanes.
+pub const LANES: usize = 16;
+
+/// States per register chunk.
+const CHUNK: usize = 16;
+
+/// Where Δ comes from.
+#[derive(Debug, Clone, Copy)]
+pub enum Delta<'a> {
+    /// Δ itself (after softplus), `len×channels`.
+    Given(&'a [f32]),
+    /// `Δ[t,c] = softplus(bias[c] + Σ_r x[t·stride + r] · weight_t[r·channels + c])`:
+    /// `dt_proj` on the first `rank` columns of `x_dbl`.
+    Projected {
+        /// Rows of the projection's input, `stride` apart.
+        x: &'a [f32],
+        /// Row stride of `x`.
+        stride: usize,
+        /// R, the projection's input width.
+        rank: usize,
+        /// `dt_proj.weight` transposed to `[R, channels]`.
+        weight_t: &'a [f32],
+        /// `dt_proj.bias`, `[channels]`.
+        bias: &'a [f32],
+    },
+}
+
+/// The scan's operands (layouts as [`super::selective_scan::ScanInputs`],
+/// with `A` packed by [`pack_a`]).
+#[derive(Debug, Clone, Copy)]
+pub struct ScanFast<'a> {
+    /// Sequence length L.
+    pub len: usize,
+    /// Channels (d_inner).
+    pub channels: usize,
+    /// State size N.
+    pub n: usize,
+    /// Post-conv activations `u`, `len×channels`.
+    pub u: &'a [f32],
+    /// Step sizes Δ.
+    pub delta: Delta<'a>,
+    /// `A·log₂e` from [`pack_a`].
+    pub a2: &'a [f32],
+    /// `B`, rows `bc_stride` apart.
+    pub b: &'a [f32],
+    /// `C`, rows `bc_stride` apart.
+    pub c: &'a [f32],
+    /// Row stride of `b` and `c`.
+    pub bc_stride: usize,
+    /// Skip weights D, `[channels]`.
+    pub d: &'a [f32],
+    /// The gate `g` (`y[t,c] *= silu(g[t·stride + c])`) and its row stride.
+    pub gate: Option<(&'a [f32], usize)>,
+}
+
+/// `A` (`channels×n`, already `-exp(A_log)`) times log₂e, packed as
+/// `[channels/16][n/16][16 states][16 lanes]` with zeros past `n` and
+/// `channels`.
+pub fn pack_a(a: &[f32], channels: usize, n: usize) -> Vec<f32> {
+    let (blocks, chunks) = (channels.div_ceil(LANES), n.div_ceil(CHUNK));
+    let mut packed = vec![0.0; blocks * chunks * CHUNK * LANES];
+    for c in 0..channels {
+        for j in 0..n {
+            let (blk, lane, chunk, s) = (c / LANES, c % LANES, j / CHUNK, j % CHUNK);
+            packed[((blk * chunks + chunk) * CHUNK + s) * LANES + lane] =
+                a[c * n + j] * std::f32::consts::LOG2_E;
+        }
+    }
+    packed
+}
+
+/// Run the scan into `y` (`len×channels`) on the `isa` path, or
+/// [`EngineError::InputShape`] when an operand is shorter than the sizes
+/// need (nothing is written then).
+pub fn selective_scan_fast(isa: Isa, x: &ScanFast<'_>, y: &mut [f32]) -> Result<(), EngineError> {
+    check(x, y.len())?;
+    let (len, ch, n) = (x.len, x.channels, x.n);
+    if len == 0 || ch == 0 {
+        return Ok(());
+    }
+    let isa = if isa.is_available() {
+        isa
+    } else {
+        Isa::Portable
+    };
+    // B and C per state chunk, `[chunk][t][B 16 | C 16]`, zeros past n.
+    let chunks = n.div_ceil(CHUNK);
+    let mut bc = vec![0.0f32; chunks * len * 2 * CHUNK];
+    for t in 0..len {
+        for j in 0..n {
+            let at = ((j / CHUNK) * len + t) * 2 * CHUNK + j % CHUNK;
+            bc[at] = x.b[t * x.bc_stride + j];
+            bc[at + CHUNK] = x.c[t * x.bc_stride + j];
+        }
+    }
+    let out = Shared(y.as_mut_ptr());
+    let blocks = ch.div_ceil(LANES);
+    let task = |blk: usize| {
+        let mut dt = vec![0.0f32; len * LANES];
+        let mut u = vec![0.0f32; len * LANES];
+        let mut acc = vec![0.0f32; len * LANES];
+        let c0 = blk * LANES;
+        prepare(isa, x, c0, &mut dt, &mut u);
+        for chunk in 0..chunks {
+            let a2: &[f32; CHUNK * LANES] = x.a2[(blk * chunks + chunk) * CHUNK * LANES..]
+                [..CHUNK * LANES]
+                .try_into()
+                .expect("one packed chunk");
+            let bc = &bc[chunk * len * 2 * CHUNK..][..len * 2 * CHUNK];
+            match isa {
+                #[cfg(target_arch = "x86_64")]
+                Isa::Avx512 => {
+                    // SAFETY: `usable` above checked that the CPU has AVX-512F.
+                    unsafe { chunk_avx512(&dt, &u, a2, bc, &mut acc) }
+                }
+                _ => chunk_scan(isa, &dt, &u, a2, bc, &mut acc),
+            }
+        }
+        // SAFETY: block `blk` alone writes columns c0..c0+16 of `y`, which
+        // `check` sized for `len` rows.
+        unsafe { finish(isa, x, c0, &acc, &u, out) };
+    };
+    if blocks > 1 && len * ch * n >= 1 << 15 {
+        (0..blocks).into_par_iter().for_each(task);
+    } else {
+        (0..blocks).for_each(task);
+    }
+    Ok(())
+}
+
+/// Every slice of `x` (and a `y` of `y_len` values) long enough.
+fn check(x: &ScanFast<'_>, y_len: usize) -> Result<(), EngineError> {
+    let (len, ch, n) = (x.len, x.channels, x.n);
+    let rows = |stride: usize, width: usize| match len {
+        0 => Some(0),
+        l => (l - 1).checked_mul(stride)?.checked_add(width),
+    };
+    let need = |name: &'static str, want: Option<usize>, actual: usize| match want {
+        Some(w) if actual >= w => Ok(()),
+        w => Err(EngineError::InputShape {
+            name,
+            expected: w.unwrap_or(usize::MAX),
+            actual,
+        }),
+    };
+    let dense = rows(ch, ch);
+    need("scan u", dense, x.u.len())?;
+    need("scan output", dense, y_len)?;
+    need("scan d", Some(ch), x.d.len())?;
+    let packed = ch
+        .div_ceil(LANES)
+        .checked_mul(n.div_ceil(CHUNK))
+        .and_then(|v| v.checked_mul(CHUNK * LANES));
+    need("scan packed A", packed, x.a2.len())?;
+    if x.bc_stride < n {
+        return Err(EngineError::InputShape {
+            name: "scan B/C row stride (at least N)",
+            expected: n,
+            actual: x.bc_stride,
+        });
+    }
+    need("scan B", rows(x.bc_stride, n), x.b.len())?;
+    need("scan C", rows(x.bc_stride, n), x.c.len())?;
+    match x.delta {
+        Delta::Given(d) => need("scan delta", dense, d.len())?,
+        Delta::Projected {
+            x: xr,
+            stride,
+            rank,
+            weight_t,
+            bias,
+        } => {
+            if stride < rank {
+                return Err(EngineError::InputShape {
+                    name: "scan dt_proj input stride (at least R)",
+                    expected: rank,
+                    actual: stride,
+                });
+            }
+            need("scan dt_proj input", rows(stride, rank), xr.len())?;
+            need("scan dt_proj weight", rank.checked_mul(ch), weight_t.len())?;
+            need("scan dt_proj bias", Some(ch), bias.len())?;
+        }
+    }
+    if let Some((g, stride)) = x.gate {
+        if stride < ch {
+            return Err(EngineError::InputShape {
+                name: "scan gate stride (at least channels)",
+                expected: ch,
+                actual: stride,
+            });
+        }
+        need("scan gate", rows(stride, ch), g.len())?;
+    }
+    Ok(())
+}
+
+/// A pointer that may cross into rayon tasks (each writes its own columns).
+#[derive(Clone, Copy)]
+struct Shared(*mut f32);
+// SAFETY: the tasks that share it write disjoint columns.
+unsafe impl Send for Shared {}
+// SAFETY: as above.
+unsafe impl Sync for Shared {}
+impl Shared {
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+dispatch!(prepare, prepare_body, (x: &ScanFast<'_>, c0: usize, dt: &mut [f32], u: &mut [f32]));
+dispatch!(
+    chunk_scan,
+    chunk_body,
+    (dt: &[f32], u: &[f32], a2: &[f32; CHUNK * LANES], bc: &[f32], acc: &mut [f32])
+);
+dispatch!(
+    finish_row,
+    finish_body,
+    (acc: &[f32], u: &[f32], d: &[f32], g: Option<&[f32]>, y: &mut [f32])
+);
+
+/// Δ and `u` of channels `c0..c0+16` (zeros past `channels`) as `[t][16]`.
+#[inline(always)]
+fn prepare_body(x: &ScanFast<'_>, c0: usize, dt: &mut [f32], u: &mut [f32]) {
+    let ch = x.channels;
+    let count = LANES.min(ch - c0);
+    for t in 0..x.len {
+        let (dt, u) = (&mut dt[t * LANES..][..LANES], &mut u[t * LANES..][..LANES]);
+        u[..count].copy_from_slice(&x.u[t * ch + c0..][..count]);
+        match x.delta {
+            Delta::Given(d) => dt[..count].copy_from_slice(&d[t * ch + c0..][..count]),
+            Delta::Projected {
+                x: xr,
+                stride,
+                rank,
+                weight_t,
+                bias,
+            } => {
+                let mut v = [0.0f32; LANES];
+                v[..count].copy_from_slice(&bias[c0..c0 + count]);
+                let row = &xr[t * stride..][..rank];
+                for (r, &xv) in row.iter().enumerate() {
+                    let w = &weight_t[r * ch + c0..][..count];
+                    for (v, w) in v.iter_mut().zip(w) {
+                        *v += xv * w;
+                    }
+                }
+                for (dt, v) in dt.iter_mut().zip(&v).take(count) {
+                    *dt = softplus(*v);
+                }
+            }
+        }
+    }
+}
+
+/// `2^x` for lanes code: `x = k + f`, `f ∈ [-½, ½]`, `2^f` by a degree-7
+/// polynomial (relative error below 1e-8 before rounding), `2^k` in the
+/// exponent bits; `x` is clamped to [-126, 126].
+#[inline(always)]
+pub fn exp2_approx(x: f32) -> f32 {
+    const MAGIC: f32 = 12_582_912.0; // 1.5·2²³: adding it rounds to an integer.
+    let x = x.clamp(-126.0, 126.0);
+    let shifted = x + MAGIC;
+    let k = shifted - MAGIC;
+    let k_int = shifted.to_bits().wrapping_sub(MAGIC.to_bits()) as i32;
+    let f = x - k;
+    poly(f) * f32::from_bits(((k_int + 127) as u32) << 23)
+}
+
+/// The Taylor coefficients of `2^f = e^(f·ln2)`, `ln2^k / k!`, k = 1..7.
+const POLY: [f32; 7] = [
+    std::f32::consts::LN_2,
+    0.240_226_5,
+    0.055_504_11,
+    0.009_618_129,
+    0.001_333_355_8,
+    1.540_353e-4,
+    1.525_273_4e-5,
+];
+
+/// `2^f` on `[-½, ½]`: the Taylor series of `e^(f·ln2)` to degree 7.
+#[inline(always)]
+fn poly(f: f32) -> f32 {
+    const C: [f32; 7] = POLY;
+    1.0 + f * (C[0] + f * (C[1] + f * (C[2] + f * (C[3] + f * (C[4] + f * (C[5] + f * C[6]))))))
+}
+
+/// One chunk of 16 states over the whole sequence, lanes code:
+/// `acc[t] += Σ_j s_j[t]·C[t,j]`.
+#[inline(always)]
+fn chunk_body(dt: &[f32], u: &[f32], a2: &[f32; CHUNK * LANES], bc: &[f32], acc: &mut [f32]) {
+    let mut s = [[0.0f32; LANES]; CHUNK];
+    let len = acc.len() / LANES;
+    for t in 0..len {
+        let dt: &[f32; LANES] = dt[t * LANES..][..LANES].try_into().expect("lanes");
+        let u: &[f32; LANES] = u[t * LANES..][..LANES].try_into().expect("lanes");
+        let bct = &bc[t * 2 * CHUNK..][..2 * CHUNK];
+        let acc: &mut [f32; LANES] = (&mut acc[t * LANES..][..LANES]).try_into().expect("lanes");
+        let mut dtu = [0.0f32; LANES];
+        for l in 0..LANES {
+            dtu[l] = dt[l] * u[l];
+        }
+        for (j, s) in s.iter_mut().enumerate() {
+            let (bj, cj) = (bct[j], bct[CHUNK + j]);
+            let a = &a2[j * LANES..][..LANES];
+            for l in 0..LANES {
+                s[l] = exp2_approx(dt[l] * a[l]) * s[l] + dtu[l] * bj;
+                acc[l] += s[l] * cj;
+            }
+        }
+    }
+}
+
+/// [`chunk_body`] in AVX-512 intrinsics, the 16 states in 16 registers.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn chunk_avx512(dt: &[f32], u: &[f32], a2: &[f32; CHUNK * LANES], bc: &[f32], acc: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let len = acc.len() / LANES;
+    assert!(dt.len() >= len * LANES && u.len() >= len * LANES && bc.len() >= len * 2 * CHUNK);
+    // SAFETY: every load and store below is inside the slices, whose
+    // lengths the assert checks (`a2` is one chunk by type).
+    unsafe {
+        let mut s = [_mm512_setzero_ps(); CHUNK];
+        let one = _mm512_set1_ps(1.0);
+        let c: [__m512; 7] = POLY.map(|v| _mm512_set1_ps(v));
+        for t in 0..len {
+            let dtv = _mm512_loadu_ps(dt.as_ptr().add(t * LANES));
+            let uv = _mm512_loadu_ps(u.as_ptr().add(t * LANES));
+            let dtu = _mm512_mul_ps(dtv, uv);
+            let bct = bc.as_ptr().add(t * 2 * CHUNK);
+            let ap = acc.as_mut_ptr().add(t * LANES);
+            let mut y = _mm512_loadu_ps(ap);
+            for (j, s) in s.iter_mut().enumerate() {
+                let x = _mm512_mul_ps(dtv, _mm512_loadu_ps(a2.as_ptr().add(j * LANES)));
+                let k =
+                    _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(x);
+                let f = _mm512_sub_ps(x, k);
+                let mut p = c[6];
+                p = _mm512_fmadd_ps(p, f, c[5]);
+                p = _mm512_fmadd_ps(p, f, c[4]);
+                p = _mm512_fmadd_ps(p, f, c[3]);
+                p = _mm512_fmadd_ps(p, f, c[2]);
+                p = _mm512_fmadd_ps(p, f, c[1]);
+                p = _mm512_fmadd_ps(p, f, c[0]);
+                p = _mm512_fmadd_ps(p, f, one);
+                let e = _mm512_scalef_ps(p, k);
+                let bj = _mm512_set1_ps(*bct.add(j));
+                *s = _mm512_fmadd_ps(e, *s, _mm512_mul_ps(dtu, bj));
+                y = _mm512_fmadd_ps(*s, _mm512_set1_ps(*bct.add(CHUNK + j)), y);
+            }
+            _mm512_storeu_ps(ap, y);
+        }
+    }
+}
+
+/// `y[t, c0..] = (acc + D·u) [· silu(g)]` for the block's valid channels.
+///
+/// # Safety
+/// `y` must hold `len×channels` values whose columns `c0..c0+16` no one
+/// else touches meanwhile.
+unsafe fn finish(isa: Isa, x: &ScanFast<'_>, c0: usize, acc: &[f32], u: &[f32], y: Shared) {
+    let ch = x.channels;
+    let count = LANES.min(ch - c0);
+    let d = &x.d[c0..c0 + count];
+    for t in 0..x.len {
+        // SAFETY: the caller's contract; the row's columns are inside `y`.
+        let row = unsafe { std::slice::from_raw_parts_mut(y.get().add(t * ch + c0), count) };
+        let g = x.gate.map(|(g, stride)| &g[t * stride + c0..][..count]);
+        finish_row(
+            isa,
+            &acc[t * LANES..][..count],
+            &u[t * LANES..][..count],
+            d,
+            g,
+            row,
+        );
+    }
+}
+
+#[inline(always)]
+fn finish_body(acc: &[f32], u: &[f32], d: &[f32], g: Option<&[f32]>, y: &mut [f32]) {
+    for (i, y) in y.iter_mut().enumerate() {
+        let v = acc[i] + d[i] * u[i];
+        *y = match g {
+            Some(g) => v * silu(g[i]),
+            None => v,
+        };
+    }
+}
