@@ -1,5 +1,6 @@
 //! Timings of the CPU path's heaviest ops at the paper model's shapes, and
-//! of whole decoder steps. Run with `cargo bench --bench cpu_ops`.
+//! of whole decoder steps. Run with `cargo bench --bench cpu_ops [SECTION]`
+//! (SECTION: matmul, conv, linear, mamba, scan or decoder; all by default).
 //! (A plain harness: median of repeated runs after warm-up, GFLOP/s where
 //! the op's work is well defined.)
 
@@ -19,7 +20,9 @@ use autograsp_engine::ops::winograd::{WinogradConv, conv2d_winograd};
 use autograsp_engine::{CpuDecoder, Policy, PolicyInput};
 use autograsp_loaders::{DType, ModelConfig};
 
-/// Median seconds of `runs` calls after two warm-up calls.
+/// Median seconds of `runs` calls after two warm-up calls, or the fastest
+/// call with `AUTOGRASP_BENCH_STAT=min` (steadier on a shared machine,
+/// where other work stretches some calls).
 fn time(runs: usize, mut f: impl FnMut()) -> f64 {
     f();
     f();
@@ -31,7 +34,11 @@ fn time(runs: usize, mut f: impl FnMut()) -> f64 {
         })
         .collect();
     t.sort_by(f64::total_cmp);
-    t[runs / 2]
+    if std::env::var("AUTOGRASP_BENCH_STAT").is_ok_and(|v| v == "min") {
+        t[0]
+    } else {
+        t[runs / 2]
+    }
 }
 
 fn report(name: &str, secs: f64, flops: f64) {
@@ -46,240 +53,271 @@ fn report(name: &str, secs: f64, flops: f64) {
     }
 }
 
+/// Whether to run a section: every one, or those whose name contains the
+/// first argument that is not an option (`cargo bench --bench cpu_ops conv`).
+fn wanted(section: &str) -> bool {
+    std::env::args()
+        .skip(1)
+        .find(|a| !a.starts_with('-'))
+        .is_none_or(|f| section.contains(f.as_str()))
+}
+
 fn main() {
     println!(
         "threads: {}, fast paths: {:?}",
         rayon::current_num_threads(),
         Isa::available()
     );
-    for (m, n, k) in [
-        (111, 2048, 512),
-        (131, 512, 1024),
-        (131, 64, 1024),
-        (4800, 64, 576),
-        (300, 512, 4608),
-    ] {
-        let a = vec![0.5f32; m * k];
-        let b = vec![0.25f32; k * n];
-        let mut c = vec![0.0f32; m * n];
-        let s = time(30, || {
-            matmul(m, n, k, black_box(&a), black_box(&b), &mut c, false)
-        });
-        report(
-            &format!("matmul {m}x{k} · {k}x{n}"),
-            s,
-            2.0 * (m * n * k) as f64,
-        );
+    if wanted("matmul") {
+        for (m, n, k) in [
+            (111, 2048, 512),
+            (131, 512, 1024),
+            (131, 64, 1024),
+            (4800, 64, 576),
+            (300, 512, 4608),
+        ] {
+            let a = vec![0.5f32; m * k];
+            let b = vec![0.25f32; k * n];
+            let mut c = vec![0.0f32; m * n];
+            let s = time(30, || {
+                matmul(m, n, k, black_box(&a), black_box(&b), &mut c, false)
+            });
+            report(
+                &format!("matmul {m}x{k} · {k}x{n}"),
+                s,
+                2.0 * (m * n * k) as f64,
+            );
+        }
     }
-    // (h, w, cin, cout, kernel, stride, pad): the stem and one conv per stage.
-    for (h, w, cin, cout, k, st, p) in [
-        (240, 320, 3, 64, 7, 2, 3),
-        (60, 80, 64, 64, 3, 1, 1),
-        (30, 40, 128, 128, 3, 1, 1),
-        (15, 20, 256, 256, 3, 1, 1),
-        (8, 10, 512, 512, 3, 1, 1),
-    ] {
-        let conv = Conv2dWeights::from_oihw(
-            &vec![0.01; cout * cin * k * k],
-            cout,
-            cin,
-            k,
-            st,
-            p,
-            vec![0.0; cout],
-        );
-        let x = vec![0.5f32; h * w * cin];
-        let (oh, ow) = (conv.out_size(h), conv.out_size(w));
-        let mut out = vec![0.0; oh * ow * cout];
-        let mut scratch = Vec::new();
-        let s = time(20, || {
-            conv2d(
-                black_box(&x),
-                h,
-                w,
-                &conv,
-                None,
-                true,
-                &mut scratch,
-                &mut out,
-            )
-            .expect("bench shapes fit");
-        });
-        let flops = 2.0 * (oh * ow * cout * cin * k * k) as f64;
-        report(&format!("conv2d {h}x{w}x{cin}->{cout} k{k}/{st}"), s, flops);
-        let packed = PackedConv::from_oihw(
-            &vec![0.01; cout * cin * k * k],
-            cout,
-            cin,
-            k,
-            st,
-            p,
-            &vec![0.0; cout],
-        );
-        let mut padded = Vec::new();
-        for isa in Isa::available() {
-            let f = time(20, || {
-                conv2d_fast(
-                    isa,
+    if wanted("conv") {
+        // (h, w, cin, cout, kernel, stride, pad): the stem and one conv per stage.
+        for (h, w, cin, cout, k, st, p) in [
+            (240, 320, 3, 64, 7, 2, 3),
+            (60, 80, 64, 64, 3, 1, 1),
+            (30, 40, 128, 128, 3, 1, 1),
+            (15, 20, 256, 256, 3, 1, 1),
+            (8, 10, 512, 512, 3, 1, 1),
+        ] {
+            let conv = Conv2dWeights::from_oihw(
+                &vec![0.01; cout * cin * k * k],
+                cout,
+                cin,
+                k,
+                st,
+                p,
+                vec![0.0; cout],
+            );
+            let x = vec![0.5f32; h * w * cin];
+            let (oh, ow) = (conv.out_size(h), conv.out_size(w));
+            let mut out = vec![0.0; oh * ow * cout];
+            let mut scratch = Vec::new();
+            let s = time(20, || {
+                conv2d(
                     black_box(&x),
                     h,
                     w,
-                    &packed,
+                    &conv,
                     None,
                     true,
-                    &mut padded,
+                    &mut scratch,
                     &mut out,
                 )
                 .expect("bench shapes fit");
             });
-            report(&format!("  fast {:?} ({:.2}x)", isa, s / f), f, flops);
-        }
-        // Winograd F(2,3) where the decoder uses it (layers 1–3); GFLOP/s
-        // counted as the direct convolution's work.
-        let Some(wino) = WinogradConv::from_oihw(
-            &vec![0.01; cout * cin * k * k],
-            cout,
-            cin,
-            k,
-            st,
-            p,
-            &vec![0.0; cout],
-        ) else {
-            continue;
-        };
-        for isa in Isa::available() {
-            let f = time(20, || {
-                conv2d_winograd(isa, black_box(&x), h, w, &wino, None, true, &mut out)
+            let flops = 2.0 * (oh * ow * cout * cin * k * k) as f64;
+            report(&format!("conv2d {h}x{w}x{cin}->{cout} k{k}/{st}"), s, flops);
+            let packed = PackedConv::from_oihw(
+                &vec![0.01; cout * cin * k * k],
+                cout,
+                cin,
+                k,
+                st,
+                p,
+                &vec![0.0; cout],
+            );
+            let mut padded = Vec::new();
+            for isa in Isa::available() {
+                let f = time(20, || {
+                    conv2d_fast(
+                        isa,
+                        black_box(&x),
+                        h,
+                        w,
+                        &packed,
+                        None,
+                        true,
+                        &mut padded,
+                        &mut out,
+                    )
                     .expect("bench shapes fit");
-            });
-            report(&format!("  winograd {:?} ({:.2}x)", isa, s / f), f, flops);
+                });
+                report(&format!("  fast {:?} ({:.2}x)", isa, s / f), f, flops);
+            }
+            // Winograd F(2,3) where the decoder uses it (layers 1–3); GFLOP/s
+            // counted as the direct convolution's work.
+            let Some(wino) = WinogradConv::from_oihw(
+                &vec![0.01; cout * cin * k * k],
+                cout,
+                cin,
+                k,
+                st,
+                p,
+                &vec![0.0; cout],
+            ) else {
+                continue;
+            };
+            for isa in Isa::available() {
+                let f = time(20, || {
+                    conv2d_winograd(
+                        isa,
+                        black_box(&x),
+                        h,
+                        w,
+                        &wino,
+                        None,
+                        true,
+                        &mut padded,
+                        &mut out,
+                    )
+                    .expect("bench shapes fit");
+                });
+                report(&format!("  winograd {:?} ({:.2}x)", isa, s / f), f, flops);
+            }
         }
     }
-    // The Mamba projections at L1 = 111 / L2 = 131 (paper): reference
-    // (gemm crate, packs per call) against the packed kernel.
-    for (rows, inf, outf) in [(111, 512, 2048), (131, 1024, 64), (131, 1024, 512)] {
-        let wt = vec![0.01f32; outf * inf];
-        let x = vec![0.5f32; rows * inf];
-        let mut out = vec![0.0f32; rows * outf];
-        let reference = LinearWeights::from_rows(&wt, outf, inf, None);
-        let packed = PackedConv::from_linear_rows(&wt, outf, inf, None);
-        let flops = 2.0 * (rows * inf * outf) as f64;
-        let s = time(30, || linear(black_box(&x), rows, &reference, &mut out));
-        report(&format!("linear {rows}x{inf}->{outf}"), s, flops);
-        for isa in Isa::available() {
-            let f = time(30, || {
-                linear_fast(
-                    isa,
-                    black_box(&x),
-                    rows,
-                    inf,
-                    &packed,
-                    &mut out,
-                    outf,
-                    false,
-                )
-                .expect("bench shapes fit");
-            });
-            report(&format!("  fast {:?} ({:.2}x)", isa, s / f), f, flops);
+    if wanted("linear") {
+        // The Mamba projections at L1 = 111 / L2 = 131 (paper): reference
+        // (gemm crate, packs per call) against the packed kernel.
+        for (rows, inf, outf) in [(111, 512, 2048), (131, 1024, 64), (131, 1024, 512)] {
+            let wt = vec![0.01f32; outf * inf];
+            let x = vec![0.5f32; rows * inf];
+            let mut out = vec![0.0f32; rows * outf];
+            let reference = LinearWeights::from_rows(&wt, outf, inf, None);
+            let packed = PackedConv::from_linear_rows(&wt, outf, inf, None);
+            let flops = 2.0 * (rows * inf * outf) as f64;
+            let s = time(30, || linear(black_box(&x), rows, &reference, &mut out));
+            report(&format!("linear {rows}x{inf}->{outf}"), s, flops);
+            for isa in Isa::available() {
+                let f = time(30, || {
+                    linear_fast(
+                        isa,
+                        black_box(&x),
+                        rows,
+                        inf,
+                        &packed,
+                        &mut out,
+                        outf,
+                        false,
+                    )
+                    .expect("bench shapes fit");
+                });
+                report(&format!("  fast {:?} ({:.2}x)", isa, s / f), f, flops);
+            }
         }
     }
-    // One whole Mamba layer of the paper decoder (L2 tokens).
-    {
-        let cfg = ModelConfig {
-            n_encoder_layers: 1,
-            n_decoder_layers: 1,
-            ..ModelConfig::paper()
-        };
-        let weights =
-            autograsp_loaders::init::random_weights(&cfg, 0, DType::F32).expect("random model");
-        let mixer = &weights.encoder[0].mixer;
-        let (reference, fast) = (
-            MambaWeights::from_params(mixer),
-            MambaFast::from_params(mixer),
-        );
-        let len = cfg.l2();
-        let x = vec![0.1f32; len * cfg.d_model];
-        let mut res = vec![0.0f32; len * cfg.d_model];
-        let mut scratch = MambaScratch::new(&reference, len);
-        let s = time(20, || {
-            mamba_residual(&reference, black_box(&x), len, &mut scratch, &mut res).expect("fits")
-        });
-        let flops = 2.0 * fast.projection_macs(len) as f64;
-        report(
-            &format!("mamba layer L{len} (projections' GFLOP/s)"),
-            s,
-            flops,
-        );
-        for isa in Isa::available() {
-            let f = time(20, || {
-                mamba_residual_fast(isa, &fast, black_box(&x), len, &mut scratch, &mut res)
+    if wanted("mamba") {
+        // One whole Mamba layer of the paper decoder (L2 tokens).
+        {
+            let cfg = ModelConfig {
+                n_encoder_layers: 1,
+                n_decoder_layers: 1,
+                ..ModelConfig::paper()
+            };
+            let weights =
+                autograsp_loaders::init::random_weights(&cfg, 0, DType::F32).expect("random model");
+            let mixer = &weights.encoder[0].mixer;
+            let (reference, fast) = (
+                MambaWeights::from_params(mixer),
+                MambaFast::from_params(mixer),
+            );
+            let len = cfg.l2();
+            let x = vec![0.1f32; len * cfg.d_model];
+            let mut res = vec![0.0f32; len * cfg.d_model];
+            let mut scratch = MambaScratch::new(&reference, len);
+            let s = time(20, || {
+                mamba_residual(&reference, black_box(&x), len, &mut scratch, &mut res)
                     .expect("fits")
             });
-            report(&format!("  fast {:?} ({:.2}x)", isa, s / f), f, flops);
+            let flops = 2.0 * fast.projection_macs(len) as f64;
+            report(
+                &format!("mamba layer L{len} (projections' GFLOP/s)"),
+                s,
+                flops,
+            );
+            for isa in Isa::available() {
+                let f = time(20, || {
+                    mamba_residual_fast(isa, &fast, black_box(&x), len, &mut scratch, &mut res)
+                        .expect("fits")
+                });
+                report(&format!("  fast {:?} ({:.2}x)", isa, s / f), f, flops);
+            }
         }
     }
-    let (len, ch, n) = (131, 1024, 16);
-    let u = vec![0.1f32; len * ch];
-    let delta = vec![0.01f32; len * ch];
-    let a = vec![-1.0f32; ch * n];
-    let bc = vec![0.2f32; len * (32 + 2 * n)];
-    let d = vec![1.0f32; ch];
-    let mut y = vec![0.0; len * ch];
-    let mut scratch = Vec::new();
-    let x = ScanInputs {
-        len,
-        channels: ch,
-        n,
-        u: &u,
-        delta: &delta,
-        a: &a,
-        b: &bc[32..],
-        c: &bc[32 + n..],
-        bc_stride: 32 + 2 * n,
-        d: &d,
-    };
-    let s = time(30, || selective_scan(black_box(&x), &mut scratch, &mut y));
-    report(&format!("selective_scan L{len} C{ch} N{n}"), s, 0.0);
-    let a2 = pack_a(&a, ch, n);
-    let fast = ScanFast {
-        len,
-        channels: ch,
-        n,
-        u: &u,
-        delta: Delta::Given(&delta),
-        a2: &a2,
-        b: &bc[32..],
-        c: &bc[32 + n..],
-        bc_stride: 32 + 2 * n,
-        d: &d,
-        gate: None,
-    };
-    for isa in Isa::available() {
-        let f = time(30, || {
-            selective_scan_fast(isa, black_box(&fast), &mut y).expect("bench shapes fit")
-        });
-        report(&format!("  fast {:?} ({:.2}x)", isa, s / f), f, 0.0);
-    }
-
-    for (name, cfg) in [
-        ("tiny", ModelConfig::tiny()),
-        ("paper", ModelConfig::paper()),
-    ] {
-        let weights =
-            autograsp_loaders::init::random_weights(&cfg, 0, DType::F32).expect("random model");
-        let mut dec = CpuDecoder::new(&weights);
-        println!("decoder device: {}", dec.device());
-        let frame = vec![128u8; cfg.image_height * cfg.image_width * 3];
-        let proprio = vec![1.0f32; cfg.history * cfg.proprio_width()];
-        let latent = vec![0.0f32; cfg.latent_dim];
-        let input = PolicyInput {
-            frame: &frame,
-            proprio: &proprio,
-            latent: &latent,
+    if wanted("scan") {
+        let (len, ch, n) = (131, 1024, 16);
+        let u = vec![0.1f32; len * ch];
+        let delta = vec![0.01f32; len * ch];
+        let a = vec![-1.0f32; ch * n];
+        let bc = vec![0.2f32; len * (32 + 2 * n)];
+        let d = vec![1.0f32; ch];
+        let mut y = vec![0.0; len * ch];
+        let mut scratch = Vec::new();
+        let x = ScanInputs {
+            len,
+            channels: ch,
+            n,
+            u: &u,
+            delta: &delta,
+            a: &a,
+            b: &bc[32..],
+            c: &bc[32 + n..],
+            bc_stride: 32 + 2 * n,
+            d: &d,
         };
-        let s = time(if name == "tiny" { 50 } else { 10 }, || {
-            dec.infer(black_box(&input)).expect("step");
-        });
-        report(&format!("decoder step ({name})"), s, 0.0);
+        let s = time(30, || selective_scan(black_box(&x), &mut scratch, &mut y));
+        report(&format!("selective_scan L{len} C{ch} N{n}"), s, 0.0);
+        let a2 = pack_a(&a, ch, n);
+        let fast = ScanFast {
+            len,
+            channels: ch,
+            n,
+            u: &u,
+            delta: Delta::Given(&delta),
+            a2: &a2,
+            b: &bc[32..],
+            c: &bc[32 + n..],
+            bc_stride: 32 + 2 * n,
+            d: &d,
+            gate: None,
+        };
+        for isa in Isa::available() {
+            let f = time(30, || {
+                selective_scan_fast(isa, black_box(&fast), &mut y).expect("bench shapes fit")
+            });
+            report(&format!("  fast {:?} ({:.2}x)", isa, s / f), f, 0.0);
+        }
+    }
+    if wanted("decoder") {
+        for (name, cfg) in [
+            ("tiny", ModelConfig::tiny()),
+            ("paper", ModelConfig::paper()),
+        ] {
+            let weights =
+                autograsp_loaders::init::random_weights(&cfg, 0, DType::F32).expect("random model");
+            let mut dec = CpuDecoder::new(&weights);
+            println!("decoder device: {}", dec.device());
+            let frame = vec![128u8; cfg.image_height * cfg.image_width * 3];
+            let proprio = vec![1.0f32; cfg.history * cfg.proprio_width()];
+            let latent = vec![0.0f32; cfg.latent_dim];
+            let input = PolicyInput {
+                frame: &frame,
+                proprio: &proprio,
+                latent: &latent,
+            };
+            let s = time(if name == "tiny" { 50 } else { 10 }, || {
+                dec.infer(black_box(&input)).expect("step");
+            });
+            report(&format!("decoder step ({name})"), s, 0.0);
+        }
     }
 }

@@ -166,14 +166,28 @@ fn check_winograd(rng: &mut StdRng, h: usize, w: usize, cin: usize, cout: usize)
     )
     .unwrap();
     let mut worst = 0f32;
+    // A dirty scratch, reused: nothing may depend on its contents.
+    let mut wscratch = vec![f32::NAN; 7];
     for isa in paths() {
         let label = format!("{isa:?} winograd {h}x{w}x{cin}->{cout}");
         let mut got = vec![f32::NAN; h * w * cout];
-        let dims = conv2d_winograd(isa, &x, h, w, &wino, None, false, &mut got).unwrap();
+        let dims =
+            conv2d_winograd(isa, &x, h, w, &wino, None, false, &mut wscratch, &mut got).unwrap();
         assert_eq!(dims, (h, w), "{label}");
         worst = worst.max(FAST.check(&label, &got, &want));
         got.fill(f32::NAN);
-        conv2d_winograd(isa, &x, h, w, &wino, Some(&res), true, &mut got).unwrap();
+        conv2d_winograd(
+            isa,
+            &x,
+            h,
+            w,
+            &wino,
+            Some(&res),
+            true,
+            &mut wscratch,
+            &mut got,
+        )
+        .unwrap();
         worst = worst.max(FAST.check(&format!("{label} +res relu"), &got, &want_fused));
     }
     worst
@@ -183,7 +197,9 @@ fn check_winograd(rng: &mut StdRng, h: usize, w: usize, cin: usize, cout: usize)
 fn winograd_matches_reference_on_awkward_shapes() {
     let mut rng = StdRng::seed_from_u64(21);
     // Odd sides (partial tiles), sides of 1, channel counts that are not
-    // multiples of 16 or 32, a single channel, more tiles than one task.
+    // multiples of 16 or 32, a single channel, more tiles than one task,
+    // and inputs wide enough to split the outputs into groups that share
+    // one transformed input (in parallel and, for the small one, not).
     for (h, w, cin, cout) in [
         (1, 1, 3, 5),
         (1, 7, 2, 33),
@@ -193,6 +209,8 @@ fn winograd_matches_reference_on_awkward_shapes() {
         (7, 9, 16, 40),
         (13, 11, 33, 65),
         (31, 29, 20, 24),
+        (5, 7, 300, 70),
+        (1, 3, 260, 40),
     ] {
         check_winograd(&mut rng, h, w, cin, cout);
     }
@@ -236,10 +254,51 @@ fn winograd_takes_only_eligible_convolutions() {
     let x = vec![1.0; 5 * 5 * 2];
     let mut out = vec![0.0; 5 * 5 * 4];
     for isa in paths() {
-        assert!(conv2d_winograd(isa, &x[..9], 5, 5, &wino, None, false, &mut out).is_err());
-        assert!(conv2d_winograd(isa, &x, 5, 5, &wino, Some(&[1.0]), false, &mut out).is_err());
-        assert!(conv2d_winograd(isa, &x, 5, 5, &wino, None, false, &mut out[..99]).is_err());
-        assert!(conv2d_winograd(isa, &x, 0, 5, &wino, None, false, &mut out).is_err());
+        assert!(
+            conv2d_winograd(
+                isa,
+                &x[..9],
+                5,
+                5,
+                &wino,
+                None,
+                false,
+                &mut Vec::new(),
+                &mut out
+            )
+            .is_err()
+        );
+        assert!(
+            conv2d_winograd(
+                isa,
+                &x,
+                5,
+                5,
+                &wino,
+                Some(&[1.0]),
+                false,
+                &mut Vec::new(),
+                &mut out
+            )
+            .is_err()
+        );
+        assert!(
+            conv2d_winograd(
+                isa,
+                &x,
+                5,
+                5,
+                &wino,
+                None,
+                false,
+                &mut Vec::new(),
+                &mut out[..99]
+            )
+            .is_err()
+        );
+        assert!(
+            conv2d_winograd(isa, &x, 0, 5, &wino, None, false, &mut Vec::new(), &mut out).is_err()
+        );
     }
 }
 

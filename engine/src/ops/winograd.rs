@@ -38,11 +38,13 @@ const XI: usize = 16;
 /// Input channels transformed together as SIMD lanes.
 const LANES: usize = 16;
 
-/// A task's transformed input stays under this many bytes (L2-resident).
-const V_BYTES: usize = 512 << 10;
+/// A task's transformed input stays under this many bytes (L2-resident
+/// on this machine's 2 MiB L2 beside one group's weights).
+const V_BYTES: usize = 1536 << 10;
 
-/// A task's share of the transformed weights stays under this many bytes.
-const U_BYTES: usize = 1 << 20;
+/// A group's share of the transformed weights stays under this many bytes
+/// (layer 3's 4 MiB of weights split into 8 groups, layer 2's into 2).
+const U_BYTES: usize = 512 << 10;
 
 /// Below this many multiply-adds (of the direct convolution) a call runs on
 /// the calling thread.
@@ -153,6 +155,9 @@ thread_local! {
 /// HWC: `out = [relu](conv(input) + bias [+ residual])`. Returns `(h, w)`
 /// (the output has the input's size), or [`EngineError::InputShape`] when
 /// `input`, `residual` or `out` does not hold the sizes the call needs.
+/// `scratch` (kept between calls) holds the transformed input when the
+/// output channels are split into several groups (each task then reads
+/// the input transformed once, instead of transforming it again).
 #[allow(clippy::too_many_arguments)]
 pub fn conv2d_winograd(
     isa: Isa,
@@ -162,6 +167,7 @@ pub fn conv2d_winograd(
     conv: &WinogradConv,
     residual: Option<&[f32]>,
     relu: bool,
+    scratch: &mut Vec<f32>,
     out: &mut [f32],
 ) -> Result<(usize, usize), EngineError> {
     let dims = check_conv_shapes(
@@ -192,22 +198,59 @@ pub fn conv2d_winograd(
         cout: conv.cout,
         relu,
     };
+    let parallel = h * w * conv.cout * 9 * conv.cin >= PARALLEL_MACS && threads > 1;
+    // With several groups, the input is transformed once for all of them,
+    // as `[tile block][16][tb][cin]` (a block's part as a task's own).
+    let shared = groups > 1;
+    if shared {
+        let per_block = XI * tb * conv.cin;
+        if scratch.len() < tile_blocks * per_block {
+            scratch.resize(tile_blocks * per_block, 0.0);
+        }
+        let transform = |(tblk, v): (usize, &mut [f32])| {
+            let t0 = tblk * tb;
+            let nt = tb.min(tiles - t0);
+            input_transform(isa, input, h, w, conv.cin, tw, t0, nt, v);
+        };
+        let v = &mut scratch[..tile_blocks * per_block];
+        if parallel {
+            v.par_chunks_mut(per_block).enumerate().for_each(transform);
+        } else {
+            v.chunks_mut(per_block).enumerate().for_each(transform);
+        }
+    }
+    let transformed: Option<&[f32]> = shared.then_some(&scratch[..]);
     let out_ptr = Shared(out.as_mut_ptr());
     let task = |task: usize| {
-        let (tblk, group) = (task / groups, task % groups);
+        // Group-major: a thread's consecutive tasks share their weights.
+        let (group, tblk) = (task / tile_blocks, task % tile_blocks);
         let t0 = tblk * tb;
         let nt = tb.min(tiles - t0);
         let b0 = group * per_group;
         let b1 = (b0 + per_group).min(blocks);
+        let v = transformed.map(|v| &v[tblk * XI * tb * conv.cin..][..XI * nt * conv.cin]);
         // SAFETY: tasks cover disjoint tiles × channel blocks, so each
         // writes its own output values; the shape check bounds them all.
-        unsafe { run_task(isa, conv, &geom, input, residual, out_ptr, t0, nt, b0..b1) };
+        unsafe {
+            run_task(
+                isa,
+                conv,
+                &geom,
+                input,
+                v,
+                residual,
+                out_ptr,
+                t0,
+                nt,
+                b0..b1,
+            )
+        };
     };
     let tasks = tile_blocks * groups;
-    if h * w * conv.cout * 9 * conv.cin < PARALLEL_MACS || threads == 1 {
-        (0..tasks).for_each(task);
-    } else {
+    if parallel {
         (0..tasks).into_par_iter().for_each(task);
+    } else {
+        (0..tasks).for_each(task);
     }
     Ok(dims)
 }
@@ -228,7 +271,7 @@ pub fn conv2d_auto(
     out: &mut [f32],
 ) -> Result<(usize, usize), EngineError> {
     match winograd {
-        Some(wg) => conv2d_winograd(isa, input, h, w, wg, residual, relu, out),
+        Some(wg) => conv2d_winograd(isa, input, h, w, wg, residual, relu, padded, out),
         None => conv2d_fast(isa, input, h, w, direct, residual, relu, padded, out),
     }
 }
@@ -274,7 +317,8 @@ impl Shared {
     }
 }
 
-/// Tiles `t0..t0+nt`, output blocks `blocks`.
+/// Tiles `t0..t0+nt`, output blocks `blocks`; `transformed` is their
+/// input already transformed, or `None` to transform it here.
 ///
 /// # Safety
 /// `out` must hold `h×w×cout` values that no one else touches in the tiles
@@ -285,22 +329,29 @@ unsafe fn run_task(
     conv: &WinogradConv,
     g: &Geometry,
     input: &[f32],
+    transformed: Option<&[f32]>,
     residual: Option<&[f32]>,
     out: Shared,
     t0: usize,
     nt: usize,
     blocks: std::ops::Range<usize>,
 ) {
-    SCRATCH.with_borrow_mut(|[v, m, y]| {
+    SCRATCH.with_borrow_mut(|[own, m, y]| {
         let grow = |b: &mut Vec<f32>, n: usize| {
             if b.len() < n {
                 b.resize(n, 0.0);
             }
         };
-        grow(v, XI * nt * g.cin);
         grow(m, XI * nt * BLOCK);
         grow(y, nt * 4 * BLOCK);
-        input_transform(isa, input, g.h, g.w, g.cin, g.tw, t0, nt, v);
+        let v: &[f32] = match transformed {
+            Some(v) => v,
+            None => {
+                grow(own, XI * nt * g.cin);
+                input_transform(isa, input, g.h, g.w, g.cin, g.tw, t0, nt, own);
+                own
+            }
+        };
         let nblocks = conv.blocks();
         for blk in blocks {
             for xi in 0..XI {
