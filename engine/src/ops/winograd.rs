@@ -35,12 +35,16 @@ pub const MAX_CHANNELS: usize = 256;
 /// Positions of the 4×4 transformed tile.
 const XI: usize = 16;
 
+/// Tiles per GEMM and output-transform pass (their 16 GEMM outputs stay in
+/// L1/L2): two 12-pixel micro-kernel tiles.
+const SUB: usize = 24;
+
 /// Input channels transformed together as SIMD lanes.
 const LANES: usize = 16;
 
 /// A task's transformed input stays under this many bytes (L2-resident
 /// on this machine's 2 MiB L2 beside one group's weights).
-const V_BYTES: usize = 1536 << 10;
+const V_BYTES: usize = 1 << 20;
 
 /// A group's share of the transformed weights stays under this many bytes
 /// (layer 3's 4 MiB of weights split into 8 groups, layer 2's into 2).
@@ -342,8 +346,8 @@ unsafe fn run_task(
                 b.resize(n, 0.0);
             }
         };
-        grow(m, XI * nt * BLOCK);
-        grow(y, nt * 4 * BLOCK);
+        grow(m, XI * SUB * BLOCK);
+        grow(y, SUB * 4 * BLOCK);
         let v: &[f32] = match transformed {
             Some(v) => v,
             None => {
@@ -354,34 +358,37 @@ unsafe fn run_task(
         };
         let nblocks = conv.blocks();
         for blk in blocks {
-            for xi in 0..XI {
-                let tile = Tile {
-                    inp: v[xi * nt * g.cin..].as_ptr(),
-                    px: g.cin,
-                    row: 0,
-                    tapx: 0,
-                    cin: g.cin,
-                    nky: 1,
-                    nkx: 1,
-                    wgt: conv.weight[(xi * nblocks + blk) * g.cin * BLOCK..].as_ptr(),
-                    wky: 0,
-                    wkx: 0,
-                    bias: ZEROS.as_ptr(),
-                    out: m[xi * nt * BLOCK..].as_mut_ptr(),
-                    res: std::ptr::null(),
-                    ostride: BLOCK,
-                    nch: BLOCK,
-                    relu: false,
-                };
-                // SAFETY: `v` holds `nt` tiles of `cin` values per position,
-                // the packed weights `cin × 32` per (position, block), and
-                // `m` `nt × 32` per position.
-                unsafe { run_pixels(isa, &tile, nt) };
+            for s0 in (0..nt).step_by(SUB) {
+                let ns = SUB.min(nt - s0);
+                for xi in 0..XI {
+                    let tile = Tile {
+                        inp: v[(xi * nt + s0) * g.cin..].as_ptr(),
+                        px: g.cin,
+                        row: 0,
+                        tapx: 0,
+                        cin: g.cin,
+                        nky: 1,
+                        nkx: 1,
+                        wgt: conv.weight[(xi * nblocks + blk) * g.cin * BLOCK..].as_ptr(),
+                        wky: 0,
+                        wkx: 0,
+                        bias: ZEROS.as_ptr(),
+                        out: m[xi * ns * BLOCK..].as_mut_ptr(),
+                        res: std::ptr::null(),
+                        ostride: BLOCK,
+                        nch: BLOCK,
+                        relu: false,
+                    };
+                    // SAFETY: `v` holds `nt` tiles of `cin` values per position
+                    // (`ns` from `s0` used), the packed weights `cin × 32` per
+                    // (position, block), and `m` `ns × 32` per position.
+                    unsafe { run_pixels(isa, &tile, ns) };
+                }
+                let bias = &conv.bias[blk * BLOCK..][..BLOCK];
+                output_transform(isa, m, ns, bias, y);
+                // SAFETY: forwarded from the caller.
+                unsafe { store(isa, g, y, residual, out, t0 + s0, ns, blk) };
             }
-            let bias = &conv.bias[blk * BLOCK..][..BLOCK];
-            output_transform(isa, m, nt, bias, y);
-            // SAFETY: forwarded from the caller.
-            unsafe { store(isa, g, y, residual, out, t0, nt, blk) };
         }
     });
 }
@@ -392,11 +399,6 @@ dispatch!(
     (input: &[f32], h: usize, w: usize, cin: usize, tw: usize, t0: usize, nt: usize, v: &mut [f32])
 );
 dispatch!(output_transform, output_body, (m: &[f32], nt: usize, bias: &[f32], y: &mut [f32]));
-dispatch!(
-    store_pixel,
-    store_body,
-    (y: &[f32], res: Option<&[f32]>, relu: bool, dst: &mut [f32])
-);
 
 /// `V = Bᵀ d B` of tiles `t0..t0+nt` into `v` as `[16][nt][cin]`, with
 /// `Bᵀ = [1 0 -1 0; 0 1 1 0; 0 -1 1 0; 0 1 0 -1]` and zeros outside the
@@ -492,33 +494,71 @@ fn output_body(m: &[f32], nt: usize, bias: &[f32], y: &mut [f32]) {
     }
 }
 
-/// One output pixel's channels: `dst = [relu](y [+ res])`.
-#[inline(always)]
-fn store_body(y: &[f32], res: Option<&[f32]>, relu: bool, dst: &mut [f32]) {
-    let y = &y[..dst.len()];
-    match res {
-        Some(r) => {
-            let r = &r[..dst.len()];
-            for ((d, y), r) in dst.iter_mut().zip(y).zip(r) {
-                let v = y + r;
-                *d = if relu { v.max(0.0) } else { v };
-            }
-        }
-        None => {
-            for (d, y) in dst.iter_mut().zip(y) {
-                *d = if relu { y.max(0.0) } else { *y };
-            }
-        }
-    }
-}
-
-/// Store the valid pixels of tiles `t0..t0+nt` for channel block `blk`.
+/// Store the valid pixels of tiles `t0..t0+nt` for channel block `blk`
+/// with the residual and ReLU, compiled for `isa`.
 ///
 /// # Safety
-/// As [`run_task`].
+/// As [`run_task`]; `isa` must be one this CPU runs.
 #[allow(clippy::too_many_arguments)]
 unsafe fn store(
     isa: Isa,
+    g: &Geometry,
+    y: &[f32],
+    residual: Option<&[f32]>,
+    out: Shared,
+    t0: usize,
+    nt: usize,
+    blk: usize,
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[allow(clippy::too_many_arguments)]
+        #[target_feature(enable = "avx512f")]
+        unsafe fn v4(
+            g: &Geometry,
+            y: &[f32],
+            r: Option<&[f32]>,
+            o: Shared,
+            t0: usize,
+            nt: usize,
+            b: usize,
+        ) {
+            // SAFETY: forwarded.
+            unsafe { store_body(g, y, r, o, t0, nt, b) }
+        }
+        #[allow(clippy::too_many_arguments)]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn v3(
+            g: &Geometry,
+            y: &[f32],
+            r: Option<&[f32]>,
+            o: Shared,
+            t0: usize,
+            nt: usize,
+            b: usize,
+        ) {
+            // SAFETY: forwarded.
+            unsafe { store_body(g, y, r, o, t0, nt, b) }
+        }
+        match isa {
+            // SAFETY: the caller checked that the CPU runs `isa`.
+            Isa::Avx512 => return unsafe { v4(g, y, residual, out, t0, nt, blk) },
+            // SAFETY: as above.
+            Isa::Avx2Fma => return unsafe { v3(g, y, residual, out, t0, nt, blk) },
+            Isa::Portable => {}
+        }
+    }
+    let _ = isa;
+    // SAFETY: forwarded.
+    unsafe { store_body(g, y, residual, out, t0, nt, blk) }
+}
+
+/// [`store`]'s body: `out = [relu](y [+ residual])` per valid pixel.
+///
+/// # Safety
+/// As [`run_task`].
+#[inline(always)]
+unsafe fn store_body(
     g: &Geometry,
     y: &[f32],
     residual: Option<&[f32]>,
@@ -545,14 +585,21 @@ unsafe fn store(
                 // SAFETY: the caller's contract: this task alone writes
                 // these `nch` values, inside the `h×w×cout` output.
                 let dst = unsafe { std::slice::from_raw_parts_mut(out.get().add(off), nch) };
-                let res = residual.map(|r| &r[off..off + nch]);
-                store_pixel(
-                    isa,
-                    &y[(i * 4 + r * 2 + c) * BLOCK..][..BLOCK],
-                    res,
-                    g.relu,
-                    dst,
-                );
+                let src = &y[(i * 4 + r * 2 + c) * BLOCK..][..nch];
+                match residual {
+                    Some(res) => {
+                        let res = &res[off..off + nch];
+                        for ((d, y), r) in dst.iter_mut().zip(src).zip(res) {
+                            let v = y + r;
+                            *d = if g.relu { v.max(0.0) } else { v };
+                        }
+                    }
+                    None => {
+                        for (d, y) in dst.iter_mut().zip(src) {
+                            *d = if g.relu { y.max(0.0) } else { *y };
+                        }
+                    }
+                }
             }
         }
     }
