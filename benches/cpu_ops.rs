@@ -7,15 +7,19 @@
 use std::hint::black_box;
 use std::time::Instant;
 
+use autograsp_engine::ops::activation::softplus;
 use autograsp_engine::ops::conv2d::{Conv2dWeights, conv2d};
 use autograsp_engine::ops::conv2d_fast::{PackedConv, conv2d_fast, linear_fast};
+use autograsp_engine::ops::gate::gate_silu;
 use autograsp_engine::ops::gemm::matmul;
 use autograsp_engine::ops::isa::Isa;
 use autograsp_engine::ops::linear::{LinearWeights, linear};
 use autograsp_engine::ops::mamba::{MambaScratch, MambaWeights, mamba_residual};
 use autograsp_engine::ops::mamba_fast::{MambaFast, mamba_residual_fast};
 use autograsp_engine::ops::selective_scan::{ScanInputs, selective_scan};
-use autograsp_engine::ops::selective_scan_fast::{Delta, ScanFast, pack_a, selective_scan_fast};
+use autograsp_engine::ops::selective_scan_fast::{
+    Delta, ScanFast, pack_a, pack_dt_weight, selective_scan_fast,
+};
 use autograsp_engine::ops::winograd::{WinogradConv, conv2d_winograd};
 use autograsp_engine::{CpuDecoder, Policy, PolicyInput};
 use autograsp_loaders::{DType, ModelConfig};
@@ -296,6 +300,57 @@ fn main() {
             });
             report(&format!("  fast {:?} ({:.2}x)", isa, s / f), f, 0.0);
         }
+        // The whole Δ → scan → gate stage of a Mamba layer: dt_proj on the
+        // packed kernel, softplus, the reference scan and the gate as four
+        // passes, against the fused fast scan.
+        let (r, dbl) = (32, 32 + 2 * n);
+        let x_dbl: Vec<f32> = (0..len * dbl)
+            .map(|i| (i % 7) as f32 * 0.05 - 0.15)
+            .collect();
+        let dt_w: Vec<f32> = (0..ch * r).map(|i| (i % 5) as f32 * 0.02 - 0.04).collect();
+        let dt_b = vec![-2.0f32; ch];
+        let g = vec![0.3f32; len * 2 * ch];
+        let dt_packed = PackedConv::from_linear_rows(&dt_w, ch, r, Some(&dt_b));
+        let wt = pack_dt_weight(&dt_w, ch, r);
+        let mut delta_buf = vec![0.0f32; len * ch];
+        let isa = Isa::detect();
+        let s = time(30, || {
+            linear_fast(isa, &x_dbl, len, dbl, &dt_packed, &mut delta_buf, ch, false)
+                .expect("bench shapes fit");
+            delta_buf.iter_mut().for_each(|v| *v = softplus(*v));
+            let x = ScanInputs {
+                delta: &delta_buf,
+                b: &x_dbl[r..],
+                c: &x_dbl[r + n..],
+                bc_stride: dbl,
+                ..x
+            };
+            selective_scan(black_box(&x), &mut scratch, &mut y);
+            gate_silu(&mut y, ch, &g[ch..], 2 * ch);
+        });
+        report(
+            &format!("dt_proj+softplus+scan+gate L{len} ({isa:?})"),
+            s,
+            0.0,
+        );
+        let fused = ScanFast {
+            delta: Delta::Projected {
+                x: &x_dbl,
+                stride: dbl,
+                rank: r,
+                weight_t: &wt,
+                bias: &dt_b,
+            },
+            b: &x_dbl[r..],
+            c: &x_dbl[r + n..],
+            bc_stride: dbl,
+            gate: Some((&g[ch..], 2 * ch)),
+            ..fast
+        };
+        let f = time(30, || {
+            selective_scan_fast(isa, black_box(&fused), &mut y).expect("bench shapes fit")
+        });
+        report(&format!("  fused fast scan ({:.2}x)", s / f), f, 0.0);
     }
     if wanted("decoder") {
         for (name, cfg) in [

@@ -14,7 +14,9 @@ use autograsp_engine::ops::mamba_fast::{MambaFast, mamba_residual_fast};
 use autograsp_engine::ops::maxpool::maxpool_3x3_s2;
 use autograsp_engine::ops::maxpool_fast::maxpool_3x3_s2_fast;
 use autograsp_engine::ops::selective_scan::{ScanInputs, selective_scan, selective_scan_naive};
-use autograsp_engine::ops::selective_scan_fast::{Delta, ScanFast, pack_a, selective_scan_fast};
+use autograsp_engine::ops::selective_scan_fast::{
+    Delta, ScanFast, pack_a, pack_dt_weight, selective_scan_fast,
+};
 use autograsp_engine::ops::winograd::{WinogradConv, conv2d_winograd};
 use autograsp_engine::{CpuDecoder, Policy, PolicyInput, Trace};
 use autograsp_loaders::init::random_weights;
@@ -313,7 +315,9 @@ struct ScanCase {
     a: Vec<f32>,
     rows: Vec<f32>,
     d: Vec<f32>,
-    dt_w_t: Vec<f32>,
+    /// `dt_proj.weight`, `[ch, rank]`, and packed for the fast scan.
+    dt_w: Vec<f32>,
+    dt_packed: Vec<f32>,
     dt_bias: Vec<f32>,
     gate: Vec<f32>,
 }
@@ -343,10 +347,17 @@ impl ScanCase {
                 .collect(),
             rows: random(rng, len * stride, 1.0),
             d: random(rng, ch, 1.0),
-            dt_w_t: random(rng, rank * ch, 0.5),
+            dt_w: Vec::new(),
+            dt_packed: Vec::new(),
             dt_bias: random(rng, ch, 2.0),
             gate: random(rng, len * 2 * ch, 3.0),
         }
+    }
+
+    fn with_dt(mut self, rng: &mut StdRng) -> Self {
+        self.dt_w = random(rng, self.ch * self.rank, 0.5);
+        self.dt_packed = pack_dt_weight(&self.dt_w, self.ch, self.rank);
+        self
     }
 
     fn stride(&self) -> usize {
@@ -405,7 +416,7 @@ fn scan_fast_matches_reference() {
         (40, 33, 17, 4),
         (3, 16, 33, 1),
     ] {
-        let case = ScanCase::new(&mut rng, len, ch, n, rank);
+        let case = ScanCase::new(&mut rng, len, ch, n, rank).with_dt(&mut rng);
         let a2 = pack_a(&case.a, ch, n);
         let want = case.reference(&case.delta);
         // Δ projected in the scan: the reference gets it from the plain
@@ -416,7 +427,7 @@ fn scan_fast_matches_reference() {
                 let row = &case.rows[t * case.stride()..][..rank];
                 let v = case.dt_bias[c]
                     + (0..rank)
-                        .map(|r| row[r] * case.dt_w_t[r * ch + c])
+                        .map(|r| row[r] * case.dt_w[c * rank + r])
                         .sum::<f32>();
                 if v > 20.0 {
                     v
@@ -438,7 +449,7 @@ fn scan_fast_matches_reference() {
             x: &case.rows,
             stride: case.stride(),
             rank,
-            weight_t: &case.dt_w_t,
+            weight_t: &case.dt_packed,
             bias: &case.dt_bias,
         };
         for isa in paths() {
@@ -461,7 +472,7 @@ fn scan_fast_matches_reference() {
 #[test]
 fn scan_fast_rejects_short_operands() {
     let mut rng = StdRng::seed_from_u64(24);
-    let case = ScanCase::new(&mut rng, 5, 20, 4, 2);
+    let case = ScanCase::new(&mut rng, 5, 20, 4, 2).with_dt(&mut rng);
     let a2 = pack_a(&case.a, 20, 4);
     let mut y = vec![0.0; 5 * 20];
     let ok = case.fast(&a2, Delta::Given(&case.delta), true);
@@ -496,7 +507,7 @@ fn scan_fast_rejects_short_operands() {
                     x: &case.rows,
                     stride: case.stride(),
                     rank: 2,
-                    weight_t: &case.dt_w_t[1..],
+                    weight_t: &case.dt_packed[1..],
                     bias: &case.dt_bias,
                 },
                 ..ok

@@ -12,7 +12,7 @@ use super::activation::silu;
 use super::conv2d_fast::{PackedConv, linear_fast};
 use super::isa::{Isa, dispatch};
 use super::mamba::{MambaScratch, check_call};
-use super::selective_scan_fast::{Delta, ScanFast, pack_a, selective_scan_fast};
+use super::selective_scan_fast::{Delta, ScanFast, pack_a, pack_dt_weight, selective_scan_fast};
 use crate::error::EngineError;
 
 /// Tokens per task of the element-wise steps.
@@ -33,7 +33,7 @@ pub struct MambaFast {
     conv_weight_t: Vec<f32>,
     conv_bias: Vec<f32>,
     x_proj: PackedConv,
-    /// `dt_proj.weight` transposed to `[R, d_inner]`.
+    /// `dt_proj.weight` packed for the fast scan.
     dt_weight_t: Vec<f32>,
     dt_bias: Vec<f32>,
     /// `A·log₂e` packed for the fast scan.
@@ -55,7 +55,7 @@ impl MambaFast {
             conv_weight_t: super::conv1d::transpose_weight(&p.conv1d_weight.data, d_inner),
             conv_bias: p.conv1d_bias.data.clone(),
             x_proj: PackedConv::from_linear(&p.x_proj),
-            dt_weight_t: transpose(&p.dt_proj.weight.data, d_inner, p.dt_proj.in_features()),
+            dt_weight_t: pack_dt_weight(&p.dt_proj.weight.data, d_inner, p.dt_proj.in_features()),
             dt_bias: p
                 .dt_proj
                 .bias
@@ -168,15 +168,4 @@ fn conv1d_silu(
         .par_chunks_mut(channels * TOKENS_PER_TASK)
         .enumerate()
         .for_each(|(i, rows)| conv1d_chunk(isa, x, x_stride, i * TOKENS_PER_TASK, wt, bias, rows));
-}
-
-/// Row-major `[rows, cols]` to `[cols, rows]`.
-fn transpose(m: &[f32], rows: usize, cols: usize) -> Vec<f32> {
-    let mut t = vec![0.0; rows * cols];
-    for r in 0..rows {
-        for c in 0..cols {
-            t[c * rows + r] = m[r * cols + c];
-        }
-    }
-    t
 }

@@ -29,8 +29,9 @@ const CHUNK: usize = 16;
 pub enum Delta<'a> {
     /// Δ itself (after softplus), `len×channels`.
     Given(&'a [f32]),
-    /// `Δ[t,c] = softplus(bias[c] + Σ_r x[t·stride + r] · weight_t[r·channels + c])`:
-    /// `dt_proj` on the first `rank` columns of `x_dbl`.
+    /// `Δ[t,c] = softplus(bias[c] + Σ_r x[t·stride + r] · W[c, r])`:
+    /// `dt_proj` on the first `rank` columns of `x_dbl`, with `W` packed
+    /// by [`pack_dt_weight`].
     Projected {
         /// Rows of the projection's input, `stride` apart.
         x: &'a [f32],
@@ -38,7 +39,7 @@ pub enum Delta<'a> {
         stride: usize,
         /// R, the projection's input width.
         rank: usize,
-        /// `dt_proj.weight` transposed to `[R, channels]`.
+        /// `dt_proj.weight` from [`pack_dt_weight`].
         weight_t: &'a [f32],
         /// `dt_proj.bias`, `[channels]`.
         bias: &'a [f32],
@@ -84,6 +85,18 @@ pub fn pack_a(a: &[f32], channels: usize, n: usize) -> Vec<f32> {
             let (blk, lane, chunk, s) = (c / LANES, c % LANES, j / CHUNK, j % CHUNK);
             packed[((blk * chunks + chunk) * CHUNK + s) * LANES + lane] =
                 a[c * n + j] * std::f32::consts::LOG2_E;
+        }
+    }
+    packed
+}
+
+/// Pack a row-major `[channels, rank]` `dt_proj.weight` as
+/// `[channels/16][rank][16 lanes]`, zeros past `channels`.
+pub fn pack_dt_weight(w: &[f32], channels: usize, rank: usize) -> Vec<f32> {
+    let mut packed = vec![0.0; channels.div_ceil(LANES) * rank * LANES];
+    for c in 0..channels {
+        for r in 0..rank {
+            packed[((c / LANES) * rank + r) * LANES + c % LANES] = w[c * rank + r];
         }
     }
     packed
@@ -198,7 +211,11 @@ fn check(x: &ScanFast<'_>, y_len: usize) -> Result<(), EngineError> {
                 });
             }
             need("scan dt_proj input", rows(stride, rank), xr.len())?;
-            need("scan dt_proj weight", rank.checked_mul(ch), weight_t.len())?;
+            let packed = ch
+                .div_ceil(LANES)
+                .checked_mul(rank)
+                .and_then(|v| v.checked_mul(LANES));
+            need("scan dt_proj weight", packed, weight_t.len())?;
             need("scan dt_proj bias", Some(ch), bias.len())?;
         }
     }
@@ -260,14 +277,15 @@ fn prepare_body(x: &ScanFast<'_>, c0: usize, dt: &mut [f32], u: &mut [f32]) {
                 let mut v = [0.0f32; LANES];
                 v[..count].copy_from_slice(&bias[c0..c0 + count]);
                 let row = &xr[t * stride..][..rank];
-                for (r, &xv) in row.iter().enumerate() {
-                    let w = &weight_t[r * ch + c0..][..count];
-                    for (v, w) in v.iter_mut().zip(w) {
-                        *v += xv * w;
+                let wb = &weight_t[(c0 / LANES) * rank * LANES..][..rank * LANES];
+                for (&xv, w) in row.iter().zip(wb.chunks_exact(LANES)) {
+                    for l in 0..LANES {
+                        v[l] += xv * w[l];
                     }
                 }
-                for (dt, v) in dt.iter_mut().zip(&v).take(count) {
-                    *dt = softplus(*v);
+                let dt: &mut [f32; LANES] = dt.try_into().expect("lanes");
+                for l in 0..LANES {
+                    dt[l] = softplus(v[l]);
                 }
             }
         }
