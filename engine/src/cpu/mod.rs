@@ -8,7 +8,7 @@ use autograsp_loaders::plan::{ConvStep, MapShape, ModelPlan};
 use autograsp_loaders::{LayerNormParams, ModelConfig, ModelWeights, Normalization};
 
 use crate::error::EngineError;
-use crate::ops::conv2d_fast::{PackedConv, conv2d_fast};
+use crate::ops::conv2d_fast::PackedConv;
 use crate::ops::flip::{conditional_flip, flip};
 use crate::ops::head::{action_head, unnormalize_actions};
 use crate::ops::image_norm::normalize_imagenet;
@@ -20,6 +20,7 @@ use crate::ops::mamba_fast::{MambaFast, mamba_residual_fast};
 use crate::ops::maxpool_fast::maxpool_3x3_s2_fast;
 use crate::ops::scan_order::central_aware_scan;
 use crate::ops::tokens::{TokenWeights, assemble_tokens, gather_scan, normalize_proprio};
+use crate::ops::winograd::{WinogradConv, conv2d_auto};
 use crate::policy::{Actions, Policy, PolicyInput, StepTiming};
 use crate::trace::Trace;
 
@@ -51,6 +52,8 @@ struct Block {
     conv1: PackedConv,
     conv2: PackedConv,
     downsample: Option<PackedConv>,
+    /// conv1 and conv2 for Winograd, where eligible (layers 1–3).
+    wino: [Option<WinogradConv>; 2],
 }
 
 #[derive(Debug, Clone)]
@@ -88,6 +91,8 @@ struct Buffers {
 pub struct CpuDecoder {
     plan: ModelPlan,
     isa: Isa,
+    /// Whether eligible convolutions run through Winograd F(2,3).
+    winograd: bool,
     stem: PackedConv,
     blocks: Vec<Block>,
     latent_proj: LinearWeights,
@@ -156,6 +161,7 @@ impl CpuDecoder {
                 conv1: PackedConv::from_conv_bn(&b.conv1),
                 conv2: PackedConv::from_conv_bn(&b.conv2),
                 downsample: b.downsample.as_ref().map(PackedConv::from_conv_bn),
+                wino: [&b.conv1, &b.conv2].map(WinogradConv::from_conv_bn),
             })
             .collect();
         let encoder: Vec<(Norm, MambaFast)> = weights
@@ -175,6 +181,7 @@ impl CpuDecoder {
         let (hf, wf) = plan.tokens.grid;
         Ok(Self {
             isa,
+            winograd: true,
             stem: PackedConv::from_conv_bn(&bb.conv1),
             blocks,
             latent_proj: LinearWeights::from_params(&weights.latent_proj),
@@ -192,6 +199,13 @@ impl CpuDecoder {
             timing: StepTiming::default(),
             plan,
         })
+    }
+
+    /// Run the eligible 3×3 convolutions (layers 1–3) through Winograd
+    /// F(2,3) (`true`, the default) or the direct kernel.
+    pub fn with_winograd(mut self, on: bool) -> Self {
+        self.winograd = on;
+        self
     }
 
     /// The model plan this decoder walks.
@@ -236,10 +250,14 @@ impl CpuDecoder {
     /// features end up in `buf.x` as `Hf×Wf×512`.
     fn backbone(&mut self, frame: &[u8]) -> Result<(), EngineError> {
         let (b, plan, isa) = (&mut self.buf, &self.plan.backbone, self.isa);
+        let on = self.winograd;
+        fn pick(w: &Option<WinogradConv>, on: bool) -> Option<&WinogradConv> {
+            w.as_ref().filter(|_| on)
+        }
         normalize_imagenet(frame, &mut b.image)?;
         run_conv(
             isa,
-            &self.stem,
+            (&self.stem, None),
             &plan.stem,
             &b.image,
             None,
@@ -254,7 +272,7 @@ impl CpuDecoder {
             let x = &b.x[..step.input.len()];
             run_conv(
                 isa,
-                &blk.conv1,
+                (&blk.conv1, pick(&blk.wino[0], on)),
                 &step.conv1,
                 x,
                 None,
@@ -263,7 +281,7 @@ impl CpuDecoder {
             )?;
             let residual: &[f32] = match (&blk.downsample, &step.downsample) {
                 (Some(ds), Some(s)) => {
-                    run_conv(isa, ds, s, x, None, &mut b.padded, &mut b.t1)?;
+                    run_conv(isa, (ds, None), s, x, None, &mut b.padded, &mut b.t1)?;
                     &b.t1[..s.output.len()]
                 }
                 _ => x,
@@ -271,7 +289,7 @@ impl CpuDecoder {
             let t0 = &b.t0[..step.conv1.output.len()];
             run_conv(
                 isa,
-                &blk.conv2,
+                (&blk.conv2, pick(&blk.wino[1], on)),
                 &step.conv2,
                 t0,
                 Some(residual),
@@ -398,11 +416,12 @@ fn record(trace: &mut Option<&mut Trace>, plan: &ModelPlan, i: usize, data: &[f3
 }
 
 /// One planned convolution: `out = [relu](conv(input) + bias [+ residual])`
-/// at the step's sizes, its output checked against the plan.
+/// at the step's sizes, through the Winograd form where one is given,
+/// its output checked against the plan.
 #[allow(clippy::too_many_arguments)]
 fn run_conv(
     isa: Isa,
-    conv: &PackedConv,
+    (conv, winograd): (&PackedConv, Option<&WinogradConv>),
     step: &ConvStep,
     input: &[f32],
     residual: Option<&[f32]>,
@@ -410,7 +429,18 @@ fn run_conv(
     out: &mut [f32],
 ) -> Result<(), EngineError> {
     let (h, w) = (step.input.h, step.input.w);
-    let got = conv2d_fast(isa, input, h, w, conv, residual, step.relu(), padded, out)?;
+    let got = conv2d_auto(
+        isa,
+        input,
+        h,
+        w,
+        conv,
+        winograd,
+        residual,
+        step.relu(),
+        padded,
+        out,
+    )?;
     check_side("conv2d", got, step.output)
 }
 
