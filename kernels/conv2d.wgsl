@@ -15,9 +15,9 @@
 //     v = max(v, 0)                    (RELU)
 //
 // Tiling is that of `gemm.wgsl` (`common/tile.wgsl`, appended by the host):
-// (4*WG_Y) x (4*WG_X) outputs per workgroup, 4x4 per invocation, BK = 16,
-// K split over SK k-groups inside the workgroup. `conv_vec4` needs
-// Cin % 16 == 0 (a K tile then lies in one input pixel: vec4 loads, no
+// (8*WG_Y) x (4*WG_X) outputs per workgroup, 8x4 per invocation, BK-deep
+// K tiles, K split over SK k-groups inside the workgroup. `conv_vec4` needs
+// Cin % BK == 0 (a K tile then lies in one input pixel: vec4 loads, no
 // index arithmetic per element); `conv_scalar` takes any Cin; `conv_rgb8`
 // is `conv_scalar` on an RGB8 frame (Cin == 3, bytes packed four to a
 // little-endian u32) with the ImageNet normalisation of
@@ -47,19 +47,22 @@ struct Params {
 
 // Invocations per workgroup along N and M (see common/tile.wgsl).
 override WG_X: u32 = 16u;
-override WG_Y: u32 = 16u;
+override WG_Y: u32 = 4u;
 // k-groups splitting K inside the workgroup (split-K).
 override SK: u32 = 1u;
 // Bounds checks on M, N and K (spatial padding is always checked).
 override CHECK_BOUNDS: bool = true;
+// K-tile depth (a multiple of 4, at most 32).
+override BK: u32 = 32u;
+override BM: u32 = 8u * WG_Y;
+override BN: u32 = 4u * WG_X;
+// Workgroup memory in vec4s (the host sizes it, see common/tile.wgsl; the
+// default is the portable 16 KiB, which the default 32x64 tile fits).
+override TILE_MEM: u32 = 1024u;
 override HAS_RES: bool = false;
 // The residual is the block's downsample, computed here (`conv_vec4`).
 override HAS_DS: bool = false;
 override RELU: bool = true;
-
-const BK: u32 = 16u;
-override BM: u32 = 4u * WG_Y;
-override BN: u32 = 4u * WG_X;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
@@ -77,9 +80,9 @@ override BN: u32 = 4u * WG_X;
 @group(0) @binding(6) var<storage, read> ds_x4: array<vec4<f32>>;
 @group(0) @binding(7) var<storage, read> ds_w4: array<vec4<wt>>;
 
-// HAS_DS: this invocation's 4x4 block of the downsample's sums (rows and
-// columns of a block are row % 4, col % 4: tiles start at multiples of 4).
-var<private> ds_acc: array<vec4<f32>, 4>;
+// HAS_DS: this invocation's 8x4 block of the downsample's sums (rows and
+// columns of a block are row % 8, col % 4: tiles start at multiples of 16).
+var<private> ds_acc: array<vec4<f32>, 8u>;
 
 // Input offset of A[m, kk] (ci of a group of four for the vec4 path), or
 // 0xffffffff where it falls into the zero padding or out of range.
@@ -109,7 +112,7 @@ fn finish(row: u32, col: u32, acc: f32) {
         v += res[o];
     }
     if (HAS_DS) {
-        v += ds_acc[row % 4u][col % 4u] * sb[2u * p.cout + col] + sb[3u * p.cout + col];
+        v += ds_acc[row % TM][col % TN] * sb[2u * p.cout + col] + sb[3u * p.cout + col];
     }
     if (RELU) {
         v = max(v, 0.0);
@@ -119,8 +122,9 @@ fn finish(row: u32, col: u32, acc: f32) {
 
 // Most loads of a tile stay within one input pixel when Cin is a multiple
 // of BK: a K tile is then (ky, kx, channel chunk), decoded once per tile,
-// with each invocation's tile rows decoded once up front.
-const MAX_ITEMS: u32 = 4u;
+// with each invocation's tile rows decoded once up front (8*BK/BN items
+// per invocation, at most 8 as the host keeps it).
+const MAX_ITEMS: u32 = 8u;
 
 @compute @workgroup_size(WG_X, WG_Y, SK)
 fn conv_vec4(
@@ -144,14 +148,14 @@ fn conv_vec4(
     var live: array<bool, MAX_ITEMS>;
     for (var j = 0u; j < MAX_ITEMS; j++) {
         let i = lid + j * nthreads;
-        let m = m0 + i / kq_per_row;
+        let m = m0 + vec_item(i).x;
         live[j] = i < BM * kq_per_row && m < p.m;
         let oy = m / p.wo;
         let ox = m % p.wo;
         iy0[j] = i32(oy * p.stride) - i32(p.pad);
         ix0[j] = i32(ox * p.stride) - i32(p.pad);
     }
-    var acc: array<vec4<f32>, 4>;
+    var acc: array<vec4<f32>, 8u>;
     let rounds = k_rounds(p.kdim);
     for (var rd = 0u; rd < rounds; rd++) {
         let kbase = (rd * SK + g) * BK;
@@ -166,8 +170,9 @@ fn conv_vec4(
                 if (i >= BM * kq_per_row) {
                     break;
                 }
-                let r = i / kq_per_row;
-                let kq = i % kq_per_row;
+                let it = vec_item(i);
+                let r = it.x;
+                let kq = it.y;
                 let iy = iy0[j] + i32(ky);
                 let ix = ix0[j] + i32(kx);
                 var v = vec4<f32>(0.0);
@@ -198,15 +203,16 @@ fn conv_vec4(
 fn downsample(g: u32, m0: u32, n0: u32, tx: u32, ty: u32, lid: u32) {
     let nthreads = WG_X * WG_Y;
     let kq_per_row = BK / 4u;
-    var acc2: array<vec4<f32>, 4>;
+    var acc2: array<vec4<f32>, 8u>;
     let rounds = k_rounds(p.ds_cin);
     for (var rd = 0u; rd < rounds; rd++) {
         let k0 = (rd * SK + g) * BK;
         let tile_live = k0 < p.ds_cin;
         if (tile_live) {
             for (var i = lid; i < BM * kq_per_row; i += nthreads) {
-                let r = i / kq_per_row;
-                let kq = i % kq_per_row;
+                let it = vec_item(i);
+                let r = it.x;
+                let kq = it.y;
                 let m = m0 + r;
                 var v = vec4<f32>(0.0);
                 if (m < p.m) {
@@ -217,8 +223,9 @@ fn downsample(g: u32, m0: u32, n0: u32, tx: u32, ty: u32, lid: u32) {
                 store_a4(g, r, kq * 4u, v);
             }
             for (var i = lid; i < BN * kq_per_row; i += nthreads) {
-                let r = i / kq_per_row;
-                let kq = i % kq_per_row;
+                let it = vec_item(i);
+                let r = it.x;
+                let kq = it.y;
                 let col = n0 + r;
                 var v = vec4<f32>(0.0);
                 if (col < p.cout) {
@@ -252,15 +259,16 @@ fn conv_scalar(
     let g = lid3.z;
     let lid = lid3.x + lid3.y * WG_X;
     let nthreads = WG_X * WG_Y;
-    var acc: array<vec4<f32>, 4>;
+    var acc: array<vec4<f32>, 8u>;
     let rounds = k_rounds(p.kdim);
     for (var rd = 0u; rd < rounds; rd++) {
         let k0 = (rd * SK + g) * BK;
         let tile_live = k0 < p.kdim;
         if (tile_live) {
             for (var i = lid; i < BM * BK; i += nthreads) {
-                let r = i / BK;
-                let kk = i % BK;
+                let it = scalar_item(i, BM);
+                let r = it.x;
+                let kk = it.y;
                 let off = a_offset(m0 + r, k0 + kk);
                 var v = 0.0;
                 if (off != 0xffffffffu) {
@@ -280,9 +288,6 @@ fn conv_scalar(
     epilogue(g, m0, n0, lid3.x, lid3.y, acc, p.m, p.cout);
 }
 
-const MEAN = vec3<f32>(0.485, 0.456, 0.406);
-const STD = vec3<f32>(0.229, 0.224, 0.225);
-
 @compute @workgroup_size(WG_X, WG_Y, SK)
 fn conv_rgb8(
     @builtin(local_invocation_id) lid3: vec3<u32>,
@@ -298,15 +303,22 @@ fn conv_rgb8(
     let g = lid3.z;
     let lid = lid3.x + lid3.y * WG_X;
     let nthreads = WG_X * WG_Y;
-    var acc: array<vec4<f32>, 4>;
+    // The ImageNet statistics, function-local: as module-scope composite
+    // constants they come after the override-sized tile_mem in naga 30's
+    // arenas, which its override processing then rejects as a forward
+    // dependency.
+    const MEAN = vec3<f32>(0.485, 0.456, 0.406);
+    const STD = vec3<f32>(0.229, 0.224, 0.225);
+    var acc: array<vec4<f32>, 8u>;
     let rounds = k_rounds(p.kdim);
     for (var rd = 0u; rd < rounds; rd++) {
         let k0 = (rd * SK + g) * BK;
         let tile_live = k0 < p.kdim;
         if (tile_live) {
             for (var i = lid; i < BM * BK; i += nthreads) {
-                let r = i / BK;
-                let kk = i % BK;
+                let it = scalar_item(i, BM);
+                let r = it.x;
+                let kk = it.y;
                 let off = a_offset(m0 + r, k0 + kk);
                 var v = 0.0;
                 if (off != 0xffffffffu) {

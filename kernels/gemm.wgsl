@@ -8,7 +8,7 @@
 // f32 throughout.
 //
 // Entry points:
-// - `gemm_vec4`: tiled, register-blocked (4x4 outputs per invocation), vec4
+// - `gemm_vec4`: tiled, register-blocked (8x4 outputs per invocation), vec4
 //   loads of A and W along K. Needs K, lda and a_off to be multiples of 4.
 // - `gemm_scalar`: the same tiling with scalar loads (any K / lda).
 // - `matvec`: one row of A (M == 1): a group of MV_T invocations per output
@@ -53,10 +53,17 @@ struct Params {
 
 // Invocations per workgroup along N and M (see common/tile.wgsl).
 override WG_X: u32 = 16u;
-override WG_Y: u32 = 16u;
+override WG_Y: u32 = 4u;
 // k-groups splitting K inside the workgroup (split-K).
 override SK: u32 = 1u;
 override CHECK_BOUNDS: bool = true;
+// K-tile depth (a multiple of 4, at most 32).
+override BK: u32 = 32u;
+override BM: u32 = 8u * WG_Y;
+override BN: u32 = 4u * WG_X;
+// Workgroup memory in vec4s (the host sizes it, see common/tile.wgsl; the
+// default is the portable 16 KiB, which the default 32x64 tile fits).
+override TILE_MEM: u32 = 1024u;
 override HAS_BIAS: bool = true;
 // Add the previous contents of C (in-place residual `x += f(x)`).
 override ACCUMULATE: bool = false;
@@ -66,10 +73,6 @@ override CONV_A: bool = false;
 // Invocations cooperating on one output in `matvec`.
 override MV_T: u32 = 32u;
 override MV_WG: u32 = 256u;
-
-const BK: u32 = 16u;
-override BM: u32 = 4u * WG_Y;
-override BN: u32 = 4u * WG_X;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> a: array<f32>;
@@ -85,8 +88,8 @@ override BN: u32 = 4u * WG_X;
 @group(0) @binding(6) var<storage, read_write> side4: array<vec4<f32>>;
 
 // A-load items per invocation in `load_a_vec4` (BM*BK/4 over WG_X*WG_Y
-// invocations: at most 4 with WG_X >= 4).
-const MAX_A: u32 = 4u;
+// invocations: 8*BK/BN, at most 8 as the host keeps it).
+const MAX_A: u32 = 8u;
 // NORM_A: mean and 1/std of the row of each of this invocation's A items.
 var<private> a_mu: array<f32, MAX_A>;
 var<private> a_rstd: array<f32, MAX_A>;
@@ -153,7 +156,7 @@ fn norm_rows(m0: u32, lin: u32) {
     let nthreads = WG_X * WG_Y;
     let lid = lin % nthreads;
     for (var j = 0u; j < MAX_A; j++) {
-        let rr = min((lid + j * nthreads) / (BK / 4u), BM - 1u);
+        let rr = min(vec_item(lid + j * nthreads).x, BM - 1u);
         let st = tile_mem[nall + rr];
         a_mu[j] = st.x;
         a_rstd[j] = st.y;
@@ -186,14 +189,14 @@ fn conv_a4(row: u32, kk: u32) -> vec4<f32> {
 // through the fused prologue.
 fn load_a_vec4(g: u32, m0: u32, n0: u32, k0: u32, lid: u32) {
     let nthreads = WG_X * WG_Y;
-    let kq_per_row = BK / 4u;
     for (var j = 0u; j < MAX_A; j++) {
         let i = lid + j * nthreads;
-        if (i >= BM * kq_per_row) {
+        if (i >= BM * (BK / 4u)) {
             break;
         }
-        let r = i / kq_per_row;
-        let kq = i % kq_per_row;
+        let it = vec_item(i);
+        let r = it.x;
+        let kq = it.y;
         let row = m0 + r;
         let kk = k0 + kq * 4u;
         var v = vec4<f32>(0.0);
@@ -218,8 +221,9 @@ fn load_a_vec4(g: u32, m0: u32, n0: u32, k0: u32, lid: u32) {
 fn load_a_scalar(g: u32, m0: u32, k0: u32, lid: u32) {
     let nthreads = WG_X * WG_Y;
     for (var i = lid; i < BM * BK; i += nthreads) {
-        let r = i / BK;
-        let kk = i % BK;
+        let it = scalar_item(i, BM);
+        let r = it.x;
+        let kk = it.y;
         let row = m0 + r;
         var v = 0.0;
         if (!CHECK_BOUNDS || (row < p.m && k0 + kk < p.k)) {
@@ -245,7 +249,7 @@ fn gemm_vec4(
     if (NORM_A) {
         norm_rows(o.y, lin);
     }
-    var acc: array<vec4<f32>, 4>;
+    var acc: array<vec4<f32>, 8u>;
     let rounds = k_rounds(p.k);
     for (var r = 0u; r < rounds; r++) {
         let k0 = (r * SK + g) * BK;
@@ -276,7 +280,7 @@ fn gemm_scalar(
     }
     let g = lid3.z;
     let lid = lid3.x + lid3.y * WG_X;
-    var acc: array<vec4<f32>, 4>;
+    var acc: array<vec4<f32>, 8u>;
     let rounds = k_rounds(p.k);
     for (var r = 0u; r < rounds; r++) {
         let k0 = (r * SK + g) * BK;

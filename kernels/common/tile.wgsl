@@ -1,27 +1,38 @@
 // The GEMM tile machinery shared by gemm.wgsl and conv2d.wgsl.
 //
 // A workgroup of WG_X x WG_Y x SK invocations computes one BM x BN output
-// tile (BM = 4*WG_Y rows, BN = 4*WG_X columns). Each of its SK k-groups
-// (local_invocation_id.z) holds a 4x4 block per invocation in registers and
-// covers every SK-th BK-deep tile of K (k-group g takes K tiles g, g+SK,
-// ...), staged K-major in its own slice of workgroup memory: A rows
-// 4i..4i+3 of column k at a_base(g) + k*(BM/4) + i, the B (weight) tile
-// likewise at b_base(g). This is split-K inside one workgroup: after the K
-// loop the k-groups 1.. leave their partial sums in the (then free) staging
-// memory, and k-group 0 adds them in order and runs the fused epilogue.
-// Every ordering it needs is a workgroupBarrier, so there is no second
-// launch and no cross-workgroup synchronisation (which WGSL's memory model
-// does not order).
+// tile (BM = 8*WG_Y rows, BN = 4*WG_X columns). Each of its SK k-groups
+// (local_invocation_id.z) holds an 8x4 block per invocation in registers
+// (rows 8*ty.., columns 4*tx..) and covers every SK-th BK-deep tile of K
+// (k-group g takes K tiles g, g+SK, ...), staged K-major in its own slice
+// of workgroup memory: A rows of column k at a_base(g) + k*(SA/4), the B
+// (weight) tile likewise at b_base(g), four rows (columns) to a vec4.
+//
+// The K-major rows are padded by 4 floats (SA = BM + 4, SB = BN + 4, both
+// 4 mod 8), and the vec4 loaders give the 32 invocations of a warp 16 rows
+// x 2 K quads (`vec_item`): the transposing scalar stores of a warp then
+// hit 32 distinct banks (the quads' offsets differ by 4*SA = 16 mod 32
+// banks, the rows by 1), where the unpadded layout put four stores in
+// each bank. The reads in `accumulate` are a broadcast (A) and
+// consecutive vec4s (B), also conflict-free.
+//
+// Split-K inside one workgroup: after the K loop the k-groups 1.. leave
+// their partial sums in the (then free) staging memory, and k-group 0 adds
+// them in order and runs the fused epilogue. Every ordering it needs is a
+// workgroupBarrier, so there is no second launch and no cross-workgroup
+// synchronisation (which WGSL's memory model does not order).
 //
 // The including kernel declares the tiling constants (declared there, in
 // this order, since naga 30 mis-compacts overrides derived from others
 // declared in a later part of the module):
 //     override WG_X, WG_Y, SK: u32; override CHECK_BOUNDS: bool;
-//     const BK: u32 = 16u; override BM = 4u * WG_Y; override BN = 4u * WG_X;
-// (CHECK_BOUNDS false: no bounds checks on M, N and K, only when M, N are
-// multiples of the tile and K of BK; the host keeps
-// (SK-1)*BM*BN <= SK*BK*(BM+BN), so the partials fit the staging memory),
-// and:
+//     override BK: u32; override BM = 8u * WG_Y; override BN = 4u * WG_X;
+//     override TILE_MEM: u32 (vec4s of workgroup memory);
+// The host keeps BM and BN multiples of 16, BK a multiple of 4 (at most
+// 32), and TILE_MEM at least the staging (SK*BK*(SA + SB) floats), the
+// partials ((SK-1)*BM*BN floats) and, for a fused norm, the row
+// statistics; CHECK_BOUNDS false (no bounds checks on M, N and K) only
+// when M, N are multiples of the tile and K of BK. It also declares:
 // - `w` / `w4`: the weights as rows of K values (`array<wt>` and
 //   `array<vec4<wt>>` at the same binding), one row per output column;
 // - `fn finish(row: u32, col: u32, v: f32)`: the fused epilogue of one
@@ -29,27 +40,46 @@
 // Workgroups are numbered linearly (x fastest, then y) so the host can fold
 // more than 65535 tiles onto a 2-D grid.
 
-var<workgroup> tile_mem: array<vec4<f32>, SK * BK * (BM + BN) / 4u>;
+// Outputs per invocation: rows, columns.
+const TM: u32 = 8u;
+const TN: u32 = 4u;
+// Padding of a K-major staging row, in floats.
+const PAD: u32 = 4u;
+
+var<workgroup> tile_mem: array<vec4<f32>, TILE_MEM>;
+
+// The accumulator of one invocation is an `array<vec4<f32>, 8u>`, row i
+// of its block in acc[i] (spelt out everywhere: naga 30's compaction
+// mixes up a named alias with the same unnamed array type).
 
 fn tile_index(wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return wid.x + wid.y * nwg.x;
 }
 
+// vec4s per staged K column of A and of B.
+fn sa4() -> u32 {
+    return (BM + PAD) / 4u;
+}
+
+fn sb4() -> u32 {
+    return (BN + PAD) / 4u;
+}
+
 // First vec4 of k-group g's A and B staging.
 fn a_base(g: u32) -> u32 {
-    return g * (BK * BM / 4u);
+    return g * BK * sa4();
 }
 
 fn b_base(g: u32) -> u32 {
-    return SK * (BK * BM / 4u) + g * (BK * BN / 4u);
+    return SK * BK * sa4() + g * BK * sb4();
 }
 
 fn store_a(g: u32, row: u32, kk: u32, v: f32) {
-    tile_mem[a_base(g) + kk * (BM / 4u) + row / 4u][row % 4u] = v;
+    tile_mem[a_base(g) + kk * sa4() + row / 4u][row % 4u] = v;
 }
 
 fn store_b(g: u32, col: u32, kk: u32, v: f32) {
-    tile_mem[b_base(g) + kk * (BN / 4u) + col / 4u][col % 4u] = v;
+    tile_mem[b_base(g) + kk * sb4() + col / 4u][col % 4u] = v;
 }
 
 fn store_a4(g: u32, row: u32, kk: u32, v: vec4<f32>) {
@@ -66,6 +96,22 @@ fn store_b4(g: u32, col: u32, kk: u32, v: vec4<f32>) {
     store_b(g, col, kk + 3u, v.w);
 }
 
+// (row, K quad) of vec4 load item i of a tile (i < rows*BK/4, rows a
+// multiple of 16): 32 consecutive items take 16 rows x 2 quads, so a
+// warp's global loads read 32 contiguous bytes per row and its staging
+// stores are conflict-free (see the header).
+fn vec_item(i: u32) -> vec2<u32> {
+    let per_block = 16u * (BK / 4u);
+    let w = i % per_block;
+    return vec2<u32>((i / per_block) * 16u + w % 16u, w / 16u);
+}
+
+// (row, k) of scalar load item i of a tile with `rows` rows: rows fastest,
+// so consecutive invocations store consecutive words.
+fn scalar_item(i: u32, rows: u32) -> vec2<u32> {
+    return vec2<u32>(i % rows, i / rows);
+}
+
 // K-tile rounds of the K loop: every k-group runs this many (uniform), and
 // round r of k-group g covers K from (r*SK + g)*BK, skipped where that is
 // past `k_len`.
@@ -79,17 +125,15 @@ fn k_rounds(k_len: u32) -> u32 {
 // multiples of 4).
 fn load_b_vec4(g: u32, n0: u32, n: u32, k_len: u32, k0: u32, lid: u32) {
     let nthreads = WG_X * WG_Y;
-    let kq_per_row = BK / 4u;
-    for (var i = lid; i < BN * kq_per_row; i += nthreads) {
-        let r = i / kq_per_row;
-        let kq = i % kq_per_row;
-        let col = n0 + r;
-        let kk = k0 + kq * 4u;
+    for (var i = lid; i < BN * (BK / 4u); i += nthreads) {
+        let it = vec_item(i);
+        let col = n0 + it.x;
+        let kk = k0 + it.y * 4u;
         var v = vec4<f32>(0.0);
         if (!CHECK_BOUNDS || (col < n && kk < k_len)) {
             v = vec4<f32>(w4[(col * k_len + kk) / 4u]);
         }
-        store_b4(g, r, kq * 4u, v);
+        store_b4(g, it.x, it.y * 4u, v);
     }
 }
 
@@ -97,27 +141,33 @@ fn load_b_vec4(g: u32, n0: u32, n: u32, k_len: u32, k0: u32, lid: u32) {
 fn load_b_scalar(g: u32, n0: u32, n: u32, k_len: u32, k0: u32, lid: u32) {
     let nthreads = WG_X * WG_Y;
     for (var i = lid; i < BN * BK; i += nthreads) {
-        let r = i / BK;
-        let kk = i % BK;
-        let col = n0 + r;
+        let it = scalar_item(i, BN);
+        let col = n0 + it.x;
         var v = 0.0;
-        if (!CHECK_BOUNDS || (col < n && k0 + kk < k_len)) {
-            v = f32(w[col * k_len + k0 + kk]);
+        if (!CHECK_BOUNDS || (col < n && k0 + it.y < k_len)) {
+            v = f32(w[col * k_len + k0 + it.y]);
         }
-        store_b(g, r, kk, v);
+        store_b(g, it.x, it.y, v);
     }
 }
 
 // acc += k-group g's staged A tile rows of this invocation x its B tile
 // columns.
-fn accumulate(g: u32, tx: u32, ty: u32, acc: ptr<function, array<vec4<f32>, 4>>) {
+fn accumulate(g: u32, tx: u32, ty: u32, acc: ptr<function, array<vec4<f32>, 8u>>) {
+    let a0 = a_base(g) + ty * (TM / 4u);
+    let b0 = b_base(g) + tx;
     for (var kk = 0u; kk < BK; kk++) {
-        let av = tile_mem[a_base(g) + kk * (BM / 4u) + ty];
-        let bv = tile_mem[b_base(g) + kk * (BN / 4u) + tx];
-        (*acc)[0] += av.x * bv;
-        (*acc)[1] += av.y * bv;
-        (*acc)[2] += av.z * bv;
-        (*acc)[3] += av.w * bv;
+        let alo = tile_mem[a0 + kk * sa4()];
+        let ahi = tile_mem[a0 + kk * sa4() + 1u];
+        let bv = tile_mem[b0 + kk * sb4()];
+        (*acc)[0] += alo.x * bv;
+        (*acc)[1] += alo.y * bv;
+        (*acc)[2] += alo.z * bv;
+        (*acc)[3] += alo.w * bv;
+        (*acc)[4] += ahi.x * bv;
+        (*acc)[5] += ahi.y * bv;
+        (*acc)[6] += ahi.z * bv;
+        (*acc)[7] += ahi.w * bv;
     }
 }
 
@@ -132,39 +182,39 @@ fn tile_origin(wid: vec3<u32>, nwg: vec3<u32>, n: u32) -> vec2<u32> {
 // The split-K reduction: k-groups 1.. store their partial sums, k-group 0
 // adds them (in k-group order) to its own. Called by every invocation of
 // the workgroup after the K loop's last barrier (uniform control flow).
-fn reduce_k_groups(g: u32, tx: u32, ty: u32, acc: ptr<function, array<vec4<f32>, 4>>) {
+fn reduce_k_groups(g: u32, tx: u32, ty: u32, acc: ptr<function, array<vec4<f32>, 8u>>) {
     if (SK == 1u) {
         return;
     }
     let per_group = BM * BN / 4u;
     if (g > 0u) {
-        for (var i = 0u; i < 4u; i++) {
-            tile_mem[(g - 1u) * per_group + (ty * 4u + i) * (BN / 4u) + tx] = (*acc)[i];
+        for (var i = 0u; i < TM; i++) {
+            tile_mem[(g - 1u) * per_group + (ty * TM + i) * (BN / 4u) + tx] = (*acc)[i];
         }
     }
     workgroupBarrier();
     if (g == 0u) {
         for (var h = 1u; h < SK; h++) {
-            for (var i = 0u; i < 4u; i++) {
-                (*acc)[i] += tile_mem[(h - 1u) * per_group + (ty * 4u + i) * (BN / 4u) + tx];
+            for (var i = 0u; i < TM; i++) {
+                (*acc)[i] += tile_mem[(h - 1u) * per_group + (ty * TM + i) * (BN / 4u) + tx];
             }
         }
     }
 }
 
-// k-group 0 writes this invocation's 4x4 block of the m x n output through
+// k-group 0 writes this invocation's 8x4 block of the m x n output through
 // the kernel's `finish`.
-fn epilogue(g: u32, m0: u32, n0: u32, tx: u32, ty: u32, acc: array<vec4<f32>, 4>, m: u32, n: u32) {
+fn epilogue(g: u32, m0: u32, n0: u32, tx: u32, ty: u32, acc: array<vec4<f32>, 8u>, m: u32, n: u32) {
     if (g != 0u) {
         return;
     }
-    for (var i = 0u; i < 4u; i++) {
-        let row = m0 + ty * 4u + i;
+    for (var i = 0u; i < TM; i++) {
+        let row = m0 + ty * TM + i;
         if (CHECK_BOUNDS && row >= m) {
             break;
         }
-        for (var j = 0u; j < 4u; j++) {
-            let col = n0 + tx * 4u + j;
+        for (var j = 0u; j < TN; j++) {
+            let col = n0 + tx * TN + j;
             if (CHECK_BOUNDS && col >= n) {
                 break;
             }

@@ -8,7 +8,9 @@ use autograsp_loaders::{ConvBn, DType};
 use crate::error::EngineError;
 use crate::gpu::context::{GpuContext, GpuWeight};
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
-use crate::gpu::gemm::{BK, Tiling, tiling};
+use crate::gpu::gemm::{
+    BK, BK_MAX, COLS_PER_INVOCATION, ROWS_PER_INVOCATION, Tiling, tile_rows, tiling,
+};
 use crate::gpu::profile::{Cost, F32_BYTES};
 use autograsp_kernels::conv2d::Params;
 
@@ -330,28 +332,34 @@ fn prepare(
     let s = conv.shape(h, w);
     let m = (s.ho() * s.wo()) as u32;
     let kdim = (s.kernel * s.kernel * s.cin) as u32;
-    let t = conv_tiling(&s, ctx.split_k_target());
+    // The vec4 kernel's K tiles must lie in one input pixel (and in the
+    // downsample's input channels): the deepest tile dividing them.
+    let ds_cin = ds.as_ref().map_or(0, |d| d.conv.cin);
+    let deep = conv.cin.is_multiple_of(BK_MAX as usize) && ds_cin.is_multiple_of(BK_MAX as usize);
+    let max_depth = if entry != "conv_vec4" || deep {
+        BK_MAX
+    } else {
+        BK
+    };
+    let t = conv_tiling(&s, ctx.split_k_target(), max_depth);
     let check = !(m.is_multiple_of(t.tile_m)
         && (s.cout as u32).is_multiple_of(t.tile_n)
-        && kdim.is_multiple_of(BK));
-    // Four loads of A per invocation at most (tile rows × BK/4 ≤ 4 × threads).
-    let entry = if entry == "conv_vec4" && t.tile_n < 16 {
-        "conv_scalar"
-    } else {
-        entry
-    };
-    if ds.is_some() && entry != "conv_vec4" {
+        && kdim.is_multiple_of(t.k_depth));
+    if entry == "conv_vec4" && !(s.cin as u32).is_multiple_of(t.k_depth) {
         return Err(EngineError::Gpu(format!(
-            "{label}: a fused downsample needs the vec4 kernel, the tiling gives {entry}"
+            "{label}: the vec4 kernel needs input channels in whole K tiles of {}",
+            t.k_depth
         )));
     }
     let tiles = m.div_ceil(t.tile_m) * (s.cout as u32).div_ceil(t.tile_n);
     let params = conv_params(&s, ds.as_ref());
     let flag = |b: bool| b as u8 as f64;
     let constants = [
-        ("WG_X", (t.tile_n / 4) as f64),
-        ("WG_Y", (t.tile_m / 4) as f64),
+        ("WG_X", (t.tile_n / COLS_PER_INVOCATION) as f64),
+        ("WG_Y", (t.tile_m / ROWS_PER_INVOCATION) as f64),
         ("SK", t.k_groups as f64),
+        ("BK", t.k_depth as f64),
+        ("TILE_MEM", t.tile_mem_vec4s() as f64),
         ("CHECK_BOUNDS", flag(check)),
         ("HAS_RES", flag(residual.is_some())),
         ("HAS_DS", flag(ds.is_some())),
@@ -439,12 +447,19 @@ fn conv_cost(
 }
 
 /// The tiling of convolution `s` with split-K planned for about `target`
-/// workgroups (64-row tiles for large images, 32-column tiles for narrow
-/// outputs).
-pub fn conv_tiling(s: &Conv2dShape, target: u32) -> Tiling {
+/// workgroups and K tiles at most `max_depth` deep ([`tile_rows`]: 64-row
+/// tiles for large images, the least padding otherwise; 32-column tiles
+/// for narrow outputs).
+pub fn conv_tiling(s: &Conv2dShape, target: u32, max_depth: u32) -> Tiling {
     let m = (s.ho() * s.wo()) as u32;
     let kdim = (s.kernel * s.kernel * s.cin) as u32;
-    let tile_m: u32 = if m >= 1024 { 64 } else { 32 };
     let tile_n: u32 = if s.cout >= 64 { 64 } else { 32 };
-    tiling(m, s.cout as u32, kdim, tile_m, tile_n, target)
+    tiling(
+        m,
+        s.cout as u32,
+        kdim,
+        (tile_rows(m), tile_n),
+        target,
+        max_depth,
+    )
 }

@@ -6,6 +6,7 @@
 //! decoder + head) into one command buffer, submits it once and reads back
 //! the `k×J` actions (plus the traced stages when asked).
 
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use autograsp_loaders::plan::Phase;
@@ -541,6 +542,44 @@ impl GpuDecoder {
     }
 }
 
+/// Where a `map_buffer_on_submit` callback leaves its result.
+type MapSlot = Arc<Mutex<Option<Result<(), wgpu::BufferAsyncError>>>>;
+
+/// Wait for submission `index`, whose command buffer maps `staging` on
+/// submit (reporting to `slot`), and return the first `bytes` bytes of it.
+fn read_mapped(
+    ctx: &GpuContext,
+    index: wgpu::SubmissionIndex,
+    staging: &wgpu::Buffer,
+    bytes: usize,
+    slot: &MapSlot,
+    during: &str,
+) -> Result<Vec<u8>, EngineError> {
+    ctx.wait(index.clone(), during)?;
+    let take = || slot.lock().ok().and_then(|mut g| g.take());
+    // The map callback runs in the poll that saw the submission finish;
+    // poll once more in case it is queued behind it.
+    let mapped = match take() {
+        Some(r) => r,
+        None => {
+            ctx.wait(index, during)?;
+            take()
+                .ok_or_else(|| EngineError::Gpu(format!("{during}: readback was never mapped")))?
+        }
+    };
+    mapped.map_err(|e| EngineError::Gpu(format!("{during}: map failed: {e}")))?;
+    let size = bytes.next_multiple_of(4) as u64;
+    let out = {
+        let view = staging
+            .get_mapped_range(0..size)
+            .map_err(|e| EngineError::Gpu(format!("{during}: mapped range: {e}")))?;
+        view[..bytes].to_vec()
+    };
+    staging.unmap();
+    ctx.check(during)?;
+    Ok(out)
+}
+
 impl Policy for GpuDecoder {
     fn config(&self) -> &ModelConfig {
         &self.plan.config
@@ -569,13 +608,22 @@ impl Policy for GpuDecoder {
         };
         let n = self.plan.buffers.actions;
         let staging = self.actions_staging.clone();
+        // The k×J actions are mapped as part of the submission
+        // (`map_buffer_on_submit`): the poll that sees the step finish also
+        // maps them, with no map request after the fact.
+        let mapped = MapSlot::default();
+        let on_map = mapped.clone();
+        let size = (n * 4).next_multiple_of(4) as u64;
+        commands.map_buffer_on_submit(&staging, wgpu::MapMode::Read, 0..size, move |r| {
+            if let Ok(mut g) = on_map.lock() {
+                *g = Some(r);
+            }
+        });
         let before = self.ctx.submissions();
         let index = self.ctx.submit(commands)?;
         // Encode the next step while this one runs: off the critical path.
         let (next, next_dispatches) = self.encode(Readback::Actions, false);
-        let raw = self
-            .ctx
-            .read_after(index, &staging, n * 4, "inference step")?;
+        let raw = read_mapped(&self.ctx, index, &staging, n * 4, &mapped, "inference step")?;
         self.ready = Some((next.finish(), next_dispatches));
         self.last_step = StepCounts {
             dispatches,

@@ -9,8 +9,32 @@ use crate::gpu::flip::IndexMap;
 use crate::gpu::profile::{Cost, F32_BYTES, NORM_FLOPS_PER_ELEMENT, SILU_FLOPS};
 use autograsp_kernels::gemm::Params;
 
-/// K-tile depth of the kernel.
+/// The K-tile depth every tiled launch can take: the channel granularity of
+/// the vec4 convolution (`conv_vec4` needs `Cin % depth == 0`) and of a
+/// fused downsample.
 pub const BK: u32 = 16;
+
+/// The deepest K tile (the kernels' `BK` override); a launch takes the
+/// deepest of 32, 16 and 8 whose staging fits the workgroup memory.
+pub const BK_MAX: u32 = 32;
+
+/// Output rows of one invocation (`TM` in `common/tile.wgsl`).
+pub const ROWS_PER_INVOCATION: u32 = 8;
+
+/// Output columns of one invocation (`TN` in `common/tile.wgsl`).
+pub const COLS_PER_INVOCATION: u32 = 4;
+
+/// Padding of a K-major staging row in floats (`PAD` in
+/// `common/tile.wgsl`): rows of `tile + 4` floats, 4 mod 8, keep a warp's
+/// transposing stores on 32 distinct banks.
+const PAD: u32 = 4;
+
+/// Workgroup memory a launch may use: the portable limit the device is
+/// opened with.
+pub const WORKGROUP_BYTES: u32 = 16 * 1024;
+
+/// The kernels' A-load items per invocation at most (`MAX_A`, `MAX_ITEMS`).
+const MAX_LOAD_ITEMS: u32 = 8;
 
 /// Shape and strides of one GEMM, in elements.
 #[repr(C)]
@@ -55,10 +79,12 @@ impl GemmShape {
 pub struct GemmVariant {
     /// Entry point: `gemm_vec4`, `gemm_scalar` or `matvec`.
     pub entry: &'static str,
-    /// Tile rows (4 × workgroup height).
+    /// Tile rows (8 × workgroup height).
     pub tile_m: u32,
     /// Tile columns (4 × workgroup width).
     pub tile_n: u32,
+    /// K-tile depth (the kernel's `BK`; 0 for `matvec`).
+    pub k_depth: u32,
     /// Groups of invocations splitting K inside one workgroup (1: no
     /// split-K).
     pub k_groups: u32,
@@ -75,68 +101,132 @@ pub struct Tiling {
     pub tile_n: u32,
     /// k-groups per workgroup (`SK`).
     pub k_groups: u32,
+    /// K-tile depth (`BK`).
+    pub k_depth: u32,
 }
 
 /// Largest k-group count of a split tile.
 pub const MAX_K_GROUPS: u32 = 4;
 
 impl Tiling {
-    /// Whether a fused two-norm's row statistics (one vec4 per invocation
-    /// plus one per tile row) fit the staging memory.
+    /// Whether a fused two-norm's row statistics can be taken: the
+    /// invocations split evenly over the tile rows (`norm_rows`), and one
+    /// vec4 per invocation plus one per row fits the workgroup memory.
     pub fn fits_row_stats(&self) -> bool {
-        self.invocations() + self.tile_m <= self.k_groups * BK * (self.tile_m + self.tile_n) / 4
+        self.invocations().is_multiple_of(self.tile_m)
+            && 4 * (self.invocations() + self.tile_m) * 4 <= WORKGROUP_BYTES
     }
 
     /// Invocations of one workgroup.
     pub fn invocations(&self) -> u32 {
-        (self.tile_m / 4) * (self.tile_n / 4) * self.k_groups
+        (self.tile_m / ROWS_PER_INVOCATION) * (self.tile_n / COLS_PER_INVOCATION) * self.k_groups
     }
 
-    /// Workgroup memory of one workgroup in bytes (the k-groups' staged A
-    /// and B tiles, which the partial sums reuse).
+    /// Floats of the k-groups' staged A and B tiles (K-major, padded rows).
+    fn staged_floats(&self) -> u32 {
+        self.k_groups * self.k_depth * (self.tile_m + self.tile_n + 2 * PAD)
+    }
+
+    /// Floats of the partial sums k-groups 1.. leave for k-group 0.
+    fn partial_floats(&self) -> u32 {
+        self.k_groups.saturating_sub(1) * self.tile_m * self.tile_n
+    }
+
+    /// The kernel's `TILE_MEM`: vec4s of workgroup memory holding the
+    /// staging, the partial sums and (for a fused norm) the row statistics.
+    pub fn tile_mem_vec4s(&self) -> u32 {
+        let stats = 4 * (self.invocations() + self.tile_m);
+        self.staged_floats()
+            .max(self.partial_floats())
+            .max(stats)
+            .div_ceil(4)
+    }
+
+    /// Workgroup memory of one workgroup in bytes.
     pub fn workgroup_bytes(&self) -> u32 {
-        self.k_groups * BK * (self.tile_m + self.tile_n) * 4
+        self.tile_mem_vec4s() * 16
     }
 
-    /// Whether the kernel's invariants hold: the k-groups' partial sums
-    /// fit the staging memory, and the portable limits (256 invocations,
-    /// 16 KiB of workgroup memory) are kept.
+    /// Whether the kernel's invariants hold: tiles of whole 16-row (and
+    /// 16-column) load blocks, a K depth of 8, 16 or 32, at most 8 A-load
+    /// items per invocation, and the portable limits (256 invocations,
+    /// 16 KiB of workgroup memory) kept.
     pub fn is_valid(&self) -> bool {
-        let staged = self.k_groups * BK * (self.tile_m + self.tile_n);
-        let partials = (self.k_groups - 1) * self.tile_m * self.tile_n;
+        let items = |rows: u32| rows * self.k_depth / 4;
+        // (B tiles are loaded in a loop: any count of items.)
+        let per_group = self.invocations() / self.k_groups.max(1);
         self.k_groups >= 1
-            && self.tile_m.is_multiple_of(4)
-            && self.tile_n.is_multiple_of(4)
-            && partials <= staged
+            && self.tile_m.is_multiple_of(16)
+            && self.tile_n.is_multiple_of(16)
+            && self.tile_m > 0
+            && self.tile_n > 0
+            && matches!(self.k_depth, 8 | 16 | 32)
+            && items(self.tile_m) <= MAX_LOAD_ITEMS * per_group
             && self.invocations() <= 256
-            && self.workgroup_bytes() <= 16 * 1024
+            && self.workgroup_bytes() <= WORKGROUP_BYTES
     }
+
+    /// `tile_m × tile_n` with `k_groups`, at the deepest K tile of at most
+    /// `max_depth` that keeps the invariants ([`Tiling::is_valid`]).
+    fn deepest(tile_m: u32, tile_n: u32, k_groups: u32, max_depth: u32) -> Self {
+        let at = |k_depth| Tiling {
+            tile_m,
+            tile_n,
+            k_groups,
+            k_depth,
+        };
+        [32, 16, 8]
+            .into_iter()
+            .filter(|&d| d <= max_depth)
+            .map(at)
+            .find(Tiling::is_valid)
+            .unwrap_or_else(|| at(8))
+    }
+}
+
+/// Tile rows for an `m`-row output: 64 for large images; otherwise the
+/// tile of 48, 32 or 16 rows (8 per invocation) that pads `m` least, ties
+/// to the larger (the model's token counts: 16 for 80 and 111 rows, 48 for
+/// 131, where 32 would pad them by 16 to 29 rows).
+pub fn tile_rows(m: u32) -> u32 {
+    if m >= 1024 {
+        return 64;
+    }
+    let mut best = 48;
+    for t in [32, 16] {
+        if m.div_ceil(t) * t < m.div_ceil(best) * best {
+            best = t;
+        }
+    }
+    best
 }
 
 /// The tiling of an `m × n` output over `k`: `tile_m × tile_n` tiles
 /// without split-K when they give at least `target` workgroups (or K is too
 /// short to split); otherwise 32×32 tiles with K split over 2 or 4 k-groups
-/// inside each workgroup (each k-group taking at least 4 K tiles), which
-/// multiplies the invocations at work without a second launch.
-pub fn tiling(m: u32, n: u32, k: u32, tile_m: u32, tile_n: u32, target: u32) -> Tiling {
+/// inside each workgroup (each k-group taking at least 64 of K), which
+/// multiplies the invocations at work without a second launch. The K tile
+/// is the deepest of at most `max_depth` that fits (32 unsplit, 16 and 8
+/// with 2 and 4 k-groups: one round covers 32 of K in each case).
+pub fn tiling(
+    m: u32,
+    n: u32,
+    k: u32,
+    (tile_m, tile_n): (u32, u32),
+    target: u32,
+    max_depth: u32,
+) -> Tiling {
     let tiles = m.div_ceil(tile_m) * n.div_ceil(tile_n);
     let k_tiles = k.div_ceil(BK);
     if tiles >= target || k_tiles < 2 * 4 {
-        return Tiling {
-            tile_m,
-            tile_n,
-            k_groups: 1,
-        };
+        return Tiling::deepest(tile_m, tile_n, 1, max_depth);
     }
-    Tiling {
-        tile_m: 32,
-        tile_n: 32,
-        k_groups: if k_tiles >= MAX_K_GROUPS * 4 {
-            MAX_K_GROUPS
-        } else {
-            2
-        },
-    }
+    let k_groups = if k_tiles >= MAX_K_GROUPS * 4 {
+        MAX_K_GROUPS
+    } else {
+        2
+    };
+    Tiling::deepest(32, 32, k_groups, max_depth)
 }
 
 /// Pick the variant for `shape` (split-K planned for about `target`
@@ -149,23 +239,31 @@ pub fn variant(shape: &GemmShape, target: u32) -> GemmVariant {
             entry: "matvec",
             tile_m: 1,
             tile_n: 8,
+            k_depth: 0,
             k_groups: 1,
             check_bounds: true,
         };
     }
     let vec4 =
         shape.k.is_multiple_of(4) && shape.lda.is_multiple_of(4) && shape.a_off.is_multiple_of(4);
-    // Short sequences (the Mamba layers' ~100 rows) get 32-row tiles so
-    // that more workgroups share the work.
-    let tile_m = if shape.m >= 1024 { 64 } else { 32 };
-    let t = tiling(shape.m, shape.n, shape.k, tile_m, 64, target);
+    // Short sequences (the Mamba layers' 80 to 131 rows) get the tile rows
+    // that pad them least.
+    let t = tiling(
+        shape.m,
+        shape.n,
+        shape.k,
+        (tile_rows(shape.m), 64),
+        target,
+        BK_MAX,
+    );
     let check_bounds = !(shape.m.is_multiple_of(t.tile_m)
         && shape.n.is_multiple_of(t.tile_n)
-        && shape.k.is_multiple_of(BK));
+        && shape.k.is_multiple_of(t.k_depth));
     GemmVariant {
         entry: if vec4 { "gemm_vec4" } else { "gemm_scalar" },
         tile_m: t.tile_m,
         tile_n: t.tile_n,
+        k_depth: t.k_depth,
         k_groups: t.k_groups,
         check_bounds,
     }
@@ -393,6 +491,7 @@ fn tiled_launch(
         tile_m: v.tile_m,
         tile_n: v.tile_n,
         k_groups: v.k_groups,
+        k_depth: v.k_depth,
     };
     let norm = matches!(prologue, Prologue::Norm { .. });
     if norm && !t.fits_row_stats() {
@@ -403,9 +502,11 @@ fn tiled_launch(
     }
     let tiles = shape.m.div_ceil(v.tile_m) * shape.n.div_ceil(v.tile_n);
     let constants = vec![
-        ("WG_X", (v.tile_n / 4) as f64),
-        ("WG_Y", (v.tile_m / 4) as f64),
+        ("WG_X", (v.tile_n / COLS_PER_INVOCATION) as f64),
+        ("WG_Y", (v.tile_m / ROWS_PER_INVOCATION) as f64),
         ("SK", v.k_groups as f64),
+        ("BK", v.k_depth as f64),
+        ("TILE_MEM", t.tile_mem_vec4s() as f64),
         ("CHECK_BOUNDS", flag(v.check_bounds)),
         ("HAS_BIAS", flag(e.bias)),
         ("ACCUMULATE", flag(e.accumulate)),
@@ -467,7 +568,7 @@ fn gemm_params(s: &GemmShape) -> Params {
 
 #[cfg(test)]
 mod tests {
-    use super::{BK, MAX_K_GROUPS, tiling};
+    use super::{BK, BK_MAX, MAX_K_GROUPS, Tiling, tile_rows, tiling};
 
     #[test]
     fn tilings_keep_the_kernel_invariants_and_split_only_small_grids() {
@@ -480,20 +581,82 @@ mod tests {
             (3, 100, 100, 32, 64, 64),
             (19200, 64, 147, 64, 64, 256),
             (80, 512, 4608, 32, 64, 1),
+            (131, 2048, 512, 48, 64, 1),
+            (111, 2048, 512, 16, 64, 1),
+            (80, 512, 512, 16, 32, 1),
         ] {
-            let t = tiling(m, n, k, tm, tn, target);
-            assert!(t.is_valid(), "{m}x{n}x{k}: {t:?}");
-            assert!(t.fits_row_stats(), "{m}x{n}x{k}: {t:?}");
-            assert!((1..=MAX_K_GROUPS).contains(&t.k_groups));
-            let tiles = m.div_ceil(tm) * n.div_ceil(tn);
-            if tiles >= target || k < 8 * BK {
-                assert_eq!(t.k_groups, 1, "{m}x{n}x{k}");
-                assert_eq!((t.tile_m, t.tile_n), (tm, tn));
-            } else {
-                assert!(t.k_groups > 1, "{m}x{n}x{k}");
+            for max_depth in [BK_MAX, BK] {
+                let t = tiling(m, n, k, (tm, tn), target, max_depth);
+                assert!(t.is_valid(), "{m}x{n}x{k}: {t:?}");
+                assert!(t.fits_row_stats(), "{m}x{n}x{k}: {t:?}");
+                assert!((1..=MAX_K_GROUPS).contains(&t.k_groups));
+                assert!(t.k_depth <= max_depth, "{m}x{n}x{k}: {t:?}");
+                let tiles = m.div_ceil(tm) * n.div_ceil(tn);
+                if tiles >= target || k < 8 * BK {
+                    assert_eq!(t.k_groups, 1, "{m}x{n}x{k}");
+                    assert_eq!((t.tile_m, t.tile_n), (tm, tn));
+                } else {
+                    assert!(t.k_groups > 1, "{m}x{n}x{k}");
+                }
             }
         }
-        assert_eq!(tiling(131, 48, 1024, 32, 64, 256).k_groups, 4);
-        assert_eq!(tiling(131, 48, 160, 32, 64, 256).k_groups, 2);
+        assert_eq!(tiling(131, 48, 1024, (32, 64), 256, BK_MAX).k_groups, 4);
+        assert_eq!(tiling(131, 48, 160, (32, 64), 256, BK_MAX).k_groups, 2);
+    }
+
+    #[test]
+    fn k_tiles_are_as_deep_as_the_workgroup_memory_allows() {
+        // 32 deep unsplit up to 48x64 tiles; 64x64 tiles would need 17 KiB.
+        for (tm, tn) in [(16, 32), (16, 64), (32, 64), (48, 64)] {
+            let t = tiling(131, 2048, 512, (tm, tn), 1, BK_MAX);
+            assert_eq!(t.k_depth, 32, "{t:?}");
+        }
+        assert_eq!(tiling(19200, 64, 147, (64, 64), 1, BK_MAX).k_depth, 16);
+        // Split-K: a round still covers 32 of K (2 x 16, 4 x 8).
+        for k in [160, 1024] {
+            let t = tiling(131, 48, k, (32, 64), 256, BK_MAX);
+            assert_eq!(t.k_depth * t.k_groups, 32, "{t:?}");
+        }
+        // A caller's cap (the vec4 conv's channel granularity) holds.
+        assert_eq!(tiling(131, 2048, 512, (32, 64), 1, BK).k_depth, 16);
+        // The portable limits are kept, and broken tilings are refused.
+        let t = Tiling {
+            tile_m: 64,
+            tile_n: 64,
+            k_groups: 1,
+            k_depth: 32,
+        };
+        assert!(t.workgroup_bytes() > 16 * 1024 && !t.is_valid());
+        let ragged = Tiling { tile_m: 24, ..t };
+        assert!(!ragged.is_valid());
+        let shallow = Tiling {
+            tile_n: 16,
+            k_depth: 32,
+            ..t
+        };
+        assert!(!shallow.is_valid(), "16 A-load items per invocation");
+        let none = Tiling { k_groups: 0, ..t };
+        assert!(!none.is_valid());
+    }
+
+    #[test]
+    fn tile_rows_pad_the_model_token_counts_least() {
+        // (rows, tile): 80 and 111 tokens pad to 80 and 112 rows, 131 to 144.
+        for (m, want) in [
+            (80, 16),
+            (111, 16),
+            (131, 48),
+            (1, 16),
+            (96, 48),
+            (1024, 64),
+        ] {
+            assert_eq!(tile_rows(m), want, "{m} rows");
+            if m < 1024 {
+                let padded = m.div_ceil(want) * want;
+                for t in [16, 32, 48] {
+                    assert!(padded <= m.div_ceil(t) * t, "{m} rows: {t} pads less");
+                }
+            }
+        }
     }
 }
