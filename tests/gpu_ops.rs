@@ -537,6 +537,45 @@ fn split_k_gemm_and_conv_match_cpu() {
     }
 }
 
+/// Shapes one short of and one past the 8x4-per-invocation tiles (16, 48
+/// or 64 rows, 32 or 64 columns, 32-deep K, 8 and 16 under split-K), in
+/// each dimension, under both plannings.
+#[test]
+fn gemm_and_conv_straddle_the_tile_sizes() {
+    let Some(mut ctx) = context("gemm_and_conv_straddle_the_tile_sizes") else {
+        return;
+    };
+    let mut seed = 6000;
+    for target in [1, 256] {
+        ctx.set_split_k_target(target);
+        for &((m, n, k), f16) in &[
+            ((2, 1, 1), false),       // one column, K of 1
+            ((15, 31, 31), false),    // one short of 16 x 32 x 32
+            ((17, 33, 33), true),     // one past
+            ((47, 63, 36), false),    // 48-row tile one short, K past a quad
+            ((49, 65, 64), true),     // one past, two whole K tiles
+            ((63, 64, 260), false),   // split-K rounds, K past a round
+            ((1025, 65, 33), false),  // 64-row tiles, one past
+            ((80, 512, 512), false),  // image_proj tokens: 16-row tiles
+            ((111, 2048, 512), true), // encoder in_proj: 16-row tiles
+            ((131, 2048, 512), true), // decoder in_proj: 48-row tiles
+        ] {
+            gemm_case(&mut ctx, seed, (m, n, k), k, 0, f16, true, false);
+            gemm_case(&mut ctx, seed + 5, (m, n, k), k + 1, 1, f16, false, true);
+            seed += 10;
+        }
+        for &(dims, geom, res) in &[
+            ((4, 4, 32, 31), (3, 1, 1), true), // 16 rows, one short of 32 columns
+            ((7, 7, 32, 33), (3, 1, 1), false), // 49 rows, one past 48 / 32
+            ((4, 8, 48, 65), (3, 2, 1), true), // Cin 48: vec4 at 16-deep K
+            ((33, 32, 32, 64), (1, 1, 0), false), // 1056 rows: 64-row tiles
+        ] {
+            conv_case(&mut ctx, seed, dims, geom, res, true, false);
+            seed += 10;
+        }
+    }
+}
+
 #[test]
 fn maxpool_and_image_norm_match_cpu() {
     let Some(mut ctx) = context("maxpool_and_image_norm_match_cpu") else {
