@@ -474,7 +474,12 @@ fn compile(out: &Path, lib: &Path, shared: bool) {
     );
 }
 
-fn run_c(program: &Path, ckpt: &Path, dir: &Path, repeats: &str, valgrind: bool) {
+/// Run the C program built against `lib`. `LD_LIBRARY_PATH` names only
+/// `lib`'s folder: cargo's own (which the test inherits) lists
+/// `target/debug` too, where `cargo build` leaves an uplifted
+/// `libautograsp.so` that may be older than the one under test, and it
+/// would take precedence over the program's run path.
+fn run_c(program: &Path, lib: &Path, ckpt: &Path, dir: &Path, repeats: &str, valgrind: bool) {
     let mut cmd = if valgrind {
         let mut c = Command::new("valgrind");
         c.args([
@@ -490,6 +495,10 @@ fn run_c(program: &Path, ckpt: &Path, dir: &Path, repeats: &str, valgrind: bool)
         Command::new(program)
     };
     cmd.arg(ckpt).arg(dir).arg(repeats);
+    cmd.env(
+        "LD_LIBRARY_PATH",
+        lib.parent().expect("a library in a folder"),
+    );
     if valgrind {
         // Loading a Vulkan driver under valgrind takes minutes and is not
         // this library's code: the valgrind run stays on the CPU.
@@ -579,7 +588,7 @@ fn c_program_against_static_and_shared_libraries() {
             .join(format!("capi_test{}", kind.replace('.', "_")));
         compile(&program, &lib, shared);
         let _ = std::fs::remove_file(dir.path().join("actions.bin"));
-        run_c(&program, &case.checkpoint, dir.path(), "100", false);
+        run_c(&program, &lib, &case.checkpoint, dir.path(), "100", false);
         let got: Vec<f32> = std::fs::read(dir.path().join("actions.bin"))
             .unwrap()
             .chunks_exact(4)
@@ -589,7 +598,7 @@ fn c_program_against_static_and_shared_libraries() {
         if valgrind && !shared {
             // Small: the tiny model on the CPU, two repeats (about two
             // minutes on two busy cores).
-            run_c(&program, &case.checkpoint, dir.path(), "2", true);
+            run_c(&program, &lib, &case.checkpoint, dir.path(), "2", true);
         }
     }
 }
