@@ -62,7 +62,7 @@ fn gemm_case(
     let a_buf = ctx.upload_f32("a", &a);
     let w_buf = ctx.upload_weight("w", &w, f16);
     assert_eq!(
-        w_buf.dtype == autograsp_engine::gpu::context::DeviceDType::F16,
+        w_buf.dtype == autograsp_engine::gpu::DeviceDType::F16,
         f16 && ctx.f16_weights()
     );
     let b_buf = ctx.upload_f32("bias", &bias);

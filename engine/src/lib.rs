@@ -20,6 +20,7 @@ pub mod ensemble;
 pub mod error;
 #[cfg(feature = "gpu")]
 pub mod gpu;
+pub mod load;
 pub mod ops;
 pub mod policy;
 pub mod trace;
@@ -29,8 +30,6 @@ pub use autograsp_loaders::plan;
 pub use cpu::CpuDecoder;
 pub use ensemble::{EnsembleError, TemporalEnsemble};
 pub use error::EngineError;
-pub use policy::{
-    Actions, DeviceChoice, EngineOptions, MAX_CPU_THREADS, Policy, PolicyInput, StepLaunches,
-    StepTiming, load_policy,
-};
+pub use load::{DeviceChoice, EngineOptions, MAX_CPU_THREADS, load_policy};
+pub use policy::{Actions, Policy, PolicyInput, StepLaunches, StepTiming};
 pub use trace::{Stage, Trace};

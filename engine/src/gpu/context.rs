@@ -5,6 +5,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use crate::error::EngineError;
+use crate::gpu::dtype::DeviceDType;
 use crate::gpu::pipeline::PipelineCache;
 
 /// The CLI's environment variable that picks an adapter by
@@ -181,25 +182,6 @@ impl Default for GpuOptions {
         Self {
             adapter: None,
             allow_f16: true,
-        }
-    }
-}
-
-/// A weight or activation element type on the device.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum DeviceDType {
-    /// 32-bit float.
-    F32,
-    /// 16-bit float (needs `SHADER_F16`; arithmetic stays F32).
-    F16,
-}
-
-impl DeviceDType {
-    /// Bytes per element.
-    pub fn size(self) -> usize {
-        match self {
-            DeviceDType::F32 => 4,
-            DeviceDType::F16 => 2,
         }
     }
 }

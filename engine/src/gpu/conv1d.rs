@@ -2,8 +2,9 @@
 //! conv1d + SiLU over logical time (the GPU twin of `ops::conv1d`).
 
 use crate::error::EngineError;
-use crate::gpu::context::{DeviceDType, GpuContext};
+use crate::gpu::context::GpuContext;
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
+use crate::gpu::dtype::DeviceDType;
 use crate::gpu::flip::IndexMap;
 use crate::gpu::profile::{Cost, F32_BYTES, SILU_FLOPS};
 use autograsp_kernels::conv1d::Params;

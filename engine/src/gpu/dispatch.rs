@@ -4,7 +4,8 @@
 use std::sync::Arc;
 
 use crate::error::EngineError;
-use crate::gpu::context::{DeviceDType, GpuContext};
+use crate::gpu::context::GpuContext;
+use crate::gpu::dtype::DeviceDType;
 use autograsp_kernels::KernelParams;
 
 use crate::gpu::pipeline::Kernel;

@@ -4,8 +4,9 @@
 use autograsp_loaders::{ModelConfig, ModelWeights};
 
 use crate::error::EngineError;
-use crate::gpu::context::{DeviceDType, GpuContext};
+use crate::gpu::context::GpuContext;
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
+use crate::gpu::dtype::DeviceDType;
 use crate::gpu::pipeline::Kernel;
 use crate::gpu::profile::{Cost, F32_BYTES, NORM_FLOPS_PER_ELEMENT};
 use autograsp_kernels::head::Params;

@@ -3,8 +3,9 @@
 //! out.
 
 use crate::error::EngineError;
-use crate::gpu::context::{DeviceDType, GpuContext};
+use crate::gpu::context::GpuContext;
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
+use crate::gpu::dtype::DeviceDType;
 use crate::gpu::profile::{Cost, F32_BYTES};
 use autograsp_kernels::image_norm::Params;
 

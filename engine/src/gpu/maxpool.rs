@@ -37,7 +37,7 @@ pub fn maxpool3x3s2(
         ctx,
         LaunchSpec {
             entry: "main",
-            dtype: crate::gpu::context::DeviceDType::F32,
+            dtype: crate::gpu::dtype::DeviceDType::F32,
             constants: &[("WG", WG as f64)],
             label,
             workgroups: ((ho * wo * c) as u32).div_ceil(WG),

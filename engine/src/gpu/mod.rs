@@ -33,6 +33,7 @@ pub mod conv1d;
 pub mod conv2d;
 pub mod decoder;
 pub mod dispatch;
+pub mod dtype;
 pub mod flip;
 pub mod gemm;
 pub mod head;
@@ -48,6 +49,7 @@ pub mod tokens;
 
 pub use context::{AdapterSummary, GpuContext, GpuOptions, list_adapters};
 pub use decoder::GpuDecoder;
+pub use dtype::DeviceDType;
 pub use planner::PassStage;
 pub use profile::{Cost, KernelSummary, KernelTime, Profile, ProfileMode};
 /// The wgpu version the engine is built on (for adapter features and limits).

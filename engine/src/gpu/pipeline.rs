@@ -14,7 +14,7 @@ use autograsp_kernels::Access;
 pub use autograsp_kernels::Kernel;
 
 use crate::error::EngineError;
-use crate::gpu::context::DeviceDType;
+use crate::gpu::dtype::DeviceDType;
 
 type PipelineKey = (Kernel, &'static str, DeviceDType, Vec<(&'static str, u64)>);
 

@@ -6,8 +6,9 @@
 use autograsp_loaders::{ModelConfig, ModelWeights};
 
 use crate::error::EngineError;
-use crate::gpu::context::{DeviceDType, GpuContext};
+use crate::gpu::context::GpuContext;
 use crate::gpu::dispatch::{Dispatch, LaunchSpec};
+use crate::gpu::dtype::DeviceDType;
 use crate::gpu::profile::{Cost, F32_BYTES};
 use autograsp_kernels::tokens::Params;
 

@@ -1,0 +1,288 @@
+//! Building a policy: where to run ([`DeviceChoice`], [`EngineOptions`]),
+//! the CPU decoder on its own thread pool, the GPU decoder, the `auto`
+//! fallback, and the checks every step of either passes through. Apart
+//! from the [`Policy`] trait, so the executors and this factory do not
+//! import each other.
+
+use autograsp_loaders::{ModelConfig, ModelWeights};
+
+use crate::error::EngineError;
+use crate::policy::{Actions, Policy, PolicyInput, StepLaunches, StepTiming};
+use crate::trace::Trace;
+
+/// Where to run the decoder.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum DeviceChoice {
+    /// The CPU reference path.
+    Cpu,
+    /// A GPU adapter; an error when none is usable (always, in a build
+    /// without the `gpu` feature).
+    Gpu,
+    /// A hardware GPU when one is usable, otherwise the CPU (the reason is
+    /// logged); a software adapter only when [`EngineOptions::adapter`]
+    /// names it.
+    #[default]
+    Auto,
+}
+
+/// The most CPU worker threads one policy may ask for.
+pub const MAX_CPU_THREADS: usize = 1024;
+
+/// How [`load_policy`] builds a decoder. The library reads no environment
+/// variables: the CLI maps its flags and `AUTOGRASP_*` variables onto this.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct EngineOptions {
+    /// Where to run.
+    pub device: DeviceChoice,
+    /// Case-insensitive substring of the GPU adapter's name; `None` takes
+    /// the best compute-capable adapter.
+    pub adapter: Option<String>,
+    /// Widen F16 weights to F32 on the GPU even where the adapter has
+    /// `SHADER_F16`.
+    pub force_f32: bool,
+    /// Worker threads of the CPU path for this policy; 0 = all cores (the
+    /// process-wide rayon pool). At most [`MAX_CPU_THREADS`].
+    pub cpu_threads: usize,
+}
+
+#[cfg(feature = "gpu")]
+impl EngineOptions {
+    /// The GPU context options these engine options select.
+    pub fn gpu_options(&self) -> crate::gpu::GpuOptions {
+        crate::gpu::GpuOptions {
+            adapter: self.adapter.clone(),
+            allow_f16: !self.force_f32,
+        }
+    }
+}
+
+/// Build the decoder for `weights` as `options` say. The returned policy
+/// checks every step: inputs are validated and a NaN or infinite output is
+/// [`EngineError::NonFiniteOutput`], never a success.
+pub fn load_policy(
+    weights: &ModelWeights,
+    options: &EngineOptions,
+) -> Result<Box<dyn Policy>, EngineError> {
+    let inner: Box<dyn Policy> = match options.device {
+        DeviceChoice::Cpu => Box::new(CpuPolicy::new(weights, options.cpu_threads)?),
+        DeviceChoice::Gpu => gpu_policy(weights, options)?,
+        DeviceChoice::Auto => match auto_gpu(weights, options) {
+            Ok(gpu) => gpu,
+            Err(reason) => {
+                tracing::warn!("{reason}; running on the CPU");
+                Box::new(CpuPolicy::new(weights, options.cpu_threads)?)
+            }
+        },
+    };
+    Ok(Box::new(CheckedPolicy { inner }))
+}
+
+#[cfg(feature = "gpu")]
+fn gpu_policy(
+    weights: &ModelWeights,
+    options: &EngineOptions,
+) -> Result<Box<dyn Policy>, EngineError> {
+    let ctx = crate::gpu::GpuContext::with_options(&options.gpu_options())?;
+    Ok(Box::new(crate::gpu::GpuDecoder::with_context(
+        ctx, weights,
+    )?))
+}
+
+#[cfg(not(feature = "gpu"))]
+fn gpu_policy(
+    _weights: &ModelWeights,
+    _options: &EngineOptions,
+) -> Result<Box<dyn Policy>, EngineError> {
+    Err(EngineError::DeviceUnavailable(NO_GPU_SUPPORT.to_string()))
+}
+
+/// Why a build without the `gpu` feature cannot run on a GPU.
+#[cfg(not(feature = "gpu"))]
+const NO_GPU_SUPPORT: &str =
+    "no GPU support: autograsp-engine was built without the `gpu` feature (CPU only)";
+
+/// The GPU decoder `auto` takes: a hardware adapter, or a software one
+/// (lavapipe) only when [`EngineOptions::adapter`] names it, since on the
+/// same CPU the CPU path is many times faster. The error is the reason to
+/// fall back.
+#[cfg(feature = "gpu")]
+fn auto_gpu(weights: &ModelWeights, options: &EngineOptions) -> Result<Box<dyn Policy>, String> {
+    let ctx = crate::gpu::GpuContext::with_options(&options.gpu_options())
+        .map_err(|e| format!("no usable GPU ({e})"))?;
+    let adapter = ctx.adapter();
+    if adapter.device_type == crate::gpu::wgpu::DeviceType::Cpu && options.adapter.is_none() {
+        return Err(format!(
+            "the best GPU adapter is the software renderer {:?}, slower than the CPU path (name it as the adapter, e.g. {}=<name>, or use --device gpu to run on it anyway)",
+            adapter.name,
+            crate::gpu::context::ADAPTER_ENV
+        ));
+    }
+    match crate::gpu::GpuDecoder::with_context(ctx, weights) {
+        Ok(gpu) => Ok(Box::new(gpu)),
+        Err(e) => Err(format!("GPU decoder failed to load ({e})")),
+    }
+}
+
+#[cfg(not(feature = "gpu"))]
+fn auto_gpu(_weights: &ModelWeights, _options: &EngineOptions) -> Result<Box<dyn Policy>, String> {
+    Err(NO_GPU_SUPPORT.to_string())
+}
+
+/// The CPU decoder on its own rayon pool when a thread count is given, so
+/// `cpu_threads` bounds this policy's workers whatever else the process runs.
+struct CpuPolicy {
+    /// `None`: the process-wide pool (all cores).
+    pool: Option<rayon::ThreadPool>,
+    decoder: crate::cpu::CpuDecoder,
+}
+
+impl CpuPolicy {
+    fn new(weights: &ModelWeights, threads: usize) -> Result<Self, EngineError> {
+        if threads > MAX_CPU_THREADS {
+            return Err(EngineError::InvalidOption {
+                name: "cpu_threads",
+                value: threads.to_string(),
+                expected: format!("0 (all cores) to {MAX_CPU_THREADS}"),
+            });
+        }
+        if threads == 0 {
+            return Ok(Self {
+                pool: None,
+                decoder: crate::cpu::CpuDecoder::new(weights)?,
+            });
+        }
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .thread_name(|i| format!("autograsp-cpu-{i}"))
+            .build()
+            .map_err(|e| EngineError::CpuThreads {
+                threads,
+                message: e.to_string(),
+            })?;
+        // Built inside the pool, so anything sized by the thread count sees
+        // this pool's.
+        let decoder = pool.install(|| crate::cpu::CpuDecoder::new(weights))?;
+        Ok(Self {
+            pool: Some(pool),
+            decoder,
+        })
+    }
+
+    fn run<R: Send>(&mut self, f: impl FnOnce(&mut crate::cpu::CpuDecoder) -> R + Send) -> R {
+        match &self.pool {
+            Some(pool) => pool.install(|| f(&mut self.decoder)),
+            None => f(&mut self.decoder),
+        }
+    }
+}
+
+impl Policy for CpuPolicy {
+    fn config(&self) -> &ModelConfig {
+        self.decoder.config()
+    }
+
+    fn device(&self) -> String {
+        match &self.pool {
+            Some(pool) => pool.install(|| self.decoder.device()),
+            None => self.decoder.device(),
+        }
+    }
+
+    fn infer(&mut self, input: &PolicyInput<'_>) -> Result<Actions, EngineError> {
+        self.run(|d| d.infer(input))
+    }
+
+    fn infer_traced(&mut self, input: &PolicyInput<'_>) -> Result<Trace, EngineError> {
+        self.run(|d| d.infer_traced(input))
+    }
+
+    fn last_timing(&self) -> Option<StepTiming> {
+        self.decoder.last_timing()
+    }
+
+    fn last_launches(&self) -> Option<StepLaunches> {
+        self.decoder.last_launches()
+    }
+}
+
+/// The one place both executors' steps are checked: inputs validated before
+/// the step, every output value after it.
+struct CheckedPolicy {
+    inner: Box<dyn Policy>,
+}
+
+impl CheckedPolicy {
+    /// The first traced stage holding a non-finite value, re-running the
+    /// step traced; `fallback` (the position in the actions) when the
+    /// re-run does not reproduce it.
+    fn locate_non_finite(&mut self, input: &PolicyInput<'_>, fallback: usize) -> EngineError {
+        match self.inner.infer_traced(input) {
+            Ok(trace) => first_non_finite(&trace).unwrap_or(EngineError::NonFiniteOutput {
+                stage: "actions",
+                index: fallback,
+            }),
+            Err(_) => EngineError::NonFiniteOutput {
+                stage: "actions",
+                index: fallback,
+            },
+        }
+    }
+}
+
+/// [`EngineError::NonFiniteOutput`] for the first stage of `trace` that
+/// holds a NaN or infinity.
+fn first_non_finite(trace: &Trace) -> Option<EngineError> {
+    trace.stages.iter().find_map(|stage| {
+        stage
+            .data
+            .iter()
+            .position(|v| !v.is_finite())
+            .map(|index| EngineError::NonFiniteOutput {
+                stage: stage.name,
+                index,
+            })
+    })
+}
+
+impl Policy for CheckedPolicy {
+    fn config(&self) -> &ModelConfig {
+        self.inner.config()
+    }
+
+    fn device(&self) -> String {
+        self.inner.device()
+    }
+
+    fn infer(&mut self, input: &PolicyInput<'_>) -> Result<Actions, EngineError> {
+        input.validate(self.inner.config())?;
+        let actions = self.inner.infer(input)?;
+        let expected = self.inner.config().chunk * self.inner.config().joints;
+        if actions.values.len() != expected {
+            return Err(EngineError::OutputShape {
+                expected,
+                actual: actions.values.len(),
+            });
+        }
+        match actions.values.iter().position(|v| !v.is_finite()) {
+            Some(index) => Err(self.locate_non_finite(input, index)),
+            None => Ok(actions),
+        }
+    }
+
+    fn infer_traced(&mut self, input: &PolicyInput<'_>) -> Result<Trace, EngineError> {
+        input.validate(self.inner.config())?;
+        let trace = self.inner.infer_traced(input)?;
+        match first_non_finite(&trace) {
+            Some(e) => Err(e),
+            None => Ok(trace),
+        }
+    }
+
+    fn last_timing(&self) -> Option<StepTiming> {
+        self.inner.last_timing()
+    }
+
+    fn last_launches(&self) -> Option<StepLaunches> {
+        self.inner.last_launches()
+    }
+}
