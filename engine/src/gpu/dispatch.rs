@@ -145,6 +145,31 @@ impl Dispatch {
     }
 }
 
+/// Test support on the context, kept here so the context does not depend
+/// on the launch type.
+impl GpuContext {
+    /// Run `dispatches` in one compute pass and return `outputs` as f32
+    /// (for the kernel tests: engine feature `testing`).
+    #[cfg(any(test, feature = "testing"))]
+    pub fn run(
+        &mut self,
+        dispatches: &[Dispatch],
+        outputs: &[(&wgpu::Buffer, usize)],
+    ) -> Result<Vec<Vec<f32>>, EngineError> {
+        let mut encoder = self.encoder("run");
+        {
+            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some("run"),
+                timestamp_writes: None,
+            });
+            for d in dispatches {
+                d.encode(&mut pass);
+            }
+        }
+        self.read_f32s(encoder, outputs)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::fold_workgroups;
