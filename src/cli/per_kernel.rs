@@ -165,9 +165,17 @@ impl PerKernel {
             "per-kernel GPU time (timestamp queries, median of {} steps; software adapters report meaningless times):",
             self.steps()
         );
-        for k in self.kernels() {
+        let kernels = self.kernels();
+        // The name column fits the longest kernel name.
+        let w = kernels
+            .iter()
+            .map(|k| k.kernel.len())
+            .max()
+            .unwrap_or(0)
+            .max(16);
+        for k in &kernels {
             println!(
-                "  {:<16} {:>4} launches {:>10.1} us  {:>5.1} %  {:>8.2} GFLOP/s {:>8.2} GB/s",
+                "  {:<w$} {:>4} launches {:>10.1} us  {:>5.1} %  {:>8.2} GFLOP/s {:>8.2} GB/s",
                 k.kernel,
                 k.launches,
                 k.nanos / 1e3,
@@ -177,7 +185,7 @@ impl PerKernel {
             );
         }
         println!(
-            "  {:<16} {:>4} launches {:>10.1} us",
+            "  {:<w$} {:>4} launches {:>10.1} us",
             "total",
             dispatches,
             total / 1e3
@@ -190,8 +198,16 @@ impl PerKernel {
             stages[2] / 1e6
         );
         println!("slowest launches:");
-        for (label, ns) in self.slowest_launches().iter().take(8) {
-            println!("  {label:<32} {:>10.1} us", ns / 1e3);
+        let slowest = self.slowest_launches();
+        let slowest = &slowest[..slowest.len().min(8)];
+        let w = slowest
+            .iter()
+            .map(|(l, _)| l.len())
+            .max()
+            .unwrap_or(0)
+            .max(32);
+        for (label, ns) in slowest {
+            println!("  {label:<w$} {:>10.1} us", ns / 1e3);
         }
     }
 }
