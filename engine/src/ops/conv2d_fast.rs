@@ -24,6 +24,9 @@ use crate::error::EngineError;
 /// Output channels per packed weight block (two AVX-512 registers).
 pub const BLOCK: usize = 32;
 
+/// Weight rows (`ci` steps) the AVX-512 kernel prefetches ahead.
+const PREFETCH: usize = 8;
+
 /// Below this many multiply-adds a call runs on the calling thread.
 const PARALLEL_MACS: usize = 1 << 19;
 
@@ -550,6 +553,11 @@ unsafe fn tile_avx512<const P: usize>(t: &Tile) {
                 let ip = t.inp.add(ky * t.row + kx * t.tapx);
                 let wp = t.wgt.add(ky * t.wky + kx * t.wkx);
                 for ci in 0..t.cin {
+                    // The weights stream from L2: fetch them a few
+                    // iterations ahead (a hint; it never faults).
+                    let ahead = wp.wrapping_add((ci + PREFETCH) * BLOCK).cast::<i8>();
+                    _mm_prefetch::<_MM_HINT_T0>(ahead);
+                    _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(64));
                     let w0 = _mm512_loadu_ps(wp.add(ci * BLOCK));
                     let w1 = _mm512_loadu_ps(wp.add(ci * BLOCK + 16));
                     for p in 0..P {
