@@ -12,6 +12,8 @@
 //! - the gate `y · silu(g)` applied on the scan's output, written straight
 //!   into `y` (each task writes its own columns).
 
+use std::cell::RefCell;
+
 use rayon::prelude::*;
 
 use super::activation::{silu, softplus};
@@ -118,7 +120,32 @@ pub fn selective_scan_fast(isa: Isa, x: &ScanFast<'_>, y: &mut [f32]) -> Result<
     };
     // B and C per state chunk, `[chunk][t][B 16 | C 16]`, zeros past n.
     let chunks = n.div_ceil(CHUNK);
-    let mut bc = vec![0.0f32; chunks * len * 2 * CHUNK];
+    BC_SCRATCH.with_borrow_mut(|bc| {
+        zeroed(bc, chunks * len * 2 * CHUNK);
+        scan_blocks(isa, x, bc, y)
+    });
+    Ok(())
+}
+
+/// `v` holding `n` zeros; its allocation is kept between calls.
+fn zeroed(v: &mut Vec<f32>, n: usize) {
+    v.clear();
+    v.resize(n, 0.0);
+}
+
+thread_local! {
+    /// B and C regrouped per state chunk (the calling thread's, kept
+    /// between calls so a step allocates nothing here).
+    static BC_SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    /// Each worker's Δ, u and accumulator rows for one channel block.
+    static TASK_SCRATCH: RefCell<[Vec<f32>; 3]> =
+        const { RefCell::new([Vec::new(), Vec::new(), Vec::new()]) };
+}
+
+/// The scan of every channel block, with `bc` zeroed to
+/// `chunks × len × 2·CHUNK` values (checked by the caller).
+fn scan_blocks(isa: Isa, x: &ScanFast<'_>, bc: &mut [f32], y: &mut [f32]) {
+    let (len, ch, n) = (x.len, x.channels, x.n);
     for t in 0..len {
         for j in 0..n {
             let at = ((j / CHUNK) * len + t) * 2 * CHUNK + j % CHUNK;
@@ -128,37 +155,55 @@ pub fn selective_scan_fast(isa: Isa, x: &ScanFast<'_>, y: &mut [f32]) -> Result<
     }
     let out = Shared(y.as_mut_ptr());
     let blocks = ch.div_ceil(LANES);
+    let bc = &*bc;
     let task = |blk: usize| {
-        let mut dt = vec![0.0f32; len * LANES];
-        let mut u = vec![0.0f32; len * LANES];
-        let mut acc = vec![0.0f32; len * LANES];
-        let c0 = blk * LANES;
-        prepare(isa, x, c0, &mut dt, &mut u);
-        for chunk in 0..chunks {
-            let a2: &[f32; CHUNK * LANES] = x.a2[(blk * chunks + chunk) * CHUNK * LANES..]
-                [..CHUNK * LANES]
-                .try_into()
-                .expect("one packed chunk");
-            let bc = &bc[chunk * len * 2 * CHUNK..][..len * 2 * CHUNK];
-            match isa {
-                #[cfg(target_arch = "x86_64")]
-                Isa::Avx512 => {
-                    // SAFETY: `usable` above checked that the CPU has AVX-512F.
-                    unsafe { chunk_avx512(&dt, &u, a2, bc, &mut acc) }
-                }
-                _ => chunk_scan(isa, &dt, &u, a2, bc, &mut acc),
+        TASK_SCRATCH.with_borrow_mut(|[dt, u, acc]| {
+            for v in [&mut *dt, &mut *u, &mut *acc] {
+                zeroed(v, len * LANES);
             }
-        }
-        // SAFETY: block `blk` alone writes columns c0..c0+16 of `y`, which
-        // `check` sized for `len` rows.
-        unsafe { finish(isa, x, c0, &acc, &u, out) };
+            scan_block(isa, x, bc, blk, dt, u, acc, out);
+        })
     };
     if blocks > 1 && len * ch * n >= 1 << 15 {
         (0..blocks).into_par_iter().for_each(task);
     } else {
         (0..blocks).for_each(task);
     }
-    Ok(())
+}
+
+/// One block of `LANES` channels: Δ and u, every state chunk, then `y`.
+#[allow(clippy::too_many_arguments)]
+fn scan_block(
+    isa: Isa,
+    x: &ScanFast<'_>,
+    bc: &[f32],
+    blk: usize,
+    dt: &mut [f32],
+    u: &mut [f32],
+    acc: &mut [f32],
+    out: Shared,
+) {
+    let (len, chunks) = (x.len, x.n.div_ceil(CHUNK));
+    let c0 = blk * LANES;
+    prepare(isa, x, c0, dt, u);
+    for chunk in 0..chunks {
+        let a2: &[f32; CHUNK * LANES] = x.a2[(blk * chunks + chunk) * CHUNK * LANES..]
+            [..CHUNK * LANES]
+            .try_into()
+            .expect("one packed chunk");
+        let bc = &bc[chunk * len * 2 * CHUNK..][..len * 2 * CHUNK];
+        match isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => {
+                // SAFETY: `usable` above checked that the CPU has AVX-512F.
+                unsafe { chunk_avx512(dt, u, a2, bc, acc) }
+            }
+            _ => chunk_scan(isa, dt, u, a2, bc, acc),
+        }
+    }
+    // SAFETY: block `blk` alone writes columns c0..c0+16 of `y`, which
+    // `check` sized for `len` rows.
+    unsafe { finish(isa, x, c0, acc, u, out) };
 }
 
 /// Every slice of `x` (and a `y` of `y_len` values) long enough.
