@@ -26,6 +26,7 @@ pub mod scan_order;
 pub mod selective_scan;
 pub mod selective_scan_fast;
 pub mod tokens;
+pub mod vmath;
 pub mod winograd;
 
 use crate::error::EngineError;

@@ -185,7 +185,13 @@ fn scan_block(
 ) {
     let (len, chunks) = (x.len, x.n.div_ceil(CHUNK));
     let c0 = blk * LANES;
-    prepare(isa, x, c0, dt, u);
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `selective_scan_fast` checked that the CPU has AVX-512F
+        // and that every operand holds `len` rows.
+        Isa::Avx512 => unsafe { prepare_avx512(x, c0, dt, u) },
+        _ => prepare(isa, x, c0, dt, u),
+    }
     for chunk in 0..chunks {
         let a2: &[f32; CHUNK * LANES] = x.a2[(blk * chunks + chunk) * CHUNK * LANES..]
             [..CHUNK * LANES]
@@ -201,9 +207,104 @@ fn scan_block(
             _ => chunk_scan(isa, dt, u, a2, bc, acc),
         }
     }
-    // SAFETY: block `blk` alone writes columns c0..c0+16 of `y`, which
-    // `check` sized for `len` rows.
-    unsafe { finish(isa, x, c0, acc, u, out) };
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: as above; block `blk` alone writes columns c0..c0+16 of
+        // `y`, which `check` sized for `len` rows.
+        Isa::Avx512 => unsafe { finish_avx512(x, c0, acc, u, out) },
+        // SAFETY: as above.
+        _ => unsafe { finish(isa, x, c0, acc, u, out) },
+    }
+}
+
+/// [`prepare_body`] in AVX-512 intrinsics: masked loads of the block's
+/// columns (no per-row copies), `dt_proj` as 16-lane FMAs and a vector
+/// softplus.
+///
+/// # Safety
+/// The CPU must have AVX-512F, `x` must have passed `check`, and `dt`
+/// and `u` must hold `len × 16` values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn prepare_avx512(x: &ScanFast<'_>, c0: usize, dt: &mut [f32], u: &mut [f32]) {
+    use std::arch::x86_64::*;
+
+    use super::vmath::softplus512;
+    let ch = x.channels;
+    let mask = lane_mask(ch - c0);
+    assert!(dt.len() >= x.len * LANES && u.len() >= x.len * LANES);
+    // SAFETY: rows t < len of `u` and Δ hold columns c0..c0+count (checked
+    // by `check`), masked lanes are not read, and `dt`/`u` hold `len` rows
+    // of 16 (asserted).
+    unsafe {
+        for t in 0..x.len {
+            let uv = _mm512_maskz_loadu_ps(mask, x.u.as_ptr().add(t * ch + c0));
+            _mm512_storeu_ps(u.as_mut_ptr().add(t * LANES), uv);
+            let d = match x.delta {
+                Delta::Given(d) => _mm512_maskz_loadu_ps(mask, d.as_ptr().add(t * ch + c0)),
+                Delta::Projected {
+                    x: xr,
+                    stride,
+                    rank,
+                    weight_t,
+                    bias,
+                } => {
+                    let mut v = _mm512_maskz_loadu_ps(mask, bias.as_ptr().add(c0));
+                    let row = xr.as_ptr().add(t * stride);
+                    let wb = weight_t.as_ptr().add((c0 / LANES) * rank * LANES);
+                    for r in 0..rank {
+                        v = _mm512_fmadd_ps(
+                            _mm512_set1_ps(*row.add(r)),
+                            _mm512_loadu_ps(wb.add(r * LANES)),
+                            v,
+                        );
+                    }
+                    softplus512(v)
+                }
+            };
+            _mm512_storeu_ps(dt.as_mut_ptr().add(t * LANES), d);
+        }
+    }
+}
+
+/// [`finish`] in AVX-512 intrinsics: `y = (acc + D·u) [· silu(g)]` with a
+/// vector silu and masked stores of the block's valid columns.
+///
+/// # Safety
+/// As [`finish`], and the CPU must have AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn finish_avx512(x: &ScanFast<'_>, c0: usize, acc: &[f32], u: &[f32], y: Shared) {
+    use std::arch::x86_64::*;
+
+    use super::vmath::silu512;
+    let ch = x.channels;
+    let mask = lane_mask(ch - c0);
+    assert!(acc.len() >= x.len * LANES && u.len() >= x.len * LANES);
+    // SAFETY: the caller's contract for `y`; `acc`/`u` hold `len` rows of
+    // 16 (asserted), and the gate rows hold columns c0..c0+count (checked
+    // by `check`); masked lanes are neither read nor written.
+    unsafe {
+        let dv = _mm512_maskz_loadu_ps(mask, x.d.as_ptr().add(c0));
+        for t in 0..x.len {
+            let mut v = _mm512_fmadd_ps(
+                dv,
+                _mm512_loadu_ps(u.as_ptr().add(t * LANES)),
+                _mm512_loadu_ps(acc.as_ptr().add(t * LANES)),
+            );
+            if let Some((g, stride)) = x.gate {
+                let gv = _mm512_maskz_loadu_ps(mask, g.as_ptr().add(t * stride + c0));
+                v = _mm512_mul_ps(v, silu512(gv));
+            }
+            _mm512_mask_storeu_ps(y.get().add(t * ch + c0), mask, v);
+        }
+    }
+}
+
+/// The first `n` (at most 16) lanes.
+#[cfg(target_arch = "x86_64")]
+fn lane_mask(n: usize) -> u16 {
+    ((1u32 << n.min(LANES)) - 1) as u16
 }
 
 /// Every slice of `x` (and a `y` of `y_len` values) long enough.
