@@ -651,10 +651,20 @@ fn fast_kernels_reject_bad_shapes() {
 #[test]
 fn mamba_fast_matches_reference() {
     // The paper layer width (d = 512, d_inner = 1024, N = 16, R = 32) at
-    // the paper's L2, and the tiny one.
+    // the paper's L2, the tiny one, and d_inner = 26 / 3 (not a whole
+    // number of 16-lane blocks: masked columns) at lengths 1 and 3.
     for (cfg, len) in [
         (ModelConfig::tiny(), 11),
         (ModelConfig::paper(), ModelConfig::paper().l2()),
+        (ModelConfig::tiny().with_d_model(13), 3),
+        (ModelConfig::tiny().with_d_model(13), 1),
+        (
+            ModelConfig {
+                expand: 3,
+                ..ModelConfig::tiny().with_d_model(1)
+            },
+            4,
+        ),
     ] {
         let cfg = ModelConfig {
             n_encoder_layers: 1,
@@ -679,7 +689,7 @@ fn mamba_fast_matches_reference() {
             mamba_residual_fast(isa, &fast, &x, len, &mut s, &mut got).unwrap();
             FAST.check(&format!("{isa:?} mamba d={d} L={len}"), &got, &want);
         }
-        let mut short = vec![0.0; d];
+        let mut short = vec![0.0; len * d - 1];
         assert!(mamba_residual_fast(Isa::Portable, &fast, &x, len, &mut s, &mut short).is_err());
     }
 }

@@ -544,6 +544,8 @@ unsafe fn tile_avx512<const P: usize>(t: &Tile) {
     // SAFETY: the caller guarantees the tile's pointers cover every tap and
     // pixel read and every channel written (masked to `nch`).
     unsafe {
+        let lanes = |n: usize| -> __mmask16 { ((1u32 << n.min(16)) - 1) as __mmask16 };
+        let (m0, m1) = (lanes(t.nch), lanes(t.nch.saturating_sub(16)));
         let b0 = _mm512_loadu_ps(t.bias);
         let b1 = _mm512_loadu_ps(t.bias.add(16));
         let mut a0 = [b0; P];
@@ -568,8 +570,6 @@ unsafe fn tile_avx512<const P: usize>(t: &Tile) {
                 }
             }
         }
-        let lanes = |n: usize| -> __mmask16 { ((1u32 << n.min(16)) - 1) as __mmask16 };
-        let (m0, m1) = (lanes(t.nch), lanes(t.nch.saturating_sub(16)));
         let zero = _mm512_setzero_ps();
         for p in 0..P {
             let (mut v0, mut v1) = (a0[p], a1[p]);

@@ -154,6 +154,54 @@ fn conv1d_body(x: &[f32], x_stride: usize, t0: usize, wt: &[f32], bias: &[f32], 
     }
 }
 
+/// [`conv1d_body`] in AVX-512 intrinsics: 16 channels per step (masked at
+/// the end) and the vector silu of [`super::vmath`].
+///
+/// # Safety
+/// The CPU must have AVX-512F; `x` must hold rows `..t0 + rows` of
+/// `bias.len()` values `x_stride` apart, and `wt` `K` rows of them.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn conv1d_avx512(
+    x: &[f32],
+    x_stride: usize,
+    t0: usize,
+    wt: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+
+    use super::vmath::silu512;
+    let channels = bias.len();
+    let k = wt.len() / channels;
+    assert!(out.len().is_multiple_of(channels) && wt.len() == k * channels);
+    let rows = out.len() / channels;
+    assert!(rows == 0 || x.len() >= (t0 + rows - 1) * x_stride + channels);
+    // SAFETY: the asserts bound every row of `x` (t ≤ t0 + rows - 1), `wt`
+    // and `out` read or written; masked lanes are not touched.
+    unsafe {
+        for i in 0..rows {
+            let t = t0 + i;
+            for c0 in (0..channels).step_by(16) {
+                let m = ((1u32 << (channels - c0).min(16)) - 1) as __mmask16;
+                let mut v = _mm512_maskz_loadu_ps(m, bias.as_ptr().add(c0));
+                for j in 0..k {
+                    let Some(src_t) = (t + j + 1).checked_sub(k) else {
+                        continue;
+                    };
+                    v = _mm512_fmadd_ps(
+                        _mm512_maskz_loadu_ps(m, wt.as_ptr().add(j * channels + c0)),
+                        _mm512_maskz_loadu_ps(m, x.as_ptr().add(src_t * x_stride + c0)),
+                        v,
+                    );
+                }
+                _mm512_mask_storeu_ps(out.as_mut_ptr().add(i * channels + c0), m, silu512(v));
+            }
+        }
+    }
+}
+
 fn conv1d_silu(
     isa: Isa,
     x: &[f32],
@@ -167,5 +215,16 @@ fn conv1d_silu(
     out[..len * channels]
         .par_chunks_mut(channels * TOKENS_PER_TASK)
         .enumerate()
-        .for_each(|(i, rows)| conv1d_chunk(isa, x, x_stride, i * TOKENS_PER_TASK, wt, bias, rows));
+        .for_each(|(i, rows)| {
+            let t0 = i * TOKENS_PER_TASK;
+            match isa {
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: the Mamba layer checked the operands for `len`
+                // rows, and the path is usable.
+                Isa::Avx512 if isa.is_available() => unsafe {
+                    conv1d_avx512(x, x_stride, t0, wt, bias, rows)
+                },
+                _ => conv1d_chunk(isa, x, x_stride, t0, wt, bias, rows),
+            }
+        });
 }
