@@ -1,6 +1,7 @@
 //! Timings of the CPU path's heaviest ops at the paper model's shapes, and
 //! of whole decoder steps. Run with `cargo bench --bench cpu_ops [SECTION]`
-//! (SECTION: matmul, conv, linear, mamba, scan or decoder; all by default).
+//! (SECTION: matmul, conv, linear, cold, mamba, scan or decoder; all by
+//! default).
 //! (A plain harness: median of repeated runs after warm-up, GFLOP/s where
 //! the op's work is well defined.)
 
@@ -219,6 +220,76 @@ fn main() {
                 });
                 report(&format!("  fast {:?} ({:.2}x)", isa, s / f), f, flops);
             }
+        }
+    }
+    if wanted("cold") {
+        // The packed kernels as the decoder runs them: each call on other
+        // weights than the last (rotating over more than L2 and most of L3
+        // holds), so weights stream from memory; best of 8 rounds.
+        let best = |calls: usize, mut f: Box<dyn FnMut(usize) + '_>| {
+            (0..8)
+                .map(|_| {
+                    let s = Instant::now();
+                    (0..calls).for_each(&mut f);
+                    s.elapsed().as_secs_f64() / calls as f64
+                })
+                .fold(f64::MAX, f64::min)
+        };
+        for (rows, inf, outf) in [(131, 512, 2048), (131, 1024, 512)] {
+            let wt = vec![0.01f32; outf * inf];
+            let sets: Vec<PackedConv> = (0..24)
+                .map(|_| PackedConv::from_linear_rows(&wt, outf, inf, None))
+                .collect();
+            let x = vec![0.5f32; rows * inf];
+            let mut out = vec![0.0f32; rows * outf];
+            let isa = Isa::detect();
+            let s = best(
+                48,
+                Box::new(|i| {
+                    linear_fast(isa, &x, rows, inf, &sets[i % 24], &mut out, outf, false)
+                        .expect("bench shapes fit")
+                }),
+            );
+            let flops = 2.0 * (rows * inf * outf) as f64;
+            report(
+                &format!("cold linear {rows}x{inf}->{outf} ({isa:?})"),
+                s,
+                flops,
+            );
+        }
+        for (h, w, cin, cout, st) in [(8, 10, 512, 512, 1), (60, 80, 64, 128, 2)] {
+            let wt = vec![0.01f32; cout * cin * 9];
+            let sets: Vec<PackedConv> = (0..8)
+                .map(|_| PackedConv::from_oihw(&wt, cout, cin, 3, st, 1, &vec![0.0; cout]))
+                .collect();
+            let x = vec![0.5f32; h * w * cin];
+            let (oh, ow) = (sets[0].out_size(h), sets[0].out_size(w));
+            let mut out = vec![0.0; oh * ow * cout];
+            let mut padded = Vec::new();
+            let isa = Isa::detect();
+            let s = best(
+                16,
+                Box::new(|i| {
+                    conv2d_fast(
+                        isa,
+                        &x,
+                        h,
+                        w,
+                        &sets[i % 8],
+                        None,
+                        true,
+                        &mut padded,
+                        &mut out,
+                    )
+                    .expect("bench shapes fit");
+                }),
+            );
+            let flops = 2.0 * (oh * ow * cout * cin * 9) as f64;
+            report(
+                &format!("cold conv2d {h}x{w}x{cin}->{cout} k3/{st} ({isa:?})"),
+                s,
+                flops,
+            );
         }
     }
     if wanted("mamba") {

@@ -24,8 +24,11 @@ use crate::error::EngineError;
 /// Output channels per packed weight block (two AVX-512 registers).
 pub const BLOCK: usize = 32;
 
-/// Weight rows (`ci` steps) the AVX-512 kernel prefetches ahead.
-const PREFETCH: usize = 8;
+/// Weight rows (`ci` steps) the AVX-512 kernel prefetches ahead: 4 KB,
+/// far enough to hide a miss to memory when weights stream from beyond L2
+/// (`cargo bench --bench cpu_ops cold`: 8 rows were 5–15 % slower on the
+/// out_proj and layer-4 shapes, 16–64 rows alike).
+const PREFETCH: usize = 32;
 
 /// Below this many multiply-adds a call runs on the calling thread.
 const PARALLEL_MACS: usize = 1 << 19;
@@ -555,8 +558,8 @@ unsafe fn tile_avx512<const P: usize>(t: &Tile) {
                 let ip = t.inp.add(ky * t.row + kx * t.tapx);
                 let wp = t.wgt.add(ky * t.wky + kx * t.wkx);
                 for ci in 0..t.cin {
-                    // The weights stream from L2: fetch them a few
-                    // iterations ahead (a hint; it never faults).
+                    // The weights stream from L2 or memory: fetch them
+                    // 4 KB ahead (a hint; it never faults).
                     let ahead = wp.wrapping_add((ci + PREFETCH) * BLOCK).cast::<i8>();
                     _mm_prefetch::<_MM_HINT_T0>(ahead);
                     _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(64));
