@@ -40,8 +40,8 @@ pub struct EngineOptions {
     /// Widen F16 weights to F32 on the GPU even where the adapter has
     /// `SHADER_F16`.
     pub force_f32: bool,
-    /// Worker threads of the CPU path for this policy; 0 = all cores (the
-    /// process-wide rayon pool). At most [`MAX_CPU_THREADS`].
+    /// Worker threads of the CPU path for this policy (its own pool); 0 =
+    /// all cores (rayon's default count). At most [`MAX_CPU_THREADS`].
     pub cpu_threads: usize,
 }
 
@@ -128,11 +128,11 @@ fn auto_gpu(_weights: &ModelWeights, _options: &EngineOptions) -> Result<Box<dyn
     Err(NO_GPU_SUPPORT.to_string())
 }
 
-/// The CPU decoder on its own rayon pool when a thread count is given, so
-/// `cpu_threads` bounds this policy's workers whatever else the process runs.
+/// The CPU decoder on its own rayon pool, so `cpu_threads` bounds this
+/// policy's workers whatever else the process runs, and each step runs as
+/// one job inside the pool.
 struct CpuPolicy {
-    /// `None`: the process-wide pool (all cores).
-    pool: Option<rayon::ThreadPool>,
+    pool: rayon::ThreadPool,
     decoder: crate::cpu::CpuDecoder,
 }
 
@@ -145,12 +145,15 @@ impl CpuPolicy {
                 expected: format!("0 (all cores) to {MAX_CPU_THREADS}"),
             });
         }
-        if threads == 0 {
-            return Ok(Self {
-                pool: None,
-                decoder: crate::cpu::CpuDecoder::new(weights)?,
-            });
-        }
+        // 0 is every core (rayon's default count, which RAYON_NUM_THREADS
+        // sets). The step still runs inside a pool of its own: the calling
+        // thread then works as one of its workers, where work injected
+        // into the global pool from outside woke a worker and put the
+        // caller to sleep at each of the step's ~80 parallel regions.
+        let threads = match threads {
+            0 => rayon::current_num_threads(),
+            n => n,
+        };
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .thread_name(|i| format!("autograsp-cpu-{i}"))
@@ -162,17 +165,11 @@ impl CpuPolicy {
         // Built inside the pool, so anything sized by the thread count sees
         // this pool's.
         let decoder = pool.install(|| crate::cpu::CpuDecoder::new(weights))?;
-        Ok(Self {
-            pool: Some(pool),
-            decoder,
-        })
+        Ok(Self { pool, decoder })
     }
 
     fn run<R: Send>(&mut self, f: impl FnOnce(&mut crate::cpu::CpuDecoder) -> R + Send) -> R {
-        match &self.pool {
-            Some(pool) => pool.install(|| f(&mut self.decoder)),
-            None => f(&mut self.decoder),
-        }
+        self.pool.install(|| f(&mut self.decoder))
     }
 }
 
@@ -182,10 +179,7 @@ impl Policy for CpuPolicy {
     }
 
     fn device(&self) -> String {
-        match &self.pool {
-            Some(pool) => pool.install(|| self.decoder.device()),
-            None => self.decoder.device(),
-        }
+        self.pool.install(|| self.decoder.device())
     }
 
     fn infer(&mut self, input: &PolicyInput<'_>) -> Result<Actions, EngineError> {
