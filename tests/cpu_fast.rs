@@ -221,10 +221,10 @@ fn winograd_matches_reference_on_awkward_shapes() {
 #[test]
 fn winograd_matches_reference_on_paper_shapes() {
     let mut rng = StdRng::seed_from_u64(22);
-    // Layers 1–3 of the paper backbone (240×320 frames); layer 1's map is
+    // Layers 1–4 of the paper backbone (240×320 frames); layer 1's map is
     // cropped in height to keep the test short.
     let mut worst = 0f32;
-    for (h, w, c) in [(12, 80, 64), (30, 40, 128), (15, 20, 256)] {
+    for (h, w, c) in [(12, 80, 64), (30, 40, 128), (15, 20, 256), (8, 10, 512)] {
         worst = worst.max(check_winograd(&mut rng, h, w, c, c));
     }
     println!("winograd worst error on paper shapes: {worst:.2e}");
@@ -247,11 +247,12 @@ fn winograd_takes_only_eligible_convolutions() {
         WinogradConv::from_oihw(&w[..9], 4, 2, 3, 1, 1, &b).is_none(),
         "short weight"
     );
-    let big = vec![0.0; 512 * 9];
+    let big = vec![0.0; 513 * 9];
     assert!(
-        WinogradConv::from_oihw(&big, 512, 1, 3, 1, 1, &[0.0; 512]).is_none(),
-        "layer 4 stays direct"
+        WinogradConv::from_oihw(&big, 513, 1, 3, 1, 1, &[0.0; 513]).is_none(),
+        "wider than MAX_CHANNELS stays direct"
     );
+    assert!(WinogradConv::from_oihw(&big[..512 * 9], 512, 1, 3, 1, 1, &[0.0; 512]).is_some());
     let wino = WinogradConv::from_oihw(&w, 4, 2, 3, 1, 1, &b).unwrap();
     let x = vec![1.0; 5 * 5 * 2];
     let mut out = vec![0.0; 5 * 5 * 4];

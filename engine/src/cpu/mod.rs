@@ -52,7 +52,7 @@ struct Block {
     conv1: PackedConv,
     conv2: PackedConv,
     downsample: Option<PackedConv>,
-    /// conv1 and conv2 for Winograd, where eligible (layers 1–3).
+    /// conv1 and conv2 for Winograd, where eligible (the stride-1 3×3 ones).
     wino: [Option<WinogradConv>; 2],
 }
 
@@ -201,7 +201,7 @@ impl CpuDecoder {
         })
     }
 
-    /// Run the eligible 3×3 convolutions (layers 1–3) through Winograd
+    /// Run the eligible 3×3 convolutions (stride 1, layers 1–4) through Winograd
     /// F(2,3) (`true`, the default) or the direct kernel.
     pub fn with_winograd(mut self, on: bool) -> Self {
         self.winograd = on;

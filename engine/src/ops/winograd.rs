@@ -1,5 +1,5 @@
 //! Winograd F(2×2, 3×3) for the stride-1, pad-1 3×3 convolutions of the
-//! backbone's layers 1–3: the fast twin of [`super::conv2d`] for those
+//! backbone (layers 1–4): the fast twin of [`super::conv2d`] for those
 //! shapes, 4 multiply-adds per output value instead of 9.
 //!
 //! `Y = Aᵀ[(G g Gᵀ) ⊙ (Bᵀ d B)]A` per 2×2 output tile `Y`, 4×4 input tile
@@ -14,9 +14,10 @@
 //!   micro-kernel of [`super::conv2d_fast`] (AVX-512, AVX2+FMA or portable),
 //!   and stores `Aᵀ M A` with bias, residual and ReLU fused.
 //!
-//! Layer 4 (512 channels, 8×10 maps) stays direct: its weights dominate and
-//! F(2,3) would only add their transform's 16/9 to the traffic. F(4,3) is
-//! not used: its transforms lose too many bits for the 1e-5 contract.
+//! Layer 4 (512 channels, 8×10 maps) streams its weights from memory, and
+//! F(2,3) adds 16/9 to that traffic, yet it still wins there (see
+//! [`MAX_CHANNELS`]). F(4,3) is not used: its transforms lose too many bits
+//! for the 1e-5 contract.
 
 use std::cell::RefCell;
 
@@ -28,9 +29,12 @@ use super::conv2d_fast::{BLOCK, PackedConv, Tile, conv2d_fast, run_pixels};
 use super::isa::{Isa, dispatch};
 use crate::error::EngineError;
 
-/// Convolutions with more output channels than this stay direct (the
-/// backbone's layer 4).
-pub const MAX_CHANNELS: usize = 256;
+/// Convolutions with more output channels than this stay direct: the
+/// transformed weights are 16/9 of the direct ones, and from layer 4's
+/// 512 × 512 (16.8 MB a convolution, 20 tiles) on, the GEMM step streams
+/// them from memory. At 512 Winograd is still ahead: 1.65 against 1.82 ms
+/// a layer-4 convolution in the decoder (same run).
+pub const MAX_CHANNELS: usize = 512;
 
 /// Positions of the 4×4 transformed tile.
 const XI: usize = 16;
