@@ -431,7 +431,7 @@ fn input_body(
                 let Some(iy) = at(ty, r, h) else { continue };
                 for c in 0..4 {
                     let Some(ix) = at(tx, c, w) else { continue };
-                    d[r * 4 + c][..n].copy_from_slice(&input[(iy * w + ix) * cin + c0..][..n]);
+                    copy_lanes(&mut d[r * 4 + c], &input[(iy * w + ix) * cin + c0..], n);
                 }
             }
             let mut t = [[0.0f32; LANES]; XI];
@@ -459,10 +459,26 @@ fn input_body(
                     row[3][l] = d1 - d3;
                 }
                 for (b, row) in row.iter().enumerate() {
-                    v[(a * 4 + b) * slab + i * cin + c0..][..n].copy_from_slice(&row[..n]);
+                    let dst = &mut v[(a * 4 + b) * slab + i * cin + c0..];
+                    match dst.first_chunk_mut::<LANES>() {
+                        // A whole block: one fixed-size copy (vector moves,
+                        // not a memmove call per 16 values).
+                        Some(d) if n == LANES => *d = *row,
+                        _ => dst[..n].copy_from_slice(&row[..n]),
+                    }
                 }
             }
         }
+    }
+}
+
+/// The first `n ≤ 16` values of `src` into `dst` (a fixed-size copy when
+/// `n` is 16).
+#[inline(always)]
+fn copy_lanes(dst: &mut [f32; LANES], src: &[f32], n: usize) {
+    match src.first_chunk::<LANES>() {
+        Some(s) if n == LANES => *dst = *s,
+        _ => dst[..n].copy_from_slice(&src[..n]),
     }
 }
 
