@@ -8,6 +8,8 @@ mod common;
 use autograsp_engine::ops::conv2d::{Conv2dWeights, conv2d};
 use autograsp_engine::ops::conv2d_fast::{PackedConv, conv2d_fast, linear_fast};
 use autograsp_engine::ops::isa::Isa;
+use autograsp_engine::ops::layer_norm::{NormParams, layer_norm, two_norm};
+use autograsp_engine::ops::layer_norm_fast::{layer_norm_fast, two_norm_fast};
 use autograsp_engine::ops::linear::{LinearWeights, linear, linear_accumulate};
 use autograsp_engine::ops::mamba::{MambaScratch, MambaWeights, mamba_residual};
 use autograsp_engine::ops::mamba_fast::{MambaFast, mamba_residual_fast};
@@ -570,6 +572,66 @@ fn linear_fast_matches_reference() {
         let mut got = vec![0.0; rows * outf];
         linear_fast(isa, &x, rows, lda, &packed, &mut got, outf, false).unwrap();
         FAST.check(&format!("{isa:?} strided linear"), &got, &want);
+    }
+}
+
+#[test]
+fn layer_norms_fast_match_reference() {
+    let mut rng = StdRng::seed_from_u64(16);
+    // (rows, d, l1): the paper encoder/decoder norms, widths below, at and
+    // off the 16 lanes, one row, no rows, and an empty prefix.
+    for (rows, d, l1) in [
+        (111, 512, 111),
+        (131, 512, 111),
+        (1, 1, 1),
+        (3, 17, 1),
+        (5, 16, 0),
+        (0, 7, 0),
+        (4, 40, 4),
+    ] {
+        let x = random(&mut rng, rows * d, 4.0);
+        let (g1, b1) = (random(&mut rng, d, 2.0), random(&mut rng, d, 1.0));
+        let (g2, b2) = (random(&mut rng, d, 2.0), random(&mut rng, d, 1.0));
+        let feat = NormParams {
+            gamma: &g1,
+            beta: &b1,
+        };
+        let act = NormParams {
+            gamma: &g2,
+            beta: &b2,
+        };
+        let mut want = vec![0.0; rows * d];
+        layer_norm(&x, rows, &g1, &b1, 1e-5, &mut want).unwrap();
+        let mut want_two = vec![0.0; rows * d];
+        two_norm(&x, rows, l1, feat, act, 1e-5, &mut want_two).unwrap();
+        for isa in paths() {
+            let label = format!("{isa:?} layer_norm {rows}x{d}");
+            let mut got = vec![f32::NAN; rows * d];
+            layer_norm_fast(isa, &x, rows, &g1, &b1, 1e-5, &mut got).unwrap();
+            FAST.check(&label, &got, &want);
+            let mut got = vec![f32::NAN; rows * d];
+            two_norm_fast(isa, &x, rows, l1, feat, act, 1e-5, &mut got).unwrap();
+            FAST.check(&format!("{label} two_norm l1={l1}"), &got, &want_two);
+        }
+    }
+    // The reference's checks: a short input or output, a bias of another
+    // width, a prefix longer than the rows.
+    let (g, b) = (vec![1.0; 4], vec![0.0; 4]);
+    let p = NormParams {
+        gamma: &g,
+        beta: &b[..3],
+    };
+    let ok = NormParams {
+        gamma: &g,
+        beta: &b,
+    };
+    let mut out = vec![0.0; 8];
+    for isa in paths() {
+        assert!(layer_norm_fast(isa, &[0.0; 7], 2, &g, &b, 1e-5, &mut out).is_err());
+        assert!(layer_norm_fast(isa, &[0.0; 8], 2, &g, &b, 1e-5, &mut out[..7]).is_err());
+        assert!(layer_norm_fast(isa, &[0.0; 8], 2, &g, &b[..3], 1e-5, &mut out).is_err());
+        assert!(two_norm_fast(isa, &[0.0; 8], 2, 1, ok, p, 1e-5, &mut out).is_err());
+        assert!(two_norm_fast(isa, &[0.0; 8], 2, 3, ok, ok, 1e-5, &mut out).is_err());
     }
 }
 

@@ -13,7 +13,8 @@ use crate::ops::flip::{conditional_flip, flip};
 use crate::ops::head::{action_head, unnormalize_actions};
 use crate::ops::image_norm::normalize_imagenet;
 use crate::ops::isa::Isa;
-use crate::ops::layer_norm::{NormParams, layer_norm, two_norm};
+use crate::ops::layer_norm::NormParams;
+use crate::ops::layer_norm_fast::{layer_norm_fast, two_norm_fast};
 use crate::ops::linear::LinearWeights;
 use crate::ops::mamba::MambaScratch;
 use crate::ops::mamba_fast::{MambaFast, mamba_residual_fast};
@@ -342,7 +343,15 @@ impl CpuDecoder {
         let (d, eps) = (plan.dims.d_model, plan.config.layer_norm_eps);
         for ((norm, mixer), step) in self.encoder.iter().zip(&plan.encoder) {
             let len = step.len;
-            layer_norm(&b.seq, len, &norm.gamma, &norm.beta, eps, &mut b.normed)?;
+            layer_norm_fast(
+                self.isa,
+                &b.seq,
+                len,
+                &norm.gamma,
+                &norm.beta,
+                eps,
+                &mut b.normed,
+            )?;
             mamba_residual_fast(self.isa, mixer, &b.normed, len, &mut b.mamba, &mut b.seq)?;
             flip(&mut b.seq[..len * d], len, d)?;
         }
@@ -357,7 +366,8 @@ impl CpuDecoder {
         let eps = plan.config.layer_norm_eps;
         b.seq[l1 * d..l2 * d].copy_from_slice(&self.action_queries);
         for (layer, step) in self.decoder.iter().zip(&plan.decoder) {
-            two_norm(
+            two_norm_fast(
+                self.isa,
                 &b.seq,
                 step.len,
                 step.prefix_len,

@@ -18,12 +18,7 @@ pub fn layer_norm(
     out: &mut [f32],
 ) -> Result<(), EngineError> {
     let d = gamma.len();
-    need("layer_norm", "gain values (at least)", Some(1), d)?;
-    same("layer_norm", "bias values (the gain's)", d, beta.len())?;
-    let n = rows.checked_mul(d);
-    need("layer_norm", "input values (at least)", n, x.len())?;
-    need("layer_norm", "output values (at least)", n, out.len())?;
-    let n = n.unwrap_or(0);
+    let n = check(x.len(), rows, gamma, beta, out.len())?;
     for (xr, or) in x[..n].chunks_exact(d).zip(out[..n].chunks_exact_mut(d)) {
         let mean = xr.iter().sum::<f32>() / d as f32;
         let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
@@ -33,6 +28,43 @@ pub fn layer_norm(
         }
     }
     Ok(())
+}
+
+/// The checks of [`layer_norm`] (shared with its fast twin): the number
+/// of values `rows` rows of `gamma.len()` features hold.
+pub(super) fn check(
+    x_len: usize,
+    rows: usize,
+    gamma: &[f32],
+    beta: &[f32],
+    out_len: usize,
+) -> Result<usize, EngineError> {
+    let d = gamma.len();
+    need("layer_norm", "gain values (at least)", Some(1), d)?;
+    same("layer_norm", "bias values (the gain's)", d, beta.len())?;
+    let n = rows.checked_mul(d);
+    need("layer_norm", "input values (at least)", n, x_len)?;
+    need("layer_norm", "output values (at least)", n, out_len)?;
+    Ok(n.unwrap_or(0))
+}
+
+/// The checks of [`two_norm`] (shared with its fast twin): the index of
+/// the first action value and the number of values.
+pub(super) fn check_two(
+    x_len: usize,
+    rows: usize,
+    l1: usize,
+    feat: NormParams<'_>,
+    act: NormParams<'_>,
+    out_len: usize,
+) -> Result<(usize, usize), EngineError> {
+    let d = feat.gamma.len();
+    need("two_norm", "rows (at least the prefix)", Some(l1), rows)?;
+    same("two_norm", "action norm width", d, act.gamma.len())?;
+    let n = rows.checked_mul(d);
+    need("two_norm", "input values (at least)", n, x_len)?;
+    need("two_norm", "output values (at least)", n, out_len)?;
+    Ok((l1 * d, n.unwrap_or(0)))
 }
 
 /// One LayerNorm's gain and bias.
@@ -55,13 +87,7 @@ pub fn two_norm(
     eps: f32,
     out: &mut [f32],
 ) -> Result<(), EngineError> {
-    let d = feat.gamma.len();
-    need("two_norm", "rows (at least the prefix)", Some(l1), rows)?;
-    same("two_norm", "action norm width", d, act.gamma.len())?;
-    let n = rows.checked_mul(d);
-    need("two_norm", "input values (at least)", n, x.len())?;
-    need("two_norm", "output values (at least)", n, out.len())?;
-    let (split, n) = (l1 * d, n.unwrap_or(0));
+    let (split, n) = check_two(x.len(), rows, l1, feat, act, out.len())?;
     let (of, oa) = out[..n].split_at_mut(split);
     layer_norm(&x[..split], l1, feat.gamma, feat.beta, eps, of)?;
     layer_norm(&x[split..n], rows - l1, act.gamma, act.beta, eps, oa)

@@ -17,6 +17,7 @@ pub mod head;
 pub mod image_norm;
 pub mod isa;
 pub mod layer_norm;
+pub mod layer_norm_fast;
 pub mod linear;
 pub mod mamba;
 pub mod mamba_fast;
