@@ -28,6 +28,7 @@ pub fn layer_norm_fast(
 
 /// [`super::layer_norm::two_norm`] on the `isa` path (same checks and
 /// errors).
+#[allow(clippy::too_many_arguments)]
 pub fn two_norm_fast(
     isa: Isa,
     x: &[f32],
