@@ -113,9 +113,15 @@ mod tests {
     use super::*;
     use crate::ops::activation::{exp_approx, ln_approx, silu, softplus};
 
+    /// A 16-lane function.
+    type Lanes = unsafe fn(__m512) -> __m512;
+
+    /// A case: its name, inputs, lanes version and scalar version.
+    type Case<'a> = (&'a str, &'a [f32], Lanes, fn(f32) -> f32);
+
     /// Each lane of `f` against the scalar `g` on `xs`: the worst
     /// relative difference.
-    fn worst(xs: &[f32], f: unsafe fn(__m512) -> __m512, g: fn(f32) -> f32) -> f32 {
+    fn worst(xs: &[f32], f: Lanes, g: fn(f32) -> f32) -> f32 {
         let mut worst = 0f32;
         for c in xs.chunks(16) {
             let mut lanes = [1.0f32; 16];
@@ -143,7 +149,7 @@ mod tests {
             .map(|i| i as f32 * 1e-2)
             .chain([1e-30, 1e-10, 0.5, 1.0, std::f32::consts::SQRT_2, 3e38])
             .collect();
-        let cases: [(&str, &[f32], unsafe fn(__m512) -> __m512, fn(f32) -> f32); 4] = [
+        let cases: [Case<'_>; 4] = [
             ("exp", &xs, exp512, exp_approx),
             ("ln", &positive, ln512, ln_approx),
             ("softplus", &xs, softplus512, softplus),
