@@ -28,6 +28,7 @@ pub const BLOCK: usize = 32;
 /// far enough to hide a miss to memory when weights stream from beyond L2
 /// (`cargo bench --bench cpu_ops cold`: 8 rows were 5–15 % slower on the
 /// out_proj and layer-4 shapes, 16–64 rows alike).
+#[cfg(target_arch = "x86_64")]
 const PREFETCH: usize = 32;
 
 /// Below this many multiply-adds a call runs on the calling thread.

@@ -71,9 +71,9 @@ macro_rules! dispatch {
     ($name:ident, $body:ident, ($($arg:ident: $ty:ty),*)) => {
         #[allow(clippy::too_many_arguments)]
         fn $name(isa: $crate::ops::isa::Isa, $($arg: $ty),*) {
-            use $crate::ops::isa::Isa;
             #[cfg(target_arch = "x86_64")]
             {
+                use $crate::ops::isa::Isa;
                 #[allow(clippy::too_many_arguments)]
                 #[target_feature(enable = "avx512f")]
                 fn v4($($arg: $ty),*) {
