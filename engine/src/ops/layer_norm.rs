@@ -48,8 +48,9 @@ pub(super) fn check(
     Ok(n.unwrap_or(0))
 }
 
-/// The checks of [`two_norm`] (shared with its fast twin): the index of
-/// the first action value and the number of values.
+/// The checks of [`two_norm`] (shared with its fast twin), both norms'
+/// widths included: the index of the first action value and the number
+/// of values.
 pub(super) fn check_two(
     x_len: usize,
     rows: usize,
@@ -60,7 +61,20 @@ pub(super) fn check_two(
 ) -> Result<(usize, usize), EngineError> {
     let d = feat.gamma.len();
     need("two_norm", "rows (at least the prefix)", Some(l1), rows)?;
+    need("two_norm", "gain values (at least)", Some(1), d)?;
     same("two_norm", "action norm width", d, act.gamma.len())?;
+    same(
+        "two_norm",
+        "feature bias values (the gain's)",
+        d,
+        feat.beta.len(),
+    )?;
+    same(
+        "two_norm",
+        "action bias values (the gain's)",
+        d,
+        act.beta.len(),
+    )?;
     let n = rows.checked_mul(d);
     need("two_norm", "input values (at least)", n, x_len)?;
     need("two_norm", "output values (at least)", n, out_len)?;

@@ -40,18 +40,10 @@ pub fn two_norm_fast(
     out: &mut [f32],
 ) -> Result<(), EngineError> {
     let (split, n) = check_two(x.len(), rows, l1, feat, act, out.len())?;
-    same_bias(feat)?;
-    same_bias(act)?;
     let (of, oa) = out[..n].split_at_mut(split);
     rows_norm(isa, &x[..split], feat.gamma, feat.beta, eps, of);
     rows_norm(isa, &x[split..n], act.gamma, act.beta, eps, oa);
     Ok(())
-}
-
-/// A norm's bias as wide as its gain (the check [`layer_norm_fast`] makes
-/// through `check`).
-fn same_bias(p: NormParams<'_>) -> Result<(), EngineError> {
-    check(0, 0, p.gamma, p.beta, 0).map(|_| ())
 }
 
 dispatch!(
