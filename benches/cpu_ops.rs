@@ -58,6 +58,20 @@ fn report(name: &str, secs: f64, flops: f64) {
     }
 }
 
+/// The AMX and AVX-512 paths where this CPU has them, else the fastest
+/// one (the cold sections compare the tile unit with the vector one).
+fn vector_paths() -> Vec<Isa> {
+    let fast: Vec<Isa> = Isa::available()
+        .into_iter()
+        .filter(|i| matches!(i, Isa::Amx | Isa::Avx512))
+        .collect();
+    if fast.is_empty() {
+        vec![Isa::detect()]
+    } else {
+        fast
+    }
+}
+
 /// Whether to run a section: every one, or those whose name contains the
 /// first argument that is not an option (`cargo bench --bench cpu_ops conv`).
 fn wanted(section: &str) -> bool {
@@ -242,20 +256,21 @@ fn main() {
                 .collect();
             let x = vec![0.5f32; rows * inf];
             let mut out = vec![0.0f32; rows * outf];
-            let isa = Isa::detect();
-            let s = best(
-                48,
-                Box::new(|i| {
-                    linear_fast(isa, &x, rows, inf, &sets[i % 24], &mut out, outf, false)
-                        .expect("bench shapes fit")
-                }),
-            );
-            let flops = 2.0 * (rows * inf * outf) as f64;
-            report(
-                &format!("cold linear {rows}x{inf}->{outf} ({isa:?})"),
-                s,
-                flops,
-            );
+            for isa in vector_paths() {
+                let s = best(
+                    48,
+                    Box::new(|i| {
+                        linear_fast(isa, &x, rows, inf, &sets[i % 24], &mut out, outf, false)
+                            .expect("bench shapes fit")
+                    }),
+                );
+                let flops = 2.0 * (rows * inf * outf) as f64;
+                report(
+                    &format!("cold linear {rows}x{inf}->{outf} ({isa:?})"),
+                    s,
+                    flops,
+                );
+            }
         }
         for (h, w, cin, cout, st) in [(8, 10, 512, 512, 1), (60, 80, 64, 128, 2)] {
             let wt = vec![0.01f32; cout * cin * 9];
@@ -266,30 +281,31 @@ fn main() {
             let (oh, ow) = (sets[0].out_size(h), sets[0].out_size(w));
             let mut out = vec![0.0; oh * ow * cout];
             let mut padded = Vec::new();
-            let isa = Isa::detect();
-            let s = best(
-                16,
-                Box::new(|i| {
-                    conv2d_fast(
-                        isa,
-                        &x,
-                        h,
-                        w,
-                        &sets[i % 8],
-                        None,
-                        true,
-                        &mut padded,
-                        &mut out,
-                    )
-                    .expect("bench shapes fit");
-                }),
-            );
-            let flops = 2.0 * (oh * ow * cout * cin * 9) as f64;
-            report(
-                &format!("cold conv2d {h}x{w}x{cin}->{cout} k3/{st} ({isa:?})"),
-                s,
-                flops,
-            );
+            for isa in vector_paths() {
+                let s = best(
+                    16,
+                    Box::new(|i| {
+                        conv2d_fast(
+                            isa,
+                            &x,
+                            h,
+                            w,
+                            &sets[i % 8],
+                            None,
+                            true,
+                            &mut padded,
+                            &mut out,
+                        )
+                        .expect("bench shapes fit");
+                    }),
+                );
+                let flops = 2.0 * (oh * ow * cout * cin * 9) as f64;
+                report(
+                    &format!("cold conv2d {h}x{w}x{cin}->{cout} k3/{st} ({isa:?})"),
+                    s,
+                    flops,
+                );
+            }
         }
     }
     if wanted("mamba") {

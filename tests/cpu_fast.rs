@@ -533,12 +533,22 @@ fn linear_fast_matches_reference() {
         (1, 7, 3),
         (13, 33, 65),
         (5, 1, 40),
+        // The AMX tile kernel's cases (128+ outputs, inputs in 32s): one
+        // tile, a pair, a pair and a single, a last tile overlapping the
+        // one before, and 15 rows (the vector kernel).
+        (16, 32, 128),
+        (32, 64, 128),
+        (47, 96, 160),
+        (17, 32, 256),
+        (15, 32, 128),
     ] {
         let wt = random(&mut rng, outf * inf, 1.0 / (inf as f32).sqrt());
         let b = random(&mut rng, outf, 0.5);
         let x = random(&mut rng, rows * inf, 1.0);
         let reference = LinearWeights::from_rows(&wt, outf, inf, Some(b.clone()));
         let packed = PackedConv::from_linear_rows(&wt, outf, inf, Some(&b));
+        let tiles = Isa::Amx.is_available() && outf >= 128 && inf % 32 == 0;
+        assert_eq!(packed.has_amx(), tiles, "{rows}x{inf}->{outf}");
         let mut want = vec![0.0; rows * outf];
         linear(&x, rows, &reference, &mut want).unwrap();
         let start = random(&mut rng, rows * outf, 1.0);
@@ -554,10 +564,16 @@ fn linear_fast_matches_reference() {
             FAST.check(&format!("{label} accumulate"), &acc, &want_acc);
         }
     }
-    // Strided rows (Δ's rank-R columns of x_dbl): lda > in.
-    let (rows, inf, lda, outf) = (9, 4, 20, 37);
-    let wt = random(&mut rng, outf * inf, 0.5);
-    let x = random(&mut rng, rows * lda, 1.0);
+    // Strided rows (Δ's rank-R columns of x_dbl): lda > in; and on the
+    // tile kernel, rows not on 64-byte lines.
+    for (rows, inf, lda, outf) in [(9, 4, 20, 37), (40, 64, 81, 128)] {
+        strided_linear(&mut rng, rows, inf, lda, outf);
+    }
+}
+
+fn strided_linear(rng: &mut StdRng, rows: usize, inf: usize, lda: usize, outf: usize) {
+    let wt = random(rng, outf * inf, 0.5);
+    let x = random(rng, rows * lda, 1.0);
     let dense: Vec<f32> = x.chunks(lda).flat_map(|r| r[..inf].to_vec()).collect();
     let mut want = vec![0.0; rows * outf];
     linear(
@@ -571,7 +587,7 @@ fn linear_fast_matches_reference() {
     for isa in paths() {
         let mut got = vec![0.0; rows * outf];
         linear_fast(isa, &x, rows, lda, &packed, &mut got, outf, false).unwrap();
-        FAST.check(&format!("{isa:?} strided linear"), &got, &want);
+        FAST.check(&format!("{isa:?} strided linear {rows}x{inf}"), &got, &want);
     }
 }
 

@@ -17,6 +17,7 @@ use autograsp_loaders::ConvBn;
 use autograsp_loaders::plan::window_out_size;
 use rayon::prelude::*;
 
+use super::amx::{self, AmxWeights};
 use super::conv2d::check_conv_shapes;
 use super::isa::Isa;
 use crate::error::EngineError;
@@ -30,6 +31,9 @@ pub const BLOCK: usize = 32;
 /// out_proj and layer-4 shapes, 16–64 rows alike).
 #[cfg(target_arch = "x86_64")]
 const PREFETCH: usize = 32;
+
+/// The fewest output channels a layer needs to run on the AMX kernel.
+const AMX_MIN_COUT: usize = 128;
 
 /// Below this many multiply-adds a call runs on the calling thread.
 const PARALLEL_MACS: usize = 1 << 19;
@@ -51,6 +55,11 @@ pub struct PackedConv {
     weight: Vec<f32>,
     /// Bias padded with zeros to a whole number of blocks.
     bias: Vec<f32>,
+    /// The weights split for the AMX tile kernel, where this CPU has it
+    /// and the channels are whole numbers of 32 (always `None` off
+    /// x86-64).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    amx: Option<AmxWeights>,
 }
 
 impl PackedConv {
@@ -91,6 +100,16 @@ impl PackedConv {
         }
         let mut padded_bias = vec![0.0; blocks * BLOCK];
         padded_bias[..cout].copy_from_slice(&bias[..cout]);
+        // Linear layers of 128 outputs or more only. Below (x_proj's 64)
+        // there are too few blocks to amortise splitting the input; the
+        // backbone's strided convolutions read a fraction of their split
+        // input and ran no faster in the model (`cargo bench --bench
+        // cpu_ops cold` shows them alike cold).
+        let amx = if amx::available() && kernel == 1 && stride == 1 && cout >= AMX_MIN_COUT {
+            AmxWeights::from_blocks(&packed, cout, cin, kk)
+        } else {
+            None
+        };
         Self {
             cin,
             cout,
@@ -99,6 +118,7 @@ impl PackedConv {
             pad,
             weight: packed,
             bias: padded_bias,
+            amx,
         }
     }
 
@@ -141,6 +161,12 @@ impl PackedConv {
     /// Multiply-adds of one call on an `h×w` input.
     pub fn macs(&self, h: usize, w: usize) -> usize {
         self.out_size(h) * self.out_size(w) * self.cout * self.kernel * self.kernel * self.cin
+    }
+
+    /// Whether the weights are also packed for the AMX tile kernel (which
+    /// [`Isa::Amx`] then runs on calls of 16 or more rows).
+    pub fn has_amx(&self) -> bool {
+        self.amx.is_some()
     }
 
     fn blocks(&self) -> usize {
@@ -190,6 +216,21 @@ pub fn conv2d_fast(
         out_row: ow * conv.cout,
     };
     let res = residual.map_or(std::ptr::null(), <[f32]>::as_ptr);
+    let extent = (h + 2 * conv.pad) * plan.in_row;
+    // SAFETY: as below; the split input has the (padded) input's layout.
+    if unsafe {
+        try_amx(
+            isa,
+            conv,
+            &plan,
+            &input[..extent],
+            res,
+            out.as_mut_ptr(),
+            relu,
+        )
+    } {
+        return Ok((oh, ow));
+    }
     // SAFETY: the shape check bounds every pixel the plan reads from
     // `input` (or its padded copy, larger by the padding on each side) and
     // `residual` and writes into `out`; `out` is borrowed exclusively, so
@@ -287,11 +328,134 @@ pub fn linear_fast(
     } else {
         std::ptr::null()
     };
+    let extent = (rows - 1) * ldx + w.cin;
     // SAFETY: the checks above bound every row read from `x` and read from
     // or written to `out`; the residual is `out` itself, and every output
-    // value is read before it is written by the same tile, once.
-    unsafe { execute(usable(isa), w, &plan, x.as_ptr(), res, out_ptr, false) };
+    // value is read before it is written by the same tile, once (the tile
+    // kernel stores the pixels two tiles share once).
+    unsafe {
+        if !try_amx(usable(isa), w, &plan, &x[..extent], res, out_ptr, false) {
+            execute(usable(isa), w, &plan, x.as_ptr(), res, out_ptr, false);
+        }
+    }
     Ok(())
+}
+
+thread_local! {
+    /// The calling thread's split input for the tile kernel (kept between
+    /// calls, so a step allocates nothing here).
+    static SPLIT: std::cell::RefCell<amx::Lines> = std::cell::RefCell::new(amx::Lines::default());
+}
+
+/// Run `plan` on the AMX tile kernel when `isa` is [`Isa::Amx`], `conv`
+/// has tile weights and every row holds a whole tile (16 pixels); `input`
+/// is every input value the plan reads. Returns whether it ran.
+///
+/// # Safety
+/// As [`execute`], with `input` in place of its input pointer.
+unsafe fn try_amx(
+    isa: Isa,
+    conv: &PackedConv,
+    plan: &Plan,
+    input: &[f32],
+    res: *const f32,
+    out: *mut f32,
+    relu: bool,
+) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if let (Isa::Amx, Some(weights)) = (isa, &conv.amx)
+        && plan.cols >= amx::TILE_ROWS
+    {
+        let run = |split: &mut amx::Lines| {
+            let part = amx::split_into(input, split);
+            // SAFETY: forwarded from the caller; `split` holds the three
+            // parts of `input`, `part` values apart.
+            unsafe { execute_amx(conv, weights, plan, split.as_slice(), part, res, out, relu) }
+        };
+        SPLIT.with(|cell| match cell.try_borrow_mut() {
+            Ok(mut split) => run(&mut split),
+            // A call nested inside another one's tasks (not one the decoder
+            // makes): its own buffer.
+            Err(_) => run(&mut amx::Lines::default()),
+        });
+        return true;
+    }
+    let _ = (isa, conv, plan, input, res, out, relu);
+    false
+}
+
+/// Every tile of `plan` on the AMX kernel: tasks of (block, row, run of at
+/// least 32 pixels or the whole row), block-major so that a thread's
+/// consecutive tasks share their weights.
+///
+/// # Safety
+/// As [`execute`]; `split` holds the three bf16 parts of the input, `part`
+/// values apart, every row of the plan holds at least 16 pixels, and the
+/// CPU has AMX.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn execute_amx(
+    conv: &PackedConv,
+    weights: &AmxWeights,
+    plan: &Plan,
+    split: &[u16],
+    part: usize,
+    res: *const f32,
+    out: *mut f32,
+    relu: bool,
+) {
+    let blocks = conv.cout / amx::BLOCK;
+    let threads = rayon::current_num_threads();
+    // Whole rows, unless that leaves fewer than two tasks a thread: a
+    // run's last odd tile is a single one, at half the rate of a pair.
+    let mut segs = 1;
+    while blocks * plan.rows * segs < 2 * threads && plan.cols / (segs + 1) >= 32 {
+        segs += 1;
+    }
+    let (k, s) = (conv.kernel, conv.stride);
+    let block_values = AmxWeights::block_values(k * k, conv.cin);
+    let (inp, res, out) = (Shared(split.as_ptr()), Shared(res), Shared(out));
+    let wgt = Shared(weights.as_ptr());
+    let task = move |t: usize| {
+        let (blk, rest) = (t / (plan.rows * segs), t % (plan.rows * segs));
+        let (oy, seg) = (rest / segs, rest % segs);
+        let ox0 = seg * plan.cols / segs;
+        let ox1 = (seg + 1) * plan.cols / segs;
+        let o = oy * plan.out_row + ox0 * plan.out_px + blk * BLOCK;
+        let tile = amx::AmxTile {
+            inp: inp
+                .get()
+                .wrapping_add(oy * s * plan.in_row + ox0 * s * plan.in_px),
+            part,
+            px: s * plan.in_px,
+            row: plan.in_row,
+            tapx: plan.in_px,
+            cin: conv.cin,
+            nky: k,
+            nkx: k,
+            wgt: wgt.get().wrapping_add(blk * block_values),
+            bias: conv.bias.as_ptr().wrapping_add(blk * BLOCK),
+            out: out.get().wrapping_add(o),
+            res: if res.get().is_null() {
+                res.get()
+            } else {
+                res.get().wrapping_add(o)
+            },
+            ostride: plan.out_px,
+            relu,
+        };
+        // SAFETY: forwarded from the caller; the run lies inside the plan
+        // and holds at least 16 pixels (`segs` keeps runs of 32 or more, or
+        // one run of the whole row).
+        unsafe { amx::run(&tile, ox1 - ox0) };
+    };
+    let tasks = blocks * plan.rows * segs;
+    let macs = plan.rows * plan.cols * conv.cout * k * k * conv.cin;
+    if macs < PARALLEL_MACS || threads == 1 {
+        (0..tasks).for_each(task);
+    } else {
+        (0..tasks).into_par_iter().for_each(task);
+    }
 }
 
 /// `isa`, or the portable path when this CPU cannot run it.
@@ -382,7 +546,7 @@ fn segment(isa: Isa, tasks_per_seg: usize, cols: usize) -> usize {
 
 fn main_tile(isa: Isa) -> usize {
     match isa {
-        Isa::Avx512 => 12,
+        Isa::Amx | Isa::Avx512 => 12,
         Isa::Avx2Fma => 3,
         Isa::Portable => 2,
     }
@@ -515,7 +679,7 @@ pub(super) unsafe fn run_pixels(isa: Isa, t: &Tile, n: usize) {
     }
     match isa {
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => {
+        Isa::Amx | Isa::Avx512 => {
             // Near-equal tiles of at most 12 (a row of 10 is one tile of
             // 10, not 8 + 2; 20 is 10 + 10).
             let count = n.div_ceil(12);

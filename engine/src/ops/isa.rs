@@ -3,6 +3,10 @@
 /// An instruction-set path of the fast kernels.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Isa {
+    /// [`Isa::Avx512`], with the convolution and linear GEMMs on the
+    /// AMX-BF16 tile unit at f32 accuracy ([`super::amx`]; x86-64 Linux
+    /// only).
+    Amx,
     /// AVX-512F intrinsics (x86-64 only).
     Avx512,
     /// Code auto-vectorised for AVX2 with FMA (x86-64 only).
@@ -13,8 +17,8 @@ pub enum Isa {
 }
 
 impl Isa {
-    /// The fastest path this CPU supports: AVX-512, then AVX2+FMA, then
-    /// portable (the library reads no environment; a caller forces a path
+    /// The fastest path this CPU supports: AMX, AVX-512, then AVX2+FMA,
+    /// then portable (the library reads no environment; a caller forces a path
     /// with `CpuDecoder::with_isa`).
     pub fn detect() -> Self {
         Self::available()[0]
@@ -23,7 +27,7 @@ impl Isa {
     /// Every path this CPU can run, fastest first (always ends with
     /// [`Isa::Portable`]).
     pub fn available() -> Vec<Self> {
-        [Self::Avx512, Self::Avx2Fma, Self::Portable]
+        [Self::Amx, Self::Avx512, Self::Avx2Fma, Self::Portable]
             .into_iter()
             .filter(|isa| isa.is_available())
             .collect()
@@ -33,6 +37,8 @@ impl Isa {
     pub fn is_available(self) -> bool {
         match self {
             Self::Portable => true,
+            #[cfg(target_arch = "x86_64")]
+            Self::Amx => super::amx::available(),
             #[cfg(target_arch = "x86_64")]
             Self::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
             #[cfg(target_arch = "x86_64")]
@@ -45,9 +51,10 @@ impl Isa {
         }
     }
 
-    /// Parse `avx512`, `avx2` or `portable`.
+    /// Parse `amx`, `avx512`, `avx2` or `portable`.
     pub fn from_name(name: &str) -> Option<Self> {
         match name.trim().to_ascii_lowercase().as_str() {
+            "amx" => Some(Self::Amx),
             "avx512" => Some(Self::Avx512),
             "avx2" => Some(Self::Avx2Fma),
             "portable" => Some(Self::Portable),
@@ -58,6 +65,7 @@ impl Isa {
     /// The name [`Isa::from_name`] reads.
     pub fn name(self) -> &'static str {
         match self {
+            Self::Amx => "amx",
             Self::Avx512 => "avx512",
             Self::Avx2Fma => "avx2",
             Self::Portable => "portable",
@@ -86,8 +94,10 @@ macro_rules! dispatch {
                 }
                 match isa {
                     // SAFETY: the guard checks that the CPU has the
-                    // features `v4` is compiled for.
-                    Isa::Avx512 if isa.is_available() => return unsafe { v4($($arg),*) },
+                    // features `v4` is compiled for (AMX implies AVX-512F).
+                    Isa::Amx | Isa::Avx512 if isa.is_available() => {
+                        return unsafe { v4($($arg),*) };
+                    }
                     // SAFETY: the guard checks the features of `v3`.
                     Isa::Avx2Fma if isa.is_available() => return unsafe { v3($($arg),*) },
                     _ => {}

@@ -221,7 +221,7 @@ fn conv1d_silu(
                 #[cfg(target_arch = "x86_64")]
                 // SAFETY: the Mamba layer checked the operands for `len`
                 // rows, and the path is usable.
-                Isa::Avx512 if isa.is_available() => unsafe {
+                Isa::Amx | Isa::Avx512 if isa.is_available() => unsafe {
                     conv1d_avx512(x, x_stride, t0, wt, bias, rows)
                 },
                 _ => conv1d_chunk(isa, x, x_stride, t0, wt, bias, rows),

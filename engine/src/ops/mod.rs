@@ -7,6 +7,7 @@
 //! feature maps are row-major HWC `[rows, cols, channels]`.
 
 pub mod activation;
+pub mod amx;
 pub mod conv1d;
 pub mod conv2d;
 pub mod conv2d_fast;

@@ -189,7 +189,7 @@ fn scan_block(
         #[cfg(target_arch = "x86_64")]
         // SAFETY: `selective_scan_fast` checked that the CPU has AVX-512F
         // and that every operand holds `len` rows.
-        Isa::Avx512 => unsafe { prepare_avx512(x, c0, dt, u) },
+        Isa::Amx | Isa::Avx512 => unsafe { prepare_avx512(x, c0, dt, u) },
         _ => prepare(isa, x, c0, dt, u),
     }
     for chunk in 0..chunks {
@@ -200,7 +200,7 @@ fn scan_block(
         let bc = &bc[chunk * len * 2 * CHUNK..][..len * 2 * CHUNK];
         match isa {
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => {
+            Isa::Amx | Isa::Avx512 => {
                 // SAFETY: `usable` above checked that the CPU has AVX-512F.
                 unsafe { chunk_avx512(dt, u, a2, bc, acc) }
             }
@@ -211,7 +211,7 @@ fn scan_block(
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as above; block `blk` alone writes columns c0..c0+16 of
         // `y`, which `check` sized for `len` rows.
-        Isa::Avx512 => unsafe { finish_avx512(x, c0, acc, u, out) },
+        Isa::Amx | Isa::Avx512 => unsafe { finish_avx512(x, c0, acc, u, out) },
         // SAFETY: as above.
         _ => unsafe { finish(isa, x, c0, acc, u, out) },
     }

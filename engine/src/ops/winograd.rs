@@ -562,7 +562,7 @@ unsafe fn store(
         }
         match isa {
             // SAFETY: the caller checked that the CPU runs `isa`.
-            Isa::Avx512 => return unsafe { v4(g, y, residual, out, t0, nt, blk) },
+            Isa::Amx | Isa::Avx512 => return unsafe { v4(g, y, residual, out, t0, nt, blk) },
             // SAFETY: as above.
             Isa::Avx2Fma => return unsafe { v3(g, y, residual, out, t0, nt, blk) },
             Isa::Portable => {}
