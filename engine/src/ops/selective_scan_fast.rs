@@ -4,7 +4,7 @@
 //!   registers across the whole sequence (a state size above 16 runs in
 //!   chunks of 16 states, each chunk's outputs summed);
 //! - `exp(Δ·A)` as `2^(Δ·A·log₂e)` with `A·log₂e` packed at load: range
-//!   reduction to `f ∈ [-½, ½]` and a degree-7 polynomial (AVX-512:
+//!   reduction to `f ∈ [-½, ½]` and a degree-5 polynomial (AVX-512:
 //!   `roundscale` and `scalef`, which also flushes underflow to 0);
 //! - Δ computed once per (token, channel) inside the task, either read or
 //!   as `softplus(x_dbl[t, ..R] · dt_projᵀ + bias)` ([`Delta::Projected`]),
@@ -442,9 +442,10 @@ fn prepare_body(x: &ScanFast<'_>, c0: usize, dt: &mut [f32], u: &mut [f32]) {
     }
 }
 
-/// `2^x` for lanes code: `x = k + f`, `f ∈ [-½, ½]`, `2^f` by a degree-7
-/// polynomial (relative error below 1e-8 before rounding), `2^k` in the
-/// exponent bits; `x` is clamped to [-126, 126].
+/// `2^x` for lanes code: `x = k + f`, `f ∈ [-½, ½]`, `2^f` by a degree-5
+/// minimax polynomial (relative error 7.5e-8 before rounding, under 2.5e-7
+/// in f32, tested), `2^k` in the exponent bits; `x` is clamped to
+/// [-126, 126].
 #[inline(always)]
 pub fn exp2_approx(x: f32) -> f32 {
     const MAGIC: f32 = 12_582_912.0; // 1.5·2²³: adding it rounds to an integer.
@@ -456,22 +457,24 @@ pub fn exp2_approx(x: f32) -> f32 {
     poly(f) * f32::from_bits(((k_int + 127) as u32) << 23)
 }
 
-/// The Taylor coefficients of `2^f = e^(f·ln2)`, `ln2^k / k!`, k = 1..7.
-const POLY: [f32; 7] = [
-    std::f32::consts::LN_2,
-    0.240_226_5,
-    0.055_504_11,
-    0.009_618_129,
-    0.001_333_355_8,
-    1.540_353e-4,
-    1.525_273_4e-5,
+/// The minimax polynomial of `2^f` on `[-½, ½]` for relative error,
+/// coefficients of `f⁰..f⁵` (Remez exchange; two degrees fewer than the
+/// Taylor series for the same f32 accuracy, which saves two of the scan's
+/// fifteen vector operations per state).
+const POLY: [f32; 6] = [
+    1.000_000_1,
+    0.693_146_97,
+    0.240_221_2,
+    0.055_507_133,
+    0.009_675_541,
+    0.001_327_647_2,
 ];
 
-/// `2^f` on `[-½, ½]`: the Taylor series of `e^(f·ln2)` to degree 7.
+/// `2^f` on `[-½, ½]` by [`POLY`].
 #[inline(always)]
 fn poly(f: f32) -> f32 {
-    const C: [f32; 7] = POLY;
-    1.0 + f * (C[0] + f * (C[1] + f * (C[2] + f * (C[3] + f * (C[4] + f * (C[5] + f * C[6]))))))
+    const C: [f32; 6] = POLY;
+    C[0] + f * (C[1] + f * (C[2] + f * (C[3] + f * (C[4] + f * C[5]))))
 }
 
 /// One chunk of 16 states over the whole sequence, lanes code:
@@ -511,8 +514,7 @@ fn chunk_avx512(dt: &[f32], u: &[f32], a2: &[f32; CHUNK * LANES], bc: &[f32], ac
     // lengths the assert checks (`a2` is one chunk by type).
     unsafe {
         let mut s = [_mm512_setzero_ps(); CHUNK];
-        let one = _mm512_set1_ps(1.0);
-        let c: [__m512; 7] = POLY.map(|v| _mm512_set1_ps(v));
+        let c: [__m512; 6] = POLY.map(|v| _mm512_set1_ps(v));
         for t in 0..len {
             let dtv = _mm512_loadu_ps(dt.as_ptr().add(t * LANES));
             let uv = _mm512_loadu_ps(u.as_ptr().add(t * LANES));
@@ -525,14 +527,12 @@ fn chunk_avx512(dt: &[f32], u: &[f32], a2: &[f32; CHUNK * LANES], bc: &[f32], ac
                 let k =
                     _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(x);
                 let f = _mm512_sub_ps(x, k);
-                let mut p = c[6];
-                p = _mm512_fmadd_ps(p, f, c[5]);
+                let mut p = c[5];
                 p = _mm512_fmadd_ps(p, f, c[4]);
                 p = _mm512_fmadd_ps(p, f, c[3]);
                 p = _mm512_fmadd_ps(p, f, c[2]);
                 p = _mm512_fmadd_ps(p, f, c[1]);
                 p = _mm512_fmadd_ps(p, f, c[0]);
-                p = _mm512_fmadd_ps(p, f, one);
                 let e = _mm512_scalef_ps(p, k);
                 let bj = _mm512_set1_ps(*bct.add(j));
                 *s = _mm512_fmadd_ps(e, *s, _mm512_mul_ps(dtu, bj));
@@ -575,5 +575,24 @@ fn finish_body(acc: &[f32], u: &[f32], d: &[f32], g: Option<&[f32]>, y: &mut [f3
             Some(g) => v * silu(g[i]),
             None => v,
         };
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp2_approx_is_within_f32_rounding_of_exp2() {
+        let mut worst = 0.0f64;
+        // The scan's range, Δ·A·log₂e ≤ 0, and a little above.
+        for i in 0..=200_000 {
+            let x = -125.0 + 127.0 * f64::from(i) / 200_000.0;
+            let got = f64::from(exp2_approx(x as f32));
+            let want = (x as f32 as f64).exp2();
+            worst = worst.max(((got - want) / want).abs());
+        }
+        assert!(worst < 2.5e-7, "relative error {worst:e}");
+        assert_eq!(exp2_approx(-1000.0), exp2_approx(-126.0), "clamped below");
     }
 }
