@@ -275,6 +275,40 @@ fn bench_reports_latency_and_stage_split() {
     );
 }
 
+/// `AUTOGRASP_CPU_ISA` picks the CPU path's instruction set for every
+/// command (the device line names it); an unknown name, or one this CPU
+/// cannot run, is a one-line error.
+#[test]
+fn cpu_isa_comes_from_the_environment() {
+    let bench = |isa: &str| {
+        Command::new(env!("CARGO_BIN_EXE_autograsp"))
+            .args(["bench", "--device", "cpu", "--config", "tiny", "--steps", "1"])
+            .args(["--warmup", "0"])
+            .env("AUTOGRASP_LOG", "warn")
+            .env("AUTOGRASP_CPU_ISA", isa)
+            .output()
+            .expect("autograsp runs")
+    };
+    for isa in autograsp_engine::ops::isa::Isa::available() {
+        let o = bench(isa.name());
+        assert!(o.status.success(), "{isa:?}: {}", stderr(&o));
+        assert!(
+            stdout(&o).contains(&format!("threads, {})", isa.name())),
+            "{isa:?}: {}",
+            stdout(&o)
+        );
+    }
+    assert_fails(&bench("sse9"), &["AUTOGRASP_CPU_ISA", "sse9", "avx512"]);
+    let all = ["amx", "avx512", "avx2", "portable"];
+    let available: Vec<&str> = autograsp_engine::ops::isa::Isa::available()
+        .into_iter()
+        .map(|i| i.name())
+        .collect();
+    if let Some(missing) = all.iter().find(|n| !available.contains(n)) {
+        assert_fails(&bench(missing), &["cpu_isa", missing]);
+    }
+}
+
 #[test]
 fn usage_errors_exit_2() {
     let o = autograsp(&["infer", "--checkpoint"]);

@@ -7,6 +7,7 @@
 use autograsp_loaders::{ModelConfig, ModelWeights};
 
 use crate::error::EngineError;
+use crate::ops::isa::Isa;
 use crate::policy::{Actions, Policy, PolicyInput, StepLaunches, StepTiming};
 use crate::trace::Trace;
 
@@ -43,6 +44,10 @@ pub struct EngineOptions {
     /// Worker threads of the CPU path for this policy (its own pool); 0 =
     /// all cores (rayon's default count). At most [`MAX_CPU_THREADS`].
     pub cpu_threads: usize,
+    /// The CPU path's instruction set; `None` takes the fastest this CPU
+    /// has ([`Isa::detect`]). One this CPU cannot run is an
+    /// [`EngineError::InvalidOption`].
+    pub cpu_isa: Option<Isa>,
 }
 
 #[cfg(feature = "gpu")]
@@ -64,13 +69,13 @@ pub fn load_policy(
     options: &EngineOptions,
 ) -> Result<Box<dyn Policy>, EngineError> {
     let inner: Box<dyn Policy> = match options.device {
-        DeviceChoice::Cpu => Box::new(CpuPolicy::new(weights, options.cpu_threads)?),
+        DeviceChoice::Cpu => Box::new(CpuPolicy::new(weights, options)?),
         DeviceChoice::Gpu => gpu_policy(weights, options)?,
         DeviceChoice::Auto => match auto_gpu(weights, options) {
             Ok(gpu) => gpu,
             Err(reason) => {
                 tracing::warn!("{reason}; running on the CPU");
-                Box::new(CpuPolicy::new(weights, options.cpu_threads)?)
+                Box::new(CpuPolicy::new(weights, options)?)
             }
         },
     };
@@ -137,7 +142,17 @@ struct CpuPolicy {
 }
 
 impl CpuPolicy {
-    fn new(weights: &ModelWeights, threads: usize) -> Result<Self, EngineError> {
+    fn new(weights: &ModelWeights, options: &EngineOptions) -> Result<Self, EngineError> {
+        let threads = options.cpu_threads;
+        let isa = options.cpu_isa.unwrap_or_else(Isa::detect);
+        if !isa.is_available() {
+            let names: Vec<&str> = Isa::available().into_iter().map(Isa::name).collect();
+            return Err(EngineError::InvalidOption {
+                name: "cpu_isa",
+                value: isa.name().to_string(),
+                expected: format!("one this CPU runs: {}", names.join(", ")),
+            });
+        }
         if threads > MAX_CPU_THREADS {
             return Err(EngineError::InvalidOption {
                 name: "cpu_threads",
@@ -164,7 +179,7 @@ impl CpuPolicy {
             })?;
         // Built inside the pool, so anything sized by the thread count sees
         // this pool's.
-        let decoder = pool.install(|| crate::cpu::CpuDecoder::new(weights))?;
+        let decoder = pool.install(|| crate::cpu::CpuDecoder::with_isa(weights, isa))?;
         Ok(Self { pool, decoder })
     }
 

@@ -192,7 +192,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
 fn compare(a: &BenchArgs, weights: &autograsp_loaders::ModelWeights) -> anyhow::Result<()> {
     let mut policies = Vec::with_capacity(a.compare.len());
     for &d in &a.compare {
-        let p = load_policy(weights, &super::common::engine_options(d.into()));
+        let p = load_policy(weights, &super::common::engine_options(d.into())?);
         policies.push(match d {
             CompareArg::Gpu => p.context("bench --compare needs a usable GPU adapter")?,
             CompareArg::Cpu => p?,
@@ -241,7 +241,7 @@ impl Executor {
         device: DeviceArg,
         per_kernel: bool,
     ) -> anyhow::Result<Self> {
-        let options = super::common::engine_options(device);
+        let options = super::common::engine_options(device)?;
         Ok(if per_kernel {
             Executor::Profiled(Box::new(GpuDecoder::with_context(
                 autograsp_engine::gpu::GpuContext::with_options(&options.gpu_options())?,

@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use autograsp_engine::gpu::context::{ADAPTER_ENV, FORCE_F32_ENV};
+use autograsp_engine::ops::isa::Isa;
 use autograsp_engine::{DeviceChoice, EngineOptions};
 use autograsp_loaders::{DType, ModelConfig, ModelWeights};
 use clap::ValueEnum;
@@ -30,18 +31,34 @@ impl From<DeviceArg> for DeviceChoice {
     }
 }
 
+/// The environment variable that picks the CPU path's instruction set
+/// (`amx`, `avx512`, `avx2` or `portable`; unset: the fastest this CPU
+/// has).
+pub const CPU_ISA_ENV: &str = "AUTOGRASP_CPU_ISA";
+
 /// The engine options for `--device`, with `AUTOGRASP_ADAPTER=<substring>`
-/// (adapter by name) and `AUTOGRASP_FORCE_F32=1` (F32 weights on the GPU)
-/// from the environment: the one place the CLI turns them into options.
-pub fn engine_options(device: DeviceArg) -> EngineOptions {
-    EngineOptions {
+/// (adapter by name), `AUTOGRASP_FORCE_F32=1` (F32 weights on the GPU) and
+/// `AUTOGRASP_CPU_ISA=<name>` (the CPU path's instruction set) from the
+/// environment: the one place the CLI turns them into options. An
+/// unknown instruction-set name is an error.
+pub fn engine_options(device: DeviceArg) -> anyhow::Result<EngineOptions> {
+    let cpu_isa = match std::env::var(CPU_ISA_ENV) {
+        Ok(v) if !v.trim().is_empty() => Some(Isa::from_name(&v).ok_or_else(|| {
+            anyhow::anyhow!(
+                "{CPU_ISA_ENV}={v:?} is not an instruction set: expected amx, avx512, avx2 or portable"
+            )
+        })?),
+        _ => None,
+    };
+    Ok(EngineOptions {
         device: device.into(),
         adapter: std::env::var(ADAPTER_ENV)
             .ok()
             .filter(|s| !s.trim().is_empty()),
         force_f32: std::env::var(FORCE_F32_ENV).is_ok_and(|v| v.trim() == "1"),
         cpu_threads: 0,
-    }
+        cpu_isa,
+    })
 }
 
 /// `--config`: a built-in model shape.

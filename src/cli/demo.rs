@@ -75,7 +75,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
     crate::exit::install_stop_signals(stop.clone())?;
     let t = Instant::now();
     let weights = model_weights(a.checkpoint.as_ref(), ConfigArg::Paper, 0)?;
-    let policy = load_policy(&weights, &super::common::engine_options(a.device))?;
+    let policy = load_policy(&weights, &super::common::engine_options(a.device)?)?;
     drop(weights);
     println!(
         "decoder ready in {:.1} s on {}",

@@ -55,7 +55,7 @@ pub fn run(a: InferArgs) -> anyhow::Result<()> {
         }
         (None, None) => vec![0.0; cfg.latent_dim],
     };
-    let mut policy = load_policy(&weights, &super::common::engine_options(a.device))?;
+    let mut policy = load_policy(&weights, &super::common::engine_options(a.device)?)?;
     let input = PolicyInput {
         frame: &frame.data,
         proprio: &proprio,

@@ -62,7 +62,7 @@ pub fn run(a: ReplayArgs) -> anyhow::Result<()> {
     let weights = ModelWeights::load(&a.checkpoint)?;
     let cfg = weights.config.clone();
     let latent = recorded_latent(&rec, &cfg)?;
-    let mut policy = load_policy(&weights, &super::common::engine_options(a.device))?;
+    let mut policy = load_policy(&weights, &super::common::engine_options(a.device)?)?;
     drop(weights);
     let r = replay_chunks(&rec, policy.as_mut(), &cfg, &latent)?;
     let Some(worst) = r.worst else {

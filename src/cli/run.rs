@@ -123,7 +123,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     crate::exit::install_stop_signals(stop.clone())?;
 
     let weights = ModelWeights::load(&a.checkpoint)?;
-    let policy = load_policy(&weights, &super::common::engine_options(a.device))?;
+    let policy = load_policy(&weights, &super::common::engine_options(a.device)?)?;
     drop(weights);
     let cfg = policy.config().clone();
     tracing::info!("decoder ready on {}", policy.device());

@@ -393,11 +393,11 @@ pub fn run(a: VerifyArgs) -> anyhow::Result<()> {
     let device = match a.device {
         VerifyDevice::Gpu => DeviceArg::Gpu,
     };
-    let mut candidate = load_policy(&weights, &super::common::engine_options(device))
+    let mut candidate = load_policy(&weights, &super::common::engine_options(device)?)
         .context("verify needs a usable GPU adapter")?;
     // Through load_policy like the candidate, so a non-finite stage on
     // either side is the same error (exit 2), not a comparison.
-    let mut reference = load_policy(&weights, &super::common::engine_options(DeviceArg::Cpu))?;
+    let mut reference = load_policy(&weights, &super::common::engine_options(DeviceArg::Cpu)?)?;
     drop(weights);
     tracing::info!(
         "reference {} | candidate {}",

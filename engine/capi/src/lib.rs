@@ -314,6 +314,7 @@ unsafe fn engine_options(options: *const ag_options) -> Result<EngineOptions, Fa
         adapter,
         force_f32: o.force_f32,
         cpu_threads,
+        cpu_isa: None,
     })
 }
 
