@@ -282,7 +282,9 @@ fn bench_reports_latency_and_stage_split() {
 fn cpu_isa_comes_from_the_environment() {
     let bench = |isa: &str| {
         Command::new(env!("CARGO_BIN_EXE_autograsp"))
-            .args(["bench", "--device", "cpu", "--config", "tiny", "--steps", "1"])
+            .args([
+                "bench", "--device", "cpu", "--config", "tiny", "--steps", "1",
+            ])
             .args(["--warmup", "0"])
             .env("AUTOGRASP_LOG", "warn")
             .env("AUTOGRASP_CPU_ISA", isa)

@@ -23,7 +23,9 @@
 //!
 //! Linux grants a process the tile state on request (`arch_prctl`), which
 //! [`available`] makes once; without it, or on another OS, the path is not
-//! available.
+//! available. A task loads the tile configuration, runs and releases the
+//! tiles (`tilerelease`) before it stores its outputs, so no other code,
+//! signal handlers included, runs while the tile state is in use.
 
 use std::sync::OnceLock;
 
