@@ -23,9 +23,11 @@
 //!
 //! Linux grants a process the tile state on request (`arch_prctl`), which
 //! [`available`] makes once; without it, or on another OS, the path is not
-//! available. A task loads the tile configuration, runs and releases the
-//! tiles (`tilerelease`) before it stores its outputs, so no other code,
-//! signal handlers included, runs while the tile state is in use.
+//! available. A task loads the tile configuration and releases the tiles
+//! (`tilerelease`) when it ends, so the tile state is in use only inside
+//! the kernel; a signal that arrives meanwhile is delivered with the tiles
+//! saved in its frame on the thread's own stack (the stop-signal handlers
+//! of the CLI use no alternate stack).
 
 use std::sync::OnceLock;
 
