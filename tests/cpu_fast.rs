@@ -118,6 +118,11 @@ fn conv_fast_matches_reference_on_awkward_shapes() {
         (3, 29, 16, 40, 3, 1),
         (4, 31, 8, 64, 3, 2),
         (2, 50, 9, 31, 1, 1),
+        // 1×1 stride-1 convolutions the AMX tile kernel takes (channels in
+        // 32s, 128+ outputs): rows of a pair plus a moved-back tile, and of
+        // exactly one tile, with the residual and ReLU in its store.
+        (3, 37, 64, 128, 1, 1),
+        (2, 16, 32, 160, 1, 1),
     ] {
         check_conv(&mut rng, h, w, cin, cout, k, s);
     }
