@@ -50,8 +50,19 @@ const LANES: usize = 16;
 /// on this machine's 2 MiB L2 beside one group's weights).
 const V_BYTES: usize = 1 << 20;
 
-/// A group's share of the transformed weights stays under this many bytes
-/// (layer 3's 4 MiB of weights split into 8 groups, layer 2's into 2).
+/// Transformed weights up to this size are not split into groups: each
+/// task transforms its own tiles (into its thread's L2) and reads every
+/// block's weights, which stay in L3 for the tasks after the first. A
+/// shared transformed input, written by one core and read by the other,
+/// cost more: in the paper decoder layer 2 (1 MiB of weights) took
+/// 0.93–1.03 ms a convolution against 1.33–1.41 ms in 2 groups, layer 3
+/// (4 MiB) 1.13–1.31 against 1.32–1.36 ms in 8 (3 rounds, same run).
+const OWN_INPUT_WEIGHTS: usize = 4 << 20;
+
+/// Above [`OWN_INPUT_WEIGHTS`], a group's share of the transformed weights
+/// stays under this many bytes (layer 4's 16 MiB in 16 groups, each
+/// streamed once beside a transformed input that all groups share:
+/// 1.58–1.76 ms a convolution, against 1.83–1.95 ms in 4 groups).
 const U_BYTES: usize = 512 << 10;
 
 /// Below this many multiply-adds (of the direct convolution) a call runs on
@@ -285,12 +296,17 @@ pub fn conv2d_auto(
 }
 
 /// Tiles per task and channel-block groups for `tiles` tiles of `cin`
-/// channels and `blocks` output blocks on `threads` threads: a group's
-/// weights stay under [`U_BYTES`], a task's transformed input under
-/// [`V_BYTES`], and there are about four tasks per thread.
+/// channels and `blocks` output blocks on `threads` threads: one group
+/// when all the weights fit [`OWN_INPUT_WEIGHTS`], else groups whose
+/// weights stay under [`U_BYTES`]; a task's transformed input under
+/// [`V_BYTES`], and about four tasks per thread.
 fn plan(tiles: usize, cin: usize, blocks: usize, threads: usize) -> (usize, usize) {
     let u_block = XI * cin * BLOCK * 4;
-    let per_group = (U_BYTES / u_block).clamp(1, blocks);
+    let per_group = if blocks * u_block <= OWN_INPUT_WEIGHTS {
+        blocks
+    } else {
+        (U_BYTES / u_block).clamp(1, blocks)
+    };
     let groups = blocks.div_ceil(per_group);
     let by_cache = (V_BYTES / (XI * cin * 4)).max(1);
     let by_tasks = (tiles * groups).div_ceil(4 * threads).max(1);
