@@ -109,13 +109,18 @@ fn main() {
         }
     }
     if wanted("conv") {
-        // (h, w, cin, cout, kernel, stride, pad): the stem and one conv per stage.
+        // (h, w, cin, cout, kernel, stride, pad): the stem, one conv per
+        // stage, and the strided 3×3 and 1×1 (shortcut) convolutions that
+        // open layers 2–4.
         for (h, w, cin, cout, k, st, p) in [
             (240, 320, 3, 64, 7, 2, 3),
             (60, 80, 64, 64, 3, 1, 1),
             (30, 40, 128, 128, 3, 1, 1),
             (15, 20, 256, 256, 3, 1, 1),
             (8, 10, 512, 512, 3, 1, 1),
+            (60, 80, 64, 128, 3, 2, 1),
+            (60, 80, 64, 128, 1, 2, 0),
+            (15, 20, 256, 512, 1, 2, 0),
         ] {
             let conv = Conv2dWeights::from_oihw(
                 &vec![0.01; cout * cin * k * k],

@@ -175,6 +175,8 @@ pub fn split_into(src: &[f32], dst: &mut Lines) -> usize {
     let (p0, rest) = dst[..PARTS * stride].split_at_mut(stride);
     let (p1, p2) = rest.split_at_mut(stride);
     let (p0, p1, p2) = (&mut p0[..len], &mut p1[..len], &mut p2[..len]);
+    // Pieces of 16 Ki values (about 5 µs each), split across threads from
+    // two pieces on: the encoder's in_proj input (111 × 512) too.
     const PIECE: usize = 1 << 14;
     let piece = |(((s, a), b), c): Piece<'_>| split_piece(s, [a, b, c]);
     let pieces = src
@@ -182,7 +184,7 @@ pub fn split_into(src: &[f32], dst: &mut Lines) -> usize {
         .zip(p0.chunks_mut(PIECE))
         .zip(p1.chunks_mut(PIECE))
         .zip(p2.chunks_mut(PIECE));
-    if len >= 4 * PIECE && rayon::current_num_threads() > 1 {
+    if len >= 2 * PIECE && rayon::current_num_threads() > 1 {
         src.par_chunks(PIECE)
             .zip(p0.par_chunks_mut(PIECE))
             .zip(p1.par_chunks_mut(PIECE))
