@@ -312,6 +312,44 @@ fn main() {
                 );
             }
         }
+        // Winograd as the decoder runs layers 3 and 4 (16 MiB of
+        // transformed weights a layer-4 convolution); GFLOP/s of the direct
+        // convolution's work.
+        for (h, w, c, sets) in [(15, 20, 256, 24), (8, 10, 512, 8)] {
+            let wt = vec![0.01f32; c * c * 9];
+            let wsets: Vec<WinogradConv> = (0..sets)
+                .map(|_| {
+                    WinogradConv::from_oihw(&wt, c, c, 3, 1, 1, &vec![0.0; c]).expect("eligible")
+                })
+                .collect();
+            let x = vec![0.5f32; h * w * c];
+            let mut out = vec![0.0; h * w * c];
+            let mut scratch = Vec::new();
+            let isa = Isa::detect();
+            let s = best(
+                2 * sets,
+                Box::new(|i| {
+                    conv2d_winograd(
+                        isa,
+                        &x,
+                        h,
+                        w,
+                        &wsets[i % sets],
+                        None,
+                        true,
+                        &mut scratch,
+                        &mut out,
+                    )
+                    .expect("bench shapes fit");
+                }),
+            );
+            let flops = 2.0 * (h * w * c * c * 9) as f64;
+            report(
+                &format!("cold winograd {h}x{w}x{c}->{c} ({isa:?})"),
+                s,
+                flops,
+            );
+        }
     }
     if wanted("mamba") {
         // One whole Mamba layer of the paper decoder (L2 tokens).

@@ -513,6 +513,10 @@ pub(super) struct Tile {
     /// Valid channels of the block (≤ 32).
     pub(super) nch: usize,
     pub(super) relu: bool,
+    /// Weight rows ahead to fetch into L2 as well (0: none): the Winograd
+    /// GEMM's weights for the next transform position, which stream from
+    /// memory while this one's run (the AVX-512 kernel only).
+    pub(super) far: usize,
 }
 
 /// A pointer that may cross into rayon tasks (each task touches its own
@@ -646,6 +650,7 @@ unsafe fn run_row(
         ostride: plan.out_px,
         nch: (conv.cout - blk * BLOCK).min(BLOCK),
         relu,
+        far: 0,
     };
     // SAFETY: the caller's plan covers pixels ox0..ox1 of row oy.
     unsafe { run_pixels(isa, &tile, ox1 - ox0) };
@@ -728,6 +733,11 @@ unsafe fn tile_avx512<const P: usize>(t: &Tile) {
                     let ahead = wp.wrapping_add((ci + PREFETCH) * BLOCK).cast::<i8>();
                     _mm_prefetch::<_MM_HINT_T0>(ahead);
                     _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(64));
+                    if t.far > 0 {
+                        let far = wp.wrapping_add((ci + t.far) * BLOCK).cast::<i8>();
+                        _mm_prefetch::<_MM_HINT_T1>(far);
+                        _mm_prefetch::<_MM_HINT_T1>(far.wrapping_add(64));
+                    }
                     let w0 = _mm512_loadu_ps(wp.add(ci * BLOCK));
                     let w1 = _mm512_loadu_ps(wp.add(ci * BLOCK + 16));
                     for p in 0..P {

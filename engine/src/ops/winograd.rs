@@ -119,14 +119,14 @@ impl WinogradConv {
             return None;
         }
         let blocks = cout.div_ceil(BLOCK);
-        let mut packed = vec![0.0; XI * blocks * cin * BLOCK];
+        let mut packed = vec![0.0; blocks * XI * cin * BLOCK];
         for co in 0..cout {
             let (blk, lane) = (co / BLOCK, co % BLOCK);
             for ci in 0..cin {
                 let g = &weight[(co * cin + ci) * 9..][..9];
                 let u = transform_kernel(g);
                 for (xi, u) in u.iter().enumerate() {
-                    packed[((xi * blocks + blk) * cin + ci) * BLOCK + lane] = *u as f32;
+                    packed[((blk * XI + xi) * cin + ci) * BLOCK + lane] = *u as f32;
                 }
             }
         }
@@ -376,7 +376,6 @@ unsafe fn run_task(
                 own
             }
         };
-        let nblocks = conv.blocks();
         for blk in blocks {
             for s0 in (0..nt).step_by(SUB) {
                 let ns = SUB.min(nt - s0);
@@ -389,7 +388,7 @@ unsafe fn run_task(
                         cin: g.cin,
                         nky: 1,
                         nkx: 1,
-                        wgt: conv.weight[(xi * nblocks + blk) * g.cin * BLOCK..].as_ptr(),
+                        wgt: conv.weight[(blk * XI + xi) * g.cin * BLOCK..].as_ptr(),
                         wky: 0,
                         wkx: 0,
                         bias: ZEROS.as_ptr(),
@@ -398,6 +397,9 @@ unsafe fn run_task(
                         ostride: BLOCK,
                         nch: BLOCK,
                         relu: false,
+                        // The next position's weights (the next block's
+                        // first after the last), `cin` rows on.
+                        far: g.cin,
                     };
                     // SAFETY: `v` holds `nt` tiles of `cin` values per position
                     // (`ns` from `s0` used), the packed weights `cin × 32` per
