@@ -515,7 +515,9 @@ pub(super) struct Tile {
     pub(super) relu: bool,
     /// Weight rows ahead to fetch into L2 as well (0: none): the Winograd
     /// GEMM's weights for the next transform position, which stream from
-    /// memory while this one's run (the AVX-512 kernel only).
+    /// memory while this one's run (the AVX-512 kernel only, so unread on
+    /// other targets).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     pub(super) far: usize,
 }
 
