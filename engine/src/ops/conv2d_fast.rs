@@ -412,7 +412,7 @@ unsafe fn execute_amx(
     while blocks * plan.rows * segs < 2 * threads && plan.cols / (segs + 1) >= 32 {
         segs += 1;
     }
-    let (k, s) = (conv.kernel, conv.stride);
+    let k = conv.kernel;
     let block_values = AmxWeights::block_values(k * k, conv.cin);
     let (inp, res, out) = (Shared(split.as_ptr()), Shared(res), Shared(out));
     let wgt = Shared(weights.as_ptr());
@@ -421,26 +421,21 @@ unsafe fn execute_amx(
         let (oy, seg) = (rest / segs, rest % segs);
         let ox0 = seg * plan.cols / segs;
         let ox1 = (seg + 1) * plan.cols / segs;
-        let o = oy * plan.out_row + ox0 * plan.out_px + blk * BLOCK;
+        let (off, o) = plan.offsets(conv, blk, oy, ox0);
+        let (px, row, tapx) = plan.strides(conv);
         let tile = amx::AmxTile {
-            inp: inp
-                .get()
-                .wrapping_add(oy * s * plan.in_row + ox0 * s * plan.in_px),
+            inp: inp.get().wrapping_add(off),
             part,
-            px: s * plan.in_px,
-            row: plan.in_row,
-            tapx: plan.in_px,
+            px,
+            row,
+            tapx,
             cin: conv.cin,
             nky: k,
             nkx: k,
             wgt: wgt.get().wrapping_add(blk * block_values),
             bias: conv.bias.as_ptr().wrapping_add(blk * BLOCK),
             out: out.get().wrapping_add(o),
-            res: if res.get().is_null() {
-                res.get()
-            } else {
-                res.get().wrapping_add(o)
-            },
+            res: offset_or_null(res.get(), o),
             ostride: plan.out_px,
             relu,
         };
@@ -480,6 +475,30 @@ struct Plan {
     out_px: usize,
     /// Between output rows.
     out_row: usize,
+}
+
+impl Plan {
+    /// Where the run of output pixels from `(oy, ox0)` in channel block
+    /// `blk` starts: its first input value and its first output value. The
+    /// input has no padding left to clip: output pixel `(oy, ox)` reads
+    /// input rows `oy·s..oy·s+k` and columns `ox·s..ox·s+k`, all inside it.
+    fn offsets(&self, conv: &PackedConv, blk: usize, oy: usize, ox0: usize) -> (usize, usize) {
+        let s = conv.stride;
+        (
+            oy * s * self.in_row + ox0 * s * self.in_px,
+            oy * self.out_row + ox0 * self.out_px + blk * BLOCK,
+        )
+    }
+
+    /// Input values between a run's pixels, kernel rows and kernel columns.
+    fn strides(&self, conv: &PackedConv) -> (usize, usize, usize) {
+        (conv.stride * self.in_px, self.in_row, self.in_px)
+    }
+}
+
+/// `p` moved on by `n` values, or null where `p` is (an absent residual).
+fn offset_or_null(p: *const f32, n: usize) -> *const f32 {
+    if p.is_null() { p } else { p.wrapping_add(n) }
 }
 
 /// One micro-kernel call: `P` output pixels × one block of 32 channels
@@ -623,16 +642,14 @@ unsafe fn run_row(
     ox0: usize,
     ox1: usize,
 ) {
-    let (k, s) = (conv.kernel, conv.stride);
-    // The input has no padding left to clip: output pixel (oy, ox) reads
-    // input rows oy·s..oy·s+k and columns ox·s..ox·s+k, all inside it.
-    let off = oy * s * plan.in_row + ox0 * s * plan.in_px;
-    let o = oy * plan.out_row + ox0 * plan.out_px + blk * BLOCK;
+    let k = conv.kernel;
+    let (off, o) = plan.offsets(conv, blk, oy, ox0);
+    let (px, row, tapx) = plan.strides(conv);
     let tile = Tile {
         inp: inp.wrapping_add(off),
-        px: s * plan.in_px,
-        row: plan.in_row,
-        tapx: plan.in_px,
+        px,
+        row,
+        tapx,
         cin: conv.cin,
         nky: k,
         nkx: k,
@@ -644,11 +661,7 @@ unsafe fn run_row(
         wkx: conv.cin * BLOCK,
         bias: conv.bias.as_ptr().wrapping_add(blk * BLOCK),
         out: out.wrapping_add(o),
-        res: if res.is_null() {
-            res
-        } else {
-            res.wrapping_add(o)
-        },
+        res: offset_or_null(res, o),
         ostride: plan.out_px,
         nch: (conv.cout - blk * BLOCK).min(BLOCK),
         relu,
