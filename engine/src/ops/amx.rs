@@ -162,38 +162,70 @@ impl Lines {
     }
 }
 
-/// Split `src` into `dst` as three bf16 arrays of `src.len()` values, one
-/// after the other on line boundaries: part `i` of `src[k]` at
-/// `dst[i·stride + k]`, with the returned `stride` (`len` rounded up to a
-/// multiple of 32).
-pub fn split_into(src: &[f32], dst: &mut Lines) -> usize {
+/// Where [`split_into`] put the parts (in values): part `i` of pixel `p`'s
+/// value `k` is at `i·part + p·px + k`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SplitLayout {
+    pub part: usize,
+    pub px: usize,
+}
+
+/// The split's pixel stride for input pixels `px` values apart: whole
+/// lines, and a number of them that spreads a tile's 16 rows over 16
+/// different L1 sets (a stride of 8, 16 or 32 lines would put a tile's
+/// rows, and the other tiles of the same K chunk, in two to eight sets,
+/// evicting each other).
+pub fn split_pixel_stride(px: usize) -> usize {
+    let lines = px.div_ceil(32);
+    let lines = if lines.is_multiple_of(8) {
+        lines + 1
+    } else {
+        lines
+    };
+    lines * 32
+}
+
+/// Split `src`, pixels `px` values apart (the last one may be shorter),
+/// into `dst` as three bf16 arrays, one after the other on line
+/// boundaries, with pixels [`split_pixel_stride`] apart.
+pub fn split_into(src: &[f32], px: usize, dst: &mut Lines) -> SplitLayout {
     use rayon::prelude::*;
-    let len = src.len();
-    let stride = len.div_ceil(32) * 32;
+    assert!(px > 0, "a pixel holds at least one value");
+    let pixels = src.len().div_ceil(px);
+    let spx = split_pixel_stride(px);
+    let stride = pixels * spx;
     dst.reserve(PARTS * stride);
     let dst = dst.as_mut_slice();
     let (p0, rest) = dst[..PARTS * stride].split_at_mut(stride);
     let (p1, p2) = rest.split_at_mut(stride);
-    let (p0, p1, p2) = (&mut p0[..len], &mut p1[..len], &mut p2[..len]);
-    // Pieces of 16 Ki values (about 5 µs each), split across threads from
-    // two pieces on: the encoder's in_proj input (111 × 512) too.
+    // Pieces of about 16 Ki values (about 5 µs each), split across threads
+    // from two pieces on: the encoder's in_proj input (111 × 512) too.
     const PIECE: usize = 1 << 14;
-    let piece = |(((s, a), b), c): Piece<'_>| split_piece(s, [a, b, c]);
-    let pieces = src
-        .chunks(PIECE)
-        .zip(p0.chunks_mut(PIECE))
-        .zip(p1.chunks_mut(PIECE))
-        .zip(p2.chunks_mut(PIECE));
-    if len >= 2 * PIECE && rayon::current_num_threads() > 1 {
-        src.par_chunks(PIECE)
-            .zip(p0.par_chunks_mut(PIECE))
-            .zip(p1.par_chunks_mut(PIECE))
-            .zip(p2.par_chunks_mut(PIECE))
+    let per = (PIECE / px).max(1);
+    let piece = |(((s, a), b), c): Piece<'_>| {
+        let rows = s
+            .chunks(px)
+            .zip(a.chunks_mut(spx))
+            .zip(b.chunks_mut(spx))
+            .zip(c.chunks_mut(spx));
+        for (((s, a), b), c) in rows {
+            let n = s.len();
+            split_piece(s, [&mut a[..n], &mut b[..n], &mut c[..n]]);
+        }
+    };
+    if pixels >= 2 * per && rayon::current_num_threads() > 1 {
+        src.par_chunks(per * px)
+            .zip(p0.par_chunks_mut(per * spx))
+            .zip(p1.par_chunks_mut(per * spx))
+            .zip(p2.par_chunks_mut(per * spx))
             .for_each(piece);
     } else {
-        pieces.for_each(piece);
+        piece((((src, p0), p1), p2));
     }
-    stride
+    SplitLayout {
+        part: stride,
+        px: spx,
+    }
 }
 
 /// A piece of the input and its three parts, as the zipped chunks give it.
@@ -632,6 +664,21 @@ mod tests {
     }
 
     #[test]
+    fn split_rows_avoid_a_power_of_two_line_stride() {
+        for (px, spx) in [
+            (512, 544),
+            (1024, 1056),
+            (256, 288),
+            (64, 64),
+            (48, 64),
+            (96, 96),
+            (7, 32),
+        ] {
+            assert_eq!(split_pixel_stride(px), spx, "{px} values a pixel");
+        }
+    }
+
+    #[test]
     fn vector_split_matches_the_scalar_one() {
         let mut src: Vec<f32> = (0..1000)
             .map(|i| ((i * 37) % 101) as f32 * 0.013 - 0.6)
@@ -639,12 +686,20 @@ mod tests {
         src.extend([f32::MAX, -3.4e38, 1e-40, -0.0, f32::INFINITY, 3e-36, -1e-33]);
         src.extend((0..64).map(|i| 1.7e-31 * (i as f32 - 30.0)));
         let mut dst = Lines::default();
-        let stride = split_into(&src, &mut dst);
-        assert_eq!(stride, src.len().div_ceil(32) * 32);
-        for (k, &v) in src.iter().enumerate() {
-            let parts = split(v);
-            for (i, p) in parts.iter().enumerate() {
-                assert_eq!(dst.as_slice()[i * stride + k], *p, "value {k} part {i}");
+        for px in [src.len(), 48, 512, 7] {
+            let layout = split_into(&src, px, &mut dst);
+            let pixels = src.len().div_ceil(px);
+            assert_eq!(layout.px, split_pixel_stride(px));
+            assert_eq!(layout.part, pixels * layout.px);
+            for (k, &v) in src.iter().enumerate() {
+                let at = k / px * layout.px + k % px;
+                for (i, p) in split(v).iter().enumerate() {
+                    assert_eq!(
+                        dst.as_slice()[i * layout.part + at],
+                        *p,
+                        "px {px}: value {k} part {i}"
+                    );
+                }
             }
         }
     }

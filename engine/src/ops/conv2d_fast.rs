@@ -367,10 +367,28 @@ unsafe fn try_amx(
         && plan.cols >= amx::TILE_ROWS
     {
         let run = |split: &mut amx::Lines| {
-            let part = amx::split_into(input, split);
+            let layout = amx::split_into(input, plan.in_px, split);
+            // The plan over the split input: its pixels `layout.px` apart.
+            let split_plan = Plan {
+                in_px: layout.px,
+                in_row: plan.in_row / plan.in_px * layout.px,
+                ..*plan
+            };
             // SAFETY: forwarded from the caller; `split` holds the three
-            // parts of `input`, `part` values apart.
-            unsafe { execute_amx(conv, weights, plan, split.as_slice(), part, res, out, relu) }
+            // parts of `input`, `layout.part` values apart, laid out as
+            // `split_plan` reads them.
+            unsafe {
+                execute_amx(
+                    conv,
+                    weights,
+                    &split_plan,
+                    split.as_slice(),
+                    layout.part,
+                    res,
+                    out,
+                    relu,
+                )
+            }
         };
         SPLIT.with(|cell| match cell.try_borrow_mut() {
             Ok(mut split) => run(&mut split),
