@@ -521,24 +521,31 @@ fn chunk_avx512(dt: &[f32], u: &[f32], a2: &[f32; CHUNK * LANES], bc: &[f32], ac
             let dtu = _mm512_mul_ps(dtv, uv);
             let bct = bc.as_ptr().add(t * 2 * CHUNK);
             let ap = acc.as_mut_ptr().add(t * LANES);
-            let mut y = _mm512_loadu_ps(ap);
-            for (j, s) in s.iter_mut().enumerate() {
-                let x = _mm512_mul_ps(dtv, _mm512_loadu_ps(a2.as_ptr().add(j * LANES)));
-                let k =
-                    _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(x);
-                let f = _mm512_sub_ps(x, k);
-                let mut p = c[5];
-                p = _mm512_fmadd_ps(p, f, c[4]);
-                p = _mm512_fmadd_ps(p, f, c[3]);
-                p = _mm512_fmadd_ps(p, f, c[2]);
-                p = _mm512_fmadd_ps(p, f, c[1]);
-                p = _mm512_fmadd_ps(p, f, c[0]);
-                let e = _mm512_scalef_ps(p, k);
-                let bj = _mm512_set1_ps(*bct.add(j));
-                *s = _mm512_fmadd_ps(e, *s, _mm512_mul_ps(dtu, bj));
-                y = _mm512_fmadd_ps(*s, _mm512_set1_ps(*bct.add(CHUNK + j)), y);
+            // Two partial sums of the output, over even and odd states,
+            // halve its chain of dependent FMAs.
+            let mut y = [_mm512_loadu_ps(ap), _mm512_setzero_ps()];
+            // Written out per state (a loop here was not unrolled, which
+            // kept the states in memory): constant indices keep them in
+            // registers.
+            macro_rules! state {
+                ($($j:literal)+) => {$(
+                    let x = _mm512_mul_ps(dtv, _mm512_loadu_ps(a2.as_ptr().add($j * LANES)));
+                    let k = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(x);
+                    let f = _mm512_sub_ps(x, k);
+                    let mut p = c[5];
+                    p = _mm512_fmadd_ps(p, f, c[4]);
+                    p = _mm512_fmadd_ps(p, f, c[3]);
+                    p = _mm512_fmadd_ps(p, f, c[2]);
+                    p = _mm512_fmadd_ps(p, f, c[1]);
+                    p = _mm512_fmadd_ps(p, f, c[0]);
+                    let e = _mm512_scalef_ps(p, k);
+                    let bj = _mm512_set1_ps(*bct.add($j));
+                    s[$j] = _mm512_fmadd_ps(e, s[$j], _mm512_mul_ps(dtu, bj));
+                    y[$j % 2] = _mm512_fmadd_ps(s[$j], _mm512_set1_ps(*bct.add(CHUNK + $j)), y[$j % 2]);
+                )+};
             }
-            _mm512_storeu_ps(ap, y);
+            state!(0 1 2 3 4 5 6 7 8 9 10 11 12 13 14 15);
+            _mm512_storeu_ps(ap, _mm512_add_ps(y[0], y[1]));
         }
     }
 }
