@@ -663,14 +663,23 @@ unsafe fn run_row(
     let k = conv.kernel;
     let (off, o) = plan.offsets(conv, blk, oy, ox0);
     let (px, row, tapx) = plan.strides(conv);
+    // A kernel row's taps read consecutive input pixels, and their weights
+    // follow one another: where the input is dense (`tapx` is `cin`), the
+    // row is one run of `k·cin` input values against `k·cin` weight rows
+    // (the stem's 7 taps × 3 channels: one loop of 21, not 7 of 3).
+    let (cin, nkx) = if tapx == conv.cin {
+        (k * conv.cin, 1)
+    } else {
+        (conv.cin, k)
+    };
     let tile = Tile {
         inp: inp.wrapping_add(off),
         px,
         row,
         tapx,
-        cin: conv.cin,
+        cin,
         nky: k,
-        nkx: k,
+        nkx,
         wgt: conv
             .weight
             .as_ptr()
