@@ -219,7 +219,9 @@ fn scan_block(
 
 /// [`prepare_body`] in AVX-512 intrinsics: masked loads of the block's
 /// columns (no per-row copies), `dt_proj` as 16-lane FMAs and a vector
-/// softplus.
+/// softplus, [`PREPARE_ROWS`] tokens at a time (one token's `R` FMAs and
+/// softplus are a chain of dependent operations; several tokens' chains
+/// interleave).
 ///
 /// # Safety
 /// The CPU must have AVX-512F, `x` must have passed `check`, and `dt`
@@ -235,37 +237,51 @@ unsafe fn prepare_avx512(x: &ScanFast<'_>, c0: usize, dt: &mut [f32], u: &mut [f
     assert!(dt.len() >= x.len * LANES && u.len() >= x.len * LANES);
     // SAFETY: rows t < len of `u` and Δ hold columns c0..c0+count (checked
     // by `check`), masked lanes are not read, and `dt`/`u` hold `len` rows
-    // of 16 (asserted).
+    // of 16 (asserted). Rows past `len` in a last group are computed on
+    // row `len - 1` and not stored.
     unsafe {
         for t in 0..x.len {
             let uv = _mm512_maskz_loadu_ps(mask, x.u.as_ptr().add(t * ch + c0));
             _mm512_storeu_ps(u.as_mut_ptr().add(t * LANES), uv);
-            let d = match x.delta {
-                Delta::Given(d) => _mm512_maskz_loadu_ps(mask, d.as_ptr().add(t * ch + c0)),
-                Delta::Projected {
-                    x: xr,
-                    stride,
-                    rank,
-                    weight_t,
-                    bias,
-                } => {
-                    let mut v = _mm512_maskz_loadu_ps(mask, bias.as_ptr().add(c0));
-                    let row = xr.as_ptr().add(t * stride);
-                    let wb = weight_t.as_ptr().add((c0 / LANES) * rank * LANES);
-                    for r in 0..rank {
-                        v = _mm512_fmadd_ps(
-                            _mm512_set1_ps(*row.add(r)),
-                            _mm512_loadu_ps(wb.add(r * LANES)),
-                            v,
-                        );
-                    }
-                    softplus512(v)
+        }
+        match x.delta {
+            Delta::Given(d) => {
+                for t in 0..x.len {
+                    let v = _mm512_maskz_loadu_ps(mask, d.as_ptr().add(t * ch + c0));
+                    _mm512_storeu_ps(dt.as_mut_ptr().add(t * LANES), v);
                 }
-            };
-            _mm512_storeu_ps(dt.as_mut_ptr().add(t * LANES), d);
+            }
+            Delta::Projected {
+                x: xr,
+                stride,
+                rank,
+                weight_t,
+                bias,
+            } => {
+                let b = _mm512_maskz_loadu_ps(mask, bias.as_ptr().add(c0));
+                let wb = weight_t.as_ptr().add((c0 / LANES) * rank * LANES);
+                for t0 in (0..x.len).step_by(PREPARE_ROWS) {
+                    let rows: [*const f32; PREPARE_ROWS] =
+                        std::array::from_fn(|i| xr.as_ptr().add((t0 + i).min(x.len - 1) * stride));
+                    let mut v = [b; PREPARE_ROWS];
+                    for r in 0..rank {
+                        let w = _mm512_loadu_ps(wb.add(r * LANES));
+                        for i in 0..PREPARE_ROWS {
+                            v[i] = _mm512_fmadd_ps(_mm512_set1_ps(*rows[i].add(r)), w, v[i]);
+                        }
+                    }
+                    for (i, v) in v.iter().enumerate().take(x.len - t0) {
+                        _mm512_storeu_ps(dt.as_mut_ptr().add((t0 + i) * LANES), softplus512(*v));
+                    }
+                }
+            }
         }
     }
 }
+
+/// Tokens whose Δ [`prepare_avx512`] computes together.
+#[cfg(target_arch = "x86_64")]
+const PREPARE_ROWS: usize = 8;
 
 /// [`finish`] in AVX-512 intrinsics: `y = (acc + D·u) [· silu(g)]` with a
 /// vector silu and masked stores of the block's valid columns.
