@@ -416,10 +416,109 @@ unsafe fn run_task(
 }
 
 dispatch!(
-    input_transform,
+    input_generic,
     input_body,
     (input: &[f32], h: usize, w: usize, cin: usize, tw: usize, t0: usize, nt: usize, v: &mut [f32])
 );
+
+/// `V = Bᵀ d B` of tiles `t0..t0+nt` into `v` (see [`input_body`]) on the
+/// `isa` path: AVX-512 intrinsics where the CPU has them (the tile's 16
+/// input vectors and their transform stay in registers), else the generic
+/// body compiled for the path.
+#[allow(clippy::too_many_arguments)]
+fn input_transform(
+    isa: Isa,
+    input: &[f32],
+    h: usize,
+    w: usize,
+    cin: usize,
+    tw: usize,
+    t0: usize,
+    nt: usize,
+    v: &mut [f32],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if matches!(isa, Isa::Amx | Isa::Avx512) && isa.is_available() {
+        // SAFETY: the CPU has AVX-512F (checked just above).
+        unsafe { input_avx512(input, h, w, cin, tw, t0, nt, v) };
+        return;
+    }
+    input_generic(isa, input, h, w, cin, tw, t0, nt, v);
+}
+
+/// [`input_body`] in AVX-512 intrinsics: per tile and 16 channels, the 16
+/// input vectors (zero outside the image) loaded, transformed in registers
+/// and stored, masked to the channels left in a last block.
+///
+/// # Safety
+/// The CPU must have AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx512f")]
+unsafe fn input_avx512(
+    input: &[f32],
+    h: usize,
+    w: usize,
+    cin: usize,
+    tw: usize,
+    t0: usize,
+    nt: usize,
+    v: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let slab = nt * cin;
+    assert!(input.len() >= h * w * cin && v.len() >= XI * slab);
+    let at = |base: usize, r: usize, n: usize| (base * 2 + r).checked_sub(1).filter(|&v| v < n);
+    for i in 0..nt {
+        let (ty, tx) = ((t0 + i) / tw, (t0 + i) % tw);
+        let rows: [Option<usize>; 4] = std::array::from_fn(|r| at(ty, r, h));
+        let cols: [Option<usize>; 4] = std::array::from_fn(|c| at(tx, c, w));
+        for c0 in (0..cin).step_by(LANES) {
+            let mask = ((1u32 << LANES.min(cin - c0)) - 1) as __mmask16;
+            // SAFETY: pixel (iy, ix) is inside the image, whose `h·w·cin`
+            // values `input` holds (asserted); lanes past `cin - c0` are
+            // masked off.
+            let load = |r: usize, c: usize| match (rows[r], cols[c]) {
+                (Some(iy), Some(ix)) => unsafe {
+                    _mm512_maskz_loadu_ps(mask, input.as_ptr().add((iy * w + ix) * cin + c0))
+                },
+                _ => _mm512_setzero_ps(),
+            };
+            // Bᵀ on the columns: column c of the tile, from d[0..4][c].
+            let cols: [[__m512; 4]; 4] = std::array::from_fn(|c| {
+                let (d0, d1, d2, d3) = (load(0, c), load(1, c), load(2, c), load(3, c));
+                [
+                    _mm512_sub_ps(d0, d2),
+                    _mm512_add_ps(d1, d2),
+                    _mm512_sub_ps(d2, d1),
+                    _mm512_sub_ps(d1, d3),
+                ]
+            });
+            // B on the rows, stored as position a·4 + b.
+            let by_row: [[__m512; 4]; 4] = std::array::from_fn(|a| cols.map(|col| col[a]));
+            for (a, t) in by_row.iter().enumerate() {
+                let out = [
+                    _mm512_sub_ps(t[0], t[2]),
+                    _mm512_add_ps(t[1], t[2]),
+                    _mm512_sub_ps(t[2], t[1]),
+                    _mm512_sub_ps(t[1], t[3]),
+                ];
+                for (b, o) in out.into_iter().enumerate() {
+                    // SAFETY: position a·4 + b of tile i, channels c0.. (masked
+                    // to `cin`), lies inside `v`'s `16·nt·cin` values
+                    // (asserted).
+                    unsafe {
+                        _mm512_mask_storeu_ps(
+                            v.as_mut_ptr().add((a * 4 + b) * slab + i * cin + c0),
+                            mask,
+                            o,
+                        )
+                    };
+                }
+            }
+        }
+    }
+}
 dispatch!(output_transform, output_body, (m: &[f32], nt: usize, bias: &[f32], y: &mut [f32]));
 
 /// `V = Bᵀ d B` of tiles `t0..t0+nt` into `v` as `[16][nt][cin]`, with
