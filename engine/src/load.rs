@@ -4,6 +4,9 @@
 //! from the [`Policy`] trait, so the executors and this factory do not
 //! import each other.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
 use autograsp_loaders::{ModelConfig, ModelWeights};
 
 use crate::error::EngineError;
@@ -183,10 +186,51 @@ impl CpuPolicy {
         Ok(Self { pool, decoder })
     }
 
+    /// Run `f` as one job inside the pool, with the pool's other workers
+    /// kept awake for its whole length ([`keep_awake`]).
     fn run<R: Send>(&mut self, f: impl FnOnce(&mut crate::cpu::CpuDecoder) -> R + Send) -> R {
-        self.pool.install(|| f(&mut self.decoder))
+        let decoder = &mut self.decoder;
+        self.pool.install(|| {
+            let owner = rayon::current_thread_index();
+            let done = AtomicBool::new(false);
+            rayon::scope(|s| {
+                for _ in 1..rayon::current_num_threads() {
+                    s.spawn(|_| keep_awake(&done, owner));
+                }
+                let r = f(decoder);
+                done.store(true, Ordering::Release);
+                r
+            })
+        })
     }
 }
+
+/// Keep this worker looking for the step's work until `done`: the step's
+/// ~80 parallel regions are a few hundred µs apart, and a rayon worker
+/// that finds nothing to do soon sleeps, to be woken (a futex call and a
+/// wake-up, slow in a VM) at the next region. Does nothing on `owner`, the
+/// thread that runs the step (which runs this job itself only once the step
+/// is over, or while no other worker has taken it), and gives up after
+/// [`KEEP_AWAKE_MAX`], so it can never hold a worker or the step.
+/// Whole step, `autograsp bench --device cpu --config paper` on 2 threads,
+/// 3 rounds alternating: 34.5-35.2 against 36.1-38.3 ms.
+fn keep_awake(done: &AtomicBool, owner: Option<usize>) {
+    if rayon::current_thread_index() == owner {
+        return;
+    }
+    let start = Instant::now();
+    while !done.load(Ordering::Acquire) {
+        if rayon::yield_now() != Some(rayon::Yield::Executed) {
+            std::hint::spin_loop();
+            if start.elapsed() > KEEP_AWAKE_MAX {
+                break;
+            }
+        }
+    }
+}
+
+/// The longest a worker spins for one step ([`keep_awake`]).
+const KEEP_AWAKE_MAX: Duration = Duration::from_secs(1);
 
 impl Policy for CpuPolicy {
     fn config(&self) -> &ModelConfig {
