@@ -468,54 +468,65 @@ unsafe fn input_avx512(
     use std::arch::x86_64::*;
     let slab = nt * cin;
     assert!(input.len() >= h * w * cin && v.len() >= XI * slab);
-    let at = |base: usize, r: usize, n: usize| (base * 2 + r).checked_sub(1).filter(|&v| v < n);
     for i in 0..nt {
         let (ty, tx) = ((t0 + i) / tw, (t0 + i) % tw);
-        let rows: [Option<usize>; 4] = std::array::from_fn(|r| at(ty, r, h));
-        let cols: [Option<usize>; 4] = std::array::from_fn(|c| at(tx, c, w));
+        let (rows, cols) = (tile_lines(ty, h), tile_lines(tx, w));
         for c0 in (0..cin).step_by(LANES) {
             let mask = ((1u32 << LANES.min(cin - c0)) - 1) as __mmask16;
-            // SAFETY: pixel (iy, ix) is inside the image, whose `h·w·cin`
-            // values `input` holds (asserted); lanes past `cin - c0` are
-            // masked off.
-            let load = |r: usize, c: usize| match (rows[r], cols[c]) {
-                (Some(iy), Some(ix)) => unsafe {
-                    _mm512_maskz_loadu_ps(mask, input.as_ptr().add((iy * w + ix) * cin + c0))
-                },
-                _ => _mm512_setzero_ps(),
-            };
-            // Bᵀ on the columns: column c of the tile, from d[0..4][c].
-            let cols: [[__m512; 4]; 4] = std::array::from_fn(|c| {
-                let (d0, d1, d2, d3) = (load(0, c), load(1, c), load(2, c), load(3, c));
-                [
-                    _mm512_sub_ps(d0, d2),
-                    _mm512_add_ps(d1, d2),
-                    _mm512_sub_ps(d2, d1),
-                    _mm512_sub_ps(d1, d3),
-                ]
-            });
-            // B on the rows, stored as position a·4 + b.
-            let by_row: [[__m512; 4]; 4] = std::array::from_fn(|a| cols.map(|col| col[a]));
-            for (a, t) in by_row.iter().enumerate() {
-                let out = [
-                    _mm512_sub_ps(t[0], t[2]),
-                    _mm512_add_ps(t[1], t[2]),
-                    _mm512_sub_ps(t[2], t[1]),
-                    _mm512_sub_ps(t[1], t[3]),
-                ];
-                for (b, o) in out.into_iter().enumerate() {
-                    // SAFETY: position a·4 + b of tile i, channels c0.. (masked
-                    // to `cin`), lies inside `v`'s `16·nt·cin` values
-                    // (asserted).
-                    unsafe {
-                        _mm512_mask_storeu_ps(
-                            v.as_mut_ptr().add((a * 4 + b) * slab + i * cin + c0),
-                            mask,
-                            o,
-                        )
-                    };
-                }
+            // Input value (r, c) of the tile: zero outside the image. (Macros,
+            // not closures: a closure is not compiled for AVX-512 and would
+            // be called out of line with its vectors in memory.)
+            macro_rules! load {
+                ($r:expr, $c:expr) => {
+                    match (rows[$r], cols[$c]) {
+                        // SAFETY: pixel (iy, ix) is inside the image, whose
+                        // `h·w·cin` values `input` holds (asserted); lanes
+                        // past `cin - c0` are masked off.
+                        (Some(iy), Some(ix)) => unsafe {
+                            _mm512_maskz_loadu_ps(
+                                mask,
+                                input.as_ptr().add((iy * w + ix) * cin + c0),
+                            )
+                        },
+                        _ => _mm512_setzero_ps(),
+                    }
+                };
             }
+            // Bᵀ on the columns, then B on the rows: out(a, b) from the
+            // column values t[0..4][a].
+            macro_rules! column {
+                ($c:expr) => {{
+                    let (d0, d1, d2, d3) = (load!(0, $c), load!(1, $c), load!(2, $c), load!(3, $c));
+                    [
+                        _mm512_sub_ps(d0, d2),
+                        _mm512_add_ps(d1, d2),
+                        _mm512_sub_ps(d2, d1),
+                        _mm512_sub_ps(d1, d3),
+                    ]
+                }};
+            }
+            let t = [column!(0), column!(1), column!(2), column!(3)];
+            // Position (a, b) of tile i, channels c0.. (masked to `cin`),
+            // lies inside `v`'s `16·nt·cin` values (asserted).
+            let dst = v.as_mut_ptr().wrapping_add(i * cin + c0);
+            macro_rules! row {
+                ($a:expr) => {{
+                    let out = [
+                        _mm512_sub_ps(t[0][$a], t[2][$a]),
+                        _mm512_add_ps(t[1][$a], t[2][$a]),
+                        _mm512_sub_ps(t[2][$a], t[1][$a]),
+                        _mm512_sub_ps(t[1][$a], t[3][$a]),
+                    ];
+                    for (b, o) in out.into_iter().enumerate() {
+                        // SAFETY: as above.
+                        unsafe { _mm512_mask_storeu_ps(dst.add(($a * 4 + b) * slab), mask, o) };
+                    }
+                }};
+            }
+            row!(0);
+            row!(1);
+            row!(2);
+            row!(3);
         }
     }
 }
@@ -587,6 +598,14 @@ fn input_body(
             }
         }
     }
+}
+
+/// The input rows (or columns) of the four rows (columns) of tile row
+/// (column) `base`, `2·base - 1 ..= 2·base + 2`, where inside `0..n`.
+#[inline(always)]
+fn tile_lines(base: usize, n: usize) -> [Option<usize>; 4] {
+    let at = |r: usize| (base * 2 + r).checked_sub(1).filter(|&v| v < n);
+    [at(0), at(1), at(2), at(3)]
 }
 
 /// The first `n ≤ 16` values of `src` into `dst` (a fixed-size copy when
