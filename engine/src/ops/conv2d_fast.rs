@@ -703,23 +703,16 @@ unsafe fn run_row(
 /// # Safety
 /// `t`'s pointers must cover `n` pixels from the tile's first one.
 pub(super) unsafe fn run_pixels(isa: Isa, t: &Tile, n: usize) {
-    let mut t = *t;
-    let advance = |t: &mut Tile, p: usize| {
-        t.inp = t.inp.wrapping_add(p * t.px);
-        t.out = t.out.wrapping_add(p * t.ostride);
-        if !t.res.is_null() {
-            t.res = t.res.wrapping_add(p * t.ostride);
-        }
-    };
+    // Each kernel call gets the tile and its first pixel (the tile itself
+    // is not copied per call: at 136 bytes the copy was a memcpy call).
     macro_rules! greedy {
         ($kernel:ident, $($p:literal),+) => {{
-            let mut left = n;
+            let mut first = 0;
             $(
-                while left >= $p {
+                while n - first >= $p {
                     // SAFETY: the caller's tile covers these pixels.
-                    unsafe { $kernel::<$p>(&t) };
-                    advance(&mut t, $p);
-                    left -= $p;
+                    unsafe { $kernel::<$p>(t, first) };
+                    first += $p;
                 }
             )+
         }};
@@ -730,19 +723,20 @@ pub(super) unsafe fn run_pixels(isa: Isa, t: &Tile, n: usize) {
             // Near-equal tiles of at most 12 (a row of 10 is one tile of
             // 10, not 8 + 2; 20 is 10 + 10).
             let count = n.div_ceil(12);
+            let mut first = 0;
             for i in 0..count {
                 let p = n / count + usize::from(i < n % count);
                 macro_rules! one {
                     ($($k:literal),+) => {
                         match p {
                             // SAFETY: the caller's tile covers these pixels.
-                            $($k => unsafe { tile_avx512::<$k>(&t) },)+
+                            $($k => unsafe { tile_avx512::<$k>(t, first) },)+
                             _ => unreachable!("tiles hold 1 to 12 pixels"),
                         }
                     };
                 }
                 one!(1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12);
-                advance(&mut t, p);
+                first += p;
             }
         }
         #[cfg(target_arch = "x86_64")]
@@ -751,10 +745,21 @@ pub(super) unsafe fn run_pixels(isa: Isa, t: &Tile, n: usize) {
     }
 }
 
+/// `t`'s input, output and residual pointers moved on to pixel `first`.
+#[inline(always)]
+fn at_pixel(t: &Tile, first: usize) -> (*const f32, *mut f32, *const f32) {
+    (
+        t.inp.wrapping_add(first * t.px),
+        t.out.wrapping_add(first * t.ostride),
+        offset_or_null(t.res, first * t.ostride),
+    )
+}
+
 /// The AVX-512 micro-kernel: `P` pixels × 32 channels in `2·P` registers.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn tile_avx512<const P: usize>(t: &Tile) {
+unsafe fn tile_avx512<const P: usize>(t: &Tile, first: usize) {
+    let (inp, out, res) = at_pixel(t, first);
     use std::arch::x86_64::*;
     // SAFETY: the caller guarantees the tile's pointers cover every tap and
     // pixel read and every channel written (masked to `nch`).
@@ -767,7 +772,7 @@ unsafe fn tile_avx512<const P: usize>(t: &Tile) {
         let mut a1 = [b1; P];
         for ky in 0..t.nky {
             for kx in 0..t.nkx {
-                let ip = t.inp.add(ky * t.row + kx * t.tapx);
+                let ip = inp.add(ky * t.row + kx * t.tapx);
                 let wp = t.wgt.add(ky * t.wky + kx * t.wkx);
                 for ci in 0..t.cin {
                     // The weights stream from L2 or memory: fetch them
@@ -793,8 +798,8 @@ unsafe fn tile_avx512<const P: usize>(t: &Tile) {
         let zero = _mm512_setzero_ps();
         for p in 0..P {
             let (mut v0, mut v1) = (a0[p], a1[p]);
-            if !t.res.is_null() {
-                let r = t.res.add(p * t.ostride);
+            if !res.is_null() {
+                let r = res.add(p * t.ostride);
                 v0 = _mm512_add_ps(v0, _mm512_maskz_loadu_ps(m0, r));
                 v1 = _mm512_add_ps(v1, _mm512_maskz_loadu_ps(m1, r.add(16)));
             }
@@ -802,7 +807,7 @@ unsafe fn tile_avx512<const P: usize>(t: &Tile) {
                 v0 = _mm512_max_ps(v0, zero);
                 v1 = _mm512_max_ps(v1, zero);
             }
-            let o = t.out.add(p * t.ostride);
+            let o = out.add(p * t.ostride);
             _mm512_mask_storeu_ps(o, m0, v0);
             _mm512_mask_storeu_ps(o.add(16), m1, v1);
         }
@@ -812,7 +817,8 @@ unsafe fn tile_avx512<const P: usize>(t: &Tile) {
 /// The AVX2+FMA micro-kernel: `P` pixels × 32 channels in `4·P` registers.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn tile_avx2<const P: usize>(t: &Tile) {
+unsafe fn tile_avx2<const P: usize>(t: &Tile, first: usize) {
+    let (inp, out, res) = at_pixel(t, first);
     use std::arch::x86_64::*;
     // SAFETY: as for `tile_avx512`; stores of a partial block go through a
     // stack copy so only `nch` channels are read and written.
@@ -825,7 +831,7 @@ unsafe fn tile_avx2<const P: usize>(t: &Tile) {
         }
         for ky in 0..t.nky {
             for kx in 0..t.nkx {
-                let ip = t.inp.add(ky * t.row + kx * t.tapx);
+                let ip = inp.add(ky * t.row + kx * t.tapx);
                 let wp = t.wgt.add(ky * t.wky + kx * t.wkx);
                 for ci in 0..t.cin {
                     let w = wp.add(ci * BLOCK);
@@ -845,14 +851,14 @@ unsafe fn tile_avx2<const P: usize>(t: &Tile) {
             }
         }
         for (p, a) in acc.iter().enumerate() {
-            let o = t.out.add(p * t.ostride);
+            let o = out.add(p * t.ostride);
             let mut v = [0.0f32; BLOCK];
             for (q, a) in a.iter().enumerate() {
                 _mm256_storeu_ps(v.as_mut_ptr().add(8 * q), *a);
             }
             for (j, v) in v.iter_mut().enumerate().take(t.nch) {
-                if !t.res.is_null() {
-                    *v += *t.res.add(p * t.ostride + j);
+                if !res.is_null() {
+                    *v += *res.add(p * t.ostride + j);
                 }
                 *o.add(j) = if t.relu { v.max(0.0) } else { *v };
             }
@@ -861,15 +867,16 @@ unsafe fn tile_avx2<const P: usize>(t: &Tile) {
 }
 
 /// The portable path.
-unsafe fn tile_portable<const P: usize>(t: &Tile) {
+unsafe fn tile_portable<const P: usize>(t: &Tile, first: usize) {
     // SAFETY: forwarded from the caller.
-    unsafe { tile_lanes::<P>(t) }
+    unsafe { tile_lanes::<P>(t, first) }
 }
 
 /// The micro-kernel in plain Rust over `[f32; 32]` lanes, which the
 /// compiler vectorises for the build's baseline.
 #[inline(always)]
-unsafe fn tile_lanes<const P: usize>(t: &Tile) {
+unsafe fn tile_lanes<const P: usize>(t: &Tile, first: usize) {
+    let (inp, out, res) = at_pixel(t, first);
     // SAFETY: as for `tile_avx512`; only `nch` channels are read from the
     // residual and written.
     unsafe {
@@ -877,7 +884,7 @@ unsafe fn tile_lanes<const P: usize>(t: &Tile) {
         let mut acc = [*bias; P];
         for ky in 0..t.nky {
             for kx in 0..t.nkx {
-                let ip = t.inp.add(ky * t.row + kx * t.tapx);
+                let ip = inp.add(ky * t.row + kx * t.tapx);
                 let wp = t.wgt.add(ky * t.wky + kx * t.wkx);
                 for ci in 0..t.cin {
                     let w = *(wp.add(ci * BLOCK) as *const [f32; BLOCK]);
@@ -894,9 +901,9 @@ unsafe fn tile_lanes<const P: usize>(t: &Tile) {
             }
         }
         for (p, a) in acc.iter_mut().enumerate() {
-            let o = t.out.add(p * t.ostride);
-            if !t.res.is_null() {
-                let r = t.res.add(p * t.ostride);
+            let o = out.add(p * t.ostride);
+            if !res.is_null() {
+                let r = res.add(p * t.ostride);
                 for (j, a) in a.iter_mut().enumerate().take(t.nch) {
                     *a += *r.add(j);
                 }
