@@ -32,6 +32,15 @@ pub const BLOCK: usize = 32;
 #[cfg(target_arch = "x86_64")]
 const PREFETCH: usize = 32;
 
+/// Weight bytes up to which a direct convolution's tasks are pixel-major
+/// ([`execute`]): the stem and layers 2-3's strided and 1×1 convolutions
+/// (at most 1.2 MB), not layer 4's 3×3/2 (4.7 MB) or the Mamba
+/// projections. In the paper decoder (3 rounds, same run): the stem
+/// 1.41-1.49 against 1.55-1.66 ms, layer 2's 3×3/2 0.70-0.72 against
+/// 0.82-0.85 ms and its 1×1/2 0.10-0.11 against 0.16-0.18 ms, layer 3's
+/// 3×3/2 0.66-0.68 against 0.72-0.74 ms; layer 4's 3×3/2 no faster.
+const PIXEL_MAJOR_WEIGHTS: usize = 3 << 19;
+
 /// The fewest output channels a layer needs to run on the AMX kernel.
 const AMX_MIN_COUT: usize = 128;
 
@@ -595,7 +604,9 @@ fn main_tile(isa: Isa) -> usize {
     }
 }
 
-/// Run every tile of `plan`.
+/// Run every tile of `plan`: one task per (channel block, row, segment of
+/// the row), ordered pixel-major or block-major by the weights' size
+/// ([`PIXEL_MAJOR_WEIGHTS`]).
 ///
 /// # Safety
 /// `inp`, `res` (when not null) and `out` must cover every pixel of the
@@ -614,8 +625,18 @@ unsafe fn execute(
     let segs = plan.cols.div_ceil(seg);
     let tasks = blocks * plan.rows * segs;
     let (inp, res, out) = (Shared(inp), Shared(res), Shared(out));
+    // Pixel-major tasks (every block of a run of pixels, then the next run)
+    // where all the weights fit a core's L2 beside the input: a thread then
+    // reads the part of the input that it (or the previous layer's task on
+    // it) wrote. Above that, block-major, so each thread streams half the
+    // weights.
+    let pixel_major = conv.weight.len() * 4 <= PIXEL_MAJOR_WEIGHTS;
     let task = move |t: usize| {
-        let (blk, rest) = (t / (plan.rows * segs), t % (plan.rows * segs));
+        let (blk, rest) = if pixel_major {
+            (t % blocks, t / blocks)
+        } else {
+            (t / (plan.rows * segs), t % (plan.rows * segs))
+        };
         let (oy, s) = (rest / segs, rest % segs);
         let ox0 = s * seg;
         let ox1 = (ox0 + seg).min(plan.cols);
