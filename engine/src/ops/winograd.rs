@@ -407,6 +407,13 @@ unsafe fn run_task(
                     unsafe { run_pixels(isa, &tile, ns) };
                 }
                 let bias = &conv.bias[blk * BLOCK..][..BLOCK];
+                #[cfg(target_arch = "x86_64")]
+                if matches!(isa, Isa::Amx | Isa::Avx512) {
+                    // SAFETY: `isa` is one this CPU runs (checked by the
+                    // caller), so it has AVX-512F; the rest is forwarded.
+                    unsafe { output_store_avx512(g, m, ns, bias, residual, out, t0 + s0, blk) };
+                    continue;
+                }
                 output_transform(isa, m, ns, bias, y);
                 // SAFETY: forwarded from the caller.
                 unsafe { store(isa, g, y, residual, out, t0 + s0, ns, blk) };
@@ -645,6 +652,103 @@ fn output_body(m: &[f32], nt: usize, bias: &[f32], y: &mut [f32]) {
             for l in 0..BLOCK {
                 y0[l] = s[0][l] + s[1][l] + s[2][l] + bias[l];
                 y1[l] = s[1][l] - s[2][l] - s[3][l] + bias[l];
+            }
+        }
+    }
+}
+
+/// [`output_body`] and [`store`] in one pass of AVX-512 intrinsics: per
+/// tile and half block, the 16 GEMM outputs loaded, `Aᵀ M A + bias` in
+/// registers, and the valid pixels stored with the residual and ReLU,
+/// masked to the block's channels.
+///
+/// # Safety
+/// As [`run_task`]; the CPU must have AVX-512F, and `m` must hold
+/// `16 × nt × 32` values.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx512f")]
+unsafe fn output_store_avx512(
+    g: &Geometry,
+    m: &[f32],
+    nt: usize,
+    bias: &[f32],
+    residual: Option<&[f32]>,
+    out: Shared,
+    t0: usize,
+    blk: usize,
+) {
+    use std::arch::x86_64::*;
+    assert!(m.len() >= XI * nt * BLOCK && bias.len() >= BLOCK);
+    if let Some(r) = residual {
+        assert!(r.len() >= g.h * g.w * g.cout);
+    }
+    let c0 = blk * BLOCK;
+    let nch = BLOCK.min(g.cout - c0);
+    let zero = _mm512_setzero_ps();
+    for half in 0..2 {
+        let lanes = nch.saturating_sub(half * 16).min(16);
+        if lanes == 0 {
+            continue;
+        }
+        let mask = ((1u32 << lanes) - 1) as __mmask16;
+        let h0 = half * 16;
+        // SAFETY: `bias` holds a block (asserted).
+        let b = unsafe { _mm512_loadu_ps(bias.as_ptr().add(h0)) };
+        for i in 0..nt {
+            // SAFETY: position xi of tile i, this half, inside `m`
+            // (asserted).
+            macro_rules! mv {
+                ($xi:expr) => {
+                    unsafe { _mm512_loadu_ps(m.as_ptr().add(($xi * nt + i) * BLOCK + h0)) }
+                };
+            }
+            // Aᵀ on the columns: s(b) and s(4 + b) from column b.
+            macro_rules! column {
+                ($b:expr) => {{
+                    let (m0, m1, m2, m3) = (mv!($b), mv!(4 + $b), mv!(8 + $b), mv!(12 + $b));
+                    (
+                        _mm512_add_ps(_mm512_add_ps(m0, m1), m2),
+                        _mm512_sub_ps(_mm512_sub_ps(m1, m2), m3),
+                    )
+                }};
+            }
+            let cols = [column!(0), column!(1), column!(2), column!(3)];
+            let (ty, tx) = ((t0 + i) / g.tw, (t0 + i) % g.tw);
+            for r in 0..2 {
+                let py = ty * 2 + r;
+                if py >= g.h {
+                    continue;
+                }
+                let (s0, s1, s2, s3) = if r == 0 {
+                    (cols[0].0, cols[1].0, cols[2].0, cols[3].0)
+                } else {
+                    (cols[0].1, cols[1].1, cols[2].1, cols[3].1)
+                };
+                let pair = [
+                    _mm512_add_ps(_mm512_add_ps(_mm512_add_ps(s0, s1), s2), b),
+                    _mm512_add_ps(_mm512_sub_ps(_mm512_sub_ps(s1, s2), s3), b),
+                ];
+                for (c, mut v) in pair.into_iter().enumerate() {
+                    let px = tx * 2 + c;
+                    if px >= g.w {
+                        continue;
+                    }
+                    let off = (py * g.w + px) * g.cout + c0 + h0;
+                    if let Some(res) = residual {
+                        // SAFETY: pixel (py, px) is inside the image
+                        // (asserted size), channels masked to `cout`.
+                        v = _mm512_add_ps(v, unsafe {
+                            _mm512_maskz_loadu_ps(mask, res.as_ptr().add(off))
+                        });
+                    }
+                    if g.relu {
+                        v = _mm512_max_ps(v, zero);
+                    }
+                    // SAFETY: the caller's contract: this task alone writes
+                    // these values, inside the `h×w×cout` output.
+                    unsafe { _mm512_mask_storeu_ps(out.get().add(off), mask, v) };
+                }
             }
         }
     }
