@@ -13,6 +13,8 @@ use autograsp_engine::ops::conv2d::{Conv2dWeights, conv2d};
 use autograsp_engine::ops::conv2d_fast::{PackedConv, conv2d_fast, linear_fast};
 use autograsp_engine::ops::gate::gate_silu;
 use autograsp_engine::ops::gemm::matmul;
+use autograsp_engine::ops::image_norm::normalize_imagenet;
+use autograsp_engine::ops::image_norm_fast::normalize_imagenet_fast;
 use autograsp_engine::ops::isa::Isa;
 use autograsp_engine::ops::linear::{LinearWeights, linear};
 use autograsp_engine::ops::mamba::{MambaScratch, MambaWeights, mamba_residual};
@@ -485,6 +487,21 @@ fn main() {
             selective_scan_fast(isa, black_box(&fused), &mut y).expect("bench shapes fit")
         });
         report(&format!("  fused fast scan ({:.2}x)", s / f), f, 0.0);
+    }
+    if wanted("image") {
+        // Step 1 on the paper frame (240 × 320 RGB8).
+        let frame: Vec<u8> = (0..240 * 320 * 3).map(|i| (i * 37 % 256) as u8).collect();
+        let mut out = vec![0.0f32; frame.len()];
+        let s = time(30, || {
+            normalize_imagenet(black_box(&frame), &mut out).unwrap()
+        });
+        report("normalize_imagenet 240x320", s, 0.0);
+        for isa in Isa::available() {
+            let f = time(30, || {
+                normalize_imagenet_fast(isa, black_box(&frame), &mut out).unwrap()
+            });
+            report(&format!("  fast {:?} ({:.2}x)", isa, s / f), f, 0.0);
+        }
     }
     if wanted("decoder") {
         for (name, cfg) in [

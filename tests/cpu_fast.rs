@@ -7,6 +7,8 @@ mod common;
 
 use autograsp_engine::ops::conv2d::{Conv2dWeights, conv2d};
 use autograsp_engine::ops::conv2d_fast::{PackedConv, conv2d_fast, linear_fast};
+use autograsp_engine::ops::image_norm::normalize_imagenet;
+use autograsp_engine::ops::image_norm_fast::normalize_imagenet_fast;
 use autograsp_engine::ops::isa::Isa;
 use autograsp_engine::ops::layer_norm::{NormParams, layer_norm, two_norm};
 use autograsp_engine::ops::layer_norm_fast::{layer_norm_fast, two_norm_fast};
@@ -653,6 +655,46 @@ fn layer_norms_fast_match_reference() {
         assert!(layer_norm_fast(isa, &[0.0; 8], 2, &g, &b[..3], 1e-5, &mut out).is_err());
         assert!(two_norm_fast(isa, &[0.0; 8], 2, 1, ok, p, 1e-5, &mut out).is_err());
         assert!(two_norm_fast(isa, &[0.0; 8], 2, 3, ok, ok, 1e-5, &mut out).is_err());
+    }
+}
+
+#[test]
+fn image_norm_fast_matches_reference() {
+    let mut rng = StdRng::seed_from_u64(16);
+    // Pixels: none, one, a period of 16 and either side of it, a piece of
+    // 16 Ki and either side, and the paper frame (several pieces).
+    for px in [
+        0,
+        1,
+        15,
+        16,
+        17,
+        1 << 14,
+        (1 << 14) + 1,
+        3 * (1 << 14) - 1,
+        320 * 240,
+    ] {
+        let frame: Vec<u8> = (0..px * 3).map(|_| rng.random()).collect();
+        let mut want = vec![0.0; px * 3];
+        normalize_imagenet(&frame, &mut want).unwrap();
+        for isa in paths() {
+            // One value more than needed: it must stay untouched.
+            let mut got = vec![f32::NAN; px * 3 + 1];
+            normalize_imagenet_fast(isa, &frame, &mut got).unwrap();
+            FAST.check(&format!("{isa:?} normalize {px} px"), &got[..px * 3], &want);
+            assert!(got[px * 3].is_nan(), "{isa:?}: wrote past the frame");
+        }
+    }
+    let mut out = vec![0.0; 9];
+    for isa in paths() {
+        assert!(
+            normalize_imagenet_fast(isa, &[0; 8], &mut out).is_err(),
+            "not whole pixels"
+        );
+        assert!(
+            normalize_imagenet_fast(isa, &[0; 12], &mut out).is_err(),
+            "output too short"
+        );
     }
 }
 

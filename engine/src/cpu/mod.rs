@@ -11,7 +11,7 @@ use crate::error::EngineError;
 use crate::ops::conv2d_fast::PackedConv;
 use crate::ops::flip::{conditional_flip, flip};
 use crate::ops::head::{action_head, unnormalize_actions};
-use crate::ops::image_norm::normalize_imagenet;
+use crate::ops::image_norm_fast::normalize_imagenet_fast;
 use crate::ops::isa::Isa;
 use crate::ops::layer_norm::NormParams;
 use crate::ops::layer_norm_fast::{layer_norm_fast, two_norm_fast};
@@ -255,7 +255,7 @@ impl CpuDecoder {
         fn pick(w: &Option<WinogradConv>, on: bool) -> Option<&WinogradConv> {
             w.as_ref().filter(|_| on)
         }
-        normalize_imagenet(frame, &mut b.image)?;
+        normalize_imagenet_fast(isa, frame, &mut b.image)?;
         run_conv(
             isa,
             (&self.stem, None),

@@ -16,6 +16,7 @@ pub mod gate;
 pub mod gemm;
 pub mod head;
 pub mod image_norm;
+pub mod image_norm_fast;
 pub mod isa;
 pub mod layer_norm;
 pub mod layer_norm_fast;
