@@ -219,15 +219,30 @@ fn keep_awake(done: &AtomicBool, owner: Option<usize>) {
         return;
     }
     let start = Instant::now();
+    let mut idle = 0u32;
     while !done.load(Ordering::Acquire) {
-        if rayon::yield_now() != Some(rayon::Yield::Executed) {
+        if rayon::yield_now() == Some(rayon::Yield::Executed) {
+            idle = 0;
+            continue;
+        }
+        idle = idle.saturating_add(1);
+        if idle < SPIN_POLLS {
             std::hint::spin_loop();
-            if start.elapsed() > KEEP_AWAKE_MAX {
-                break;
-            }
+        } else {
+            // Idle for a while: let any other runnable thread on this core
+            // (a host's control tick) run first; a no-op when there is none.
+            std::thread::yield_now();
+        }
+        if start.elapsed() > KEEP_AWAKE_MAX {
+            break;
         }
     }
 }
+
+/// Idle polls [`keep_awake`] spins through before it yields the core to
+/// the OS between polls (tens of µs: longer than most gaps between the
+/// step's regions).
+const SPIN_POLLS: u32 = 256;
 
 /// The longest a worker spins for one step ([`keep_awake`]).
 const KEEP_AWAKE_MAX: Duration = Duration::from_secs(1);
