@@ -557,15 +557,14 @@ fn input_body(
     let slab = nt * cin;
     for i in 0..nt {
         let (ty, tx) = ((t0 + i) / tw, (t0 + i) % tw);
-        // Input row (column) of tile row (column) r is 2·ty + r - 1.
-        let at = |base: usize, r: usize, n: usize| (base * 2 + r).checked_sub(1).filter(|&v| v < n);
+        let (rows, cols) = (tile_lines(ty, h), tile_lines(tx, w));
         for c0 in (0..cin).step_by(LANES) {
             let n = LANES.min(cin - c0);
             let mut d = [[0.0f32; LANES]; XI];
-            for r in 0..4 {
-                let Some(iy) = at(ty, r, h) else { continue };
-                for c in 0..4 {
-                    let Some(ix) = at(tx, c, w) else { continue };
+            for (r, iy) in rows.iter().enumerate() {
+                let Some(iy) = *iy else { continue };
+                for (c, ix) in cols.iter().enumerate() {
+                    let Some(ix) = *ix else { continue };
                     copy_lanes(&mut d[r * 4 + c], &input[(iy * w + ix) * cin + c0..], n);
                 }
             }
