@@ -21,6 +21,8 @@ use autograsp_engine::ops::selective_scan::{ScanInputs, selective_scan, selectiv
 use autograsp_engine::ops::selective_scan_fast::{
     Delta, ScanFast, pack_a, pack_dt_weight, selective_scan_fast,
 };
+use autograsp_engine::ops::tokens::{TokenWeights, assemble_tokens};
+use autograsp_engine::ops::tokens_fast::{TokenWeightsFast, assemble_tokens_fast};
 use autograsp_engine::ops::winograd::{WinogradConv, conv2d_winograd};
 use autograsp_engine::{CpuDecoder, Policy, PolicyInput, Trace};
 use autograsp_loaders::init::random_weights;
@@ -695,6 +697,63 @@ fn image_norm_fast_matches_reference() {
             normalize_imagenet_fast(isa, &[0; 12], &mut out).is_err(),
             "output too short"
         );
+    }
+}
+
+#[test]
+fn tokens_fast_match_reference() {
+    let mut rng = StdRng::seed_from_u64(17);
+    // (d, latent, proprio width, p, feature width, image rows): the paper
+    // model's, the tiny one's shape class, and awkward ones (no history, one
+    // image row, widths off the 16/32 blocks, 16+ rows for the AMX kernel).
+    for (d, lat, prw, p, feat, rows) in [
+        (512, 32, 6, 30, 512, 80),
+        (64, 16, 6, 4, 512, 12),
+        (33, 5, 7, 0, 40, 1),
+        (160, 32, 3, 2, 64, 17),
+    ] {
+        let lin = |rng: &mut StdRng, o: usize, i: usize| {
+            let w = random(rng, o * i, (1.0 / i as f32).sqrt());
+            let b = random(rng, o, 0.1);
+            (
+                LinearWeights::from_rows(&w, o, i, Some(b.clone())),
+                PackedConv::from_linear_rows(&w, o, i, Some(&b)),
+            )
+        };
+        let (lat_r, lat_f) = lin(&mut rng, d, lat);
+        let (pro_r, pro_f) = lin(&mut rng, d, prw);
+        let (img_r, img_f) = lin(&mut rng, d, feat);
+        let tokens = 1 + p + rows;
+        let pos = random(&mut rng, tokens * d, 0.5);
+        let (z, hn, image) = (
+            random(&mut rng, lat, 1.0),
+            random(&mut rng, p * prw, 1.0),
+            random(&mut rng, rows * feat, 1.0),
+        );
+        let reference = TokenWeights {
+            latent_proj: &lat_r,
+            proprio_proj: &pro_r,
+            image_proj: &img_r,
+            pos_embed: &pos,
+        };
+        let fast = TokenWeightsFast {
+            latent_proj: &lat_f,
+            proprio_proj: &pro_f,
+            image_proj: &img_f,
+            pos_embed: &pos,
+        };
+        let mut want = vec![0.0; tokens * d];
+        assemble_tokens(&reference, &z, &hn, p, &image, &mut want).unwrap();
+        for isa in paths() {
+            let mut got = vec![f32::NAN; tokens * d];
+            assemble_tokens_fast(isa, &fast, &z, &hn, p, &image, &mut got).unwrap();
+            FAST.check(&format!("{isa:?} tokens d{d} p{p} rows{rows}"), &got, &want);
+            // The reference's errors: image values not whole rows, an
+            // output of another length.
+            let short = &image[..image.len() - 1];
+            assert!(assemble_tokens_fast(isa, &fast, &z, &hn, p, short, &mut got).is_err());
+            assert!(assemble_tokens_fast(isa, &fast, &z, &hn, p, &image, &mut got[1..]).is_err());
+        }
     }
 }
 

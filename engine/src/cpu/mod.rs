@@ -20,7 +20,8 @@ use crate::ops::mamba::MambaScratch;
 use crate::ops::mamba_fast::{MambaFast, mamba_residual_fast};
 use crate::ops::maxpool_fast::maxpool_3x3_s2_fast;
 use crate::ops::scan_order::central_aware_scan;
-use crate::ops::tokens::{TokenWeights, assemble_tokens, gather_scan, normalize_proprio};
+use crate::ops::tokens::{gather_scan, normalize_proprio};
+use crate::ops::tokens_fast::{TokenWeightsFast, assemble_tokens_fast};
 use crate::ops::winograd::{WinogradConv, conv2d_auto};
 use crate::policy::{Actions, Policy, PolicyInput, StepTiming};
 use crate::trace::Trace;
@@ -96,9 +97,9 @@ pub struct CpuDecoder {
     winograd: bool,
     stem: PackedConv,
     blocks: Vec<Block>,
-    latent_proj: LinearWeights,
-    proprio_proj: LinearWeights,
-    image_proj: LinearWeights,
+    latent_proj: PackedConv,
+    proprio_proj: PackedConv,
+    image_proj: PackedConv,
     pos_embed: Vec<f32>,
     action_queries: Vec<f32>,
     encoder: Vec<(Norm, MambaFast)>,
@@ -185,9 +186,9 @@ impl CpuDecoder {
             winograd: true,
             stem: PackedConv::from_conv_bn(&bb.conv1),
             blocks,
-            latent_proj: LinearWeights::from_params(&weights.latent_proj),
-            proprio_proj: LinearWeights::from_params(&weights.proprio_proj),
-            image_proj: LinearWeights::from_params(&weights.image_proj),
+            latent_proj: PackedConv::from_linear(&weights.latent_proj),
+            proprio_proj: PackedConv::from_linear(&weights.proprio_proj),
+            image_proj: PackedConv::from_linear(&weights.image_proj),
             pos_embed: weights.pos_embed.data.clone(),
             action_queries: weights.action_queries.data.clone(),
             encoder,
@@ -319,14 +320,15 @@ impl CpuDecoder {
             &self.norm.proprio_std,
             &mut b.hn,
         )?;
-        let weights = TokenWeights {
+        let weights = TokenWeightsFast {
             latent_proj: &self.latent_proj,
             proprio_proj: &self.proprio_proj,
             image_proj: &self.image_proj,
             pos_embed: &self.pos_embed,
         };
         let [l1, d] = plan.tokens.output;
-        assemble_tokens(
+        assemble_tokens_fast(
+            self.isa,
             &weights,
             input.latent,
             &b.hn,

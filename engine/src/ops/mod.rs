@@ -29,6 +29,7 @@ pub mod scan_order;
 pub mod selective_scan;
 pub mod selective_scan_fast;
 pub mod tokens;
+pub mod tokens_fast;
 pub mod vmath;
 pub mod winograd;
 

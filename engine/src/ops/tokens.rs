@@ -108,18 +108,15 @@ pub fn assemble_tokens(
     image: &[f32],
     out: &mut [f32],
 ) -> Result<(), EngineError> {
-    let op = "assemble_tokens";
     let d = w.latent_proj.out_features;
-    same(op, "proprio_proj width", d, w.proprio_proj.out_features)?;
-    same(op, "image_proj width", d, w.image_proj.out_features)?;
-    let feat = w.image_proj.in_features;
-    need(op, "image_proj input features (at least)", Some(1), feat)?;
-    same(op, "image values (whole rows)", 0, image.len() % feat)?;
-    let n_img = image.len() / feat;
-    let tokens = p.checked_add(1).and_then(|v| v.checked_add(n_img));
-    let values = tokens.and_then(|t| t.checked_mul(d)).unwrap_or(usize::MAX);
-    same(op, "output values", values, out.len())?;
-    same(op, "pos_embed values", values, w.pos_embed.len())?;
+    let n_img = check_layout(
+        [d, w.proprio_proj.out_features, w.image_proj.out_features],
+        w.image_proj.in_features,
+        p,
+        image.len(),
+        out.len(),
+        w.pos_embed.len(),
+    )?;
     let (head, rest) = out.split_at_mut(d);
     linear(z, 1, w.latent_proj, head)?;
     let (prop, img) = rest.split_at_mut(p * d);
@@ -127,4 +124,30 @@ pub fn assemble_tokens(
     linear(image, n_img, w.image_proj, img)?;
     out.iter_mut().zip(w.pos_embed).for_each(|(o, e)| *o += e);
     Ok(())
+}
+
+/// The checks of step 4 (its fast twin's too): the three projections'
+/// `widths` equal, image features of `feat` values in whole rows, and an
+/// output and `pos_embed` of `(1 + p + rows)×d` values. Returns the image
+/// rows.
+pub(super) fn check_layout(
+    widths: [usize; 3],
+    feat: usize,
+    p: usize,
+    image: usize,
+    out: usize,
+    pos_embed: usize,
+) -> Result<usize, EngineError> {
+    let op = "assemble_tokens";
+    let [d, proprio, img] = widths;
+    same(op, "proprio_proj width", d, proprio)?;
+    same(op, "image_proj width", d, img)?;
+    need(op, "image_proj input features (at least)", Some(1), feat)?;
+    same(op, "image values (whole rows)", 0, image % feat)?;
+    let n_img = image / feat;
+    let tokens = p.checked_add(1).and_then(|v| v.checked_add(n_img));
+    let values = tokens.and_then(|t| t.checked_mul(d)).unwrap_or(usize::MAX);
+    same(op, "output values", values, out)?;
+    same(op, "pos_embed values", values, pos_embed)?;
+    Ok(n_img)
 }
