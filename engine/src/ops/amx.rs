@@ -166,7 +166,9 @@ impl Lines {
 /// value `k` is at `i·part + p·px + k`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct SplitLayout {
+    /// Values between one part and the next.
     pub part: usize,
+    /// Values between one pixel and the next ([`split_pixel_stride`]).
     pub px: usize,
 }
 
