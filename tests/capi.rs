@@ -281,7 +281,7 @@ fn header_matches_the_rust_declarations() {
     // The binding ABI (issue 9), spot-checked literally.
     for expected in [
         "typedef enum ag_status { AG_OK = 0 , AG_ERR_ARGUMENT = 1 , AG_ERR_CHECKPOINT = 2 , AG_ERR_DEVICE = 3 , AG_ERR_INPUT = 4 , AG_ERR_INFERENCE = 5 , AG_ERR_INTERNAL = 6 , AG_ERR_EMPTY = 7 } ag_status ;",
-        "typedef struct ag_options { ag_device device ; const char * adapter ; uint32_t cpu_threads ; bool force_f32 ; } ag_options ;",
+        "typedef struct ag_options { ag_device device ; const char * adapter ; uint32_t cpu_threads ; bool force_f32 ; const char * cpu_isa ; } ag_options ;",
         "size_t ag_policy_device ( const ag_policy * policy , char * buf , size_t buf_len ) ;",
     ] {
         assert!(h.iter().any(|d| d == expected), "header lacks {expected}");
@@ -340,6 +340,10 @@ fn c_compiler_agrees_on_the_layout() {
     check(
         "offsetof(ag_options, force_f32)".into(),
         offset_of!(ag_options, force_f32),
+    );
+    check(
+        "offsetof(ag_options, cpu_isa)".into(),
+        offset_of!(ag_options, cpu_isa),
     );
     check("sizeof(ag_config)".into(), size_of::<ag_config>());
     for (i, f) in [

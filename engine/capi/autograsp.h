@@ -41,6 +41,8 @@ typedef struct ag_options {
   const char *adapter;  /* substring of the GPU adapter's name, or NULL */
   uint32_t cpu_threads; /* 0 = all cores */
   bool force_f32;       /* widen F16 weights on the GPU */
+  const char *cpu_isa;  /* CPU path's instruction set: "amx", "avx512", "avx2",
+                           "portable", or NULL = the fastest this CPU has */
 } ag_options;
 
 typedef struct ag_config {

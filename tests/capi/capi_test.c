@@ -112,7 +112,8 @@ static void test_defaults_and_version(void) {
   ag_options o;
   memset(&o, 0xab, sizeof o);
   ag_options_default(&o);
-  CHECK(o.device == AG_DEVICE_AUTO && o.adapter == NULL && o.cpu_threads == 0 && !o.force_f32,
+  CHECK(o.device == AG_DEVICE_AUTO && o.adapter == NULL && o.cpu_threads == 0 && !o.force_f32 &&
+            o.cpu_isa == NULL,
         "defaults");
   ag_options_default(NULL); /* a no-op */
   ag_policy_close(NULL);
@@ -152,6 +153,30 @@ static void test_fixture(const char *checkpoint, const char *dir, const inputs *
   ag_policy_close(p);
 }
 
+/* ag_options.cpu_isa = "portable" (every CPU has it): the fixture on the
+ * portable path, and the device string names it. */
+static void test_cpu_isa(const char *checkpoint, const inputs *in) {
+  ag_options o;
+  ag_options_default(&o);
+  o.device = AG_DEVICE_CPU;
+  o.cpu_threads = 1;
+  o.cpu_isa = "portable";
+  ag_policy *p = NULL;
+  EXPECT_STATUS(ag_policy_open(checkpoint, &o, &p), AG_OK);
+  if (!p) return;
+  char name[128];
+  ag_policy_device(p, name, sizeof name);
+  CHECK(strstr(name, "portable") != NULL, "device \"%s\" names the portable path", name);
+  size_t k = in->expected_len;
+  float *actions = calloc(k, sizeof(float));
+  EXPECT_STATUS(infer(p, in, actions, k), AG_OK);
+  double e = rel_err(actions, in->expected, k);
+  printf("tiny fixture, cpu_isa \"portable\": max|err|/max|want| = %.2e\n", e);
+  CHECK(e <= 1e-4, "fixture error %.3e on the portable path", e);
+  free(actions);
+  ag_policy_close(p);
+}
+
 static int gpu_probe = 1;
 
 static void test_policy_errors(const char *checkpoint, const char *dir, const inputs *in) {
@@ -174,6 +199,10 @@ static void test_policy_errors(const char *checkpoint, const char *dir, const in
   EXPECT_STATUS(ag_policy_open(checkpoint, &o, &p), AG_ERR_ARGUMENT);
   EXPECT_MESSAGE("cpu_threads");
   o.cpu_threads = 1;
+  o.cpu_isa = "sse9";
+  EXPECT_STATUS(ag_policy_open(checkpoint, &o, &p), AG_ERR_ARGUMENT);
+  EXPECT_MESSAGE("cpu_isa");
+  o.cpu_isa = NULL;
   CHECK(p == NULL, "no handle after a refused open");
 
   /* AG_ERR_CHECKPOINT: a missing file names the path; garbage fails. */
@@ -410,6 +439,7 @@ int main(int argc, char **argv) {
 
   test_defaults_and_version();
   test_fixture(checkpoint, dir, &in);
+  test_cpu_isa(checkpoint, &in);
   test_policy_errors(checkpoint, dir, &in);
   test_ensemble();
   test_threads(checkpoint, &in);

@@ -17,6 +17,7 @@ use std::cell::RefCell;
 use std::ffi::{CStr, CString, c_char};
 use std::panic::{AssertUnwindSafe, catch_unwind};
 
+use autograsp_engine::ops::isa::Isa;
 use autograsp_engine::{
     DeviceChoice, EngineError, EngineOptions, Policy, PolicyInput, TemporalEnsemble,
 };
@@ -73,6 +74,9 @@ pub struct ag_options {
     pub cpu_threads: u32,
     /// Widen F16 weights on the GPU.
     pub force_f32: bool,
+    /// The CPU path's instruction set (`"amx"`, `"avx512"`, `"avx2"`,
+    /// `"portable"`), or NULL for the fastest this CPU has.
+    pub cpu_isa: *const c_char,
 }
 
 /// The model's sizes, from [`ag_policy_config`].
@@ -246,7 +250,7 @@ fn check_buffer<T>(ptr: *const T, len: usize, expected: usize, what: &str) -> Re
     Ok(())
 }
 
-/// The library's version, a static NUL-terminated string such as "0.1.0".
+/// The library's version, a static NUL-terminated string such as "0.2.0".
 #[unsafe(no_mangle)]
 pub extern "C" fn ag_version() -> *const c_char {
     concat!(env!("CARGO_PKG_VERSION"), "\0").as_ptr().cast()
@@ -260,7 +264,7 @@ pub extern "C" fn ag_last_error() -> *const c_char {
 }
 
 /// Fill `options` with the defaults: `AG_DEVICE_AUTO`, no adapter, all
-/// cores, F16 weights kept. NULL is a no-op.
+/// cores, F16 weights kept, the fastest instruction set. NULL is a no-op.
 ///
 /// # Safety
 /// `options` is NULL or points to writable `ag_options`.
@@ -273,6 +277,7 @@ pub unsafe extern "C" fn ag_options_default(options: *mut ag_options) {
             adapter: std::ptr::null(),
             cpu_threads: 0,
             force_f32: false,
+            cpu_isa: std::ptr::null(),
         };
     }
 }
@@ -280,8 +285,8 @@ pub unsafe extern "C" fn ag_options_default(options: *mut ag_options) {
 /// The engine options `options` describe (NULL: the defaults).
 ///
 /// # Safety
-/// `options` is NULL or points to a valid `ag_options` whose `adapter` is
-/// NULL or a NUL-terminated string.
+/// `options` is NULL or points to a valid `ag_options` whose `adapter` and
+/// `cpu_isa` are NULL or NUL-terminated strings.
 unsafe fn engine_options(options: *const ag_options) -> Result<EngineOptions, Failure> {
     // SAFETY: the caller's contract.
     let Some(o) = (unsafe { options.as_ref() }) else {
@@ -297,15 +302,17 @@ unsafe fn engine_options(options: *const ag_options) -> Result<EngineOptions, Fa
             )));
         }
     };
-    let adapter = if o.adapter.is_null() {
-        None
-    } else {
-        // SAFETY: the caller's contract: a NUL-terminated string.
-        let name = unsafe { CStr::from_ptr(o.adapter) };
-        let name = name
-            .to_str()
-            .map_err(|_| Failure::argument("option `adapter` is not valid UTF-8"))?;
-        Some(name.to_string()).filter(|s| !s.trim().is_empty())
+    // SAFETY (both): the caller's contract: NULL or NUL-terminated.
+    let adapter = unsafe { option_str(o.adapter, "adapter") }?
+        .map(str::to_string)
+        .filter(|s| !s.trim().is_empty());
+    let cpu_isa = match unsafe { option_str(o.cpu_isa, "cpu_isa") }? {
+        None => None,
+        Some(name) => Some(Isa::from_name(name).ok_or_else(|| {
+            Failure::argument(format!(
+                "option `cpu_isa`: {name:?} is not an instruction set (expected \"amx\", \"avx512\", \"avx2\", \"portable\" or NULL)"
+            ))
+        })?),
     };
     let cpu_threads = usize::try_from(o.cpu_threads)
         .map_err(|_| Failure::argument("option `cpu_threads` does not fit this platform"))?;
@@ -314,8 +321,24 @@ unsafe fn engine_options(options: *const ag_options) -> Result<EngineOptions, Fa
         adapter,
         force_f32: o.force_f32,
         cpu_threads,
-        cpu_isa: None,
+        cpu_isa,
     })
+}
+
+/// The string option `what` at `ptr`: None for NULL, an argument error if
+/// it is not UTF-8.
+///
+/// # Safety
+/// `ptr` is NULL or a NUL-terminated string that outlives the result.
+unsafe fn option_str<'a>(ptr: *const c_char, what: &str) -> Result<Option<&'a str>, Failure> {
+    if ptr.is_null() {
+        return Ok(None);
+    }
+    // SAFETY: the caller's contract.
+    let s = unsafe { CStr::from_ptr(ptr) };
+    s.to_str()
+        .map(Some)
+        .map_err(|_| Failure::argument(format!("option `{what}` is not valid UTF-8")))
 }
 
 /// The `ag_config` of a loaded model: every size must fit `uint32_t`.
@@ -741,6 +764,7 @@ mod tests {
             adapter: std::ptr::null(),
             cpu_threads: 0,
             force_f32: false,
+            cpu_isa: std::ptr::null(),
         };
         // SAFETY: a valid options struct.
         let err = unsafe { engine_options(&o) }.map(|_| ()).unwrap_err();
@@ -752,6 +776,44 @@ mod tests {
             .map_err(|f| f.message)
             .unwrap();
         assert_eq!(opts.device, DeviceChoice::Cpu);
+    }
+
+    #[test]
+    fn cpu_isa_names_an_instruction_set_or_is_an_argument_error() {
+        let mut o = ag_options {
+            device: ag_device::AG_DEVICE_CPU,
+            adapter: std::ptr::null(),
+            cpu_threads: 0,
+            force_f32: false,
+            cpu_isa: std::ptr::null(),
+        };
+        // SAFETY (every call below): a valid options struct whose strings
+        // are NULL or NUL-terminated literals.
+        let opts = unsafe { engine_options(&o) }.map_err(|f| f.message);
+        assert_eq!(opts.unwrap().cpu_isa, None);
+        for (name, isa) in [
+            (c"amx", Isa::Amx),
+            (c"avx512", Isa::Avx512),
+            (c"avx2", Isa::Avx2Fma),
+            (c"portable", Isa::Portable),
+        ] {
+            o.cpu_isa = name.as_ptr();
+            let opts = unsafe { engine_options(&o) }.map_err(|f| f.message);
+            assert_eq!(opts.unwrap().cpu_isa, Some(isa), "{name:?}");
+        }
+        for bad in [c"sse9", c"", c"\xff"] {
+            o.cpu_isa = bad.as_ptr();
+            let err = unsafe { engine_options(&o) }.map(|_| ()).unwrap_err();
+            assert_eq!(err.status, ag_status::AG_ERR_ARGUMENT, "{bad:?}");
+            assert!(err.message.contains("`cpu_isa`"), "{}", err.message);
+        }
+        o.cpu_isa = c"sse9".as_ptr();
+        let err = unsafe { engine_options(&o) }.map(|_| ()).unwrap_err();
+        assert!(
+            err.message.contains("\"sse9\"") && err.message.contains("\"portable\""),
+            "{}",
+            err.message
+        );
     }
 
     /// Without the `gpu` feature, AG_DEVICE_GPU is AG_ERR_DEVICE with a
@@ -769,6 +831,7 @@ mod tests {
             adapter: std::ptr::null(),
             cpu_threads: 0,
             force_f32: false,
+            cpu_isa: std::ptr::null(),
         };
         let mut p: *mut ag_policy = std::ptr::dangling_mut();
         // SAFETY: valid path, options and out pointer.
