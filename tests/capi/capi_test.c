@@ -79,15 +79,21 @@ typedef struct inputs {
   size_t proprio_len, latent_len, expected_len;
 } inputs;
 
-static ag_policy *open_cpu(const char *checkpoint, uint32_t threads) {
+/* A CPU handle on `isa` (NULL: the fastest this CPU has). */
+static ag_policy *open_cpu_isa(const char *checkpoint, uint32_t threads, const char *isa) {
   ag_options o;
   ag_options_default(&o);
   o.device = AG_DEVICE_CPU;
   o.cpu_threads = threads;
+  o.cpu_isa = isa;
   ag_policy *p = NULL;
   EXPECT_STATUS(ag_policy_open(checkpoint, &o, &p), AG_OK);
   CHECK(p != NULL, "open gave a handle");
   return p;
+}
+
+static ag_policy *open_cpu(const char *checkpoint, uint32_t threads) {
+  return open_cpu_isa(checkpoint, threads, NULL);
 }
 
 static ag_status infer(ag_policy *p, const inputs *in, float *actions, size_t actions_len) {
@@ -105,6 +111,16 @@ static double rel_err(const float *got, const float *want, size_t n) {
     if (fabs(want[i]) > scale) scale = fabs(want[i]);
   }
   return scale > 0 ? err / scale : err;
+}
+
+/* One step on the fixture's inputs into `actions` (expected_len values),
+ * checked against the fixture's expected actions. */
+static void infer_fixture(ag_policy *p, const inputs *in, const char *label, float *actions) {
+  size_t k = in->expected_len;
+  EXPECT_STATUS(infer(p, in, actions, k), AG_OK);
+  double e = rel_err(actions, in->expected, k);
+  printf("tiny fixture%s: max|err|/max|want| = %.2e\n", label, e);
+  CHECK(e <= 1e-4, "fixture error%s %.3e", label, e);
 }
 
 static void test_defaults_and_version(void) {
@@ -144,10 +160,7 @@ static void test_fixture(const char *checkpoint, const char *dir, const inputs *
 
   size_t k = in->expected_len;
   float *actions = calloc(k, sizeof(float));
-  EXPECT_STATUS(infer(p, in, actions, k), AG_OK);
-  double e = rel_err(actions, in->expected, k);
-  printf("tiny fixture: max|err|/max|want| = %.2e\n", e);
-  CHECK(e <= 1e-4, "fixture error %.3e", e);
+  infer_fixture(p, in, "", actions);
   write_file(dir, "actions.bin", actions, k * sizeof(float));
   free(actions);
   ag_policy_close(p);
@@ -156,23 +169,13 @@ static void test_fixture(const char *checkpoint, const char *dir, const inputs *
 /* ag_options.cpu_isa = "portable" (every CPU has it): the fixture on the
  * portable path, and the device string names it. */
 static void test_cpu_isa(const char *checkpoint, const inputs *in) {
-  ag_options o;
-  ag_options_default(&o);
-  o.device = AG_DEVICE_CPU;
-  o.cpu_threads = 1;
-  o.cpu_isa = "portable";
-  ag_policy *p = NULL;
-  EXPECT_STATUS(ag_policy_open(checkpoint, &o, &p), AG_OK);
+  ag_policy *p = open_cpu_isa(checkpoint, 1, "portable");
   if (!p) return;
   char name[128];
   ag_policy_device(p, name, sizeof name);
   CHECK(strstr(name, "portable") != NULL, "device \"%s\" names the portable path", name);
-  size_t k = in->expected_len;
-  float *actions = calloc(k, sizeof(float));
-  EXPECT_STATUS(infer(p, in, actions, k), AG_OK);
-  double e = rel_err(actions, in->expected, k);
-  printf("tiny fixture, cpu_isa \"portable\": max|err|/max|want| = %.2e\n", e);
-  CHECK(e <= 1e-4, "fixture error %.3e on the portable path", e);
+  float *actions = calloc(in->expected_len, sizeof(float));
+  infer_fixture(p, in, " on cpu_isa \"portable\"", actions);
   free(actions);
   ag_policy_close(p);
 }
