@@ -3,6 +3,8 @@ and a small LeRobot dataset plus one brief fit shared by the tests."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import shutil
 import subprocess
@@ -10,6 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 TESTS = Path(__file__).resolve().parent
 REPO = TESTS.parents[1]
@@ -17,7 +20,12 @@ sys.path.insert(0, str(TESTS))
 
 from lerobot_writer import synthetic_episodes, write_dataset  # noqa: E402
 
+from autograsp_train import cli  # noqa: E402
 from autograsp_train.config import ModelConfig  # noqa: E402
+
+# The CI machine has 2 cores shared with whatever else runs; one torch
+# thread per process is faster there than two contending ones.
+torch.set_num_threads(1)
 
 
 def fixtures_dir() -> Path:
@@ -49,11 +57,23 @@ def autograsp_bin() -> Path:
     return path
 
 
-def run_train(*args: str, check: bool = True, timeout: float = 600) -> subprocess.CompletedProcess:
-    """`python -m autograsp_train ARGS`, as a user runs it."""
-    proc = subprocess.run(
-        [sys.executable, "-m", "autograsp_train", *args], capture_output=True, text=True, timeout=timeout
-    )
+def run_train(*args: str, check: bool = True, timeout: float = 600, subprocess_: bool = False) -> subprocess.CompletedProcess:
+    """`autograsp_train ARGS`: in this process through `cli.main` (what
+    `python -m autograsp_train` calls; importing torch once keeps the suite
+    fast on 2 cores), or with `subprocess_` as a separate
+    `python -m autograsp_train`, exactly as a user runs it."""
+    if subprocess_:
+        proc = subprocess.run(
+            [sys.executable, "-m", "autograsp_train", *args], capture_output=True, text=True, timeout=timeout
+        )
+    else:
+        out, err = io.StringIO(), io.StringIO()
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = cli.main(list(args))
+            except SystemExit as e:  # argparse's usage errors
+                code = e.code if isinstance(e.code, int) else 2
+        proc = subprocess.CompletedProcess(args, code, out.getvalue(), err.getvalue())
     if check and proc.returncode != 0:
         raise AssertionError(f"autograsp_train {' '.join(args)} exited {proc.returncode}:\n{proc.stderr}")
     return proc
@@ -79,6 +99,7 @@ def tiny_run(tiny_dataset, tmp_path_factory) -> Path:
     run_train(
         "fit", "--dataset", str(root), "--config", "tiny", "--out", str(run),
         "--steps", str(FIT_STEPS), "--batch", "4", "--seed", "3", "--lr", "1e-3",
-        "--eval-every", "4", "--save-every", "4",
+        "--eval-every", "4", "--save-every", "4", "--threads", "1",
+        subprocess_=True,
     )
     return run
