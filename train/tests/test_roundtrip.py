@@ -52,45 +52,48 @@ def predict(ckpt, inputs) -> dict:
     return json.loads(run_train("predict", str(ckpt), *inputs, "--json", "--threads", "1").stdout)
 
 
-def compare(label, bin_path, ckpt, inputs, devices=("cpu", "gpu")):
+def compare(label, bin_path, ckpt, inputs, device: str):
     ours = predict(ckpt, inputs)
     cfg, _ = read_contract(ckpt)
     p = np.array(ours["actions"])
     assert p.shape == (cfg.chunk, cfg.joints)
     assert set(ours) == {"actions", "device", "elapsed_ms"}
-    for device in devices:
-        proc = infer(bin_path, ckpt, inputs, device)
-        if proc.returncode != 0 and device == "gpu" and not os.environ.get("AUTOGRASP_REQUIRE_GPU"):
-            msg = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else f"exit {proc.returncode}"
-            print(f"SKIPPED {label} on gpu: no usable adapter ({msg}); set AUTOGRASP_REQUIRE_GPU=1 to fail instead")
-            continue
-        assert proc.returncode == 0, f"autograsp infer --device {device}: {proc.stderr}"
-        theirs = json.loads(proc.stdout)
-        assert set(theirs) == {"actions", "device", "elapsed_ms"}
-        r = np.array(theirs["actions"])
-        assert r.shape == p.shape
-        worst = np.abs(r - p).max()
-        rel = worst / np.abs(p).max()
-        print(f"{label} [{theirs['device']}]: max |infer - predict| = {worst:.3e} deg, / max |predict| = {rel:.3e} (limit {LIMIT:.0e})")
-        assert rel <= LIMIT, f"{label} on {device}: {rel:.3e} > {LIMIT}"
+    proc = infer(bin_path, ckpt, inputs, device)
+    if proc.returncode != 0 and device == "gpu" and not os.environ.get("AUTOGRASP_REQUIRE_GPU"):
+        msg = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else f"exit {proc.returncode}"
+        pytest.skip(f"{label} on gpu: no usable adapter ({msg}); AUTOGRASP_REQUIRE_GPU=1 makes this a failure")
+    assert proc.returncode == 0, f"autograsp infer --device {device}: {proc.stderr}"
+    theirs = json.loads(proc.stdout)
+    assert set(theirs) == {"actions", "device", "elapsed_ms"}
+    r = np.array(theirs["actions"])
+    assert r.shape == p.shape
+    worst = np.abs(r - p).max()
+    rel = worst / np.abs(p).max()
+    print(f"{label} [{theirs['device']}]: max |infer - predict| = {worst:.3e} deg, / max |predict| = {rel:.3e} (limit {LIMIT:.0e})")
+    assert rel <= LIMIT, f"{label} on {device}: {rel:.3e} > {LIMIT}"
 
 
+DEVICES = pytest.mark.parametrize("device", ["cpu", "gpu"])
+
+
+@DEVICES
 @pytest.mark.parametrize("dtype", ["f32", "f16"])
-def test_random_tiny_from_autograsp_init(autograsp_bin, tmp_path, dtype):
+def test_random_tiny_from_autograsp_init(autograsp_bin, tmp_path, dtype, device):
     ckpt = tmp_path / f"tiny-{dtype}.safetensors"
     subprocess.run([str(autograsp_bin), "init", "--config", "tiny", "--seed", "11", "--dtype", dtype, "--out", str(ckpt)],
                    check=True, capture_output=True)
-    compare(f"random tiny {dtype}", autograsp_bin, ckpt, write_inputs(tmp_path / "in", TINY, seed=1))
+    compare(f"random tiny {dtype}", autograsp_bin, ckpt, write_inputs(tmp_path / "in", TINY, seed=1), device)
 
 
-def test_random_paper_shape_from_autograsp_init(autograsp_bin, tmp_path):
+@DEVICES
+def test_random_paper_shape_from_autograsp_init(autograsp_bin, tmp_path, device):
     """The paper's shape (240x320, p = 30, k = 20, 4 + 6 blocks) at d = 64."""
     ckpt = tmp_path / "paper64.safetensors"
     subprocess.run([str(autograsp_bin), "init", "--config", "paper", "--d-model", "64", "--seed", "5", "--out", str(ckpt)],
                    check=True, capture_output=True)
     cfg, _ = read_contract(ckpt)
     assert (cfg.image_height, cfg.history, cfg.chunk, cfg.n_decoder_layers) == (240, 30, 20, 6)
-    compare("random paper d=64", autograsp_bin, ckpt, write_inputs(tmp_path / "in", cfg, seed=2))
+    compare("random paper d=64", autograsp_bin, ckpt, write_inputs(tmp_path / "in", cfg, seed=2), device)
 
 
 def test_fixture_checkpoint_predicts_the_fixture(fixtures, tmp_path):
@@ -105,8 +108,9 @@ def test_fixture_checkpoint_predicts_the_fixture(fixtures, tmp_path):
     assert rel <= LIMIT
 
 
+@DEVICES
 @pytest.mark.parametrize("dtype", ["f32", "f16"])
-def test_trained_tiny_exported(autograsp_bin, tiny_run, tmp_path, dtype):
+def test_trained_tiny_exported(autograsp_bin, tiny_run, tmp_path, dtype, device):
     out = tmp_path / f"policy-{dtype}.safetensors"
     run_train("export", str(tiny_run / "last.pt"), "--out", str(out), "--dtype", dtype)
     cfg, tensors = read_contract(out)
@@ -116,9 +120,9 @@ def test_trained_tiny_exported(autograsp_bin, tiny_run, tmp_path, dtype):
     assert tensors["pos_embed"].dtype == want and tensors["norm.action_std"].dtype == torch.float32
     # The engine validates it too.
     subprocess.run([str(autograsp_bin), "inspect", str(out)], check=True, capture_output=True)
-    compare(f"trained tiny {dtype}", autograsp_bin, out, write_inputs(tmp_path / "in", TINY, seed=3))
-    # Without --latent (z = 0) too.
-    compare(f"trained tiny {dtype} z=0", autograsp_bin, out, write_inputs(tmp_path / "in0", TINY, seed=4, latent=False), ("cpu",))
+    # Without --latent (z = 0), and with a sampled z.
+    compare(f"trained tiny {dtype} z=0", autograsp_bin, out, write_inputs(tmp_path / "in0", TINY, seed=4, latent=False), device)
+    compare(f"trained tiny {dtype}", autograsp_bin, out, write_inputs(tmp_path / "in", TINY, seed=3), device)
 
 
 def test_plain_state_dict_converts(fixtures, tiny_dataset, tmp_path):
