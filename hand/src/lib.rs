@@ -3,10 +3,13 @@
 //! ensemble, camera frame sources and the closed control loop.
 #![warn(missing_docs)]
 
+pub mod camera;
 pub mod control;
+pub mod dataset;
 pub mod demo;
 pub use autograsp_engine::ensemble;
 pub mod protocol;
 pub mod scene;
+pub mod teleop;
 pub mod sim;
 pub mod transport;

@@ -29,6 +29,9 @@ pub enum SceneError {
     /// A frame could not be decoded.
     #[error(transparent)]
     Load(#[from] autograsp_loaders::LoadError),
+    /// The camera gave no usable frame.
+    #[error(transparent)]
+    Camera(Box<crate::camera::CameraError>),
 }
 
 /// Where the control loop's frames come from.

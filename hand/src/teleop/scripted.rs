@@ -1,0 +1,373 @@
+//! `--teleop scripted` (with `--synthetic --hand sim` only): a scripted
+//! demonstrator on a simulated wrist-camera scene whose object size,
+//! approach, timing and position vary per episode from a seed.
+//!
+//! The scene ([`EpisodeScene`]) is a wall and a table with a shaded ball:
+//! the ball comes from one side toward a point near the image centre and
+//! grows (approach), stays (hold), is lifted (the table edge falls away in
+//! the image), lowered back, and left (it shrinks away). The demonstrator
+//! ([`Demonstrator`]) watches the scene's geometry at each step: it closes
+//! the hand once the ball is near (at least 90 % of its grasp size) and
+//! centred (within 8 % of the frame of the centre), holds while it is
+//! lifted, and opens once it is back on the table after a lift. Its grip
+//! closes 20° past where the fingers meet the ball (the simulator's
+//! contact angle for the episode's object size), so the fingers press on
+//! it and the force sensors read.
+
+use std::time::Duration;
+
+use autograsp_loaders::RgbFrame;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+use super::{SourceCounts, TargetSource};
+use crate::protocol::{NUM_JOINTS, OPEN_POSITION_DEG};
+use crate::scene::{FrameSource, SceneError, ScenePhase};
+use crate::sim::VirtualObject;
+
+/// What varies from one episode to the next.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpisodeParams {
+    /// Object size between the fingers, mm (the simulator's object).
+    pub object_mm: f32,
+    /// Ball radius at grasp distance, fraction of the frame height.
+    pub radius: f64,
+    /// Where the approach starts, fractions of the frame.
+    pub start: (f64, f64),
+    /// Where the ball is held, fractions of the frame.
+    pub centre: (f64, f64),
+    /// Phase lengths, seconds: approach, hold, lift, lower, release.
+    pub durations: [f64; 5],
+}
+
+impl EpisodeParams {
+    /// The parameters of episode `episode` of a collection seeded `seed`.
+    pub fn draw(seed: u64, episode: u64) -> Self {
+        let mut rng = StdRng::seed_from_u64(seed ^ episode.wrapping_mul(0x9e37_79b9_7f4a_7c15));
+        let object_mm = rng.random_range(40.0..90.0f32);
+        let left = rng.random_bool(0.5);
+        let sx = rng.random_range(0.08..0.22);
+        EpisodeParams {
+            object_mm,
+            radius: 0.18 + 0.12 * f64::from((object_mm - 40.0) / 50.0),
+            start: (if left { sx } else { 1.0 - sx }, rng.random_range(0.6..0.8)),
+            centre: (rng.random_range(0.45..0.55), rng.random_range(0.45..0.55)),
+            durations: [
+                rng.random_range(2.0..3.5),
+                rng.random_range(0.8..1.4),
+                rng.random_range(1.5..2.2),
+                rng.random_range(1.5..2.2),
+                rng.random_range(1.0..1.4),
+            ],
+        }
+    }
+
+    /// The episode's length.
+    pub fn total(&self) -> Duration {
+        Duration::from_secs_f64(self.durations.iter().sum())
+    }
+
+    /// The simulator's object for the episode.
+    pub fn object(&self) -> VirtualObject {
+        VirtualObject {
+            size_mm: self.object_mm,
+        }
+    }
+}
+
+/// The scene's geometry at one instant.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Geometry {
+    /// The phase.
+    pub phase: ScenePhase,
+    /// Ball centre, fractions of width and height.
+    pub centre: (f64, f64),
+    /// Ball radius, fraction of the height.
+    pub radius: f64,
+    /// Table edge, fraction of the height from the top.
+    pub edge: f64,
+}
+
+/// The table edge when the object rests on it.
+const REST_EDGE: f64 = 0.55;
+/// How far the edge moves when lifted.
+const LIFT_EDGE: f64 = 0.35;
+
+/// One episode's scene; also its [`FrameSource`].
+#[derive(Debug, Clone)]
+pub struct EpisodeScene {
+    params: EpisodeParams,
+    width: usize,
+    height: usize,
+    hz: f64,
+}
+
+impl EpisodeScene {
+    /// The scene of `params`, `width×height` frames at `hz` steps a second.
+    pub fn new(params: EpisodeParams, width: usize, height: usize, hz: f64) -> Self {
+        EpisodeScene {
+            params,
+            width,
+            height,
+            hz,
+        }
+    }
+
+    /// The episode's parameters.
+    pub fn params(&self) -> &EpisodeParams {
+        &self.params
+    }
+
+    /// Steps the episode lasts at the scene's rate.
+    pub fn steps(&self) -> u64 {
+        (self.params.total().as_secs_f64() * self.hz).ceil() as u64
+    }
+
+    /// The geometry at `t` seconds into the episode (the last pose after
+    /// the end).
+    pub fn geometry(&self, t: f64) -> Geometry {
+        let p = &self.params;
+        let smooth = |x: f64| {
+            let x = x.clamp(0.0, 1.0);
+            x * x * (3.0 - 2.0 * x)
+        };
+        let mut t = t.max(0.0);
+        let mut phase = 0;
+        while phase < 4 && t >= p.durations[phase] {
+            t -= p.durations[phase];
+            phase += 1;
+        }
+        let s = (t / p.durations[phase].max(1e-3)).min(1.0);
+        let (cx, cy) = p.centre;
+        let r = p.radius;
+        match phase {
+            0 => {
+                let a = smooth(s);
+                Geometry {
+                    phase: ScenePhase::Approach,
+                    centre: (
+                        p.start.0 + (cx - p.start.0) * a,
+                        p.start.1 + (cy - p.start.1) * a,
+                    ),
+                    radius: 0.3 * r + 0.7 * r * a,
+                    edge: REST_EDGE,
+                }
+            }
+            1 => Geometry {
+                phase: ScenePhase::Hold,
+                centre: (cx, cy),
+                radius: r,
+                edge: REST_EDGE,
+            },
+            2 => Geometry {
+                phase: ScenePhase::Lift,
+                centre: (cx, cy),
+                radius: r,
+                edge: REST_EDGE + LIFT_EDGE * smooth(s),
+            },
+            3 => Geometry {
+                phase: ScenePhase::Lower,
+                centre: (cx, cy),
+                radius: r,
+                edge: REST_EDGE + LIFT_EDGE * (1.0 - smooth(s)),
+            },
+            _ => {
+                let a = smooth(s);
+                Geometry {
+                    phase: ScenePhase::Release,
+                    centre: (cx, cy + 0.1 * a),
+                    radius: r * (1.0 - 0.5 * a),
+                    edge: REST_EDGE,
+                }
+            }
+        }
+    }
+
+    /// Renders the frame at `t` seconds.
+    pub fn render(&self, t: f64) -> RgbFrame {
+        let (w, h) = (self.width, self.height);
+        let g = self.geometry(t);
+        let (cx, cy, r) = (
+            g.centre.0 * w as f64,
+            g.centre.1 * h as f64,
+            g.radius * h as f64,
+        );
+        let edge = g.edge * h as f64;
+        let mut data = vec![0u8; w * h * 3];
+        for y in 0..h {
+            for x in 0..w {
+                let (fx, fy) = (x as f64 + 0.5, y as f64 + 0.5);
+                let mut rgb = if fy < edge {
+                    let k = fy / edge.max(1.0);
+                    [170.0 + 30.0 * k, 180.0 + 25.0 * k, 195.0 + 15.0 * k]
+                } else {
+                    let stripe = ((fx * 0.15 + fy * 0.05).sin() * 8.0).round();
+                    [140.0 + stripe, 95.0 + stripe * 0.6, 60.0]
+                };
+                let (dx, dy) = ((fx - cx) / r.max(1.0), (fy - cy) / r.max(1.0));
+                let d2 = dx * dx + dy * dy;
+                if d2 <= 1.0 {
+                    let nz = (1.0 - d2).sqrt();
+                    let shade = (0.35 + 0.65 * (nz * 0.8 - dx * 0.3 - dy * 0.4)).clamp(0.15, 1.0);
+                    rgb = [
+                        210.0 * shade + 20.0,
+                        40.0 * shade + 10.0,
+                        35.0 * shade + 10.0,
+                    ];
+                }
+                let i = (y * w + x) * 3;
+                for c in 0..3 {
+                    data[i + c] = rgb[c].clamp(0.0, 255.0) as u8;
+                }
+            }
+        }
+        RgbFrame {
+            width: w,
+            height: h,
+            data,
+        }
+    }
+}
+
+impl FrameSource for EpisodeScene {
+    fn size(&self) -> (usize, usize) {
+        (self.width, self.height)
+    }
+
+    fn next_frame(&mut self, step: u64, _t: Duration) -> Result<Option<RgbFrame>, SceneError> {
+        Ok(Some(self.render(step as f64 / self.hz)))
+    }
+}
+
+/// The demonstrator's state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Grasp {
+    /// Hand open, waiting for the object.
+    Waiting,
+    /// Closed on the object, not lifted yet.
+    Closed,
+    /// Closed, the object lifted.
+    Lifted,
+    /// Opened after the object came back to the table.
+    Released,
+}
+
+/// The scripted demonstrator of one episode.
+#[derive(Debug, Clone)]
+pub struct Demonstrator {
+    scene: EpisodeScene,
+    state: Grasp,
+    counts: SourceCounts,
+}
+
+impl Demonstrator {
+    /// Watches `scene`.
+    pub fn new(scene: EpisodeScene) -> Self {
+        Demonstrator {
+            scene,
+            state: Grasp::Waiting,
+            counts: SourceCounts::default(),
+        }
+    }
+
+    /// Where it is in the episode.
+    pub fn state(&self) -> Grasp {
+        self.state
+    }
+
+    /// The grip for the episode's object: 20° past the contact angle on
+    /// the fingers and the thumb flexor, the thumb rotator in opposition.
+    pub fn grip(&self) -> [f32; NUM_JOINTS] {
+        let contact = self
+            .scene
+            .params
+            .object()
+            .contact_angle_deg(0)
+            .unwrap_or(60.0);
+        let close = (contact + 20.0).min(95.0);
+        [close, close, close, close, close, -60.0]
+    }
+}
+
+impl TargetSource for Demonstrator {
+    fn target(&mut self, step: u64) -> Option<[f32; NUM_JOINTS]> {
+        let g = self.scene.geometry(step as f64 / self.scene.hz);
+        let near = g.radius >= 0.9 * self.scene.params.radius;
+        let centred = (g.centre.0 - 0.5).abs() < 0.08 && (g.centre.1 - 0.5).abs() < 0.08;
+        let lifted = g.edge > REST_EDGE + 0.1;
+        let on_table = g.edge <= REST_EDGE + 0.02;
+        self.state = match self.state {
+            Grasp::Waiting if near && centred => Grasp::Closed,
+            Grasp::Closed if lifted => Grasp::Lifted,
+            Grasp::Lifted if on_table => Grasp::Released,
+            s => s,
+        };
+        self.counts.accept();
+        Some(match self.state {
+            Grasp::Waiting | Grasp::Released => OPEN_POSITION_DEG,
+            Grasp::Closed | Grasp::Lifted => self.grip(),
+        })
+    }
+
+    fn counts(&self) -> SourceCounts {
+        self.counts.clone()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn episodes_vary_and_repeat_from_the_seed() {
+        let a = EpisodeParams::draw(7, 0);
+        assert_eq!(a, EpisodeParams::draw(7, 0));
+        assert_ne!(a, EpisodeParams::draw(7, 1));
+        assert_ne!(a, EpisodeParams::draw(8, 0));
+        for e in 0..50 {
+            let p = EpisodeParams::draw(3, e);
+            assert!((40.0..90.0).contains(&p.object_mm));
+            let t = p.total().as_secs_f64();
+            assert!((6.8..10.8).contains(&t), "{t}");
+        }
+    }
+
+    #[test]
+    fn demonstrator_grasps_holds_and_releases_once() {
+        for e in 0..10 {
+            let scene = EpisodeScene::new(EpisodeParams::draw(11, e), 80, 64, 30.0);
+            let steps = scene.steps();
+            let mut d = Demonstrator::new(scene.clone());
+            let mut states = vec![];
+            for s in 0..steps {
+                let t = d.target(s).unwrap();
+                let st = d.state();
+                if states.last() != Some(&st) {
+                    states.push(st);
+                }
+                if st == Grasp::Closed {
+                    let g = scene.geometry(s as f64 / 30.0);
+                    assert!(matches!(
+                        g.phase,
+                        ScenePhase::Approach | ScenePhase::Hold | ScenePhase::Lift
+                    ));
+                    assert!(t[0] > 30.0);
+                }
+            }
+            assert_eq!(
+                states,
+                [
+                    Grasp::Waiting,
+                    Grasp::Closed,
+                    Grasp::Lifted,
+                    Grasp::Released
+                ],
+                "episode {e}"
+            );
+        }
+        let scene = EpisodeScene::new(EpisodeParams::draw(1, 0), 80, 64, 30.0);
+        let f = scene.render(0.0);
+        assert_eq!(f.data.len(), 80 * 64 * 3);
+        assert_ne!(scene.render(0.0), scene.render(3.0));
+    }
+}
