@@ -269,6 +269,78 @@ fn non_positive_std() {
     assert_mentions(&load_err(&c.path), &["norm.action_std", "-1"]);
 }
 
+/// A BatchNorm `running_var` below zero (−1, or −eps, which makes
+/// `var + eps` zero) is refused like a non-positive `std`; zero (a dead
+/// channel's variance) still loads.
+#[test]
+fn negative_running_var() {
+    let key = "backbone.layer2.0.bn1.running_var";
+    for bad in [-1.0f32, -1e-5] {
+        let c = case_with(|t| t.iter_mut().find(|t| t.name == key).unwrap().data[5] = bad);
+        assert_mentions(
+            &load_err(&c.path),
+            &[
+                key,
+                "running_var must not be negative",
+                "index 5",
+                &bad.to_string(),
+            ],
+        );
+    }
+    let c = case_with(|t| t.iter_mut().find(|t| t.name == key).unwrap().data[5] = 0.0);
+    ModelWeights::load(&c.path).expect("a zero variance loads");
+}
+
+/// The checkpoint is read, not mapped: truncating (or rewriting) the file
+/// after it was opened cannot raise SIGBUS in the loader (with a mapping,
+/// this test dies of SIGBUS).
+#[test]
+fn truncating_the_file_after_open_is_harmless() {
+    let c = case_with(|_| {});
+    let ckpt = autograsp_loaders::Checkpoint::open(&c.path).unwrap();
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(&c.path)
+        .unwrap()
+        .set_len(0)
+        .unwrap();
+    let w = ModelWeights::from_checkpoint(&ckpt).expect("loads from the bytes read at open");
+    assert_eq!(w.config, tiny());
+}
+
+/// Not a regular file: refused before any read, naming the kind, and a
+/// FIFO without a writer does not block.
+#[cfg(unix)]
+#[test]
+fn non_regular_checkpoints_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let fifo = dir.path().join("pipe.safetensors");
+    let c = std::ffi::CString::new(fifo.as_os_str().as_encoded_bytes()).unwrap();
+    // SAFETY: a valid NUL-terminated path.
+    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+    let err = ModelWeights::load(&fifo).unwrap_err();
+    assert!(matches!(err, LoadError::NotRegular { .. }), "{err:?}");
+    assert_mentions(
+        &err.to_string(),
+        &["pipe.safetensors", "checkpoint is a named pipe (FIFO)"],
+    );
+    assert_mentions(&load_err(dir.path()), &["checkpoint is a directory"]);
+    // (Some hosts have a plain file at /dev/null; .ci/run repairs it.)
+    use std::os::unix::fs::FileTypeExt;
+    if std::fs::metadata("/dev/null").is_ok_and(|m| m.file_type().is_char_device()) {
+        assert_mentions(
+            &load_err(Path::new("/dev/null")),
+            &["checkpoint is a character device"],
+        );
+    }
+    if Path::new("/proc/self/environ").exists() {
+        assert_mentions(
+            &load_err(Path::new("/proc/self/environ")),
+            &["a /proc pseudo-file"],
+        );
+    }
+}
+
 #[test]
 fn truncated_file() {
     let c = case_with(|_| {});

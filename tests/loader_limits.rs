@@ -476,11 +476,16 @@ proptest! {
 #[cfg(unix)]
 #[test]
 fn dev_zero_as_a_csv_is_a_quick_clear_error() {
+    // Refused from its kind, before a byte is read.
     let err = csv::read_proprio("/dev/zero", 30, 36).unwrap_err();
-    assert!(matches!(err, LoadError::FileTooLarge { .. }), "{err:?}");
+    assert!(matches!(err, LoadError::NotRegular { .. }), "{err:?}");
     assert_mentions(
         &err.to_string(),
-        &["/dev/zero", &csv::MAX_CSV_BYTES.to_string(), "limit"],
+        &[
+            "/dev/zero",
+            "CSV file is a character device",
+            "not a regular file",
+        ],
     );
 }
 
@@ -689,7 +694,7 @@ fn dev_zero_as_a_frame_is_a_clear_error() {
         &frame::load_frame("/dev/zero", 8, 8)
             .unwrap_err()
             .to_string(),
-        &["/dev/zero", "larger than the limit"],
+        &["/dev/zero", "image file is a character device"],
     );
 }
 

@@ -1,16 +1,25 @@
-//! A memory-mapped safetensors checkpoint: header parsing with precise
-//! errors, and typed access to each tensor's bytes without copying the file.
+//! A safetensors checkpoint read into memory: header parsing with precise
+//! errors, and typed access to each tensor's bytes.
+//!
+//! The file is read, not memory-mapped: a mapping turns a concurrent
+//! truncation of the file (another process rewriting the checkpoint) into a
+//! SIGBUS in the middle of loading, which no error path can catch; a read
+//! sees the bytes the file held when it was read, or an I/O error.
 
 use std::collections::HashMap;
-use std::fs::File;
 use std::path::{Path, PathBuf};
 
 use half::{bf16, f16};
-use memmap2::Mmap;
 use safetensors::tensor::{Metadata, TensorInfo};
 use safetensors::{Dtype, SafeTensors};
 
+use crate::bounded::{open_regular, read_file_bounded};
+use crate::config::MAX_PARAMETERS;
 use crate::error::LoadError;
+
+/// Largest checkpoint file read: [`MAX_PARAMETERS`] F32 values (2 GiB)
+/// plus 128 MiB for the header (safetensors caps it at 100 MB).
+pub const MAX_CHECKPOINT_BYTES: u64 = MAX_PARAMETERS as u64 * 4 + (128 << 20);
 
 /// The element types the engine accepts for weights.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -68,32 +77,14 @@ pub struct RawTensor<'a> {
     pub dtype: Dtype,
     /// The stored shape.
     pub shape: &'a [usize],
-    /// The little-endian element bytes, straight from the mapping.
+    /// The little-endian element bytes, straight from the file's contents.
     pub bytes: &'a [u8],
-}
-
-/// Where a checkpoint's bytes live.
-enum Storage {
-    /// A read-only mapping of the file.
-    Mapped(Mmap),
-    /// Bytes built in memory (random-weight models for demos and benches).
-    Owned(Vec<u8>),
-}
-
-impl std::ops::Deref for Storage {
-    type Target = [u8];
-    fn deref(&self) -> &[u8] {
-        match self {
-            Storage::Mapped(m) => m,
-            Storage::Owned(v) => v,
-        }
-    }
 }
 
 /// An opened, header-validated safetensors file.
 pub struct Checkpoint {
     path: PathBuf,
-    mmap: Storage,
+    bytes: Vec<u8>,
     data_start: usize,
     metadata: Metadata,
 }
@@ -102,30 +93,20 @@ impl std::fmt::Debug for Checkpoint {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Checkpoint")
             .field("path", &self.path)
-            .field("bytes", &self.mmap.len())
+            .field("bytes", &self.bytes.len())
             .finish()
     }
 }
 
 impl Checkpoint {
-    /// Map `path` and validate its safetensors header.
+    /// Read `path` (a regular file of at most [`MAX_CHECKPOINT_BYTES`];
+    /// anything else is refused before a byte is read) and validate its
+    /// safetensors header.
     pub fn open(path: impl AsRef<Path>) -> Result<Self, LoadError> {
         let path = path.as_ref().to_path_buf();
-        let io = |error| LoadError::Io {
-            path: path.clone(),
-            error,
-        };
-        let file = File::open(&path).map_err(io)?;
-        // SAFETY: the mapping is read-only and private to this process; the
-        // checkpoint contract treats the file as immutable while it is loaded.
-        let mmap = unsafe { Mmap::map(&file) }.map_err(io)?;
-        let (data_start, metadata) = parse_header(&path, &mmap)?;
-        Ok(Self {
-            path,
-            mmap: Storage::Mapped(mmap),
-            data_start,
-            metadata,
-        })
+        let file = open_regular(&path, "checkpoint")?;
+        let bytes = read_file_bounded(&path, file, MAX_CHECKPOINT_BYTES, "checkpoint")?;
+        Self::from_bytes(path, bytes)
     }
 
     /// Validate safetensors `bytes` held in memory; `name` stands in for the
@@ -135,7 +116,7 @@ impl Checkpoint {
         let (data_start, metadata) = parse_header(&path, &bytes)?;
         Ok(Self {
             path,
-            mmap: Storage::Owned(bytes),
+            bytes,
             data_start,
             metadata,
         })
@@ -148,7 +129,7 @@ impl Checkpoint {
 
     /// Size of the file in bytes.
     pub fn file_len(&self) -> usize {
-        self.mmap.len()
+        self.bytes.len()
     }
 
     /// The `__metadata__` string map, if the file has one.
@@ -170,7 +151,7 @@ impl Checkpoint {
         Some(RawTensor {
             dtype: info.dtype,
             shape: &info.shape,
-            bytes: &self.mmap[self.data_start + start..self.data_start + end],
+            bytes: &self.bytes[self.data_start + start..self.data_start + end],
         })
     }
 

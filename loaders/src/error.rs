@@ -26,6 +26,27 @@ pub enum LoadError {
         /// The limit in bytes.
         limit: u64,
     },
+    /// The path is not a regular file (a FIFO, a device, a directory, a
+    /// socket, a `/proc` or `/sys` pseudo-file): refused before any read.
+    #[error("{path}: the {what} is {kind}, not a regular file (refused before reading)")]
+    NotRegular {
+        /// The file.
+        path: PathBuf,
+        /// What it was to be ("checkpoint", "image file", "CSV file").
+        what: &'static str,
+        /// What it is ("a named pipe (FIFO)", "a directory", ...).
+        kind: &'static str,
+    },
+    /// The memory to hold the file could not be allocated.
+    #[error("{path}: cannot allocate {bytes} bytes to read the {what}")]
+    OutOfMemory {
+        /// The file.
+        path: PathBuf,
+        /// What kind of file it is.
+        what: &'static str,
+        /// The bytes asked for.
+        bytes: u64,
+    },
     /// The bytes are not a safetensors file at all.
     #[error("{path}: not a safetensors file: {reason}")]
     NotSafetensors { path: PathBuf, reason: String },
@@ -97,6 +118,21 @@ pub enum LoadError {
         path: PathBuf,
         key: String,
         index: usize,
+        value: f32,
+    },
+    /// A BatchNorm `running_var` below zero (a variance cannot be; the
+    /// folded scale `1/sqrt(var + eps)` would be NaN or infinite).
+    #[error(
+        "{path}: tensor `{key}`: running_var must not be negative (a variance), found {value} at index {index}"
+    )]
+    NegativeVariance {
+        /// The checkpoint.
+        path: PathBuf,
+        /// The tensor key.
+        key: String,
+        /// The flat index of the first negative value.
+        index: usize,
+        /// The value.
         value: f32,
     },
     /// A normalisation `std` that is zero or negative.
@@ -182,4 +218,53 @@ pub struct WeightsMismatch {
     pub expected: String,
     /// What the weights hold.
     pub actual: String,
+}
+
+/// `text` on one line whatever it holds: control characters (newline,
+/// carriage return, tab, escape, delete, the C1 range) and the Unicode line
+/// separators and bidirectional overrides are written as escapes (`\n`,
+/// `\r`, `\t`, `\x1b`, `\u{202e}`), so a path or a tensor key can
+/// neither split an error message into two lines (forging a second
+/// `error: ...` line) nor send raw terminal sequences. Everything else is
+/// kept as it is.
+pub fn escape_controls(text: &str) -> String {
+    use std::fmt::Write;
+    let risky = |c: char| {
+        c.is_control()
+            || matches!(c, '\u{2028}' | '\u{2029}' | '\u{202a}'..='\u{202e}' | '\u{2066}'..='\u{2069}')
+    };
+    if !text.chars().any(risky) {
+        return text.to_string();
+    }
+    let mut out = String::with_capacity(text.len() + 8);
+    for c in text.chars() {
+        match c {
+            '\n' => out.push_str("\\n"),
+            '\r' => out.push_str("\\r"),
+            '\t' => out.push_str("\\t"),
+            c if risky(c) && (c as u32) < 0x80 => {
+                let _ = write!(out, "\\x{:02x}", c as u32);
+            }
+            c if risky(c) => {
+                let _ = write!(out, "\\u{{{:x}}}", c as u32);
+            }
+            c => out.push(c),
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::escape_controls;
+
+    #[test]
+    fn control_characters_are_escaped() {
+        assert_eq!(escape_controls("plain /tmp/a b.png"), "plain /tmp/a b.png");
+        assert_eq!(
+            escape_controls("a\nerror: forged\r\t\x1b[31m\x7f\u{9b}\u{202e}é"),
+            "a\\nerror: forged\\r\\t\\x1b[31m\\x7f\\u{9b}\\u{202e}é"
+        );
+        assert!(!escape_controls("x\ny").contains('\n'));
+    }
 }

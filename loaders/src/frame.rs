@@ -122,8 +122,14 @@ fn png_truncation(bytes: &[u8]) -> Option<String> {
 /// embedded thumbnail's `FF D9` sits inside an APP segment and does not
 /// count.
 fn jpeg_truncation(bytes: &[u8]) -> Option<String> {
+    jpeg_end(bytes).err()
+}
+
+/// Walk a JPEG's markers as [`jpeg_truncation`] says; the byte offset of
+/// its end-of-image marker (the `FF` that starts it), or why it has none.
+fn jpeg_end(bytes: &[u8]) -> Result<usize, String> {
     let truncated = |at: usize| {
-        Some(format!(
+        Err(format!(
             "truncated JPEG: no end-of-image marker (FF D9); the data ends at byte {at}"
         ))
     };
@@ -133,11 +139,12 @@ fn jpeg_truncation(bytes: &[u8]) -> Option<String> {
         if bytes.get(pos) != Some(&0xFF) {
             return match bytes.get(pos) {
                 None => truncated(bytes.len()),
-                Some(b) => Some(format!(
+                Some(b) => Err(format!(
                     "corrupt JPEG: expected a marker at byte {pos}, found {b:#04x}"
                 )),
             };
         }
+        let marker_start = pos;
         while bytes.get(pos) == Some(&0xFF) {
             pos += 1;
         }
@@ -146,7 +153,7 @@ fn jpeg_truncation(bytes: &[u8]) -> Option<String> {
         };
         pos += 1;
         match code {
-            0xD9 => return None,
+            0xD9 => return Ok(marker_start),
             // Standalone markers: TEM, RSTn.
             0x01 | 0xD0..=0xD7 => continue,
             _ => {}
@@ -156,7 +163,7 @@ fn jpeg_truncation(bytes: &[u8]) -> Option<String> {
         };
         let len = u16::from_be_bytes([len[0], len[1]]) as usize;
         if len < 2 {
-            return Some(format!("corrupt JPEG: segment length {len} at byte {pos}"));
+            return Err(format!("corrupt JPEG: segment length {len} at byte {pos}"));
         }
         pos += len;
         if pos > bytes.len() {
@@ -206,6 +213,10 @@ pub fn decode_frame(path: &Path, bytes: &[u8]) -> Result<RgbFrame, LoadError> {
     if let Some(reason) = truncation {
         return Err(err(reason));
     }
+    if format == FrameFormat::Jpeg {
+        return decode_jpeg(bytes).map_err(err);
+    }
+
     let reader =
         || image::ImageReader::with_format(std::io::Cursor::new(bytes), format.image_format());
     // Only the header is read here.
@@ -224,6 +235,80 @@ pub fn decode_frame(path: &Path, bytes: &[u8]) -> Result<RgbFrame, LoadError> {
     decoder.limits(limits);
     let img = decoder.decode().map_err(|e| err(one_line(&e)))?;
     Ok(RgbFrame::from_image(img.to_rgb8()))
+}
+
+/// Stuffed `FF 00` pairs (8 one-bits each) put before a JPEG's
+/// end-of-image marker by [`decode_jpeg`]: 512 bits, more than any run of
+/// Huffman codes needs to reach an invalid all-ones code.
+const JPEG_ONES_PAIRS: usize = 64;
+
+/// Decode a JPEG to RGB8 with zune-jpeg (the decoder `image` wraps) in
+/// strict mode; the header's size is checked against the frame limits
+/// before anything is decoded.
+///
+/// A scan cut short is an error even with an end-of-image marker appended
+/// (the decoder would read zeros after the marker and return a plausible
+/// frame): the entropy-coded data is decoded with one-bits put before the
+/// marker. A complete scan never reads them (a scan ends on its last MCU,
+/// padded with one-bits anyway), so its pixels are unchanged; a cut one
+/// reads them as Huffman codes and meets the all-ones code, which JPEG
+/// never assigns, and strict mode makes that an error. A cut inside the
+/// very last code's bits can still go unseen.
+fn decode_jpeg(bytes: &[u8]) -> Result<RgbFrame, String> {
+    let end = jpeg_end(bytes)?;
+    let mut padded = Vec::new();
+    padded
+        .try_reserve_exact(bytes.len() + 2 * JPEG_ONES_PAIRS)
+        .map_err(|_| "cannot allocate the JPEG's bytes".to_string())?;
+    padded.extend_from_slice(&bytes[..end]);
+    for _ in 0..JPEG_ONES_PAIRS {
+        padded.extend_from_slice(&[0xFF, 0x00]);
+    }
+    padded.extend_from_slice(&bytes[end..]);
+    let bytes = padded.as_slice();
+    use zune_core::bytestream::ZCursor;
+    use zune_core::colorspace::ColorSpace;
+    use zune_core::options::DecoderOptions;
+    let options = DecoderOptions::default()
+        .set_strict_mode(true)
+        .set_max_width(MAX_FRAME_SIDE as usize)
+        .set_max_height(MAX_FRAME_SIDE as usize)
+        .jpeg_set_out_colorspace(ColorSpace::RGB);
+    let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), options);
+    let one_line = |e: zune_jpeg::errors::DecodeErrors| {
+        e.to_string()
+            .split_whitespace()
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
+    decoder.decode_headers().map_err(one_line)?;
+    let (w, h) = decoder
+        .dimensions()
+        .ok_or_else(|| "JPEG header without dimensions".to_string())?;
+    if w > MAX_FRAME_SIDE as usize
+        || h > MAX_FRAME_SIDE as usize
+        || (w as u64) * (h as u64) > MAX_FRAME_PIXELS
+    {
+        return Err(format!(
+            "{w}×{h} pixels exceeds the frame limit ({MAX_FRAME_SIDE} per side, {MAX_FRAME_PIXELS} pixels); not decoded"
+        ));
+    }
+    let data = decoder
+        .decode()
+        .map_err(|e| format!("corrupt or truncated JPEG: {}", one_line(e)))?;
+    if decoder.output_colorspace() != Some(ColorSpace::RGB) || data.len() != w * h * 3 {
+        return Err(format!(
+            "JPEG decoded to {:?} with {} bytes, expected RGB with {}",
+            decoder.output_colorspace(),
+            data.len(),
+            w * h * 3
+        ));
+    }
+    Ok(RgbFrame {
+        width: w,
+        height: h,
+        data,
+    })
 }
 
 /// Read a PNG or JPEG file (at most [`MAX_FRAME_FILE_BYTES`]), decode it
@@ -268,6 +353,81 @@ mod tests {
         let mut padded = jpeg(40, 24);
         padded.extend_from_slice(&[0, 0, 0]);
         assert_eq!(jpeg_truncation(&padded), None, "data after EOI is ignored");
+    }
+
+    /// A baseline JPEG cut in the middle of its scan, with an end-of-image
+    /// marker appended so the marker walk passes, fails to decode.
+    #[test]
+    fn a_scan_cut_short_with_eoi_appended_is_an_error() {
+        let j = jpeg(64, 48);
+        assert!(decode_frame(Path::new("ok.jpg"), &j).is_ok());
+        let sos = j.windows(2).rposition(|w| w == [0xFF, 0xDA]).unwrap();
+        let mut cut = j[..sos + (j.len() - sos) / 2].to_vec();
+        // Drop a trailing 0xFF (it would pair with the marker).
+        while cut.last() == Some(&0xFF) {
+            cut.pop();
+        }
+        cut.extend_from_slice(&[0xFF, 0xD9]);
+        assert_eq!(jpeg_truncation(&cut), None, "the marker walk cannot tell");
+        let err = decode_frame(Path::new("cut.jpg"), &cut)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("cut.jpg") && err.contains("JPEG"), "{err}");
+    }
+
+    /// Every cut of the scan with EOI appended is an error, but for cuts
+    /// in its last bytes (the final codes, which the ones may complete).
+    #[test]
+    fn every_mid_scan_cut_with_eoi_appended_is_an_error() {
+        let j = jpeg(64, 48);
+        let sos = j.windows(2).rposition(|w| w == [0xFF, 0xDA]).unwrap();
+        let sos_len = u16::from_be_bytes([j[sos + 2], j[sos + 3]]) as usize;
+        let data = sos + 2 + sos_len;
+        let eoi = j.len() - 2;
+        let mut missed = Vec::new();
+        for cut in data..eoi - 4 {
+            let mut c = j[..cut].to_vec();
+            while c.last() == Some(&0xFF) {
+                c.pop();
+            }
+            c.extend_from_slice(&[0xFF, 0xD9]);
+            if decode_frame(Path::new("c.jpg"), &c).is_ok() {
+                missed.push(cut);
+            }
+        }
+        assert!(
+            missed.is_empty(),
+            "cuts decoded as success: {missed:?} (scan {data}..{eoi})"
+        );
+    }
+
+    /// The ones put before EOI change nothing in a complete JPEG: the
+    /// pixels are those of the `image` crate's decoder.
+    #[test]
+    fn complete_jpegs_decode_as_before() {
+        for (w, h) in [(64, 48), (17, 9), (1, 1)] {
+            let j = jpeg(w, h);
+            let want = image::load_from_memory_with_format(&j, image::ImageFormat::Jpeg)
+                .unwrap()
+                .to_rgb8()
+                .into_raw();
+            let got = decode_frame(Path::new("ok.jpg"), &j).unwrap();
+            assert_eq!(got.data, want, "{w}×{h}");
+        }
+    }
+
+    #[test]
+    fn grey_jpeg_decodes_to_rgb() {
+        let img = image::GrayImage::from_fn(16, 8, |x, _| image::Luma([x as u8 * 16]));
+        let mut out = Vec::new();
+        img.write_to(
+            &mut std::io::Cursor::new(&mut out),
+            image::ImageFormat::Jpeg,
+        )
+        .unwrap();
+        let f = decode_frame(Path::new("g.jpg"), &out).unwrap();
+        assert_eq!((f.width, f.height, f.data.len()), (16, 8, 16 * 8 * 3));
+        assert!(f.data.chunks(3).all(|p| p[0] == p[1] && p[1] == p[2]));
     }
 
     #[test]

@@ -22,7 +22,7 @@ pub mod weights;
 
 pub use checkpoint::{Checkpoint, DType};
 pub use config::ModelConfig;
-pub use error::{ConfigError, LoadError, WeightsMismatch};
+pub use error::{ConfigError, LoadError, WeightsMismatch, escape_controls};
 pub use frame::RgbFrame;
 pub use plan::ModelPlan;
 pub use weights::{

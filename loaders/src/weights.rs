@@ -486,7 +486,9 @@ fn read_tensors(ckpt: &Checkpoint, expected: &[TensorSpec]) -> Result<Loaded, Lo
 }
 
 /// One tensor of the contract: present, of the expected shape, F32 for the
-/// `norm.*` statistics, finite, and positive for a `std`.
+/// `norm.*` statistics, finite, positive for a `std` and not negative for
+/// a BatchNorm `running_var` (zero, a dead channel's variance, is kept:
+/// the metadata's `batch_norm_eps` is positive, so `var + eps` is too).
 fn read_tensor(ckpt: &Checkpoint, spec: &TensorSpec) -> Result<Param, LoadError> {
     let path = ckpt.path();
     let missing = || LoadError::MissingTensor {
@@ -531,6 +533,16 @@ fn read_tensor(ckpt: &Checkpoint, spec: &TensorSpec) -> Result<Param, LoadError>
         && let Some((index, &value)) = data.iter().enumerate().find(|(_, v)| **v <= 0.0)
     {
         return Err(LoadError::NonPositiveStd {
+            path: path.to_path_buf(),
+            key: spec.name.clone(),
+            index,
+            value,
+        });
+    }
+    if matches!(spec.role, TensorRole::BnVar)
+        && let Some((index, &value)) = data.iter().enumerate().find(|(_, v)| **v < 0.0)
+    {
+        return Err(LoadError::NegativeVariance {
             path: path.to_path_buf(),
             key: spec.name.clone(),
             index,
