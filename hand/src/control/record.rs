@@ -264,7 +264,10 @@ fn prepare_dir(dir: &Path) -> Result<(), RecordError> {
         path: dir.to_path_buf(),
         reason,
     };
-    match std::fs::symlink_metadata(dir) {
+    // `lstat("link/")` follows the link (a trailing slash asks for the
+    // directory it names): look at the path without trailing separators.
+    let bare: PathBuf = dir.components().collect();
+    match std::fs::symlink_metadata(&bare) {
         Ok(m) if m.file_type().is_symlink() => Err(refuse("it is a symbolic link")),
         Ok(m) if !m.is_dir() => Err(refuse("it exists and is not a directory")),
         Ok(_) => {
