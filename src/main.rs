@@ -35,28 +35,43 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(err) => {
             let chain: Vec<String> = err.chain().map(|e| e.to_string()).collect();
-            eprintln!("error: {}", chain.join(": "));
+            // One line whatever a path or a key holds.
+            eprintln!(
+                "error: {}",
+                autograsp_loaders::escape_controls(&chain.join(": "))
+            );
             ExitCode::from(exit::EXIT_ERROR)
         }
     }
 }
 
 /// `--help` and `--version` print as clap renders them; a usage error is
-/// one line (clap's first, `error: …`) and exit code 2, like every other
-/// error.
+/// one line and exit code 2, like every other error.
 fn usage_error(e: clap::Error) -> ExitCode {
     match e.kind() {
         ErrorKind::DisplayHelp
         | ErrorKind::DisplayVersion
         | ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand => e.exit(),
         _ => {
-            let rendered = e.render().to_string();
-            let first = rendered
-                .lines()
-                .find(|l| !l.trim().is_empty())
-                .unwrap_or("error: invalid command line");
-            eprintln!("{first} (see --help)");
+            eprintln!("{} (see --help)", usage_line(&e.render().to_string()));
             ExitCode::from(exit::EXIT_ERROR)
         }
     }
+}
+
+/// Clap's rendered usage error as one line: its first paragraph (the
+/// `error: …` line and the lines under it up to the first blank one, such
+/// as the list of missing required arguments), joined by spaces, with
+/// control characters from the command line escaped.
+fn usage_line(rendered: &str) -> String {
+    let paragraph: Vec<&str> = rendered
+        .lines()
+        .skip_while(|l| l.trim().is_empty())
+        .take_while(|l| !l.trim().is_empty())
+        .map(str::trim)
+        .collect();
+    if paragraph.is_empty() {
+        return "error: invalid command line".to_string();
+    }
+    autograsp_loaders::escape_controls(&paragraph.join(" "))
 }

@@ -32,10 +32,10 @@ pub struct BenchArgs {
     /// Benchmark this checkpoint instead.
     #[arg(long, value_name = "FILE")]
     checkpoint: Option<PathBuf>,
-    /// Measured steps.
+    /// Measured steps, 1 to 1000000.
     #[arg(long, default_value_t = 20)]
     steps: usize,
-    /// Warm-up steps (not measured).
+    /// Warm-up steps (not measured), at most 10000.
     #[arg(long, default_value_t = 3)]
     warmup: usize,
     /// Also list GPU time, GFLOP/s and GB/s per kernel from timestamp
@@ -148,9 +148,25 @@ fn stats(samples: &mut [f64]) -> Stats {
     }
 }
 
+/// The most warm-up steps `bench` runs (a few suffice; an unbounded
+/// count would run for ever).
+const MAX_WARMUP: usize = 10_000;
+/// The most measured steps (their timings are held in memory).
+const MAX_STEPS: usize = 1_000_000;
+
 /// Run `bench`.
 pub fn run(a: BenchArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.steps > 0, "--steps must be at least 1");
+    anyhow::ensure!(
+        a.warmup <= MAX_WARMUP,
+        "--warmup {} is out of range: expected 0..={MAX_WARMUP}",
+        a.warmup
+    );
+    anyhow::ensure!(
+        a.steps <= MAX_STEPS,
+        "--steps {} is out of range: expected 1..={MAX_STEPS}",
+        a.steps
+    );
     check_compare(&a.compare)?;
     let weights = model_weights(a.checkpoint.as_ref(), a.config, 0)?;
     anyhow::ensure!(

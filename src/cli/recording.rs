@@ -2,11 +2,12 @@
 //! in the README) for `report` and `replay`: tolerant of a crash (missing,
 //! truncated or corrupt lines are skipped and counted), bounded in size.
 
-use std::fs::File;
 use std::io::{BufRead, BufReader, Read};
 use std::path::{Component, Path, PathBuf};
 
 use anyhow::Context;
+use autograsp_loaders::bounded::{open_regular, read_bounded};
+use autograsp_loaders::frame::MAX_FRAME_FILE_BYTES;
 use serde::Deserialize;
 
 /// Joints of the Ability Hand.
@@ -24,10 +25,19 @@ const MAX_META: u64 = 1 << 20;
 /// Longest chunk read.
 const MAX_CHUNK: usize = 4096;
 
+/// The recording format this reader knows (`meta.json` `format`).
+pub const FORMAT: &str = "autograsp-recording";
+/// The recording version this reader knows (`meta.json` `version`).
+pub const VERSION: u64 = 1;
+
 /// `meta.json`, every key optional so that a partial file still reads.
 #[derive(Debug, Clone, Default, Deserialize)]
 #[serde(default)]
 pub struct Meta {
+    /// The format name; when present it must be [`FORMAT`].
+    pub format: Option<serde_json::Value>,
+    /// The format version; when present it must be [`VERSION`].
+    pub version: Option<serde_json::Value>,
     /// Control rate in Hz.
     pub hz: Option<f64>,
     /// Proprioception history length p.
@@ -140,12 +150,14 @@ impl Recording {
             "recording {} is not a directory",
             dir.display()
         );
-        let (meta, meta_problem) = match read_meta(&dir.join("meta.json")) {
+        let meta_path = dir.join("meta.json");
+        let (meta, meta_problem) = match read_meta(&meta_path) {
             Ok(m) => (m, None),
             Err(e) => (Meta::default(), Some(format!("{e:#}"))),
         };
+        check_version(&meta_path, &meta)?;
         let path = dir.join("steps.jsonl");
-        let file = File::open(&path).with_context(|| format!("cannot open {}", path.display()))?;
+        let file = open_regular(&path, "recording's steps.jsonl")?;
         let mut reader = BufReader::new(file);
         let mut steps: Vec<Step> = Vec::new();
         let mut skipped = 0usize;
@@ -249,25 +261,37 @@ impl Recording {
     }
 }
 
+/// A recording of another format or version is refused: its fields may
+/// mean something else. A `meta.json` that is missing, or lacks the keys
+/// (a run that crashed before writing it), is read as version 1.
+fn check_version(path: &Path, meta: &Meta) -> anyhow::Result<()> {
+    if let Some(format) = &meta.format {
+        anyhow::ensure!(
+            format.as_str() == Some(FORMAT),
+            "{}: format {format} is not a recording of this autograsp (expected \"{FORMAT}\")",
+            path.display()
+        );
+    }
+    if let Some(version) = &meta.version {
+        anyhow::ensure!(
+            version.as_u64() == Some(VERSION),
+            "{}: recording version {version} is not supported (this autograsp reads version {VERSION})",
+            path.display()
+        );
+    }
+    Ok(())
+}
+
 fn read_meta(path: &Path) -> anyhow::Result<Meta> {
-    let file = File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
-    let mut bytes = Vec::new();
-    file.take(MAX_META + 1)
-        .read_to_end(&mut bytes)
-        .with_context(|| format!("cannot read {}", path.display()))?;
-    anyhow::ensure!(
-        bytes.len() as u64 <= MAX_META,
-        "{} is larger than {MAX_META} bytes",
-        path.display()
-    );
+    let bytes = read_bounded(path, MAX_META, "recording's meta.json")?;
     serde_json::from_slice(&bytes).with_context(|| format!("{} is not valid JSON", path.display()))
 }
 
 /// Decode a recorded frame (PNG), bounded to `max_w × max_h` pixels;
-/// `None` when it is missing or unreadable.
+/// `None` when it is missing, not a regular file or unreadable.
 pub fn load_frame(path: &Path, max_w: u32, max_h: u32) -> Option<image::RgbImage> {
-    let mut reader = image::ImageReader::open(path)
-        .ok()?
+    let bytes = read_bounded(path, MAX_FRAME_FILE_BYTES, "image file").ok()?;
+    let mut reader = image::ImageReader::new(std::io::Cursor::new(bytes))
         .with_guessed_format()
         .ok()?;
     let mut limits = image::Limits::default();
@@ -329,8 +353,7 @@ fn to_row(v: &[f32]) -> Option<[f32; PROPRIO_WIDTH]> {
 /// SHA-256 of a file, lowercase hex.
 pub fn sha256_file(path: &Path) -> anyhow::Result<String> {
     use sha2::{Digest, Sha256};
-    let mut file =
-        File::open(path).with_context(|| format!("cannot open {} to hash it", path.display()))?;
+    let mut file = open_regular(path, "checkpoint")?;
     let mut hasher = Sha256::new();
     let mut buf = vec![0u8; 1 << 20];
     loop {
