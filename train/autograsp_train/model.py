@@ -83,14 +83,16 @@ def selective_scan(
     """
     b, L, di = u.shape
     n = A.shape[1]
-    dA = torch.exp(delta.unsqueeze(-1) * A)  # b, L, di, N
-    dBu = (delta * u).unsqueeze(-1) * B.unsqueeze(2)  # b, L, di, N
+    # unbind, not dA[:, t]: each slice's backward would allocate a full-size
+    # zero tensor (b·L·d_inner·N) per token; unbind's is one stack.
+    dA = torch.exp(delta.unsqueeze(-1) * A).unbind(1)  # L x [b, di, N]
+    dBu = ((delta * u).unsqueeze(-1) * B.unsqueeze(2)).unbind(1)
     s = u.new_zeros(b, di, n)
-    ys = []
+    states = []
     for t in range(L):
-        s = dA[:, t] * s + dBu[:, t]
-        ys.append(torch.einsum("bdn,bn->bd", s, C[:, t]))
-    y = torch.stack(ys, dim=1)
+        s = dA[t] * s + dBu[t]
+        states.append(s)
+    y = (torch.stack(states, dim=1) @ C.unsqueeze(-1)).squeeze(-1)  # b, L, di
     return y + u * D
 
 
