@@ -286,6 +286,7 @@ fn dataset_reads_back_as_lerobot_v3() {
     assert_eq!(pandas["index_columns"][0], "__index_level_0__");
 
     let mut index = 0i64;
+    let (mut worst_abs, mut worst_psnr) = (0f64, f64::INFINITY);
     for (e, rec) in episodes.iter().enumerate() {
         let n = lengths[e] as i64;
         // meta/episodes: one row naming the files and the boundaries.
@@ -371,6 +372,8 @@ fn dataset_reads_back_as_lerobot_v3() {
             }
             let len = got.len() as f64;
             let psnr = 10.0 * (255.0f64 * 255.0 / (sq / len).max(1e-9)).log10();
+            worst_abs = worst_abs.max(abs / len);
+            worst_psnr = worst_psnr.min(psnr);
             assert!(
                 abs / len <= MEAN_ABS_TOLERANCE,
                 "episode {e} frame {i}: mean abs {}",
@@ -383,6 +386,7 @@ fn dataset_reads_back_as_lerobot_v3() {
         }
         index += n;
     }
+    eprintln!("video: worst mean abs error {worst_abs:.2}/255, worst PSNR {worst_psnr:.1} dB");
     // Nothing of the discarded episode, and no temporary file, remains.
     let leftovers: Vec<_> = walk(&dir)
         .into_iter()

@@ -106,8 +106,10 @@ impl<W: Write + std::io::Seek> VideoWriter<W> {
             .skip_frames(false)
             .bitrate(BitRate::from_bps(bps))
             .max_frame_rate(FrameRate::from_hz(fps as f32))
-            .rate_control_mode(RateControlMode::Quality)
-            .qp(QpRange::new(8, 30))
+            // No rate control: a constant quantiser in this range, so no
+            // frame is ever skipped and quality does not drift.
+            .rate_control_mode(RateControlMode::Off)
+            .qp(QpRange::new(12, 20))
             .intra_frame_period(IntraFramePeriod::from_num_frames(fps))
             .num_threads(1)
             .vui(VuiConfig::bt601());
