@@ -51,6 +51,15 @@ pub struct EngineOptions {
     /// has ([`Isa::detect`]). One this CPU cannot run is an
     /// [`EngineError::InvalidOption`].
     pub cpu_isa: Option<Isa>,
+    /// The CPU path's workers sleep between the step's parallel regions
+    /// (rayon's own idling) instead of spinning for the step's length:
+    /// slower steps, but the cores are left to other work sooner. For small
+    /// shared hosts; the default (false) spins.
+    pub cpu_yield: bool,
+    /// Nice level of the CPU path's worker threads, -20 to 19; 0 leaves
+    /// them as they are. Negative levels need `CAP_SYS_NICE` (or an
+    /// `RLIMIT_NICE` allowance); a refusal is one warning, not an error.
+    pub cpu_nice: i32,
 }
 
 #[cfg(feature = "gpu")]
@@ -142,6 +151,34 @@ fn auto_gpu(_weights: &ModelWeights, _options: &EngineOptions) -> Result<Box<dyn
 struct CpuPolicy {
     pool: rayon::ThreadPool,
     decoder: crate::cpu::CpuDecoder,
+    /// Keep the other workers awake for the step's length ([`keep_awake`]).
+    spin: bool,
+}
+
+/// Sets the calling worker's nice level (Linux: per thread); the first
+/// refusal among the pool's workers is logged once.
+fn set_thread_nice(nice: i32, refused: &AtomicBool) {
+    if nice == 0 {
+        return;
+    }
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: gettid has no preconditions; setpriority on this thread.
+        let rc = unsafe {
+            let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+            libc::setpriority(libc::PRIO_PROCESS, tid, nice)
+        };
+        if rc != 0 && !refused.swap(true, Ordering::Relaxed) {
+            tracing::warn!(
+                "CPU workers: nice {nice} refused ({}); they run at normal priority",
+                std::io::Error::last_os_error()
+            );
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    if !refused.swap(true, Ordering::Relaxed) {
+        tracing::warn!("CPU workers: nice levels are set on Linux only");
+    }
 }
 
 impl CpuPolicy {
@@ -172,9 +209,19 @@ impl CpuPolicy {
             0 => rayon::current_num_threads(),
             n => n,
         };
+        if !(-20..=19).contains(&options.cpu_nice) {
+            return Err(EngineError::InvalidOption {
+                name: "cpu_nice",
+                value: options.cpu_nice.to_string(),
+                expected: "-20 to 19".to_string(),
+            });
+        }
+        let nice = options.cpu_nice;
+        let refused = std::sync::Arc::new(AtomicBool::new(false));
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .thread_name(|i| format!("autograsp-cpu-{i}"))
+            .start_handler(move |_| set_thread_nice(nice, &refused))
             .build()
             .map_err(|e| EngineError::CpuThreads {
                 threads,
@@ -183,13 +230,20 @@ impl CpuPolicy {
         // Built inside the pool, so anything sized by the thread count sees
         // this pool's.
         let decoder = pool.install(|| crate::cpu::CpuDecoder::with_isa(weights, isa))?;
-        Ok(Self { pool, decoder })
+        Ok(Self {
+            pool,
+            decoder,
+            spin: !options.cpu_yield,
+        })
     }
 
     /// Run `f` as one job inside the pool, with the pool's other workers
     /// kept awake for its whole length ([`keep_awake`]).
     fn run<R: Send>(&mut self, f: impl FnOnce(&mut crate::cpu::CpuDecoder) -> R + Send) -> R {
         let decoder = &mut self.decoder;
+        if !self.spin {
+            return self.pool.install(|| f(decoder));
+        }
         self.pool.install(|| {
             let owner = rayon::current_thread_index();
             let done = AtomicBool::new(false);

@@ -3,12 +3,15 @@
 //! policy (random weights make random grasps), for a fixed duration.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Duration;
 
 use autograsp_engine::Policy;
 use thiserror::Error;
 
-use crate::control::{ControlConfig, ControlError, ControlLoop, RunSummary, StatusLine, StopFlag};
+use crate::control::{
+    ControlConfig, ControlError, ControlLoop, RunSummary, StatusLine, StopFlag, Watchdog,
+};
 use crate::scene::SyntheticScene;
 use crate::sim::{SimConfig, SimError, SimHand, SimSnapshot, VirtualObject};
 use crate::transport::{LinkError, SerialConfig, SerialLink};
@@ -90,12 +93,28 @@ pub struct DemoReport {
 
 /// Runs the demo: starts the simulated hand, drives it with `policy` on the
 /// synthetic scene for `options.control.duration` (or until `stop`), commands it
-/// open and returns both sides' figures. `on_status` gets each status line.
+/// open and returns both sides' figures. `on_status` gets each status line;
+/// `watchdog`, when given, watches the loop ([`ControlLoop::with_watchdog`]).
 pub fn run_demo(
     policy: Box<dyn Policy>,
     options: &DemoOptions,
     stop: &StopFlag,
+    watchdog: Option<Arc<Watchdog>>,
     on_status: &mut dyn FnMut(&StatusLine),
+) -> Result<DemoReport, DemoError> {
+    run_demo_with(policy, options, stop, watchdog, on_status, None, None)
+}
+
+/// [`run_demo`] with the frames from `frames` instead of the synthetic
+/// scene (`--camera`) and every step through `hook` (`--override`).
+pub fn run_demo_with(
+    policy: Box<dyn Policy>,
+    options: &DemoOptions,
+    stop: &StopFlag,
+    watchdog: Option<Arc<Watchdog>>,
+    on_status: &mut dyn FnMut(&StatusLine),
+    frames: Option<Box<dyn crate::scene::FrameSource>>,
+    hook: Option<&mut dyn crate::teleop::StepHook>,
 ) -> Result<DemoReport, DemoError> {
     let model = policy.config();
     // Settings first: a bad one fails before anything starts.
@@ -104,10 +123,17 @@ pub fn run_demo(
     let pty = sim.path();
     let mut link = SerialLink::open(SerialConfig::new(pty.to_string_lossy()))?;
     let scene = SyntheticScene::new(model.image_width, model.image_height, options.control.hz);
-    let summary = ControlLoop::new(options.control.clone(), policy, &mut link, Box::new(scene))
+    let frames = frames.unwrap_or_else(|| Box::new(scene));
+    let mut lp = ControlLoop::new(options.control.clone(), policy, &mut link, frames)
         .with_stop_flag(stop.clone())
-        .on_status(|line| on_status(line))
-        .run()?;
+        .on_status(|line| on_status(line));
+    if let Some(w) = watchdog {
+        lp = lp.with_watchdog(w);
+    }
+    if let Some(h) = hook {
+        lp = lp.with_step_hook(h);
+    }
+    let summary = lp.run()?;
     // Let the open command act before reading the hand's final state.
     std::thread::sleep(Duration::from_millis(100));
     let sim = sim.shutdown()?;

@@ -10,10 +10,11 @@
 use std::collections::VecDeque;
 use std::fmt;
 use std::io::{ErrorKind, Read, Write};
+use std::os::fd::{AsRawFd, RawFd};
 use std::sync::{Arc, Mutex, TryLockError};
 use std::time::{Duration, Instant};
 
-use serialport::{DataBits, FlowControl, Parity, SerialPort, StopBits};
+use serialport::{DataBits, FlowControl, Parity, SerialPort, StopBits, TTYPort};
 use thiserror::Error;
 use tracing::{debug, warn};
 
@@ -132,6 +133,13 @@ pub trait HandLink: Send {
     fn emergency_open(&self) -> Option<Arc<dyn EmergencyOpen>> {
         None
     }
+
+    /// The open port's descriptor and the encoded open command, for the
+    /// dead-man watchdog process ([`crate::control::watchdog::Watchdog`]);
+    /// `None` when no port is open or the link is not a file descriptor.
+    fn watchdog_line(&self) -> Option<(RawFd, Vec<u8>)> {
+        None
+    }
 }
 
 /// The emergency line of a [`SerialLink`]: a duplicate of the open port's
@@ -199,7 +207,7 @@ impl SerialConfig {
 /// A [`HandLink`] over a serial port.
 pub struct SerialLink {
     config: SerialConfig,
-    port: Option<Box<dyn SerialPort>>,
+    port: Option<TTYPort>,
     decoder: FrameDecoder,
     decoder_base: DecoderStats,
     pending: VecDeque<Reply>,
@@ -268,7 +276,7 @@ impl SerialLink {
             .stop_bits(StopBits::One)
             .flow_control(FlowControl::None)
             .timeout(self.config.read_timeout)
-            .open();
+            .open_native();
         match result {
             Ok(port) => {
                 // Whatever was queued before belongs to a previous session.
@@ -363,7 +371,12 @@ impl HandLink for SerialLink {
         let Some(port) = self.port.as_mut() else {
             return Err(LinkError::NotConnected(self.config.path.clone()));
         };
-        let result = port.write_all(&self.wire).and_then(|()| port.flush());
+        // No flush: on a tty it is tcdrain(), which waits until the other
+        // end has taken the bytes. On a pty that is a kernel worker at
+        // normal priority, so a real-time tick would wait on whatever
+        // starves that worker (measured: 161 ms beside busy loops). The
+        // bytes are queued to the driver either way.
+        let result = port.write_all(&self.wire);
         match result {
             Ok(()) => {
                 self.stats.frames_sent += 1;
@@ -420,6 +433,11 @@ impl HandLink for SerialLink {
 
     fn emergency_open(&self) -> Option<Arc<dyn EmergencyOpen>> {
         Some(Arc::clone(&self.emergency) as Arc<dyn EmergencyOpen>)
+    }
+
+    fn watchdog_line(&self) -> Option<(RawFd, Vec<u8>)> {
+        let port = self.port.as_ref()?;
+        Some((port.as_raw_fd(), self.emergency.frame.clone()))
     }
 }
 

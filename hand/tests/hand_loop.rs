@@ -440,22 +440,48 @@ fn slow_inference_keeps_the_command_rate() {
 }
 
 #[test]
-fn policy_slower_than_its_horizon_holds_the_final_target() {
-    // k = 5 at 30 Hz is a 167 ms horizon; the policy takes 300 ms.
+fn policy_slower_than_its_horizon_is_a_reported_state_and_the_hand_holds() {
+    // k = 5 at 30 Hz is a 167 ms horizon; the policy takes 300 ms, so every
+    // chunk arrives with all its entries in the past.
     let mut policy = TestPolicy::new(60.0);
     policy.cfg.chunk = 5;
     policy.sleep = Duration::from_millis(300);
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("rec");
     let sim = SimHand::spawn(SimConfig::default()).unwrap();
-    let run = run_loop(sim, policy, config(2500), |_, _| {});
+    let cfg = ControlConfig {
+        record_dir: Some(rec.clone()),
+        ..config(2500)
+    };
+    let run = run_loop(sim, policy, cfg, |_, _| {});
     let s = run.result.expect("run");
     assert_rate(&s, 30.0);
-    assert!(s.counts.empty_ensemble_steps > s.counts.steps / 3, "{s}");
-    let last = s.last_command.unwrap();
+    // Reported: every chunk was stale, the summary names the state.
+    assert!(s.counts.inferences >= 3, "{s}");
+    assert_eq!(s.counts.stale_chunks, s.counts.inferences, "{s}");
+    let miss = s.horizon_miss.expect("the horizon miss is reported");
+    assert_eq!(miss.chunk, 5);
+    assert!(miss.late_steps >= 5 && miss.infer_ms >= 290.0, "{miss:?}");
+    assert!(s.to_string().contains("POLICY TOO SLOW"), "{s}");
     assert!(
-        (last[0] - 60.0).abs() < 1.0,
-        "holds the final target: {last:?}"
+        run.statuses
+            .iter()
+            .any(|l| l.behind_horizon.is_some() && l.to_string().contains("the hand holds")),
+        "no status line says so"
     );
-    assert!((last[5] + 60.0).abs() < 1.0, "{last:?}");
+    // The hand holds: no stale target is replayed, it stays where it was
+    // (open) at every step.
+    assert_eq!(s.counts.empty_ensemble_steps, s.counts.steps, "{s}");
+    let last = s.last_command.unwrap();
+    assert!(last.iter().all(|v| v.abs() < 0.5), "moved: {last:?}");
+    // Recorded: the steps after the first stale chunk are marked.
+    let lines = read_lines(&rec);
+    let marked = lines.iter().filter(|l| l["behind_horizon"] == true).count();
+    assert!(
+        marked > lines.len() / 2,
+        "{marked} of {} marked",
+        lines.len()
+    );
     assert_valid_and_opened(&run.sim);
 }
 
@@ -914,13 +940,85 @@ fn a_stop_during_calibration_ends_it() {
         std::thread::sleep(Duration::from_millis(300));
         stop.stop();
     });
+    // A clean stop, not "no reply from the hand".
     match run.result {
-        Err(ControlError::NoHand { waited, .. }) => {
-            assert!(
-                waited < Duration::from_secs(30),
-                "calibration ran out its timeout"
-            )
-        }
-        other => panic!("expected NoHand, got {other:?}"),
+        Err(ControlError::Stopped) => {}
+        other => panic!("expected Stopped, got {other:?}"),
     }
+}
+
+/// Busy loops at normal priority on every core, for as long as `stop` is
+/// not set.
+fn busy_loops(stop: &std::sync::atomic::AtomicBool) -> Vec<std::thread::JoinHandle<()>> {
+    let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+    (0..cores * 2)
+        .map(|_| {
+            // SAFETY: the reference outlives the threads (joined below).
+            let stop: &'static std::sync::atomic::AtomicBool = unsafe { &*(stop as *const _) };
+            std::thread::spawn(move || {
+                let mut x = 0u64;
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    x = x.wrapping_mul(6364136223846793005).wrapping_add(1);
+                    std::hint::black_box(x);
+                }
+            })
+        })
+        .collect()
+}
+
+#[test]
+fn the_command_stream_keeps_its_period_beside_busy_loops_on_every_core() {
+    let hog_stop = std::sync::atomic::AtomicBool::new(false);
+    let hogs = busy_loops(&hog_stop);
+    let mut policy = TestPolicy::new(50.0);
+    policy.sleep = Duration::from_millis(40);
+    let sim = SimHand::spawn(SimConfig::default()).unwrap();
+    let run = run_loop(sim, policy, config(3000), |_, _| {});
+    hog_stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    for h in hogs {
+        h.join().unwrap();
+    }
+    let s = run.result.expect("run");
+    eprintln!("{s}");
+    // The stop's open command counts as an interval too.
+    assert!(s.stop_gap_ms.is_some(), "{s}");
+    if s.tick_priority.starts_with("SCHED_FIFO") {
+        // The tick preempts the busy loops: a command every period.
+        assert!(s.command_interval_max_ms < 50.0, "{s}");
+        assert_rate(&s, 30.0);
+    } else {
+        // Real-time priority refused here (not root, no rtprio limit):
+        // only the hand's keep-alive is guaranteed.
+        eprintln!("SCHED_FIFO refused: {}", s.tick_priority);
+        assert!(s.command_interval_max_ms < 300.0, "{s}");
+    }
+    assert_valid_and_opened(&run.sim);
+}
+
+#[test]
+fn a_watched_loop_arms_its_watchdog_and_leaves_it_quiet() {
+    use autograsp_hand::control::{Watchdog, WatchdogConfig};
+    let sim = SimHand::spawn(SimConfig::default()).unwrap();
+    let path = sim.path().to_string_lossy().into_owned();
+    let watchdog = std::sync::Arc::new(Watchdog::spawn(WatchdogConfig::default()).unwrap());
+    let mut link = SerialLink::open(SerialConfig::new(path)).expect("open pty");
+    let policy = TestPolicy::new(40.0);
+    let m = policy.cfg.clone();
+    let scene = SyntheticScene::new(m.image_width, m.image_height, 30.0);
+    let mut statuses = Vec::new();
+    let s = ControlLoop::new(config(1500), Box::new(policy), &mut link, Box::new(scene))
+        .with_watchdog(std::sync::Arc::clone(&watchdog))
+        .on_status(|l| statuses.push(l.clone()))
+        .run()
+        .expect("run");
+    assert!(s.watchdog, "{s}");
+    assert!(statuses.iter().all(|l| l.watchdog_armed), "status lines");
+    assert!(statuses[0].to_string().contains("watchdog=armed"));
+    // It never acted while the loop was beating.
+    assert!(!watchdog.has_fired());
+    watchdog.beat().expect("still alive after the run");
+    watchdog.end();
+    std::thread::sleep(Duration::from_millis(50));
+    let sim = sim.shutdown().unwrap();
+    assert_valid_and_opened(&sim);
 }

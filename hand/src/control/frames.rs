@@ -16,8 +16,9 @@ use crate::scene::{FrameSource, SceneError};
 
 /// One message from the frame thread.
 pub(crate) enum FrameMsg {
-    /// The source's next frame.
-    Frame(RgbFrame),
+    /// The source's next frame, and when it was captured (when the source
+    /// returned it).
+    Frame(RgbFrame, Instant),
     /// The source failed to produce its next frame.
     Failed(SceneError),
     /// The source is exhausted.
@@ -26,8 +27,8 @@ pub(crate) enum FrameMsg {
 
 /// What a step got from the frame thread.
 pub(crate) enum Polled {
-    /// A new frame.
-    Frame(RgbFrame),
+    /// A new frame and its capture time.
+    Frame(RgbFrame, Instant),
     /// Nothing new in time: keep the previous frame.
     Nothing,
     /// The source is exhausted.
@@ -55,7 +56,7 @@ impl FramePump {
                 let t0 = Instant::now();
                 for step in 0u64.. {
                     let msg = match source.next_frame(step, t0.elapsed()) {
-                        Ok(Some(f)) => FrameMsg::Frame(f),
+                        Ok(Some(f)) => FrameMsg::Frame(f, Instant::now()),
                         Ok(None) => FrameMsg::End,
                         Err(e) => FrameMsg::Failed(e),
                     };
@@ -80,7 +81,7 @@ impl FramePump {
         }
         loop {
             match self.rx.try_recv() {
-                Ok(FrameMsg::Frame(f)) => return Polled::Frame(f),
+                Ok(FrameMsg::Frame(f, at)) => return Polled::Frame(f, at),
                 Ok(FrameMsg::Failed(e)) => self.count_failure(&e),
                 Ok(FrameMsg::End) | Err(TryRecvError::Disconnected) => {
                     self.ended = true;
@@ -101,7 +102,7 @@ impl FramePump {
                 return Polled::Nothing;
             }
             match self.rx.recv_timeout(left.min(Duration::from_millis(10))) {
-                Ok(FrameMsg::Frame(f)) => return Polled::Frame(f),
+                Ok(FrameMsg::Frame(f, at)) => return Polled::Frame(f, at),
                 Ok(FrameMsg::Failed(e)) => self.count_failure(&e),
                 Ok(FrameMsg::End) | Err(mpsc::RecvTimeoutError::Disconnected) => {
                     self.ended = true;

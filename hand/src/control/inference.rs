@@ -24,6 +24,8 @@ pub(crate) struct Job {
     pub frame: Arc<Vec<u8>>,
     /// `p×36` proprioception window.
     pub proprio: Vec<f32>,
+    /// When the frame was captured.
+    pub captured: Instant,
 }
 
 /// A finished inference.
@@ -34,6 +36,8 @@ pub(crate) struct Done {
     pub result: Result<Actions, EngineError>,
     /// Time the policy took.
     pub elapsed: Duration,
+    /// When the observation's frame was captured.
+    pub captured: Instant,
 }
 
 #[derive(Default)]
@@ -61,13 +65,24 @@ pub(crate) struct InferenceWorker {
 
 impl InferenceWorker {
     /// Moves `policy` onto a new thread; `latent` is passed with every job.
-    pub fn spawn(mut policy: Box<dyn Policy>, latent: Vec<f32>) -> std::io::Result<Self> {
+    pub fn spawn(
+        mut policy: Box<dyn Policy>,
+        latent: Vec<f32>,
+        nice: i32,
+    ) -> std::io::Result<Self> {
         let mailbox: Mailbox = Arc::new((Mutex::new(Slot::default()), Condvar::new()));
         let (tx, results) = mpsc::channel();
         let mb = Arc::clone(&mailbox);
         let thread = std::thread::Builder::new()
             .name("inference".into())
             .spawn(move || {
+                // Above normal priority where allowed, so that the policy
+                // keeps acting beside other work (issue: a shared host).
+                if let Err(e) = super::priority::set_thread_nice(nice) {
+                    tracing::warn!(
+                        "inference thread: nice {nice} refused ({e}); it runs at normal priority (allow it with CAP_SYS_NICE, LimitNICE= in a systemd unit, or --inference-nice 0)"
+                    );
+                }
                 loop {
                     let job = {
                         let (m, cv) = &*mb;
@@ -93,6 +108,7 @@ impl InferenceWorker {
                         step: job.step,
                         result,
                         elapsed: t0.elapsed(),
+                        captured: job.captured,
                     };
                     if tx.send(done).is_err() {
                         return;

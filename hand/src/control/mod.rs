@@ -54,10 +54,13 @@ mod frames;
 pub mod guard;
 mod inference;
 mod phases;
+pub mod priority;
 pub mod proprio;
 pub mod record;
 pub mod safety;
 mod summary;
+pub mod suspend;
+pub mod watchdog;
 
 use std::fmt;
 use std::path::PathBuf;
@@ -80,6 +83,7 @@ pub use record::{
 };
 pub use safety::{Limited, SafetyLimits};
 pub use summary::{RunCounts, RunSummary};
+pub use watchdog::{Watchdog, WatchdogConfig, WatchdogError};
 
 /// `error: cause: cause` on one line: an error and its `source()` chain,
 /// each cause once (the `Display` impls of this crate leave their source
@@ -99,7 +103,7 @@ pub fn error_chain(e: &dyn std::error::Error) -> String {
 /// once `stop` is set: a stop request acts within 10 ms at any rate.
 pub(crate) fn sleep_until(deadline: Instant, stop: &StopFlag) {
     loop {
-        if stop.is_stopped() {
+        if stop.is_stopped() || suspend::requested() {
             return;
         }
         let Some(rest) = deadline.checked_duration_since(Instant::now()) else {
@@ -124,6 +128,13 @@ pub const MAX_HZ: f64 = 200.0;
 pub const DEFAULT_HZ: f64 = 30.0;
 /// Default temporal ensemble decay `m`.
 pub const DEFAULT_ENSEMBLE_M: f32 = 0.01;
+/// Default `SCHED_FIFO` priority of the command tick (`--rt-priority`; 0
+/// keeps the normal policy). The watchdog process runs one above it.
+pub const DEFAULT_RT_PRIORITY: i32 = 40;
+/// Default nice level of the inference thread and the CPU path's workers
+/// (`--inference-nice`): above normal, so the policy keeps acting beside
+/// other work at normal priority; 0 leaves them as they are.
+pub const DEFAULT_INFERENCE_NICE: i32 = -5;
 /// Longest run duration that can be asked for (30 days); without a
 /// duration a run goes on until stopped.
 pub const MAX_RUN_SECONDS: f64 = 30.0 * 24.0 * 3600.0;
@@ -159,6 +170,13 @@ impl StopFlag {
     /// Whether a stop was asked.
     pub fn is_stopped(&self) -> bool {
         self.0.load(Ordering::SeqCst)
+    }
+
+    /// The flag itself, kept alive for the rest of the process: a signal
+    /// handler may store into it (an atomic store is async-signal-safe).
+    pub fn leak_for_signals(&self) -> &'static AtomicBool {
+        let kept: &'static Arc<AtomicBool> = Box::leak(Box::new(Arc::clone(&self.0)));
+        kept
     }
 }
 
@@ -207,6 +225,13 @@ pub struct ControlConfig {
     pub record_queue: usize,
     /// Longest wait for the first frame before the loop starts ticking.
     pub first_frame_timeout: Duration,
+    /// `SCHED_FIFO` priority of the command tick, 1 to 99; 0 keeps the
+    /// thread's normal policy. Where the host refuses it the loop warns
+    /// once and runs at normal priority.
+    pub rt_priority: i32,
+    /// Nice level of the inference thread, -20 to 19 (0: unchanged). A
+    /// refused level is one warning.
+    pub inference_nice: i32,
 }
 
 impl Default for ControlConfig {
@@ -232,6 +257,8 @@ impl Default for ControlConfig {
             frame_queue: 2,
             record_queue: 64,
             first_frame_timeout: Duration::from_secs(5),
+            rt_priority: DEFAULT_RT_PRIORITY,
+            inference_nice: DEFAULT_INFERENCE_NICE,
         }
     }
 }
@@ -329,6 +356,18 @@ impl ControlConfig {
             "record_queue",
             self.record_queue,
             "1 to 4096 steps",
+        )?;
+        check(
+            (0..=98).contains(&self.rt_priority),
+            "rt_priority",
+            self.rt_priority,
+            "0 (off) to 98 (the watchdog runs one above)",
+        )?;
+        check(
+            (-20..=19).contains(&self.inference_nice),
+            "inference_nice",
+            self.inference_nice,
+            "-20 to 19",
         )
     }
 
@@ -472,6 +511,14 @@ pub enum ControlError {
     /// Recording failed.
     #[error(transparent)]
     Record(#[from] RecordError),
+    /// The watchdog process acted: the controller was judged frozen (or
+    /// the watchdog died); it commanded the hand open.
+    #[error(transparent)]
+    Watchdog(#[from] WatchdogError),
+    /// A stop request came before the loop started (during the
+    /// calibration); the hand was commanded open.
+    #[error("stopped before the control loop started")]
+    Stopped,
     /// A fatal error ended a run that had started; the hand was commanded
     /// open and `summary` tells what happened until then.
     #[error("control loop aborted after {} steps", summary.counts.steps)]
@@ -545,13 +592,47 @@ pub struct StatusLine {
     pub deadline_misses: u64,
     /// Link state now.
     pub link: LinkState,
+    /// Whether a dead-man watchdog process watches this run.
+    pub watchdog_armed: bool,
+    /// Median age of the observation behind the commands of the last
+    /// interval (frame capture → command sent), ms (NaN if none).
+    pub obs_age_p50_ms: f64,
+    /// Set while the policy is slower than its horizon: the newest chunk
+    /// arrived with every entry in the past. Holds the chunk's latency.
+    pub behind_horizon: Option<HorizonMiss>,
+    /// The override mode, when a step hook (`--override`, `collect`) steers.
+    pub mode: Option<crate::teleop::ControlMode>,
+}
+
+/// A chunk that arrived after its last entry's step: the policy is slower
+/// than its horizon, so the ensemble is empty and the hand holds.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HorizonMiss {
+    /// The chunk's inference time, ms.
+    pub infer_ms: f64,
+    /// Steps between its observation and its arrival.
+    pub late_steps: u64,
+    /// The horizon k, steps.
+    pub chunk: usize,
+    /// The command rate, Hz.
+    pub hz: f64,
+}
+
+impl fmt::Display for HorizonMiss {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "inference {:.0} ms (chunks {} steps late) > the {}-step horizon at {} Hz: the hand holds",
+            self.infer_ms, self.late_steps, self.chunk, self.hz
+        )
+    }
 }
 
 impl fmt::Display for StatusLine {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(
             f,
-            "t={:.1}s steps={} cmd={:.1}Hz infer={} p50={:.1}ms p99={:.1}ms misses={} link={}",
+            "t={:.1}s steps={} cmd={:.1}Hz infer={} p50={:.1}ms p99={:.1}ms misses={} age={:.0}ms link={} watchdog={}",
             self.elapsed.as_secs_f64(),
             self.steps,
             self.command_rate_hz,
@@ -559,8 +640,17 @@ impl fmt::Display for StatusLine {
             self.infer_p50_ms,
             self.infer_p99_ms,
             self.deadline_misses,
-            self.link
-        )
+            self.obs_age_p50_ms,
+            self.link,
+            if self.watchdog_armed { "armed" } else { "off" }
+        )?;
+        if let Some(m) = self.mode {
+            write!(f, " mode={m}")?;
+        }
+        if let Some(h) = &self.behind_horizon {
+            write!(f, " BEHIND HORIZON: {h}")?;
+        }
+        Ok(())
     }
 }
 
@@ -576,6 +666,8 @@ pub struct ControlLoop<'a> {
     stop: StopFlag,
     on_status: Option<StatusCallback<'a>>,
     record_storage: Option<Box<dyn RecordStorage>>,
+    watchdog: Option<Arc<Watchdog>>,
+    step_hook: Option<&'a mut dyn crate::teleop::StepHook>,
 }
 
 impl<'a> ControlLoop<'a> {
@@ -597,7 +689,27 @@ impl<'a> ControlLoop<'a> {
             stop: StopFlag::new(),
             on_status: None,
             record_storage: None,
+            watchdog: None,
+            step_hook: None,
         }
+    }
+
+    /// Steers every step through `hook`: it may replace the ensemble's
+    /// target (teleoperation, the `--override` modes) before the safety
+    /// clamps, and sees each step after its command (the dataset).
+    pub fn with_step_hook(mut self, hook: &'a mut dyn crate::teleop::StepHook) -> Self {
+        self.step_hook = Some(hook);
+        self
+    }
+
+    /// Lets `watchdog` (a process started with [`Watchdog::spawn`], early)
+    /// watch this run: the loop attaches the hand's port to it and arms it
+    /// before it first commands the hand, beats it every tick, pauses it
+    /// after the run's final open command, and stops with
+    /// [`ControlError::Watchdog`] if it ever acted.
+    pub fn with_watchdog(mut self, watchdog: Arc<Watchdog>) -> Self {
+        self.watchdog = Some(watchdog);
+        self
     }
 
     /// Uses `stop` to end the run early (set it from a signal handler).
@@ -658,13 +770,18 @@ impl<'a> ControlLoop<'a> {
         let mut next_retry = t0;
         while t0.elapsed() < c.calibration_timeout && open_replies.len() < c.calibration_samples {
             if self.stop.is_stopped() {
-                break;
+                return Err(ControlError::Stopped);
             }
+            if suspend::requested() {
+                // The hand is being opened here anyway: just wait.
+                self.wait_suspended();
+            }
+            self.beat()?;
             let tick = Instant::now();
             if self.link.state(tick) == LinkState::Disconnected {
                 if tick >= next_retry {
                     next_retry = tick + c.retry_interval;
-                    if let Err(e) = self.link.reconnect() {
+                    if let Err(e) = self.reconnect_link() {
                         debug!("calibration: reconnect failed: {}", error_chain(&e));
                     }
                 }
@@ -727,6 +844,12 @@ impl<'a> ControlLoop<'a> {
             return Err(ControlError::Config("the loop has already run".into()));
         };
         let _guard = guard::OpenGuard::arm(self.link.emergency_open());
+        // Armed before the hand is first commanded (the calibration opens
+        // it), so every way the run can end from here on is covered.
+        if let Some(w) = &self.watchdog {
+            self.attach_watchdog();
+            w.arm()?;
+        }
         let thread_err = |e: std::io::Error| ControlError::InferenceThread(e.to_string());
         // Started first, so the first frame is read during the calibration.
         let pump = frames::FramePump::spawn(frames, self.config.frame_queue).map_err(thread_err)?;
@@ -744,6 +867,7 @@ impl<'a> ControlLoop<'a> {
             Ok(v) => v,
             Err(e) => {
                 self.open_hand();
+                self.pause_watchdog();
                 return Err(e);
             }
         };
@@ -755,7 +879,7 @@ impl<'a> ControlLoop<'a> {
     fn open_hand(&mut self) -> bool {
         let open = Command::position_deg(&OPEN_POSITION_DEG, self.config.reply_variant);
         if self.link.state(Instant::now()) == LinkState::Disconnected
-            && let Err(e) = self.link.reconnect()
+            && let Err(e) = self.reconnect_link()
         {
             warn!(
                 "cannot reopen the hand link to open the hand: {}",
@@ -780,5 +904,70 @@ impl<'a> ControlLoop<'a> {
             info!("hand commanded open");
         }
         sent
+    }
+
+    /// Hands the open port to the watchdog (after every (re)connect); a
+    /// failure is logged: the in-process guard still covers the run.
+    fn attach_watchdog(&self) {
+        if let (Some(w), Some((fd, frame))) = (&self.watchdog, self.link.watchdog_line())
+            && let Err(e) = w.attach(fd, &frame)
+        {
+            warn!(
+                "the watchdog did not take the hand's port: {}",
+                error_chain(&e)
+            );
+        }
+    }
+
+    /// Reconnects the link; the watchdog lets go of the old port first
+    /// (it is opened exclusively) and takes the new one.
+    fn reconnect_link(&mut self) -> Result<(), LinkError> {
+        if let Some(w) = &self.watchdog {
+            let _ = w.detach();
+        }
+        let result = self.link.reconnect();
+        if result.is_ok() {
+            self.attach_watchdog();
+        }
+        result
+    }
+
+    /// One heartbeat to the watchdog; an error once it has acted.
+    fn beat(&self) -> Result<(), ControlError> {
+        match &self.watchdog {
+            Some(w) => w.beat().map_err(ControlError::from),
+            None => Ok(()),
+        }
+    }
+
+    /// Stops the heartbeat check at the end of a run (the hand was
+    /// commanded open); the watchdog still acts if the process dies.
+    fn pause_watchdog(&self) {
+        if let Some(w) = &self.watchdog {
+            let _ = w.pause();
+        }
+    }
+
+    /// Waits out a job-control stop ([`suspend`]) with the watchdog's
+    /// heartbeat check paused; the hand must be open already.
+    fn wait_suspended(&mut self) {
+        if let Some(w) = &self.watchdog {
+            let _ = w.pause();
+        }
+        suspend::acknowledge();
+        while suspend::requested() && !self.stop.is_stopped() {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        if let Some(w) = &self.watchdog {
+            // An error means it acted meanwhile: the next beat says so.
+            let _ = w.resume();
+        }
+    }
+
+    /// Whether a watchdog watches this run (and has not acted).
+    fn watchdog_armed(&self) -> bool {
+        self.watchdog
+            .as_ref()
+            .is_some_and(|w| w.is_armed() && !w.has_fired())
     }
 }

@@ -14,11 +14,12 @@ use super::inference::{Done, InferenceWorker, Job};
 use super::record::{RecordJob, RecordPump, RecordedChunk, RecordingUnits};
 use super::summary::{Metrics, RunCounts, percentile};
 use super::{
-    ControlError, ControlLoop, ForceCalibration, PROPRIO_WIDTH, ProprioHistory, Recorder,
-    RecordingMeta, RunSummary, StatusLine, StepRecord, StopReason, error_chain, sleep_until,
+    ControlError, ControlLoop, ForceCalibration, HorizonMiss, PROPRIO_WIDTH, ProprioHistory,
+    Recorder, RecordingMeta, RunSummary, StatusLine, StepRecord, StopReason, error_chain,
+    sleep_until, suspend,
 };
 use crate::ensemble::TemporalEnsemble;
-use crate::protocol::{Command, NUM_JOINTS, Reply};
+use crate::protocol::{Command, NUM_JOINTS, OPEN_POSITION_DEG, Reply};
 use crate::transport::LinkState;
 
 /// How long the end of a run waits for the recording thread to write what
@@ -36,6 +37,13 @@ struct RunState {
     last_send: Option<Instant>,
     record: Option<RecordPump>,
     frame: Option<Arc<Vec<u8>>>,
+    /// When the current frame was captured.
+    frame_at: Option<Instant>,
+    /// Capture time of the newest observation whose chunk is in the
+    /// ensemble.
+    newest_obs_at: Option<(u64, Instant)>,
+    /// The model's horizon k.
+    chunk: usize,
 }
 
 /// The step grid and the status window.
@@ -56,6 +64,7 @@ struct StepOutcome {
     state: LinkState,
     sent: Option<[f32; NUM_JOINTS]>,
     fresh: bool,
+    mode: Option<crate::teleop::ControlMode>,
 }
 
 /// After the calibration: writes the recording's meta data, starts the
@@ -69,19 +78,32 @@ pub(super) fn run_calibrated(
     first: Reply,
 ) -> Result<RunSummary, ControlError> {
     let model = policy.config().clone();
-    let metrics = Metrics::new(policy.device(), calibration.clone());
+    let mut metrics = Metrics::new(policy.device(), calibration.clone());
+    metrics.watchdog = lp.watchdog_armed();
     let latent = vec![0.0; model.latent_dim];
     let mut st = lp.start_state(metrics, &model, &latent, recorder, &first)?;
-    let worker = InferenceWorker::spawn(policy, latent)
+    let worker = InferenceWorker::spawn(policy, latent, lp.config.inference_nice)
         .map_err(|e| ControlError::InferenceThread(e.to_string()))?;
     let frame_len = model.image_width * model.image_height * 3;
-    if let Polled::Frame(f) = pump.first(lp.config.first_frame_timeout, &lp.stop)
+    if let Polled::Frame(f, at) = pump.first(lp.config.first_frame_timeout, &lp.stop)
         && f.data.len() == frame_len
     {
         st.frame = Some(Arc::new(f.data));
+        st.frame_at = Some(at);
     }
     let result = lp.main_loop(&worker, &calibration, &model, &mut pump, &mut st);
+    // The stop path waits for nothing first: the open command follows the
+    // last periodic command at once, and the gap counts in the intervals.
+    let open_at = Instant::now();
     st.m.opened_at_end = lp.open_hand();
+    if st.m.opened_at_end
+        && let Some(prev) = st.last_send
+    {
+        let gap = open_at.duration_since(prev).as_secs_f64() * 1e3;
+        st.m.stop_gap_ms = Some(gap);
+        st.m.intervals_ms.push(gap);
+    }
+    lp.pause_watchdog();
     worker.shutdown();
     lp.finish_metrics(&pump, &mut st);
     end_of_run(&st.m, result)
@@ -163,6 +185,9 @@ impl ControlLoop<'_> {
             last_send: None,
             record,
             frame: None,
+            frame_at: None,
+            newest_obs_at: None,
+            chunk: model.chunk,
         })
     }
 
@@ -249,11 +274,20 @@ impl ControlLoop<'_> {
         };
         let frame_len = model.image_width * model.image_height * 3;
         let mut step: u64 = 0;
+        // Every thread of the run exists by now (none inherits the policy).
+        let rt = super::priority::RealTime::enter(self.config.rt_priority);
+        st.m.tick_priority = rt.description.clone();
         let reason = loop {
             let (step_start, elapsed) = self.phase_tick(&mut clock, st);
             if let Some(reason) = self.stop_reason(elapsed, step) {
                 break reason;
             }
+            if suspend::requested() {
+                self.phase_suspend(&mut clock, st);
+                continue;
+            }
+            // The watchdog first: once it has acted, nothing more is sent.
+            self.beat()?;
             if !phase_frame(pump, frame_len, st) {
                 break StopReason::FramesExhausted;
             }
@@ -266,6 +300,18 @@ impl ControlLoop<'_> {
                 &mut arrived,
             )?;
             let target = phase_command(step, st);
+            // A step hook (teleoperation, override) may replace the target;
+            // it goes through the same clamps below.
+            let decided_on = st.history.latest().copied();
+            let target = match self.step_hook.as_mut() {
+                Some(h) => h.target(&crate::teleop::TickView {
+                    step,
+                    policy: target,
+                    previous: st.previous,
+                    state: decided_on.as_ref(),
+                }),
+                None => target,
+            };
             let (command, limited) =
                 self.config
                     .safety
@@ -273,6 +319,16 @@ impl ControlLoop<'_> {
             st.m.counts.clamped_steps += u64::from(limited.clamped);
             st.m.counts.rate_limited_steps += u64::from(limited.rate_limited);
             let (state, sent) = self.phase_link(command, st);
+            let mode = self.step_hook.as_mut().map(|h| {
+                h.done(&crate::teleop::StepDone {
+                    step,
+                    frame: st.frame.as_ref(),
+                    state: decided_on.as_ref(),
+                    command,
+                    sent: sent.is_some(),
+                });
+                h.mode()
+            });
             let fresh = self.phase_replies(&clock, calibration, sent, st);
             let outcome = StepOutcome {
                 elapsed,
@@ -281,6 +337,7 @@ impl ControlLoop<'_> {
                 state,
                 sent,
                 fresh,
+                mode,
             };
             phase_record(step, outcome, model, st);
             self.phase_status(&mut clock, step, st);
@@ -305,6 +362,21 @@ impl ControlLoop<'_> {
             clock.tick = step_start;
         }
         (step_start, step_start.duration_since(clock.start))
+    }
+
+    /// Suspend: a job-control stop was asked (Ctrl-Z). The hand is
+    /// commanded open and the watchdog paused before the process stops;
+    /// once it is continued the loop resumes from the open hand on a fresh
+    /// tick grid.
+    fn phase_suspend(&mut self, clock: &mut Clock, st: &mut RunState) {
+        info!("job-control stop: the hand is commanded open, then the process stops");
+        self.open_hand();
+        st.previous = OPEN_POSITION_DEG;
+        st.last_send = None;
+        self.wait_suspended();
+        st.m.counts.suspensions += 1;
+        clock.tick = Instant::now();
+        info!("continued: control resumes from the open hand");
     }
 
     fn stop_reason(&self, elapsed: Duration, step: u64) -> Option<StopReason> {
@@ -332,7 +404,7 @@ impl ControlLoop<'_> {
     ) -> Result<bool, ControlError> {
         let gone = |_| ControlError::InferenceThread("the inference thread stopped".into());
         while let Some(done) = worker.try_recv().map_err(gone)? {
-            self.take_done(done, st, arrived)?;
+            self.take_done(done, step, st, arrived)?;
         }
         let (Some(frame), Some(proprio)) = (st.frame.clone(), st.history.window()) else {
             return Ok(false);
@@ -341,6 +413,7 @@ impl ControlLoop<'_> {
             step,
             frame,
             proprio,
+            captured: st.frame_at.unwrap_or_else(Instant::now),
         }) {
             st.m.counts.inferences_skipped += 1;
         }
@@ -350,7 +423,7 @@ impl ControlLoop<'_> {
             match worker.recv_timeout(left).map_err(gone)? {
                 Some(done) => {
                     let own = done.step == step;
-                    on_time |= self.take_done(done, st, arrived)? && own;
+                    on_time |= self.take_done(done, step, st, arrived)? && own;
                     if own {
                         break;
                     }
@@ -373,6 +446,7 @@ impl ControlLoop<'_> {
     fn take_done(
         &self,
         done: Done,
+        now_step: u64,
         st: &mut RunState,
         arrived: &mut Option<RecordedChunk>,
     ) -> Result<bool, ControlError> {
@@ -411,6 +485,30 @@ impl ControlLoop<'_> {
         };
         st.m.failures_in_a_row = 0;
         st.m.counts.inferences += 1;
+        let late = now_step.saturating_sub(done.step);
+        if late >= st.chunk as u64 {
+            // Every entry is in the past: the policy is slower than its
+            // horizon. Nothing of it is used; the hand holds.
+            st.m.counts.stale_chunks += 1;
+            let miss = HorizonMiss {
+                infer_ms: ms,
+                late_steps: late,
+                chunk: st.chunk,
+                hz: self.config.hz,
+            };
+            if st.m.behind_horizon.is_none() {
+                warn!("policy too slow: {miss}");
+            }
+            st.m.behind_horizon = Some(miss);
+            st.m.last_horizon_miss = Some(miss);
+        } else {
+            if st.m.behind_horizon.take().is_some() {
+                info!("the policy is back within its horizon");
+            }
+            if st.newest_obs_at.is_none_or(|(s, _)| done.step >= s) {
+                st.newest_obs_at = Some((done.step, done.captured));
+            }
+        }
         if st.record.is_some() {
             *arrived = Some(RecordedChunk {
                 from_step: done.step,
@@ -454,6 +552,11 @@ impl ControlLoop<'_> {
         if let Some(prev) = st.last_send.replace(t) {
             st.m.intervals_ms
                 .push(t.duration_since(prev).as_secs_f64() * 1e3);
+        }
+        if let Some((_, captured)) = st.newest_obs_at {
+            let age = t.saturating_duration_since(captured).as_secs_f64() * 1e3;
+            st.m.obs_age_ms.push(age);
+            st.m.window_obs_age_ms.push(age);
         }
         st.m.counts.commands_sent += 1;
         st.m.window_commands += 1;
@@ -570,12 +673,17 @@ impl ControlLoop<'_> {
             infer_p99_ms: percentile(&mut st.m.window_infer_ms, 0.99),
             deadline_misses: st.m.counts.deadline_misses,
             link: self.link.state(now),
+            watchdog_armed: self.watchdog_armed(),
+            obs_age_p50_ms: percentile(&mut st.m.window_obs_age_ms, 0.5),
+            behind_horizon: st.m.behind_horizon,
+            mode: self.step_hook.as_ref().map(|h| h.mode()),
         };
         info!("{line}");
         if let Some(cb) = self.on_status.as_mut() {
             cb(&line);
         }
         st.m.window_infer_ms.clear();
+        st.m.window_obs_age_ms.clear();
         st.m.window_commands = 0;
         clock.window_start = now;
         clock.next_status = now + self.config.status_interval;
@@ -595,8 +703,11 @@ fn repeat_latest(st: &mut RunState) {
 /// previous frame; a frame of the wrong size is skipped and counted.
 fn phase_frame(pump: &mut FramePump, frame_len: usize, st: &mut RunState) -> bool {
     match pump.poll() {
-        Polled::Frame(f) if f.data.len() == frame_len => st.frame = Some(Arc::new(f.data)),
-        Polled::Frame(f) => {
+        Polled::Frame(f, at) if f.data.len() == frame_len => {
+            st.frame = Some(Arc::new(f.data));
+            st.frame_at = Some(at);
+        }
+        Polled::Frame(f, _) => {
             pump.count_failure(&ControlError::FrameSize {
                 step: st.m.counts.steps,
                 expected: frame_len,
@@ -610,19 +721,15 @@ fn phase_frame(pump: &mut FramePump, frame_len: usize, st: &mut RunState) -> boo
     true
 }
 
-/// Command: the ensemble's target for `step`; a step no chunk predicts
-/// holds the newest chunk's final target (before any chunk, the previous
-/// command).
+/// Command: the ensemble's target for `step`. A step no chunk predicts
+/// (before the first chunk, or a policy slower than its horizon) holds the
+/// previous command: the hand holds still, and no stale target is ever
+/// replayed.
 fn phase_command(step: u64, st: &mut RunState) -> [f32; NUM_JOINTS] {
     let mut t = st.previous;
     match st.ensemble.command(step) {
         Some(v) => t.copy_from_slice(&v),
-        None => {
-            st.m.counts.empty_ensemble_steps += 1;
-            if let Some(v) = st.ensemble.last_target() {
-                t.copy_from_slice(v);
-            }
-        }
+        None => st.m.counts.empty_ensemble_steps += 1,
     }
     t
 }
@@ -642,6 +749,8 @@ fn phase_record(step: u64, o: StepOutcome, model: &ModelConfig, st: &mut RunStat
         command: o.sent,
         deadline_miss: o.deadline_miss,
         link: o.state.to_string(),
+        behind_horizon: st.m.behind_horizon.is_some(),
+        mode: o.mode.map(|m| m.name()),
     };
     rec.offer(RecordJob {
         record,

@@ -7,6 +7,7 @@ use std::fmt;
 use std::time::Duration;
 
 use super::ForceCalibration;
+use super::HorizonMiss;
 use super::StopReason;
 use crate::protocol::NUM_JOINTS;
 use crate::transport::LinkStats;
@@ -31,9 +32,15 @@ pub struct RunCounts {
     pub inferences_skipped: u64,
     /// Steps whose own inference was not in by the deadline.
     pub deadline_misses: u64,
-    /// Steps for which no chunk covered the step (the newest chunk's final
-    /// target, or before any chunk the previous command, was held).
+    /// Steps for which no chunk covered the step (the previous command was
+    /// held).
     pub empty_ensemble_steps: u64,
+    /// Chunks that arrived with every entry in the past (the policy was
+    /// slower than its horizon; nothing from them was used).
+    pub stale_chunks: u64,
+    /// Job-control stops (Ctrl-Z): the hand was opened, then the process
+    /// stopped.
+    pub suspensions: u64,
     /// Steps where a target had to be clamped to the joint ranges.
     pub clamped_steps: u64,
     /// Steps where the rate limit reduced a change.
@@ -87,6 +94,20 @@ pub struct RunSummary {
     pub infer_p99_ms: f64,
     /// Longest inference, ms.
     pub infer_max_ms: f64,
+    /// Median age of the observation behind each command (its frame's
+    /// capture → the command sent), ms (NaN if none).
+    pub obs_age_p50_ms: f64,
+    /// 99th percentile of that age, ms.
+    pub obs_age_p99_ms: f64,
+    /// Time from the last periodic command to the run's first open
+    /// command, ms (also counted in the interval figures).
+    pub stop_gap_ms: Option<f64>,
+    /// The last time the policy was slower than its horizon, if it was.
+    pub horizon_miss: Option<HorizonMiss>,
+    /// What the command tick ran under (e.g. `SCHED_FIFO 40`).
+    pub tick_priority: String,
+    /// Whether a dead-man watchdog process watched the run.
+    pub watchdog: bool,
     /// Link counters at the end.
     pub link: LinkStats,
     /// Calibration offsets (raw counts) and the replies they came from.
@@ -129,6 +150,20 @@ pub(super) struct Metrics {
     pub device: String,
     /// The force calibration of the run.
     pub calibration: ForceCalibration,
+    /// Observation ages of the commands, ms.
+    pub obs_age_ms: Vec<f64>,
+    /// Observation ages since the last status line, ms.
+    pub window_obs_age_ms: Vec<f64>,
+    /// Last periodic command → first open command, ms.
+    pub stop_gap_ms: Option<f64>,
+    /// The newest chunk arrived past its horizon (cleared by one in time).
+    pub behind_horizon: Option<HorizonMiss>,
+    /// The last horizon miss of the run.
+    pub last_horizon_miss: Option<HorizonMiss>,
+    /// What the command tick runs under.
+    pub tick_priority: String,
+    /// Whether a watchdog watches the run.
+    pub watchdog: bool,
 }
 
 impl Metrics {
@@ -148,6 +183,13 @@ impl Metrics {
             opened_at_end: false,
             device,
             calibration,
+            obs_age_ms: Vec::new(),
+            window_obs_age_ms: Vec::new(),
+            stop_gap_ms: None,
+            behind_horizon: None,
+            last_horizon_miss: None,
+            tick_priority: "normal".into(),
+            watchdog: false,
         }
     }
 
@@ -157,6 +199,7 @@ impl Metrics {
         let fold = |v: &[f64], f: fn(f64, f64) -> f64| v.iter().copied().fold(f64::NAN, f);
         let mut late = self.late_ms.clone();
         let mut infer = self.infer_ms.clone();
+        let mut age = self.obs_age_ms.clone();
         RunSummary {
             stop_reason,
             duration: self.duration,
@@ -172,6 +215,12 @@ impl Metrics {
             infer_p50_ms: percentile(&mut infer, 0.5),
             infer_p99_ms: percentile(&mut infer, 0.99),
             infer_max_ms: fold(&self.infer_ms, f64::max),
+            obs_age_p50_ms: percentile(&mut age, 0.5),
+            obs_age_p99_ms: percentile(&mut age, 0.99),
+            stop_gap_ms: self.stop_gap_ms,
+            horizon_miss: self.last_horizon_miss,
+            tick_priority: self.tick_priority.clone(),
+            watchdog: self.watchdog,
             link: self.link,
             calibration: self.calibration.clone(),
             last_command: self.last_command,
@@ -223,6 +272,28 @@ impl fmt::Display for RunSummary {
             self.infer_max_ms,
             c.deadline_misses,
             c.empty_ensemble_steps
+        )?;
+        writeln!(
+            f,
+            "  latency: observation age at the command p50 {:.1} ms, p99 {:.1} ms; last command → open {}",
+            self.obs_age_p50_ms,
+            self.obs_age_p99_ms,
+            self.stop_gap_ms
+                .map_or_else(|| "n/a".to_string(), |g| format!("{g:.1} ms"))
+        )?;
+        if let Some(h) = &self.horizon_miss {
+            writeln!(
+                f,
+                "  POLICY TOO SLOW: {h}; {} chunks arrived with every entry in the past",
+                c.stale_chunks
+            )?;
+        }
+        writeln!(
+            f,
+            "  scheduling: tick {}, watchdog {}, {} job-control stops",
+            self.tick_priority,
+            if self.watchdog { "armed" } else { "off" },
+            c.suspensions
         )?;
         writeln!(
             f,
