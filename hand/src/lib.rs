@@ -10,6 +10,6 @@ pub mod demo;
 pub use autograsp_engine::ensemble;
 pub mod protocol;
 pub mod scene;
-pub mod teleop;
 pub mod sim;
+pub mod teleop;
 pub mod transport;

@@ -41,6 +41,8 @@ fn step(n: u64) -> StepRecord {
         command: Some([1.0; 6]),
         deadline_miss: false,
         link: "up".into(),
+        behind_horizon: false,
+        mode: None,
     }
 }
 

@@ -204,6 +204,13 @@ pub struct StepRecord {
     pub deadline_miss: bool,
     /// Link state at this step.
     pub link: String,
+    /// The policy was behind its horizon at this step (its newest chunk
+    /// arrived with every entry in the past): the hand held.
+    pub behind_horizon: bool,
+    /// The `--override` mode (`auto`, `open`, `close`, `hold`), or `None`
+    /// when nothing steers besides the policy.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mode: Option<&'static str>,
 }
 
 /// Where a [`Recorder`] creates its files. The default, [`FsStorage`],
