@@ -65,6 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--eval-every", type=_positive_int("--eval-every"), default=100)
     f.add_argument("--save-every", type=_positive_int("--save-every"), default=1000)
     f.add_argument("--threads", type=_nonneg_int, default=0, help="torch CPU threads (0: torch's default)")
+    f.add_argument("--device", choices=["cpu", "cuda", "auto"], default="cpu",
+                   help="where to train (auto: cuda when torch sees one); cuda is untested here")
 
     e = sub.add_parser("export", help="write the decoder as a checkpoint-contract safetensors file")
     e.add_argument("checkpoint", metavar="RUN/last.pt", help="a fit checkpoint, or a plain state_dict of the decoder (.pt)")
@@ -108,6 +110,7 @@ def cmd_fit(a) -> None:
         eval_every=a.eval_every,
         save_every=a.save_every,
         threads=a.threads,
+        device=a.device,
     )
     fit(a.dataset, tc, a.out, recipe)
 

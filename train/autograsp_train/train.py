@@ -45,6 +45,7 @@ class Recipe:
     eval_every: int = 100
     save_every: int = 1000
     threads: int = 0
+    device: str = "cpu"
 
 
 def _param_groups(model: VTMVAE, r: Recipe) -> list[dict]:
@@ -57,13 +58,23 @@ def _param_groups(model: VTMVAE, r: Recipe) -> list[dict]:
     ]
 
 
-def _batch_to_torch(b: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+def _batch_to_torch(b: dict[str, np.ndarray], device: torch.device) -> dict[str, torch.Tensor]:
     return {
-        "frame": torch.from_numpy(np.ascontiguousarray(b["frame"])),
-        "proprio": torch.from_numpy(b["proprio"]),
-        "actions": torch.from_numpy(b["actions"]),
-        "pad": torch.from_numpy(b["pad"]),
+        "frame": torch.from_numpy(np.ascontiguousarray(b["frame"])).to(device),
+        "proprio": torch.from_numpy(b["proprio"]).to(device),
+        "actions": torch.from_numpy(b["actions"]).to(device),
+        "pad": torch.from_numpy(b["pad"]).to(device),
     }
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise UserError("--device cuda: torch sees no CUDA device (use --device cpu)")
+    if name not in ("cpu", "cuda"):
+        raise UserError(f"--device: expected cpu, cuda or auto, found {name!r}")
+    return torch.device(name)
 
 
 def save_run_checkpoint(path: Path, model: VTMVAE, opt, step: int, tc: TrainConfig, recipe: Recipe, dataset: str) -> None:
@@ -104,6 +115,7 @@ def fit(dataset_dir: str, tc: TrainConfig, out: str, recipe: Recipe, log=None) -
     log = log or (lambda msg: print(msg, file=sys.stderr))
     if recipe.steps < 1 or recipe.batch < 1:
         raise UserError(f"--steps and --batch: expected >= 1, found {recipe.steps} and {recipe.batch}")
+    device = resolve_device(recipe.device)
     if recipe.threads > 0:
         torch.set_num_threads(recipe.threads)
     run = Path(out)
@@ -129,6 +141,7 @@ def fit(dataset_dir: str, tc: TrainConfig, out: str, recipe: Recipe, log=None) -
         n.proprio_std.copy_(torch.from_numpy(ds.stats[STATE_KEY + ".std"]))
         n.action_mean.copy_(torch.from_numpy(ds.stats[ACTION_KEY + ".mean"]))
         n.action_std.copy_(torch.from_numpy(ds.stats[ACTION_KEY + ".std"]))
+    model.to(device)
     opt = torch.optim.AdamW(_param_groups(model, recipe), weight_decay=recipe.weight_decay)
 
     (run / "config.json").write_text(
@@ -158,9 +171,9 @@ def fit(dataset_dir: str, tc: TrainConfig, out: str, recipe: Recipe, log=None) -
         total, count = 0.0, 0
         with torch.no_grad():
             for i in range(0, len(vr), recipe.batch):
-                b = _batch_to_torch(ds.sample(vr[i : i + recipe.batch]))
+                b = _batch_to_torch(ds.sample(vr[i : i + recipe.batch]), device)
                 # z = 0 (the prior's mean), as at inference.
-                z = torch.zeros(len(b["frame"]), cfg.latent_dim)
+                z = torch.zeros(len(b["frame"]), cfg.latent_dim, device=device)
                 pred = model.policy(b["frame"], b["proprio"], z)["actions_norm"]
                 target = model.policy.normalise_actions(b["actions"])
                 valid = (~b["pad"]).unsqueeze(-1).float()
@@ -177,7 +190,7 @@ def fit(dataset_dir: str, tc: TrainConfig, out: str, recipe: Recipe, log=None) -
     last_ck = None
     for step in range(1, recipe.steps + 1):
         rows = rng.choice(train_rows, size=recipe.batch, replace=len(train_rows) < recipe.batch)
-        b = _batch_to_torch(ds.sample(rows))
+        b = _batch_to_torch(ds.sample(rows), device)
         out_ = model(b["frame"], b["proprio"], b["actions"], b["pad"])
         loss, l1, kl = vae_loss(out_, b["pad"], recipe.kl_weight)
         if not torch.isfinite(loss):

@@ -82,3 +82,14 @@ def test_export_bad_inputs(tmp_path):
     one_line_error(run_train("export", str(junk), "--out", str(tmp_path / "o.safetensors"), check=False), "junk.pt")
     one_line_error(run_train("export", str(tmp_path / "none.pt"), "--out", str(tmp_path / "o.safetensors"), check=False),
                    "none.pt", "no such file")
+
+
+def test_fit_cuda_without_cuda(tmp_path):
+    import torch
+
+    if torch.cuda.is_available():
+        import pytest
+
+        pytest.skip("this machine has CUDA: the error under test cannot happen")
+    one_line_error(run_train("fit", "--dataset", str(tmp_path), "--config", "tiny", "--out", str(tmp_path / "r"),
+                             "--device", "cuda", check=False), "--device cuda", "no CUDA device")
