@@ -280,12 +280,25 @@ fn header_matches_the_rust_declarations() {
     );
     // The binding ABI (issue 9), spot-checked literally.
     for expected in [
-        "typedef enum ag_status { AG_OK = 0 , AG_ERR_ARGUMENT = 1 , AG_ERR_CHECKPOINT = 2 , AG_ERR_DEVICE = 3 , AG_ERR_INPUT = 4 , AG_ERR_INFERENCE = 5 , AG_ERR_INTERNAL = 6 , AG_ERR_EMPTY = 7 } ag_status ;",
+        "typedef enum ag_status { AG_OK = 0 , AG_ERR_ARGUMENT = 1 , AG_ERR_CHECKPOINT = 2 , AG_ERR_DEVICE = 3 , AG_ERR_INPUT = 4 , AG_ERR_INFERENCE = 5 , AG_ERR_INTERNAL = 6 , AG_ERR_EMPTY = 7 , AG_ERR_HANDLE = 8 , AG_ERR_BUSY = 9 } ag_status ;",
+        "ag_status ag_policy_close ( ag_policy * policy ) ;",
+        "ag_status ag_ensemble_free ( ag_ensemble * ensemble ) ;",
         "typedef struct ag_options { ag_device device ; const char * adapter ; uint32_t cpu_threads ; bool force_f32 ; const char * cpu_isa ; } ag_options ;",
         "size_t ag_policy_device ( const ag_policy * policy , char * buf , size_t buf_len ) ;",
     ] {
         assert!(h.iter().any(|d| d == expected), "header lacks {expected}");
     }
+}
+
+/// The header's `AG_MAX_CPU_THREADS` is the engine's limit.
+#[test]
+fn header_documents_the_cpu_threads_limit() {
+    let header = std::fs::read_to_string(repo().join("engine/capi/autograsp.h")).unwrap();
+    let define = format!(
+        "#define AG_MAX_CPU_THREADS {}",
+        autograsp_engine::MAX_CPU_THREADS
+    );
+    assert!(header.contains(&define), "header lacks {define}");
 }
 
 #[test]
@@ -294,9 +307,9 @@ fn header_check_catches_a_disagreement() {
     let src = std::fs::read_to_string(repo().join("engine/capi/src/lib.rs")).unwrap();
     let r = rust_decls(&src);
     for (from, to) in [
-        ("AG_ERR_EMPTY = 7", "AG_ERR_EMPTY = 8"),
+        ("AG_ERR_BUSY = 9", "AG_ERR_BUSY = 10"),
         (
-            "uint32_t cpu_threads; /* 0 = all cores */\n  bool force_f32;",
+            "uint32_t cpu_threads; /* 0 = all cores; at most AG_MAX_CPU_THREADS (1024) */\n  bool force_f32;",
             "bool force_f32;\n  uint32_t cpu_threads;",
         ),
         ("size_t frame_len", "uint32_t frame_len"),
@@ -436,6 +449,15 @@ fn write_inputs(dir: &Path, case: &FixtureCase) -> (PathBuf, PathBuf, PathBuf) {
         b"\x10\0\0\0\0\0\0\0not json at all!",
     )
     .unwrap();
+    // A FIFO with no writer: `ag_policy_open` must refuse it, not block.
+    let fifo = std::ffi::CString::new(
+        dir.join("pipe.safetensors")
+            .into_os_string()
+            .into_encoded_bytes(),
+    )
+    .unwrap();
+    // SAFETY: a valid NUL-terminated path.
+    assert_eq!(unsafe { libc::mkfifo(fifo.as_ptr(), 0o600) }, 0);
     (png, proprio_csv, latent_csv)
 }
 

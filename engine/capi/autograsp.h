@@ -5,9 +5,17 @@
  * Link libautograsp.a (plus the system libraries the README lists) or
  * libautograsp.so. Every function that returns ag_status sets this thread's
  * last error message on failure (ag_last_error) and clears it on success.
- * A refused call leaves its handle as it was. One handle is used by one
- * thread at a time; different handles may be used from different threads
- * at once. The library writes nothing to stdout or stderr.
+ * A refused call leaves its handle as it was. The message is one line:
+ * control characters from a path or a tensor key are escaped (\n, \x1b).
+ * The library writes nothing to stdout or stderr.
+ *
+ * Handles are checked against a registry of live handles (their values are
+ * never reused): a handle closed or freed already, or one the library never
+ * returned, is AG_ERR_HANDLE, not undefined behaviour. One handle is used
+ * by one thread at a time: a call on a handle while another thread's call
+ * on it runs is AG_ERR_BUSY and does nothing (it never waits, and never
+ * computes on a decoder another step is updating). Different handles may
+ * be used from different threads at once.
  *
  * tests/capi.rs checks these declarations against the Rust ones
  * (engine/capi/src/lib.rs): names, types, values and order.
@@ -32,14 +40,19 @@ typedef enum ag_status {
   AG_ERR_INFERENCE = 5,  /* the step failed: device lost, non-finite output */
   AG_ERR_INTERNAL = 6,   /* a bug (a caught panic); the handle must be closed */
   AG_ERR_EMPTY = 7,      /* the ensemble has no chunk yet */
+  AG_ERR_HANDLE = 8,     /* not a live handle: closed/freed already, or not from this library */
+  AG_ERR_BUSY = 9,       /* another thread is using this handle right now; nothing was done */
 } ag_status;
 
 typedef enum ag_device { AG_DEVICE_CPU = 0, AG_DEVICE_GPU = 1, AG_DEVICE_AUTO = 2 } ag_device;
 
+/* The largest ag_options.cpu_threads; a larger value is AG_ERR_ARGUMENT. */
+#define AG_MAX_CPU_THREADS 1024
+
 typedef struct ag_options {
   ag_device device;     /* default AG_DEVICE_AUTO */
   const char *adapter;  /* substring of the GPU adapter's name, or NULL */
-  uint32_t cpu_threads; /* 0 = all cores */
+  uint32_t cpu_threads; /* 0 = all cores; at most AG_MAX_CPU_THREADS (1024) */
   bool force_f32;       /* widen F16 weights on the GPU */
   const char *cpu_isa;  /* CPU path's instruction set: "amx", "avx512", "avx2",
                            "portable", or NULL = the fastest this CPU has */
@@ -64,13 +77,15 @@ ag_status ag_policy_infer(ag_policy *policy,
                           const float *proprio, size_t proprio_len,    /* history*(joints+forces), oldest first */
                           const float *latent, size_t latent_len,      /* latent_dim */
                           float *actions, size_t actions_len);         /* out: chunk*joints, degrees */
-void ag_policy_close(ag_policy *policy); /* NULL is a no-op */
+/* NULL is a no-op (AG_OK); closed already: AG_ERR_HANDLE; in use: AG_ERR_BUSY (stays open). */
+ag_status ag_policy_close(ag_policy *policy);
 /* m finite and >= 0; chunk and joints in 1..4096. */
 ag_status ag_ensemble_new(float m, uint32_t chunk, uint32_t joints, ag_ensemble **out);
 ag_status ag_ensemble_push(ag_ensemble *ensemble, uint64_t step, const float *chunk, size_t chunk_len);
 /* steps in non-decreasing order; holds the newest chunk's last action when none covers step. */
 ag_status ag_ensemble_command(ag_ensemble *ensemble, uint64_t step, float *out, size_t out_len);
-void ag_ensemble_free(ag_ensemble *ensemble); /* NULL is a no-op */
+/* NULL is a no-op (AG_OK); freed already: AG_ERR_HANDLE; in use: AG_ERR_BUSY (kept). */
+ag_status ag_ensemble_free(ag_ensemble *ensemble);
 
 #ifdef __cplusplus
 }

@@ -1,7 +1,9 @@
 /*
  * A C host written against autograsp.h only: it reproduces the `tiny`
- * fixture, provokes every documented status, runs the temporal ensemble on
- * a hand-computed example and repeats open/infer/close.
+ * fixture, provokes every documented status (AG_ERR_HANDLE on double close,
+ * use after close and double free; AG_ERR_BUSY from two threads on one
+ * handle), runs the temporal ensemble on a hand-computed example and
+ * repeats open/infer/close.
  *
  * Usage: capi_test CHECKPOINT DIR REPEATS [no-gpu-probe]
  *   DIR holds frame.bin (uint8), proprio.bin, latent.bin and expected.bin
@@ -132,8 +134,8 @@ static void test_defaults_and_version(void) {
             o.cpu_isa == NULL,
         "defaults");
   ag_options_default(NULL); /* a no-op */
-  ag_policy_close(NULL);
-  ag_ensemble_free(NULL);
+  EXPECT_STATUS(ag_policy_close(NULL), AG_OK);
+  EXPECT_STATUS(ag_ensemble_free(NULL), AG_OK);
 }
 
 static void test_fixture(const char *checkpoint, const char *dir, const inputs *in) {
@@ -162,8 +164,20 @@ static void test_fixture(const char *checkpoint, const char *dir, const inputs *
   float *actions = calloc(k, sizeof(float));
   infer_fixture(p, in, "", actions);
   write_file(dir, "actions.bin", actions, k * sizeof(float));
+  EXPECT_STATUS(ag_policy_close(p), AG_OK);
+
+  /* The closed handle is dead: every use is AG_ERR_HANDLE, not a crash. */
+  EXPECT_STATUS(ag_policy_close(p), AG_ERR_HANDLE);
+  EXPECT_MESSAGE("not a live handle");
+  EXPECT_STATUS(infer(p, in, actions, k), AG_ERR_HANDLE);
+  EXPECT_STATUS(ag_policy_config(p, &c), AG_ERR_HANDLE);
+  CHECK(ag_policy_device(p, name, sizeof name) == 0, "device of a closed handle");
+  /* A new handle never takes the closed one's value. */
+  ag_policy *q = open_cpu(checkpoint, 1);
+  CHECK(q != p, "a closed handle's value is not reused");
+  EXPECT_STATUS(infer(p, in, actions, k), AG_ERR_HANDLE);
+  EXPECT_STATUS(ag_policy_close(q), AG_OK);
   free(actions);
-  ag_policy_close(p);
 }
 
 /* ag_options.cpu_isa = "portable" (every CPU has it): the fixture on the
@@ -217,6 +231,21 @@ static void test_policy_errors(const char *checkpoint, const char *dir, const in
   EXPECT_STATUS(ag_policy_open(garbage, &o, &p), AG_ERR_CHECKPOINT);
   EXPECT_MESSAGE("garbage.safetensors");
   CHECK(p == NULL, "no handle");
+  /* A FIFO (no writer) is refused at once, before any read, not waited on. */
+  char fifo[4096];
+  snprintf(fifo, sizeof fifo, "%s/pipe.safetensors", dir);
+  EXPECT_STATUS(ag_policy_open(fifo, &o, &p), AG_ERR_CHECKPOINT);
+  EXPECT_MESSAGE("is a named pipe (FIFO), not a regular file");
+  EXPECT_STATUS(ag_policy_open(dir, &o, &p), AG_ERR_CHECKPOINT);
+  EXPECT_MESSAGE("is a directory");
+  CHECK(p == NULL, "no handle");
+  /* The message is one line whatever the path holds. */
+  char evil[4096];
+  snprintf(evil, sizeof evil, "%s/no\nsuch\x1b[2J.safetensors", dir);
+  EXPECT_STATUS(ag_policy_open(evil, &o, &p), AG_ERR_CHECKPOINT);
+  EXPECT_MESSAGE("no\\nsuch\\x1b[2J.safetensors");
+  CHECK(strchr(ag_last_error(), '\n') == NULL && strchr(ag_last_error(), 0x1b) == NULL,
+        "no raw control character");
 
   /* AG_ERR_DEVICE: a GPU adapter that does not exist (or a CPU-only build). */
   if (gpu_probe) {
@@ -300,7 +329,7 @@ static void test_policy_errors(const char *checkpoint, const char *dir, const in
   free(bad_latent);
   free(actions);
   free(good);
-  ag_policy_close(p);
+  EXPECT_STATUS(ag_policy_close(p), AG_OK);
 }
 
 static int close_to(float a, float b) { return fabsf(a - b) < 1e-5f; }
@@ -359,7 +388,18 @@ static void test_ensemble(void) {
   /* Step 5: no chunk covers it: hold the newest chunk's last action. */
   EXPECT_STATUS(ag_ensemble_command(e, 5, out, 2), AG_OK);
   CHECK(out[0] == 10.0f && out[1] == 42.0f, "step 5 holds: (%g, %g)", out[0], out[1]);
-  ag_ensemble_free(e);
+  EXPECT_STATUS(ag_ensemble_free(e), AG_OK);
+
+  /* Double free and use after free: AG_ERR_HANDLE. */
+  EXPECT_STATUS(ag_ensemble_free(e), AG_ERR_HANDLE);
+  EXPECT_MESSAGE("not a live handle");
+  EXPECT_STATUS(ag_ensemble_push(e, 6, c0, 6), AG_ERR_HANDLE);
+  EXPECT_STATUS(ag_ensemble_command(e, 6, out, 2), AG_ERR_HANDLE);
+  /* A policy's function refuses an ensemble's handle. */
+  ag_ensemble *f = NULL;
+  EXPECT_STATUS(ag_ensemble_new(0.01f, 3, 2, &f), AG_OK);
+  EXPECT_STATUS(ag_policy_close((ag_policy *)f), AG_ERR_HANDLE);
+  EXPECT_STATUS(ag_ensemble_free(f), AG_OK);
 }
 
 static void test_repeat(const char *checkpoint, const inputs *in, int repeats) {
@@ -368,7 +408,7 @@ static void test_repeat(const char *checkpoint, const inputs *in, int repeats) {
     ag_policy *p = open_cpu(checkpoint, 1);
     if (!p) break;
     EXPECT_STATUS(infer(p, in, actions, in->expected_len), AG_OK);
-    ag_policy_close(p);
+    EXPECT_STATUS(ag_policy_close(p), AG_OK);
     if (failures) break;
   }
   CHECK(rel_err(actions, in->expected, in->expected_len) <= 1e-4, "repeated result");
@@ -403,7 +443,7 @@ static void *work(void *arg) {
   ok &= ag_policy_config(p, NULL) == AG_ERR_ARGUMENT;
   w->own_error = strstr(ag_last_error(), "`out` is NULL") != NULL;
   free(actions);
-  ag_policy_close(p);
+  ok &= ag_policy_close(p) == AG_OK;
   w->ok = ok;
   return NULL;
 }
@@ -420,6 +460,77 @@ static void test_threads(const char *checkpoint, const inputs *in) {
     CHECK(w[i].own_error, "thread %d: its own message", i);
   }
   EXPECT_MESSAGE("invalid ensemble parameters"); /* untouched by the workers */
+}
+
+/* Two threads on ONE handle at once: each call is AG_OK with exactly the
+ * single-threaded actions, or AG_ERR_BUSY with the output untouched; the
+ * threads keep stepping until one of them has been told AG_ERR_BUSY. */
+typedef struct sharer {
+  ag_policy *p;
+  const inputs *in;
+  const float *good;
+  int calls, ok, busy, wrong;
+  volatile int *seen_busy;
+  pthread_mutex_t *seen_lock;
+} sharer;
+
+static int get_seen(sharer *s) {
+  pthread_mutex_lock(s->seen_lock);
+  int v = *s->seen_busy;
+  pthread_mutex_unlock(s->seen_lock);
+  return v;
+}
+
+static void *share(void *arg) {
+  sharer *s = arg;
+  size_t k = s->in->expected_len;
+  float *actions = calloc(k, sizeof(float));
+  while (!get_seen(s) && s->calls < 100000) {
+    for (size_t i = 0; i < k; i++) actions[i] = -1234.5f;
+    ag_status st = infer(s->p, s->in, actions, k);
+    s->calls++;
+    if (st == AG_OK) {
+      s->ok++;
+      s->wrong += memcmp(actions, s->good, k * sizeof(float)) != 0;
+    } else if (st == AG_ERR_BUSY) {
+      s->busy++;
+      s->wrong += actions[0] != -1234.5f || strstr(ag_last_error(), "in use") == NULL;
+      pthread_mutex_lock(s->seen_lock);
+      *s->seen_busy = 1;
+      pthread_mutex_unlock(s->seen_lock);
+    } else {
+      s->wrong++;
+    }
+  }
+  free(actions);
+  return NULL;
+}
+
+static void test_shared_handle(const char *checkpoint, const inputs *in) {
+  ag_policy *p = open_cpu(checkpoint, 1);
+  if (!p) return;
+  size_t k = in->expected_len;
+  float *good = calloc(k, sizeof(float));
+  EXPECT_STATUS(infer(p, in, good, k), AG_OK);
+  volatile int seen = 0;
+  pthread_mutex_t lock = PTHREAD_MUTEX_INITIALIZER;
+  sharer s[2] = {{p, in, good, 0, 0, 0, 0, &seen, &lock}, {p, in, good, 0, 0, 0, 0, &seen, &lock}};
+  pthread_t t[2];
+  for (int i = 0; i < 2; i++) CHECK(pthread_create(&t[i], NULL, share, &s[i]) == 0, "thread");
+  for (int i = 0; i < 2; i++) pthread_join(t[i], NULL);
+  int busy = s[0].busy + s[1].busy;
+  printf("one handle, two threads: %d + %d calls, %d AG_OK, %d AG_ERR_BUSY\n", s[0].calls,
+         s[1].calls, s[0].ok + s[1].ok, busy);
+  CHECK(busy > 0, "a second thread on a handle in use is told AG_ERR_BUSY");
+  CHECK(s[0].wrong + s[1].wrong == 0, "%d calls with another status or other actions",
+        s[0].wrong + s[1].wrong);
+  /* The handle is intact afterwards. */
+  float *again = calloc(k, sizeof(float));
+  EXPECT_STATUS(infer(p, in, again, k), AG_OK);
+  CHECK(memcmp(again, good, k * sizeof(float)) == 0, "same actions after the contention");
+  free(again);
+  free(good);
+  EXPECT_STATUS(ag_policy_close(p), AG_OK);
 }
 
 int main(int argc, char **argv) {
@@ -446,6 +557,7 @@ int main(int argc, char **argv) {
   test_policy_errors(checkpoint, dir, &in);
   test_ensemble();
   test_threads(checkpoint, &in);
+  test_shared_handle(checkpoint, &in);
   test_repeat(checkpoint, &in, repeats);
 
   free(in.frame);

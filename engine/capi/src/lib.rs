@@ -7,15 +7,25 @@
 //! - on failure, stores the message (the CLI's wording: the error chain
 //!   joined by ": ") in a thread-local that [`ag_last_error`] returns, and on
 //!   success clears it;
-//! - leaves its handle as it was when it refuses a call.
+//! - leaves its handle as it was when it refuses a call;
+//! - finds its handle in a registry of live handles before using it: a
+//!   handle C holds is a key (never reused) into that registry, not a
+//!   pointer the library dereferences, so a closed, freed or made-up
+//!   handle is `AG_ERR_HANDLE`, not undefined behaviour;
+//! - takes its handle's lock without waiting: a second thread on the same
+//!   handle at the same time gets `AG_ERR_BUSY`, never a result computed
+//!   on a half-updated decoder.
 //!
 //! The declarations below are the header's, one for one: `tests/capi.rs`
 //! parses both and fails when they disagree.
 #![allow(non_camel_case_types)]
 
 use std::cell::RefCell;
+use std::collections::HashMap;
 use std::ffi::{CStr, CString, c_char};
 use std::panic::{AssertUnwindSafe, catch_unwind};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, LazyLock, Mutex, MutexGuard, TryLockError};
 
 use autograsp_engine::ops::isa::Isa;
 use autograsp_engine::{
@@ -45,6 +55,11 @@ impl ag_status {
     pub const AG_ERR_INTERNAL: ag_status = ag_status(6);
     /// The ensemble has no chunk yet.
     pub const AG_ERR_EMPTY: ag_status = ag_status(7);
+    /// Not a live handle: closed or freed already, or never returned by
+    /// the library.
+    pub const AG_ERR_HANDLE: ag_status = ag_status(8);
+    /// Another thread is using this handle right now; nothing was done.
+    pub const AG_ERR_BUSY: ag_status = ag_status(9);
 }
 
 /// Where to run (C `enum ag_device`). A newtype, not a Rust enum, so that
@@ -70,7 +85,8 @@ pub struct ag_options {
     pub device: ag_device,
     /// Substring of the GPU adapter's name, or NULL.
     pub adapter: *const c_char,
-    /// 0 = all cores.
+    /// 0 = all cores; at most `AG_MAX_CPU_THREADS` (1024), more is
+    /// `AG_ERR_ARGUMENT`.
     pub cpu_threads: u32,
     /// Widen F16 weights on the GPU.
     pub force_f32: bool,
@@ -99,22 +115,118 @@ pub struct ag_config {
     pub forces: u32,
 }
 
-/// An open policy (opaque to C).
+/// An open policy (opaque to C). A handle is a registry key, never
+/// dereferenced; this type only gives it a name.
 pub struct ag_policy {
-    policy: Box<dyn Policy>,
+    _opaque: [u8; 0],
+}
+
+/// A temporal ensemble (opaque to C), a registry key like [`ag_policy`].
+pub struct ag_ensemble {
+    _opaque: [u8; 0],
+}
+
+/// What a live policy handle holds.
+struct PolicySlot {
     config: ag_config,
     frame_len: usize,
     proprio_len: usize,
     latent_len: usize,
     actions_len: usize,
-    /// Set after a caught panic: the handle may be inconsistent.
-    broken: bool,
+    /// What it runs on, read once at open.
+    device: String,
+    /// The decoder; a step holds the lock, a second thread is refused
+    /// instead of waiting. Poisoned by a caught panic: the decoder may be
+    /// half-updated, so further steps are refused.
+    policy: Mutex<Box<dyn Policy>>,
 }
 
-/// A temporal ensemble (opaque to C).
-pub struct ag_ensemble {
-    inner: TemporalEnsemble,
+/// What a live ensemble handle holds.
+struct EnsembleSlot {
     chunk_len: usize,
+    ensemble: Mutex<TemporalEnsemble>,
+}
+
+/// The live handles of one kind, by key.
+type Registry<T> = LazyLock<Mutex<HashMap<usize, Arc<T>>>>;
+
+static POLICIES: Registry<PolicySlot> = LazyLock::new(|| Mutex::new(HashMap::new()));
+static ENSEMBLES: Registry<EnsembleSlot> = LazyLock::new(|| Mutex::new(HashMap::new()));
+
+/// The next handle key: 16-byte steps from 16, never reused, so a stale
+/// handle never names a newer one (2^60 handles before it would wrap).
+static NEXT_KEY: AtomicUsize = AtomicUsize::new(1);
+
+fn registry<T>(r: &'static Registry<T>) -> MutexGuard<'static, HashMap<usize, Arc<T>>> {
+    // Nothing panics while the registry is locked; should it have, the
+    // map itself is still consistent.
+    r.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Register `slot` and return its key.
+fn register<T>(r: &'static Registry<T>, slot: T) -> usize {
+    let key = NEXT_KEY.fetch_add(1, Ordering::Relaxed).wrapping_mul(16);
+    registry(r).insert(key, Arc::new(slot));
+    key
+}
+
+/// The live slot behind `handle` (`what` names the argument), or
+/// `AG_ERR_ARGUMENT` for NULL and `AG_ERR_HANDLE` for anything not live.
+fn lookup<T>(r: &'static Registry<T>, handle: usize, what: &str) -> Result<Arc<T>, Failure> {
+    if handle == 0 {
+        return Err(Failure::argument(format!("`{what}` is NULL")));
+    }
+    registry(r)
+        .get(&handle)
+        .cloned()
+        .ok_or_else(|| not_live(handle, what))
+}
+
+fn not_live(handle: usize, what: &str) -> Failure {
+    Failure::new(
+        ag_status::AG_ERR_HANDLE,
+        format!(
+            "`{what}` ({handle:#x}) is not a live handle: closed or freed already, or not from this library"
+        ),
+    )
+}
+
+fn busy(what: &str) -> Failure {
+    Failure::new(
+        ag_status::AG_ERR_BUSY,
+        format!(
+            "`{what}` is in use by another thread right now; nothing was done (use one handle from one thread at a time)"
+        ),
+    )
+}
+
+/// Remove `handle` from `r` unless another thread holds its lock
+/// (`AG_ERR_BUSY`); NULL is a no-op. The slot is dropped after the
+/// registry is unlocked.
+fn unregister<T>(
+    r: &'static Registry<T>,
+    handle: usize,
+    what: &str,
+    in_use: impl Fn(&T) -> bool,
+) -> Result<(), Failure> {
+    if handle == 0 {
+        return Ok(());
+    }
+    let removed = {
+        let mut live = registry(r);
+        let slot = live.get(&handle).ok_or_else(|| not_live(handle, what))?;
+        if in_use(slot) {
+            return Err(busy(what));
+        }
+        live.remove(&handle)
+    };
+    drop(removed);
+    Ok(())
+}
+
+/// Whether another thread holds `m` right now.
+fn locked<T: ?Sized>(m: &Mutex<T>) -> bool {
+    matches!(m.try_lock(), Err(TryLockError::WouldBlock))
 }
 
 thread_local! {
@@ -154,10 +266,9 @@ fn chain(err: &dyn std::error::Error) -> String {
 }
 
 fn set_last_error(message: &str) {
-    // An interior NUL cannot be passed to C: cut the message there.
-    let bytes = message.as_bytes();
-    let end = bytes.iter().position(|&b| b == 0).unwrap_or(bytes.len());
-    let text = CString::new(&bytes[..end]).unwrap_or_default();
+    // One line whatever a path or a key holds: control characters (an
+    // interior NUL among them, which C could not see past) are escaped.
+    let text = CString::new(autograsp_loaders::escape_controls(message)).unwrap_or_default();
     LAST_ERROR.with(|e| *e.borrow_mut() = text);
 }
 
@@ -211,15 +322,6 @@ fn guard(body: impl FnOnce() -> Result<(), Failure>, on_panic: impl FnOnce()) ->
             ag_status::AG_ERR_INTERNAL
         }
     }
-}
-
-/// `ptr` as a shared reference, or `AG_ERR_ARGUMENT` naming `what`.
-///
-/// # Safety
-/// A non-null `ptr` must point to a live, aligned `T`.
-unsafe fn non_null<'a, T>(ptr: *const T, what: &str) -> Result<&'a T, Failure> {
-    // SAFETY: the caller's contract; null is refused here.
-    unsafe { ptr.as_ref() }.ok_or_else(|| Failure::argument(format!("`{what}` is NULL")))
 }
 
 /// `ptr` as an exclusive reference, or `AG_ERR_ARGUMENT` naming `what`.
@@ -322,6 +424,7 @@ unsafe fn engine_options(options: *const ag_options) -> Result<EngineOptions, Fa
         force_f32: o.force_f32,
         cpu_threads,
         cpu_isa,
+        ..EngineOptions::default()
     })
 }
 
@@ -379,7 +482,7 @@ fn infer_status(err: &EngineError) -> ag_status {
     }
 }
 
-fn open(path: *const c_char, options: *const ag_options) -> Result<Box<ag_policy>, Failure> {
+fn open(path: *const c_char, options: *const ag_options) -> Result<PolicySlot, Failure> {
     if path.is_null() {
         return Err(Failure::argument("`checkpoint_path` is NULL"));
     }
@@ -411,15 +514,15 @@ fn open(path: *const c_char, options: *const ag_options) -> Result<Box<ag_policy
     };
     let policy = autograsp_engine::load_policy(&weights, &options)
         .map_err(|e| Failure::new(open_status(&e), chain(&e)))?;
-    Ok(Box::new(ag_policy {
-        policy,
+    Ok(PolicySlot {
         config,
         frame_len,
         proprio_len,
         latent_len: weights.config.latent_dim,
         actions_len,
-        broken: false,
-    }))
+        device: policy.device(),
+        policy: Mutex::new(policy),
+    })
 }
 
 /// Load the checkpoint at `checkpoint_path` (safetensors, MODEL.md) and
@@ -441,7 +544,8 @@ pub unsafe extern "C" fn ag_policy_open(
             // SAFETY: the caller's contract.
             let out = unsafe { non_null_mut(out, "out") }?;
             *out = std::ptr::null_mut();
-            *out = Box::into_raw(open(checkpoint_path, options)?);
+            let key = register(&POLICIES, open(checkpoint_path, options)?);
+            *out = std::ptr::without_provenance_mut(key);
             Ok(())
         },
         || {},
@@ -451,8 +555,8 @@ pub unsafe extern "C" fn ag_policy_open(
 /// The model's sizes.
 ///
 /// # Safety
-/// `policy` is NULL or a handle from [`ag_policy_open`]; `out` is NULL or
-/// writable.
+/// `out` is NULL or writable; `policy` may be any value (a dead handle is
+/// `AG_ERR_HANDLE`).
 #[unsafe(no_mangle)]
 pub unsafe extern "C" fn ag_policy_config(
     policy: *const ag_policy,
@@ -460,8 +564,7 @@ pub unsafe extern "C" fn ag_policy_config(
 ) -> ag_status {
     guard(
         || {
-            // SAFETY: the caller's contract.
-            let p = unsafe { non_null(policy, "policy") }?;
+            let p = lookup(&POLICIES, policy.addr(), "policy")?;
             // SAFETY: the caller's contract.
             let out = unsafe { non_null_mut(out, "out") }?;
             *out = p.config;
@@ -477,8 +580,7 @@ pub unsafe extern "C" fn ag_policy_config(
 /// is NULL, or `buf` is NULL while `buf_len` is not 0.
 ///
 /// # Safety
-/// `policy` is NULL or a handle from [`ag_policy_open`]; `buf` is NULL or
-/// `buf_len` writable bytes.
+/// `buf` is NULL or `buf_len` writable bytes; `policy` may be any value.
 #[unsafe(no_mangle)]
 pub unsafe extern "C" fn ag_policy_device(
     policy: *const ag_policy,
@@ -488,13 +590,11 @@ pub unsafe extern "C" fn ag_policy_device(
     let mut full = 0usize;
     guard(
         || {
-            // SAFETY: the caller's contract.
-            let p = unsafe { non_null(policy, "policy") }?;
+            let p = lookup(&POLICIES, policy.addr(), "policy")?;
             if buf.is_null() && buf_len != 0 {
                 return Err(Failure::argument("`buf` is NULL but `buf_len` is not 0"));
             }
-            let name = p.policy.device();
-            let bytes = name.as_bytes();
+            let bytes = p.device.as_bytes();
             let bytes = &bytes[..bytes.iter().position(|&b| b == 0).unwrap_or(bytes.len())];
             full = bytes.len();
             if buf_len > 0 {
@@ -518,9 +618,12 @@ pub unsafe extern "C" fn ag_policy_device(
 /// as `autograsp infer --json` prints them. `actions` is written only on
 /// success.
 ///
+/// One thread at a time per handle: a call while another thread's call on
+/// the same handle runs is `AG_ERR_BUSY` and does nothing.
+///
 /// # Safety
-/// `policy` is NULL or a handle from [`ag_policy_open`], used by this thread
-/// only during the call; each non-NULL buffer holds its `*_len` elements.
+/// Each non-NULL buffer holds its `*_len` elements; `policy` may be any
+/// value (a dead handle is `AG_ERR_HANDLE`).
 #[unsafe(no_mangle)]
 pub unsafe extern "C" fn ag_policy_infer(
     policy: *mut ag_policy,
@@ -535,14 +638,17 @@ pub unsafe extern "C" fn ag_policy_infer(
 ) -> ag_status {
     guard(
         || {
-            // SAFETY: the caller's contract.
-            let p = unsafe { non_null_mut(policy, "policy") }?;
-            if p.broken {
-                return Err(Failure::new(
-                    ag_status::AG_ERR_INTERNAL,
-                    "this handle hit an internal error earlier; close it and open a new one",
-                ));
-            }
+            let p = lookup(&POLICIES, policy.addr(), "policy")?;
+            let mut decoder = match p.policy.try_lock() {
+                Ok(d) => d,
+                Err(TryLockError::WouldBlock) => return Err(busy("policy")),
+                Err(TryLockError::Poisoned(_)) => {
+                    return Err(Failure::new(
+                        ag_status::AG_ERR_INTERNAL,
+                        "this handle hit an internal error earlier; close it and open a new one",
+                    ));
+                }
+            };
             check_buffer(frame_rgb8, frame_len, p.frame_len, "frame_rgb8")?;
             check_buffer(proprio, proprio_len, p.proprio_len, "proprio")?;
             check_buffer(latent, latent_len, p.latent_len, "latent")?;
@@ -556,8 +662,7 @@ pub unsafe extern "C" fn ag_policy_infer(
                     latent: std::slice::from_raw_parts(latent, latent_len),
                 }
             };
-            let out = p
-                .policy
+            let out = decoder
                 .infer(&input)
                 .map_err(|e| Failure::new(infer_status(&e), chain(&e)))?;
             if out.values.len() != actions_len {
@@ -575,33 +680,21 @@ pub unsafe extern "C" fn ag_policy_infer(
                 .copy_from_slice(&out.values);
             Ok(())
         },
-        || {
-            // SAFETY: the handle was valid on entry; a panic may have left
-            // the decoder half-updated, so refuse further steps.
-            if let Some(p) = unsafe { policy.as_mut() } {
-                p.broken = true;
-            }
-        },
+        // A panic during the step poisons the handle's lock: later steps
+        // are refused (see above).
+        || {},
     )
 }
 
-/// Close a policy handle. NULL is a no-op.
-///
-/// # Safety
-/// `policy` is NULL or a handle from [`ag_policy_open`] not yet closed.
+/// Close a policy handle. NULL is a no-op (`AG_OK`); a handle closed
+/// already (or never opened) is `AG_ERR_HANDLE`; one that another thread
+/// is using right now is `AG_ERR_BUSY` and stays open.
 #[unsafe(no_mangle)]
-pub unsafe extern "C" fn ag_policy_close(policy: *mut ag_policy) {
-    if policy.is_null() {
-        return;
-    }
+pub extern "C" fn ag_policy_close(policy: *mut ag_policy) -> ag_status {
     guard(
-        || {
-            // SAFETY: the caller's contract: from Box::into_raw, once.
-            drop(unsafe { Box::from_raw(policy) });
-            Ok(())
-        },
+        || unregister(&POLICIES, policy.addr(), "policy", |p| locked(&p.policy)),
         || {},
-    );
+    )
 }
 
 /// A temporal ensemble for chunks of `chunk` actions of `joints` values with
@@ -629,7 +722,14 @@ pub unsafe extern "C" fn ag_ensemble_new(
             );
             let inner = TemporalEnsemble::new(m, k, j).map_err(|e| Failure::argument(chain(&e)))?;
             let chunk_len = k.checked_mul(j).ok_or_else(too_big)?;
-            *out = Box::into_raw(Box::new(ag_ensemble { inner, chunk_len }));
+            let key = register(
+                &ENSEMBLES,
+                EnsembleSlot {
+                    chunk_len,
+                    ensemble: Mutex::new(inner),
+                },
+            );
+            *out = std::ptr::without_provenance_mut(key);
             Ok(())
         },
         || {},
@@ -640,8 +740,9 @@ pub unsafe extern "C" fn ag_ensemble_new(
 /// values, row 0 for `step`). A refused chunk changes nothing.
 ///
 /// # Safety
-/// `ensemble` is NULL or from [`ag_ensemble_new`]; `chunk` is NULL or
-/// holds `chunk_len` floats.
+/// `chunk` is NULL or holds `chunk_len` floats; `ensemble` may be any value
+/// (a dead handle is `AG_ERR_HANDLE`, one in use by another thread
+/// `AG_ERR_BUSY`).
 #[unsafe(no_mangle)]
 pub unsafe extern "C" fn ag_ensemble_push(
     ensemble: *mut ag_ensemble,
@@ -651,12 +752,12 @@ pub unsafe extern "C" fn ag_ensemble_push(
 ) -> ag_status {
     guard(
         || {
-            // SAFETY: the caller's contract.
-            let e = unsafe { non_null_mut(ensemble, "ensemble") }?;
+            let e = lookup(&ENSEMBLES, ensemble.addr(), "ensemble")?;
+            let mut inner = lock_ensemble(&e)?;
             check_buffer(chunk, chunk_len, e.chunk_len, "chunk")?;
             // SAFETY: checked above; the caller's contract.
             let values = unsafe { std::slice::from_raw_parts(chunk, chunk_len) };
-            e.inner
+            inner
                 .push(step, values)
                 .map_err(|err| Failure::argument(chain(&err)))
         },
@@ -670,8 +771,8 @@ pub unsafe extern "C" fn ag_ensemble_push(
 /// steps in non-decreasing order.
 ///
 /// # Safety
-/// `ensemble` is NULL or from [`ag_ensemble_new`]; `out` is NULL or holds
-/// `out_len` writable floats.
+/// `out` is NULL or holds `out_len` writable floats; `ensemble` may be any
+/// value (as for [`ag_ensemble_push`]).
 #[unsafe(no_mangle)]
 pub unsafe extern "C" fn ag_ensemble_command(
     ensemble: *mut ag_ensemble,
@@ -681,12 +782,12 @@ pub unsafe extern "C" fn ag_ensemble_command(
 ) -> ag_status {
     guard(
         || {
-            // SAFETY: the caller's contract.
-            let e = unsafe { non_null_mut(ensemble, "ensemble") }?;
-            check_buffer(out.cast_const(), out_len, e.inner.joints(), "out")?;
-            let command = match e.inner.command(step) {
+            let e = lookup(&ENSEMBLES, ensemble.addr(), "ensemble")?;
+            let mut inner = lock_ensemble(&e)?;
+            check_buffer(out.cast_const(), out_len, inner.joints(), "out")?;
+            let command = match inner.command(step) {
                 Some(c) => c,
-                None => match e.inner.last_target() {
+                None => match inner.last_target() {
                     Some(last) => last.to_vec(),
                     None => {
                         return Err(Failure::new(
@@ -704,23 +805,32 @@ pub unsafe extern "C" fn ag_ensemble_command(
     )
 }
 
-/// Free an ensemble. NULL is a no-op.
-///
-/// # Safety
-/// `ensemble` is NULL or from [`ag_ensemble_new`] not yet freed.
+/// Free an ensemble. NULL is a no-op (`AG_OK`); one freed already is
+/// `AG_ERR_HANDLE`; one in use by another thread is `AG_ERR_BUSY` and is
+/// kept.
 #[unsafe(no_mangle)]
-pub unsafe extern "C" fn ag_ensemble_free(ensemble: *mut ag_ensemble) {
-    if ensemble.is_null() {
-        return;
-    }
+pub extern "C" fn ag_ensemble_free(ensemble: *mut ag_ensemble) -> ag_status {
     guard(
         || {
-            // SAFETY: the caller's contract: from Box::into_raw, once.
-            drop(unsafe { Box::from_raw(ensemble) });
-            Ok(())
+            unregister(&ENSEMBLES, ensemble.addr(), "ensemble", |e| {
+                locked(&e.ensemble)
+            })
         },
         || {},
-    );
+    )
+}
+
+/// The ensemble's lock, without waiting (`AG_ERR_BUSY`); poisoned by a
+/// caught panic, it is `AG_ERR_INTERNAL` from then on, like a policy's.
+fn lock_ensemble(e: &EnsembleSlot) -> Result<MutexGuard<'_, TemporalEnsemble>, Failure> {
+    match e.ensemble.try_lock() {
+        Ok(g) => Ok(g),
+        Err(TryLockError::WouldBlock) => Err(busy("ensemble")),
+        Err(TryLockError::Poisoned(_)) => Err(Failure::new(
+            ag_status::AG_ERR_INTERNAL,
+            "this ensemble hit an internal error earlier; free it and make a new one",
+        )),
+    }
 }
 
 #[cfg(test)]
@@ -749,12 +859,40 @@ mod tests {
         assert_eq!(last_error(), "");
     }
 
+    /// A panic while a step holds the handle (poisoning its lock) makes
+    /// every later step AG_ERR_INTERNAL; the handle still closes.
     #[test]
-    fn a_panic_in_infer_marks_the_handle() {
-        let mut marked = false;
-        let status = guard(|| panic!("mid-step"), || marked = true);
+    fn a_panic_mid_step_retires_the_handle() {
+        let ckpt = tiny_checkpoint();
+        let o = cpu_options();
+        let mut p: *mut ag_policy = std::ptr::null_mut();
+        // SAFETY: a valid path, options and out pointer.
+        let status = unsafe { ag_policy_open(ckpt.as_ptr(), &o, &mut p) };
+        assert_eq!(status, ag_status::AG_OK, "{}", last_error());
+        let key = p.addr();
+        let slot = lookup(&POLICIES, key, "policy")
+            .map_err(|f| f.message)
+            .unwrap();
+        let status = guard(
+            || {
+                let _step = slot.policy.lock();
+                panic!("mid-step")
+            },
+            || {},
+        );
         assert_eq!(status, ag_status::AG_ERR_INTERNAL);
-        assert!(marked);
+        assert!(slot.policy.is_poisoned());
+        let (frame, proprio, latent) = (
+            vec![0u8; slot.frame_len],
+            vec![0f32; slot.proprio_len],
+            vec![0f32; slot.latent_len],
+        );
+        let mut actions = vec![0f32; slot.actions_len];
+        drop(slot);
+        let status = step_on(key, &frame, &proprio, &latent, &mut actions);
+        assert_eq!(status, ag_status::AG_ERR_INTERNAL);
+        assert!(last_error().contains("close it"), "{}", last_error());
+        assert_eq!(ag_policy_close(p), ag_status::AG_OK);
     }
 
     #[test]
@@ -814,6 +952,218 @@ mod tests {
             "{}",
             err.message
         );
+    }
+
+    /// The tiny fixture checkpoint, NUL-terminated (AUTOGRASP_FIXTURES
+    /// overrides the fixtures folder).
+    fn tiny_checkpoint() -> CString {
+        let dir = std::env::var_os("AUTOGRASP_FIXTURES")
+            .map(std::path::PathBuf::from)
+            .unwrap_or_else(|| {
+                std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures")
+            });
+        let path = dir.join("tiny/checkpoint.safetensors");
+        CString::new(path.into_os_string().into_encoded_bytes()).unwrap()
+    }
+
+    fn cpu_options() -> ag_options {
+        ag_options {
+            device: ag_device::AG_DEVICE_CPU,
+            adapter: std::ptr::null(),
+            cpu_threads: 1,
+            force_f32: false,
+            cpu_isa: std::ptr::null(),
+        }
+    }
+
+    /// Close twice, use after close, a made-up handle: AG_ERR_HANDLE, and
+    /// a later handle never reuses a closed one's value.
+    #[test]
+    fn dead_policy_handles_are_detected() {
+        let ckpt = tiny_checkpoint();
+        let o = cpu_options();
+        let mut p: *mut ag_policy = std::ptr::null_mut();
+        // SAFETY: a valid path, options and out pointer.
+        let status = unsafe { ag_policy_open(ckpt.as_ptr(), &o, &mut p) };
+        assert_eq!(status, ag_status::AG_OK, "{}", last_error());
+        let mut c = ag_config::default();
+        // SAFETY: `c` is writable.
+        assert_eq!(unsafe { ag_policy_config(p, &mut c) }, ag_status::AG_OK);
+        assert_eq!(ag_policy_close(p), ag_status::AG_OK);
+        assert_eq!(ag_policy_close(p), ag_status::AG_ERR_HANDLE);
+        assert!(
+            last_error().contains("not a live handle"),
+            "{}",
+            last_error()
+        );
+        // SAFETY: `c` is writable; the handle is dead.
+        assert_eq!(
+            unsafe { ag_policy_config(p, &mut c) },
+            ag_status::AG_ERR_HANDLE
+        );
+        let mut buf = [0 as c_char; 8];
+        // SAFETY: `buf` has 8 writable bytes.
+        assert_eq!(unsafe { ag_policy_device(p, buf.as_mut_ptr(), 8) }, 0);
+        let mut actions = vec![0f32; 4];
+        // SAFETY: the handle is dead; nothing is read.
+        let status = unsafe {
+            ag_policy_infer(
+                p,
+                [0u8].as_ptr(),
+                1,
+                [0f32].as_ptr(),
+                1,
+                [0f32].as_ptr(),
+                1,
+                actions.as_mut_ptr(),
+                actions.len(),
+            )
+        };
+        assert_eq!(status, ag_status::AG_ERR_HANDLE);
+        // A value the library never returned.
+        let made_up: *mut ag_policy = std::ptr::without_provenance_mut(0xdead_bee0);
+        assert_eq!(ag_policy_close(made_up), ag_status::AG_ERR_HANDLE);
+        // An ensemble's handle is not a policy's.
+        let mut e: *mut ag_ensemble = std::ptr::null_mut();
+        // SAFETY: `e` is writable.
+        assert_eq!(
+            unsafe { ag_ensemble_new(0.01, 2, 2, &mut e) },
+            ag_status::AG_OK
+        );
+        assert_eq!(ag_policy_close(e.cast()), ag_status::AG_ERR_HANDLE);
+        assert_eq!(ag_ensemble_free(e), ag_status::AG_OK);
+        // A new handle gets a new value.
+        let mut q: *mut ag_policy = std::ptr::null_mut();
+        // SAFETY: as above.
+        assert_eq!(
+            unsafe { ag_policy_open(ckpt.as_ptr(), &o, &mut q) },
+            ag_status::AG_OK
+        );
+        assert_ne!(p, q);
+        assert_eq!(ag_policy_close(p), ag_status::AG_ERR_HANDLE);
+        assert_eq!(ag_policy_close(q), ag_status::AG_OK);
+        assert_eq!(ag_policy_close(std::ptr::null_mut()), ag_status::AG_OK);
+    }
+
+    /// One step on `key`'s policy with these buffers.
+    fn step_on(
+        key: usize,
+        frame: &[u8],
+        proprio: &[f32],
+        latent: &[f32],
+        actions: &mut [f32],
+    ) -> ag_status {
+        // SAFETY: every buffer holds its length; the handle is a key.
+        unsafe {
+            ag_policy_infer(
+                std::ptr::without_provenance_mut(key),
+                frame.as_ptr(),
+                frame.len(),
+                proprio.as_ptr(),
+                proprio.len(),
+                latent.as_ptr(),
+                latent.len(),
+                actions.as_mut_ptr(),
+                actions.len(),
+            )
+        }
+    }
+
+    /// While one thread holds a policy (its step's lock), another call on
+    /// it is AG_ERR_BUSY and changes nothing; close is refused too.
+    #[test]
+    fn a_policy_in_use_is_busy() {
+        let ckpt = tiny_checkpoint();
+        let o = cpu_options();
+        let mut p: *mut ag_policy = std::ptr::null_mut();
+        // SAFETY: a valid path, options and out pointer.
+        let status = unsafe { ag_policy_open(ckpt.as_ptr(), &o, &mut p) };
+        assert_eq!(status, ag_status::AG_OK, "{}", last_error());
+        let key = p.addr();
+        let slot = lookup(&POLICIES, key, "policy")
+            .map_err(|f| f.message)
+            .unwrap();
+        let frame = vec![0u8; slot.frame_len];
+        let proprio = vec![0f32; slot.proprio_len];
+        let latent = vec![0f32; slot.latent_len];
+        let mut actions = vec![-7f32; slot.actions_len];
+        let held = slot.policy.lock().unwrap();
+        let (status, message, written, close) = std::thread::scope(|s| {
+            s.spawn(|| {
+                let mut a = vec![-7f32; slot.actions_len];
+                let st = step_on(key, &frame, &proprio, &latent, &mut a);
+                let message = last_error();
+                let close = ag_policy_close(std::ptr::without_provenance_mut(key));
+                (st, message, a, close)
+            })
+            .join()
+            .unwrap()
+        });
+        assert_eq!(status, ag_status::AG_ERR_BUSY);
+        assert!(message.contains("in use by another thread"), "{message}");
+        assert!(written.iter().all(|&v| v == -7.0), "nothing written");
+        assert_eq!(close, ag_status::AG_ERR_BUSY, "close refused while in use");
+        // Its sizes stay readable meanwhile.
+        let mut c = ag_config::default();
+        // SAFETY: `c` is writable.
+        assert_eq!(unsafe { ag_policy_config(p, &mut c) }, ag_status::AG_OK);
+        drop(held);
+        drop(slot);
+        let status = step_on(key, &frame, &proprio, &latent, &mut actions);
+        assert_eq!(status, ag_status::AG_OK, "{}", last_error());
+        assert_eq!(ag_policy_close(p), ag_status::AG_OK);
+    }
+
+    #[test]
+    fn dead_and_busy_ensembles_are_detected() {
+        let mut e: *mut ag_ensemble = std::ptr::null_mut();
+        // SAFETY: `e` is writable.
+        assert_eq!(
+            unsafe { ag_ensemble_new(0.01, 2, 1, &mut e) },
+            ag_status::AG_OK
+        );
+        let key = e.addr();
+        let chunk = [1f32, 2.0];
+        let slot = lookup(&ENSEMBLES, key, "ensemble")
+            .map_err(|f| f.message)
+            .unwrap();
+        let held = slot.ensemble.lock().unwrap();
+        let (push, free) = std::thread::scope(|s| {
+            s.spawn(|| {
+                let e: *mut ag_ensemble = std::ptr::without_provenance_mut(key);
+                // SAFETY: `chunk` holds 2 floats.
+                let push = unsafe { ag_ensemble_push(e, 0, chunk.as_ptr(), 2) };
+                (push, ag_ensemble_free(e))
+            })
+            .join()
+            .unwrap()
+        });
+        assert_eq!(
+            (push, free),
+            (ag_status::AG_ERR_BUSY, ag_status::AG_ERR_BUSY)
+        );
+        drop(held);
+        drop(slot);
+        // SAFETY: as above.
+        assert_eq!(
+            unsafe { ag_ensemble_push(e, 0, chunk.as_ptr(), 2) },
+            ag_status::AG_OK
+        );
+        assert_eq!(ag_ensemble_free(e), ag_status::AG_OK);
+        assert_eq!(ag_ensemble_free(e), ag_status::AG_ERR_HANDLE);
+        let mut out = [0f32];
+        // SAFETY: `out` holds 1 float; the handle is dead.
+        assert_eq!(
+            unsafe { ag_ensemble_command(e, 0, out.as_mut_ptr(), 1) },
+            ag_status::AG_ERR_HANDLE
+        );
+        assert!(last_error().contains("`ensemble`"), "{}", last_error());
+    }
+
+    #[test]
+    fn the_last_error_is_one_line() {
+        set_last_error("bad\npath\x1b[2J\0tail");
+        assert_eq!(last_error(), "bad\\npath\\x1b[2J\\x00tail");
     }
 
     /// Without the `gpu` feature, AG_DEVICE_GPU is AG_ERR_DEVICE with a
