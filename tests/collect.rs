@@ -193,6 +193,43 @@ fn collect_refuses_bad_setups_with_one_line() {
         assert!(err.contains(want), "{args:?}: {err}");
         assert_eq!(err.trim().lines().count(), 1, "{err}");
     }
+    // A wrist camera that is not one: one line, exit 2, no dataset.
+    let file = dir.path().join("frame.jpg");
+    std::fs::write(&file, b"x").unwrap();
+    let cameras: [(&Path, &str); 4] = [
+        (Path::new("/dev/null"), "not a V4L2 video capture device"),
+        (dir.path(), "it is a directory"),
+        (&file, "it is a regular file"),
+        (Path::new("/dev/video-autograsp-missing"), "no such device"),
+    ];
+    for (cam, want) in cameras {
+        let out = bin()
+            .args([
+                "collect",
+                "--hand",
+                "sim",
+                "--teleop",
+                "udp:127.0.0.1:0",
+                "--camera",
+            ])
+            .arg(cam)
+            .arg("--out")
+            .arg(dir.path().join("new"))
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{cam:?}: {err}");
+        let last = err.trim().lines().last().unwrap_or_default().to_string();
+        assert!(
+            last.starts_with("error: camera") && last.contains(want),
+            "{cam:?}: {err}"
+        );
+        assert_eq!(
+            err.lines().filter(|l| l.starts_with("error")).count(),
+            1,
+            "{err}"
+        );
+    }
     let out = bin()
         .args([
             "collect",

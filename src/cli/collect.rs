@@ -145,8 +145,6 @@ pub fn run(a: CollectArgs) -> anyhow::Result<()> {
     let stop = StopFlag::new();
     crate::exit::install_stop_signals(stop.clone())?;
 
-    let writer = DatasetWriter::create(&a.out, dataset)?;
-    let mut pump = DatasetPump::spawn(writer, 256).context("starting the dataset thread")?;
     let mut udp_targets;
     let mut key_targets;
     let teleop: Option<&mut dyn TargetSource> = match &a.teleop {
@@ -169,6 +167,9 @@ pub fn run(a: CollectArgs) -> anyhow::Result<()> {
         .eyes
         .open_camera(model.image_width, model.image_height)?
         .map(autograsp_hand::camera::SharedCamera::new);
+    // Last: a source that cannot open leaves no dataset behind.
+    let writer = DatasetWriter::create(&a.out, dataset)?;
+    let mut pump = DatasetPump::spawn(writer, 256).context("starting the dataset thread")?;
 
     let sim = sim_config.map(SimHand::spawn).transpose()?;
     let port = match &sim {
