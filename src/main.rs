@@ -33,6 +33,14 @@ fn main() -> ExitCode {
         .init();
     match cli::run(args) {
         Ok(()) => ExitCode::SUCCESS,
+        // An exit code of the table in exit.rs, with its own line.
+        Err(err) if err.downcast_ref::<exit::Exit>().is_some() => {
+            let e = err.downcast_ref::<exit::Exit>().expect("checked above");
+            if let Some(m) = &e.message {
+                eprintln!("{}", autograsp_loaders::escape_controls(m));
+            }
+            ExitCode::from(e.code)
+        }
         Err(err) => {
             let chain: Vec<String> = err.chain().map(|e| e.to_string()).collect();
             // One line whatever a path or a key holds.

@@ -80,6 +80,15 @@ pub enum SimError {
         /// What is accepted.
         expected: &'static str,
     },
+    /// The command log could not be created.
+    #[error("cannot create the command log {path}")]
+    Log {
+        /// The log's path.
+        path: PathBuf,
+        /// Underlying error.
+        #[source]
+        source: std::io::Error,
+    },
     /// The symlink path is taken by something this simulator did not create.
     #[error("refusing to replace {path}: {reason}")]
     LinkTaken {
@@ -175,6 +184,11 @@ pub struct SimConfig {
     pub seed: u64,
     /// If set, a symlink at this path always points at the current pty.
     pub link_path: Option<PathBuf>,
+    /// If set, every position command received is appended to this new
+    /// file as one line: the receive time in microseconds since the Unix
+    /// epoch, then the 6 targets in degrees (a hand emulator that
+    /// timestamps what it receives, for fail-safe timing).
+    pub command_log: Option<PathBuf>,
 }
 
 impl Default for SimConfig {
@@ -192,6 +206,7 @@ impl Default for SimConfig {
             faults: Faults::default(),
             seed: 0x5EED,
             link_path: None,
+            command_log: None,
         }
     }
 }
@@ -656,6 +671,15 @@ impl SimHand {
     /// [`SimConfig::link_path`] that is already taken is refused.
     pub fn spawn(config: SimConfig) -> Result<SimHand, SimError> {
         config.validate()?;
+        let log = match &config.command_log {
+            Some(p) => Some(std::io::LineWriter::new(create_log(p).map_err(
+                |source| SimError::Log {
+                    path: p.clone(),
+                    source,
+                },
+            )?)),
+            None => None,
+        };
         let (master, path) = open_pty(config.link_path.as_deref())?;
         let mut snapshot = SimSnapshot::new(&config);
         snapshot.ptys_opened = 1;
@@ -674,7 +698,7 @@ impl SimHand {
         let thread_shared = Arc::clone(&shared);
         let thread = std::thread::Builder::new()
             .name("sim-hand".into())
-            .spawn(move || run(config, master, thread_shared))
+            .spawn(move || run(config, master, thread_shared, log))
             .map_err(SimError::Thread)?;
         Ok(SimHand {
             shared,
@@ -758,6 +782,7 @@ impl Drop for SimHand {
 
 /// Answers the decoded `frames` (clearing them) into `out`, with the
 /// faults in force; returns the number of replies written to `out`.
+#[allow(clippy::too_many_arguments)]
 fn answer(
     frames: &mut Vec<Vec<u8>>,
     model: &mut HandModel,
@@ -766,6 +791,7 @@ fn answer(
     now: Instant,
     rng: &mut StdRng,
     out: &mut Vec<u8>,
+    log: &mut Option<CommandLog>,
 ) -> u64 {
     let mut replies = 0u64;
     for raw in frames.drain(..) {
@@ -780,6 +806,14 @@ fn answer(
         if cmd.address != cfg.address {
             model.snap.wrong_address += 1;
             continue;
+        }
+        if let Command::Control {
+            mode: ControlMode::Position,
+            values,
+            ..
+        } = cmd.command
+        {
+            log_command(log, &values);
         }
         let Some((header, asked)) = model.apply(cmd.command, now) else {
             continue;
@@ -813,8 +847,9 @@ fn answer(
 }
 
 /// The simulator thread: one [`SimThread::tick`] per loop until stopped.
-fn run(cfg: SimConfig, master: TTYPort, shared: Arc<Shared>) {
+fn run(cfg: SimConfig, master: TTYPort, shared: Arc<Shared>, log: Option<CommandLog>) {
     let mut sim = SimThread::new(cfg, master, shared);
+    sim.log = log;
     while !sim.shared.stop.load(Ordering::SeqCst) {
         sim.tick();
     }
@@ -839,6 +874,43 @@ struct SimThread {
     out: Vec<u8>,
     /// Bad checksums counted by decoders of earlier ptys.
     bad_base: u64,
+    /// Where received position commands are logged.
+    log: Option<CommandLog>,
+}
+
+/// The command log's writer.
+type CommandLog = std::io::LineWriter<std::fs::File>;
+
+/// Creates the command log: a new file, never through a symlink.
+fn create_log(path: &Path) -> std::io::Result<std::fs::File> {
+    use std::os::unix::fs::OpenOptionsExt;
+    std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .custom_flags(libc::O_NOFOLLOW)
+        .open(path)
+}
+
+/// Appends one position command to the log (a write error stops the log).
+fn log_command(log: &mut Option<CommandLog>, values: &[i16; NUM_JOINTS]) {
+    let Some(w) = log.as_mut() else {
+        return;
+    };
+    let us = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_micros());
+    let deg = values.map(crate::protocol::raw_to_position);
+    let line = format!(
+        "{us} {}\n",
+        deg.iter()
+            .map(|v| format!("{v:.2}"))
+            .collect::<Vec<_>>()
+            .join(" ")
+    );
+    if let Err(e) = w.write_all(line.as_bytes()) {
+        warn!(error = %e, "simulated hand: command log write failed; log stopped");
+        *log = None;
+    }
 }
 
 impl SimThread {
@@ -858,6 +930,7 @@ impl SimThread {
             buf: [0u8; 1024],
             out: Vec::with_capacity(256),
             bad_base: 0,
+            log: None,
         }
     }
 
@@ -896,6 +969,7 @@ impl SimThread {
             now,
             &mut self.rng,
             &mut self.out,
+            &mut self.log,
         );
         self.model.check_timeout(now, &self.cfg);
         self.publish_and_reply(replies);

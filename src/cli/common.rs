@@ -58,6 +58,7 @@ pub fn engine_options(device: DeviceArg) -> anyhow::Result<EngineOptions> {
         force_f32: std::env::var(FORCE_F32_ENV).is_ok_and(|v| v.trim() == "1"),
         cpu_threads: 0,
         cpu_isa,
+        ..EngineOptions::default()
     })
 }
 

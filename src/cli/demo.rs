@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use autograsp_engine::load_policy;
 use autograsp_hand::control::{ControlConfig, DEFAULT_HZ, StopFlag, run_duration};
-use autograsp_hand::demo::{DEFAULT_DEMO_SECONDS, DEFAULT_OBJECT_MM, DemoOptions, run_demo};
+use autograsp_hand::demo::{DEFAULT_DEMO_SECONDS, DEFAULT_OBJECT_MM, DemoError, DemoOptions};
 use autograsp_loaders::ModelConfig;
 use clap::Args;
 
@@ -27,19 +27,23 @@ pub struct DemoArgs {
     #[arg(long, value_enum, default_value = "auto")]
     device: DeviceArg,
     /// How long the loop runs, seconds (at most 30 days).
-    #[arg(long, value_name = "S", default_value_t = DEFAULT_DEMO_SECONDS)]
+    #[arg(long, value_name = "S", default_value_t = DEFAULT_DEMO_SECONDS, allow_negative_numbers = true)]
     duration: f64,
     /// Command rate in Hz, 5 to 200 (the hand's 300 ms keep-alive needs at
     /// least 5 Hz).
-    #[arg(long, default_value_t = DEFAULT_HZ)]
+    #[arg(long, default_value_t = DEFAULT_HZ, allow_negative_numbers = true)]
     hz: f64,
     /// Size of the simulated object between the fingers, 0 to 1000 mm (0: none).
-    #[arg(long, value_name = "MM", default_value_t = DEFAULT_OBJECT_MM)]
+    #[arg(long, value_name = "MM", default_value_t = DEFAULT_OBJECT_MM, allow_negative_numbers = true)]
     object: f32,
     /// Record every step into this directory, which must not exist or be
     /// empty (layout in the README).
     #[arg(long, value_name = "DIR")]
     record: Option<PathBuf>,
+    #[command(flatten)]
+    realtime: super::realtime::RealtimeArgs,
+    #[command(flatten)]
+    eyes: super::collect::EyesArgs,
 }
 
 /// A synthetic proprio history for one-off benchmarks: an open hand at rest,
@@ -62,20 +66,23 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
     let duration = run_duration("--duration", a.duration)?;
     let defaults = DemoOptions::default();
     let mut options = DemoOptions {
-        control: ControlConfig {
+        control: a.realtime.apply(ControlConfig {
             hz: a.hz,
             duration: Some(duration),
             record_dir: a.record.clone(),
             ..defaults.control
-        },
+        }),
         object_mm: a.object,
     };
     options.validate()?;
     let stop = StopFlag::new();
     crate::exit::install_stop_signals(stop.clone())?;
+    // Before the model: the watchdog's copy of the process stays small.
+    let watchdog = a.realtime.start()?;
     let t = Instant::now();
     let weights = model_weights(a.checkpoint.as_ref(), ConfigArg::Paper, 0)?;
-    let policy = load_policy(&weights, &super::common::engine_options(a.device)?)?;
+    let options_engine = a.realtime.engine(super::common::engine_options(a.device)?);
+    let policy = load_policy(&weights, &options_engine)?;
     drop(weights);
     println!(
         "decoder ready in {:.1} s on {}",
@@ -90,9 +97,47 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
     options.control.checkpoint_sha256 =
         super::recording::digest_for_record(a.checkpoint.as_ref(), &a.record)?;
     // The loop logs its once-a-second status line itself.
-    let report = run_demo(policy, &options, &stop, &mut |_| {})?;
+    let (w, h) = (policy.config().image_width, policy.config().image_height);
+    let camera = a.eyes.open_camera(w, h)?;
+    let camera_counts = camera.as_ref().map(|c| c.counts());
+    let frames = camera.map(|c| Box::new(c) as Box<dyn autograsp_hand::scene::FrameSource>);
+    let mut overrides = a.eyes.open_override(&stop)?;
+    let mut steering = autograsp_hand::teleop::Steering::new(
+        None,
+        overrides
+            .as_deref_mut()
+            .map(|o| -> &mut dyn autograsp_hand::teleop::ModeSource { o }),
+        None,
+    );
+    let hook = a
+        .eyes
+        .override_source
+        .is_some()
+        .then_some(&mut steering as &mut dyn autograsp_hand::teleop::StepHook);
+    let mut on_status = |_: &autograsp_hand::control::StatusLine| {
+        if let Some(c) = &camera_counts {
+            tracing::info!("{c}");
+        }
+    };
+    let demo = autograsp_hand::demo::run_demo_with(
+        policy,
+        &options,
+        &stop,
+        Some(watchdog),
+        &mut on_status,
+        frames,
+        hook,
+    );
+    if let Some(c) = &camera_counts {
+        println!("{c}");
+    }
+    let report = match demo {
+        Ok(r) => r,
+        Err(DemoError::Control(e)) => return crate::exit::after_run(Err(e)),
+        Err(e) => return Err(e.into()),
+    };
     println!("simulated hand on {}", report.pty.display());
-    println!("{}", report.summary);
+    let ended = crate::exit::after_run(Ok(report.summary.clone()));
     let s = &report.sim;
     let fmt = |v: &[f32]| {
         v.iter()
@@ -108,5 +153,5 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
     if let Some(dir) = &a.record {
         println!("recording in {}", dir.display());
     }
-    Ok(())
+    ended
 }

@@ -1,6 +1,7 @@
 //! The command-line interface: one module per subcommand.
 
 mod bench;
+mod collect;
 mod common;
 mod demo;
 mod devices;
@@ -8,6 +9,7 @@ mod infer;
 mod init;
 mod inspect;
 mod per_kernel;
+mod realtime;
 mod recording;
 mod replay;
 mod report;
@@ -22,7 +24,8 @@ use clap::{Parser, Subcommand};
 /// wrist-camera frame and the proprioception history, and predicts the next
 /// joint targets of a PSYONIC Ability Hand.
 #[derive(Debug, Parser)]
-#[command(name = "autograsp", version, about, long_about = None, propagate_version = true)]
+#[command(name = "autograsp", version, about, long_about = None, propagate_version = true,
+          after_help = crate::exit::EXIT_CODES_HELP)]
 pub struct Cli {
     /// Log debug messages (or set AUTOGRASP_LOG, e.g. AUTOGRASP_LOG=debug).
     #[arg(long, short, global = true)]
@@ -37,13 +40,17 @@ enum Command {
     Inspect(inspect::InspectArgs),
     Init(init::InitArgs),
     Bench(bench::BenchArgs),
+    #[command(after_help = crate::exit::EXIT_CODES_HELP)]
     Demo(demo::DemoArgs),
+    #[command(after_help = crate::exit::EXIT_CODES_HELP)]
     Run(run::RunArgs),
     SimHand(sim_hand::SimHandArgs),
     Devices(devices::DevicesArgs),
     Verify(verify::VerifyArgs),
     Report(report::ReportArgs),
     Replay(replay::ReplayArgs),
+    #[command(after_help = crate::exit::EXIT_CODES_HELP)]
+    Collect(collect::CollectArgs),
 }
 
 /// Run the parsed command.
@@ -60,5 +67,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Verify(a) => verify::run(a),
         Command::Report(a) => report::run(a),
         Command::Replay(a) => replay::run(a),
+        Command::Collect(a) => collect::run(a),
     }
 }

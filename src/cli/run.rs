@@ -5,8 +5,7 @@ use std::path::PathBuf;
 
 use autograsp_engine::load_policy;
 use autograsp_hand::control::{
-    ControlConfig, ControlError, ControlLoop, DEFAULT_ENSEMBLE_M, DEFAULT_HZ, StatusLine, StopFlag,
-    run_duration,
+    ControlConfig, ControlLoop, DEFAULT_ENSEMBLE_M, DEFAULT_HZ, StatusLine, StopFlag, run_duration,
 };
 use autograsp_hand::demo::DEFAULT_OBJECT_MM;
 use autograsp_hand::scene::{DirectoryFrames, FrameSource, SyntheticScene};
@@ -32,12 +31,12 @@ pub struct RunArgs {
     #[arg(
         long,
         value_name = "DIR",
-        required_unless_present = "synthetic",
-        conflicts_with = "synthetic"
+        required_unless_present_any = ["synthetic", "camera"],
+        conflicts_with_all = ["synthetic", "camera"]
     )]
     frames: Option<PathBuf>,
     /// Frames from the synthetic scene (an object approaching, lifted, lowered).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "camera")]
     synthetic: bool,
     /// The hand's serial port, or `sim` for the simulated hand on a pty.
     #[arg(long, value_name = "PORT|sim")]
@@ -47,10 +46,10 @@ pub struct RunArgs {
     device: DeviceArg,
     /// Command rate in Hz, 5 to 200 (the hand's 300 ms keep-alive needs at
     /// least 5 Hz).
-    #[arg(long, default_value_t = DEFAULT_HZ)]
+    #[arg(long, default_value_t = DEFAULT_HZ, allow_negative_numbers = true)]
     hz: f64,
     /// Temporal ensemble decay m ≥ 0 (weights exp(-m·rank), oldest rank 0).
-    #[arg(long, default_value_t = DEFAULT_ENSEMBLE_M)]
+    #[arg(long, default_value_t = DEFAULT_ENSEMBLE_M, allow_negative_numbers = true)]
     ensemble_m: f32,
     /// Record every step (frame PNG, proprio, chunk, command) into this
     /// directory, which must not exist or be empty.
@@ -58,18 +57,23 @@ pub struct RunArgs {
     record: Option<PathBuf>,
     /// Stop after this many seconds, at most 30 days (default: until a stop
     /// signal or the end of the frames).
-    #[arg(long, value_name = "S")]
+    #[arg(long, value_name = "S", allow_negative_numbers = true)]
     duration: Option<f64>,
-    /// Baud rate of the serial port (8N1).
-    #[arg(long, default_value_t = DEFAULT_BAUD)]
+    /// Baud rate of the serial port (8N1), 300 to 4000000.
+    #[arg(long, default_value_t = DEFAULT_BAUD,
+          value_parser = clap::value_parser!(u32).range(300..=4_000_000))]
     baud: u32,
     /// Slave address of the hand.
     #[arg(long, default_value = "0x50", value_parser = autograsp_hand::transport::parse_address)]
     address: u8,
     /// With `--hand sim`: size of the virtual object between the fingers,
     /// 0 to 1000 mm (0: none).
-    #[arg(long, value_name = "MM", default_value_t = DEFAULT_OBJECT_MM)]
+    #[arg(long, value_name = "MM", default_value_t = DEFAULT_OBJECT_MM, allow_negative_numbers = true)]
     sim_object: f32,
+    #[command(flatten)]
+    realtime: super::realtime::RealtimeArgs,
+    #[command(flatten)]
+    eyes: super::collect::EyesArgs,
 }
 
 /// Fault injection for the exit-path tests: `AUTOGRASP_FAULT_PANIC=loop`
@@ -97,13 +101,13 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         .duration
         .map(|s| run_duration("--duration", s))
         .transpose()?;
-    let config = ControlConfig {
+    let config = a.realtime.apply(ControlConfig {
         hz: a.hz,
         ensemble_m: a.ensemble_m,
         duration,
         record_dir: a.record.clone(),
         ..ControlConfig::default()
-    };
+    });
     config.validate()?;
     let config = ControlConfig {
         checkpoint_sha256: super::recording::digest_for_record(Some(&a.checkpoint), &a.record)?,
@@ -121,9 +125,12 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     }
     let stop = StopFlag::new();
     crate::exit::install_stop_signals(stop.clone())?;
+    // Before the model: the watchdog's copy of the process stays small.
+    let watchdog = a.realtime.start()?;
 
     let weights = ModelWeights::load(&a.checkpoint)?;
-    let policy = load_policy(&weights, &super::common::engine_options(a.device)?)?;
+    let options = a.realtime.engine(super::common::engine_options(a.device)?);
+    let policy = load_policy(&weights, &options)?;
     drop(weights);
     let cfg = policy.config().clone();
     tracing::info!("decoder ready on {}", policy.device());
@@ -138,28 +145,41 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         address: a.address,
         ..SerialConfig::new(port)
     })?;
-    let frames: Box<dyn FrameSource> = match &a.frames {
-        Some(dir) => Box::new(DirectoryFrames::open(
+    let camera = a.eyes.open_camera(cfg.image_width, cfg.image_height)?;
+    let camera_counts = camera.as_ref().map(|c| c.counts());
+    let mut overrides = a.eyes.open_override(&stop)?;
+    let mut steering = autograsp_hand::teleop::Steering::new(
+        None,
+        overrides
+            .as_deref_mut()
+            .map(|o| -> &mut dyn autograsp_hand::teleop::ModeSource { o }),
+        None,
+    );
+    let frames: Box<dyn FrameSource> = match (&a.frames, camera) {
+        (_, Some(c)) => Box::new(c),
+        (Some(dir), None) => Box::new(DirectoryFrames::open(
             dir,
             cfg.image_width,
             cfg.image_height,
         )?),
-        None => Box::new(SyntheticScene::new(cfg.image_width, cfg.image_height, a.hz)),
+        (None, None) => Box::new(SyntheticScene::new(cfg.image_width, cfg.image_height, a.hz)),
     };
-    let result = ControlLoop::new(config, policy, &mut link, frames)
+    let mut lp = ControlLoop::new(config, policy, &mut link, frames)
         .with_stop_flag(stop)
-        .on_status(fault_panic)
-        .run();
-    drop(sim);
-    match result {
-        Ok(summary) => {
-            println!("{summary}");
-            Ok(())
-        }
-        Err(ControlError::Aborted { error, summary }) => {
-            println!("{summary}");
-            Err(ControlError::Aborted { error, summary }.into())
-        }
-        Err(e) => Err(e.into()),
+        .with_watchdog(watchdog)
+        .on_status(|line| {
+            fault_panic(line);
+            if let Some(c) = &camera_counts {
+                tracing::info!("{c}");
+            }
+        });
+    if a.eyes.override_source.is_some() {
+        lp = lp.with_step_hook(&mut steering);
     }
+    let result = lp.run();
+    if let Some(c) = &camera_counts {
+        println!("{c}");
+    }
+    drop(sim);
+    crate::exit::after_run(result)
 }

@@ -50,6 +50,11 @@ pub struct SimHandArgs {
     /// hand that sends no touch data).
     #[arg(long, value_enum, value_name = "V")]
     force_variant: Option<VariantArg>,
+    /// Append every position command received to this new file, one line
+    /// each: the receive time in µs since the Unix epoch, then the 6
+    /// targets in degrees (for timing the fail-safe paths).
+    #[arg(long, value_name = "FILE")]
+    log: Option<PathBuf>,
     /// Stop after this many seconds (at most 30 days).
     #[arg(long, value_name = "S")]
     duration: Option<f64>,
@@ -67,6 +72,7 @@ pub fn run(a: SimHandArgs) -> anyhow::Result<()> {
         object: a.object.map(|size_mm| VirtualObject { size_mm }),
         address: a.address,
         link_path: a.link.clone(),
+        command_log: a.log.clone(),
         faults: Faults {
             drop_reply_prob: a.drop_replies,
             corrupt_reply_prob: a.corrupt_replies,
