@@ -7,8 +7,9 @@ written from the published format (lerobot 0.4.x, `CODEBASE_VERSION =
     data/chunk-000/file-000.parquet,
     videos/observation.images.wrist/chunk-000/file-000.mp4
 
-All episodes share one data file and one video file (H.264 yuv420p through
-PyAV, or mpeg4), as lerobot packs them. `synthetic_episodes` makes a scene
+Episodes share one data file and one video file (H.264 yuv420p through
+PyAV, or mpeg4), as lerobot packs them; `episodes_per_file` spreads them
+over several files (file-000, file-001, ...), each video starting at 0 s. `synthetic_episodes` makes a scene
 whose actions depend on the image and the proprioception, so a model can
 learn something from it.
 """
@@ -71,54 +72,64 @@ def _stats(x: np.ndarray) -> dict:
 
 
 def write_dataset(root: str | Path, episodes: list[dict], fps: int = 30, codec: str = "libx264",
-                  task: str = "grasp and release", write_stats: bool = True) -> Path:
+                  task: str = "grasp and release", write_stats: bool = True,
+                  episodes_per_file: int | None = None) -> Path:
     root = Path(root)
     h, w = episodes[0]["frames"].shape[1:3]
     for sub in ("meta/episodes/chunk-000", "data/chunk-000", f"videos/{VIDEO_KEY}/chunk-000"):
         (root / sub).mkdir(parents=True, exist_ok=True)
 
-    # ---- video: every episode, back to back, in one file
-    video_path = root / f"videos/{VIDEO_KEY}/chunk-000/file-000.mp4"
-    with av.open(str(video_path), mode="w") as out:
-        stream = out.add_stream(codec, rate=fps)
-        stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
-        stream.time_base = Fraction(1, fps)
-        if codec == "libx264":
-            stream.options = {"crf": "10", "g": "2"}
-        else:
-            stream.bit_rate = 4_000_000
-        pts = 0
-        for ep in episodes:
-            for img in ep["frames"]:
-                frame = av.VideoFrame.from_ndarray(img, format="rgb24")
-                frame.pts = pts
-                frame.time_base = Fraction(1, fps)
-                pts += 1
-                for packet in stream.encode(frame):
-                    out.mux(packet)
-        for packet in stream.encode():
-            out.mux(packet)
+    per_file = episodes_per_file or len(episodes)
+    file_of = [e // per_file for e in range(len(episodes))]
 
-    # ---- frame rows
-    cols = {k: [] for k in ("observation.state", "action", "timestamp", "frame_index", "episode_index", "index", "task_index")}
+    # ---- video: the episodes of each file back to back
+    for f in sorted(set(file_of)):
+        video_path = root / f"videos/{VIDEO_KEY}/chunk-000/file-{f:03d}.mp4"
+        with av.open(str(video_path), mode="w") as out:
+            stream = out.add_stream(codec, rate=fps)
+            stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
+            stream.time_base = Fraction(1, fps)
+            if codec == "libx264":
+                stream.options = {"crf": "10", "g": "2"}
+            else:
+                stream.bit_rate = 4_000_000
+            pts = 0
+            for e, ep in enumerate(episodes):
+                if file_of[e] != f:
+                    continue
+                for img in ep["frames"]:
+                    frame = av.VideoFrame.from_ndarray(img, format="rgb24")
+                    frame.pts = pts
+                    frame.time_base = Fraction(1, fps)
+                    pts += 1
+                    for packet in stream.encode(frame):
+                        out.mux(packet)
+            for packet in stream.encode():
+                out.mux(packet)
+
+    # ---- frame rows, one data file per video file
+    names = ("observation.state", "action", "timestamp", "frame_index", "episode_index", "index", "task_index")
+    cols_of = {f: {k: [] for k in names} for f in set(file_of)}
     ep_rows = []
     index = 0
-    video_t = 0.0
+    video_t = {f: 0.0 for f in set(file_of)}
     for e, ep in enumerate(episodes):
         n = len(ep["frames"])
+        f = file_of[e]
+        cols = cols_of[f]
         ep_rows.append(
             {
                 "episode_index": e,
                 "tasks": [task],
                 "length": n,
                 "data/chunk_index": 0,
-                "data/file_index": 0,
+                "data/file_index": f,
                 "dataset_from_index": index,
                 "dataset_to_index": index + n,
                 f"videos/{VIDEO_KEY}/chunk_index": 0,
-                f"videos/{VIDEO_KEY}/file_index": 0,
-                f"videos/{VIDEO_KEY}/from_timestamp": video_t,
-                f"videos/{VIDEO_KEY}/to_timestamp": video_t + n / fps,
+                f"videos/{VIDEO_KEY}/file_index": f,
+                f"videos/{VIDEO_KEY}/from_timestamp": video_t[f],
+                f"videos/{VIDEO_KEY}/to_timestamp": video_t[f] + n / fps,
                 "meta/episodes/chunk_index": 0,
                 "meta/episodes/file_index": 0,
             }
@@ -132,19 +143,20 @@ def write_dataset(root: str | Path, episodes: list[dict], fps: int = 30, codec: 
             cols["index"].append(index)
             cols["task_index"].append(0)
             index += 1
-        video_t += n / fps
-    table = pa.table(
-        {
-            "observation.state": pa.array(cols["observation.state"], type=pa.list_(pa.float32(), 36)),
-            "action": pa.array(cols["action"], type=pa.list_(pa.float32(), 6)),
-            "timestamp": pa.array(cols["timestamp"], type=pa.float32()),
-            "frame_index": pa.array(cols["frame_index"], type=pa.int64()),
-            "episode_index": pa.array(cols["episode_index"], type=pa.int64()),
-            "index": pa.array(cols["index"], type=pa.int64()),
-            "task_index": pa.array(cols["task_index"], type=pa.int64()),
-        }
-    )
-    pq.write_table(table, root / "data/chunk-000/file-000.parquet")
+        video_t[f] += n / fps
+    for f, cols in cols_of.items():
+        table = pa.table(
+            {
+                "observation.state": pa.array(cols["observation.state"], type=pa.list_(pa.float32(), 36)),
+                "action": pa.array(cols["action"], type=pa.list_(pa.float32(), 6)),
+                "timestamp": pa.array(cols["timestamp"], type=pa.float32()),
+                "frame_index": pa.array(cols["frame_index"], type=pa.int64()),
+                "episode_index": pa.array(cols["episode_index"], type=pa.int64()),
+                "index": pa.array(cols["index"], type=pa.int64()),
+                "task_index": pa.array(cols["task_index"], type=pa.int64()),
+            }
+        )
+        pq.write_table(table, root / f"data/chunk-000/file-{f:03d}.parquet")
     pq.write_table(pa.Table.from_pylist(ep_rows), root / "meta/episodes/chunk-000/file-000.parquet")
     pq.write_table(pa.table({"task_index": pa.array([0], pa.int64()), "task": [task]}), root / "meta/tasks.parquet")
 

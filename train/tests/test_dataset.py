@@ -43,6 +43,19 @@ def test_round_trip(tmp_path, codec):
     np.testing.assert_allclose(ds.stats["action.std"], action.std(0), rtol=1e-4)
 
 
+def test_episodes_spread_over_several_files(tmp_path):
+    eps = synthetic_episodes(5, 6, CFG.image_height, CFG.image_width, seed=5)
+    root = write_dataset(tmp_path / "ds", eps, episodes_per_file=2)
+    assert len(list((root / "data/chunk-000").iterdir())) == 3
+    ds = LeRobotDataset(root, CFG)
+    assert [e.video_file.name for e in ds.episodes] == ["file-000.mp4"] * 2 + ["file-001.mp4"] * 2 + ["file-002.mp4"]
+    np.testing.assert_array_equal(ds.action, np.concatenate([e["action"] for e in eps]))
+    frames = np.concatenate([e["frames"] for e in eps]).astype(np.int32)
+    for i in range(len(ds)):
+        dist = np.abs(frames - ds.frames[i].astype(np.int32)).mean(axis=(1, 2, 3))
+        assert dist[i] == dist.min() and dist[i] < 4.0, f"row {i}"
+
+
 def test_history_and_chunks(tmp_path):
     eps = synthetic_episodes(2, 7, CFG.image_height, CFG.image_width, seed=2)
     ds = LeRobotDataset(write_dataset(tmp_path / "ds", eps), CFG)
