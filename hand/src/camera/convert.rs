@@ -43,7 +43,7 @@ pub fn yuyv_to_rgb(
     stride: usize,
 ) -> Result<RgbFrame, CameraError> {
     check_size(width, height)?;
-    if width % 2 != 0 {
+    if !width.is_multiple_of(2) {
         return Err(CameraError::Buffer(format!("YUYV width {width} is odd")));
     }
     let row = width * 2;
@@ -135,13 +135,9 @@ mod tests {
             let f = yuyv_to_rgb(&buf, w, h, w * 2 + pad).unwrap();
             assert_eq!((f.width, f.height), (w, h));
             for (i, want) in rgb.iter().enumerate() {
-                for c in 0..3 {
+                for (c, w) in want.iter().enumerate() {
                     let got = f.data[i * 3 + c];
-                    assert!(
-                        got.abs_diff(want[c]) <= 2,
-                        "pixel {i} channel {c}: {got} vs {}",
-                        want[c]
-                    );
+                    assert!(got.abs_diff(*w) <= 2, "pixel {i} channel {c}: {got} vs {w}");
                 }
             }
         }

@@ -157,7 +157,7 @@ impl DatasetConfig {
         if !(1..=200).contains(&self.fps) {
             return bad(format!("fps {} (expected 1 to 200)", self.fps));
         }
-        let even = |v: usize| v >= 2 && v <= 4096 && v % 2 == 0;
+        let even = |v: usize| (2..=4096).contains(&v) && v.is_multiple_of(2);
         if !even(self.width) || !even(self.height) {
             return bad(format!(
                 "frame {}×{} (H.264 needs even sides, 2 to 4096)",

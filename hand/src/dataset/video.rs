@@ -91,8 +91,8 @@ impl<W: Write + std::io::Seek> VideoWriter<W> {
     pub fn new(out: W, width: usize, height: usize, fps: u32) -> Result<Self, VideoError> {
         if width == 0
             || height == 0
-            || width % 2 == 1
-            || height % 2 == 1
+            || !width.is_multiple_of(2)
+            || !height.is_multiple_of(2)
             || width > 4096
             || height > 4096
         {

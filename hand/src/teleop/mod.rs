@@ -486,7 +486,6 @@ mod tests {
             30.0,
             "a silent source keeps its last"
         );
-        drop(s);
         let mut modes = Modes(vec![
             ControlMode::Auto,
             ControlMode::Hold,
