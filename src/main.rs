@@ -8,6 +8,7 @@
 
 mod cli;
 mod exit;
+mod headless;
 
 use std::io::IsTerminal;
 use std::process::ExitCode;
@@ -16,6 +17,8 @@ use clap::Parser;
 use clap::error::ErrorKind;
 
 fn main() -> ExitCode {
+    // First, while this is the only thread (it sets an environment variable).
+    headless::set_runtime_dir();
     exit::install_panic_hook();
     let args = match cli::Cli::try_parse() {
         Ok(args) => args,

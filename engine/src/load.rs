@@ -124,9 +124,10 @@ const NO_GPU_SUPPORT: &str =
 /// fall back.
 #[cfg(feature = "gpu")]
 fn auto_gpu(weights: &ModelWeights, options: &EngineOptions) -> Result<Box<dyn Policy>, String> {
-    let ctx = crate::gpu::GpuContext::with_options(&options.gpu_options())
+    // Decided from the adapters' descriptions: no device is opened (and no
+    // instance kept) for an adapter that will not be used.
+    let adapter = crate::gpu::context::preferred_adapter(&options.gpu_options())
         .map_err(|e| format!("no usable GPU ({e})"))?;
-    let adapter = ctx.adapter();
     if adapter.device_type == crate::gpu::wgpu::DeviceType::Cpu && options.adapter.is_none() {
         return Err(format!(
             "the best GPU adapter is the software renderer {:?}, slower than the CPU path (name it as the adapter, e.g. {}=<name>, or use --device gpu to run on it anyway)",
@@ -134,6 +135,8 @@ fn auto_gpu(weights: &ModelWeights, options: &EngineOptions) -> Result<Box<dyn P
             crate::gpu::context::ADAPTER_ENV
         ));
     }
+    let ctx = crate::gpu::GpuContext::with_options(&options.gpu_options())
+        .map_err(|e| format!("no usable GPU ({e})"))?;
     match crate::gpu::GpuDecoder::with_context(ctx, weights) {
         Ok(gpu) => Ok(Box::new(gpu)),
         Err(e) => Err(format!("GPU decoder failed to load ({e})")),

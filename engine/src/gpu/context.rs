@@ -110,6 +110,14 @@ pub fn list_adapters() -> Vec<AdapterSummary> {
         .collect()
 }
 
+/// The adapter [`GpuContext::with_options`] would open, described without
+/// opening a device; the instance is dropped before this returns, so a
+/// caller that decides against the GPU keeps nothing of it.
+pub fn preferred_adapter(opts: &GpuOptions) -> Result<AdapterSummary, EngineError> {
+    let inst = instance();
+    select_adapter(&inst, opts.adapter.as_deref()).map(|(_, summary)| summary)
+}
+
 /// Choose an adapter: the one whose name contains `AUTOGRASP_ADAPTER` when
 /// set, otherwise the best compute-capable one. The error lists every
 /// adapter seen.
