@@ -146,13 +146,11 @@ impl CpuDecoder {
     }
 
     /// [`CpuDecoder::new`] on a chosen instruction-set path (one this CPU
-    /// lacks runs the portable path).
+    /// lacks runs the portable path: [`crate::ops::kernels::kernels`]).
     pub fn with_isa(weights: &ModelWeights, isa: Isa) -> Result<Self, EngineError> {
-        let isa = if isa.is_available() {
-            isa
-        } else {
-            Isa::Portable
-        };
+        // The kernel table, chosen once (the generic one where this CPU
+        // cannot run `isa`: the registry's fallback rule).
+        let isa = isa.kernels().isa;
         let plan = ModelPlan::new(&weights.config)?;
         weights.check_plan(&plan)?;
         let bb = &weights.backbone;
@@ -480,9 +478,10 @@ impl Policy for CpuDecoder {
 
     fn device(&self) -> String {
         format!(
-            "cpu ({} threads, {})",
+            "cpu ({} threads, {}) kernels: {}",
             rayon::current_num_threads(),
-            self.isa.name()
+            self.isa.name(),
+            self.isa.kernels().describe()
         )
     }
 

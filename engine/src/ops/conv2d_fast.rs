@@ -9,8 +9,9 @@
 //! copy, not the k²-fold im2col), so every tap of every output pixel is
 //! inside the input and every output row runs in full tiles.
 //!
-//! Paths: AVX-512F intrinsics, the same kernel auto-vectorised for
-//! AVX2+FMA, and portable Rust ([`Isa`]). Each is tested against the
+//! The micro-kernel, and how a run of pixels is split into its tiles,
+//! come from the kernel table of the chosen instruction set
+//! ([`super::kernels`]); every table's kernel is tested against the
 //! reference op.
 
 use autograsp_loaders::ConvBn;
@@ -20,17 +21,11 @@ use rayon::prelude::*;
 use super::amx::{self, AmxWeights};
 use super::conv2d::check_conv_shapes;
 use super::isa::Isa;
+use super::kernels::{Kernels, kernels};
 use crate::error::EngineError;
 
 /// Output channels per packed weight block (two AVX-512 registers).
 pub const BLOCK: usize = 32;
-
-/// Weight rows (`ci` steps) the AVX-512 kernel prefetches ahead: 4 KB,
-/// far enough to hide a miss to memory when weights stream from beyond L2
-/// (`cargo bench --bench cpu_ops cold`: 8 rows were 5–15 % slower on the
-/// out_proj and layer-4 shapes, 16–64 rows alike).
-#[cfg(target_arch = "x86_64")]
-const PREFETCH: usize = 32;
 
 /// Weight bytes up to which a direct convolution's tasks are pixel-major
 /// ([`execute`]): the stem and layers 2-3's strided and 1×1 convolutions
@@ -208,7 +203,7 @@ pub fn conv2d_fast(
         residual.map(<[f32]>::len),
         out.len(),
     )?;
-    let isa = usable(isa);
+    let k = kernels(isa);
     let (input, w) = if conv.pad > 0 {
         let p = conv.pad;
         pad_into(input, h, w, conv.cin, p, padded);
@@ -229,7 +224,7 @@ pub fn conv2d_fast(
     // SAFETY: as below; the split input has the (padded) input's layout.
     if unsafe {
         try_amx(
-            isa,
+            k,
             conv,
             &plan,
             &input[..extent],
@@ -244,17 +239,7 @@ pub fn conv2d_fast(
     // `input` (or its padded copy, larger by the padding on each side) and
     // `residual` and writes into `out`; `out` is borrowed exclusively, so
     // nothing aliases it.
-    unsafe {
-        execute(
-            isa,
-            conv,
-            &plan,
-            input.as_ptr(),
-            res,
-            out.as_mut_ptr(),
-            relu,
-        )
-    };
+    unsafe { execute(k, conv, &plan, input.as_ptr(), res, out.as_mut_ptr(), relu) };
     Ok((oh, ow))
 }
 
@@ -343,8 +328,9 @@ pub fn linear_fast(
     // value is read before it is written by the same tile, once (the tile
     // kernel stores the pixels two tiles share once).
     unsafe {
-        if !try_amx(usable(isa), w, &plan, &x[..extent], res, out_ptr, false) {
-            execute(usable(isa), w, &plan, x.as_ptr(), res, out_ptr, false);
+        let k = kernels(isa);
+        if !try_amx(k, w, &plan, &x[..extent], res, out_ptr, false) {
+            execute(k, w, &plan, x.as_ptr(), res, out_ptr, false);
         }
     }
     Ok(())
@@ -356,14 +342,14 @@ thread_local! {
     static SPLIT: std::cell::RefCell<amx::Lines> = std::cell::RefCell::new(amx::Lines::default());
 }
 
-/// Run `plan` on the AMX tile kernel when `isa` is [`Isa::Amx`], `conv`
+/// Run `plan` on the AMX tile kernel when the table `k` has it, `conv`
 /// has tile weights and every row holds a whole tile (16 pixels); `input`
 /// is every input value the plan reads. Returns whether it ran.
 ///
 /// # Safety
 /// As [`execute`], with `input` in place of its input pointer.
 unsafe fn try_amx(
-    isa: Isa,
+    k: &Kernels,
     conv: &PackedConv,
     plan: &Plan,
     input: &[f32],
@@ -372,7 +358,7 @@ unsafe fn try_amx(
     relu: bool,
 ) -> bool {
     #[cfg(target_arch = "x86_64")]
-    if let (Isa::Amx, Some(weights)) = (isa, &conv.amx)
+    if let (true, Some(weights)) = (k.amx, &conv.amx)
         && plan.cols >= amx::TILE_ROWS
     {
         let run = |split: &mut amx::Lines| {
@@ -407,7 +393,7 @@ unsafe fn try_amx(
         });
         return true;
     }
-    let _ = (isa, conv, plan, input, res, out, relu);
+    let _ = (k, conv, plan, input, res, out, relu);
     false
 }
 
@@ -480,15 +466,6 @@ unsafe fn execute_amx(
     }
 }
 
-/// `isa`, or the portable path when this CPU cannot run it.
-fn usable(isa: Isa) -> Isa {
-    if isa.is_available() {
-        isa
-    } else {
-        Isa::Portable
-    }
-}
-
 /// Where the pixels of one call live (all strides in values).
 #[derive(Debug, Clone, Copy)]
 struct Plan {
@@ -531,40 +508,40 @@ fn offset_or_null(p: *const f32, n: usize) -> *const f32 {
 /// One micro-kernel call: `P` output pixels × one block of 32 channels
 /// (also the GEMM step of [`super::winograd`], as a 1×1 tap).
 #[derive(Debug, Clone, Copy)]
-pub(super) struct Tile {
+pub(crate) struct Tile {
     /// Input at the tile's first pixel, first tap, channel 0.
-    pub(super) inp: *const f32,
+    pub(crate) inp: *const f32,
     /// Input values between the tile's pixels.
-    pub(super) px: usize,
+    pub(crate) px: usize,
     /// Input values between kernel rows.
-    pub(super) row: usize,
+    pub(crate) row: usize,
     /// Input values between kernel columns.
-    pub(super) tapx: usize,
-    pub(super) cin: usize,
-    pub(super) nky: usize,
-    pub(super) nkx: usize,
+    pub(crate) tapx: usize,
+    pub(crate) cin: usize,
+    pub(crate) nky: usize,
+    pub(crate) nkx: usize,
     /// Weights at the first tap of the block.
-    pub(super) wgt: *const f32,
+    pub(crate) wgt: *const f32,
     /// Weight values between kernel rows and columns.
-    pub(super) wky: usize,
-    pub(super) wkx: usize,
+    pub(crate) wky: usize,
+    pub(crate) wkx: usize,
     /// The block's 32 bias values.
-    pub(super) bias: *const f32,
+    pub(crate) bias: *const f32,
     /// Output at the tile's first pixel, the block's first channel.
-    pub(super) out: *mut f32,
+    pub(crate) out: *mut f32,
     /// Residual laid out as `out`, or null.
-    pub(super) res: *const f32,
+    pub(crate) res: *const f32,
     /// Output values between the tile's pixels.
-    pub(super) ostride: usize,
+    pub(crate) ostride: usize,
     /// Valid channels of the block (≤ 32).
-    pub(super) nch: usize,
-    pub(super) relu: bool,
+    pub(crate) nch: usize,
+    pub(crate) relu: bool,
     /// Weight rows ahead to fetch into L2 as well (0: none): the Winograd
     /// GEMM's weights for the next transform position, which stream from
     /// memory while this one's run (the AVX-512 kernel only, so unread on
     /// other targets).
     #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
-    pub(super) far: usize,
+    pub(crate) far: usize,
 }
 
 /// A pointer that may cross into rayon tasks (each task touches its own
@@ -583,8 +560,8 @@ impl<T: Copy> Shared<T> {
 }
 
 /// Output pixels per task along a row.
-fn segment(isa: Isa, tasks_per_seg: usize, cols: usize) -> usize {
-    let p = main_tile(isa);
+fn segment(k: &Kernels, tasks_per_seg: usize, cols: usize) -> usize {
+    let p = k.tile_pixels;
     let threads = rayon::current_num_threads();
     // Prefer long segments (weights stay in cache) unless that leaves too
     // few tasks to share out.
@@ -596,14 +573,6 @@ fn segment(isa: Isa, tasks_per_seg: usize, cols: usize) -> usize {
     }
 }
 
-fn main_tile(isa: Isa) -> usize {
-    match isa {
-        Isa::Amx | Isa::Avx512 => 12,
-        Isa::Avx2Fma => 3,
-        Isa::Portable => 2,
-    }
-}
-
 /// Run every tile of `plan`: one task per (channel block, row, segment of
 /// the row), ordered pixel-major or block-major by the weights' size
 /// ([`PIXEL_MAJOR_WEIGHTS`]).
@@ -612,7 +581,7 @@ fn main_tile(isa: Isa) -> usize {
 /// `inp`, `res` (when not null) and `out` must cover every pixel of the
 /// plan; `out` must not be read or written elsewhere meanwhile.
 unsafe fn execute(
-    isa: Isa,
+    k: &Kernels,
     conv: &PackedConv,
     plan: &Plan,
     inp: *const f32,
@@ -621,7 +590,7 @@ unsafe fn execute(
     relu: bool,
 ) {
     let blocks = conv.blocks();
-    let seg = segment(isa, blocks * plan.rows, plan.cols);
+    let seg = segment(k, blocks * plan.rows, plan.cols);
     let segs = plan.cols.div_ceil(seg);
     let tasks = blocks * plan.rows * segs;
     let (inp, res, out) = (Shared(inp), Shared(res), Shared(out));
@@ -644,7 +613,7 @@ unsafe fn execute(
         // the plan.
         unsafe {
             run_row(
-                isa,
+                k,
                 conv,
                 plan,
                 inp.get(),
@@ -669,7 +638,7 @@ unsafe fn execute(
 /// Output pixels `ox0..ox1` of row `oy`, channel block `blk`.
 #[allow(clippy::too_many_arguments)]
 unsafe fn run_row(
-    isa: Isa,
+    k: &Kernels,
     conv: &PackedConv,
     plan: &Plan,
     inp: *const f32,
@@ -681,7 +650,7 @@ unsafe fn run_row(
     ox0: usize,
     ox1: usize,
 ) {
-    let k = conv.kernel;
+    let kk = conv.kernel;
     let (off, o) = plan.offsets(conv, blk, oy, ox0);
     let (px, row, tapx) = plan.strides(conv);
     // A kernel row's taps read consecutive input pixels, and their weights
@@ -689,9 +658,9 @@ unsafe fn run_row(
     // row is one run of `k·cin` input values against `k·cin` weight rows
     // (the stem's 7 taps × 3 channels: one loop of 21, not 7 of 3).
     let (cin, nkx) = if tapx == conv.cin {
-        (k * conv.cin, 1)
+        (kk * conv.cin, 1)
     } else {
-        (conv.cin, k)
+        (conv.cin, kk)
     };
     let tile = Tile {
         inp: inp.wrapping_add(off),
@@ -699,13 +668,13 @@ unsafe fn run_row(
         row,
         tapx,
         cin,
-        nky: k,
+        nky: kk,
         nkx,
         wgt: conv
             .weight
             .as_ptr()
-            .wrapping_add(blk * k * k * conv.cin * BLOCK),
-        wky: k * conv.cin * BLOCK,
+            .wrapping_add(blk * kk * kk * conv.cin * BLOCK),
+        wky: kk * conv.cin * BLOCK,
         wkx: conv.cin * BLOCK,
         bias: conv.bias.as_ptr().wrapping_add(blk * BLOCK),
         out: out.wrapping_add(o),
@@ -716,222 +685,15 @@ unsafe fn run_row(
         far: 0,
     };
     // SAFETY: the caller's plan covers pixels ox0..ox1 of row oy.
-    unsafe { run_pixels(isa, &tile, ox1 - ox0) };
-}
-
-/// `n` consecutive output pixels from `t`, in tiles of the path's sizes.
-///
-/// # Safety
-/// `t`'s pointers must cover `n` pixels from the tile's first one.
-pub(super) unsafe fn run_pixels(isa: Isa, t: &Tile, n: usize) {
-    // Each kernel call gets the tile and its first pixel (the tile itself
-    // is not copied per call: at 136 bytes the copy was a memcpy call).
-    macro_rules! greedy {
-        ($kernel:ident, $($p:literal),+) => {{
-            let mut first = 0;
-            $(
-                while n - first >= $p {
-                    // SAFETY: the caller's tile covers these pixels.
-                    unsafe { $kernel::<$p>(t, first) };
-                    first += $p;
-                }
-            )+
-        }};
-    }
-    match isa {
-        #[cfg(target_arch = "x86_64")]
-        Isa::Amx | Isa::Avx512 => {
-            // Near-equal tiles of at most 12 (a row of 10 is one tile of
-            // 10, not 8 + 2; 20 is 10 + 10).
-            let count = n.div_ceil(12);
-            let mut first = 0;
-            for i in 0..count {
-                let p = n / count + usize::from(i < n % count);
-                macro_rules! one {
-                    ($($k:literal),+) => {
-                        match p {
-                            // SAFETY: the caller's tile covers these pixels.
-                            $($k => unsafe { tile_avx512::<$k>(t, first) },)+
-                            _ => unreachable!("tiles hold 1 to 12 pixels"),
-                        }
-                    };
-                }
-                one!(1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12);
-                first += p;
-            }
-        }
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx2Fma => greedy!(tile_avx2, 3, 2, 1),
-        _ => greedy!(tile_portable, 2, 1),
-    }
+    unsafe { (k.tile)(&tile, ox1 - ox0) };
 }
 
 /// `t`'s input, output and residual pointers moved on to pixel `first`.
 #[inline(always)]
-fn at_pixel(t: &Tile, first: usize) -> (*const f32, *mut f32, *const f32) {
+pub(crate) fn at_pixel(t: &Tile, first: usize) -> (*const f32, *mut f32, *const f32) {
     (
         t.inp.wrapping_add(first * t.px),
         t.out.wrapping_add(first * t.ostride),
         offset_or_null(t.res, first * t.ostride),
     )
-}
-
-/// The AVX-512 micro-kernel: `P` pixels × 32 channels in `2·P` registers.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn tile_avx512<const P: usize>(t: &Tile, first: usize) {
-    let (inp, out, res) = at_pixel(t, first);
-    use std::arch::x86_64::*;
-    // SAFETY: the caller guarantees the tile's pointers cover every tap and
-    // pixel read and every channel written (masked to `nch`).
-    unsafe {
-        let lanes = |n: usize| -> __mmask16 { ((1u32 << n.min(16)) - 1) as __mmask16 };
-        let (m0, m1) = (lanes(t.nch), lanes(t.nch.saturating_sub(16)));
-        let b0 = _mm512_loadu_ps(t.bias);
-        let b1 = _mm512_loadu_ps(t.bias.add(16));
-        let mut a0 = [b0; P];
-        let mut a1 = [b1; P];
-        for ky in 0..t.nky {
-            for kx in 0..t.nkx {
-                let ip = inp.add(ky * t.row + kx * t.tapx);
-                let wp = t.wgt.add(ky * t.wky + kx * t.wkx);
-                for ci in 0..t.cin {
-                    // The weights stream from L2 or memory: fetch them
-                    // 4 KB ahead (a hint; it never faults).
-                    let ahead = wp.wrapping_add((ci + PREFETCH) * BLOCK).cast::<i8>();
-                    _mm_prefetch::<_MM_HINT_T0>(ahead);
-                    _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(64));
-                    if t.far > 0 {
-                        let far = wp.wrapping_add((ci + t.far) * BLOCK).cast::<i8>();
-                        _mm_prefetch::<_MM_HINT_T1>(far);
-                        _mm_prefetch::<_MM_HINT_T1>(far.wrapping_add(64));
-                    }
-                    let w0 = _mm512_loadu_ps(wp.add(ci * BLOCK));
-                    let w1 = _mm512_loadu_ps(wp.add(ci * BLOCK + 16));
-                    for p in 0..P {
-                        let x = _mm512_set1_ps(*ip.add(p * t.px + ci));
-                        a0[p] = _mm512_fmadd_ps(x, w0, a0[p]);
-                        a1[p] = _mm512_fmadd_ps(x, w1, a1[p]);
-                    }
-                }
-            }
-        }
-        let zero = _mm512_setzero_ps();
-        for p in 0..P {
-            let (mut v0, mut v1) = (a0[p], a1[p]);
-            if !res.is_null() {
-                let r = res.add(p * t.ostride);
-                v0 = _mm512_add_ps(v0, _mm512_maskz_loadu_ps(m0, r));
-                v1 = _mm512_add_ps(v1, _mm512_maskz_loadu_ps(m1, r.add(16)));
-            }
-            if t.relu {
-                v0 = _mm512_max_ps(v0, zero);
-                v1 = _mm512_max_ps(v1, zero);
-            }
-            let o = out.add(p * t.ostride);
-            _mm512_mask_storeu_ps(o, m0, v0);
-            _mm512_mask_storeu_ps(o.add(16), m1, v1);
-        }
-    }
-}
-
-/// The AVX2+FMA micro-kernel: `P` pixels × 32 channels in `4·P` registers.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn tile_avx2<const P: usize>(t: &Tile, first: usize) {
-    let (inp, out, res) = at_pixel(t, first);
-    use std::arch::x86_64::*;
-    // SAFETY: as for `tile_avx512`; stores of a partial block go through a
-    // stack copy so only `nch` channels are read and written.
-    unsafe {
-        let mut acc = [[_mm256_setzero_ps(); 4]; P];
-        for a in acc.iter_mut() {
-            for (q, v) in a.iter_mut().enumerate() {
-                *v = _mm256_loadu_ps(t.bias.add(8 * q));
-            }
-        }
-        for ky in 0..t.nky {
-            for kx in 0..t.nkx {
-                let ip = inp.add(ky * t.row + kx * t.tapx);
-                let wp = t.wgt.add(ky * t.wky + kx * t.wkx);
-                for ci in 0..t.cin {
-                    let w = wp.add(ci * BLOCK);
-                    let wv = [
-                        _mm256_loadu_ps(w),
-                        _mm256_loadu_ps(w.add(8)),
-                        _mm256_loadu_ps(w.add(16)),
-                        _mm256_loadu_ps(w.add(24)),
-                    ];
-                    for (p, a) in acc.iter_mut().enumerate() {
-                        let x = _mm256_set1_ps(*ip.add(p * t.px + ci));
-                        for q in 0..4 {
-                            a[q] = _mm256_fmadd_ps(x, wv[q], a[q]);
-                        }
-                    }
-                }
-            }
-        }
-        for (p, a) in acc.iter().enumerate() {
-            let o = out.add(p * t.ostride);
-            let mut v = [0.0f32; BLOCK];
-            for (q, a) in a.iter().enumerate() {
-                _mm256_storeu_ps(v.as_mut_ptr().add(8 * q), *a);
-            }
-            for (j, v) in v.iter_mut().enumerate().take(t.nch) {
-                if !res.is_null() {
-                    *v += *res.add(p * t.ostride + j);
-                }
-                *o.add(j) = if t.relu { v.max(0.0) } else { *v };
-            }
-        }
-    }
-}
-
-/// The portable path.
-unsafe fn tile_portable<const P: usize>(t: &Tile, first: usize) {
-    // SAFETY: forwarded from the caller.
-    unsafe { tile_lanes::<P>(t, first) }
-}
-
-/// The micro-kernel in plain Rust over `[f32; 32]` lanes, which the
-/// compiler vectorises for the build's baseline.
-#[inline(always)]
-unsafe fn tile_lanes<const P: usize>(t: &Tile, first: usize) {
-    let (inp, out, res) = at_pixel(t, first);
-    // SAFETY: as for `tile_avx512`; only `nch` channels are read from the
-    // residual and written.
-    unsafe {
-        let bias = &*(t.bias as *const [f32; BLOCK]);
-        let mut acc = [*bias; P];
-        for ky in 0..t.nky {
-            for kx in 0..t.nkx {
-                let ip = inp.add(ky * t.row + kx * t.tapx);
-                let wp = t.wgt.add(ky * t.wky + kx * t.wkx);
-                for ci in 0..t.cin {
-                    let w = *(wp.add(ci * BLOCK) as *const [f32; BLOCK]);
-                    let mut xs = [0.0f32; P];
-                    for (p, x) in xs.iter_mut().enumerate() {
-                        *x = *ip.add(p * t.px + ci);
-                    }
-                    for (a, x) in acc.iter_mut().zip(xs) {
-                        for (a, w) in a.iter_mut().zip(w) {
-                            *a += x * w;
-                        }
-                    }
-                }
-            }
-        }
-        for (p, a) in acc.iter_mut().enumerate() {
-            let o = out.add(p * t.ostride);
-            if !res.is_null() {
-                let r = res.add(p * t.ostride);
-                for (j, a) in a.iter_mut().enumerate().take(t.nch) {
-                    *a += *r.add(j);
-                }
-            }
-            for (j, a) in a.iter().enumerate().take(t.nch) {
-                *o.add(j) = if t.relu { a.max(0.0) } else { *a };
-            }
-        }
-    }
 }

@@ -6,7 +6,8 @@
 use rayon::prelude::*;
 
 use super::image_norm::{IMAGENET_MEAN, IMAGENET_STD, check};
-use super::isa::{Isa, dispatch};
+use super::isa::Isa;
+use super::kernels::kernels;
 use crate::error::EngineError;
 
 /// Values per task: a whole number of pixels (about 0.1 ms of the
@@ -23,13 +24,16 @@ const PERIOD: usize = 48;
 pub fn normalize_imagenet_fast(isa: Isa, frame: &[u8], out: &mut [f32]) -> Result<(), EngineError> {
     check(frame, out)?;
     let out = &mut out[..frame.len()];
+    let k = kernels(isa);
+    // SAFETY: the table's ISA runs here.
+    let normalize_piece = |src: &[u8], dst: &mut [f32]| unsafe { (k.image_norm)(src, dst) };
     if frame.len() > PIECE {
         frame
             .par_chunks(PIECE)
             .zip(out.par_chunks_mut(PIECE))
-            .for_each(|(src, dst)| normalize_piece(isa, src, dst));
+            .for_each(|(src, dst)| normalize_piece(src, dst));
     } else {
-        normalize_piece(isa, frame, out);
+        normalize_piece(frame, out);
     }
     Ok(())
 }
@@ -45,12 +49,10 @@ fn folded() -> ([f32; PERIOD], [f32; PERIOD]) {
     (scale, offset)
 }
 
-dispatch!(normalize_piece, piece_body, (src: &[u8], dst: &mut [f32]));
-
 /// One piece (starting on a pixel): whole periods as fixed-size loops the
 /// compiler vectorises, then the tail.
 #[inline(always)]
-fn piece_body(src: &[u8], dst: &mut [f32]) {
+pub(crate) fn piece_body(src: &[u8], dst: &mut [f32]) {
     let (scale, offset) = folded();
     let mut src_periods = src.chunks_exact(PERIOD);
     let mut dst_periods = dst.chunks_exact_mut(PERIOD);

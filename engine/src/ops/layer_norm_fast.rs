@@ -3,9 +3,16 @@
 //! sums in 16 independent lanes so they vectorise (the reference's serial
 //! `f32` sums cannot), compiled for the selected instruction set.
 
-use super::isa::{Isa, dispatch};
+use super::isa::Isa;
+use super::kernels::kernels;
 use super::layer_norm::{NormParams, check, check_two};
 use crate::error::EngineError;
+
+/// Every row normalised on the table of `isa`.
+fn rows_norm(isa: Isa, x: &[f32], gamma: &[f32], beta: &[f32], eps: f32, out: &mut [f32]) {
+    // SAFETY: the table's ISA runs here.
+    unsafe { (kernels(isa).layer_norm)(x, gamma, beta, eps, out) }
+}
 
 /// Lanes of the partial sums.
 const LANES: usize = 16;
@@ -46,15 +53,9 @@ pub fn two_norm_fast(
     Ok(())
 }
 
-dispatch!(
-    rows_norm,
-    rows_body,
-    (x: &[f32], gamma: &[f32], beta: &[f32], eps: f32, out: &mut [f32])
-);
-
 /// Every `gamma.len()`-wide row of `x` normalised into `out`.
 #[inline(always)]
-fn rows_body(x: &[f32], gamma: &[f32], beta: &[f32], eps: f32, out: &mut [f32]) {
+pub(crate) fn rows_body(x: &[f32], gamma: &[f32], beta: &[f32], eps: f32, out: &mut [f32]) {
     let d = gamma.len();
     for (xr, or) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
         let mean = lane_sum(xr, |v| v) / d as f32;

@@ -10,7 +10,8 @@ use rayon::prelude::*;
 
 use super::activation::silu;
 use super::conv2d_fast::{PackedConv, linear_fast};
-use super::isa::{Isa, dispatch};
+use super::isa::Isa;
+use super::kernels::kernels;
 use super::mamba::{MambaScratch, check_call};
 use super::selective_scan_fast::{Delta, ScanFast, pack_a, pack_dt_weight, selective_scan_fast};
 use crate::error::EngineError;
@@ -125,15 +126,16 @@ pub fn mamba_residual_fast(
     linear_fast(isa, y, len, di, &w.out_proj, residual, d, true)
 }
 
-dispatch!(
-    conv1d_chunk,
-    conv1d_body,
-    (x: &[f32], x_stride: usize, t0: usize, wt: &[f32], bias: &[f32], out: &mut [f32])
-);
-
 /// Rows `t0..` of [`super::conv1d::causal_conv1d_silu`] into `out`.
 #[inline(always)]
-fn conv1d_body(x: &[f32], x_stride: usize, t0: usize, wt: &[f32], bias: &[f32], out: &mut [f32]) {
+pub(crate) fn conv1d_body(
+    x: &[f32],
+    x_stride: usize,
+    t0: usize,
+    wt: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+) {
     let channels = bias.len();
     let k = wt.len() / channels;
     for (i, o) in out.chunks_exact_mut(channels).enumerate() {
@@ -154,52 +156,18 @@ fn conv1d_body(x: &[f32], x_stride: usize, t0: usize, wt: &[f32], bias: &[f32], 
     }
 }
 
-/// [`conv1d_body`] in AVX-512 intrinsics: 16 channels per step (masked at
-/// the end) and the vector silu of [`super::vmath`].
-///
-/// # Safety
-/// The CPU must have AVX-512F; `x` must hold rows `..t0 + rows` of
-/// `bias.len()` values `x_stride` apart, and `wt` `K` rows of them.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn conv1d_avx512(
+/// [`conv1d_silu`] for the kernel suite.
+#[cfg(test)]
+pub(crate) fn conv1d_silu_for_tests(
+    isa: Isa,
     x: &[f32],
     x_stride: usize,
-    t0: usize,
+    len: usize,
     wt: &[f32],
     bias: &[f32],
     out: &mut [f32],
 ) {
-    use std::arch::x86_64::*;
-
-    use super::vmath::silu512;
-    let channels = bias.len();
-    let k = wt.len() / channels;
-    assert!(out.len().is_multiple_of(channels) && wt.len() == k * channels);
-    let rows = out.len() / channels;
-    assert!(rows == 0 || x.len() >= (t0 + rows - 1) * x_stride + channels);
-    // SAFETY: the asserts bound every row of `x` (t ≤ t0 + rows - 1), `wt`
-    // and `out` read or written; masked lanes are not touched.
-    unsafe {
-        for i in 0..rows {
-            let t = t0 + i;
-            for c0 in (0..channels).step_by(16) {
-                let m = ((1u32 << (channels - c0).min(16)) - 1) as __mmask16;
-                let mut v = _mm512_maskz_loadu_ps(m, bias.as_ptr().add(c0));
-                for j in 0..k {
-                    let Some(src_t) = (t + j + 1).checked_sub(k) else {
-                        continue;
-                    };
-                    v = _mm512_fmadd_ps(
-                        _mm512_maskz_loadu_ps(m, wt.as_ptr().add(j * channels + c0)),
-                        _mm512_maskz_loadu_ps(m, x.as_ptr().add(src_t * x_stride + c0)),
-                        v,
-                    );
-                }
-                _mm512_mask_storeu_ps(out.as_mut_ptr().add(i * channels + c0), m, silu512(v));
-            }
-        }
-    }
+    conv1d_silu(isa, x, x_stride, len, wt, bias, out);
 }
 
 fn conv1d_silu(
@@ -212,19 +180,14 @@ fn conv1d_silu(
     out: &mut [f32],
 ) {
     let channels = bias.len();
+    let k = kernels(isa);
     out[..len * channels]
         .par_chunks_mut(channels * TOKENS_PER_TASK)
         .enumerate()
         .for_each(|(i, rows)| {
             let t0 = i * TOKENS_PER_TASK;
-            match isa {
-                #[cfg(target_arch = "x86_64")]
-                // SAFETY: the Mamba layer checked the operands for `len`
-                // rows, and the path is usable.
-                Isa::Amx | Isa::Avx512 if isa.is_available() => unsafe {
-                    conv1d_avx512(x, x_stride, t0, wt, bias, rows)
-                },
-                _ => conv1d_chunk(isa, x, x_stride, t0, wt, bias, rows),
-            }
+            // SAFETY: the table's ISA runs here; the Mamba layer checked
+            // the operands for `len` rows.
+            unsafe { (k.conv1d)(x, x_stride, t0, wt, bias, rows) };
         });
 }

@@ -3,7 +3,8 @@
 
 use rayon::prelude::*;
 
-use super::isa::{Isa, dispatch};
+use super::isa::Isa;
+use super::kernels::kernels;
 use crate::error::EngineError;
 
 /// [`super::maxpool::maxpool_3x3_s2`] on the `isa` path, with the same
@@ -20,21 +21,24 @@ pub fn maxpool_3x3_s2_fast(
     if c == 0 {
         return Ok((oh, ow));
     }
+    let k = kernels(isa);
     out[..out_len]
         .par_chunks_mut(ow * c)
         .enumerate()
-        .for_each(|(oy, row)| pool_row(isa, input, h, w, c, oy, row));
+        // SAFETY: the table's ISA runs here.
+        .for_each(|(oy, row)| unsafe { (k.maxpool_row)(input, h, w, c, oy, row) });
     Ok((oh, ow))
 }
 
-dispatch!(
-    pool_row,
-    pool_row_body,
-    (input: &[f32], h: usize, w: usize, c: usize, oy: usize, row: &mut [f32])
-);
-
 #[inline(always)]
-fn pool_row_body(input: &[f32], h: usize, w: usize, c: usize, oy: usize, row: &mut [f32]) {
+pub(crate) fn pool_row_body(
+    input: &[f32],
+    h: usize,
+    w: usize,
+    c: usize,
+    oy: usize,
+    row: &mut [f32],
+) {
     row.fill(f32::NEG_INFINITY);
     for (ox, dst) in row.chunks_exact_mut(c).enumerate() {
         for ky in 0..3 {

@@ -1,7 +1,8 @@
 //! The CPU reference of every op of the decoder, one file per op. Each has a
 //! WGSL twin of the same name in `kernels/`. The `*_fast` modules are the
 //! optimised CPU twins the decoder runs, each tested against its reference;
-//! [`isa`] picks their instruction set.
+//! they call the micro-kernels of a table of [`kernels`], which [`isa`]
+//! names.
 //!
 //! Layouts: token sequences are row-major `[tokens, channels]`; images and
 //! feature maps are row-major HWC `[rows, cols, channels]`.
@@ -18,6 +19,7 @@ pub mod head;
 pub mod image_norm;
 pub mod image_norm_fast;
 pub mod isa;
+pub mod kernels;
 pub mod layer_norm;
 pub mod layer_norm_fast;
 pub mod linear;

@@ -17,14 +17,15 @@ use std::cell::RefCell;
 use rayon::prelude::*;
 
 use super::activation::{silu, softplus};
-use super::isa::{Isa, dispatch};
+use super::isa::Isa;
+use super::kernels::{Kernels, kernels};
 use crate::error::EngineError;
 
 /// Channels per task, as SIMD lanes.
 pub const LANES: usize = 16;
 
 /// States per register chunk.
-const CHUNK: usize = 16;
+pub const CHUNK: usize = 16;
 
 /// Where Δ comes from.
 #[derive(Debug, Clone, Copy)]
@@ -113,16 +114,12 @@ pub fn selective_scan_fast(isa: Isa, x: &ScanFast<'_>, y: &mut [f32]) -> Result<
     if len == 0 || ch == 0 {
         return Ok(());
     }
-    let isa = if isa.is_available() {
-        isa
-    } else {
-        Isa::Portable
-    };
+    let k = kernels(isa);
     // B and C per state chunk, `[chunk][t][B 16 | C 16]`, zeros past n.
     let chunks = n.div_ceil(CHUNK);
     BC_SCRATCH.with_borrow_mut(|bc| {
         zeroed(bc, chunks * len * 2 * CHUNK);
-        scan_blocks(isa, x, bc, y)
+        scan_blocks(k, x, bc, y)
     });
     Ok(())
 }
@@ -144,7 +141,7 @@ thread_local! {
 
 /// The scan of every channel block, with `bc` zeroed to
 /// `chunks × len × 2·CHUNK` values (checked by the caller).
-fn scan_blocks(isa: Isa, x: &ScanFast<'_>, bc: &mut [f32], y: &mut [f32]) {
+fn scan_blocks(k: &Kernels, x: &ScanFast<'_>, bc: &mut [f32], y: &mut [f32]) {
     let (len, ch, n) = (x.len, x.channels, x.n);
     for t in 0..len {
         for j in 0..n {
@@ -161,7 +158,7 @@ fn scan_blocks(isa: Isa, x: &ScanFast<'_>, bc: &mut [f32], y: &mut [f32]) {
             for v in [&mut *dt, &mut *u, &mut *acc] {
                 zeroed(v, len * LANES);
             }
-            scan_block(isa, x, bc, blk, dt, u, acc, out);
+            scan_block(k, x, bc, blk, dt, u, acc, out);
         })
     };
     if blocks > 1 && len * ch * n >= 1 << 15 {
@@ -174,7 +171,7 @@ fn scan_blocks(isa: Isa, x: &ScanFast<'_>, bc: &mut [f32], y: &mut [f32]) {
 /// One block of `LANES` channels: Δ and u, every state chunk, then `y`.
 #[allow(clippy::too_many_arguments)]
 fn scan_block(
-    isa: Isa,
+    k: &Kernels,
     x: &ScanFast<'_>,
     bc: &[f32],
     blk: usize,
@@ -185,142 +182,21 @@ fn scan_block(
 ) {
     let (len, chunks) = (x.len, x.n.div_ceil(CHUNK));
     let c0 = blk * LANES;
-    match isa {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: `selective_scan_fast` checked that the CPU has AVX-512F
-        // and that every operand holds `len` rows.
-        Isa::Amx | Isa::Avx512 => unsafe { prepare_avx512(x, c0, dt, u) },
-        _ => prepare(isa, x, c0, dt, u),
-    }
+    // SAFETY (all three): the table's ISA runs here, `selective_scan_fast`
+    // checked that every operand holds `len` rows, and block `blk` alone
+    // writes columns c0..c0+16 of `y`.
+    unsafe { (k.scan_prepare)(x, c0, dt, u) };
     for chunk in 0..chunks {
         let a2: &[f32; CHUNK * LANES] = x.a2[(blk * chunks + chunk) * CHUNK * LANES..]
             [..CHUNK * LANES]
             .try_into()
             .expect("one packed chunk");
         let bc = &bc[chunk * len * 2 * CHUNK..][..len * 2 * CHUNK];
-        match isa {
-            #[cfg(target_arch = "x86_64")]
-            Isa::Amx | Isa::Avx512 => {
-                // SAFETY: `usable` above checked that the CPU has AVX-512F.
-                unsafe { chunk_avx512(dt, u, a2, bc, acc) }
-            }
-            _ => chunk_scan(isa, dt, u, a2, bc, acc),
-        }
-    }
-    match isa {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: as above; block `blk` alone writes columns c0..c0+16 of
-        // `y`, which `check` sized for `len` rows.
-        Isa::Amx | Isa::Avx512 => unsafe { finish_avx512(x, c0, acc, u, out) },
         // SAFETY: as above.
-        _ => unsafe { finish(isa, x, c0, acc, u, out) },
+        unsafe { (k.scan_chunk)(dt, u, a2, bc, acc) };
     }
-}
-
-/// [`prepare_body`] in AVX-512 intrinsics: masked loads of the block's
-/// columns (no per-row copies), `dt_proj` as 16-lane FMAs and a vector
-/// softplus, [`PREPARE_ROWS`] tokens at a time (one token's `R` FMAs and
-/// softplus are a chain of dependent operations; several tokens' chains
-/// interleave).
-///
-/// # Safety
-/// The CPU must have AVX-512F, `x` must have passed `check`, and `dt`
-/// and `u` must hold `len × 16` values.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn prepare_avx512(x: &ScanFast<'_>, c0: usize, dt: &mut [f32], u: &mut [f32]) {
-    use std::arch::x86_64::*;
-
-    use super::vmath::softplus512;
-    let ch = x.channels;
-    let mask = lane_mask(ch - c0);
-    assert!(dt.len() >= x.len * LANES && u.len() >= x.len * LANES);
-    // SAFETY: rows t < len of `u` and Δ hold columns c0..c0+count (checked
-    // by `check`), masked lanes are not read, and `dt`/`u` hold `len` rows
-    // of 16 (asserted). Rows past `len` in a last group are computed on
-    // row `len - 1` and not stored.
-    unsafe {
-        for t in 0..x.len {
-            let uv = _mm512_maskz_loadu_ps(mask, x.u.as_ptr().add(t * ch + c0));
-            _mm512_storeu_ps(u.as_mut_ptr().add(t * LANES), uv);
-        }
-        match x.delta {
-            Delta::Given(d) => {
-                for t in 0..x.len {
-                    let v = _mm512_maskz_loadu_ps(mask, d.as_ptr().add(t * ch + c0));
-                    _mm512_storeu_ps(dt.as_mut_ptr().add(t * LANES), v);
-                }
-            }
-            Delta::Projected {
-                x: xr,
-                stride,
-                rank,
-                weight_t,
-                bias,
-            } => {
-                let b = _mm512_maskz_loadu_ps(mask, bias.as_ptr().add(c0));
-                let wb = weight_t.as_ptr().add((c0 / LANES) * rank * LANES);
-                for t0 in (0..x.len).step_by(PREPARE_ROWS) {
-                    let rows: [*const f32; PREPARE_ROWS] =
-                        std::array::from_fn(|i| xr.as_ptr().add((t0 + i).min(x.len - 1) * stride));
-                    let mut v = [b; PREPARE_ROWS];
-                    for r in 0..rank {
-                        let w = _mm512_loadu_ps(wb.add(r * LANES));
-                        for i in 0..PREPARE_ROWS {
-                            v[i] = _mm512_fmadd_ps(_mm512_set1_ps(*rows[i].add(r)), w, v[i]);
-                        }
-                    }
-                    for (i, v) in v.iter().enumerate().take(x.len - t0) {
-                        _mm512_storeu_ps(dt.as_mut_ptr().add((t0 + i) * LANES), softplus512(*v));
-                    }
-                }
-            }
-        }
-    }
-}
-
-/// Tokens whose Δ [`prepare_avx512`] computes together.
-#[cfg(target_arch = "x86_64")]
-const PREPARE_ROWS: usize = 8;
-
-/// [`finish`] in AVX-512 intrinsics: `y = (acc + D·u) [· silu(g)]` with a
-/// vector silu and masked stores of the block's valid columns.
-///
-/// # Safety
-/// As [`finish`], and the CPU must have AVX-512F.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn finish_avx512(x: &ScanFast<'_>, c0: usize, acc: &[f32], u: &[f32], y: Shared) {
-    use std::arch::x86_64::*;
-
-    use super::vmath::silu512;
-    let ch = x.channels;
-    let mask = lane_mask(ch - c0);
-    assert!(acc.len() >= x.len * LANES && u.len() >= x.len * LANES);
-    // SAFETY: the caller's contract for `y`; `acc`/`u` hold `len` rows of
-    // 16 (asserted), and the gate rows hold columns c0..c0+count (checked
-    // by `check`); masked lanes are neither read nor written.
-    unsafe {
-        let dv = _mm512_maskz_loadu_ps(mask, x.d.as_ptr().add(c0));
-        for t in 0..x.len {
-            let mut v = _mm512_fmadd_ps(
-                dv,
-                _mm512_loadu_ps(u.as_ptr().add(t * LANES)),
-                _mm512_loadu_ps(acc.as_ptr().add(t * LANES)),
-            );
-            if let Some((g, stride)) = x.gate {
-                let gv = _mm512_maskz_loadu_ps(mask, g.as_ptr().add(t * stride + c0));
-                v = _mm512_mul_ps(v, silu512(gv));
-            }
-            _mm512_mask_storeu_ps(y.get().add(t * ch + c0), mask, v);
-        }
-    }
-}
-
-/// The first `n` (at most 16) lanes.
-#[cfg(target_arch = "x86_64")]
-fn lane_mask(n: usize) -> u16 {
-    ((1u32 << n.min(LANES)) - 1) as u16
+    // SAFETY: as above.
+    unsafe { (k.scan_finish)(x, c0, acc, u, out.get()) };
 }
 
 /// Every slice of `x` (and a `y` of `y_len` values) long enough.
@@ -411,21 +287,9 @@ impl Shared {
     }
 }
 
-dispatch!(prepare, prepare_body, (x: &ScanFast<'_>, c0: usize, dt: &mut [f32], u: &mut [f32]));
-dispatch!(
-    chunk_scan,
-    chunk_body,
-    (dt: &[f32], u: &[f32], a2: &[f32; CHUNK * LANES], bc: &[f32], acc: &mut [f32])
-);
-dispatch!(
-    finish_row,
-    finish_body,
-    (acc: &[f32], u: &[f32], d: &[f32], g: Option<&[f32]>, y: &mut [f32])
-);
-
 /// Δ and `u` of channels `c0..c0+16` (zeros past `channels`) as `[t][16]`.
 #[inline(always)]
-fn prepare_body(x: &ScanFast<'_>, c0: usize, dt: &mut [f32], u: &mut [f32]) {
+pub(crate) fn prepare_body(x: &ScanFast<'_>, c0: usize, dt: &mut [f32], u: &mut [f32]) {
     let ch = x.channels;
     let count = LANES.min(ch - c0);
     for t in 0..x.len {
@@ -477,7 +341,7 @@ pub fn exp2_approx(x: f32) -> f32 {
 /// coefficients of `f⁰..f⁵` (Remez exchange; two degrees fewer than the
 /// Taylor series for the same f32 accuracy, which saves two of the scan's
 /// fifteen vector operations per state).
-const POLY: [f32; 6] = [
+pub(crate) const POLY: [f32; 6] = [
     1.000_000_1,
     0.693_146_97,
     0.240_221_2,
@@ -496,7 +360,13 @@ fn poly(f: f32) -> f32 {
 /// One chunk of 16 states over the whole sequence, lanes code:
 /// `acc[t] += Σ_j s_j[t]·C[t,j]`.
 #[inline(always)]
-fn chunk_body(dt: &[f32], u: &[f32], a2: &[f32; CHUNK * LANES], bc: &[f32], acc: &mut [f32]) {
+pub(crate) fn chunk_body(
+    dt: &[f32],
+    u: &[f32],
+    a2: &[f32; CHUNK * LANES],
+    bc: &[f32],
+    acc: &mut [f32],
+) {
     let mut s = [[0.0f32; LANES]; CHUNK];
     let len = acc.len() / LANES;
     for t in 0..len {
@@ -519,85 +389,28 @@ fn chunk_body(dt: &[f32], u: &[f32], a2: &[f32; CHUNK * LANES], bc: &[f32], acc:
     }
 }
 
-/// [`chunk_body`] in AVX-512 intrinsics, the 16 states in 16 registers.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-fn chunk_avx512(dt: &[f32], u: &[f32], a2: &[f32; CHUNK * LANES], bc: &[f32], acc: &mut [f32]) {
-    use std::arch::x86_64::*;
-    let len = acc.len() / LANES;
-    assert!(dt.len() >= len * LANES && u.len() >= len * LANES && bc.len() >= len * 2 * CHUNK);
-    // SAFETY: every load and store below is inside the slices, whose
-    // lengths the assert checks (`a2` is one chunk by type).
-    unsafe {
-        let mut s = [_mm512_setzero_ps(); CHUNK];
-        let c: [__m512; 6] = POLY.map(|v| _mm512_set1_ps(v));
-        for t in 0..len {
-            let dtv = _mm512_loadu_ps(dt.as_ptr().add(t * LANES));
-            let uv = _mm512_loadu_ps(u.as_ptr().add(t * LANES));
-            let dtu = _mm512_mul_ps(dtv, uv);
-            let bct = bc.as_ptr().add(t * 2 * CHUNK);
-            let ap = acc.as_mut_ptr().add(t * LANES);
-            // Two partial sums of the output, over even and odd states,
-            // halve its chain of dependent FMAs.
-            let mut y = [_mm512_loadu_ps(ap), _mm512_setzero_ps()];
-            // Written out per state (a loop here was not unrolled, which
-            // kept the states in memory): constant indices keep them in
-            // registers.
-            macro_rules! state {
-                ($($j:literal)+) => {$(
-                    let x = _mm512_mul_ps(dtv, _mm512_loadu_ps(a2.as_ptr().add($j * LANES)));
-                    let k = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(x);
-                    let f = _mm512_sub_ps(x, k);
-                    let mut p = c[5];
-                    p = _mm512_fmadd_ps(p, f, c[4]);
-                    p = _mm512_fmadd_ps(p, f, c[3]);
-                    p = _mm512_fmadd_ps(p, f, c[2]);
-                    p = _mm512_fmadd_ps(p, f, c[1]);
-                    p = _mm512_fmadd_ps(p, f, c[0]);
-                    let e = _mm512_scalef_ps(p, k);
-                    let bj = _mm512_set1_ps(*bct.add($j));
-                    s[$j] = _mm512_fmadd_ps(e, s[$j], _mm512_mul_ps(dtu, bj));
-                    y[$j % 2] = _mm512_fmadd_ps(s[$j], _mm512_set1_ps(*bct.add(CHUNK + $j)), y[$j % 2]);
-                )+};
-            }
-            state!(0 1 2 3 4 5 6 7 8 9 10 11 12 13 14 15);
-            _mm512_storeu_ps(ap, _mm512_add_ps(y[0], y[1]));
-        }
-    }
-}
-
 /// `y[t, c0..] = (acc + D·u) [· silu(g)]` for the block's valid channels.
 ///
 /// # Safety
 /// `y` must hold `len×channels` values whose columns `c0..c0+16` no one
 /// else touches meanwhile.
-unsafe fn finish(isa: Isa, x: &ScanFast<'_>, c0: usize, acc: &[f32], u: &[f32], y: Shared) {
+#[inline(always)]
+pub(crate) unsafe fn finish_body(x: &ScanFast<'_>, c0: usize, acc: &[f32], u: &[f32], y: *mut f32) {
     let ch = x.channels;
     let count = LANES.min(ch - c0);
     let d = &x.d[c0..c0 + count];
     for t in 0..x.len {
         // SAFETY: the caller's contract; the row's columns are inside `y`.
-        let row = unsafe { std::slice::from_raw_parts_mut(y.get().add(t * ch + c0), count) };
+        let row = unsafe { std::slice::from_raw_parts_mut(y.add(t * ch + c0), count) };
         let g = x.gate.map(|(g, stride)| &g[t * stride + c0..][..count]);
-        finish_row(
-            isa,
-            &acc[t * LANES..][..count],
-            &u[t * LANES..][..count],
-            d,
-            g,
-            row,
-        );
-    }
-}
-
-#[inline(always)]
-fn finish_body(acc: &[f32], u: &[f32], d: &[f32], g: Option<&[f32]>, y: &mut [f32]) {
-    for (i, y) in y.iter_mut().enumerate() {
-        let v = acc[i] + d[i] * u[i];
-        *y = match g {
-            Some(g) => v * silu(g[i]),
-            None => v,
-        };
+        let (acc, u) = (&acc[t * LANES..][..count], &u[t * LANES..][..count]);
+        for (i, y) in row.iter_mut().enumerate() {
+            let v = acc[i] + d[i] * u[i];
+            *y = match g {
+                Some(g) => v * silu(g[i]),
+                None => v,
+            };
+        }
     }
 }
 

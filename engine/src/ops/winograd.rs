@@ -11,8 +11,9 @@
 //!   transforms the block's input tiles (`V = Bᵀ d B`, zeros outside the
 //!   image, so there is no padded copy) into `[16][tiles][Cin]`, runs the 16
 //!   GEMMs `M_ξ = V_ξ · U_ξ` per channel block on the register-blocked
-//!   micro-kernel of [`super::conv2d_fast`] (AVX-512, AVX2+FMA or portable),
-//!   and stores `Aᵀ M A` with bias, residual and ReLU fused.
+//!   micro-kernel of the kernel table ([`super::kernels`]), and stores
+//!   `Aᵀ M A` with bias, residual and ReLU fused (both transforms are
+//!   entries of the table too).
 //!
 //! Layer 4 (512 channels, 8×10 maps) streams its weights from memory, and
 //! F(2,3) adds 16/9 to that traffic, yet it still wins there (see
@@ -25,8 +26,9 @@ use autograsp_loaders::ConvBn;
 use rayon::prelude::*;
 
 use super::conv2d::check_conv_shapes;
-use super::conv2d_fast::{BLOCK, PackedConv, Tile, conv2d_fast, run_pixels};
-use super::isa::{Isa, dispatch};
+use super::conv2d_fast::{BLOCK, PackedConv, Tile, conv2d_fast};
+use super::isa::Isa;
+use super::kernels::{Kernels, kernels};
 use crate::error::EngineError;
 
 /// Convolutions with more output channels than this stay direct: the
@@ -37,14 +39,14 @@ use crate::error::EngineError;
 pub const MAX_CHANNELS: usize = 512;
 
 /// Positions of the 4×4 transformed tile.
-const XI: usize = 16;
+pub(crate) const XI: usize = 16;
 
 /// Tiles per GEMM and output-transform pass (their 16 GEMM outputs stay in
 /// L1/L2): two 12-pixel micro-kernel tiles.
 const SUB: usize = 24;
 
 /// Input channels transformed together as SIMD lanes.
-const LANES: usize = 16;
+pub(crate) const LANES: usize = 16;
 
 /// A task's transformed input stays under this many bytes (L2-resident
 /// on this machine's 2 MiB L2 beside one group's weights).
@@ -197,11 +199,7 @@ pub fn conv2d_winograd(
         residual.map(<[f32]>::len),
         out.len(),
     )?;
-    let isa = if isa.is_available() {
-        isa
-    } else {
-        Isa::Portable
-    };
+    let k = kernels(isa);
     let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
     let tiles = th * tw;
     let blocks = conv.blocks();
@@ -229,7 +227,8 @@ pub fn conv2d_winograd(
         let transform = |(tblk, v): (usize, &mut [f32])| {
             let t0 = tblk * tb;
             let nt = tb.min(tiles - t0);
-            input_transform(isa, input, h, w, conv.cin, tw, t0, nt, v);
+            // SAFETY: the table's ISA runs here; the shape check sized `input`.
+            unsafe { (k.wino_input)(input, h, w, conv.cin, tw, t0, nt, v) };
         };
         let v = &mut scratch[..tile_blocks * per_block];
         if parallel {
@@ -250,20 +249,7 @@ pub fn conv2d_winograd(
         let v = transformed.map(|v| &v[tblk * XI * tb * conv.cin..][..XI * nt * conv.cin]);
         // SAFETY: tasks cover disjoint tiles × channel blocks, so each
         // writes its own output values; the shape check bounds them all.
-        unsafe {
-            run_task(
-                isa,
-                conv,
-                &geom,
-                input,
-                v,
-                residual,
-                out_ptr,
-                t0,
-                nt,
-                b0..b1,
-            )
-        };
+        unsafe { run_task(k, conv, &geom, input, v, residual, out_ptr, t0, nt, b0..b1) };
     };
     let tasks = tile_blocks * groups;
     if parallel {
@@ -318,14 +304,14 @@ fn plan(tiles: usize, cin: usize, blocks: usize, threads: usize) -> (usize, usiz
 
 /// The sizes one call shares with its tasks.
 #[derive(Debug, Clone, Copy)]
-struct Geometry {
-    h: usize,
-    w: usize,
+pub(crate) struct Geometry {
+    pub(crate) h: usize,
+    pub(crate) w: usize,
     /// Tiles per row.
-    tw: usize,
-    cin: usize,
-    cout: usize,
-    relu: bool,
+    pub(crate) tw: usize,
+    pub(crate) cin: usize,
+    pub(crate) cout: usize,
+    pub(crate) relu: bool,
 }
 
 /// A pointer that may cross into rayon tasks (each writes its own values).
@@ -349,7 +335,7 @@ impl Shared {
 /// and channel blocks of this task.
 #[allow(clippy::too_many_arguments)]
 unsafe fn run_task(
-    isa: Isa,
+    k: &Kernels,
     conv: &WinogradConv,
     g: &Geometry,
     input: &[f32],
@@ -372,7 +358,8 @@ unsafe fn run_task(
             Some(v) => v,
             None => {
                 grow(own, XI * nt * g.cin);
-                input_transform(isa, input, g.h, g.w, g.cin, g.tw, t0, nt, own);
+                // SAFETY: the table's ISA runs here; the caller sized `input`.
+                unsafe { (k.wino_input)(input, g.h, g.w, g.cin, g.tw, t0, nt, own) };
                 own
             }
         };
@@ -404,147 +391,23 @@ unsafe fn run_task(
                     // SAFETY: `v` holds `nt` tiles of `cin` values per position
                     // (`ns` from `s0` used), the packed weights `cin × 32` per
                     // (position, block), and `m` `ns × 32` per position.
-                    unsafe { run_pixels(isa, &tile, ns) };
+                    unsafe { (k.tile)(&tile, ns) };
                 }
                 let bias = &conv.bias[blk * BLOCK..][..BLOCK];
-                #[cfg(target_arch = "x86_64")]
-                if matches!(isa, Isa::Amx | Isa::Avx512) {
-                    // SAFETY: `isa` is one this CPU runs (checked by the
-                    // caller), so it has AVX-512F; the rest is forwarded.
-                    unsafe { output_store_avx512(g, m, ns, bias, residual, out, t0 + s0, blk) };
-                    continue;
-                }
-                output_transform(isa, m, ns, bias, y);
-                // SAFETY: forwarded from the caller.
-                unsafe { store(isa, g, y, residual, out, t0 + s0, ns, blk) };
+                // SAFETY: forwarded from the caller; `m` holds the 16 GEMM
+                // outputs of the `ns` tiles, `y` their transform.
+                unsafe { (k.wino_output)(g, m, ns, bias, residual, out.get(), t0 + s0, blk, y) };
             }
         }
     });
 }
-
-dispatch!(
-    input_generic,
-    input_body,
-    (input: &[f32], h: usize, w: usize, cin: usize, tw: usize, t0: usize, nt: usize, v: &mut [f32])
-);
-
-/// `V = Bᵀ d B` of tiles `t0..t0+nt` into `v` (see [`input_body`]) on the
-/// `isa` path: AVX-512 intrinsics where the CPU has them (the tile's 16
-/// input vectors and their transform stay in registers), else the generic
-/// body compiled for the path.
-#[allow(clippy::too_many_arguments)]
-fn input_transform(
-    isa: Isa,
-    input: &[f32],
-    h: usize,
-    w: usize,
-    cin: usize,
-    tw: usize,
-    t0: usize,
-    nt: usize,
-    v: &mut [f32],
-) {
-    #[cfg(target_arch = "x86_64")]
-    if matches!(isa, Isa::Amx | Isa::Avx512) && isa.is_available() {
-        // SAFETY: the CPU has AVX-512F (checked just above).
-        unsafe { input_avx512(input, h, w, cin, tw, t0, nt, v) };
-        return;
-    }
-    input_generic(isa, input, h, w, cin, tw, t0, nt, v);
-}
-
-/// [`input_body`] in AVX-512 intrinsics: per tile and 16 channels, the 16
-/// input vectors (zero outside the image) loaded, transformed in registers
-/// and stored, masked to the channels left in a last block.
-///
-/// # Safety
-/// The CPU must have AVX-512F.
-#[cfg(target_arch = "x86_64")]
-#[allow(clippy::too_many_arguments)]
-#[target_feature(enable = "avx512f")]
-unsafe fn input_avx512(
-    input: &[f32],
-    h: usize,
-    w: usize,
-    cin: usize,
-    tw: usize,
-    t0: usize,
-    nt: usize,
-    v: &mut [f32],
-) {
-    use std::arch::x86_64::*;
-    let slab = nt * cin;
-    assert!(input.len() >= h * w * cin && v.len() >= XI * slab);
-    for i in 0..nt {
-        let (ty, tx) = ((t0 + i) / tw, (t0 + i) % tw);
-        let (rows, cols) = (tile_lines(ty, h), tile_lines(tx, w));
-        for c0 in (0..cin).step_by(LANES) {
-            let mask = ((1u32 << LANES.min(cin - c0)) - 1) as __mmask16;
-            // Input value (r, c) of the tile: zero outside the image. (Macros,
-            // not closures: a closure is not compiled for AVX-512 and would
-            // be called out of line with its vectors in memory.)
-            macro_rules! load {
-                ($r:expr, $c:expr) => {
-                    match (rows[$r], cols[$c]) {
-                        // SAFETY: pixel (iy, ix) is inside the image, whose
-                        // `h·w·cin` values `input` holds (asserted); lanes
-                        // past `cin - c0` are masked off.
-                        (Some(iy), Some(ix)) => unsafe {
-                            _mm512_maskz_loadu_ps(
-                                mask,
-                                input.as_ptr().add((iy * w + ix) * cin + c0),
-                            )
-                        },
-                        _ => _mm512_setzero_ps(),
-                    }
-                };
-            }
-            // Bᵀ on the columns, then B on the rows: out(a, b) from the
-            // column values t[0..4][a].
-            macro_rules! column {
-                ($c:expr) => {{
-                    let (d0, d1, d2, d3) = (load!(0, $c), load!(1, $c), load!(2, $c), load!(3, $c));
-                    [
-                        _mm512_sub_ps(d0, d2),
-                        _mm512_add_ps(d1, d2),
-                        _mm512_sub_ps(d2, d1),
-                        _mm512_sub_ps(d1, d3),
-                    ]
-                }};
-            }
-            let t = [column!(0), column!(1), column!(2), column!(3)];
-            // Position (a, b) of tile i, channels c0.. (masked to `cin`),
-            // lies inside `v`'s `16·nt·cin` values (asserted).
-            let dst = v.as_mut_ptr().wrapping_add(i * cin + c0);
-            macro_rules! row {
-                ($a:expr) => {{
-                    let out = [
-                        _mm512_sub_ps(t[0][$a], t[2][$a]),
-                        _mm512_add_ps(t[1][$a], t[2][$a]),
-                        _mm512_sub_ps(t[2][$a], t[1][$a]),
-                        _mm512_sub_ps(t[1][$a], t[3][$a]),
-                    ];
-                    for (b, o) in out.into_iter().enumerate() {
-                        // SAFETY: as above.
-                        unsafe { _mm512_mask_storeu_ps(dst.add(($a * 4 + b) * slab), mask, o) };
-                    }
-                }};
-            }
-            row!(0);
-            row!(1);
-            row!(2);
-            row!(3);
-        }
-    }
-}
-dispatch!(output_transform, output_body, (m: &[f32], nt: usize, bias: &[f32], y: &mut [f32]));
 
 /// `V = Bᵀ d B` of tiles `t0..t0+nt` into `v` as `[16][nt][cin]`, with
 /// `Bᵀ = [1 0 -1 0; 0 1 1 0; 0 -1 1 0; 0 1 0 -1]` and zeros outside the
 /// image.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
-fn input_body(
+pub(crate) fn input_body(
     input: &[f32],
     h: usize,
     w: usize,
@@ -609,7 +472,7 @@ fn input_body(
 /// The input rows (or columns) of the four rows (columns) of tile row
 /// (column) `base`, `2·base - 1 ..= 2·base + 2`, where inside `0..n`.
 #[inline(always)]
-fn tile_lines(base: usize, n: usize) -> [Option<usize>; 4] {
+pub(crate) fn tile_lines(base: usize, n: usize) -> [Option<usize>; 4] {
     let at = |r: usize| (base * 2 + r).checked_sub(1).filter(|&v| v < n);
     [at(0), at(1), at(2), at(3)]
 }
@@ -656,163 +519,30 @@ fn output_body(m: &[f32], nt: usize, bias: &[f32], y: &mut [f32]) {
     }
 }
 
-/// [`output_body`] and [`store`] in one pass of AVX-512 intrinsics: per
-/// tile and half block, the 16 GEMM outputs loaded, `Aᵀ M A + bias` in
-/// registers, and the valid pixels stored with the residual and ReLU,
-/// masked to the block's channels.
+/// [`output_body`] then [`store_body`]: the generic
+/// [`crate::ops::kernels::WinoOutputFn`].
 ///
 /// # Safety
-/// As [`run_task`]; the CPU must have AVX-512F, and `m` must hold
-/// `16 × nt × 32` values.
-#[cfg(target_arch = "x86_64")]
+/// As [`crate::ops::kernels::WinoOutputFn`].
 #[allow(clippy::too_many_arguments)]
-#[target_feature(enable = "avx512f")]
-unsafe fn output_store_avx512(
+#[inline(always)]
+pub(crate) unsafe fn output_store_body(
     g: &Geometry,
     m: &[f32],
     nt: usize,
     bias: &[f32],
     residual: Option<&[f32]>,
-    out: Shared,
+    out: *mut f32,
     t0: usize,
     blk: usize,
+    y: &mut [f32],
 ) {
-    use std::arch::x86_64::*;
-    assert!(m.len() >= XI * nt * BLOCK && bias.len() >= BLOCK);
-    if let Some(r) = residual {
-        assert!(r.len() >= g.h * g.w * g.cout);
-    }
-    let c0 = blk * BLOCK;
-    let nch = BLOCK.min(g.cout - c0);
-    let zero = _mm512_setzero_ps();
-    for half in 0..2 {
-        let lanes = nch.saturating_sub(half * 16).min(16);
-        if lanes == 0 {
-            continue;
-        }
-        let mask = ((1u32 << lanes) - 1) as __mmask16;
-        let h0 = half * 16;
-        // SAFETY: `bias` holds a block (asserted).
-        let b = unsafe { _mm512_loadu_ps(bias.as_ptr().add(h0)) };
-        for i in 0..nt {
-            // SAFETY: position xi of tile i, this half, inside `m`
-            // (asserted).
-            macro_rules! mv {
-                ($xi:expr) => {
-                    unsafe { _mm512_loadu_ps(m.as_ptr().add(($xi * nt + i) * BLOCK + h0)) }
-                };
-            }
-            // Aᵀ on the columns: s(b) and s(4 + b) from column b.
-            macro_rules! column {
-                ($b:expr) => {{
-                    let (m0, m1, m2, m3) = (mv!($b), mv!(4 + $b), mv!(8 + $b), mv!(12 + $b));
-                    (
-                        _mm512_add_ps(_mm512_add_ps(m0, m1), m2),
-                        _mm512_sub_ps(_mm512_sub_ps(m1, m2), m3),
-                    )
-                }};
-            }
-            let cols = [column!(0), column!(1), column!(2), column!(3)];
-            let (ty, tx) = ((t0 + i) / g.tw, (t0 + i) % g.tw);
-            for r in 0..2 {
-                let py = ty * 2 + r;
-                if py >= g.h {
-                    continue;
-                }
-                let (s0, s1, s2, s3) = if r == 0 {
-                    (cols[0].0, cols[1].0, cols[2].0, cols[3].0)
-                } else {
-                    (cols[0].1, cols[1].1, cols[2].1, cols[3].1)
-                };
-                let pair = [
-                    _mm512_add_ps(_mm512_add_ps(_mm512_add_ps(s0, s1), s2), b),
-                    _mm512_add_ps(_mm512_sub_ps(_mm512_sub_ps(s1, s2), s3), b),
-                ];
-                for (c, mut v) in pair.into_iter().enumerate() {
-                    let px = tx * 2 + c;
-                    if px >= g.w {
-                        continue;
-                    }
-                    let off = (py * g.w + px) * g.cout + c0 + h0;
-                    if let Some(res) = residual {
-                        // SAFETY: pixel (py, px) is inside the image
-                        // (asserted size), channels masked to `cout`.
-                        v = _mm512_add_ps(v, unsafe {
-                            _mm512_maskz_loadu_ps(mask, res.as_ptr().add(off))
-                        });
-                    }
-                    if g.relu {
-                        v = _mm512_max_ps(v, zero);
-                    }
-                    // SAFETY: the caller's contract: this task alone writes
-                    // these values, inside the `h×w×cout` output.
-                    unsafe { _mm512_mask_storeu_ps(out.get().add(off), mask, v) };
-                }
-            }
-        }
-    }
-}
-
-/// Store the valid pixels of tiles `t0..t0+nt` for channel block `blk`
-/// with the residual and ReLU, compiled for `isa`.
-///
-/// # Safety
-/// As [`run_task`]; `isa` must be one this CPU runs.
-#[allow(clippy::too_many_arguments)]
-unsafe fn store(
-    isa: Isa,
-    g: &Geometry,
-    y: &[f32],
-    residual: Option<&[f32]>,
-    out: Shared,
-    t0: usize,
-    nt: usize,
-    blk: usize,
-) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[allow(clippy::too_many_arguments)]
-        #[target_feature(enable = "avx512f")]
-        unsafe fn v4(
-            g: &Geometry,
-            y: &[f32],
-            r: Option<&[f32]>,
-            o: Shared,
-            t0: usize,
-            nt: usize,
-            b: usize,
-        ) {
-            // SAFETY: forwarded.
-            unsafe { store_body(g, y, r, o, t0, nt, b) }
-        }
-        #[allow(clippy::too_many_arguments)]
-        #[target_feature(enable = "avx2,fma")]
-        unsafe fn v3(
-            g: &Geometry,
-            y: &[f32],
-            r: Option<&[f32]>,
-            o: Shared,
-            t0: usize,
-            nt: usize,
-            b: usize,
-        ) {
-            // SAFETY: forwarded.
-            unsafe { store_body(g, y, r, o, t0, nt, b) }
-        }
-        match isa {
-            // SAFETY: the caller checked that the CPU runs `isa`.
-            Isa::Amx | Isa::Avx512 => return unsafe { v4(g, y, residual, out, t0, nt, blk) },
-            // SAFETY: as above.
-            Isa::Avx2Fma => return unsafe { v3(g, y, residual, out, t0, nt, blk) },
-            Isa::Portable => {}
-        }
-    }
-    let _ = isa;
-    // SAFETY: forwarded.
+    output_body(m, nt, bias, y);
+    // SAFETY: forwarded from the caller.
     unsafe { store_body(g, y, residual, out, t0, nt, blk) }
 }
 
-/// [`store`]'s body: `out = [relu](y [+ residual])` per valid pixel.
+/// `out = [relu](y [+ residual])` per valid pixel of the tiles.
 ///
 /// # Safety
 /// As [`run_task`].
@@ -821,7 +551,7 @@ unsafe fn store_body(
     g: &Geometry,
     y: &[f32],
     residual: Option<&[f32]>,
-    out: Shared,
+    out: *mut f32,
     t0: usize,
     nt: usize,
     blk: usize,
@@ -843,7 +573,7 @@ unsafe fn store_body(
                 let off = (py * g.w + px) * g.cout + c0;
                 // SAFETY: the caller's contract: this task alone writes
                 // these `nch` values, inside the `h×w×cout` output.
-                let dst = unsafe { std::slice::from_raw_parts_mut(out.get().add(off), nch) };
+                let dst = unsafe { std::slice::from_raw_parts_mut(out.add(off), nch) };
                 let src = &y[(i * 4 + r * 2 + c) * BLOCK..][..nch];
                 match residual {
                     Some(res) => {

@@ -1,0 +1,171 @@
+//! AVX2 + FMA kernels (16 ymm registers): the conv/GEMM micro-kernel in
+//! intrinsics, and the generic bodies compiled for AVX2+FMA.
+
+use std::arch::x86_64::*;
+
+use crate::ops::conv2d_fast::{BLOCK, Tile, at_pixel};
+use crate::ops::isa::Isa;
+use crate::ops::kernels::{KernelNames, Kernels, generic_bodies_for};
+
+generic_bodies_for!("avx2,fma");
+
+/// The generic table with AVX2's entries.
+pub(crate) fn plug(mut k: Kernels) -> Kernels {
+    k.isa = Isa::Avx2Fma;
+    k.names = KernelNames {
+        tile: "avx2 6x16 kc256",
+        winograd: "lanes@avx2",
+        scan: "lanes@avx2",
+        elementwise: "lanes@avx2",
+    };
+    k.tile = run_pixels;
+    k.tile_pixels = 6;
+    k.wino_input = wino_input;
+    k.wino_output = wino_output;
+    k.scan_prepare = scan_prepare;
+    k.scan_chunk = scan_chunk;
+    k.scan_finish = scan_finish;
+    k.conv1d = conv1d;
+    k.layer_norm = layer_norm;
+    k.maxpool_row = maxpool_row;
+    k.image_norm = image_norm;
+    k
+}
+
+/// Input channels per K block of a 1×1 tile: a half block's weight panel
+/// (`KC × 16` values, 16 KiB) stays in L1 while every 6-pixel tile of the
+/// run reads it, instead of streaming the whole `cin × 32` panel (64–128
+/// KiB for the Mamba projections) from L2 once per tile.
+const KC: usize = 256;
+
+/// `n` pixels: per half block (16 channels), per K block where the tile
+/// is 1×1 (the projections and the Winograd GEMMs) and the block full,
+/// tiles of 6 pixels, then one tile of the rest.
+///
+/// # Safety
+/// As [`crate::ops::kernels::TileFn`]; the CPU has AVX2 and FMA.
+unsafe fn run_pixels(t: &Tile, n: usize) {
+    let kblocked = t.nky * t.nkx == 1 && t.nch == BLOCK && t.cin > KC;
+    let kc = if kblocked { KC } else { t.cin.max(1) };
+    for half in 0..2 {
+        if half * 16 >= t.nch {
+            break;
+        }
+        let mut k0 = 0;
+        loop {
+            let part = Part {
+                half,
+                k0,
+                k1: (k0 + kc).min(t.cin),
+                first: k0 == 0,
+                last: k0 + kc >= t.cin,
+            };
+            let mut p0 = 0;
+            while n - p0 >= 6 {
+                // SAFETY: the caller's tile covers these pixels.
+                unsafe { tile_6x16::<6>(t, p0, &part) };
+                p0 += 6;
+            }
+            // SAFETY: as above.
+            unsafe {
+                match n - p0 {
+                    5 => tile_6x16::<5>(t, p0, &part),
+                    4 => tile_6x16::<4>(t, p0, &part),
+                    3 => tile_6x16::<3>(t, p0, &part),
+                    2 => tile_6x16::<2>(t, p0, &part),
+                    1 => tile_6x16::<1>(t, p0, &part),
+                    _ => {}
+                }
+            }
+            if part.last {
+                break;
+            }
+            k0 += kc;
+        }
+    }
+}
+
+/// The part of the reduction and of the block one tile call computes.
+struct Part {
+    /// Half block: channels `16·half ..16·half + 16`.
+    half: usize,
+    /// Input channels `k0..k1` of every tap.
+    k0: usize,
+    k1: usize,
+    /// The first K block: start from the bias and the residual, not from
+    /// the partial sums already in the output.
+    first: bool,
+    /// The last K block: apply the ReLU.
+    last: bool,
+}
+
+/// The AVX2+FMA micro-kernel: `P ≤ 6` pixels × 16 channels in `2·P ≤ 12`
+/// accumulators, 2 weight registers and one broadcast input (15 of the
+/// 16 ymm registers). The residual is added at the start, so K blocks
+/// after the first continue from the output (which the residual may be).
+#[target_feature(enable = "avx2,fma")]
+unsafe fn tile_6x16<const P: usize>(t: &Tile, first: usize, part: &Part) {
+    let (inp, out, res) = at_pixel(t, first);
+    let h0 = part.half * 16;
+    let nch = (t.nch - h0).min(16);
+    // SAFETY: the caller guarantees the tile's pointers cover every tap
+    // and pixel read, the block's 32 weight and bias values per row, and
+    // `nch` channels of each output (and residual) pixel; partial halves
+    // go through a stack copy so only `nch` channels are read and written.
+    unsafe {
+        let mut acc = [[_mm256_setzero_ps(); 2]; P];
+        for (p, a) in acc.iter_mut().enumerate() {
+            let o = out.add(p * t.ostride + h0);
+            if part.first {
+                let mut v = [0.0f32; 16];
+                std::ptr::copy_nonoverlapping(t.bias.add(h0), v.as_mut_ptr(), 16);
+                if !res.is_null() {
+                    let r = res.add(p * t.ostride + h0);
+                    for (j, v) in v.iter_mut().enumerate().take(nch) {
+                        *v += *r.add(j);
+                    }
+                }
+                a[0] = _mm256_loadu_ps(v.as_ptr());
+                a[1] = _mm256_loadu_ps(v.as_ptr().add(8));
+            } else {
+                // Only K-blocked calls (full blocks) get here.
+                a[0] = _mm256_loadu_ps(o);
+                a[1] = _mm256_loadu_ps(o.add(8));
+            }
+        }
+        for ky in 0..t.nky {
+            for kx in 0..t.nkx {
+                let ip = inp.add(ky * t.row + kx * t.tapx);
+                let wp = t.wgt.add(ky * t.wky + kx * t.wkx + h0);
+                for ci in part.k0..part.k1 {
+                    let w = wp.add(ci * BLOCK);
+                    let w0 = _mm256_loadu_ps(w);
+                    let w1 = _mm256_loadu_ps(w.add(8));
+                    for (p, a) in acc.iter_mut().enumerate() {
+                        let x = _mm256_broadcast_ss(&*ip.add(p * t.px + ci));
+                        a[0] = _mm256_fmadd_ps(x, w0, a[0]);
+                        a[1] = _mm256_fmadd_ps(x, w1, a[1]);
+                    }
+                }
+            }
+        }
+        let zero = _mm256_setzero_ps();
+        for (p, a) in acc.iter().enumerate() {
+            let o = out.add(p * t.ostride + h0);
+            let (mut v0, mut v1) = (a[0], a[1]);
+            if part.last && t.relu {
+                v0 = _mm256_max_ps(v0, zero);
+                v1 = _mm256_max_ps(v1, zero);
+            }
+            if nch == 16 {
+                _mm256_storeu_ps(o, v0);
+                _mm256_storeu_ps(o.add(8), v1);
+            } else {
+                let mut v = [0.0f32; 16];
+                _mm256_storeu_ps(v.as_mut_ptr(), v0);
+                _mm256_storeu_ps(v.as_mut_ptr().add(8), v1);
+                std::ptr::copy_nonoverlapping(v.as_ptr(), o, nch);
+            }
+        }
+    }
+}
