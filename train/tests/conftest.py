@@ -93,7 +93,10 @@ def tiny_dataset(tmp_path_factory) -> tuple[Path, list[dict]]:
 
 @pytest.fixture(scope="session")
 def tiny_run(tiny_dataset, tmp_path_factory) -> Path:
-    """One brief fit on the tiny config (shared by the fit and round-trip tests)."""
+    """One brief fit on the tiny config (shared by the fit and round-trip
+    tests). lr 1e-3 instead of the recipe's 1e-4, so that 8 steps move the
+    weights far enough for the loss test to see; the backbone's 1e-5 and the
+    rest of the recipe are the defaults."""
     root, _ = tiny_dataset
     run = tmp_path_factory.mktemp("run") / "run"
     run_train(
