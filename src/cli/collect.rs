@@ -230,6 +230,7 @@ pub fn run(a: CollectArgs) -> anyhow::Result<()> {
                 .as_deref_mut()
                 .map(|o| -> &mut dyn ModeSource { o }),
             &mut pump,
+            camera.as_ref().map(|c| c.counts()),
         )?;
         match &ran.outcome {
             EpisodeOutcome::Kept(s) => {
@@ -285,6 +286,7 @@ fn run_episode(
     teleop: Option<&mut dyn TargetSource>,
     overrides: Option<&mut dyn ModeSource>,
     pump: &mut DatasetPump,
+    camera: Option<autograsp_hand::camera::CameraCounts>,
 ) -> anyhow::Result<Ran> {
     pump.begin()?;
     let config = ControlConfig {
@@ -306,6 +308,11 @@ fn run_episode(
         )
         .with_stop_flag(stop.clone())
         .with_step_hook(&mut steering)
+        .on_status(|_| {
+            if let Some(c) = &camera {
+                tracing::info!("{c}");
+            }
+        })
         .run()
     };
     match result {
