@@ -161,3 +161,23 @@ def test_export_refuses_a_state_dict_of_the_wrong_size(fixtures, tmp_path):
     assert proc.stderr.count("\n") == 1 and "expected shape" in proc.stderr, proc.stderr
     with pytest.raises(UserError):
         read_contract(tmp_path / "x.safetensors")
+
+
+def test_bf16_checkpoint(autograsp_bin, fixtures, tmp_path):
+    """The contract allows BF16 (and mixed) weights: predict widens them as the engine does."""
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    src = fixtures / "tiny" / "checkpoint.safetensors"
+    with safe_open(str(src), "pt") as f:
+        meta = dict(f.metadata())
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    mixed = {
+        k: (v.to(torch.bfloat16) if v.is_floating_point() and not k.startswith("norm.") and i % 2 == 0 else v)
+        for i, (k, v) in enumerate(sorted(tensors.items()))
+    }
+    out = tmp_path / "bf16.safetensors"
+    save_file(mixed, str(out), metadata=meta)
+    _, back = read_contract(out)
+    assert any(v.dtype == torch.bfloat16 for v in back.values())
+    compare("fixture tiny, mixed BF16/F16/F32", autograsp_bin, out, write_inputs(tmp_path / "in", TINY, seed=12), "cpu")
