@@ -88,8 +88,6 @@ def test_fit_cuda_without_cuda(tmp_path):
     import torch
 
     if torch.cuda.is_available():
-        import pytest
-
         pytest.skip("this machine has CUDA: the error under test cannot happen")
     one_line_error(run_train("fit", "--dataset", str(tmp_path), "--config", "tiny", "--out", str(tmp_path / "r"),
                              "--device", "cuda", check=False), "--device cuda", "no CUDA device")

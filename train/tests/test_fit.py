@@ -19,7 +19,7 @@ import torch
 from autograsp_train.data import LeRobotDataset
 from autograsp_train.model import VTMVAE, vae_loss
 from autograsp_train.train import load_run_checkpoint
-from conftest import FIT_STEPS, TINY, run_train
+from conftest import FIT_STEPS, TINY
 
 
 def _l1_at_zero_latent(ck_path, ds) -> float:
