@@ -967,5 +967,21 @@ fn bench_json_reports_stages_and_gflops() {
     }
     assert!(positive(&v["gflops"]["step"]), "{v}");
     assert!(v["min_ms"].as_f64() <= v["median_ms"].as_f64(), "{v}");
+    // The host and the kernel table the step ran on.
+    assert!(v["host"]["cores"].as_u64().is_some_and(|n| n >= 1), "{v}");
+    assert!(
+        v["host"]["cpu_model"]
+            .as_str()
+            .is_some_and(|s| !s.is_empty()),
+        "{v}"
+    );
+    let table = Isa::detect().kernels();
+    assert_eq!(v["cpu_kernels"]["tile"], table.names.tile, "{v}");
+    for entry in ["winograd", "scan", "elementwise"] {
+        assert!(
+            v["cpu_kernels"][entry].is_string(),
+            "cpu_kernels.{entry}: {v}"
+        );
+    }
     assert!(run(&[]).contains("GFLOP/s:"), "text report has GFLOP/s");
 }

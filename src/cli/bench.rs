@@ -401,6 +401,22 @@ fn report_json(m: &Measured, work: &Work) -> serde_json::Value {
             "decoder": work.decoder / 1e9,
         },
     });
+    if m.device.starts_with("cpu") {
+        out["host"] = serde_json::json!({
+            "cpu_model": autograsp_engine::ops::kernels::cpu_model(),
+            "cores": std::thread::available_parallelism().map_or(0, |n| n.get()),
+        });
+        // The CPU decoder's device string ends with its kernel table's
+        // names: `kernels: tile …, winograd …, scan …, elementwise …`.
+        if let Some((_, names)) = m.device.split_once(" kernels: ") {
+            let entries: serde_json::Map<String, serde_json::Value> = names
+                .split(", ")
+                .filter_map(|e| e.split_once(' '))
+                .map(|(k, v)| (k.to_string(), v.into()))
+                .collect();
+            out["cpu_kernels"] = entries.into();
+        }
+    }
     if let Some(l) = m.launches {
         out["dispatches"] = l.dispatches.into();
         out["submissions"] = l.submissions.into();

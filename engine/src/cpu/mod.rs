@@ -506,6 +506,9 @@ impl Policy for CpuDecoder {
 }
 
 #[cfg(test)]
+mod fixture_tests;
+
+#[cfg(test)]
 mod tests {
     use super::*;
     use autograsp_loaders::init::random_weights;

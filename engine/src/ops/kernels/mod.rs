@@ -159,6 +159,26 @@ impl Kernels {
     }
 }
 
+/// This host's CPU model (`model name` of `/proc/cpuinfo` on Linux; on
+/// aarch64, where Linux often gives none, the implementer and part
+/// numbers), or `unknown`.
+pub fn cpu_model() -> String {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let field = |key: &str| {
+        info.lines()
+            .find(|l| l.split(':').next().map(str::trim) == Some(key))
+            .and_then(|l| l.split_once(':'))
+            .map(|(_, v)| v.trim().to_string())
+            .filter(|v| !v.is_empty())
+    };
+    field("model name")
+        .or_else(|| {
+            let (i, p) = (field("CPU implementer")?, field("CPU part")?);
+            Some(format!("implementer {i}, part {p}"))
+        })
+        .unwrap_or_else(|| "unknown".into())
+}
+
 /// The portable table: every entry plain Rust, vectorised by the compiler
 /// for the build's baseline.
 pub fn generic() -> Kernels {

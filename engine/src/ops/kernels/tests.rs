@@ -305,3 +305,10 @@ fn an_isa_this_cpu_lacks_gets_the_generic_table() {
         }
     }
 }
+
+#[cfg(target_arch = "aarch64")]
+#[test]
+fn aarch64_runs_the_neon_table() {
+    assert_eq!(Isa::detect(), Isa::Neon);
+    assert!(kernels(Isa::Neon).describe().contains("neon"));
+}

@@ -6,29 +6,35 @@ use std::arch::x86_64::*;
 use crate::ops::conv2d_fast::{BLOCK, Tile, at_pixel};
 use crate::ops::isa::Isa;
 use crate::ops::kernels::{KernelNames, Kernels, generic_bodies_for};
+use crate::ops::winograd::{XI, tile_lines};
 
-generic_bodies_for!("avx2,fma");
+/// The generic bodies compiled for AVX2+FMA (the entries with no
+/// intrinsics of their own use them).
+#[allow(dead_code)]
+mod lanes {
+    super::generic_bodies_for!("avx2,fma");
+}
 
 /// The generic table with AVX2's entries.
 pub(crate) fn plug(mut k: Kernels) -> Kernels {
     k.isa = Isa::Avx2Fma;
     k.names = KernelNames {
         tile: "avx2 6x16 kc256",
-        winograd: "lanes@avx2",
+        winograd: "avx2 input + lanes@avx2 output",
         scan: "lanes@avx2",
         elementwise: "lanes@avx2",
     };
     k.tile = run_pixels;
     k.tile_pixels = 6;
-    k.wino_input = wino_input;
-    k.wino_output = wino_output;
-    k.scan_prepare = scan_prepare;
-    k.scan_chunk = scan_chunk;
-    k.scan_finish = scan_finish;
-    k.conv1d = conv1d;
-    k.layer_norm = layer_norm;
-    k.maxpool_row = maxpool_row;
-    k.image_norm = image_norm;
+    k.wino_input = wino_input_avx2;
+    k.wino_output = lanes::wino_output;
+    k.scan_prepare = lanes::scan_prepare;
+    k.scan_chunk = lanes::scan_chunk;
+    k.scan_finish = lanes::scan_finish;
+    k.conv1d = lanes::conv1d;
+    k.layer_norm = lanes::layer_norm;
+    k.maxpool_row = lanes::maxpool_row;
+    k.image_norm = lanes::image_norm;
     k
 }
 
@@ -166,6 +172,105 @@ unsafe fn tile_6x16<const P: usize>(t: &Tile, first: usize, part: &Part) {
                 _mm256_storeu_ps(v.as_mut_ptr().add(8), v1);
                 std::ptr::copy_nonoverlapping(v.as_ptr(), o, nch);
             }
+        }
+    }
+}
+
+/// The first `n` (at most 8) lanes as a `maskload`/`maskstore` mask.
+#[inline(always)]
+fn lanes8(n: usize) -> __m256i {
+    const ALL: [i32; 16] = [-1, -1, -1, -1, -1, -1, -1, -1, 0, 0, 0, 0, 0, 0, 0, 0];
+    // SAFETY: `8 - min(n, 8)` ≤ 8, so the 8 values read are inside `ALL`.
+    unsafe { _mm256_loadu_si256(ALL.as_ptr().add(8 - n.min(8)).cast()) }
+}
+
+/// [`winograd::input_body`] in AVX2 intrinsics: per tile and 8 channels,
+/// the 16 input vectors (zero outside the image) loaded, transformed in
+/// registers and stored (masked in a last group of fewer than 8).
+///
+/// # Safety
+/// The CPU must have AVX2; the entry's contract
+/// ([`crate::ops::kernels::WinoInputFn`]).
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn wino_input_avx2(
+    input: &[f32],
+    h: usize,
+    w: usize,
+    cin: usize,
+    tw: usize,
+    t0: usize,
+    nt: usize,
+    v: &mut [f32],
+) {
+    let slab = nt * cin;
+    assert!(input.len() >= h * w * cin && v.len() >= XI * slab);
+    for i in 0..nt {
+        let (ty, tx) = ((t0 + i) / tw, (t0 + i) % tw);
+        let (rows, cols) = (tile_lines(ty, h), tile_lines(tx, w));
+        for c0 in (0..cin).step_by(8) {
+            let mask = lanes8(cin - c0);
+            let full = cin - c0 >= 8;
+            // Input value (r, c) of the tile: zero outside the image
+            // (macros, so the loads stay in this AVX2 function).
+            macro_rules! load {
+                ($r:expr, $c:expr) => {
+                    match (rows[$r], cols[$c]) {
+                        // SAFETY: pixel (iy, ix) is inside the image, whose
+                        // `h·w·cin` values `input` holds (asserted); lanes
+                        // past `cin - c0` are masked off.
+                        (Some(iy), Some(ix)) => unsafe {
+                            let p = input.as_ptr().add((iy * w + ix) * cin + c0);
+                            if full {
+                                _mm256_loadu_ps(p)
+                            } else {
+                                _mm256_maskload_ps(p, mask)
+                            }
+                        },
+                        _ => _mm256_setzero_ps(),
+                    }
+                };
+            }
+            macro_rules! column {
+                ($c:expr) => {{
+                    let (d0, d1, d2, d3) = (load!(0, $c), load!(1, $c), load!(2, $c), load!(3, $c));
+                    [
+                        _mm256_sub_ps(d0, d2),
+                        _mm256_add_ps(d1, d2),
+                        _mm256_sub_ps(d2, d1),
+                        _mm256_sub_ps(d1, d3),
+                    ]
+                }};
+            }
+            let t = [column!(0), column!(1), column!(2), column!(3)];
+            // Position (a, b) of tile i, channels c0.. (masked to `cin`),
+            // lies inside `v`'s `16·nt·cin` values (asserted).
+            let dst = v.as_mut_ptr().wrapping_add(i * cin + c0);
+            macro_rules! row {
+                ($a:expr) => {{
+                    let out = [
+                        _mm256_sub_ps(t[0][$a], t[2][$a]),
+                        _mm256_add_ps(t[1][$a], t[2][$a]),
+                        _mm256_sub_ps(t[2][$a], t[1][$a]),
+                        _mm256_sub_ps(t[1][$a], t[3][$a]),
+                    ];
+                    for (b, o) in out.into_iter().enumerate() {
+                        // SAFETY: as above.
+                        unsafe {
+                            let p = dst.add(($a * 4 + b) * slab);
+                            if full {
+                                _mm256_storeu_ps(p, o)
+                            } else {
+                                _mm256_maskstore_ps(p, mask, o)
+                            }
+                        };
+                    }
+                }};
+            }
+            row!(0);
+            row!(1);
+            row!(2);
+            row!(3);
         }
     }
 }
