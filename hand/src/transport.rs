@@ -9,7 +9,7 @@
 
 use std::collections::VecDeque;
 use std::fmt;
-use std::io::{ErrorKind, Read, Write};
+use std::io::{ErrorKind, Write};
 use std::os::fd::{AsRawFd, RawFd};
 use std::sync::{Arc, Mutex, TryLockError};
 use std::time::{Duration, Instant};
@@ -56,6 +56,10 @@ pub enum LinkError {
         #[source]
         source: std::io::Error,
     },
+    /// The port's output queue is full: the frame was not sent (the link
+    /// stays open).
+    #[error("serial port {0}: output queue full, frame not sent")]
+    Busy(String),
     /// The link has no open port (after an I/O error); call
     /// [`HandLink::reconnect`].
     #[error("serial port {0} is not open")]
@@ -281,6 +285,16 @@ impl SerialLink {
             Ok(port) => {
                 // Whatever was queued before belongs to a previous session.
                 let _ = port.clear(serialport::ClearBuffer::All);
+                // Non-blocking: the tick's reads and writes never wait in
+                // the kernel (see `read_once` and `send`).
+                // SAFETY: F_GETFL/F_SETFL on the descriptor just opened.
+                unsafe {
+                    let fd = port.as_raw_fd();
+                    let flags = libc::fcntl(fd, libc::F_GETFL);
+                    if flags >= 0 {
+                        libc::fcntl(fd, libc::F_SETFL, flags | libc::O_NONBLOCK);
+                    }
+                }
                 debug!(path = %self.config.path, baud = self.config.baud, "serial port open");
                 let dup = port.try_clone().ok();
                 *self
@@ -328,15 +342,47 @@ impl SerialLink {
     }
 
     /// One read of at most `timeout`; decodes whatever arrived.
+    ///
+    /// It waits by asking the driver how many bytes are queued (`TIOCINQ`)
+    /// every [`INQ_POLL`], not with `poll()` or a blocking `read()`: on a
+    /// tty both wait, when nothing is queued yet, for the kernel worker
+    /// that moves received bytes into the line discipline, and that worker
+    /// runs at normal priority. A real-time tick would then wait on
+    /// whatever starves it (measured on a pty beside busy loops: the tick
+    /// in `n_tty_poll → __flush_work` for up to 240 ms). A reply the worker
+    /// has not delivered in time is simply not there yet.
     fn read_once(&mut self, timeout: Duration) -> Result<(), LinkError> {
+        let deadline = Instant::now() + timeout;
+        let queued = loop {
+            let Some(port) = self.port.as_mut() else {
+                return Err(LinkError::NotConnected(self.config.path.clone()));
+            };
+            match port.bytes_to_read() {
+                Ok(0) => {}
+                Ok(n) => break n as usize,
+                Err(e) => return Err(self.io_error(std::io::Error::other(e))),
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(());
+            }
+            std::thread::sleep((deadline - now).min(INQ_POLL));
+        };
         let Some(port) = self.port.as_mut() else {
             return Err(LinkError::NotConnected(self.config.path.clone()));
         };
-        if let Err(e) = port.set_timeout(timeout) {
-            return Err(self.io_error(std::io::Error::other(e)));
-        }
         let mut buf = [0u8; 512];
-        match port.read(&mut buf) {
+        let want = queued.min(buf.len());
+        // A plain read(2) of bytes already queued: the port's own read
+        // would poll() first, which can wait for the worker (above).
+        // SAFETY: reads at most `want` bytes into `buf`, on the open port.
+        let got = unsafe { libc::read(port.as_raw_fd(), buf.as_mut_ptr().cast(), want) };
+        let result = if got < 0 {
+            Err(std::io::Error::last_os_error())
+        } else {
+            Ok(got as usize)
+        };
+        match result {
             Ok(0) => Ok(()),
             Ok(n) => {
                 self.stats.bytes_received += n as u64;
@@ -364,6 +410,10 @@ impl SerialLink {
     }
 }
 
+/// How often [`SerialLink`] asks the driver for queued bytes while it
+/// waits for a reply.
+const INQ_POLL: Duration = Duration::from_micros(500);
+
 impl HandLink for SerialLink {
     fn send(&mut self, command: &Command) -> Result<(), LinkError> {
         self.wire.clear();
@@ -376,15 +426,32 @@ impl HandLink for SerialLink {
         // normal priority, so a real-time tick would wait on whatever
         // starves that worker (measured: 161 ms beside busy loops). The
         // bytes are queued to the driver either way.
-        let result = port.write_all(&self.wire);
-        match result {
-            Ok(()) => {
-                self.stats.frames_sent += 1;
-                self.stats.bytes_sent += self.wire.len() as u64;
-                Ok(())
+        // A plain non-blocking write(2) too: the port's own write polls
+        // first, and a tty's poll can wait for the same worker. A full
+        // output queue drops the frame (counted by the caller as not sent);
+        // the hand resynchronises on the next frame's delimiter.
+        let fd = port.as_raw_fd();
+        let mut done = 0;
+        while done < self.wire.len() {
+            let rest = &self.wire[done..];
+            // SAFETY: writes `rest`, a live buffer, to the open port.
+            let n = unsafe { libc::write(fd, rest.as_ptr().cast(), rest.len()) };
+            if n > 0 {
+                done += n as usize;
+                continue;
             }
-            Err(e) => Err(self.io_error(e)),
+            let e = std::io::Error::last_os_error();
+            match e.kind() {
+                ErrorKind::Interrupted => continue,
+                ErrorKind::WouldBlock => {
+                    return Err(LinkError::Busy(self.config.path.clone()));
+                }
+                _ => return Err(self.io_error(e)),
+            }
         }
+        self.stats.frames_sent += 1;
+        self.stats.bytes_sent += self.wire.len() as u64;
+        Ok(())
     }
 
     fn recv(&mut self, timeout: Duration) -> Result<Option<Reply>, LinkError> {
