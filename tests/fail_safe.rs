@@ -310,7 +310,7 @@ fn png(path: &Path, w: u32, h: u32, color: image::ColorType) {
 }
 
 #[test]
-fn an_allocation_failure_leaves_the_hand_open_through_the_watchdog() {
+fn an_allocation_failure_on_a_huge_frame_is_a_skipped_frame_and_the_hand_opens() {
     if std::process::Command::new("prlimit")
         .arg("--version")
         .output()
@@ -380,6 +380,10 @@ fn an_allocation_failure_leaves_the_hand_open_through_the_watchdog() {
         now_us() - t_end
     );
     assert!(first_open - last_grip <= OPEN_WITHIN_US, "{stderr}");
+    // The frame's buffers are reserved fallibly: the failure is a skipped
+    // frame, not an abort, and the run ends normally with the hand open.
+    assert!(stderr.contains("cannot allocate"), "{stderr}");
+    assert_eq!(out.status.code(), Some(0), "{stderr}");
 }
 
 #[test]

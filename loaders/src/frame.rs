@@ -233,8 +233,87 @@ pub fn decode_frame(path: &Path, bytes: &[u8]) -> Result<RgbFrame, LoadError> {
     // The RGB8 output plus the decoder's own buffers.
     limits.max_alloc = Some(MAX_FRAME_PIXELS * 8);
     decoder.limits(limits);
-    let img = decoder.decode().map_err(|e| err(one_line(&e)))?;
-    Ok(RgbFrame::from_image(img.to_rgb8()))
+    let decoder = decoder.into_decoder().map_err(|e| err(one_line(&e)))?;
+    decode_png_fallibly(decoder, w as usize, h as usize).map_err(err)
+}
+
+/// Reserves `n` bytes without aborting on failure: the sizes come from the
+/// file, and a failed allocation must be an error, not an abort with the
+/// hand closed.
+fn reserve(n: u64, what: &str) -> Result<Vec<u8>, String> {
+    let mut v = Vec::new();
+    usize::try_from(n)
+        .ok()
+        .and_then(|n| v.try_reserve_exact(n).ok())
+        .ok_or_else(|| format!("cannot allocate {n} bytes for the {what}; not decoded"))?;
+    Ok(v)
+}
+
+/// Decodes a PNG into buffers reserved fallibly, then converts it to RGB8
+/// (gray replicated, alpha dropped, 16-bit values rounded to 8, as
+/// `image`'s `to_rgb8` does).
+fn decode_png_fallibly(
+    decoder: impl image::ImageDecoder,
+    w: usize,
+    h: usize,
+) -> Result<RgbFrame, String> {
+    use image::ColorType as C;
+    let color = decoder.color_type();
+    let total = decoder.total_bytes();
+    let mut raw = reserve(total, "decoded frame")?;
+    raw.resize(total as usize, 0);
+    decoder.read_image(&mut raw).map_err(|e| one_line(&e))?;
+    let pixels = w.checked_mul(h).ok_or("frame size overflows")?;
+    let mut rgb = reserve(pixels as u64 * 3, "RGB frame")?;
+    let u16_at = |i: usize| u16::from_ne_bytes([raw[2 * i], raw[2 * i + 1]]);
+    let to8 = |v: u16| ((u32::from(v) + 128) / 257) as u8;
+    let f32_at = |i: usize| {
+        let v = f32::from_ne_bytes([raw[4 * i], raw[4 * i + 1], raw[4 * i + 2], raw[4 * i + 3]]);
+        (v.clamp(0.0, 1.0) * 255.0).round() as u8
+    };
+    let (channels, kind) = match color {
+        C::L8 => (1, 8),
+        C::La8 => (2, 8),
+        C::Rgb8 => (3, 8),
+        C::Rgba8 => (4, 8),
+        C::L16 => (1, 16),
+        C::La16 => (2, 16),
+        C::Rgb16 => (3, 16),
+        C::Rgba16 => (4, 16),
+        C::Rgb32F => (3, 32),
+        C::Rgba32F => (4, 32),
+        other => return Err(format!("unsupported PNG colour type {other:?}")),
+    };
+    let needed = pixels
+        .checked_mul(channels * kind / 8)
+        .ok_or("frame size overflows")?;
+    if raw.len() != needed {
+        return Err(format!(
+            "the decoder gave {} bytes, expected {needed}",
+            raw.len()
+        ));
+    }
+    for p in 0..pixels {
+        let sample = |c: usize| {
+            let i = p * channels + c;
+            match kind {
+                8 => raw[i],
+                16 => to8(u16_at(i)),
+                _ => f32_at(i),
+            }
+        };
+        if channels < 3 {
+            let g = sample(0);
+            rgb.extend_from_slice(&[g, g, g]);
+        } else {
+            rgb.extend_from_slice(&[sample(0), sample(1), sample(2)]);
+        }
+    }
+    Ok(RgbFrame {
+        width: w,
+        height: h,
+        data: rgb,
+    })
 }
 
 /// Stuffed `FF 00` pairs (8 one-bits each) put before a JPEG's
