@@ -6,6 +6,7 @@ use std::arch::x86_64::*;
 use crate::ops::conv2d_fast::{BLOCK, Tile, at_pixel};
 use crate::ops::isa::Isa;
 use crate::ops::kernels::{KernelNames, Kernels, generic_bodies_for};
+use crate::ops::selective_scan_fast::{CHUNK, LANES as SCAN_LANES, POLY};
 use crate::ops::winograd::{XI, tile_lines};
 
 /// The generic bodies compiled for AVX2+FMA (the entries with no
@@ -21,7 +22,7 @@ pub(crate) fn plug(mut k: Kernels) -> Kernels {
     k.names = KernelNames {
         tile: "avx2 6x16 kc256",
         winograd: "avx2 input + lanes@avx2 output",
-        scan: "lanes@avx2",
+        scan: "avx2 chunk (exp2) + lanes@avx2",
         elementwise: "lanes@avx2",
     };
     k.tile = run_pixels;
@@ -29,7 +30,7 @@ pub(crate) fn plug(mut k: Kernels) -> Kernels {
     k.wino_input = wino_input_avx2;
     k.wino_output = lanes::wino_output;
     k.scan_prepare = lanes::scan_prepare;
-    k.scan_chunk = lanes::scan_chunk;
+    k.scan_chunk = scan_chunk_avx2;
     k.scan_finish = lanes::scan_finish;
     k.conv1d = lanes::conv1d;
     k.layer_norm = lanes::layer_norm;
@@ -271,6 +272,76 @@ unsafe fn wino_input_avx2(
             row!(1);
             row!(2);
             row!(3);
+        }
+    }
+}
+
+/// [`crate::ops::selective_scan_fast::chunk_body`] in AVX2 intrinsics: in
+/// four passes of 8 lanes × 8 states, so each pass keeps its 8 states in
+/// 8 ymm registers across the whole sequence (16 states × 16 lanes would
+/// need 32); each pass adds its states' outputs into `acc`. exp2 as the
+/// lanes code: clamp to [-126, 126], round to nearest, the degree-5
+/// polynomial, `2^k` in the exponent bits.
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA; the slices are bounds-checked
+/// (asserted).
+#[target_feature(enable = "avx2,fma")]
+unsafe fn scan_chunk_avx2(
+    dt: &[f32],
+    u: &[f32],
+    a2: &[f32; CHUNK * SCAN_LANES],
+    bc: &[f32],
+    acc: &mut [f32],
+) {
+    let len = acc.len() / SCAN_LANES;
+    assert!(
+        dt.len() >= len * SCAN_LANES && u.len() >= len * SCAN_LANES && bc.len() >= len * 2 * CHUNK
+    );
+    let c: [__m256; 6] = POLY.map(|v| _mm256_set1_ps(v));
+    let (lo, hi) = (_mm256_set1_ps(-126.0), _mm256_set1_ps(126.0));
+    let bias = _mm256_set1_epi32(127);
+    // SAFETY: every load and store below is inside the slices (asserted;
+    // `a2` is one chunk by type).
+    unsafe {
+        for l0 in [0, 8] {
+            for j0 in [0, 8] {
+                let a: [__m256; 8] = std::array::from_fn(|j| {
+                    _mm256_loadu_ps(a2.as_ptr().add((j0 + j) * SCAN_LANES + l0))
+                });
+                let mut s = [_mm256_setzero_ps(); 8];
+                for t in 0..len {
+                    let dtv = _mm256_loadu_ps(dt.as_ptr().add(t * SCAN_LANES + l0));
+                    let uv = _mm256_loadu_ps(u.as_ptr().add(t * SCAN_LANES + l0));
+                    let dtu = _mm256_mul_ps(dtv, uv);
+                    let bct = bc.as_ptr().add(t * 2 * CHUNK + j0);
+                    let ap = acc.as_mut_ptr().add(t * SCAN_LANES + l0);
+                    let mut y = [_mm256_loadu_ps(ap), _mm256_setzero_ps()];
+                    macro_rules! state {
+                        ($($j:literal)+) => {$(
+                            let x = _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(dtv, a[$j]), lo), hi);
+                            let k = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(x);
+                            let f = _mm256_sub_ps(x, k);
+                            let mut p = c[5];
+                            p = _mm256_fmadd_ps(p, f, c[4]);
+                            p = _mm256_fmadd_ps(p, f, c[3]);
+                            p = _mm256_fmadd_ps(p, f, c[2]);
+                            p = _mm256_fmadd_ps(p, f, c[1]);
+                            p = _mm256_fmadd_ps(p, f, c[0]);
+                            let two_k = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(
+                                _mm256_add_epi32(_mm256_cvtps_epi32(k), bias),
+                            ));
+                            let e = _mm256_mul_ps(p, two_k);
+                            let bj = _mm256_broadcast_ss(&*bct.add($j));
+                            s[$j] = _mm256_fmadd_ps(e, s[$j], _mm256_mul_ps(dtu, bj));
+                            let cj = _mm256_broadcast_ss(&*bct.add(CHUNK + $j));
+                            y[$j % 2] = _mm256_fmadd_ps(s[$j], cj, y[$j % 2]);
+                        )+};
+                    }
+                    state!(0 1 2 3 4 5 6 7);
+                    _mm256_storeu_ps(ap, _mm256_add_ps(y[0], y[1]));
+                }
+            }
         }
     }
 }
