@@ -150,7 +150,8 @@ static void test_fixture(const char *checkpoint, const char *dir, const inputs *
   CHECK((size_t)c.chunk * c.joints == in->expected_len, "actions size");
 
   /* ag_policy_device behaves like snprintf. */
-  char name[128];
+  /* Room for the device string with the CPU kernels it names. */
+  char name[512];
   size_t n = ag_policy_device(p, name, sizeof name);
   CHECK(n == strlen(name) && strncmp(name, "cpu (2 threads", 14) == 0, "device \"%s\"", name);
   CHECK(ag_policy_device(p, NULL, 0) == n, "length without a buffer");
@@ -185,7 +186,7 @@ static void test_fixture(const char *checkpoint, const char *dir, const inputs *
 static void test_cpu_isa(const char *checkpoint, const inputs *in) {
   ag_policy *p = open_cpu_isa(checkpoint, 1, "portable");
   if (!p) return;
-  char name[128];
+  char name[512];
   ag_policy_device(p, name, sizeof name);
   CHECK(strstr(name, "portable") != NULL, "device \"%s\" names the portable path", name);
   float *actions = calloc(in->expected_len, sizeof(float));
