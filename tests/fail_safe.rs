@@ -450,3 +450,25 @@ fn a_run_that_cannot_open_the_hand_exits_3() {
         stderr.join("\n")
     );
 }
+
+#[test]
+fn a_stop_signal_while_loading_is_a_clean_stop() {
+    // The paper-size random model takes a while to build: the signal
+    // comes during the load, before the hand is commanded.
+    let mut demo = bin()
+        .args(["demo", "--device", "cpu", "--duration", "30"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    signal(&demo, libc::SIGTERM);
+    let out = demo.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "{stderr}");
+    assert!(
+        !stderr.lines().any(|l| l.starts_with("error:")),
+        "an error line for a clean stop: {stderr}"
+    );
+    assert!(!stderr.contains("no reply from the hand"), "{stderr}");
+}
