@@ -150,10 +150,24 @@ fn open_hands_before_exit() -> usize {
     opened
 }
 
+/// Hands the hand to the watchdog before a deliberate exit: it ends quietly
+/// when the hand was commanded open here (`opened`), and otherwise commands
+/// it open once more itself (the process is about to exit).
+fn settle_watchdog(opened: bool) {
+    if let Some(w) = WATCHDOG.get() {
+        if opened {
+            w.end();
+        } else {
+            w.open_now();
+        }
+    }
+}
+
 /// Installs the panic hook described in the module documentation.
 pub fn install_panic_hook() {
     std::panic::set_hook(Box::new(|info| {
-        open_hands_before_exit();
+        let opened = open_hands_before_exit();
+        settle_watchdog(opened > 0 || armed_hands() == 0);
         let payload = info.payload();
         let msg = payload
             .downcast_ref::<&str>()
@@ -279,6 +293,7 @@ fn watch(stop: StopFlag) {
         STOP_GRACE.as_millis()
     );
     let _ = err.flush();
+    settle_watchdog(opened > 0);
     std::process::exit(128 + sig);
 }
 
@@ -357,6 +372,8 @@ pub fn after_run(
     if let Some(s) = &summary {
         println!("{s}");
         if !s.opened_at_end {
+            // One more try from outside the loop, as the process exits.
+            settle_watchdog(false);
             return Err(Exit {
                 code: EXIT_HAND_NOT_OPENED,
                 message: Some(format!(

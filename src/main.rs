@@ -34,7 +34,11 @@ fn main() -> ExitCode {
         )
         .with_target(false)
         .init();
-    match cli::run(args) {
+    let result = cli::run(args);
+    // A deliberate exit: the watchdog ends quietly (a run that could not
+    // open the hand has already asked it to try, in `exit::after_run`).
+    exit::disarm_watchdog();
+    match result {
         Ok(()) => ExitCode::SUCCESS,
         // An exit code of the table in exit.rs, with its own line.
         Err(err) if err.downcast_ref::<exit::Exit>().is_some() => {

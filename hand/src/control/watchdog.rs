@@ -178,6 +178,9 @@ mod tag {
     pub const RESUME: u8 = b'R';
     /// Clean end: exit without writing.
     pub const DISARM: u8 = b'D';
+    /// Command the hand open now, quietly, then exit (the controller is
+    /// ending without having opened it).
+    pub const OPEN_NOW: u8 = b'O';
 }
 
 /// The controller's handle on its watchdog process.
@@ -391,6 +394,19 @@ impl Watchdog {
     /// Resumes the heartbeat check after [`Watchdog::pause`].
     pub fn resume(&self) -> Result<(), WatchdogError> {
         self.send(&[tag::RESUME], None)
+    }
+
+    /// Makes the watchdog command the hand open now (for its usual
+    /// [`WatchdogConfig::open_for`]) and exit, without a message: for a
+    /// controller that ends without having opened the hand itself. Waits
+    /// up to 100 ms for it to start.
+    pub fn open_now(&self) {
+        if self.done.swap(true, Ordering::SeqCst) {
+            return;
+        }
+        if self.send(&[tag::OPEN_NOW], None).is_ok() {
+            std::thread::sleep(Duration::from_millis(20));
+        }
     }
 
     /// Ends the watchdog without it writing anything (the run ended and
@@ -661,6 +677,7 @@ mod child {
                     }
                     tag::PAUSE => paused = true,
                     tag::DISARM => libc::_exit(0),
+                    tag::OPEN_NOW => act(plan, port, &frame[..frame_len], Reason::Asked),
                     _ => {}
                 }
                 if got_fd >= 0 && buf[0] != tag::ATTACH {
@@ -679,6 +696,8 @@ mod child {
         Silent,
         /// The socket failed.
         Lost,
+        /// The controller asked for it ([`super::Watchdog::open_now`]).
+        Asked,
     }
 
     /// Commands the hand open for `open_for`, says why, and exits.
@@ -704,6 +723,8 @@ mod child {
                 Reason::Died => b"the controller died",
                 Reason::Silent => b"no heartbeat from the controller",
                 Reason::Lost => b"its link to the controller failed",
+                // The controller reports this end itself.
+                Reason::Asked => libc::_exit(if writes > 0 { 0 } else { 1 }),
             };
             let mut d1 = [0u8; 20];
             let mut d2 = [0u8; 20];
@@ -819,6 +840,18 @@ mod tests {
         assert!(!readable_within(&r, 0));
         drop(wd);
         assert!(readable_within(&r, 1000), "no open command after the drop");
+        assert!(read_some(&r).starts_with(b"OPEN"));
+    }
+
+    #[test]
+    fn open_now_writes_the_open_command_at_once() {
+        let (r, w) = pipe();
+        let wd = Watchdog::spawn(quick()).unwrap();
+        wd.attach(w.as_raw_fd(), b"OPEN").unwrap();
+        drop(w);
+        wd.arm().unwrap();
+        wd.open_now();
+        assert!(readable_within(&r, 40), "not at once");
         assert!(read_some(&r).starts_with(b"OPEN"));
     }
 
