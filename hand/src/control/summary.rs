@@ -129,11 +129,11 @@ pub(super) struct Metrics {
     /// Wall time of the loop so far.
     pub duration: Duration,
     /// Intervals between consecutive commands, ms.
-    pub intervals_ms: Vec<f64>,
+    pub intervals_ms: Samples,
     /// How late each step started after its tick, ms.
-    pub late_ms: Vec<f64>,
+    pub late_ms: Samples,
     /// Every inference's time, ms.
-    pub infer_ms: Vec<f64>,
+    pub infer_ms: Samples,
     /// Inference times since the last status line, ms.
     pub window_infer_ms: Vec<f64>,
     /// Commands sent since the last status line.
@@ -151,7 +151,7 @@ pub(super) struct Metrics {
     /// The force calibration of the run.
     pub calibration: ForceCalibration,
     /// Observation ages of the commands, ms.
-    pub obs_age_ms: Vec<f64>,
+    pub obs_age_ms: Samples,
     /// Observation ages since the last status line, ms.
     pub window_obs_age_ms: Vec<f64>,
     /// Last periodic command → first open command, ms.
@@ -172,9 +172,9 @@ impl Metrics {
         Metrics {
             counts: RunCounts::default(),
             duration: Duration::ZERO,
-            intervals_ms: Vec::new(),
-            late_ms: Vec::new(),
-            infer_ms: Vec::new(),
+            intervals_ms: Samples::new(),
+            late_ms: Samples::new(),
+            infer_ms: Samples::new(),
             window_infer_ms: Vec::new(),
             window_commands: 0,
             failures_in_a_row: 0,
@@ -183,7 +183,7 @@ impl Metrics {
             opened_at_end: false,
             device,
             calibration,
-            obs_age_ms: Vec::new(),
+            obs_age_ms: Samples::new(),
             window_obs_age_ms: Vec::new(),
             stop_gap_ms: None,
             behind_horizon: None,
@@ -196,10 +196,6 @@ impl Metrics {
     /// The summary of what was measured, for a run that ended for
     /// `stop_reason`: the one place a summary is built.
     pub fn summary(&self, stop_reason: StopReason) -> RunSummary {
-        let fold = |v: &[f64], f: fn(f64, f64) -> f64| v.iter().copied().fold(f64::NAN, f);
-        let mut late = self.late_ms.clone();
-        let mut infer = self.infer_ms.clone();
-        let mut age = self.obs_age_ms.clone();
         RunSummary {
             stop_reason,
             duration: self.duration,
@@ -209,14 +205,14 @@ impl Metrics {
             } else {
                 0.0
             },
-            command_interval_min_ms: fold(&self.intervals_ms, f64::min),
-            command_interval_max_ms: fold(&self.intervals_ms, f64::max),
-            tick_late_p99_ms: percentile(&mut late, 0.99),
-            infer_p50_ms: percentile(&mut infer, 0.5),
-            infer_p99_ms: percentile(&mut infer, 0.99),
-            infer_max_ms: fold(&self.infer_ms, f64::max),
-            obs_age_p50_ms: percentile(&mut age, 0.5),
-            obs_age_p99_ms: percentile(&mut age, 0.99),
+            command_interval_min_ms: self.intervals_ms.min(),
+            command_interval_max_ms: self.intervals_ms.max(),
+            tick_late_p99_ms: self.late_ms.percentile(0.99),
+            infer_p50_ms: self.infer_ms.percentile(0.5),
+            infer_p99_ms: self.infer_ms.percentile(0.99),
+            infer_max_ms: self.infer_ms.max(),
+            obs_age_p50_ms: self.obs_age_ms.percentile(0.5),
+            obs_age_p99_ms: self.obs_age_ms.percentile(0.99),
             stop_gap_ms: self.stop_gap_ms,
             horizon_miss: self.last_horizon_miss,
             tick_priority: self.tick_priority.clone(),
@@ -227,6 +223,71 @@ impl Metrics {
             opened_at_end: self.opened_at_end,
             device: self.device.clone(),
         }
+    }
+}
+
+/// Samples kept for a run's percentiles; a run of 30 days at 200 Hz would
+/// otherwise keep half a billion per figure.
+const RESERVOIR: usize = 1 << 16;
+
+/// A run's timing samples in bounded memory: the exact count, minimum and
+/// maximum, and a uniform sample of at most [`RESERVOIR`] values for the
+/// percentiles (all of them while fewer came). The room is reserved at the
+/// start, so pushing from the tick never allocates.
+#[derive(Debug, Clone)]
+pub(super) struct Samples {
+    kept: Vec<f64>,
+    seen: u64,
+    min: f64,
+    max: f64,
+    rng: u64,
+}
+
+impl Samples {
+    /// No samples yet.
+    pub fn new() -> Self {
+        Samples {
+            kept: Vec::with_capacity(RESERVOIR),
+            seen: 0,
+            min: f64::NAN,
+            max: f64::NAN,
+            rng: 0x9E37_79B9_7F4A_7C15,
+        }
+    }
+
+    /// Adds one sample (reservoir sampling, algorithm R).
+    pub fn push(&mut self, v: f64) {
+        self.seen += 1;
+        self.min = self.min.min(v);
+        self.max = self.max.max(v);
+        if self.kept.len() < RESERVOIR {
+            self.kept.push(v);
+            return;
+        }
+        // xorshift64: a deterministic, allocation-free choice.
+        self.rng ^= self.rng << 13;
+        self.rng ^= self.rng >> 7;
+        self.rng ^= self.rng << 17;
+        let j = self.rng % self.seen;
+        if (j as usize) < RESERVOIR {
+            self.kept[j as usize] = v;
+        }
+    }
+
+    /// Smallest sample (NaN if none).
+    pub fn min(&self) -> f64 {
+        self.min
+    }
+
+    /// Largest sample (NaN if none).
+    pub fn max(&self) -> f64 {
+        self.max
+    }
+
+    /// Percentile `q` (0..1) of the kept samples, NaN if none.
+    pub fn percentile(&self, q: f64) -> f64 {
+        let mut v = self.kept.clone();
+        percentile(&mut v, q)
     }
 }
 
@@ -329,5 +390,40 @@ impl fmt::Display for RunSummary {
             c.record_errors,
             c.record_dropped
         )
+    }
+}
+
+#[cfg(test)]
+mod sample_tests {
+    use super::*;
+
+    #[test]
+    fn samples_stay_bounded_and_keep_exact_extremes() {
+        let mut s = Samples::new();
+        assert!(s.min().is_nan() && s.percentile(0.5).is_nan());
+        let n = 3 * RESERVOIR as u64;
+        for i in 0..n {
+            s.push(i as f64);
+        }
+        assert_eq!(s.kept.len(), RESERVOIR);
+        assert_eq!(s.kept.capacity(), RESERVOIR, "never grew");
+        assert_eq!((s.min(), s.max()), (0.0, (n - 1) as f64));
+        // A uniform sample: the median within 2 % of the true one.
+        let med = s.percentile(0.5);
+        let true_med = (n / 2) as f64;
+        assert!(
+            (med - true_med).abs() < 0.02 * n as f64,
+            "{med} vs {true_med}"
+        );
+    }
+
+    #[test]
+    fn few_samples_give_exact_percentiles() {
+        let mut s = Samples::new();
+        for v in [5.0, 1.0, 3.0] {
+            s.push(v);
+        }
+        assert_eq!(s.percentile(0.5), 3.0);
+        assert_eq!((s.min(), s.max()), (1.0, 5.0));
     }
 }
