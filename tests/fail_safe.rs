@@ -455,7 +455,7 @@ fn a_run_that_cannot_open_the_hand_exits_3() {
 fn a_stop_signal_while_loading_is_a_clean_stop() {
     // The paper-size random model takes a while to build: the signal
     // comes during the load, before the hand is commanded.
-    let mut demo = bin()
+    let demo = bin()
         .args(["demo", "--device", "cpu", "--duration", "30"])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
