@@ -53,6 +53,8 @@ pub struct CollectArgs {
     /// The wrist camera and the override.
     #[command(flatten)]
     eyes: EyesArgs,
+    #[command(flatten)]
+    realtime: super::realtime::RealtimeArgs,
     /// The dataset directory; must not exist or be empty.
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
@@ -119,10 +121,10 @@ pub fn run(a: CollectArgs) -> anyhow::Result<()> {
         None => None,
     };
     let model = ModelConfig::paper();
-    let control = ControlConfig {
+    let control = a.realtime.apply(ControlConfig {
         hz,
         ..ControlConfig::default()
-    };
+    });
     control.validate()?;
     let dataset = DatasetConfig {
         fps: a.hz,
@@ -144,6 +146,8 @@ pub fn run(a: CollectArgs) -> anyhow::Result<()> {
     }
     let stop = StopFlag::new();
     crate::exit::install_stop_signals(stop.clone())?;
+    // Every episode's loop is watched by the same dead-man watchdog.
+    let watchdog = a.realtime.start()?;
 
     let mut udp_targets;
     let mut key_targets;
@@ -231,6 +235,7 @@ pub fn run(a: CollectArgs) -> anyhow::Result<()> {
                 .map(|o| -> &mut dyn ModeSource { o }),
             &mut pump,
             camera.as_ref().map(|c| c.counts()),
+            &watchdog,
         )?;
         match &ran.outcome {
             EpisodeOutcome::Kept(s) => {
@@ -287,6 +292,7 @@ fn run_episode(
     overrides: Option<&mut dyn ModeSource>,
     pump: &mut DatasetPump,
     camera: Option<autograsp_hand::camera::CameraCounts>,
+    watchdog: &std::sync::Arc<autograsp_hand::control::Watchdog>,
 ) -> anyhow::Result<Ran> {
     pump.begin()?;
     let config = ControlConfig {
@@ -307,6 +313,7 @@ fn run_episode(
             frames,
         )
         .with_stop_flag(stop.clone())
+        .with_watchdog(std::sync::Arc::clone(watchdog))
         .with_step_hook(&mut steering)
         .on_status(|_| {
             if let Some(c) = &camera {
