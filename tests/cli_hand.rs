@@ -7,6 +7,9 @@ use std::time::Duration;
 use autograsp_hand::protocol::{Command as HandCommand, ReplyVariant};
 use autograsp_hand::transport::{HandLink, SerialConfig, SerialLink};
 
+mod common;
+use common::{signal, tiny_checkpoint};
+
 fn bin() -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_autograsp"));
     c.env("AUTOGRASP_LOG", "warn");
@@ -120,22 +123,6 @@ fn sim_hand_prints_a_path_that_answers() {
     let _ = child.wait();
 }
 
-/// A tiny random-weight checkpoint in `dir`.
-fn tiny_checkpoint(dir: &std::path::Path) -> std::path::PathBuf {
-    let ckpt = dir.join("tiny.safetensors");
-    let out = bin()
-        .args(["init", "--config", "tiny", "--out"])
-        .arg(&ckpt)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    ckpt
-}
-
 /// `autograsp sim-hand` in its own process; its path.
 fn spawn_sim_hand() -> (
     std::process::Child,
@@ -180,12 +167,6 @@ fn stop_sim_hand(
     }
     child.wait().unwrap();
     (target, non_open)
-}
-
-fn signal(child: &std::process::Child, sig: libc::c_int) {
-    // SAFETY: kill(2) on a child of this test that has not been reaped.
-    let rc = unsafe { libc::kill(child.id() as libc::pid_t, sig) };
-    assert_eq!(rc, 0, "kill");
 }
 
 /// Waits until `run` logs its first status line (the loop is commanding),

@@ -9,6 +9,9 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
+mod common;
+use common::{signal, tiny_checkpoint};
+
 /// The bound the issue sets: the hand is commanded open within 300 ms.
 const OPEN_WITHIN_US: u64 = 300_000;
 
@@ -23,21 +26,6 @@ fn now_us() -> u64 {
         .duration_since(UNIX_EPOCH)
         .unwrap()
         .as_micros() as u64
-}
-
-fn tiny_checkpoint(dir: &Path) -> PathBuf {
-    let ckpt = dir.join("tiny.safetensors");
-    let out = bin()
-        .args(["init", "--config", "tiny", "--out"])
-        .arg(&ckpt)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    ckpt
 }
 
 /// A simulated hand in its own process, logging what it receives.
@@ -90,12 +78,6 @@ impl Drop for Hand {
 
 fn is_open(v: &[f32]) -> bool {
     v.iter().all(|x| x.abs() < 0.01)
-}
-
-fn signal(child: &Child, sig: libc::c_int) {
-    // SAFETY: kill(2) on a child of this test that has not been reaped.
-    let rc = unsafe { libc::kill(child.id() as libc::pid_t, sig) };
-    assert_eq!(rc, 0, "kill");
 }
 
 /// `autograsp run` on `hand` with the tiny model and the synthetic scene.

@@ -118,3 +118,33 @@ impl Tolerance {
         err
     }
 }
+
+/// The `autograsp` binary of this build, logging at `warn`.
+pub fn cli() -> std::process::Command {
+    let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_autograsp"));
+    c.env("AUTOGRASP_LOG", "warn");
+    c
+}
+
+/// A tiny random-weight checkpoint in `dir` (`autograsp init --config tiny`).
+pub fn tiny_checkpoint(dir: &std::path::Path) -> PathBuf {
+    let ckpt = dir.join("tiny.safetensors");
+    let out = cli()
+        .args(["init", "--config", "tiny", "--out"])
+        .arg(&ckpt)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    ckpt
+}
+
+/// Sends `sig` to `child` (not yet reaped).
+pub fn signal(child: &std::process::Child, sig: libc::c_int) {
+    // SAFETY: kill(2) on a child of this test that has not been reaped.
+    let rc = unsafe { libc::kill(child.id() as libc::pid_t, sig) };
+    assert_eq!(rc, 0, "kill");
+}
