@@ -15,7 +15,7 @@ bin=target/release/autograsp
 busy=${1:-2}
 shift || true
 work=$(mktemp -d)
-trap 'rm -rf "$work"' EXIT
+trap '[ -n "${KEEP:-}" ] && cp "$work/hand.log" "$KEEP"; rm -rf "$work"' EXIT
 "$bin" init --config paper --out "$work/paper.safetensors" >/dev/null
 echo "== bench (same run)"
 "$bin" bench --device cpu --checkpoint "$work/paper.safetensors" --steps 8 2>/dev/null | grep -E '^step'
@@ -36,12 +36,29 @@ wait 2>/dev/null || true
 echo "== beside $busy busy loops: run exited $status"
 python3 - "$work/hand.log" <<'PY'
 import sys
-t = [int(l.split()[0]) for l in open(sys.argv[1]) if l.strip()]
+rows = [l.split() for l in open(sys.argv[1]) if l.strip()]
+t = [int(r[0]) for r in rows]
+is_open = [all(abs(float(v)) < 0.005 for v in r[1:]) for r in rows]
+# The run ends with open commands: the stop's open (its first frame counts
+# as the stream's last interval), the rest of its burst, then the run
+# guard's repeat. The stream is measured up to that first open frame.
+end = len(t)
+while end > 0 and is_open[end - 1]:
+    end -= 1
+extra = ""
+if 0 < end < len(t):
+    stop_open = end
+    tail = (t[-1] - t[stop_open]) / 1000
+    extra = (f"; then {len(t) - stop_open - 1} more open frames (burst and guard), "
+             f"the last {tail:.1f} ms after the stop's first")
+    t = t[: stop_open + 1]
+else:
+    extra = "; (no periodic command differs from open: every gap counted)"
 gaps = sorted((b - a) / 1000 for a, b in zip(t, t[1:]))
 span = (t[-1] - t[0]) / 1e6
 p99 = gaps[int(0.99 * (len(gaps) - 1))]
 print(f"at the hand: {len(t)} commands in {span:.2f} s = {len(t) / span:.2f} Hz; "
-      f"gap max {gaps[-1]:.1f} ms, p99 {p99:.1f} ms")
+      f"gap max {gaps[-1]:.1f} ms, p99 {p99:.1f} ms{extra}")
 PY
 grep -E 'commands:|inference:|latency|POLICY|scheduling' "$work/run.out"
 grep -E 'watchdog|refused' "$work/run.err" || true

@@ -7,7 +7,10 @@
 //! Step `t` starts at `start + t / hz`. The loop takes the step's frame and
 //! the proprio window, hands them to the inference thread, and waits for
 //! that inference at most until the step's *deadline*
-//! ([`ControlConfig::deadline_fraction`] of the period). A chunk that is in
+//! ([`ControlConfig::deadline_fraction`] of the period, and never later
+//! than [`MAX_COMMAND_GAP_PERIODS`] periods after the previous command, so
+//! a step that waits after one that did not keeps the gap at the hand
+//! within 1.35 periods, 45 ms at 30 Hz). A chunk that is in
 //! by then joins the ensemble before the command; otherwise the step is a
 //! *deadline miss* and the command comes from the entries that earlier
 //! chunks hold for this step (the late chunk joins when it arrives); a
@@ -656,6 +659,24 @@ impl fmt::Display for StatusLine {
 
 type StatusCallback<'a> = Box<dyn FnMut(&StatusLine) + 'a>;
 
+/// What the calibration hands to the loop: the sensors' zero, the last
+/// reply (it carries touch data: the history's first sample) and when the
+/// last open command went out, so that the loop's first command keeps the
+/// period from it.
+struct Calibrated {
+    calibration: ForceCalibration,
+    last_reply: Reply,
+    last_sent: Option<Instant>,
+}
+
+/// The longest gap, in periods, that waiting for a chunk may open between
+/// two commands (the deadline of a step is capped at the previous command
+/// plus this; the calibration's last open command counts as the previous
+/// command of step 0).
+pub const MAX_COMMAND_GAP_PERIODS: f64 = 1.35;
+// More than a period, else every step after an on-time one is cut short.
+const _: () = assert!(MAX_COMMAND_GAP_PERIODS > 1.0);
+
 /// A configured control loop; [`ControlLoop::run`] runs it.
 pub struct ControlLoop<'a> {
     config: ControlConfig,
@@ -758,9 +779,10 @@ impl<'a> ControlLoop<'a> {
     }
 
     /// Opens the hand and zeroes the force sensors; returns the
-    /// calibration and the last reply (which carries touch data). Waits in
+    /// calibration, the last reply (which carries touch data) and when the
+    /// last open command was sent. Waits in
     /// slices of at most 10 ms, so a stop request acts at once.
-    fn calibrate(&mut self) -> Result<(ForceCalibration, Reply), ControlError> {
+    fn calibrate(&mut self) -> Result<Calibrated, ControlError> {
         let c = self.config.clone();
         let period = Duration::from_secs_f64(1.0 / c.hz);
         let open = Command::position_deg(&OPEN_POSITION_DEG, c.reply_variant);
@@ -768,6 +790,7 @@ impl<'a> ControlLoop<'a> {
         let mut open_replies: Vec<Reply> = Vec::new();
         let mut last: Option<Reply> = None;
         let mut next_retry = t0;
+        let mut last_sent = None;
         while t0.elapsed() < c.calibration_timeout && open_replies.len() < c.calibration_samples {
             if self.stop.is_stopped() {
                 return Err(ControlError::Stopped);
@@ -785,8 +808,11 @@ impl<'a> ControlLoop<'a> {
                         debug!("calibration: reconnect failed: {}", error_chain(&e));
                     }
                 }
-            } else if let Err(e) = self.link.send(&open) {
-                warn!("calibration: send failed: {}", error_chain(&e));
+            } else {
+                match self.link.send(&open) {
+                    Ok(()) => last_sent = Some(Instant::now()),
+                    Err(e) => warn!("calibration: send failed: {}", error_chain(&e)),
+                }
             }
             let wait = c.reply_timeout.max(period / 2).min(SLEEP_SLICE * 5);
             if let Ok(Some(r)) = self.link.recv(wait) {
@@ -831,7 +857,11 @@ impl<'a> ControlLoop<'a> {
             max_offset = cal.offsets.iter().copied().fold(0.0f32, f32::max),
             "force sensors zeroed"
         );
-        Ok((cal, last))
+        Ok(Calibrated {
+            calibration: cal,
+            last_reply: last,
+            last_sent,
+        })
     }
 
     /// Runs until the duration, step limit, end of frames, a stop request
@@ -863,7 +893,7 @@ impl<'a> ControlLoop<'a> {
             }
             None => None,
         };
-        let (calibration, first) = match self.calibrate() {
+        let calibrated = match self.calibrate() {
             Ok(v) => v,
             Err(e) => {
                 self.open_hand();
@@ -871,7 +901,7 @@ impl<'a> ControlLoop<'a> {
                 return Err(e);
             }
         };
-        phases::run_calibrated(self, policy, pump, recorder, calibration, first)
+        phases::run_calibrated(self, policy, pump, recorder, calibrated)
     }
 
     /// Commands the hand open (reconnecting once if needed); returns

@@ -14,9 +14,9 @@ use super::inference::{Done, InferenceWorker, Job};
 use super::record::{RecordJob, RecordPump, RecordedChunk, RecordingUnits};
 use super::summary::{Metrics, RunCounts, percentile};
 use super::{
-    ControlError, ControlLoop, ForceCalibration, HorizonMiss, PROPRIO_WIDTH, ProprioHistory,
-    Recorder, RecordingMeta, RunSummary, StatusLine, StepRecord, StopReason, error_chain,
-    sleep_until, suspend,
+    Calibrated, ControlError, ControlLoop, ForceCalibration, HorizonMiss, MAX_COMMAND_GAP_PERIODS,
+    PROPRIO_WIDTH, ProprioHistory, Recorder, RecordingMeta, RunSummary, StatusLine, StepRecord,
+    StopReason, error_chain, sleep_until, suspend,
 };
 use crate::ensemble::TemporalEnsemble;
 use crate::protocol::{Command, NUM_JOINTS, OPEN_POSITION_DEG, Reply};
@@ -56,6 +56,22 @@ struct Clock {
     window_start: Instant,
 }
 
+impl Clock {
+    /// How long a step that started at `step_start` waits for its chunk:
+    /// the deadline fraction of the period, but never so long that the gap
+    /// since the previous command (`last_send`) passes
+    /// [`MAX_COMMAND_GAP_PERIODS`] (and never before the step's start).
+    fn deadline(&self, step_start: Instant, last_send: Option<Instant>) -> Instant {
+        let by_fraction = step_start + self.deadline_in;
+        match last_send {
+            Some(prev) => by_fraction
+                .min(prev + self.period.mul_f64(MAX_COMMAND_GAP_PERIODS))
+                .max(step_start),
+            None => by_fraction,
+        }
+    }
+}
+
 /// What one step did, for its record.
 struct StepOutcome {
     elapsed: Duration,
@@ -74,14 +90,19 @@ pub(super) fn run_calibrated(
     policy: Box<dyn Policy>,
     mut pump: FramePump,
     recorder: Option<Recorder>,
-    calibration: ForceCalibration,
-    first: Reply,
+    calibrated: Calibrated,
 ) -> Result<RunSummary, ControlError> {
+    let Calibrated {
+        calibration,
+        last_reply: first,
+        last_sent,
+    } = calibrated;
     let model = policy.config().clone();
     let mut metrics = Metrics::new(policy.device(), calibration.clone());
     metrics.watchdog = lp.watchdog_armed();
     let latent = vec![0.0; model.latent_dim];
     let mut st = lp.start_state(metrics, &model, &latent, recorder, &first)?;
+    st.last_send = last_sent;
     let worker = InferenceWorker::spawn(policy, latent, lp.config.inference_nice)
         .map_err(|e| ControlError::InferenceThread(e.to_string()))?;
     let frame_len = model.image_width * model.image_height * 3;
@@ -292,13 +313,8 @@ impl ControlLoop<'_> {
                 break StopReason::FramesExhausted;
             }
             let mut arrived = None;
-            let on_time = self.phase_inference(
-                worker,
-                step,
-                step_start + clock.deadline_in,
-                st,
-                &mut arrived,
-            )?;
+            let deadline = clock.deadline(step_start, st.last_send);
+            let on_time = self.phase_inference(worker, step, deadline, st, &mut arrived)?;
             let target = phase_command(step, st);
             // A step hook (teleoperation, override) may replace the target;
             // it goes through the same clamps below.
@@ -758,4 +774,51 @@ fn phase_record(step: u64, o: StepOutcome, model: &ModelConfig, st: &mut RunStat
         width: model.image_width,
         height: model.image_height,
     });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn clock(period_ms: u64, fraction: f64) -> Clock {
+        let start = Instant::now();
+        let period = Duration::from_millis(period_ms);
+        Clock {
+            start,
+            period,
+            deadline_in: period.mul_f64(fraction),
+            tick: start,
+            next_status: start,
+            window_start: start,
+        }
+    }
+
+    #[test]
+    fn a_step_waits_its_fraction_when_the_previous_command_is_recent_or_unknown() {
+        let c = clock(30, 0.6);
+        let step = c.start + Duration::from_millis(300);
+        assert_eq!(c.deadline(step, None), step + Duration::from_millis(18));
+        // Previous command 20 ms ago: 20 + 18 ms is within the cap
+        // (1.35 × 30 = 40.5 ms).
+        let prev = step - Duration::from_millis(20);
+        assert_eq!(
+            c.deadline(step, Some(prev)),
+            step + Duration::from_millis(18)
+        );
+    }
+
+    #[test]
+    fn the_wait_never_opens_a_gap_over_the_cap() {
+        let c = clock(30, 0.6);
+        let step = c.start + Duration::from_millis(300);
+        // The previous step sent at its start: waiting 18 ms now would make
+        // a 48 ms gap; the cap ends the wait 10.5 ms in.
+        let prev = step - Duration::from_millis(30);
+        let d = c.deadline(step, Some(prev));
+        assert_eq!(d, prev + Duration::from_micros(40_500));
+        assert_eq!(d.duration_since(step), Duration::from_micros(10_500));
+        // A previous command longer ago than the cap: no wait at all.
+        let long_ago = step - Duration::from_millis(100);
+        assert_eq!(c.deadline(step, Some(long_ago)), step);
+    }
 }
