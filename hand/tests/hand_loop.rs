@@ -742,6 +742,52 @@ fn a_stalled_frame_source_does_not_stop_the_commands() {
     assert_valid_and_opened(&run.sim);
 }
 
+/// A frame source whose first frame takes 1.5 s (a camera starting up).
+struct SlowFirstFrame(SyntheticScene);
+
+impl FrameSource for SlowFirstFrame {
+    fn size(&self) -> (usize, usize) {
+        self.0.size()
+    }
+    fn next_frame(
+        &mut self,
+        step: u64,
+        t: Duration,
+    ) -> Result<Option<autograsp_loaders::RgbFrame>, SceneError> {
+        if step == 0 {
+            std::thread::sleep(Duration::from_millis(1500));
+        }
+        self.0.next_frame(step, t)
+    }
+}
+
+#[test]
+fn a_slow_first_frame_does_not_pause_the_command_stream_after_calibration() {
+    let m = model();
+    let frames = SlowFirstFrame(SyntheticScene::new(m.image_width, m.image_height, 30.0));
+    let sim = SimHand::spawn(SimConfig::default()).unwrap();
+    let run = run_loop_with(
+        sim,
+        TestPolicy::new(60.0),
+        config(2500),
+        Box::new(frames),
+        |_, _| {},
+    );
+    let s = run.result.expect("run");
+    eprintln!("{s}");
+    // The calibration's last open command counts as step 0's previous
+    // command: a wait for the first frame after it would show here (it was
+    // 1.5 s minus the calibration: the link's lost-link window passed and
+    // the hand's 300 ms keep-alive too).
+    assert_eq!(s.counts.link_losses, 0, "{s}");
+    assert_eq!(s.counts.steps_without_link, 0, "{s}");
+    assert!(s.command_interval_max_ms < 200.0, "{s}");
+    // The loop held until the frame came, then the policy acted.
+    assert!(s.counts.frames_reused > 0, "{s}");
+    assert!(s.counts.inferences > 0, "{s}");
+    assert_valid_and_opened(&run.sim);
+}
+
 #[test]
 fn a_corrupt_frame_is_skipped_and_counted() {
     let dir = tempfile::tempdir().unwrap();

@@ -76,6 +76,8 @@ impl InferenceWorker {
         let thread = std::thread::Builder::new()
             .name("inference".into())
             .spawn(move || {
+                // Started from the real-time tick: not real-time itself.
+                super::priority::normal_thread();
                 // Above normal priority where allowed, so that the policy
                 // keeps acting beside other work (issue: a shared host).
                 if let Err(e) = super::priority::set_thread_nice(nice) {

@@ -226,7 +226,9 @@ pub struct ControlConfig {
     pub frame_queue: usize,
     /// Steps the recording thread may fall behind before steps are dropped.
     pub record_queue: usize,
-    /// Longest wait for the first frame before the loop starts ticking.
+    /// Longest wait for the first frame before the loop starts ticking; the
+    /// wait also ends when the next command is due after the calibration's
+    /// last one (the loop then starts, and holds until a frame comes).
     pub first_frame_timeout: Duration,
     /// `SCHED_FIFO` priority of the command tick, 1 to 99; 0 keeps the
     /// thread's normal policy. Where the host refuses it the loop warns
@@ -893,6 +895,12 @@ impl<'a> ControlLoop<'a> {
             }
             None => None,
         };
+        // The tick's real-time policy from the calibration's first open
+        // command to the end's open command: the hand's command stream
+        // keeps its period across the start of the loop too. Threads the
+        // run starts from here make themselves ordinary again
+        // ([`priority::normal_thread`]).
+        let rt = priority::RealTime::enter(self.config.rt_priority);
         let calibrated = match self.calibrate() {
             Ok(v) => v,
             Err(e) => {
@@ -901,7 +909,7 @@ impl<'a> ControlLoop<'a> {
                 return Err(e);
             }
         };
-        phases::run_calibrated(self, policy, pump, recorder, calibrated)
+        phases::run_calibrated(self, policy, pump, recorder, calibrated, &rt.description)
     }
 
     /// Commands the hand open (reconnecting once if needed); returns

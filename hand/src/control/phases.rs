@@ -91,6 +91,7 @@ pub(super) fn run_calibrated(
     mut pump: FramePump,
     recorder: Option<Recorder>,
     calibrated: Calibrated,
+    tick_priority: &str,
 ) -> Result<RunSummary, ControlError> {
     let Calibrated {
         calibration,
@@ -100,13 +101,23 @@ pub(super) fn run_calibrated(
     let model = policy.config().clone();
     let mut metrics = Metrics::new(policy.device(), calibration.clone());
     metrics.watchdog = lp.watchdog_armed();
+    metrics.tick_priority = tick_priority.to_owned();
     let latent = vec![0.0; model.latent_dim];
     let mut st = lp.start_state(metrics, &model, &latent, recorder, &first)?;
     st.last_send = last_sent;
     let worker = InferenceWorker::spawn(policy, latent, lp.config.inference_nice)
         .map_err(|e| ControlError::InferenceThread(e.to_string()))?;
     let frame_len = model.image_width * model.image_height * 3;
-    if let Polled::Frame(f, at) = pump.first(lp.config.first_frame_timeout, &lp.stop)
+    // The first frame is waited for only until the next command is due:
+    // the hand's command stream keeps its period from the calibration on,
+    // and the loop holds (the hand open) until a frame comes.
+    let period = Duration::from_secs_f64(1.0 / lp.config.hz);
+    let first_wait = last_sent.map_or(lp.config.first_frame_timeout, |t| {
+        (t + period)
+            .saturating_duration_since(Instant::now())
+            .min(lp.config.first_frame_timeout)
+    });
+    if let Polled::Frame(f, at) = pump.first(first_wait, &lp.stop)
         && f.data.len() == frame_len
     {
         st.frame = Some(Arc::new(f.data));
@@ -295,9 +306,6 @@ impl ControlLoop<'_> {
         };
         let frame_len = model.image_width * model.image_height * 3;
         let mut step: u64 = 0;
-        // Every thread of the run exists by now (none inherits the policy).
-        let rt = super::priority::RealTime::enter(self.config.rt_priority);
-        st.m.tick_priority = rt.description.clone();
         let reason = loop {
             let (step_start, elapsed) = self.phase_tick(&mut clock, st);
             if let Some(reason) = self.stop_reason(elapsed, step) {

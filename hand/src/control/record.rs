@@ -465,6 +465,8 @@ impl RecordPump {
         let thread = std::thread::Builder::new()
             .name("recorder".into())
             .spawn(move || {
+                // Started from the real-time tick: not real-time itself.
+                super::priority::normal_thread();
                 let _done = done_tx;
                 for job in rx {
                     if let Err(e) =

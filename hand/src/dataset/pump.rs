@@ -71,7 +71,11 @@ impl DatasetPump {
         let (tx, rx) = mpsc::sync_channel(capacity.max(1));
         let thread = std::thread::Builder::new()
             .name("dataset".into())
-            .spawn(move || serve(writer, rx))?;
+            .spawn(move || {
+                // Never real-time, whichever thread starts it.
+                crate::control::priority::normal_thread();
+                serve(writer, rx)
+            })?;
         Ok(DatasetPump {
             tx: Some(tx),
             thread: Some(thread),
