@@ -21,7 +21,12 @@
 //! a pooling window's output size.
 
 use crate::config::ModelConfig;
-use crate::error::ConfigError;
+use crate::error::{ConfigError, LoadError, WeightsMismatch};
+use crate::weights::{
+    BasicBlock, ConvBn, DecoderBlock, EncoderBlock, HeadParams, LayerNormParams, Linear,
+    MambaParams, ModelWeights, Normalization, ResNet18, Tensors, TokenParams, check_held,
+    fold_batch_norm, held, held_bias,
+};
 
 /// Output channels of ResNet-18's four stages.
 pub const STAGE_CHANNELS: [usize; 4] = [64, 128, 256, 512];
@@ -52,6 +57,104 @@ pub const STAGE_NAMES: [&str; 6] = [
     "actions_norm",
     "actions",
 ];
+
+/// A traced stage boundary, the id each plan step declares for the stage
+/// it ends (its name is the fixtures' name, [`STAGE_NAMES`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum StageId {
+    /// The backbone's features, `[Hf, Wf, 512]`.
+    Features,
+    /// The assembled tokens, `[L1, d]`.
+    Tokens,
+    /// The encoder's output, `[L1, d]`.
+    Encoded,
+    /// The decoder's action tokens, `[k, d]`.
+    ActionTokens,
+    /// The head's normalised actions, `[k, J]`.
+    ActionsNorm,
+    /// The actions, `[k, J]`.
+    Actions,
+}
+
+impl StageId {
+    /// Every stage, in pipeline order.
+    pub const ALL: [StageId; 6] = [
+        StageId::Features,
+        StageId::Tokens,
+        StageId::Encoded,
+        StageId::ActionTokens,
+        StageId::ActionsNorm,
+        StageId::Actions,
+    ];
+
+    /// The fixtures' name of the stage.
+    pub fn name(self) -> &'static str {
+        STAGE_NAMES[self as usize]
+    }
+}
+
+/// The arithmetic work and minimum memory traffic of a plan step: two FLOP
+/// per multiply-add of its convolutions, linear layers, causal conv1d and
+/// scan (element-wise work such as LayerNorm and activations is not
+/// counted), and four bytes for each parameter, input and output value,
+/// each moved once.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Cost {
+    /// Floating-point operations.
+    pub flops: f64,
+    /// Bytes read and written at the least.
+    pub bytes: f64,
+}
+
+impl Cost {
+    /// The cost of `macs` multiply-adds over `values` f32 values moved.
+    fn new(macs: usize, values: usize) -> Self {
+        Self {
+            flops: 2.0 * macs as f64,
+            bytes: 4.0 * values as f64,
+        }
+    }
+}
+
+impl std::ops::Add for Cost {
+    type Output = Cost;
+    fn add(self, o: Cost) -> Cost {
+        Cost {
+            flops: self.flops + o.flops,
+            bytes: self.bytes + o.bytes,
+        }
+    }
+}
+
+impl std::iter::Sum for Cost {
+    fn sum<I: Iterator<Item = Cost>>(iter: I) -> Cost {
+        iter.fold(Cost::default(), |a, b| a + b)
+    }
+}
+
+/// A bias-free linear layer's weight as held, or the error naming `spec`
+/// (the weight's) when the layer holds a bias the plan does not have.
+fn unbiased<'a>(
+    spec: &TensorSpec,
+    weight: &'a crate::weights::Param,
+    bias: &Option<crate::weights::Param>,
+) -> Result<crate::weights::Held<'a>, WeightsMismatch> {
+    match bias {
+        None => Ok(held(weight)),
+        Some(b) => Err(WeightsMismatch {
+            tensor: spec.name.clone(),
+            expected: "no bias".into(),
+            actual: format!("a bias of shape {:?}", b.shape),
+        }),
+    }
+}
+
+/// Values of every tensor in `specs` (saturating; exact in a plan).
+fn values(specs: &[TensorSpec]) -> usize {
+    specs.iter().fold(0usize, |s, t| {
+        s.saturating_add(t.checked_len().unwrap_or(usize::MAX))
+    })
+}
 
 /// Output size along one axis of a convolution or pooling window,
 /// `floor((n + 2·pad - kernel) / stride) + 1`: the one place it is
@@ -340,26 +443,90 @@ impl ConvStep {
 
     /// The weight and the four BatchNorm tensors, in checkpoint order.
     pub fn tensors(&self) -> Vec<TensorSpec> {
+        self.specs().to_vec()
+    }
+
+    /// [`ConvStep::tensors`] as the fixed list [`ConvStep::load`] takes.
+    fn specs(&self) -> [TensorSpec; 5] {
         let bn = self.bn_prefix();
         let residual_branch = matches!(self.role, ConvRole::Conv2(_));
-        let roles = [
-            TensorRole::BnWeight { residual_branch },
-            TensorRole::BnBias,
-            TensorRole::BnMean,
-            TensorRole::BnVar,
+        let bn_spec =
+            |i: usize, role| TensorSpec::new(format!("{bn}.{}", BN_PARTS[i]), &[self.cout], role);
+        [
+            TensorSpec::new(
+                format!("{}.weight", self.conv_prefix()),
+                &self.weight_shape(),
+                TensorRole::ConvWeight,
+            ),
+            bn_spec(0, TensorRole::BnWeight { residual_branch }),
+            bn_spec(1, TensorRole::BnBias),
+            bn_spec(2, TensorRole::BnMean),
+            bn_spec(3, TensorRole::BnVar),
+        ]
+    }
+
+    /// Take this convolution's tensors and fold its BatchNorm in (with the
+    /// metadata's epsilon).
+    pub fn load(&self, t: &mut Tensors<'_>) -> Result<ConvBn, LoadError> {
+        let [weight, gamma, beta, mean, var] = t.take_n(&self.specs())?;
+        let Window { stride, pad, .. } = self.window;
+        Ok(fold_batch_norm(
+            weight,
+            &gamma.data,
+            &beta.data,
+            &mean.data,
+            &var.data,
+            t.eps,
+            stride,
+            pad,
+        ))
+    }
+
+    /// A folded convolution against this step: window, channels and every
+    /// vector's length.
+    pub fn check(&self, c: &ConvBn) -> Result<(), WeightsMismatch> {
+        let shape = self.weight_shape();
+        let n = shape.iter().product::<usize>();
+        let planned = (self.cout, self.cin, self.window);
+        let held = (c.cout, c.cin, Window::new(c.kernel, c.stride, c.pad));
+        let lens = [
+            c.weight.data.len(),
+            c.folded_weight.len(),
+            c.scale.len(),
+            c.bias.len(),
         ];
-        let mut out = vec![TensorSpec::new(
-            format!("{}.weight", self.conv_prefix()),
-            &self.weight_shape(),
-            TensorRole::ConvWeight,
-        )];
-        out.extend(
-            BN_PARTS
-                .iter()
-                .zip(roles)
-                .map(|(part, role)| TensorSpec::new(format!("{bn}.{part}"), &[self.cout], role)),
-        );
-        out
+        if planned != held || c.weight.shape != shape || lens != [n, n, self.cout, self.cout] {
+            return Err(WeightsMismatch {
+                tensor: format!("{}.weight", self.conv_prefix()),
+                expected: format!(
+                    "shape {shape:?}, stride {}, pad {}, {} folded values and {} BN channels",
+                    self.window.stride, self.window.pad, n, self.cout
+                ),
+                actual: format!(
+                    "shape {:?}, stride {}, pad {}, {} folded values and {}/{} BN scales/biases",
+                    c.weight.shape, c.stride, c.pad, lens[1], lens[2], lens[3]
+                ),
+            });
+        }
+        Ok(())
+    }
+
+    /// Its multiply-adds; the weight, the input, the output and (for
+    /// `conv2`) the residual moved once.
+    pub fn cost(&self) -> Cost {
+        let maps = [
+            self.input.len(),
+            self.output.len(),
+            if self.adds_residual() {
+                self.output.len()
+            } else {
+                0
+            },
+        ];
+        let moved = maps
+            .into_iter()
+            .fold(values(&self.tensors()), usize::saturating_add);
+        Cost::new(self.macs(), moved)
     }
 }
 
@@ -399,6 +566,34 @@ impl BlockStep {
         std::iter::once(&self.conv1)
             .chain(self.downsample.as_ref())
             .chain(std::iter::once(&self.conv2))
+    }
+
+    /// Take the block's convolutions.
+    pub fn load(&self, t: &mut Tensors<'_>) -> Result<BasicBlock, LoadError> {
+        Ok(BasicBlock {
+            conv1: self.conv1.load(t)?,
+            conv2: self.conv2.load(t)?,
+            downsample: self.downsample.map(|d| d.load(t)).transpose()?,
+        })
+    }
+
+    /// A held block against this step: each convolution, and a shortcut
+    /// exactly where the plan has one.
+    pub fn check(&self, b: &BasicBlock) -> Result<(), WeightsMismatch> {
+        self.conv1.check(&b.conv1)?;
+        self.conv2.check(&b.conv2)?;
+        match (&b.downsample, &self.downsample) {
+            (Some(c), Some(s)) => s.check(c),
+            (None, None) => Ok(()),
+            (have, _) => {
+                let what = |p: bool| if p { "a shortcut" } else { "no shortcut" };
+                Err(WeightsMismatch {
+                    tensor: format!("{}.downsample", self.id.prefix()),
+                    expected: what(have.is_none()).into(),
+                    actual: what(have.is_some()).into(),
+                })
+            }
+        }
     }
 }
 
@@ -515,6 +710,44 @@ impl BackbonePlan {
             }
         }
         out
+    }
+
+    /// The stage the backbone ends.
+    pub const STAGE: StageId = StageId::Features;
+
+    /// Take the stem's and every block's tensors.
+    pub fn load(&self, t: &mut Tensors<'_>) -> Result<ResNet18, LoadError> {
+        Ok(ResNet18 {
+            conv1: self.stem.load(t)?,
+            blocks: self
+                .blocks
+                .iter()
+                .map(|b| b.load(t))
+                .collect::<Result<_, _>>()?,
+        })
+    }
+
+    /// A held ResNet against this walk: the block count, the stem and
+    /// each block.
+    pub fn check(&self, r: &ResNet18) -> Result<(), WeightsMismatch> {
+        if r.blocks.len() != self.blocks.len() {
+            let (e, a) = (self.blocks.len(), r.blocks.len());
+            return Err(WeightsMismatch {
+                tensor: "backbone".into(),
+                expected: format!("{e} blocks"),
+                actual: format!("{a} blocks"),
+            });
+        }
+        self.stem.check(&r.conv1)?;
+        self.blocks
+            .iter()
+            .zip(&r.blocks)
+            .try_for_each(|(s, b)| s.check(b))
+    }
+
+    /// Every convolution's cost (the max-pool is not counted).
+    pub fn cost(&self) -> Cost {
+        self.convs().map(ConvStep::cost).sum()
     }
 
     /// Every activation map the walk produces (not the frame): the stem,
@@ -716,19 +949,56 @@ impl LinearStep {
 
     /// The weight `[out, in]` and, with a bias, the bias `[out]`.
     pub fn tensors(&self) -> Vec<TensorSpec> {
-        let mut out = vec![TensorSpec::new(
+        let mut out = vec![self.weight_spec()];
+        out.extend(self.bias.then(|| self.bias_spec()));
+        out
+    }
+
+    fn weight_spec(&self) -> TensorSpec {
+        TensorSpec::new(
             format!("{}.weight", self.name),
             &[self.out_features, self.in_features],
             TensorRole::LinearWeight,
-        )];
-        if self.bias {
-            out.push(TensorSpec::new(
-                format!("{}.bias", self.name),
-                &[self.out_features],
-                TensorRole::LinearBias,
-            ));
+        )
+    }
+
+    fn bias_spec(&self) -> TensorSpec {
+        TensorSpec::new(
+            format!("{}.bias", self.name),
+            &[self.out_features],
+            TensorRole::LinearBias,
+        )
+    }
+
+    /// Take the weight and, with a bias, the bias.
+    pub fn load(&self, t: &mut Tensors<'_>) -> Result<Linear, LoadError> {
+        let [weight] = t.take_n(&[self.weight_spec()])?;
+        let bias = match self.bias {
+            true => Some(t.take_n(&[self.bias_spec()])?),
+            false => None,
+        };
+        Ok(Linear {
+            weight,
+            bias: bias.map(|[b]| b),
+        })
+    }
+
+    /// A held linear layer against this step: the weight's shape, and a
+    /// bias of the right length exactly where the plan has one.
+    pub fn check(&self, l: &Linear) -> Result<(), WeightsMismatch> {
+        let specs = self.tensors();
+        match (self.bias, &l.bias) {
+            (true, b) => check_held(&specs, &[held(&l.weight), held_bias(b)]),
+            (false, b) => check_held(&specs, &[unbiased(&specs[0], &l.weight, b)?]),
         }
-        out
+    }
+
+    /// Its multiply-adds; the parameters, inputs and outputs moved once.
+    pub fn cost(&self) -> Cost {
+        let io = self
+            .rows
+            .saturating_mul(self.in_features.saturating_add(self.out_features));
+        Cost::new(self.macs(), values(&self.tensors()).saturating_add(io))
     }
 }
 
@@ -746,7 +1016,11 @@ pub struct LayerNormStep {
 impl LayerNormStep {
     /// Gain and bias, `[d]` each.
     pub fn tensors(&self) -> Vec<TensorSpec> {
-        vec![
+        self.specs().to_vec()
+    }
+
+    fn specs(&self) -> [TensorSpec; 2] {
+        [
             TensorSpec::new(
                 format!("{}.weight", self.name),
                 &[self.width],
@@ -758,6 +1032,17 @@ impl LayerNormStep {
                 TensorRole::NormBias,
             ),
         ]
+    }
+
+    /// Take the gain and the bias.
+    pub fn load(&self, t: &mut Tensors<'_>) -> Result<LayerNormParams, LoadError> {
+        let [weight, bias] = t.take_n(&self.specs())?;
+        Ok(LayerNormParams { weight, bias })
+    }
+
+    /// Held gain and bias against this step.
+    pub fn check(&self, n: &LayerNormParams) -> Result<(), WeightsMismatch> {
+        check_held(&self.specs(), &[held(&n.weight), held(&n.bias)])
     }
 }
 
@@ -806,23 +1091,60 @@ impl TokenPlan {
         }
     }
 
+    /// The stage token assembly ends.
+    pub const STAGE: StageId = StageId::Tokens;
+
     /// The projections, `pos_embed` and `action_queries`, in checkpoint
     /// order.
     pub fn tensors(&self) -> Vec<TensorSpec> {
         let mut out = self.image_proj.tensors();
         out.extend(self.proprio_proj.tensors());
         out.extend(self.latent_proj.tensors());
-        out.push(TensorSpec::new(
-            "pos_embed".into(),
-            &self.pos_embed,
-            TensorRole::PosEmbed,
-        ));
-        out.push(TensorSpec::new(
-            "action_queries".into(),
-            &self.action_queries,
-            TensorRole::ActionQueries,
-        ));
+        out.extend(self.embeddings());
         out
+    }
+
+    /// `pos_embed` and `action_queries`.
+    fn embeddings(&self) -> [TensorSpec; 2] {
+        [
+            TensorSpec::new("pos_embed".into(), &self.pos_embed, TensorRole::PosEmbed),
+            TensorSpec::new(
+                "action_queries".into(),
+                &self.action_queries,
+                TensorRole::ActionQueries,
+            ),
+        ]
+    }
+
+    /// Take the projections and the embeddings.
+    pub fn load(&self, t: &mut Tensors<'_>) -> Result<TokenParams, LoadError> {
+        let image_proj = self.image_proj.load(t)?;
+        let proprio_proj = self.proprio_proj.load(t)?;
+        let latent_proj = self.latent_proj.load(t)?;
+        let [pos_embed, action_queries] = t.take_n(&self.embeddings())?;
+        Ok(TokenParams {
+            image_proj,
+            proprio_proj,
+            latent_proj,
+            pos_embed,
+            action_queries,
+        })
+    }
+
+    /// The held projections and embeddings of `w` against this step.
+    pub fn check(&self, w: &ModelWeights) -> Result<(), WeightsMismatch> {
+        self.image_proj.check(&w.image_proj)?;
+        self.proprio_proj.check(&w.proprio_proj)?;
+        self.latent_proj.check(&w.latent_proj)?;
+        check_held(
+            &self.embeddings(),
+            &[held(&w.pos_embed), held(&w.action_queries)],
+        )
+    }
+
+    /// The three projections' cost.
+    pub fn cost(&self) -> Cost {
+        self.latent_proj.cost() + self.proprio_proj.cost() + self.image_proj.cost()
     }
 }
 
@@ -865,6 +1187,12 @@ impl MambaStep {
 
     /// The nine tensors of the reference layer, in checkpoint order.
     pub fn tensors(&self) -> Vec<TensorSpec> {
+        self.specs().to_vec()
+    }
+
+    /// [`MambaStep::tensors`] as the fixed list that [`MambaStep::load`]
+    /// takes and [`MambaStep::check`] compares, in this order.
+    fn specs(&self) -> [TensorSpec; 9] {
         let p = &self.name;
         let (d, di, n, r, k) = (
             self.d_model,
@@ -875,7 +1203,7 @@ impl MambaStep {
         );
         let spec =
             |leaf: &str, shape: &[usize], role| TensorSpec::new(format!("{p}.{leaf}"), shape, role);
-        vec![
+        [
             spec(
                 "in_proj.weight",
                 &[di.saturating_mul(2), d],
@@ -894,6 +1222,70 @@ impl MambaStep {
             spec("D", &[di], TensorRole::Skip),
             spec("out_proj.weight", &[d, di], TensorRole::LinearWeight),
         ]
+    }
+
+    /// Take the layer's tensors (`in_proj`, `x_proj` and `out_proj` have
+    /// no bias; `dt_proj` has one).
+    pub fn load(&self, t: &mut Tensors<'_>) -> Result<MambaParams, LoadError> {
+        let [in_w, conv_w, conv_b, x_w, dt_w, dt_b, a_log, d, out_w] = t.take_n(&self.specs())?;
+        let linear = |weight, bias| Linear { weight, bias };
+        Ok(MambaParams {
+            in_proj: linear(in_w, None),
+            conv1d_weight: conv_w,
+            conv1d_bias: conv_b,
+            x_proj: linear(x_w, None),
+            dt_proj: linear(dt_w, Some(dt_b)),
+            a_log,
+            d,
+            out_proj: linear(out_w, None),
+        })
+    }
+
+    /// A held layer against this step, tensor by tensor in list order.
+    pub fn check(&self, m: &MambaParams) -> Result<(), WeightsMismatch> {
+        let s = self.specs();
+        let held = [
+            unbiased(&s[0], &m.in_proj.weight, &m.in_proj.bias)?,
+            held(&m.conv1d_weight),
+            held(&m.conv1d_bias),
+            unbiased(&s[3], &m.x_proj.weight, &m.x_proj.bias)?,
+            held(&m.dt_proj.weight),
+            held_bias(&m.dt_proj.bias),
+            held(&m.a_log),
+            held(&m.d),
+            unbiased(&s[8], &m.out_proj.weight, &m.out_proj.bias)?,
+        ];
+        check_held(&s, &held)
+    }
+
+    /// Multiply-adds of the four projections over the layer's tokens
+    /// (saturating; exact in a plan).
+    pub fn projection_macs(&self) -> usize {
+        let (d, di) = (self.d_model, self.d_inner);
+        let per_token = [
+            d.saturating_mul(di).saturating_mul(2),
+            di.saturating_mul(self.x_proj_width()),
+            self.dt_rank.saturating_mul(di),
+            di.saturating_mul(d),
+        ]
+        .into_iter()
+        .fold(0usize, usize::saturating_add);
+        self.len.saturating_mul(per_token)
+    }
+
+    /// The projections, the causal conv1d (`K` taps per channel) and the
+    /// scan's state update and read-out (`2·N` per channel) of every token;
+    /// the parameters and the `len×d` input and output moved once.
+    pub fn cost(&self) -> Cost {
+        let di = self.d_inner;
+        let per_token = di
+            .saturating_mul(self.d_conv)
+            .saturating_add(di.saturating_mul(self.d_state).saturating_mul(2));
+        let macs = self
+            .projection_macs()
+            .saturating_add(self.len.saturating_mul(per_token));
+        let io = self.len.saturating_mul(self.d_model).saturating_mul(2);
+        Cost::new(macs, values(&self.tensors()).saturating_add(io))
     }
 }
 
@@ -925,11 +1317,33 @@ impl EncoderStep {
         }
     }
 
+    /// The stage the last encoder block ends.
+    pub const STAGE: StageId = StageId::Encoded;
+
     /// The norm's and the mixer's tensors.
     pub fn tensors(&self) -> Vec<TensorSpec> {
         let mut out = self.norm.tensors();
         out.extend(self.mixer.tensors());
         out
+    }
+
+    /// Take the norm's and the mixer's tensors.
+    pub fn load(&self, t: &mut Tensors<'_>) -> Result<EncoderBlock, LoadError> {
+        Ok(EncoderBlock {
+            norm: self.norm.load(t)?,
+            mixer: self.mixer.load(t)?,
+        })
+    }
+
+    /// A held block against this step.
+    pub fn check(&self, b: &EncoderBlock) -> Result<(), WeightsMismatch> {
+        self.norm.check(&b.norm)?;
+        self.mixer.check(&b.mixer)
+    }
+
+    /// The mixer's cost and the norm's parameters.
+    pub fn cost(&self) -> Cost {
+        self.mixer.cost() + Cost::new(0, values(&self.norm.tensors()))
     }
 }
 
@@ -968,12 +1382,37 @@ impl DecoderStep {
         }
     }
 
+    /// The stage the last decoder block ends.
+    pub const STAGE: StageId = StageId::ActionTokens;
+
     /// Both norms' and the mixer's tensors.
     pub fn tensors(&self) -> Vec<TensorSpec> {
         let mut out = self.norm_feat.tensors();
         out.extend(self.norm_act.tensors());
         out.extend(self.mixer.tensors());
         out
+    }
+
+    /// Take both norms' and the mixer's tensors.
+    pub fn load(&self, t: &mut Tensors<'_>) -> Result<DecoderBlock, LoadError> {
+        Ok(DecoderBlock {
+            norm_feat: self.norm_feat.load(t)?,
+            norm_act: self.norm_act.load(t)?,
+            mixer: self.mixer.load(t)?,
+        })
+    }
+
+    /// A held block against this step.
+    pub fn check(&self, b: &DecoderBlock) -> Result<(), WeightsMismatch> {
+        self.norm_feat.check(&b.norm_feat)?;
+        self.norm_act.check(&b.norm_act)?;
+        self.mixer.check(&b.mixer)
+    }
+
+    /// The mixer's cost and both norms' parameters.
+    pub fn cost(&self) -> Cost {
+        let norms = values(&self.norm_feat.tensors()) + values(&self.norm_act.tensors());
+        self.mixer.cost() + Cost::new(0, norms)
     }
 }
 
@@ -1004,20 +1443,67 @@ impl HeadPlan {
         }
     }
 
+    /// The stages the head ends: the normalised actions, then the actions.
+    pub const STAGES: [StageId; 2] = [StageId::ActionsNorm, StageId::Actions];
+
     /// `head_norm`, `action_head` and the four `norm.*` statistics.
     pub fn tensors(&self) -> Vec<TensorSpec> {
         let mut out = self.norm.tensors();
         out.extend(self.action_head.tensors());
+        out.extend(self.statistics());
+        out
+    }
+
+    /// The four `norm.*` statistics.
+    fn statistics(&self) -> [TensorSpec; 4] {
         let (pw, j) = (self.proprio_width, self.joints);
-        for (name, len, role) in [
+        [
             ("norm.proprio_mean", pw, TensorRole::ProprioMean),
             ("norm.proprio_std", pw, TensorRole::ProprioStd),
             ("norm.action_mean", j, TensorRole::ActionMean),
             ("norm.action_std", j, TensorRole::ActionStd),
-        ] {
-            out.push(TensorSpec::new(name.into(), &[len], role));
-        }
-        out
+        ]
+        .map(|(name, len, role)| TensorSpec::new(name.into(), &[len], role))
+    }
+
+    /// Take the norm, the action head and the statistics.
+    pub fn load(&self, t: &mut Tensors<'_>) -> Result<HeadParams, LoadError> {
+        let norm = self.norm.load(t)?;
+        let action_head = self.action_head.load(t)?;
+        let [pm, ps, am, sd] = t.take_n(&self.statistics())?;
+        Ok(HeadParams {
+            norm,
+            action_head,
+            stats: Normalization {
+                proprio_mean: pm.data,
+                proprio_std: ps.data,
+                action_mean: am.data,
+                action_std: sd.data,
+            },
+        })
+    }
+
+    /// The held head and statistics of `w` against this step (the
+    /// statistics are plain vectors: only their lengths are held).
+    pub fn check(&self, w: &ModelWeights) -> Result<(), WeightsMismatch> {
+        self.norm.check(&w.head_norm)?;
+        self.action_head.check(&w.action_head)?;
+        let n = &w.norm;
+        let len = |v: &Vec<f32>| (None, Some(v.len()));
+        check_held(
+            &self.statistics(),
+            &[
+                len(&n.proprio_mean),
+                len(&n.proprio_std),
+                len(&n.action_mean),
+                len(&n.action_std),
+            ],
+        )
+    }
+
+    /// The action head's cost.
+    pub fn cost(&self) -> Cost {
+        self.action_head.cost()
     }
 }
 
@@ -1051,10 +1537,12 @@ impl Phase {
     }
 }
 
-/// One traced stage boundary: its fixture name, shape and phase.
+/// One traced stage boundary: its id, fixture name, shape and phase.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct StagePlan {
-    /// One of [`STAGE_NAMES`].
+    /// The stage, as the plan step that ends it declares it.
+    pub id: StageId,
+    /// Its fixture name, [`StageId::name`].
     pub name: &'static str,
     /// Row-major shape, e.g. `[Hf, Wf, 512]` for `features`.
     pub shape: Vec<usize>,
@@ -1084,10 +1572,15 @@ fn stages(d: &Dims) -> Vec<StagePlan> {
         (vec![d.chunk, d.joints], Phase::Head),
         (vec![d.chunk, d.joints], Phase::Head),
     ];
-    STAGE_NAMES
-        .iter()
+    StageId::ALL
+        .into_iter()
         .zip(shapes)
-        .map(|(&name, (shape, phase))| StagePlan { name, shape, phase })
+        .map(|(id, (shape, phase))| StagePlan {
+            id,
+            name: id.name(),
+            shape,
+            phase,
+        })
         .collect()
 }
 
@@ -1247,6 +1740,26 @@ pub fn parameter_count(
 
 // ------------------------------------------------------------ the plan --
 
+/// The cost of one step in the three parts the executors time
+/// (`StepTiming` in the engine): the backbone; token assembly and the
+/// encoder; the decoder and the head.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StepCost {
+    /// [`BackbonePlan::cost`].
+    pub backbone: Cost,
+    /// [`TokenPlan::cost`] and every [`EncoderStep::cost`].
+    pub encoder: Cost,
+    /// Every [`DecoderStep::cost`] and [`HeadPlan::cost`].
+    pub decoder: Cost,
+}
+
+impl StepCost {
+    /// The whole step.
+    pub fn total(&self) -> Cost {
+        self.backbone + self.encoder + self.decoder
+    }
+}
+
 /// The whole decoder for one validated configuration, in execution order.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ModelPlan {
@@ -1315,9 +1828,25 @@ impl ModelPlan {
         out
     }
 
+    /// The cost of one step, from each step's own [`Cost`], split as the
+    /// executors time a step.
+    pub fn cost(&self) -> StepCost {
+        StepCost {
+            backbone: self.backbone.cost(),
+            encoder: self.tokens.cost() + self.encoder.iter().map(EncoderStep::cost).sum(),
+            decoder: self.decoder.iter().map(DecoderStep::cost).sum::<Cost>() + self.head.cost(),
+        }
+    }
+
     /// The traced stage called `name`.
     pub fn stage(&self, name: &str) -> Option<&StagePlan> {
         self.stages.iter().find(|s| s.name == name)
+    }
+
+    /// The traced stage `id` (a plan built by [`ModelPlan::new`] has every
+    /// one of [`StageId::ALL`]).
+    pub fn stage_of(&self, id: StageId) -> Option<&StagePlan> {
+        self.stages.iter().find(|s| s.id == id)
     }
 }
 

@@ -11,10 +11,7 @@ use crate::checkpoint::{Checkpoint, DType};
 use crate::config::ModelConfig;
 use crate::error::{LoadError, WeightsMismatch};
 use crate::layout;
-use crate::plan::{
-    BackbonePlan, ConvStep, LayerNormStep, LinearStep, MambaStep, ModelPlan, TensorRole,
-    TensorSpec, Window,
-};
+use crate::plan::{ModelPlan, TensorRole, TensorSpec};
 
 /// One tensor widened to F32, remembering the dtype it was stored in (the
 /// GPU path keeps F16 weights as F16: widening F16 to F32 and back is exact).
@@ -29,6 +26,15 @@ pub struct Param {
 }
 
 impl Param {
+    /// A tensor with no shape and no values.
+    fn empty() -> Self {
+        Self {
+            shape: Vec::new(),
+            data: Vec::new(),
+            dtype: DType::F32,
+        }
+    }
+
     /// Number of elements.
     pub fn len(&self) -> usize {
         self.data.len()
@@ -219,47 +225,35 @@ impl ModelWeights {
         let expected = plan.tensors();
         check_names(ckpt, &expected)?;
         let loaded = read_tensors(ckpt, &expected)?;
-        let mut b = Builder {
+        let mut t = Tensors {
             tensors: loaded.tensors,
             eps: config.batch_norm_eps,
             path,
         };
+        let tokens = plan.tokens.load(&mut t)?;
+        let encoder = plan
+            .encoder
+            .iter()
+            .map(|e| e.load(&mut t))
+            .collect::<Result<_, LoadError>>()?;
+        let decoder = plan
+            .decoder
+            .iter()
+            .map(|d| d.load(&mut t))
+            .collect::<Result<_, LoadError>>()?;
+        let head = plan.head.load(&mut t)?;
         Ok(Self {
-            backbone: b.resnet(&plan.backbone)?,
-            image_proj: b.linear(&plan.tokens.image_proj)?,
-            proprio_proj: b.linear(&plan.tokens.proprio_proj)?,
-            latent_proj: b.linear(&plan.tokens.latent_proj)?,
-            pos_embed: b.take("pos_embed")?,
-            action_queries: b.take("action_queries")?,
-            encoder: plan
-                .encoder
-                .iter()
-                .map(|e| {
-                    Ok(EncoderBlock {
-                        norm: b.layer_norm(&e.norm)?,
-                        mixer: b.mamba(&e.mixer)?,
-                    })
-                })
-                .collect::<Result<_, LoadError>>()?,
-            decoder: plan
-                .decoder
-                .iter()
-                .map(|d| {
-                    Ok(DecoderBlock {
-                        norm_feat: b.layer_norm(&d.norm_feat)?,
-                        norm_act: b.layer_norm(&d.norm_act)?,
-                        mixer: b.mamba(&d.mixer)?,
-                    })
-                })
-                .collect::<Result<_, LoadError>>()?,
-            head_norm: b.layer_norm(&plan.head.norm)?,
-            action_head: b.linear(&plan.head.action_head)?,
-            norm: Normalization {
-                proprio_mean: b.take("norm.proprio_mean")?.data,
-                proprio_std: b.take("norm.proprio_std")?.data,
-                action_mean: b.take("norm.action_mean")?.data,
-                action_std: b.take("norm.action_std")?.data,
-            },
+            backbone: plan.backbone.load(&mut t)?,
+            image_proj: tokens.image_proj,
+            proprio_proj: tokens.proprio_proj,
+            latent_proj: tokens.latent_proj,
+            pos_embed: tokens.pos_embed,
+            action_queries: tokens.action_queries,
+            encoder,
+            decoder,
+            head_norm: head.norm,
+            action_head: head.action_head,
+            norm: head.stats,
             parameter_counts: loaded.parameter_counts,
             dtype_counts: loaded.dtype_counts,
             config,
@@ -287,30 +281,7 @@ impl ModelWeights {
                 format!("{:?}", self.config),
             );
         }
-        let bb = &plan.backbone;
-        let blocks = &self.backbone.blocks;
-        if blocks.len() != bb.blocks.len() {
-            let (e, a) = (bb.blocks.len(), blocks.len());
-            return bad("backbone", format!("{e} blocks"), format!("{a} blocks"));
-        }
-        check_conv(&self.backbone.conv1, &bb.stem)?;
-        for (b, step) in blocks.iter().zip(&bb.blocks) {
-            check_conv(&b.conv1, &step.conv1)?;
-            check_conv(&b.conv2, &step.conv2)?;
-            match (&b.downsample, &step.downsample) {
-                (Some(c), Some(s)) => check_conv(c, s)?,
-                (None, None) => {}
-                (have, _) => {
-                    let what = |p: bool| if p { "a shortcut" } else { "no shortcut" };
-                    let name = format!("{}.downsample", step.id.prefix());
-                    return bad(
-                        &name,
-                        what(have.is_none()).into(),
-                        what(have.is_some()).into(),
-                    );
-                }
-            }
-        }
+        plan.backbone.check(&self.backbone)?;
         for (part, planned, held) in [
             ("encoder", plan.encoder.len(), self.encoder.len()),
             ("decoder", plan.decoder.len(), self.decoder.len()),
@@ -319,113 +290,58 @@ impl ModelWeights {
                 return bad(part, format!("{planned} blocks"), format!("{held} blocks"));
             }
         }
-        let specs: Vec<TensorSpec> = plan
-            .tensors()
-            .into_iter()
-            .filter(|t| !t.name.starts_with("backbone."))
-            .collect();
-        let held = self.params_in_order();
-        if specs.len() != held.len() {
-            let (e, a) = (specs.len(), held.len());
-            return bad("model", format!("{e} tensors"), format!("{a} tensors"));
+        plan.tokens.check(self)?;
+        for (step, block) in plan.encoder.iter().zip(&self.encoder) {
+            step.check(block)?;
         }
-        for (spec, (shape, len)) in specs.iter().zip(held) {
-            let want = spec.checked_len();
-            if shape.is_some_and(|s| s != spec.shape.as_slice()) || want != len {
-                let actual = match (shape, len) {
-                    (Some(s), Some(n)) => format!("shape {s:?} with {n} values"),
-                    (None, Some(n)) => format!("{n} values"),
-                    _ => "no tensor".into(),
-                };
-                return bad(&spec.name, format!("shape {:?}", spec.shape), actual);
-            }
+        for (step, block) in plan.decoder.iter().zip(&self.decoder) {
+            step.check(block)?;
         }
-        Ok(())
-    }
-
-    /// Every tensor after the backbone in checkpoint order, as its shape
-    /// (`None` for the statistics, held as plain vectors) and length
-    /// (`None` for an absent bias).
-    fn params_in_order(&self) -> Vec<Held<'_>> {
-        fn param(p: &Param) -> Held<'_> {
-            (Some(p.shape.as_slice()), Some(p.data.len()))
-        }
-        fn linear<'a>(l: &'a Linear, out: &mut Vec<Held<'a>>, bias: bool) {
-            out.push(param(&l.weight));
-            match (&l.bias, bias) {
-                (Some(b), _) => out.push(param(b)),
-                (None, true) => out.push((None, None)),
-                (None, false) => {}
-            }
-        }
-        let mut out = Vec::new();
-        for l in [&self.image_proj, &self.proprio_proj, &self.latent_proj] {
-            linear(l, &mut out, true);
-        }
-        out.push(param(&self.pos_embed));
-        out.push(param(&self.action_queries));
-        fn mamba<'a>(m: &'a MambaParams, out: &mut Vec<Held<'a>>) {
-            linear(&m.in_proj, out, false);
-            out.push(param(&m.conv1d_weight));
-            out.push(param(&m.conv1d_bias));
-            linear(&m.x_proj, out, false);
-            linear(&m.dt_proj, out, true);
-            out.extend([param(&m.a_log), param(&m.d)]);
-            linear(&m.out_proj, out, false);
-        }
-        for e in &self.encoder {
-            out.extend([param(&e.norm.weight), param(&e.norm.bias)]);
-            mamba(&e.mixer, &mut out);
-        }
-        for d in &self.decoder {
-            out.extend([param(&d.norm_feat.weight), param(&d.norm_feat.bias)]);
-            out.extend([param(&d.norm_act.weight), param(&d.norm_act.bias)]);
-            mamba(&d.mixer, &mut out);
-        }
-        out.extend([param(&self.head_norm.weight), param(&self.head_norm.bias)]);
-        linear(&self.action_head, &mut out, true);
-        let n = &self.norm;
-        for v in [
-            &n.proprio_mean,
-            &n.proprio_std,
-            &n.action_mean,
-            &n.action_std,
-        ] {
-            out.push((None, Some(v.len())));
-        }
-        out
+        plan.head.check(self)
     }
 }
 
-/// A held tensor's shape (`None` for a statistics vector) and length
-/// (`None` for an absent bias).
-type Held<'a> = (Option<&'a [usize]>, Option<usize>);
+/// A held tensor's shape (`None` for a statistics vector, held as a plain
+/// vector) and length (`None` for an absent bias), as a plan step's check
+/// compares it with its tensor list.
+pub(crate) type Held<'a> = (Option<&'a [usize]>, Option<usize>);
 
-/// One folded convolution against its plan step: window, channels and
-/// every vector's length.
-fn check_conv(c: &ConvBn, step: &ConvStep) -> Result<(), WeightsMismatch> {
-    let shape = step.weight_shape();
-    let n = shape.iter().product::<usize>();
-    let planned = (step.cout, step.cin, step.window);
-    let held = (c.cout, c.cin, Window::new(c.kernel, c.stride, c.pad));
-    let lens = [
-        c.weight.data.len(),
-        c.folded_weight.len(),
-        c.scale.len(),
-        c.bias.len(),
-    ];
-    if planned != held || c.weight.shape != shape || lens != [n, n, step.cout, step.cout] {
+/// A held [`Param`].
+pub(crate) fn held(p: &Param) -> Held<'_> {
+    (Some(p.shape.as_slice()), Some(p.data.len()))
+}
+
+/// A held optional bias (`(None, None)` when absent).
+pub(crate) fn held_bias(p: &Option<Param>) -> Held<'_> {
+    p.as_ref().map_or((None, None), held)
+}
+
+/// Each held tensor against its spec, in the step's list order: the first
+/// that differs in shape or length is the error, naming its key.
+pub(crate) fn check_held(specs: &[TensorSpec], held: &[Held<'_>]) -> Result<(), WeightsMismatch> {
+    if specs.len() != held.len() {
+        let (e, a) = (specs.len(), held.len());
+        let part = specs.first().map_or("model", |s| s.name.as_str());
         return Err(WeightsMismatch {
-            tensor: format!("{}.weight", step.conv_prefix()),
-            expected: format!(
-                "shape {shape:?}, stride {}, pad {}, {} folded values and {} BN channels",
-                step.window.stride, step.window.pad, n, step.cout
-            ),
-            actual: format!(
-                "shape {:?}, stride {}, pad {}, {} folded values and {}/{} BN scales/biases",
-                c.weight.shape, c.stride, c.pad, lens[1], lens[2], lens[3]
-            ),
+            tensor: part.to_string(),
+            expected: format!("{e} tensors"),
+            actual: format!("{a} tensors"),
         });
+    }
+    for (spec, &(shape, len)) in specs.iter().zip(held) {
+        let want = spec.checked_len();
+        if shape.is_some_and(|s| s != spec.shape.as_slice()) || want != len {
+            let actual = match (shape, len) {
+                (Some(s), Some(n)) => format!("shape {s:?} with {n} values"),
+                (None, Some(n)) => format!("{n} values"),
+                _ => "no tensor".into(),
+            };
+            return Err(WeightsMismatch {
+                tensor: spec.name.clone(),
+                expected: format!("shape {:?}", spec.shape),
+                actual,
+            });
+        }
     }
     Ok(())
 }
@@ -593,91 +509,75 @@ fn check_counter(
     Ok(())
 }
 
-/// Moves checked tensors into the typed structures, walking the same plan
-/// whose tensor list was read, so every name it asks for is present.
-struct Builder<'a> {
+/// The checked tensors of a checkpoint, which each plan step takes its own
+/// tensors from (by its own tensor list) as it builds its typed weights.
+pub struct Tensors<'a> {
     tensors: HashMap<String, Param>,
-    eps: f32,
+    /// The metadata's BatchNorm epsilon, for folding.
+    pub(crate) eps: f32,
     path: &'a Path,
 }
 
-impl Builder<'_> {
-    fn take(&mut self, name: &str) -> Result<Param, LoadError> {
+impl Tensors<'_> {
+    /// The tensor of `spec` (every tensor was read and checked against the
+    /// same plan's list, so each a step asks for is present once).
+    fn take_one(&mut self, spec: &TensorSpec) -> Result<Param, LoadError> {
         self.tensors
-            .remove(name)
+            .remove(&spec.name)
             .ok_or_else(|| LoadError::MissingTensor {
                 path: self.path.to_path_buf(),
-                key: name.to_string(),
-                expected: Vec::new(),
+                key: spec.name.clone(),
+                expected: spec.shape.clone(),
             })
     }
 
-    fn linear(&mut self, step: &LinearStep) -> Result<Linear, LoadError> {
-        self.linear_named(&step.name, step.bias)
-    }
-
-    fn linear_named(&mut self, prefix: &str, bias: bool) -> Result<Linear, LoadError> {
-        Ok(Linear {
-            weight: self.take(&format!("{prefix}.weight"))?,
-            bias: match bias {
-                true => Some(self.take(&format!("{prefix}.bias"))?),
-                false => None,
-            },
-        })
-    }
-
-    fn layer_norm(&mut self, step: &LayerNormStep) -> Result<LayerNormParams, LoadError> {
-        Ok(LayerNormParams {
-            weight: self.take(&format!("{}.weight", step.name))?,
-            bias: self.take(&format!("{}.bias", step.name))?,
-        })
-    }
-
-    fn mamba(&mut self, step: &MambaStep) -> Result<MambaParams, LoadError> {
-        let p = &step.name;
-        Ok(MambaParams {
-            in_proj: self.linear_named(&format!("{p}.in_proj"), false)?,
-            conv1d_weight: self.take(&format!("{p}.conv1d.weight"))?,
-            conv1d_bias: self.take(&format!("{p}.conv1d.bias"))?,
-            x_proj: self.linear_named(&format!("{p}.x_proj"), false)?,
-            dt_proj: self.linear_named(&format!("{p}.dt_proj"), true)?,
-            a_log: self.take(&format!("{p}.A_log"))?,
-            d: self.take(&format!("{p}.D"))?,
-            out_proj: self.linear_named(&format!("{p}.out_proj"), false)?,
-        })
-    }
-
-    fn conv_bn(&mut self, step: &ConvStep) -> Result<ConvBn, LoadError> {
-        let weight = self.take(&format!("{}.weight", step.conv_prefix()))?;
-        let bn = step.bn_prefix();
-        let mut part = |name: &str| self.take(&format!("{bn}.{name}")).map(|p| p.data);
-        let [gamma, beta, mean, var] = [
-            part(layout::BN_PARTS[0])?,
-            part(layout::BN_PARTS[1])?,
-            part(layout::BN_PARTS[2])?,
-            part(layout::BN_PARTS[3])?,
-        ];
-        let Window { stride, pad, .. } = step.window;
-        Ok(fold_batch_norm(
-            weight, &gamma, &beta, &mean, &var, self.eps, stride, pad,
-        ))
-    }
-
-    fn resnet(&mut self, plan: &BackbonePlan) -> Result<ResNet18, LoadError> {
-        let conv1 = self.conv_bn(&plan.stem)?;
-        let blocks = plan
-            .blocks
-            .iter()
-            .map(|b| {
-                Ok(BasicBlock {
-                    conv1: self.conv_bn(&b.conv1)?,
-                    conv2: self.conv_bn(&b.conv2)?,
-                    downsample: b.downsample.as_ref().map(|d| self.conv_bn(d)).transpose()?,
-                })
+    /// The tensors of a fixed list, in its order.
+    pub(crate) fn take_n<const N: usize>(
+        &mut self,
+        specs: &[TensorSpec; N],
+    ) -> Result<[Param; N], LoadError> {
+        let mut error = None;
+        let taken = specs.each_ref().map(|spec| {
+            self.take_one(spec).unwrap_or_else(|e| {
+                error.get_or_insert(e);
+                Param::empty()
             })
-            .collect::<Result<_, LoadError>>()?;
-        Ok(ResNet18 { conv1, blocks })
+        });
+        match error {
+            Some(e) => Err(e),
+            None => Ok(taken),
+        }
     }
+}
+
+/// The token projections, `pos_embed` and `action_queries`, as
+/// [`crate::plan::TokenPlan::load`] builds them (moved into
+/// [`ModelWeights`]' fields of the same names).
+#[derive(Debug, Clone)]
+pub struct TokenParams {
+    /// `[d, 512]`.
+    pub image_proj: Linear,
+    /// `[d, J+F]`.
+    pub proprio_proj: Linear,
+    /// `[d, Z]`.
+    pub latent_proj: Linear,
+    /// `[L1, d]`.
+    pub pos_embed: Param,
+    /// `[k, d]`.
+    pub action_queries: Param,
+}
+
+/// The head and the statistics, as [`crate::plan::HeadPlan::load`] builds
+/// them (moved into [`ModelWeights`]' `head_norm`, `action_head` and
+/// `norm`).
+#[derive(Debug, Clone)]
+pub struct HeadParams {
+    /// Final LayerNorm on the action tokens.
+    pub norm: LayerNormParams,
+    /// `[J, d]`.
+    pub action_head: Linear,
+    /// Normalisation statistics.
+    pub stats: Normalization,
 }
 
 /// Fold inference-form BatchNorm into the convolution before it:

@@ -4,7 +4,10 @@
 
 use std::time::Instant;
 
-use autograsp_loaders::plan::{ConvStep, MapShape, ModelPlan};
+use autograsp_loaders::plan::{
+    BackbonePlan, ConvStep, DecoderStep, EncoderStep, HeadPlan, MapShape, ModelPlan, StageId,
+    TokenPlan,
+};
 use autograsp_loaders::{LayerNormParams, ModelConfig, ModelWeights, Normalization};
 
 use crate::error::EngineError;
@@ -224,19 +227,25 @@ impl CpuDecoder {
         let tr = &mut trace;
         let t0 = Instant::now();
         self.backbone(input.frame)?;
-        record(tr, &self.plan, 0, &self.buf.x);
+        record(tr, &self.plan, BackbonePlan::STAGE, &self.buf.x);
         let t1 = Instant::now();
         self.tokens(input)?;
-        record(tr, &self.plan, 1, &self.buf.seq);
+        record(tr, &self.plan, TokenPlan::STAGE, &self.buf.seq);
         self.encode()?;
-        record(tr, &self.plan, 2, &self.buf.seq);
+        record(tr, &self.plan, EncoderStep::STAGE, &self.buf.seq);
         let t2 = Instant::now();
         self.decode()?;
         let actions_from = self.plan.dims.l1 * self.plan.dims.d_model;
-        record(tr, &self.plan, 3, &self.buf.seq[actions_from..]);
+        record(
+            tr,
+            &self.plan,
+            DecoderStep::STAGE,
+            &self.buf.seq[actions_from..],
+        );
         self.head()?;
-        record(tr, &self.plan, 4, &self.buf.a_norm);
-        record(tr, &self.plan, 5, &self.buf.actions);
+        let [normalised, actions] = HeadPlan::STAGES;
+        record(tr, &self.plan, normalised, &self.buf.a_norm);
+        record(tr, &self.plan, actions, &self.buf.actions);
         let t3 = Instant::now();
         self.timing = StepTiming {
             backbone: (t1 - t0).as_secs_f64(),
@@ -413,10 +422,10 @@ impl CpuDecoder {
     }
 }
 
-/// Copy stage `i` of the plan (its first `len` values of `data`) into the
-/// trace, when there is one.
-fn record(trace: &mut Option<&mut Trace>, plan: &ModelPlan, i: usize, data: &[f32]) {
-    if let (Some(tr), Some(stage)) = (trace.as_deref_mut(), plan.stages.get(i)) {
+/// Copy stage `id` of the plan (the first values of `data`, as many as
+/// the stage holds) into the trace, when there is one.
+fn record(trace: &mut Option<&mut Trace>, plan: &ModelPlan, id: StageId, data: &[f32]) {
+    if let (Some(tr), Some(stage)) = (trace.as_deref_mut(), plan.stage_of(id)) {
         tr.push(
             stage.name,
             stage.shape.clone(),

@@ -9,7 +9,7 @@
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use autograsp_loaders::plan::Phase;
+use autograsp_loaders::plan::{Phase, StageId};
 use autograsp_loaders::{ModelConfig, ModelPlan, ModelWeights};
 
 use crate::error::EngineError;
@@ -57,28 +57,23 @@ struct TraceLayout {
 }
 
 impl TraceLayout {
-    /// Lay out every stage of `plan`; an error for a stage this decoder
-    /// has no buffer for.
-    fn new(plan: &ModelPlan) -> Result<Self, EngineError> {
+    /// Lay out every stage of `plan`, each read from the buffer its stage
+    /// id names.
+    fn new(plan: &ModelPlan) -> Self {
         let d = &plan.dims;
         let mut offset = 0;
         let mut stages = Vec::with_capacity(plan.stages.len());
         for st in &plan.stages {
-            let source = match st.name {
-                "features" => Source::Features,
-                "tokens" | "encoded" | "action_tokens" => Source::X {
+            let source = match st.id {
+                StageId::Features => Source::Features,
+                StageId::Tokens | StageId::Encoded | StageId::ActionTokens => Source::X {
                     first_row: if st.phase == Phase::Decoder { d.l1 } else { 0 },
                     encoded_order: st.phase == Phase::Encoder,
                 },
-                "actions_norm" => Source::Head { first: 0 },
-                "actions" => Source::Head {
+                StageId::ActionsNorm => Source::Head { first: 0 },
+                StageId::Actions => Source::Head {
                     first: d.chunk * d.joints,
                 },
-                other => {
-                    return Err(EngineError::Gpu(format!(
-                        "the GPU decoder has no buffer for traced stage `{other}`"
-                    )));
-                }
             };
             stages.push(TracedStage {
                 name: st.name,
@@ -90,10 +85,10 @@ impl TraceLayout {
             });
             offset += st.len() * 4;
         }
-        Ok(Self {
+        Self {
             stages,
             total: offset,
-        })
+        }
     }
 }
 
@@ -236,7 +231,7 @@ impl GpuDecoder {
         let weights = DeviceWeights::upload(&mut ctx, w, &plan)?;
         let acts = Activations::allocate(&ctx, &plan);
         let rec = record_passes(&mut ctx, &plan, &weights, &acts)?;
-        let trace = TraceLayout::new(&plan)?;
+        let trace = TraceLayout::new(&plan);
         let launches = rec.passes.iter().map(Vec::len).sum();
         let timestamps = Timestamps::new(&ctx, launches, rec.passes.len());
         ctx.flush_uploads()?;

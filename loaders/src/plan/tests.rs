@@ -367,3 +367,80 @@ fn an_invalid_config_has_no_plan() {
     let sizes = cfg.derived().unwrap();
     assert!(sizes.parameters > 1_000_000_000_000);
 }
+
+#[test]
+fn each_step_declares_the_stage_it_ends() {
+    let p = ModelPlan::new(&ModelConfig::tiny()).unwrap();
+    let declared = [
+        BackbonePlan::STAGE,
+        TokenPlan::STAGE,
+        EncoderStep::STAGE,
+        DecoderStep::STAGE,
+        HeadPlan::STAGES[0],
+        HeadPlan::STAGES[1],
+    ];
+    assert_eq!(declared, StageId::ALL);
+    for (stage, id) in p.stages.iter().zip(StageId::ALL) {
+        assert_eq!((stage.id, stage.name), (id, id.name()));
+        assert_eq!(p.stage_of(id), Some(stage));
+    }
+}
+
+/// The FLOP model `bench` had before each step declared its cost: the
+/// convolutions; the token projections and the encoder's Mamba layers
+/// (projections, causal conv1d, scan); the decoder's and the action head.
+fn legacy_bench_flops(plan: &ModelPlan) -> [f64; 3] {
+    let macs: usize = plan.backbone.convs().map(|c| c.macs()).sum();
+    let dm = &plan.dims;
+    let (d, di, n, r) = (dm.d_model, dm.d_inner, dm.d_state, dm.dt_rank);
+    let mamba = |m: &MambaStep| {
+        let per_token = d * 2 * di + di * (r + 2 * n) + r * di + di * d + di * dm.d_conv;
+        (m.len * (per_token + 2 * di * n)) as f64
+    };
+    let t = &plan.tokens;
+    let tokens: usize = [&t.latent_proj, &t.proprio_proj, &t.image_proj]
+        .map(LinearStep::macs)
+        .iter()
+        .sum();
+    let encoder = tokens as f64 + plan.encoder.iter().map(|e| mamba(&e.mixer)).sum::<f64>();
+    let decoder = plan.decoder.iter().map(|b| mamba(&b.mixer)).sum::<f64>()
+        + plan.head.action_head.macs() as f64;
+    [2.0 * macs as f64, 2.0 * encoder, 2.0 * decoder]
+}
+
+#[test]
+fn step_costs_add_up_to_the_flops_bench_reported() {
+    let mut configs = vec![ModelConfig::paper(), ModelConfig::tiny()];
+    configs.extend(odd_configs());
+    for cfg in configs {
+        let plan = ModelPlan::new(&cfg).unwrap();
+        let c = plan.cost();
+        let got = [c.backbone.flops, c.encoder.flops, c.decoder.flops];
+        assert_eq!(got, legacy_bench_flops(&plan), "{cfg:?}");
+        assert_eq!(c.total().flops, got.iter().sum::<f64>());
+        // Every parameter is moved at least once.
+        assert!(c.total().bytes >= 4.0 * plan.parameters as f64, "{cfg:?}");
+    }
+}
+
+#[test]
+fn a_mamba_step_takes_and_checks_its_own_nine_tensors() {
+    let cfg = ModelConfig::tiny();
+    let w = crate::init::random_weights(&cfg, 7, crate::DType::F32).unwrap();
+    let plan = ModelPlan::new(&cfg).unwrap();
+    let step = &plan.encoder[0].mixer;
+    step.check(&w.encoder[0].mixer).unwrap();
+    // Another block's layer of the same shape passes; a bias where the
+    // plan has none is named by the weight it sits beside.
+    step.check(&w.encoder[1].mixer).unwrap();
+    let mut m = w.encoder[0].mixer.clone();
+    m.x_proj.bias = Some(m.dt_proj.weight.clone());
+    let e = step.check(&m).unwrap_err();
+    assert_eq!(e.tensor, "encoder.0.mixer.x_proj.weight");
+    let mut m = w.encoder[0].mixer.clone();
+    m.conv1d_weight.shape.push(1);
+    assert_eq!(
+        step.check(&m).unwrap_err().tensor,
+        "encoder.0.mixer.conv1d.weight"
+    );
+}
