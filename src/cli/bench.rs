@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use autograsp_engine::gpu::GpuDecoder;
-use autograsp_engine::plan::{LinearStep, MambaStep, ModelPlan};
+use autograsp_engine::plan::{ModelPlan, StepCost};
 use autograsp_engine::{Policy, PolicyInput, StepLaunches, StepTiming, load_policy};
 use clap::{Args, ValueEnum};
 
@@ -80,47 +80,6 @@ impl From<CompareArg> for DeviceArg {
     }
 }
 
-/// Floating-point work of one step per stage, in FLOP: two per
-/// multiply-add of the convolutions, linear layers and causal conv1d, and
-/// of the scan's state update and read-out (element-wise work such as
-/// LayerNorm and activations is not counted).
-#[derive(Debug, Clone, Copy)]
-struct Work {
-    backbone: f64,
-    encoder: f64,
-    decoder: f64,
-}
-
-impl Work {
-    /// The work of the model plan's steps.
-    fn of(plan: &ModelPlan) -> Self {
-        let macs: usize = plan.backbone.convs().map(|c| c.macs()).sum();
-        let dm = &plan.dims;
-        let (d, di, n, r) = (dm.d_model, dm.d_inner, dm.d_state, dm.dt_rank);
-        let mamba = |m: &MambaStep| {
-            let per_token = d * 2 * di + di * (r + 2 * n) + r * di + di * d + di * dm.d_conv;
-            (m.len * (per_token + 2 * di * n)) as f64
-        };
-        let t = &plan.tokens;
-        let tokens = [&t.latent_proj, &t.proprio_proj, &t.image_proj]
-            .map(LinearStep::macs)
-            .iter()
-            .sum::<usize>();
-        let encoder = tokens as f64 + plan.encoder.iter().map(|e| mamba(&e.mixer)).sum::<f64>();
-        let decoder = plan.decoder.iter().map(|b| mamba(&b.mixer)).sum::<f64>()
-            + plan.head.action_head.macs() as f64;
-        Self {
-            backbone: 2.0 * macs as f64,
-            encoder: 2.0 * encoder,
-            decoder: 2.0 * decoder,
-        }
-    }
-
-    fn total(&self) -> f64 {
-        self.backbone + self.encoder + self.decoder
-    }
-}
-
 /// GFLOP/s for `flop` of work done in `ms` milliseconds.
 fn gflops(flop: f64, ms: f64) -> f64 {
     if ms > 0.0 { flop / ms / 1e6 } else { 0.0 }
@@ -177,7 +136,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         return compare(&a, &weights);
     }
     let mut exec = Executor::open(&weights, a.device, a.per_kernel)?;
-    let work = Work::of(&ModelPlan::new(&weights.config)?);
+    let work = ModelPlan::new(&weights.config)?.cost();
     let inputs = Inputs::synthetic(&weights.config);
     drop(weights);
     let input = inputs.input();
@@ -214,7 +173,7 @@ fn compare(a: &BenchArgs, weights: &autograsp_loaders::ModelWeights) -> anyhow::
             CompareArg::Cpu => p?,
         });
     }
-    let work = Work::of(&ModelPlan::new(&weights.config)?);
+    let work = ModelPlan::new(&weights.config)?.cost();
     let inputs = Inputs::synthetic(&weights.config);
     let input = inputs.input();
     let measured = policies
@@ -382,7 +341,7 @@ fn stage_medians(parts: &[StepTiming]) -> Option<(f64, f64, f64)> {
 /// The `--json` object of one executor (also each entry of `--compare
 /// --json`). Its keys are the stable part of the format; later fields (for
 /// example GPU dispatch counts) are added beside them.
-fn report_json(m: &Measured, work: &Work) -> serde_json::Value {
+fn report_json(m: &Measured, work: &StepCost) -> serde_json::Value {
     let s = stats(&mut m.totals.clone());
     let mut out = serde_json::json!({
         "device": m.device,
@@ -392,13 +351,13 @@ fn report_json(m: &Measured, work: &Work) -> serde_json::Value {
         "max_ms": s.max,
         "stages": serde_json::Value::Null,
         "gflops": {
-            "step": gflops(work.total(), s.median),
+            "step": gflops(work.total().flops, s.median),
         },
         "work_gflop": {
-            "step": work.total() / 1e9,
-            "backbone": work.backbone / 1e9,
-            "encoder": work.encoder / 1e9,
-            "decoder": work.decoder / 1e9,
+            "step": work.total().flops / 1e9,
+            "backbone": work.backbone.flops / 1e9,
+            "encoder": work.encoder.flops / 1e9,
+            "decoder": work.decoder.flops / 1e9,
         },
     });
     if m.device.starts_with("cpu") {
@@ -423,14 +382,14 @@ fn report_json(m: &Measured, work: &Work) -> serde_json::Value {
     }
     if let Some((b, e, d)) = stage_medians(&m.parts) {
         out["stages"] = serde_json::json!({ "backbone": b, "encoder": e, "decoder": d });
-        out["gflops"]["backbone"] = gflops(work.backbone, b).into();
-        out["gflops"]["encoder"] = gflops(work.encoder, e).into();
-        out["gflops"]["decoder"] = gflops(work.decoder, d).into();
+        out["gflops"]["backbone"] = gflops(work.backbone.flops, b).into();
+        out["gflops"]["encoder"] = gflops(work.encoder.flops, e).into();
+        out["gflops"]["decoder"] = gflops(work.decoder.flops, d).into();
     }
     out
 }
 
-fn report(m: &Measured, work: &Work) {
+fn report(m: &Measured, work: &StepCost) {
     let s = stats(&mut m.totals.clone());
     println!("device:   {}", m.device);
     println!(
@@ -452,18 +411,18 @@ fn report(m: &Measured, work: &Work) {
         );
         println!(
             "GFLOP/s:  step {:.1}   backbone {:.1}   encoder {:.1}   decoder {:.1}   ({:.2} GFLOP a step)",
-            gflops(work.total(), s.median),
-            gflops(work.backbone, b),
-            gflops(work.encoder, e),
-            gflops(work.decoder, d),
-            work.total() / 1e9
+            gflops(work.total().flops, s.median),
+            gflops(work.backbone.flops, b),
+            gflops(work.encoder.flops, e),
+            gflops(work.decoder.flops, d),
+            work.total().flops / 1e9
         );
     }
 }
 
 /// `--compare`'s table: one column per executor, then the ratio of each
 /// median to the first's.
-fn report_side_by_side(measured: &[Measured], work: &Work, a: &BenchArgs) {
+fn report_side_by_side(measured: &[Measured], work: &StepCost, a: &BenchArgs) {
     let width = measured
         .iter()
         .map(|m| m.device.chars().count())
@@ -485,7 +444,7 @@ fn report_side_by_side(measured: &[Measured], work: &Work, a: &BenchArgs) {
         "bench --compare: the same model and inputs, {} warm-up + {} steps each ({:.2} GFLOP a step)",
         a.warmup,
         a.steps,
-        work.total() / 1e9
+        work.total().flops / 1e9
     );
     row("", measured.iter().map(|m| m.device.clone()).collect());
     row(
@@ -500,7 +459,9 @@ fn report_side_by_side(measured: &[Measured], work: &Work, a: &BenchArgs) {
         "max ms",
         all_stats.iter().map(|s| fmt2(Some(s.max))).collect(),
     );
-    let step_gflops = all_stats.iter().map(|s| gflops(work.total(), s.median));
+    let step_gflops = all_stats
+        .iter()
+        .map(|s| gflops(work.total().flops, s.median));
     row("GFLOP/s", step_gflops.map(|g| format!("{g:.1}")).collect());
     let dispatches = measured.iter().map(|m| m.launches.map(|l| l.dispatches));
     row(
