@@ -49,12 +49,9 @@ fn main() -> ExitCode {
             ExitCode::from(e.code)
         }
         Err(err) => {
-            let chain: Vec<String> = err.chain().map(|e| e.to_string()).collect();
+            let chain = autograsp_loaders::error_chain(err.as_ref());
             // One line whatever a path or a key holds.
-            eprintln!(
-                "error: {}",
-                autograsp_loaders::escape_controls(&chain.join(": "))
-            );
+            eprintln!("error: {}", autograsp_loaders::escape_controls(&chain));
             ExitCode::from(exit::EXIT_ERROR)
         }
     }

@@ -71,15 +71,9 @@ fn assert_mentions(msg: &str, parts: &[&str]) {
     println!("ok: {msg}");
 }
 
-/// The error chain as src/main.rs prints it: every `source()` joined by ": ".
+/// The error chain as src/main.rs prints it.
 fn chain(err: &(dyn std::error::Error + 'static)) -> String {
-    let mut parts = vec![err.to_string()];
-    let mut cur = err.source();
-    while let Some(e) = cur {
-        parts.push(e.to_string());
-        cur = e.source();
-    }
-    parts.join(": ")
+    autograsp_loaders::error_chain(err)
 }
 
 // ---------------------------------------------------------------- sizes --

@@ -220,6 +220,21 @@ pub struct WeightsMismatch {
     pub actual: String,
 }
 
+/// An error and its `source()` chain on one line, `error: cause: cause`,
+/// each cause once (the `Display` impls of the workspace leave their source
+/// out). The one joiner: the CLI's `error:` line, the control loop's logs
+/// and the C ABI's last-error message all read it.
+pub fn error_chain(e: &dyn std::error::Error) -> String {
+    let mut out = e.to_string();
+    let mut cur = e.source();
+    while let Some(c) = cur {
+        out.push_str(": ");
+        out.push_str(&c.to_string());
+        cur = c.source();
+    }
+    out
+}
+
 /// `text` on one line whatever it holds: control characters (newline,
 /// carriage return, tab, escape, delete, the C1 range) and the Unicode line
 /// separators and bidirectional overrides are written as escapes (`\n`,
@@ -256,7 +271,39 @@ pub fn escape_controls(text: &str) -> String {
 
 #[cfg(test)]
 mod tests {
-    use super::escape_controls;
+    use super::{error_chain, escape_controls};
+
+    #[derive(Debug)]
+    struct Layer(&'static str, Option<Box<Layer>>);
+
+    impl std::fmt::Display for Layer {
+        fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            f.write_str(self.0)
+        }
+    }
+
+    impl std::error::Error for Layer {
+        fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+            self.1.as_deref().map(|l| l as _)
+        }
+    }
+
+    #[test]
+    fn the_chain_is_every_cause_once_joined_by_colons() {
+        let leaf = Layer("no such file", None);
+        assert_eq!(error_chain(&leaf), "no such file");
+        let top = Layer(
+            "cannot load model",
+            Some(Box::new(Layer(
+                "cannot open a.safetensors",
+                Some(Box::new(leaf)),
+            ))),
+        );
+        assert_eq!(
+            error_chain(&top),
+            "cannot load model: cannot open a.safetensors: no such file"
+        );
+    }
 
     #[test]
     fn control_characters_are_escaped() {

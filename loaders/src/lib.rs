@@ -11,6 +11,7 @@
 
 pub mod bounded;
 pub mod checkpoint;
+pub mod compare;
 pub mod config;
 pub mod csv;
 pub mod error;
@@ -21,8 +22,9 @@ pub mod plan;
 pub mod weights;
 
 pub use checkpoint::{Checkpoint, DType};
+pub use compare::{Comparison, compare};
 pub use config::ModelConfig;
-pub use error::{ConfigError, LoadError, WeightsMismatch, escape_controls};
+pub use error::{ConfigError, LoadError, WeightsMismatch, error_chain, escape_controls};
 pub use frame::RgbFrame;
 pub use plan::ModelPlan;
 pub use weights::{

@@ -252,31 +252,11 @@ fn compare_stage(
         ));
         return r;
     }
-    let scale = reference.iter().fold(0f32, |m, v| m.max(v.abs()));
-    let mut worst_i = None;
-    let mut max_abs = 0f32;
-    for (i, (a, b)) in reference.iter().zip(cand).enumerate() {
-        // A non-finite value on either side is an infinite difference.
-        let d = if a.is_finite() && b.is_finite() {
-            (b - a).abs()
-        } else {
-            f32::INFINITY
-        };
-        if worst_i.is_none() || d > max_abs {
-            max_abs = d;
-            worst_i = Some(i);
-        }
-    }
-    r.max_abs = max_abs;
-    r.rel = if !max_abs.is_finite() {
-        f32::INFINITY
-    } else if scale > 0.0 {
-        max_abs / scale
-    } else {
-        max_abs
-    };
-    r.pass = r.rel <= tolerance;
-    r.worst = worst_i.map(|i| Worst {
+    let c = autograsp_loaders::compare(cand, reference);
+    r.max_abs = c.max_abs;
+    r.rel = c.relative;
+    r.pass = c.within(tolerance);
+    r.worst = c.worst.map(|i| Worst {
         index: unravel(i, shape),
         reference: reference[i],
         candidate: cand[i],

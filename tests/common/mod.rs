@@ -91,16 +91,15 @@ impl Tolerance {
     pub const FIXTURE: Tolerance = Tolerance { rel_to_max: 1e-4 };
 
     /// The achieved error `max|a - e| / max|e|` (the plain max error when
-    /// `e` is all zeros). Panics on a length mismatch or a non-finite value.
+    /// `e` is all zeros), by the workspace's one comparison
+    /// ([`autograsp_loaders::compare`]). Panics on a length mismatch or a
+    /// non-finite value.
     pub fn error(actual: &[f32], expected: &[f32]) -> f32 {
         assert_eq!(actual.len(), expected.len(), "length mismatch");
-        let scale = expected.iter().fold(0f32, |m, v| m.max(v.abs()));
-        let mut worst = 0f32;
-        for (i, (a, e)) in actual.iter().zip(expected).enumerate() {
-            assert!(a.is_finite(), "non-finite value {a} at index {i}");
-            worst = worst.max((a - e).abs());
+        if let Some(i) = actual.iter().position(|a| !a.is_finite()) {
+            panic!("non-finite value {} at index {i}", actual[i]);
         }
-        if scale > 0.0 { worst / scale } else { worst }
+        autograsp_loaders::compare(actual, expected).relative
     }
 
     /// Assert `actual ≈ expected`, printing the achieved error under `label`.

@@ -55,24 +55,18 @@ pub fn to_f16_exact(v: &[f32]) -> Vec<f32> {
     v.iter().map(|&x| half::f16::from_f32(x).to_f32()).collect()
 }
 
-/// `max |got - want| / max |want|` (absolute when `want` is all zeros).
+/// `max |got - want| / max |want|` (absolute when `want` is all zeros;
+/// infinite for a non-finite value), by the workspace's one comparison
+/// ([`autograsp_loaders::compare`]).
 pub fn rel_err(got: &[f32], want: &[f32]) -> f32 {
     assert_eq!(got.len(), want.len(), "length mismatch");
-    let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
-    let err = got
-        .iter()
-        .zip(want)
-        .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
-    if got.iter().any(|v| !v.is_finite()) {
-        return f32::INFINITY;
-    }
-    if scale > 0.0 { err / scale } else { err }
+    autograsp_loaders::compare(got, want).relative
 }
 
 /// Print and check the relative error of one comparison.
 pub fn check(what: &str, got: &[f32], want: &[f32], tol: f32) -> f32 {
-    let e = rel_err(got, want);
-    let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+    let c = autograsp_loaders::compare(got, want);
+    let (e, scale) = (c.relative, c.scale);
     eprintln!("  {what:<58} max|err|/max|want| = {e:.2e}  (max|want| {scale:.3e})");
     assert!(e <= tol, "{what}: relative error {e:.3e} above {tol:.1e}");
     e

@@ -254,16 +254,8 @@ impl Failure {
     }
 }
 
-/// The error and its causes joined by ": ", as the CLI prints them.
-fn chain(err: &dyn std::error::Error) -> String {
-    let mut parts = vec![err.to_string()];
-    let mut source = err.source();
-    while let Some(cause) = source {
-        parts.push(cause.to_string());
-        source = cause.source();
-    }
-    parts.join(": ")
-}
+// The error and its causes joined by ": ", as the CLI prints them.
+use autograsp_loaders::error_chain as chain;
 
 fn set_last_error(message: &str) {
     // One line whatever a path or a key holds: control characters (an

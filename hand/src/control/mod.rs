@@ -85,19 +85,8 @@ pub use safety::{Limited, SafetyLimits};
 pub use summary::{RunCounts, RunSummary};
 pub use watchdog::{Watchdog, WatchdogConfig, WatchdogError};
 
-/// `error: cause: cause` on one line: an error and its `source()` chain,
-/// each cause once (the `Display` impls of this crate leave their source
-/// out).
-pub fn error_chain(e: &dyn std::error::Error) -> String {
-    let mut out = e.to_string();
-    let mut cur = e.source();
-    while let Some(c) = cur {
-        out.push_str(": ");
-        out.push_str(&c.to_string());
-        cur = c.source();
-    }
-    out
-}
+/// `error: cause: cause` on one line (the workspace's one joiner).
+pub use autograsp_loaders::error_chain;
 
 /// Sleeps until `deadline` in slices of at most 10 ms, returning early
 /// once `stop` is set: a stop request acts within 10 ms at any rate.

@@ -37,16 +37,18 @@ fn values(seed: u64, n: usize, scale: f32) -> Vec<f32> {
         .collect()
 }
 
-/// `got` within `tol` of the largest `want` value, elementwise.
+/// `got` within `tol` of the largest `want` value, elementwise (the
+/// workspace's one comparison, [`autograsp_loaders::compare`]).
 fn close(label: &str, got: &[f32], want: &[f32], tol: f32) {
     assert_eq!(got.len(), want.len(), "{label}: length");
-    let scale = want.iter().fold(1e-30f32, |m, v| m.max(v.abs()));
-    for (i, (g, w)) in got.iter().zip(want).enumerate() {
-        assert!(
-            (g - w).abs() <= tol * scale,
-            "{label}: element {i}: {g} against {w} (scale {scale})"
-        );
-    }
+    let c = autograsp_loaders::compare(got, want);
+    assert!(
+        c.within(tol),
+        "{label}: element {:?}: relative error {:e} above {tol:e} (scale {})",
+        c.worst,
+        c.relative,
+        c.scale
+    );
 }
 
 /// `#[test] fn $name()` running `$check` on the table of every ISA this
