@@ -1,32 +1,40 @@
 //! The model plan: MODEL.md's decoder described once, from a
 //! [`ModelConfig`].
 //!
-//! Everything that needs the model's structure reads it here: the
-//! checkpoint layout ([`crate::layout::expected_tensors`]), the weight
-//! builder, random initialisation, the derived sizes and limits of
-//! [`ModelConfig::validate`], and the executors (the CPU decoder walks
-//! [`ModelPlan`]; the GPU planner turns it into launches).
+//! Each step of the plan is one declaration of its part of the model: its
+//! tensor list (`tensors`), its typed weights and how it takes them from a
+//! checked checkpoint (`load`) and checks weights built in code (`check`),
+//! its arithmetic work and traffic (`cost`, a [`Cost`]) and the traced
+//! stage it ends (`STAGE`, a [`StageId`]). Everything that needs the
+//! model's structure reads the steps: the checkpoint layout
+//! ([`crate::layout::expected_tensors`]), the loader
+//! ([`crate::weights::ModelWeights::from_checkpoint`]), random
+//! initialisation, the derived sizes and limits of
+//! [`ModelConfig::validate`], `bench`'s FLOP split ([`ModelPlan::cost`])
+//! and both executors (the CPU decoder walks [`ModelPlan`] and records
+//! its stages by id; the GPU planner turns it into launches).
 //!
 //! - [`BackbonePlan`]: the ResNet-18 walk for a frame size, every
-//!   convolution with its channels, window and input and output maps, the
-//!   max-pool and the residual/downsample structure.
+//!   convolution ([`ConvStep`]) with its channels, window and input and
+//!   output maps, the max-pool and the residual/downsample structure
+//!   ([`BlockStep`]); weights [`ResNet18`], [`BasicBlock`].
 //! - [`Dims`]: every scalar size (feature grid, sequence lengths, widths),
 //!   computed with checked arithmetic.
-//! - [`TokenPlan`], [`EncoderStep`], [`DecoderStep`], [`HeadPlan`]: token
-//!   assembly, the Mamba blocks and the head, each with its tensors.
+//! - [`TokenPlan`] (weights [`TokenParams`]), [`EncoderStep`]
+//!   ([`EncoderBlock`]), [`DecoderStep`] ([`DecoderBlock`]), both around a
+//!   [`MambaStep`] ([`MambaParams`]), and [`HeadPlan`] ([`HeadParams`]):
+//!   token assembly, the Mamba blocks and the head.
 //! - [`StagePlan`]: the traced stage boundaries (`features` … `actions`).
 //! - [`BufferPlan`]: the buffer sizes a step needs.
 //!
 //! [`window_out_size`] is the one function that computes a convolution's or
 //! a pooling window's output size.
 
+use crate::checkpoint::DType;
 use crate::config::ModelConfig;
 use crate::error::{ConfigError, LoadError, WeightsMismatch};
-use crate::weights::{
-    BasicBlock, ConvBn, DecoderBlock, EncoderBlock, HeadParams, LayerNormParams, Linear,
-    MambaParams, ModelWeights, Normalization, ResNet18, Tensors, TokenParams, check_held,
-    fold_batch_norm, held, held_bias,
-};
+use crate::layout::Part;
+use crate::weights::{ConvBn, Param, Tensors, check_held, fold_batch_norm, held, held_bias};
 
 /// Output channels of ResNet-18's four stages.
 pub const STAGE_CHANNELS: [usize; 4] = [64, 128, 256, 512];
@@ -136,8 +144,8 @@ impl std::iter::Sum for Cost {
 /// (the weight's) when the layer holds a bias the plan does not have.
 fn unbiased<'a>(
     spec: &TensorSpec,
-    weight: &'a crate::weights::Param,
-    bias: &Option<crate::weights::Param>,
+    weight: &'a Param,
+    bias: &Option<Param>,
 ) -> Result<crate::weights::Held<'a>, WeightsMismatch> {
     match bias {
         None => Ok(held(weight)),
@@ -597,6 +605,26 @@ impl BlockStep {
     }
 }
 
+/// One ResNet BasicBlock.
+#[derive(Debug, Clone)]
+pub struct BasicBlock {
+    /// First 3×3 conv (stride 2 in the first block of layers 2–4).
+    pub conv1: ConvBn,
+    /// Second 3×3 conv.
+    pub conv2: ConvBn,
+    /// 1×1/2 shortcut conv in the first block of layers 2–4.
+    pub downsample: Option<ConvBn>,
+}
+
+/// ResNet-18 up to layer4.
+#[derive(Debug, Clone)]
+pub struct ResNet18 {
+    /// 7×7/2 stem.
+    pub conv1: ConvBn,
+    /// layer1..layer4, two blocks each, in order.
+    pub blocks: Vec<BasicBlock>,
+}
+
 /// ResNet-18 up to layer4 for one frame size (MODEL.md step 2).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct BackbonePlan {
@@ -914,6 +942,27 @@ impl Dims {
 
 // -------------------------------------------------------- tokens, blocks --
 
+/// A linear layer, `y = x Wᵀ + b`.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    /// `[out, in]`.
+    pub weight: Param,
+    /// `[out]`, absent for Mamba's bias-free projections.
+    pub bias: Option<Param>,
+}
+
+impl Linear {
+    /// Output features.
+    pub fn out_features(&self) -> usize {
+        self.weight.shape[0]
+    }
+
+    /// Input features.
+    pub fn in_features(&self) -> usize {
+        self.weight.shape[1]
+    }
+}
+
 /// A linear layer `y = x Wᵀ (+ b)` applied to `rows` rows.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct LinearStep {
@@ -1002,6 +1051,15 @@ impl LinearStep {
     }
 }
 
+/// LayerNorm gain and bias.
+#[derive(Debug, Clone)]
+pub struct LayerNormParams {
+    /// Gain `[d]`.
+    pub weight: Param,
+    /// Bias `[d]`.
+    pub bias: Param,
+}
+
 /// A LayerNorm over `width` features.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct LayerNormStep {
@@ -1044,6 +1102,23 @@ impl LayerNormStep {
     pub fn check(&self, n: &LayerNormParams) -> Result<(), WeightsMismatch> {
         check_held(&self.specs(), &[held(&n.weight), held(&n.bias)])
     }
+}
+
+/// The token projections, `pos_embed` and `action_queries`, as
+/// [`crate::plan::TokenPlan::load`] builds them (moved into
+/// [`ModelWeights`]' fields of the same names).
+#[derive(Debug, Clone)]
+pub struct TokenParams {
+    /// `[d, 512]`.
+    pub image_proj: Linear,
+    /// `[d, J+F]`.
+    pub proprio_proj: Linear,
+    /// `[d, Z]`.
+    pub latent_proj: Linear,
+    /// `[L1, d]`.
+    pub pos_embed: Param,
+    /// `[k, d]`.
+    pub action_queries: Param,
 }
 
 /// Step 4: `[latent_proj(z)] ++ [proprio_proj(hn_t)] ++ [image_proj(f_s)]
@@ -1146,6 +1221,27 @@ impl TokenPlan {
     pub fn cost(&self) -> Cost {
         self.latent_proj.cost() + self.proprio_proj.cost() + self.image_proj.cost()
     }
+}
+
+/// One Mamba mixer (names and shapes of the reference layer).
+#[derive(Debug, Clone)]
+pub struct MambaParams {
+    /// `[2*d_inner, d]`, no bias.
+    pub in_proj: Linear,
+    /// Depthwise causal conv weight `[d_inner, 1, K]`.
+    pub conv1d_weight: Param,
+    /// `[d_inner]`.
+    pub conv1d_bias: Param,
+    /// `[R + 2N, d_inner]`, no bias.
+    pub x_proj: Linear,
+    /// `[d_inner, R]` with bias `[d_inner]`.
+    pub dt_proj: Linear,
+    /// `[d_inner, N]`.
+    pub a_log: Param,
+    /// Skip `[d_inner]`.
+    pub d: Param,
+    /// `[d, d_inner]`, no bias.
+    pub out_proj: Linear,
 }
 
 /// One Mamba mixer over `len` tokens (MODEL.md, "Mamba layer").
@@ -1289,6 +1385,15 @@ impl MambaStep {
     }
 }
 
+/// A Bidirectional Mamba block of the encoder.
+#[derive(Debug, Clone)]
+pub struct EncoderBlock {
+    /// Pre-norm.
+    pub norm: LayerNormParams,
+    /// The mixer.
+    pub mixer: MambaParams,
+}
+
 /// Step 5: a Bidirectional Mamba block, `x = flip(x + Mamba(LN(x)))` over
 /// the L1 tokens.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -1345,6 +1450,17 @@ impl EncoderStep {
     pub fn cost(&self) -> Cost {
         self.mixer.cost() + Cost::new(0, values(&self.norm.tensors()))
     }
+}
+
+/// A Prefix Bidirectional Mamba block of the decoder (two-norm).
+#[derive(Debug, Clone)]
+pub struct DecoderBlock {
+    /// LayerNorm of the first L1 (feature) tokens.
+    pub norm_feat: LayerNormParams,
+    /// LayerNorm of the last k (action) tokens.
+    pub norm_act: LayerNormParams,
+    /// The mixer.
+    pub mixer: MambaParams,
 }
 
 /// Step 6: a Prefix Bidirectional Mamba block over L2 tokens,
@@ -1414,6 +1530,32 @@ impl DecoderStep {
         let norms = values(&self.norm_feat.tensors()) + values(&self.norm_act.tensors());
         self.mixer.cost() + Cost::new(0, norms)
     }
+}
+
+/// Normalisation statistics of proprioception and actions.
+#[derive(Debug, Clone)]
+pub struct Normalization {
+    /// `[J+F]`.
+    pub proprio_mean: Vec<f32>,
+    /// `[J+F]`, positive.
+    pub proprio_std: Vec<f32>,
+    /// `[J]`.
+    pub action_mean: Vec<f32>,
+    /// `[J]`, positive.
+    pub action_std: Vec<f32>,
+}
+
+/// The head and the statistics, as [`crate::plan::HeadPlan::load`] builds
+/// them (moved into [`ModelWeights`]' `head_norm`, `action_head` and
+/// `norm`).
+#[derive(Debug, Clone)]
+pub struct HeadParams {
+    /// Final LayerNorm on the action tokens.
+    pub norm: LayerNormParams,
+    /// `[J, d]`.
+    pub action_head: Linear,
+    /// Normalisation statistics.
+    pub stats: Normalization,
 }
 
 /// Step 7: `a = action_head(LN_head(x_act)) · action_std + action_mean`.
@@ -1760,6 +1902,39 @@ impl StepCost {
     }
 }
 
+/// Every weight of the decoder, validated.
+#[derive(Debug, Clone)]
+pub struct ModelWeights {
+    /// The sizes from the metadata.
+    pub config: ModelConfig,
+    /// ResNet-18 with folded BatchNorm.
+    pub backbone: ResNet18,
+    /// `[d, 512]`.
+    pub image_proj: Linear,
+    /// `[d, J+F]`.
+    pub proprio_proj: Linear,
+    /// `[d, Z]`.
+    pub latent_proj: Linear,
+    /// `[L1, d]`.
+    pub pos_embed: Param,
+    /// `[k, d]`.
+    pub action_queries: Param,
+    /// N1 blocks.
+    pub encoder: Vec<EncoderBlock>,
+    /// N2 blocks.
+    pub decoder: Vec<DecoderBlock>,
+    /// Final LayerNorm on the action tokens.
+    pub head_norm: LayerNormParams,
+    /// `[J, d]`.
+    pub action_head: Linear,
+    /// Normalisation statistics.
+    pub norm: Normalization,
+    /// Number of parameters per part, from the file (running stats included).
+    pub parameter_counts: Vec<(Part, usize)>,
+    /// Stored dtypes and how many tensors use each.
+    pub dtype_counts: Vec<(DType, usize)>,
+}
+
 /// The whole decoder for one validated configuration, in execution order.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ModelPlan {
@@ -1826,6 +2001,80 @@ impl ModelPlan {
         }
         out.extend(self.head.tensors());
         out
+    }
+
+    /// Every step takes its own tensors from `t` (read and checked
+    /// against [`ModelPlan::tensors`]): the model's weights, with the
+    /// file's counts.
+    pub(crate) fn load_weights(
+        &self,
+        t: &mut Tensors<'_>,
+        parameter_counts: Vec<(Part, usize)>,
+        dtype_counts: Vec<(DType, usize)>,
+    ) -> Result<ModelWeights, LoadError> {
+        let tokens = self.tokens.load(t)?;
+        let encoder = self
+            .encoder
+            .iter()
+            .map(|e| e.load(t))
+            .collect::<Result<_, LoadError>>()?;
+        let decoder = self
+            .decoder
+            .iter()
+            .map(|d| d.load(t))
+            .collect::<Result<_, LoadError>>()?;
+        let head = self.head.load(t)?;
+        Ok(ModelWeights {
+            backbone: self.backbone.load(t)?,
+            image_proj: tokens.image_proj,
+            proprio_proj: tokens.proprio_proj,
+            latent_proj: tokens.latent_proj,
+            pos_embed: tokens.pos_embed,
+            action_queries: tokens.action_queries,
+            encoder,
+            decoder,
+            head_norm: head.norm,
+            action_head: head.action_head,
+            norm: head.stats,
+            parameter_counts,
+            dtype_counts,
+            config: self.config.clone(),
+        })
+    }
+
+    /// Every step checks its held weights in `w` ([`ModelWeights::check_plan`]).
+    pub fn check_weights(&self, w: &ModelWeights) -> Result<(), WeightsMismatch> {
+        let bad = |tensor: &str, expected: String, actual: String| {
+            Err(WeightsMismatch {
+                tensor: tensor.to_string(),
+                expected,
+                actual,
+            })
+        };
+        if w.config != self.config {
+            return bad(
+                "config",
+                format!("{:?}", self.config),
+                format!("{:?}", w.config),
+            );
+        }
+        self.backbone.check(&w.backbone)?;
+        for (part, planned, held) in [
+            ("encoder", self.encoder.len(), w.encoder.len()),
+            ("decoder", self.decoder.len(), w.decoder.len()),
+        ] {
+            if planned != held {
+                return bad(part, format!("{planned} blocks"), format!("{held} blocks"));
+            }
+        }
+        self.tokens.check(w)?;
+        for (step, block) in self.encoder.iter().zip(&w.encoder) {
+            step.check(block)?;
+        }
+        for (step, block) in self.decoder.iter().zip(&w.decoder) {
+            step.check(block)?;
+        }
+        self.head.check(w)
     }
 
     /// The cost of one step, from each step's own [`Cost`], split as the

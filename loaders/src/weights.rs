@@ -1,5 +1,8 @@
-//! The decoder's weights as typed structures, validated against the
-//! checkpoint contract, with BatchNorm folded into the convolutions.
+//! Reading a checkpoint for the model plan: every tensor checked against
+//! the plan's list (name, shape, dtype, finite values), then handed to the
+//! plan steps, which each take their own ([`Tensors`]) into the typed
+//! weights declared beside them in [`crate::plan`] (re-exported here);
+//! BatchNorm is folded into the convolutions ([`fold_batch_norm`]).
 //!
 //! Layouts stay PyTorch's (row-major, `[out, in]` for linear weights,
 //! `[Cout, Cin, kh, kw]` for convolutions); engines repack as they need.
@@ -11,6 +14,10 @@ use crate::checkpoint::{Checkpoint, DType};
 use crate::config::ModelConfig;
 use crate::error::{LoadError, WeightsMismatch};
 use crate::layout;
+pub use crate::plan::{
+    BasicBlock, DecoderBlock, EncoderBlock, HeadParams, LayerNormParams, Linear, MambaParams,
+    ModelWeights, Normalization, ResNet18, TokenParams,
+};
 use crate::plan::{ModelPlan, TensorRole, TensorSpec};
 
 /// One tensor widened to F32, remembering the dtype it was stored in (the
@@ -70,143 +77,6 @@ pub struct ConvBn {
     pub folded_weight: Vec<f32>,
 }
 
-/// One ResNet BasicBlock.
-#[derive(Debug, Clone)]
-pub struct BasicBlock {
-    /// First 3×3 conv (stride 2 in the first block of layers 2–4).
-    pub conv1: ConvBn,
-    /// Second 3×3 conv.
-    pub conv2: ConvBn,
-    /// 1×1/2 shortcut conv in the first block of layers 2–4.
-    pub downsample: Option<ConvBn>,
-}
-
-/// ResNet-18 up to layer4.
-#[derive(Debug, Clone)]
-pub struct ResNet18 {
-    /// 7×7/2 stem.
-    pub conv1: ConvBn,
-    /// layer1..layer4, two blocks each, in order.
-    pub blocks: Vec<BasicBlock>,
-}
-
-/// A linear layer, `y = x Wᵀ + b`.
-#[derive(Debug, Clone)]
-pub struct Linear {
-    /// `[out, in]`.
-    pub weight: Param,
-    /// `[out]`, absent for Mamba's bias-free projections.
-    pub bias: Option<Param>,
-}
-
-impl Linear {
-    /// Output features.
-    pub fn out_features(&self) -> usize {
-        self.weight.shape[0]
-    }
-
-    /// Input features.
-    pub fn in_features(&self) -> usize {
-        self.weight.shape[1]
-    }
-}
-
-/// LayerNorm gain and bias.
-#[derive(Debug, Clone)]
-pub struct LayerNormParams {
-    /// Gain `[d]`.
-    pub weight: Param,
-    /// Bias `[d]`.
-    pub bias: Param,
-}
-
-/// One Mamba mixer (names and shapes of the reference layer).
-#[derive(Debug, Clone)]
-pub struct MambaParams {
-    /// `[2*d_inner, d]`, no bias.
-    pub in_proj: Linear,
-    /// Depthwise causal conv weight `[d_inner, 1, K]`.
-    pub conv1d_weight: Param,
-    /// `[d_inner]`.
-    pub conv1d_bias: Param,
-    /// `[R + 2N, d_inner]`, no bias.
-    pub x_proj: Linear,
-    /// `[d_inner, R]` with bias `[d_inner]`.
-    pub dt_proj: Linear,
-    /// `[d_inner, N]`.
-    pub a_log: Param,
-    /// Skip `[d_inner]`.
-    pub d: Param,
-    /// `[d, d_inner]`, no bias.
-    pub out_proj: Linear,
-}
-
-/// A Bidirectional Mamba block of the encoder.
-#[derive(Debug, Clone)]
-pub struct EncoderBlock {
-    /// Pre-norm.
-    pub norm: LayerNormParams,
-    /// The mixer.
-    pub mixer: MambaParams,
-}
-
-/// A Prefix Bidirectional Mamba block of the decoder (two-norm).
-#[derive(Debug, Clone)]
-pub struct DecoderBlock {
-    /// LayerNorm of the first L1 (feature) tokens.
-    pub norm_feat: LayerNormParams,
-    /// LayerNorm of the last k (action) tokens.
-    pub norm_act: LayerNormParams,
-    /// The mixer.
-    pub mixer: MambaParams,
-}
-
-/// Normalisation statistics of proprioception and actions.
-#[derive(Debug, Clone)]
-pub struct Normalization {
-    /// `[J+F]`.
-    pub proprio_mean: Vec<f32>,
-    /// `[J+F]`, positive.
-    pub proprio_std: Vec<f32>,
-    /// `[J]`.
-    pub action_mean: Vec<f32>,
-    /// `[J]`, positive.
-    pub action_std: Vec<f32>,
-}
-
-/// Every weight of the decoder, validated.
-#[derive(Debug, Clone)]
-pub struct ModelWeights {
-    /// The sizes from the metadata.
-    pub config: ModelConfig,
-    /// ResNet-18 with folded BatchNorm.
-    pub backbone: ResNet18,
-    /// `[d, 512]`.
-    pub image_proj: Linear,
-    /// `[d, J+F]`.
-    pub proprio_proj: Linear,
-    /// `[d, Z]`.
-    pub latent_proj: Linear,
-    /// `[L1, d]`.
-    pub pos_embed: Param,
-    /// `[k, d]`.
-    pub action_queries: Param,
-    /// N1 blocks.
-    pub encoder: Vec<EncoderBlock>,
-    /// N2 blocks.
-    pub decoder: Vec<DecoderBlock>,
-    /// Final LayerNorm on the action tokens.
-    pub head_norm: LayerNormParams,
-    /// `[J, d]`.
-    pub action_head: Linear,
-    /// Normalisation statistics.
-    pub norm: Normalization,
-    /// Number of parameters per part, from the file (running stats included).
-    pub parameter_counts: Vec<(layout::Part, usize)>,
-    /// Stored dtypes and how many tensors use each.
-    pub dtype_counts: Vec<(DType, usize)>,
-}
-
 impl ModelWeights {
     /// Open, validate and load a checkpoint file.
     pub fn load(path: impl AsRef<Path>) -> Result<Self, LoadError> {
@@ -230,34 +100,7 @@ impl ModelWeights {
             eps: config.batch_norm_eps,
             path,
         };
-        let tokens = plan.tokens.load(&mut t)?;
-        let encoder = plan
-            .encoder
-            .iter()
-            .map(|e| e.load(&mut t))
-            .collect::<Result<_, LoadError>>()?;
-        let decoder = plan
-            .decoder
-            .iter()
-            .map(|d| d.load(&mut t))
-            .collect::<Result<_, LoadError>>()?;
-        let head = plan.head.load(&mut t)?;
-        Ok(Self {
-            backbone: plan.backbone.load(&mut t)?,
-            image_proj: tokens.image_proj,
-            proprio_proj: tokens.proprio_proj,
-            latent_proj: tokens.latent_proj,
-            pos_embed: tokens.pos_embed,
-            action_queries: tokens.action_queries,
-            encoder,
-            decoder,
-            head_norm: head.norm,
-            action_head: head.action_head,
-            norm: head.stats,
-            parameter_counts: loaded.parameter_counts,
-            dtype_counts: loaded.dtype_counts,
-            config,
-        })
+        plan.load_weights(&mut t, loaded.parameter_counts, loaded.dtype_counts)
     }
 }
 
@@ -267,37 +110,7 @@ impl ModelWeights {
     /// has them, each convolution's window and the block structure. A
     /// loaded model always passes; weights assembled in code may not.
     pub fn check_plan(&self, plan: &ModelPlan) -> Result<(), WeightsMismatch> {
-        let bad = |tensor: &str, expected: String, actual: String| {
-            Err(WeightsMismatch {
-                tensor: tensor.to_string(),
-                expected,
-                actual,
-            })
-        };
-        if self.config != plan.config {
-            return bad(
-                "config",
-                format!("{:?}", plan.config),
-                format!("{:?}", self.config),
-            );
-        }
-        plan.backbone.check(&self.backbone)?;
-        for (part, planned, held) in [
-            ("encoder", plan.encoder.len(), self.encoder.len()),
-            ("decoder", plan.decoder.len(), self.decoder.len()),
-        ] {
-            if planned != held {
-                return bad(part, format!("{planned} blocks"), format!("{held} blocks"));
-            }
-        }
-        plan.tokens.check(self)?;
-        for (step, block) in plan.encoder.iter().zip(&self.encoder) {
-            step.check(block)?;
-        }
-        for (step, block) in plan.decoder.iter().zip(&self.decoder) {
-            step.check(block)?;
-        }
-        plan.head.check(self)
+        plan.check_weights(self)
     }
 }
 
@@ -548,36 +361,6 @@ impl Tensors<'_> {
             None => Ok(taken),
         }
     }
-}
-
-/// The token projections, `pos_embed` and `action_queries`, as
-/// [`crate::plan::TokenPlan::load`] builds them (moved into
-/// [`ModelWeights`]' fields of the same names).
-#[derive(Debug, Clone)]
-pub struct TokenParams {
-    /// `[d, 512]`.
-    pub image_proj: Linear,
-    /// `[d, J+F]`.
-    pub proprio_proj: Linear,
-    /// `[d, Z]`.
-    pub latent_proj: Linear,
-    /// `[L1, d]`.
-    pub pos_embed: Param,
-    /// `[k, d]`.
-    pub action_queries: Param,
-}
-
-/// The head and the statistics, as [`crate::plan::HeadPlan::load`] builds
-/// them (moved into [`ModelWeights`]' `head_norm`, `action_head` and
-/// `norm`).
-#[derive(Debug, Clone)]
-pub struct HeadParams {
-    /// Final LayerNorm on the action tokens.
-    pub norm: LayerNormParams,
-    /// `[J, d]`.
-    pub action_head: Linear,
-    /// Normalisation statistics.
-    pub stats: Normalization,
 }
 
 /// Fold inference-form BatchNorm into the convolution before it:
