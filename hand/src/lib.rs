@@ -9,6 +9,7 @@ pub mod dataset;
 pub mod demo;
 pub use autograsp_engine::ensemble;
 pub mod protocol;
+pub mod recording;
 pub mod scene;
 pub mod sim;
 pub mod teleop;

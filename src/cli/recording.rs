@@ -1,6 +1,7 @@
-//! Reading a recording directory (`run --record` / `demo --record`; layout
-//! in the README) for `report` and `replay`: tolerant of a crash (missing,
-//! truncated or corrupt lines are skipped and counted), bounded in size.
+//! Reading a recording directory (`run --record` / `demo --record`, laid
+//! out as `autograsp_hand::recording` declares) for `report` and `replay`:
+//! tolerant of a crash (missing, truncated or corrupt lines are skipped and
+//! counted), bounded in size.
 
 use std::io::{BufRead, BufReader, Read};
 use std::path::{Component, Path, PathBuf};
@@ -8,123 +9,17 @@ use std::path::{Component, Path, PathBuf};
 use anyhow::Context;
 use autograsp_loaders::bounded::{open_regular, read_bounded};
 use autograsp_loaders::frame::MAX_FRAME_FILE_BYTES;
-use serde::Deserialize;
 
-/// Joints of the Ability Hand.
-pub const JOINTS: usize = 6;
-/// Touch sites of the Ability Hand.
-pub const FORCES: usize = 30;
-/// Width of one proprioception sample.
-pub const PROPRIO_WIDTH: usize = JOINTS + FORCES;
+pub use autograsp_hand::recording::{
+    Chunk, FORCES, FORMAT, JOINTS, META_FILE, Meta, PROPRIO_WIDTH, STEPS_FILE, Step, VERSION,
+};
+
 /// Longest `steps.jsonl` line read (longer ones are skipped).
 const MAX_LINE: usize = 1 << 20;
 /// Most step lines read (about 3.7 hours at 30 Hz).
 const MAX_STEPS: usize = 400_000;
 /// Largest `meta.json` read.
 const MAX_META: u64 = 1 << 20;
-/// Longest chunk read.
-const MAX_CHUNK: usize = 4096;
-
-/// The recording format this reader knows (`meta.json` `format`).
-pub const FORMAT: &str = "autograsp-recording";
-/// The recording version this reader knows (`meta.json` `version`).
-pub const VERSION: u64 = 1;
-
-/// `meta.json`, every key optional so that a partial file still reads.
-#[derive(Debug, Clone, Default, Deserialize)]
-#[serde(default)]
-pub struct Meta {
-    /// The format name; when present it must be [`FORMAT`].
-    pub format: Option<serde_json::Value>,
-    /// The format version; when present it must be [`VERSION`].
-    pub version: Option<serde_json::Value>,
-    /// Control rate in Hz.
-    pub hz: Option<f64>,
-    /// Proprioception history length p.
-    pub history: Option<usize>,
-    /// Action chunk length k.
-    pub chunk: Option<usize>,
-    /// Frame columns.
-    pub image_width: Option<usize>,
-    /// Frame rows.
-    pub image_height: Option<usize>,
-    /// The policy's device.
-    pub device: Option<String>,
-    /// Temporal ensemble decay.
-    pub ensemble_m: Option<f32>,
-    /// Reply variant.
-    pub reply_variant: Option<String>,
-    /// SHA-256 of the checkpoint file (hex), when the run had one.
-    pub checkpoint_sha256: Option<String>,
-    /// The latent the policy was given at every step.
-    pub latent: Option<Vec<f32>>,
-    /// The proprioception sample in the history before step 0.
-    pub initial_proprio: Option<Vec<f32>>,
-}
-
-/// A chunk as recorded.
-#[derive(Debug, Clone, Deserialize)]
-pub struct Chunk {
-    /// The step whose observation produced it.
-    pub from_step: u64,
-    /// `k` rows of joint targets, degrees.
-    pub values: Vec<[f32; JOINTS]>,
-}
-
-/// One valid line of `steps.jsonl`.
-#[derive(Debug, Clone, Deserialize)]
-pub struct Step {
-    /// Step number.
-    pub step: u64,
-    /// Seconds since the start.
-    pub t: f64,
-    /// Frame path relative to the directory.
-    #[serde(default)]
-    pub frame: Option<String>,
-    /// The newest proprioception sample.
-    pub proprio: Vec<f32>,
-    /// Whether it came from a reply of this step.
-    #[serde(default)]
-    pub proprio_fresh: bool,
-    /// The chunk that arrived at this step.
-    #[serde(default)]
-    pub chunk: Option<Chunk>,
-    /// The command sent.
-    #[serde(default)]
-    pub command: Option<[f32; JOINTS]>,
-    /// No new chunk since the previous step.
-    #[serde(default)]
-    pub deadline_miss: bool,
-    /// Link state.
-    #[serde(default)]
-    pub link: String,
-}
-
-impl Step {
-    fn valid(&self) -> bool {
-        let finite = |v: &[f32]| v.iter().all(|x| x.is_finite());
-        self.t.is_finite()
-            && self.proprio.len() == PROPRIO_WIDTH
-            && finite(&self.proprio)
-            && self.command.as_ref().is_none_or(|c| finite(c))
-            && self.chunk.as_ref().is_none_or(|c| {
-                !c.values.is_empty()
-                    && c.values.len() <= MAX_CHUNK
-                    && c.from_step <= self.step
-                    && c.values.iter().all(|r| finite(r))
-            })
-    }
-
-    /// The joint positions of the proprioception sample.
-    pub fn joints(&self) -> &[f32] {
-        &self.proprio[..JOINTS]
-    }
-
-    /// The 30 force readings of the proprioception sample.
-    pub fn forces(&self) -> &[f32] {
-        &self.proprio[JOINTS..]
-    }
-}
 
 /// A recording read from disk.
 #[derive(Debug, Clone)]
@@ -150,13 +45,13 @@ impl Recording {
             "recording {} is not a directory",
             dir.display()
         );
-        let meta_path = dir.join("meta.json");
+        let meta_path = dir.join(META_FILE);
         let (meta, meta_problem) = match read_meta(&meta_path) {
             Ok(m) => (m, None),
             Err(e) => (Meta::default(), Some(format!("{e:#}"))),
         };
         check_version(&meta_path, &meta)?;
-        let path = dir.join("steps.jsonl");
+        let path = dir.join(STEPS_FILE);
         let file = open_regular(&path, "recording's steps.jsonl")?;
         let mut reader = BufReader::new(file);
         let mut steps: Vec<Step> = Vec::new();
@@ -247,7 +142,7 @@ impl Recording {
     /// The frame file of `step` inside the directory (the recorded
     /// relative path, refused when it leaves the directory).
     pub fn frame_path(&self, step: &Step) -> PathBuf {
-        let default = format!("frames/{:06}.png", step.step);
+        let default = autograsp_hand::recording::frame_path(step.step);
         let rel = step
             .frame
             .as_deref()
@@ -274,7 +169,7 @@ fn check_version(path: &Path, meta: &Meta) -> anyhow::Result<()> {
     }
     if let Some(version) = &meta.version {
         anyhow::ensure!(
-            version.as_u64() == Some(VERSION),
+            version.as_u64() == Some(u64::from(VERSION)),
             "{}: recording version {version} is not supported (this autograsp reads version {VERSION})",
             path.display()
         );

@@ -215,8 +215,8 @@ impl ControlLoop<'_> {
         let rec = recorder?;
         let (model, calibration, device) = (start.model, start.calibration, start.device);
         let meta = RecordingMeta {
-            format: "autograsp-recording",
-            version: 1,
+            format: crate::recording::FORMAT,
+            version: crate::recording::VERSION,
             hz: self.config.hz,
             joint_names: crate::protocol::JOINT_NAMES,
             history: model.history,

@@ -1,43 +1,8 @@
 //! Crash-safe recording of a control run (`--record DIR`).
 //!
-//! # Recording layout
-//!
-//! ```text
-//! DIR/
-//!   meta.json          written once at the start
-//!   steps.jsonl        one JSON object per control step, appended and flushed per step
-//!   frames/000000.png  the step's camera frame (RGB8, model size), one per step
-//! ```
-//!
-//! `meta.json`: `format` (`"autograsp-recording"`), `version` (1), `hz`,
-//! `joint_names` (index, middle, ring, pinky, thumb_flexor, thumb_rotator),
-//! `history` (p), `chunk` (k), `proprio_width` (36), `image_width`,
-//! `image_height`, `ensemble_m`, `reply_variant`, `force_offsets` (the 30
-//! calibration offsets subtracted from the raw touch readings),
-//! `started_unix_ms`, `device`, `units`, `checkpoint_sha256` (hex digest
-//! of the checkpoint file, or null), `latent` (the z given at every step) and
-//! `initial_proprio` (the sample in the history before step 0).
-//!
-//! Each line of `steps.jsonl`:
-//!
-//! | key | value |
-//! |---|---|
-//! | `step` | control step number, from 0 |
-//! | `t` | seconds since the loop started (when the step began) |
-//! | `frame` | path of the frame relative to DIR, e.g. `frames/000042.png` |
-//! | `proprio` | the newest proprioception sample given to the policy: 6 joint positions (degrees, joint order) then 30 calibrated force readings (raw sensor counts minus `force_offsets`, ≥ 0) |
-//! | `proprio_fresh` | whether that sample came from a reply received at this step (false: the previous sample repeated) |
-//! | `chunk` | `null`, or the action chunk that arrived during this step: `{"from_step": s, "values": [[6 floats] × k]}` in degrees, predicted from step `s`'s frame and proprio |
-//! | `command` | the 6 joint positions sent to the hand at this step (degrees, after clamping and rate limiting), or `null` when nothing was commanded (link lost) |
-//! | `deadline_miss` | whether no new chunk arrived since the previous step |
-//! | `link` | `"up"`, `"silent"` or `"disconnected"` |
-//!
-//! Crash safety: a step's PNG is written to a temporary name and linked
-//! into place before its line is appended, and the line is written with a
-//! single write and flushed, so a killed run leaves every line of
-//! `steps.jsonl` referring to a complete frame; at most the step in flight
-//! is lost, and at worst its line is incomplete. Readers should ignore a
-//! last line that does not parse, and any `*.tmp` file.
+//! The layout (files, keys, units) is declared once, in
+//! [`crate::recording`], which the CLI's readers (`report`, `replay`) use
+//! too.
 //!
 //! # Safety of the host
 //!
@@ -66,10 +31,10 @@ use std::time::Duration;
 
 use image::ImageEncoder;
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
-use serde::Serialize;
 use thiserror::Error;
 
-use crate::protocol::NUM_JOINTS;
+use crate::recording::{FRAMES_DIR, META_FILE, STEPS_FILE};
+pub use crate::recording::{RecordedChunk, RecordingMeta, RecordingUnits, StepRecord};
 
 /// Errors while recording.
 #[derive(Debug, Error)]
@@ -107,110 +72,6 @@ pub enum RecordError {
         /// Serialiser message.
         reason: String,
     },
-}
-
-/// What `meta.json` holds (see the module documentation).
-#[derive(Debug, Clone, Serialize)]
-pub struct RecordingMeta {
-    /// Always `"autograsp-recording"`.
-    pub format: &'static str,
-    /// Layout version, 1.
-    pub version: u32,
-    /// Control rate in Hz.
-    pub hz: f64,
-    /// Joint names in protocol order.
-    pub joint_names: [&'static str; NUM_JOINTS],
-    /// Proprioception history length p.
-    pub history: usize,
-    /// Action chunk length k.
-    pub chunk: usize,
-    /// Width of a proprioception sample (36).
-    pub proprio_width: usize,
-    /// Frame columns.
-    pub image_width: usize,
-    /// Frame rows.
-    pub image_height: usize,
-    /// Temporal ensemble decay m.
-    pub ensemble_m: f32,
-    /// Reply variant requested from the hand (`"V1"`, `"V2"`, `"V3"`).
-    pub reply_variant: String,
-    /// Force calibration offsets (raw counts) per touch site.
-    pub force_offsets: Vec<f32>,
-    /// Wall-clock start, milliseconds since the Unix epoch.
-    pub started_unix_ms: u128,
-    /// The policy's device description.
-    pub device: String,
-    /// Units of the recorded quantities.
-    pub units: RecordingUnits,
-    /// SHA-256 (hex) of the checkpoint file the policy was loaded from,
-    /// `None` for an in-memory model; `replay` checks it.
-    pub checkpoint_sha256: Option<String>,
-    /// The latent z given to the policy at every step.
-    pub latent: Vec<f32>,
-    /// The proprioception sample in the history before step 0 (the last
-    /// calibration reply); with each step's `proprio` it rebuilds every
-    /// step's `p×36` window.
-    pub initial_proprio: Vec<f32>,
-}
-
-/// Units stated in `meta.json`.
-#[derive(Debug, Clone, Serialize)]
-pub struct RecordingUnits {
-    /// Joint positions and commands.
-    pub joints: &'static str,
-    /// Force readings.
-    pub forces: &'static str,
-    /// Time.
-    pub t: &'static str,
-}
-
-impl Default for RecordingUnits {
-    fn default() -> Self {
-        RecordingUnits {
-            joints: "degrees",
-            forces: "raw sensor counts minus force_offsets",
-            t: "seconds",
-        }
-    }
-}
-
-/// A predicted chunk as recorded.
-#[derive(Debug, Clone, Serialize)]
-pub struct RecordedChunk {
-    /// Step whose observation produced the chunk.
-    pub from_step: u64,
-    /// `k` rows of 6 joint targets in degrees.
-    pub values: Vec<[f32; NUM_JOINTS]>,
-}
-
-/// One line of `steps.jsonl`.
-#[derive(Debug, Clone, Serialize)]
-pub struct StepRecord {
-    /// Step number.
-    pub step: u64,
-    /// Seconds since the start.
-    pub t: f64,
-    /// Frame path relative to the recording directory.
-    pub frame: String,
-    /// Newest proprioception sample (36 values).
-    pub proprio: Vec<f32>,
-    /// Whether the sample is from a reply of this step.
-    pub proprio_fresh: bool,
-    /// Chunk that arrived during this step.
-    pub chunk: Option<RecordedChunk>,
-    /// Command sent, if any.
-    pub command: Option<[f32; NUM_JOINTS]>,
-    /// No new chunk since the previous step.
-    pub deadline_miss: bool,
-    /// Link state at this step.
-    pub link: String,
-    /// The policy was behind its horizon at this step (its newest chunk
-    /// arrived with every entry in the past): the hand held.
-    pub behind_horizon: bool,
-    /// The `--override` mode (`auto`, `open`, `close`, `hold`), or `None`
-    /// when nothing steers besides the policy.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub mode: Option<&'static str>,
 }
 
 /// Where a [`Recorder`] creates its files. The default, [`FsStorage`],
@@ -317,7 +178,7 @@ impl Recorder {
     ) -> Result<Self, RecordError> {
         let dir = dir.as_ref().to_path_buf();
         prepare_dir(&dir)?;
-        let frames_dir = dir.join("frames");
+        let frames_dir = dir.join(FRAMES_DIR);
         std::fs::create_dir(&frames_dir).map_err(|e| match e.kind() {
             std::io::ErrorKind::AlreadyExists => RecordError::Unsafe {
                 path: frames_dir.clone(),
@@ -325,7 +186,7 @@ impl Recorder {
             },
             _ => io_err(&frames_dir)(e),
         })?;
-        let steps_path = dir.join("steps.jsonl");
+        let steps_path = dir.join(STEPS_FILE);
         let steps = storage
             .create_new(&steps_path)
             .map_err(io_err(&steps_path))?;
@@ -352,8 +213,8 @@ impl Recorder {
 
     /// Writes `meta.json` (atomically, via a temporary file).
     pub fn write_meta(&self, meta: &RecordingMeta) -> Result<(), RecordError> {
-        let path = self.dir.join("meta.json");
-        let tmp = self.dir.join("meta.json.tmp");
+        let path = self.dir.join(META_FILE);
+        let tmp = self.dir.join(format!("{META_FILE}.tmp"));
         let json = serde_json::to_vec_pretty(meta).map_err(|e| RecordError::Json {
             step: 0,
             reason: e.to_string(),
@@ -368,7 +229,7 @@ impl Recorder {
 
     /// The frame path (relative to the directory) for `step`.
     pub fn frame_name(step: u64) -> String {
-        format!("frames/{step:06}.png")
+        crate::recording::frame_path(step)
     }
 
     /// Writes the step's frame, then appends and flushes its line.
@@ -380,7 +241,7 @@ impl Recorder {
         width: usize,
         height: usize,
     ) -> Result<(), RecordError> {
-        let name = format!("{:06}.png", record.step);
+        let name = crate::recording::frame_file(record.step);
         let path = self.frames_dir.join(&name);
         let tmp = self.frames_dir.join(format!("{name}.tmp"));
         {
