@@ -25,7 +25,7 @@ use autograsp_engine::ops::selective_scan_fast::{
 };
 use autograsp_engine::ops::winograd::{WinogradConv, conv2d_winograd};
 use autograsp_engine::{CpuDecoder, Policy, PolicyInput};
-use autograsp_loaders::{DType, ModelConfig};
+use autograsp_loaders::{DType, ModelConfig, ModelPlan};
 
 /// Median seconds of `runs` calls after two warm-up calls, or the fastest
 /// call with `AUTOGRASP_BENCH_STAT=min` (steadier on a shared machine,
@@ -376,7 +376,9 @@ fn main() {
                 mamba_residual(&reference, black_box(&x), len, &mut scratch, &mut res)
                     .expect("fits")
             });
-            let flops = 2.0 * fast.projection_macs(len) as f64;
+            // The layer's own cost declaration (the decoder's layer runs over L2).
+            let plan = ModelPlan::new(&cfg).expect("valid config");
+            let flops = 2.0 * plan.decoder[0].mixer.projection_macs() as f64;
             report(
                 &format!("mamba layer L{len} (projections' GFLOP/s)"),
                 s,

@@ -71,15 +71,6 @@ impl MambaFast {
             out_proj: PackedConv::from_linear(&p.out_proj),
         }
     }
-
-    /// Multiply-adds of one call on `len` tokens, projections only.
-    pub fn projection_macs(&self, len: usize) -> usize {
-        let dbl = self.dt_rank + 2 * self.d_state;
-        len * (self.d_model * 2 * self.d_inner
-            + self.d_inner * dbl
-            + self.dt_rank * self.d_inner
-            + self.d_inner * self.d_model)
-    }
 }
 
 /// [`super::mamba::mamba_residual`] on the `isa` path: `residual +=
