@@ -6,7 +6,8 @@ use crate::error::ConfigError;
 use crate::plan::ModelPlan;
 pub use crate::plan::{BN_PARTS, FEATURE_CHANNELS, STAGE_CHANNELS, TensorRole, TensorSpec};
 
-/// Which part of the model a tensor belongs to (for `inspect`'s counts).
+/// Which part of the model a tensor belongs to (for `inspect`'s counts):
+/// the part whose plan step lists it ([`ModelPlan::tensors_by_part`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub enum Part {
     /// ResNet-18 up to layer4.
@@ -24,19 +25,6 @@ pub enum Part {
 }
 
 impl Part {
-    /// The part a tensor name belongs to.
-    pub fn of(name: &str) -> Part {
-        let root = name.split('.').next().unwrap_or("");
-        match root {
-            "backbone" => Part::Backbone,
-            "encoder" => Part::Encoder,
-            "decoder" => Part::Decoder,
-            "head_norm" | "action_head" => Part::Head,
-            "norm" => Part::Normalization,
-            _ => Part::Tokens,
-        }
-    }
-
     /// Lower-case label.
     pub fn label(self) -> &'static str {
         match self {
@@ -80,11 +68,12 @@ mod tests {
 
     #[test]
     fn paper_parameter_count() {
-        let n: usize = expected_tensors(&ModelConfig::paper())
+        let n: usize = ModelPlan::new(&ModelConfig::paper())
             .unwrap()
+            .tensors_by_part()
             .iter()
-            .filter(|t| Part::of(&t.name) == Part::Backbone)
-            .map(|t| t.shape.iter().product::<usize>())
+            .filter(|(part, _)| *part == Part::Backbone)
+            .map(|(_, t)| t.shape.iter().product::<usize>())
             .sum();
         // torchvision resnet18 without fc: 11,176,512 parameters incl. BN
         // weight/bias; plus running stats (2 per BN channel = 9,600).

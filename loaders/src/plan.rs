@@ -1991,15 +1991,34 @@ impl ModelPlan {
     /// Every tensor the contract requires, in checkpoint order: backbone,
     /// tokens, encoder blocks, decoder blocks, head and statistics.
     pub fn tensors(&self) -> Vec<TensorSpec> {
-        let mut out = self.backbone.tensors();
-        out.extend(self.tokens.tensors());
+        self.tensors_by_part().into_iter().map(|(_, t)| t).collect()
+    }
+
+    /// [`ModelPlan::tensors`], each with the part of the model whose step
+    /// lists it (the head's statistics are [`Part::Normalization`]).
+    pub fn tensors_by_part(&self) -> Vec<(Part, TensorSpec)> {
+        let mut out = Vec::new();
+        let mut add = |part: Part, specs: Vec<TensorSpec>| {
+            out.extend(specs.into_iter().map(|t| {
+                let statistic = matches!(
+                    t.role,
+                    TensorRole::ProprioMean
+                        | TensorRole::ProprioStd
+                        | TensorRole::ActionMean
+                        | TensorRole::ActionStd
+                );
+                (if statistic { Part::Normalization } else { part }, t)
+            }))
+        };
+        add(Part::Backbone, self.backbone.tensors());
+        add(Part::Tokens, self.tokens.tensors());
         for e in &self.encoder {
-            out.extend(e.tensors());
+            add(Part::Encoder, e.tensors());
         }
         for d in &self.decoder {
-            out.extend(d.tensors());
+            add(Part::Decoder, d.tensors());
         }
-        out.extend(self.head.tensors());
+        add(Part::Head, self.head.tensors());
         out
     }
 

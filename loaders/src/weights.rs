@@ -92,8 +92,9 @@ impl ModelWeights {
             path: path.to_path_buf(),
             error,
         })?;
-        let expected = plan.tensors();
-        check_names(ckpt, &expected)?;
+        let expected = plan.tensors_by_part();
+        let names: Vec<TensorSpec> = expected.iter().map(|(_, t)| t.clone()).collect();
+        check_names(ckpt, &names)?;
         let loaded = read_tensors(ckpt, &expected)?;
         let mut t = Tensors {
             tensors: loaded.tensors,
@@ -193,13 +194,16 @@ struct Loaded {
 
 /// Read and check every tensor of `expected` ([`read_tensor`]), counting
 /// parameters per part and tensors per stored dtype.
-fn read_tensors(ckpt: &Checkpoint, expected: &[TensorSpec]) -> Result<Loaded, LoadError> {
+fn read_tensors(
+    ckpt: &Checkpoint,
+    expected: &[(layout::Part, TensorSpec)],
+) -> Result<Loaded, LoadError> {
     let mut tensors: HashMap<String, Param> = HashMap::with_capacity(expected.len());
     let mut parts: HashMap<layout::Part, usize> = HashMap::new();
     let mut dtypes: HashMap<DType, usize> = HashMap::new();
-    for spec in expected {
+    for (part, spec) in expected {
         let param = read_tensor(ckpt, spec)?;
-        *parts.entry(layout::Part::of(&spec.name)).or_default() += param.len();
+        *parts.entry(*part).or_default() += param.len();
         *dtypes.entry(param.dtype).or_default() += 1;
         tensors.insert(spec.name.clone(), param);
     }

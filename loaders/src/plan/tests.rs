@@ -444,3 +444,24 @@ fn a_mamba_step_takes_and_checks_its_own_nine_tensors() {
         "encoder.0.mixer.conv1d.weight"
     );
 }
+
+#[test]
+fn each_tensor_counts_in_the_part_whose_step_lists_it() {
+    // The part `inspect` showed when it was read off the name's root.
+    fn by_name(name: &str) -> Part {
+        match name.split('.').next().unwrap_or("") {
+            "backbone" => Part::Backbone,
+            "encoder" => Part::Encoder,
+            "decoder" => Part::Decoder,
+            "head_norm" | "action_head" => Part::Head,
+            "norm" => Part::Normalization,
+            _ => Part::Tokens,
+        }
+    }
+    for cfg in [ModelConfig::paper(), ModelConfig::tiny()] {
+        let plan = ModelPlan::new(&cfg).unwrap();
+        for (part, t) in plan.tensors_by_part() {
+            assert_eq!(part, by_name(&t.name), "{}", t.name);
+        }
+    }
+}
