@@ -1,27 +1,40 @@
 //! The model plan: MODEL.md's decoder described once, from a
 //! [`ModelConfig`].
 //!
-//! Everything that needs the model's structure reads it here: the
-//! checkpoint layout ([`crate::layout::expected_tensors`]), the weight
-//! builder, random initialisation, the derived sizes and limits of
-//! [`ModelConfig::validate`], and the executors (the CPU decoder walks
-//! [`ModelPlan`]; the GPU planner turns it into launches).
+//! Each step of the plan is one declaration of its part of the model: its
+//! tensor list (`tensors`), its typed weights and how it takes them from a
+//! checked checkpoint (`load`) and checks weights built in code (`check`),
+//! its arithmetic work and traffic (`cost`, a [`Cost`]) and the traced
+//! stage it ends (`STAGE`, a [`StageId`]). Everything that needs the
+//! model's structure reads the steps: the checkpoint layout
+//! ([`crate::layout::expected_tensors`]), the loader
+//! ([`crate::weights::ModelWeights::from_checkpoint`]), random
+//! initialisation, the derived sizes and limits of
+//! [`ModelConfig::validate`], `bench`'s FLOP split ([`ModelPlan::cost`])
+//! and both executors (the CPU decoder walks [`ModelPlan`] and records
+//! its stages by id; the GPU planner turns it into launches).
 //!
 //! - [`BackbonePlan`]: the ResNet-18 walk for a frame size, every
-//!   convolution with its channels, window and input and output maps, the
-//!   max-pool and the residual/downsample structure.
+//!   convolution ([`ConvStep`]) with its channels, window and input and
+//!   output maps, the max-pool and the residual/downsample structure
+//!   ([`BlockStep`]); weights [`ResNet18`], [`BasicBlock`].
 //! - [`Dims`]: every scalar size (feature grid, sequence lengths, widths),
 //!   computed with checked arithmetic.
-//! - [`TokenPlan`], [`EncoderStep`], [`DecoderStep`], [`HeadPlan`]: token
-//!   assembly, the Mamba blocks and the head, each with its tensors.
+//! - [`TokenPlan`] (weights [`TokenParams`]), [`EncoderStep`]
+//!   ([`EncoderBlock`]), [`DecoderStep`] ([`DecoderBlock`]), both around a
+//!   [`MambaStep`] ([`MambaParams`]), and [`HeadPlan`] ([`HeadParams`]):
+//!   token assembly, the Mamba blocks and the head.
 //! - [`StagePlan`]: the traced stage boundaries (`features` … `actions`).
 //! - [`BufferPlan`]: the buffer sizes a step needs.
 //!
 //! [`window_out_size`] is the one function that computes a convolution's or
 //! a pooling window's output size.
 
+use crate::checkpoint::DType;
 use crate::config::ModelConfig;
-use crate::error::ConfigError;
+use crate::error::{ConfigError, LoadError, WeightsMismatch};
+use crate::layout::Part;
+use crate::weights::{ConvBn, Param, Tensors, check_held, fold_batch_norm, held, held_bias};
 
 /// Output channels of ResNet-18's four stages.
 pub const STAGE_CHANNELS: [usize; 4] = [64, 128, 256, 512];
@@ -52,6 +65,104 @@ pub const STAGE_NAMES: [&str; 6] = [
     "actions_norm",
     "actions",
 ];
+
+/// A traced stage boundary, the id each plan step declares for the stage
+/// it ends (its name is the fixtures' name, [`STAGE_NAMES`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum StageId {
+    /// The backbone's features, `[Hf, Wf, 512]`.
+    Features,
+    /// The assembled tokens, `[L1, d]`.
+    Tokens,
+    /// The encoder's output, `[L1, d]`.
+    Encoded,
+    /// The decoder's action tokens, `[k, d]`.
+    ActionTokens,
+    /// The head's normalised actions, `[k, J]`.
+    ActionsNorm,
+    /// The actions, `[k, J]`.
+    Actions,
+}
+
+impl StageId {
+    /// Every stage, in pipeline order.
+    pub const ALL: [StageId; 6] = [
+        StageId::Features,
+        StageId::Tokens,
+        StageId::Encoded,
+        StageId::ActionTokens,
+        StageId::ActionsNorm,
+        StageId::Actions,
+    ];
+
+    /// The fixtures' name of the stage.
+    pub fn name(self) -> &'static str {
+        STAGE_NAMES[self as usize]
+    }
+}
+
+/// The arithmetic work and minimum memory traffic of a plan step: two FLOP
+/// per multiply-add of its convolutions, linear layers, causal conv1d and
+/// scan (element-wise work such as LayerNorm and activations is not
+/// counted), and four bytes for each parameter, input and output value,
+/// each moved once.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Cost {
+    /// Floating-point operations.
+    pub flops: f64,
+    /// Bytes read and written at the least.
+    pub bytes: f64,
+}
+
+impl Cost {
+    /// The cost of `macs` multiply-adds over `values` f32 values moved.
+    fn new(macs: usize, values: usize) -> Self {
+        Self {
+            flops: 2.0 * macs as f64,
+            bytes: 4.0 * values as f64,
+        }
+    }
+}
+
+impl std::ops::Add for Cost {
+    type Output = Cost;
+    fn add(self, o: Cost) -> Cost {
+        Cost {
+            flops: self.flops + o.flops,
+            bytes: self.bytes + o.bytes,
+        }
+    }
+}
+
+impl std::iter::Sum for Cost {
+    fn sum<I: Iterator<Item = Cost>>(iter: I) -> Cost {
+        iter.fold(Cost::default(), |a, b| a + b)
+    }
+}
+
+/// A bias-free linear layer's weight as held, or the error naming `spec`
+/// (the weight's) when the layer holds a bias the plan does not have.
+fn unbiased<'a>(
+    spec: &TensorSpec,
+    weight: &'a Param,
+    bias: &Option<Param>,
+) -> Result<crate::weights::Held<'a>, WeightsMismatch> {
+    match bias {
+        None => Ok(held(weight)),
+        Some(b) => Err(WeightsMismatch {
+            tensor: spec.name.clone(),
+            expected: "no bias".into(),
+            actual: format!("a bias of shape {:?}", b.shape),
+        }),
+    }
+}
+
+/// Values of every tensor in `specs` (saturating; exact in a plan).
+fn values(specs: &[TensorSpec]) -> usize {
+    specs.iter().fold(0usize, |s, t| {
+        s.saturating_add(t.checked_len().unwrap_or(usize::MAX))
+    })
+}
 
 /// Output size along one axis of a convolution or pooling window,
 /// `floor((n + 2·pad - kernel) / stride) + 1`: the one place it is
@@ -340,26 +451,90 @@ impl ConvStep {
 
     /// The weight and the four BatchNorm tensors, in checkpoint order.
     pub fn tensors(&self) -> Vec<TensorSpec> {
+        self.specs().to_vec()
+    }
+
+    /// [`ConvStep::tensors`] as the fixed list [`ConvStep::load`] takes.
+    fn specs(&self) -> [TensorSpec; 5] {
         let bn = self.bn_prefix();
         let residual_branch = matches!(self.role, ConvRole::Conv2(_));
-        let roles = [
-            TensorRole::BnWeight { residual_branch },
-            TensorRole::BnBias,
-            TensorRole::BnMean,
-            TensorRole::BnVar,
+        let bn_spec =
+            |i: usize, role| TensorSpec::new(format!("{bn}.{}", BN_PARTS[i]), &[self.cout], role);
+        [
+            TensorSpec::new(
+                format!("{}.weight", self.conv_prefix()),
+                &self.weight_shape(),
+                TensorRole::ConvWeight,
+            ),
+            bn_spec(0, TensorRole::BnWeight { residual_branch }),
+            bn_spec(1, TensorRole::BnBias),
+            bn_spec(2, TensorRole::BnMean),
+            bn_spec(3, TensorRole::BnVar),
+        ]
+    }
+
+    /// Take this convolution's tensors and fold its BatchNorm in (with the
+    /// metadata's epsilon).
+    pub fn load(&self, t: &mut Tensors<'_>) -> Result<ConvBn, LoadError> {
+        let [weight, gamma, beta, mean, var] = t.take_n(&self.specs())?;
+        let Window { stride, pad, .. } = self.window;
+        Ok(fold_batch_norm(
+            weight,
+            &gamma.data,
+            &beta.data,
+            &mean.data,
+            &var.data,
+            t.eps,
+            stride,
+            pad,
+        ))
+    }
+
+    /// A folded convolution against this step: window, channels and every
+    /// vector's length.
+    pub fn check(&self, c: &ConvBn) -> Result<(), WeightsMismatch> {
+        let shape = self.weight_shape();
+        let n = shape.iter().product::<usize>();
+        let planned = (self.cout, self.cin, self.window);
+        let held = (c.cout, c.cin, Window::new(c.kernel, c.stride, c.pad));
+        let lens = [
+            c.weight.data.len(),
+            c.folded_weight.len(),
+            c.scale.len(),
+            c.bias.len(),
         ];
-        let mut out = vec![TensorSpec::new(
-            format!("{}.weight", self.conv_prefix()),
-            &self.weight_shape(),
-            TensorRole::ConvWeight,
-        )];
-        out.extend(
-            BN_PARTS
-                .iter()
-                .zip(roles)
-                .map(|(part, role)| TensorSpec::new(format!("{bn}.{part}"), &[self.cout], role)),
-        );
-        out
+        if planned != held || c.weight.shape != shape || lens != [n, n, self.cout, self.cout] {
+            return Err(WeightsMismatch {
+                tensor: format!("{}.weight", self.conv_prefix()),
+                expected: format!(
+                    "shape {shape:?}, stride {}, pad {}, {} folded values and {} BN channels",
+                    self.window.stride, self.window.pad, n, self.cout
+                ),
+                actual: format!(
+                    "shape {:?}, stride {}, pad {}, {} folded values and {}/{} BN scales/biases",
+                    c.weight.shape, c.stride, c.pad, lens[1], lens[2], lens[3]
+                ),
+            });
+        }
+        Ok(())
+    }
+
+    /// Its multiply-adds; the weight, the input, the output and (for
+    /// `conv2`) the residual moved once.
+    pub fn cost(&self) -> Cost {
+        let maps = [
+            self.input.len(),
+            self.output.len(),
+            if self.adds_residual() {
+                self.output.len()
+            } else {
+                0
+            },
+        ];
+        let moved = maps
+            .into_iter()
+            .fold(values(&self.tensors()), usize::saturating_add);
+        Cost::new(self.macs(), moved)
     }
 }
 
@@ -400,6 +575,54 @@ impl BlockStep {
             .chain(self.downsample.as_ref())
             .chain(std::iter::once(&self.conv2))
     }
+
+    /// Take the block's convolutions.
+    pub fn load(&self, t: &mut Tensors<'_>) -> Result<BasicBlock, LoadError> {
+        Ok(BasicBlock {
+            conv1: self.conv1.load(t)?,
+            conv2: self.conv2.load(t)?,
+            downsample: self.downsample.map(|d| d.load(t)).transpose()?,
+        })
+    }
+
+    /// A held block against this step: each convolution, and a shortcut
+    /// exactly where the plan has one.
+    pub fn check(&self, b: &BasicBlock) -> Result<(), WeightsMismatch> {
+        self.conv1.check(&b.conv1)?;
+        self.conv2.check(&b.conv2)?;
+        match (&b.downsample, &self.downsample) {
+            (Some(c), Some(s)) => s.check(c),
+            (None, None) => Ok(()),
+            (have, _) => {
+                let what = |p: bool| if p { "a shortcut" } else { "no shortcut" };
+                Err(WeightsMismatch {
+                    tensor: format!("{}.downsample", self.id.prefix()),
+                    expected: what(have.is_none()).into(),
+                    actual: what(have.is_some()).into(),
+                })
+            }
+        }
+    }
+}
+
+/// One ResNet BasicBlock.
+#[derive(Debug, Clone)]
+pub struct BasicBlock {
+    /// First 3×3 conv (stride 2 in the first block of layers 2–4).
+    pub conv1: ConvBn,
+    /// Second 3×3 conv.
+    pub conv2: ConvBn,
+    /// 1×1/2 shortcut conv in the first block of layers 2–4.
+    pub downsample: Option<ConvBn>,
+}
+
+/// ResNet-18 up to layer4.
+#[derive(Debug, Clone)]
+pub struct ResNet18 {
+    /// 7×7/2 stem.
+    pub conv1: ConvBn,
+    /// layer1..layer4, two blocks each, in order.
+    pub blocks: Vec<BasicBlock>,
 }
 
 /// ResNet-18 up to layer4 for one frame size (MODEL.md step 2).
@@ -515,6 +738,44 @@ impl BackbonePlan {
             }
         }
         out
+    }
+
+    /// The stage the backbone ends.
+    pub const STAGE: StageId = StageId::Features;
+
+    /// Take the stem's and every block's tensors.
+    pub fn load(&self, t: &mut Tensors<'_>) -> Result<ResNet18, LoadError> {
+        Ok(ResNet18 {
+            conv1: self.stem.load(t)?,
+            blocks: self
+                .blocks
+                .iter()
+                .map(|b| b.load(t))
+                .collect::<Result<_, _>>()?,
+        })
+    }
+
+    /// A held ResNet against this walk: the block count, the stem and
+    /// each block.
+    pub fn check(&self, r: &ResNet18) -> Result<(), WeightsMismatch> {
+        if r.blocks.len() != self.blocks.len() {
+            let (e, a) = (self.blocks.len(), r.blocks.len());
+            return Err(WeightsMismatch {
+                tensor: "backbone".into(),
+                expected: format!("{e} blocks"),
+                actual: format!("{a} blocks"),
+            });
+        }
+        self.stem.check(&r.conv1)?;
+        self.blocks
+            .iter()
+            .zip(&r.blocks)
+            .try_for_each(|(s, b)| s.check(b))
+    }
+
+    /// Every convolution's cost (the max-pool is not counted).
+    pub fn cost(&self) -> Cost {
+        self.convs().map(ConvStep::cost).sum()
     }
 
     /// Every activation map the walk produces (not the frame): the stem,
@@ -681,6 +942,27 @@ impl Dims {
 
 // -------------------------------------------------------- tokens, blocks --
 
+/// A linear layer, `y = x Wᵀ + b`.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    /// `[out, in]`.
+    pub weight: Param,
+    /// `[out]`, absent for Mamba's bias-free projections.
+    pub bias: Option<Param>,
+}
+
+impl Linear {
+    /// Output features.
+    pub fn out_features(&self) -> usize {
+        self.weight.shape[0]
+    }
+
+    /// Input features.
+    pub fn in_features(&self) -> usize {
+        self.weight.shape[1]
+    }
+}
+
 /// A linear layer `y = x Wᵀ (+ b)` applied to `rows` rows.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct LinearStep {
@@ -716,20 +998,66 @@ impl LinearStep {
 
     /// The weight `[out, in]` and, with a bias, the bias `[out]`.
     pub fn tensors(&self) -> Vec<TensorSpec> {
-        let mut out = vec![TensorSpec::new(
+        let mut out = vec![self.weight_spec()];
+        out.extend(self.bias.then(|| self.bias_spec()));
+        out
+    }
+
+    fn weight_spec(&self) -> TensorSpec {
+        TensorSpec::new(
             format!("{}.weight", self.name),
             &[self.out_features, self.in_features],
             TensorRole::LinearWeight,
-        )];
-        if self.bias {
-            out.push(TensorSpec::new(
-                format!("{}.bias", self.name),
-                &[self.out_features],
-                TensorRole::LinearBias,
-            ));
-        }
-        out
+        )
     }
+
+    fn bias_spec(&self) -> TensorSpec {
+        TensorSpec::new(
+            format!("{}.bias", self.name),
+            &[self.out_features],
+            TensorRole::LinearBias,
+        )
+    }
+
+    /// Take the weight and, with a bias, the bias.
+    pub fn load(&self, t: &mut Tensors<'_>) -> Result<Linear, LoadError> {
+        let [weight] = t.take_n(&[self.weight_spec()])?;
+        let bias = match self.bias {
+            true => Some(t.take_n(&[self.bias_spec()])?),
+            false => None,
+        };
+        Ok(Linear {
+            weight,
+            bias: bias.map(|[b]| b),
+        })
+    }
+
+    /// A held linear layer against this step: the weight's shape, and a
+    /// bias of the right length exactly where the plan has one.
+    pub fn check(&self, l: &Linear) -> Result<(), WeightsMismatch> {
+        let specs = self.tensors();
+        match (self.bias, &l.bias) {
+            (true, b) => check_held(&specs, &[held(&l.weight), held_bias(b)]),
+            (false, b) => check_held(&specs, &[unbiased(&specs[0], &l.weight, b)?]),
+        }
+    }
+
+    /// Its multiply-adds; the parameters, inputs and outputs moved once.
+    pub fn cost(&self) -> Cost {
+        let io = self
+            .rows
+            .saturating_mul(self.in_features.saturating_add(self.out_features));
+        Cost::new(self.macs(), values(&self.tensors()).saturating_add(io))
+    }
+}
+
+/// LayerNorm gain and bias.
+#[derive(Debug, Clone)]
+pub struct LayerNormParams {
+    /// Gain `[d]`.
+    pub weight: Param,
+    /// Bias `[d]`.
+    pub bias: Param,
 }
 
 /// A LayerNorm over `width` features.
@@ -746,7 +1074,11 @@ pub struct LayerNormStep {
 impl LayerNormStep {
     /// Gain and bias, `[d]` each.
     pub fn tensors(&self) -> Vec<TensorSpec> {
-        vec![
+        self.specs().to_vec()
+    }
+
+    fn specs(&self) -> [TensorSpec; 2] {
+        [
             TensorSpec::new(
                 format!("{}.weight", self.name),
                 &[self.width],
@@ -759,6 +1091,34 @@ impl LayerNormStep {
             ),
         ]
     }
+
+    /// Take the gain and the bias.
+    pub fn load(&self, t: &mut Tensors<'_>) -> Result<LayerNormParams, LoadError> {
+        let [weight, bias] = t.take_n(&self.specs())?;
+        Ok(LayerNormParams { weight, bias })
+    }
+
+    /// Held gain and bias against this step.
+    pub fn check(&self, n: &LayerNormParams) -> Result<(), WeightsMismatch> {
+        check_held(&self.specs(), &[held(&n.weight), held(&n.bias)])
+    }
+}
+
+/// The token projections, `pos_embed` and `action_queries`, as
+/// [`crate::plan::TokenPlan::load`] builds them (moved into
+/// [`ModelWeights`]' fields of the same names).
+#[derive(Debug, Clone)]
+pub struct TokenParams {
+    /// `[d, 512]`.
+    pub image_proj: Linear,
+    /// `[d, J+F]`.
+    pub proprio_proj: Linear,
+    /// `[d, Z]`.
+    pub latent_proj: Linear,
+    /// `[L1, d]`.
+    pub pos_embed: Param,
+    /// `[k, d]`.
+    pub action_queries: Param,
 }
 
 /// Step 4: `[latent_proj(z)] ++ [proprio_proj(hn_t)] ++ [image_proj(f_s)]
@@ -806,24 +1166,82 @@ impl TokenPlan {
         }
     }
 
+    /// The stage token assembly ends.
+    pub const STAGE: StageId = StageId::Tokens;
+
     /// The projections, `pos_embed` and `action_queries`, in checkpoint
     /// order.
     pub fn tensors(&self) -> Vec<TensorSpec> {
         let mut out = self.image_proj.tensors();
         out.extend(self.proprio_proj.tensors());
         out.extend(self.latent_proj.tensors());
-        out.push(TensorSpec::new(
-            "pos_embed".into(),
-            &self.pos_embed,
-            TensorRole::PosEmbed,
-        ));
-        out.push(TensorSpec::new(
-            "action_queries".into(),
-            &self.action_queries,
-            TensorRole::ActionQueries,
-        ));
+        out.extend(self.embeddings());
         out
     }
+
+    /// `pos_embed` and `action_queries`.
+    fn embeddings(&self) -> [TensorSpec; 2] {
+        [
+            TensorSpec::new("pos_embed".into(), &self.pos_embed, TensorRole::PosEmbed),
+            TensorSpec::new(
+                "action_queries".into(),
+                &self.action_queries,
+                TensorRole::ActionQueries,
+            ),
+        ]
+    }
+
+    /// Take the projections and the embeddings.
+    pub fn load(&self, t: &mut Tensors<'_>) -> Result<TokenParams, LoadError> {
+        let image_proj = self.image_proj.load(t)?;
+        let proprio_proj = self.proprio_proj.load(t)?;
+        let latent_proj = self.latent_proj.load(t)?;
+        let [pos_embed, action_queries] = t.take_n(&self.embeddings())?;
+        Ok(TokenParams {
+            image_proj,
+            proprio_proj,
+            latent_proj,
+            pos_embed,
+            action_queries,
+        })
+    }
+
+    /// The held projections and embeddings of `w` against this step.
+    pub fn check(&self, w: &ModelWeights) -> Result<(), WeightsMismatch> {
+        self.image_proj.check(&w.image_proj)?;
+        self.proprio_proj.check(&w.proprio_proj)?;
+        self.latent_proj.check(&w.latent_proj)?;
+        check_held(
+            &self.embeddings(),
+            &[held(&w.pos_embed), held(&w.action_queries)],
+        )
+    }
+
+    /// The three projections' cost.
+    pub fn cost(&self) -> Cost {
+        self.latent_proj.cost() + self.proprio_proj.cost() + self.image_proj.cost()
+    }
+}
+
+/// One Mamba mixer (names and shapes of the reference layer).
+#[derive(Debug, Clone)]
+pub struct MambaParams {
+    /// `[2*d_inner, d]`, no bias.
+    pub in_proj: Linear,
+    /// Depthwise causal conv weight `[d_inner, 1, K]`.
+    pub conv1d_weight: Param,
+    /// `[d_inner]`.
+    pub conv1d_bias: Param,
+    /// `[R + 2N, d_inner]`, no bias.
+    pub x_proj: Linear,
+    /// `[d_inner, R]` with bias `[d_inner]`.
+    pub dt_proj: Linear,
+    /// `[d_inner, N]`.
+    pub a_log: Param,
+    /// Skip `[d_inner]`.
+    pub d: Param,
+    /// `[d, d_inner]`, no bias.
+    pub out_proj: Linear,
 }
 
 /// One Mamba mixer over `len` tokens (MODEL.md, "Mamba layer").
@@ -865,6 +1283,12 @@ impl MambaStep {
 
     /// The nine tensors of the reference layer, in checkpoint order.
     pub fn tensors(&self) -> Vec<TensorSpec> {
+        self.specs().to_vec()
+    }
+
+    /// [`MambaStep::tensors`] as the fixed list that [`MambaStep::load`]
+    /// takes and [`MambaStep::check`] compares, in this order.
+    fn specs(&self) -> [TensorSpec; 9] {
         let p = &self.name;
         let (d, di, n, r, k) = (
             self.d_model,
@@ -875,7 +1299,7 @@ impl MambaStep {
         );
         let spec =
             |leaf: &str, shape: &[usize], role| TensorSpec::new(format!("{p}.{leaf}"), shape, role);
-        vec![
+        [
             spec(
                 "in_proj.weight",
                 &[di.saturating_mul(2), d],
@@ -895,6 +1319,79 @@ impl MambaStep {
             spec("out_proj.weight", &[d, di], TensorRole::LinearWeight),
         ]
     }
+
+    /// Take the layer's tensors (`in_proj`, `x_proj` and `out_proj` have
+    /// no bias; `dt_proj` has one).
+    pub fn load(&self, t: &mut Tensors<'_>) -> Result<MambaParams, LoadError> {
+        let [in_w, conv_w, conv_b, x_w, dt_w, dt_b, a_log, d, out_w] = t.take_n(&self.specs())?;
+        let linear = |weight, bias| Linear { weight, bias };
+        Ok(MambaParams {
+            in_proj: linear(in_w, None),
+            conv1d_weight: conv_w,
+            conv1d_bias: conv_b,
+            x_proj: linear(x_w, None),
+            dt_proj: linear(dt_w, Some(dt_b)),
+            a_log,
+            d,
+            out_proj: linear(out_w, None),
+        })
+    }
+
+    /// A held layer against this step, tensor by tensor in list order.
+    pub fn check(&self, m: &MambaParams) -> Result<(), WeightsMismatch> {
+        let s = self.specs();
+        let held = [
+            unbiased(&s[0], &m.in_proj.weight, &m.in_proj.bias)?,
+            held(&m.conv1d_weight),
+            held(&m.conv1d_bias),
+            unbiased(&s[3], &m.x_proj.weight, &m.x_proj.bias)?,
+            held(&m.dt_proj.weight),
+            held_bias(&m.dt_proj.bias),
+            held(&m.a_log),
+            held(&m.d),
+            unbiased(&s[8], &m.out_proj.weight, &m.out_proj.bias)?,
+        ];
+        check_held(&s, &held)
+    }
+
+    /// Multiply-adds of the four projections over the layer's tokens
+    /// (saturating; exact in a plan).
+    pub fn projection_macs(&self) -> usize {
+        let (d, di) = (self.d_model, self.d_inner);
+        let per_token = [
+            d.saturating_mul(di).saturating_mul(2),
+            di.saturating_mul(self.x_proj_width()),
+            self.dt_rank.saturating_mul(di),
+            di.saturating_mul(d),
+        ]
+        .into_iter()
+        .fold(0usize, usize::saturating_add);
+        self.len.saturating_mul(per_token)
+    }
+
+    /// The projections, the causal conv1d (`K` taps per channel) and the
+    /// scan's state update and read-out (`2·N` per channel) of every token;
+    /// the parameters and the `len×d` input and output moved once.
+    pub fn cost(&self) -> Cost {
+        let di = self.d_inner;
+        let per_token = di
+            .saturating_mul(self.d_conv)
+            .saturating_add(di.saturating_mul(self.d_state).saturating_mul(2));
+        let macs = self
+            .projection_macs()
+            .saturating_add(self.len.saturating_mul(per_token));
+        let io = self.len.saturating_mul(self.d_model).saturating_mul(2);
+        Cost::new(macs, values(&self.tensors()).saturating_add(io))
+    }
+}
+
+/// A Bidirectional Mamba block of the encoder.
+#[derive(Debug, Clone)]
+pub struct EncoderBlock {
+    /// Pre-norm.
+    pub norm: LayerNormParams,
+    /// The mixer.
+    pub mixer: MambaParams,
 }
 
 /// Step 5: a Bidirectional Mamba block, `x = flip(x + Mamba(LN(x)))` over
@@ -925,12 +1422,45 @@ impl EncoderStep {
         }
     }
 
+    /// The stage the last encoder block ends.
+    pub const STAGE: StageId = StageId::Encoded;
+
     /// The norm's and the mixer's tensors.
     pub fn tensors(&self) -> Vec<TensorSpec> {
         let mut out = self.norm.tensors();
         out.extend(self.mixer.tensors());
         out
     }
+
+    /// Take the norm's and the mixer's tensors.
+    pub fn load(&self, t: &mut Tensors<'_>) -> Result<EncoderBlock, LoadError> {
+        Ok(EncoderBlock {
+            norm: self.norm.load(t)?,
+            mixer: self.mixer.load(t)?,
+        })
+    }
+
+    /// A held block against this step.
+    pub fn check(&self, b: &EncoderBlock) -> Result<(), WeightsMismatch> {
+        self.norm.check(&b.norm)?;
+        self.mixer.check(&b.mixer)
+    }
+
+    /// The mixer's cost and the norm's parameters.
+    pub fn cost(&self) -> Cost {
+        self.mixer.cost() + Cost::new(0, values(&self.norm.tensors()))
+    }
+}
+
+/// A Prefix Bidirectional Mamba block of the decoder (two-norm).
+#[derive(Debug, Clone)]
+pub struct DecoderBlock {
+    /// LayerNorm of the first L1 (feature) tokens.
+    pub norm_feat: LayerNormParams,
+    /// LayerNorm of the last k (action) tokens.
+    pub norm_act: LayerNormParams,
+    /// The mixer.
+    pub mixer: MambaParams,
 }
 
 /// Step 6: a Prefix Bidirectional Mamba block over L2 tokens,
@@ -968,6 +1498,9 @@ impl DecoderStep {
         }
     }
 
+    /// The stage the last decoder block ends.
+    pub const STAGE: StageId = StageId::ActionTokens;
+
     /// Both norms' and the mixer's tensors.
     pub fn tensors(&self) -> Vec<TensorSpec> {
         let mut out = self.norm_feat.tensors();
@@ -975,6 +1508,54 @@ impl DecoderStep {
         out.extend(self.mixer.tensors());
         out
     }
+
+    /// Take both norms' and the mixer's tensors.
+    pub fn load(&self, t: &mut Tensors<'_>) -> Result<DecoderBlock, LoadError> {
+        Ok(DecoderBlock {
+            norm_feat: self.norm_feat.load(t)?,
+            norm_act: self.norm_act.load(t)?,
+            mixer: self.mixer.load(t)?,
+        })
+    }
+
+    /// A held block against this step.
+    pub fn check(&self, b: &DecoderBlock) -> Result<(), WeightsMismatch> {
+        self.norm_feat.check(&b.norm_feat)?;
+        self.norm_act.check(&b.norm_act)?;
+        self.mixer.check(&b.mixer)
+    }
+
+    /// The mixer's cost and both norms' parameters.
+    pub fn cost(&self) -> Cost {
+        let norms = values(&self.norm_feat.tensors()) + values(&self.norm_act.tensors());
+        self.mixer.cost() + Cost::new(0, norms)
+    }
+}
+
+/// Normalisation statistics of proprioception and actions.
+#[derive(Debug, Clone)]
+pub struct Normalization {
+    /// `[J+F]`.
+    pub proprio_mean: Vec<f32>,
+    /// `[J+F]`, positive.
+    pub proprio_std: Vec<f32>,
+    /// `[J]`.
+    pub action_mean: Vec<f32>,
+    /// `[J]`, positive.
+    pub action_std: Vec<f32>,
+}
+
+/// The head and the statistics, as [`crate::plan::HeadPlan::load`] builds
+/// them (moved into [`ModelWeights`]' `head_norm`, `action_head` and
+/// `norm`).
+#[derive(Debug, Clone)]
+pub struct HeadParams {
+    /// Final LayerNorm on the action tokens.
+    pub norm: LayerNormParams,
+    /// `[J, d]`.
+    pub action_head: Linear,
+    /// Normalisation statistics.
+    pub stats: Normalization,
 }
 
 /// Step 7: `a = action_head(LN_head(x_act)) · action_std + action_mean`.
@@ -1004,20 +1585,67 @@ impl HeadPlan {
         }
     }
 
+    /// The stages the head ends: the normalised actions, then the actions.
+    pub const STAGES: [StageId; 2] = [StageId::ActionsNorm, StageId::Actions];
+
     /// `head_norm`, `action_head` and the four `norm.*` statistics.
     pub fn tensors(&self) -> Vec<TensorSpec> {
         let mut out = self.norm.tensors();
         out.extend(self.action_head.tensors());
+        out.extend(self.statistics());
+        out
+    }
+
+    /// The four `norm.*` statistics.
+    fn statistics(&self) -> [TensorSpec; 4] {
         let (pw, j) = (self.proprio_width, self.joints);
-        for (name, len, role) in [
+        [
             ("norm.proprio_mean", pw, TensorRole::ProprioMean),
             ("norm.proprio_std", pw, TensorRole::ProprioStd),
             ("norm.action_mean", j, TensorRole::ActionMean),
             ("norm.action_std", j, TensorRole::ActionStd),
-        ] {
-            out.push(TensorSpec::new(name.into(), &[len], role));
-        }
-        out
+        ]
+        .map(|(name, len, role)| TensorSpec::new(name.into(), &[len], role))
+    }
+
+    /// Take the norm, the action head and the statistics.
+    pub fn load(&self, t: &mut Tensors<'_>) -> Result<HeadParams, LoadError> {
+        let norm = self.norm.load(t)?;
+        let action_head = self.action_head.load(t)?;
+        let [pm, ps, am, sd] = t.take_n(&self.statistics())?;
+        Ok(HeadParams {
+            norm,
+            action_head,
+            stats: Normalization {
+                proprio_mean: pm.data,
+                proprio_std: ps.data,
+                action_mean: am.data,
+                action_std: sd.data,
+            },
+        })
+    }
+
+    /// The held head and statistics of `w` against this step (the
+    /// statistics are plain vectors: only their lengths are held).
+    pub fn check(&self, w: &ModelWeights) -> Result<(), WeightsMismatch> {
+        self.norm.check(&w.head_norm)?;
+        self.action_head.check(&w.action_head)?;
+        let n = &w.norm;
+        let len = |v: &Vec<f32>| (None, Some(v.len()));
+        check_held(
+            &self.statistics(),
+            &[
+                len(&n.proprio_mean),
+                len(&n.proprio_std),
+                len(&n.action_mean),
+                len(&n.action_std),
+            ],
+        )
+    }
+
+    /// The action head's cost.
+    pub fn cost(&self) -> Cost {
+        self.action_head.cost()
     }
 }
 
@@ -1051,10 +1679,12 @@ impl Phase {
     }
 }
 
-/// One traced stage boundary: its fixture name, shape and phase.
+/// One traced stage boundary: its id, fixture name, shape and phase.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct StagePlan {
-    /// One of [`STAGE_NAMES`].
+    /// The stage, as the plan step that ends it declares it.
+    pub id: StageId,
+    /// Its fixture name, [`StageId::name`].
     pub name: &'static str,
     /// Row-major shape, e.g. `[Hf, Wf, 512]` for `features`.
     pub shape: Vec<usize>,
@@ -1084,10 +1714,15 @@ fn stages(d: &Dims) -> Vec<StagePlan> {
         (vec![d.chunk, d.joints], Phase::Head),
         (vec![d.chunk, d.joints], Phase::Head),
     ];
-    STAGE_NAMES
-        .iter()
+    StageId::ALL
+        .into_iter()
         .zip(shapes)
-        .map(|(&name, (shape, phase))| StagePlan { name, shape, phase })
+        .map(|(id, (shape, phase))| StagePlan {
+            id,
+            name: id.name(),
+            shape,
+            phase,
+        })
         .collect()
 }
 
@@ -1247,6 +1882,59 @@ pub fn parameter_count(
 
 // ------------------------------------------------------------ the plan --
 
+/// The cost of one step in the three parts the executors time
+/// (`StepTiming` in the engine): the backbone; token assembly and the
+/// encoder; the decoder and the head.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StepCost {
+    /// [`BackbonePlan::cost`].
+    pub backbone: Cost,
+    /// [`TokenPlan::cost`] and every [`EncoderStep::cost`].
+    pub encoder: Cost,
+    /// Every [`DecoderStep::cost`] and [`HeadPlan::cost`].
+    pub decoder: Cost,
+}
+
+impl StepCost {
+    /// The whole step.
+    pub fn total(&self) -> Cost {
+        self.backbone + self.encoder + self.decoder
+    }
+}
+
+/// Every weight of the decoder, validated.
+#[derive(Debug, Clone)]
+pub struct ModelWeights {
+    /// The sizes from the metadata.
+    pub config: ModelConfig,
+    /// ResNet-18 with folded BatchNorm.
+    pub backbone: ResNet18,
+    /// `[d, 512]`.
+    pub image_proj: Linear,
+    /// `[d, J+F]`.
+    pub proprio_proj: Linear,
+    /// `[d, Z]`.
+    pub latent_proj: Linear,
+    /// `[L1, d]`.
+    pub pos_embed: Param,
+    /// `[k, d]`.
+    pub action_queries: Param,
+    /// N1 blocks.
+    pub encoder: Vec<EncoderBlock>,
+    /// N2 blocks.
+    pub decoder: Vec<DecoderBlock>,
+    /// Final LayerNorm on the action tokens.
+    pub head_norm: LayerNormParams,
+    /// `[J, d]`.
+    pub action_head: Linear,
+    /// Normalisation statistics.
+    pub norm: Normalization,
+    /// Number of parameters per part, from the file (running stats included).
+    pub parameter_counts: Vec<(Part, usize)>,
+    /// Stored dtypes and how many tensors use each.
+    pub dtype_counts: Vec<(DType, usize)>,
+}
+
 /// The whole decoder for one validated configuration, in execution order.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ModelPlan {
@@ -1303,21 +1991,130 @@ impl ModelPlan {
     /// Every tensor the contract requires, in checkpoint order: backbone,
     /// tokens, encoder blocks, decoder blocks, head and statistics.
     pub fn tensors(&self) -> Vec<TensorSpec> {
-        let mut out = self.backbone.tensors();
-        out.extend(self.tokens.tensors());
+        self.tensors_by_part().into_iter().map(|(_, t)| t).collect()
+    }
+
+    /// [`ModelPlan::tensors`], each with the part of the model whose step
+    /// lists it (the head's statistics are [`Part::Normalization`]).
+    pub fn tensors_by_part(&self) -> Vec<(Part, TensorSpec)> {
+        let mut out = Vec::new();
+        let mut add = |part: Part, specs: Vec<TensorSpec>| {
+            out.extend(specs.into_iter().map(|t| {
+                let statistic = matches!(
+                    t.role,
+                    TensorRole::ProprioMean
+                        | TensorRole::ProprioStd
+                        | TensorRole::ActionMean
+                        | TensorRole::ActionStd
+                );
+                (if statistic { Part::Normalization } else { part }, t)
+            }))
+        };
+        add(Part::Backbone, self.backbone.tensors());
+        add(Part::Tokens, self.tokens.tensors());
         for e in &self.encoder {
-            out.extend(e.tensors());
+            add(Part::Encoder, e.tensors());
         }
         for d in &self.decoder {
-            out.extend(d.tensors());
+            add(Part::Decoder, d.tensors());
         }
-        out.extend(self.head.tensors());
+        add(Part::Head, self.head.tensors());
         out
+    }
+
+    /// Every step takes its own tensors from `t` (read and checked
+    /// against [`ModelPlan::tensors`]): the model's weights, with the
+    /// file's counts.
+    pub(crate) fn load_weights(
+        &self,
+        t: &mut Tensors<'_>,
+        parameter_counts: Vec<(Part, usize)>,
+        dtype_counts: Vec<(DType, usize)>,
+    ) -> Result<ModelWeights, LoadError> {
+        let tokens = self.tokens.load(t)?;
+        let encoder = self
+            .encoder
+            .iter()
+            .map(|e| e.load(t))
+            .collect::<Result<_, LoadError>>()?;
+        let decoder = self
+            .decoder
+            .iter()
+            .map(|d| d.load(t))
+            .collect::<Result<_, LoadError>>()?;
+        let head = self.head.load(t)?;
+        Ok(ModelWeights {
+            backbone: self.backbone.load(t)?,
+            image_proj: tokens.image_proj,
+            proprio_proj: tokens.proprio_proj,
+            latent_proj: tokens.latent_proj,
+            pos_embed: tokens.pos_embed,
+            action_queries: tokens.action_queries,
+            encoder,
+            decoder,
+            head_norm: head.norm,
+            action_head: head.action_head,
+            norm: head.stats,
+            parameter_counts,
+            dtype_counts,
+            config: self.config.clone(),
+        })
+    }
+
+    /// Every step checks its held weights in `w` ([`ModelWeights::check_plan`]).
+    pub fn check_weights(&self, w: &ModelWeights) -> Result<(), WeightsMismatch> {
+        let bad = |tensor: &str, expected: String, actual: String| {
+            Err(WeightsMismatch {
+                tensor: tensor.to_string(),
+                expected,
+                actual,
+            })
+        };
+        if w.config != self.config {
+            return bad(
+                "config",
+                format!("{:?}", self.config),
+                format!("{:?}", w.config),
+            );
+        }
+        self.backbone.check(&w.backbone)?;
+        for (part, planned, held) in [
+            ("encoder", self.encoder.len(), w.encoder.len()),
+            ("decoder", self.decoder.len(), w.decoder.len()),
+        ] {
+            if planned != held {
+                return bad(part, format!("{planned} blocks"), format!("{held} blocks"));
+            }
+        }
+        self.tokens.check(w)?;
+        for (step, block) in self.encoder.iter().zip(&w.encoder) {
+            step.check(block)?;
+        }
+        for (step, block) in self.decoder.iter().zip(&w.decoder) {
+            step.check(block)?;
+        }
+        self.head.check(w)
+    }
+
+    /// The cost of one step, from each step's own [`Cost`], split as the
+    /// executors time a step.
+    pub fn cost(&self) -> StepCost {
+        StepCost {
+            backbone: self.backbone.cost(),
+            encoder: self.tokens.cost() + self.encoder.iter().map(EncoderStep::cost).sum(),
+            decoder: self.decoder.iter().map(DecoderStep::cost).sum::<Cost>() + self.head.cost(),
+        }
     }
 
     /// The traced stage called `name`.
     pub fn stage(&self, name: &str) -> Option<&StagePlan> {
         self.stages.iter().find(|s| s.name == name)
+    }
+
+    /// The traced stage `id` (a plan built by [`ModelPlan::new`] has every
+    /// one of [`StageId::ALL`]).
+    pub fn stage_of(&self, id: StageId) -> Option<&StagePlan> {
+        self.stages.iter().find(|s| s.id == id)
     }
 }
 
