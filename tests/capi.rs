@@ -1,10 +1,21 @@
-//! The C ABI (`engine/capi`): the checked-in `autograsp.h` agrees with the
-//! Rust declarations, and a C program (`tests/capi/capi_test.c`) built with
-//! the system C compiler against `libautograsp.a` and, separately,
-//! `libautograsp.so` reproduces the `tiny` fixture, gets every documented
-//! status, runs the ensemble and repeats open/infer/close, under valgrind
-//! too where it is installed (`AUTOGRASP_REQUIRE_VALGRIND=1` makes it
-//! required). Its actions equal `autograsp infer --json`'s exactly.
+//! The C ABI (`engine/capi`), from C: the C compiler agrees with Rust on the
+//! layout of every struct a host allocates (this ABI's and the 0.2.0
+//! one's), and C programs built with the system C compiler run against the
+//! library:
+//! - `tests/capi/capi_test.c`, a host built against this `autograsp.h`,
+//!   against `libautograsp.a` and, separately, `libautograsp.so`: it
+//!   reproduces the `tiny` fixture, gets every documented status, sets every
+//!   option, runs the ensemble and repeats open/infer/close, under valgrind
+//!   too where it is installed (`AUTOGRASP_REQUIRE_VALGRIND=1` makes it
+//!   required). Its actions equal `autograsp infer --json`'s exactly.
+//! - `tests/capi/old_host_0_2.c`, a host built against the 0.2.0 header
+//!   (`tests/capi/autograsp-0.2.0.h`), run with the new shared library (and
+//!   under valgrind): the 0.2.0 entry points keep their layout.
+//! - `tests/capi/newer_host.c`, built against a header one ABI version
+//!   newer than the library: refused with `AG_ERR_VERSION`.
+//!
+//! That `autograsp.h` is what cbindgen generates is
+//! `engine/capi/tests/header.rs`.
 
 mod common;
 
@@ -17,374 +28,99 @@ fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
-// ---------------------------------------------------------------------------
-// The header against the Rust declarations.
-
-/// One C declaration in canonical form: tokens separated by one space.
-type Decl = String;
-
-/// Split C text into tokens: identifiers/numbers and single punctuation.
-fn c_tokens(text: &str) -> Vec<String> {
-    let mut out = Vec::new();
-    let mut word = String::new();
-    for ch in text.chars() {
-        if ch.is_alphanumeric() || ch == '_' {
-            word.push(ch);
-            continue;
-        }
-        if !word.is_empty() {
-            out.push(std::mem::take(&mut word));
-        }
-        if !ch.is_whitespace() {
-            out.push(ch.to_string());
-        }
-    }
-    if !word.is_empty() {
-        out.push(word);
-    }
-    out
-}
-
-/// The header's declarations, comments and preprocessor lines removed,
-/// `extern "C" {` guards dropped, each declaration canonicalised.
-fn header_decls(header: &str) -> Vec<Decl> {
-    let mut text = String::new();
-    let mut rest = header;
-    while let Some(i) = rest.find("/*") {
-        text.push_str(&rest[..i]);
-        let end = rest[i..].find("*/").expect("closed comment") + i + 2;
-        rest = &rest[end..];
-    }
-    text.push_str(rest);
-    let text: String = text
-        .lines()
-        .map(|l| l.split("//").next().unwrap())
-        .filter(|l| !l.trim_start().starts_with('#'))
-        .filter(|l| !matches!(l.trim(), "extern \"C\" {" | "}"))
-        .collect::<Vec<_>>()
-        .join("\n");
-    // Declarations end with `;` at brace depth 0.
-    let mut decls = Vec::new();
-    let mut depth = 0i32;
-    let mut cur = String::new();
-    for ch in text.chars() {
-        cur.push(ch);
-        match ch {
-            '{' => depth += 1,
-            '}' => depth -= 1,
-            ';' if depth == 0 => decls.push(canonical(&std::mem::take(&mut cur))),
-            _ => {}
-        }
-    }
-    assert!(cur.trim().is_empty(), "trailing text in header: {cur:?}");
-    decls
-}
-
-/// Tokens joined by spaces, `(void)` as `( )`, struct field lists with one
-/// field per declarator (`uint32_t a, b;` as `uint32_t a ; uint32_t b ;`)
-/// and enum lists without a trailing comma.
-fn canonical(decl: &str) -> Decl {
-    let mut t = c_tokens(decl);
-    if let Some(i) = t.windows(3).position(|w| w == ["(", "void", ")"]) {
-        t.remove(i + 1);
-    }
-    if let Some(i) = t.windows(2).position(|w| w == [",", "}"]) {
-        t.remove(i);
-    }
-    // Expand `T a, b, c;` inside a struct body.
-    if t.first().map(String::as_str) == Some("typedef")
-        && t.get(1).map(String::as_str) == Some("struct")
-        && let (Some(open), Some(close)) = (
-            t.iter().position(|x| x == "{"),
-            t.iter().position(|x| x == "}"),
-        )
-    {
-        let body = &t[open + 1..close];
-        let mut fields = Vec::new();
-        for field in body.split(|x| x == ";").filter(|f| !f.is_empty()) {
-            let parts: Vec<&[String]> = field.split(|x| x == ",").collect();
-            // The type is everything before the first declarator's name
-            // (and its `*`s).
-            let first = parts[0];
-            let name_at = first.len() - 1;
-            let mut ty_end = name_at;
-            while ty_end > 0 && first[ty_end - 1] == "*" {
-                ty_end -= 1;
-            }
-            let ty = &first[..ty_end];
-            for (n, p) in parts.iter().enumerate() {
-                let declarator = if n == 0 { &first[ty_end..] } else { p };
-                fields.extend(ty.iter().cloned());
-                fields.extend(declarator.iter().cloned());
-                fields.push(";".to_string());
-            }
-        }
-        let mut expanded = t[..=open].to_vec();
-        expanded.extend(fields);
-        expanded.extend(t[close..].iter().cloned());
-        t = expanded;
-    }
-    t.join(" ")
-}
-
-/// The C spelling of a Rust type of the ABI.
-fn c_type(ty: &syn::Type) -> String {
-    match ty {
-        syn::Type::Ptr(p) => {
-            let inner = c_type(&p.elem);
-            if p.const_token.is_some() {
-                format!("const {inner} *")
-            } else {
-                format!("{inner} *")
-            }
-        }
-        syn::Type::Path(p) => {
-            let name = p.path.segments.last().unwrap().ident.to_string();
-            match name.as_str() {
-                "c_char" => "char".into(),
-                "u8" => "uint8_t".into(),
-                "u32" => "uint32_t".into(),
-                "u64" => "uint64_t".into(),
-                "usize" => "size_t".into(),
-                "f32" => "float".into(),
-                "bool" => "bool".into(),
-                n if n.starts_with("ag_") => n.into(),
-                other => panic!("type {other} has no C spelling in the ABI"),
-            }
-        }
-        _ => panic!("unsupported type in the ABI (only paths and pointers)"),
-    }
-}
-
-fn is_repr(attrs: &[syn::Attribute], what: &str) -> bool {
-    attrs.iter().any(|a| {
-        a.path().is_ident("repr") && {
-            let mut found = false;
-            let _ = a.parse_nested_meta(|m| {
-                found |= m.path.is_ident(what);
-                Ok(())
-            });
-            found
-        }
-    })
-}
-
-fn int_value(expr: &syn::Expr) -> u64 {
-    match expr {
-        syn::Expr::Call(c) => int_value(&c.args[0]),
-        syn::Expr::Lit(syn::ExprLit {
-            lit: syn::Lit::Int(i),
-            ..
-        }) => i.base10_parse().unwrap(),
-        _ => panic!("unsupported constant expression"),
-    }
-}
-
-/// The declarations the Rust source defines, in the header's canonical
-/// form and source order: enums (transparent newtypes with constants),
-/// `repr(C)` structs, opaque handles and `extern "C"` functions.
-fn rust_decls(src: &str) -> Vec<Decl> {
-    let file = syn::parse_file(src).expect("capi source parses");
-    let mut decls = Vec::new();
-    let consts_of = |name: &str| -> Vec<(String, u64)> {
-        file.items
-            .iter()
-            .filter_map(|i| match i {
-                syn::Item::Impl(im) => Some(im),
-                _ => None,
-            })
-            .filter(|im| matches!(&*im.self_ty, syn::Type::Path(p) if p.path.is_ident(name)))
-            .flat_map(|im| im.items.iter())
-            .filter_map(|it| match it {
-                syn::ImplItem::Const(c) => Some((c.ident.to_string(), int_value(&c.expr))),
-                _ => None,
-            })
-            .collect()
-    };
-    for item in &file.items {
-        match item {
-            syn::Item::Struct(s) if is_repr(&s.attrs, "transparent") => {
-                let name = s.ident.to_string();
-                let values: Vec<String> = consts_of(&name)
-                    .iter()
-                    .map(|(n, v)| format!("{n} = {v}"))
-                    .collect();
-                decls.push(canonical(&format!(
-                    "typedef enum {name} {{ {} }} {name};",
-                    values.join(", ")
-                )));
-            }
-            syn::Item::Struct(s) if is_repr(&s.attrs, "C") => {
-                let name = s.ident.to_string();
-                let fields: Vec<String> = s
-                    .fields
-                    .iter()
-                    .map(|f| {
-                        format!(
-                            "{} {};",
-                            c_type(&f.ty),
-                            f.ident.as_ref().expect("named field")
-                        )
-                    })
-                    .collect();
-                decls.push(canonical(&format!(
-                    "typedef struct {name} {{ {} }} {name};",
-                    fields.join(" ")
-                )));
-            }
-            syn::Item::Struct(s) if s.ident.to_string().starts_with("ag_") => {
-                let name = s.ident.to_string();
-                decls.push(canonical(&format!("typedef struct {name} {name};")));
-            }
-            syn::Item::Fn(f) if f.sig.abi.is_some() => {
-                let ret = match &f.sig.output {
-                    syn::ReturnType::Default => "void".to_string(),
-                    syn::ReturnType::Type(_, t) => c_type(t),
-                };
-                let params: Vec<String> = f
-                    .sig
-                    .inputs
-                    .iter()
-                    .map(|a| match a {
-                        syn::FnArg::Typed(p) => match &*p.pat {
-                            syn::Pat::Ident(id) => format!("{} {}", c_type(&p.ty), id.ident),
-                            _ => panic!("parameter pattern"),
-                        },
-                        syn::FnArg::Receiver(_) => panic!("self in the ABI"),
-                    })
-                    .collect();
-                decls.push(canonical(&format!(
-                    "{ret} {}({});",
-                    f.sig.ident,
-                    params.join(", ")
-                )));
-            }
-            _ => {}
-        }
-    }
-    decls
-}
-
-#[test]
-fn header_matches_the_rust_declarations() {
-    let header = std::fs::read_to_string(repo().join("engine/capi/autograsp.h")).unwrap();
-    let src = std::fs::read_to_string(repo().join("engine/capi/src/lib.rs")).unwrap();
-    let (h, r) = (header_decls(&header), rust_decls(&src));
-    for (i, (a, b)) in h.iter().zip(&r).enumerate() {
-        assert_eq!(a, b, "declaration {i}: header vs Rust");
-    }
-    assert_eq!(
-        h.len(),
-        r.len(),
-        "number of declarations: {h:#?}\nvs {r:#?}"
-    );
-    // The binding ABI (issue 9), spot-checked literally.
-    for expected in [
-        "typedef enum ag_status { AG_OK = 0 , AG_ERR_ARGUMENT = 1 , AG_ERR_CHECKPOINT = 2 , AG_ERR_DEVICE = 3 , AG_ERR_INPUT = 4 , AG_ERR_INFERENCE = 5 , AG_ERR_INTERNAL = 6 , AG_ERR_EMPTY = 7 , AG_ERR_HANDLE = 8 , AG_ERR_BUSY = 9 } ag_status ;",
-        "ag_status ag_policy_close ( ag_policy * policy ) ;",
-        "ag_status ag_ensemble_free ( ag_ensemble * ensemble ) ;",
-        "typedef struct ag_options { ag_device device ; const char * adapter ; uint32_t cpu_threads ; bool force_f32 ; const char * cpu_isa ; } ag_options ;",
-        "size_t ag_policy_device ( const ag_policy * policy , char * buf , size_t buf_len ) ;",
-    ] {
-        assert!(h.iter().any(|d| d == expected), "header lacks {expected}");
-    }
-}
-
-/// The header's `AG_MAX_CPU_THREADS` is the engine's limit.
-#[test]
-fn header_documents_the_cpu_threads_limit() {
-    let header = std::fs::read_to_string(repo().join("engine/capi/autograsp.h")).unwrap();
-    let define = format!(
-        "#define AG_MAX_CPU_THREADS {}",
-        autograsp_engine::MAX_CPU_THREADS
-    );
-    assert!(header.contains(&define), "header lacks {define}");
-}
-
-#[test]
-fn header_check_catches_a_disagreement() {
-    let header = std::fs::read_to_string(repo().join("engine/capi/autograsp.h")).unwrap();
-    let src = std::fs::read_to_string(repo().join("engine/capi/src/lib.rs")).unwrap();
-    let r = rust_decls(&src);
-    for (from, to) in [
-        ("AG_ERR_BUSY = 9", "AG_ERR_BUSY = 10"),
-        (
-            "uint32_t cpu_threads; /* 0 = all cores; at most AG_MAX_CPU_THREADS (1024) */\n  bool force_f32;",
-            "bool force_f32;\n  uint32_t cpu_threads;",
-        ),
-        ("size_t frame_len", "uint32_t frame_len"),
-    ] {
-        assert!(header.contains(from), "{from}");
-        let changed = header.replace(from, to);
-        assert_ne!(
-            header_decls(&changed),
-            r,
-            "the change {from:?} → {to:?} goes unnoticed"
-        );
-    }
-}
-
-/// The sizes and offsets of the ABI's structs as Rust lays them out,
-/// asserted by the C compiler against the header.
-#[test]
-fn c_compiler_agrees_on_the_layout() {
-    use autograsp::{ag_config, ag_device, ag_options, ag_status};
-    use std::mem::{align_of, offset_of, size_of};
-    let mut c = String::from("#include \"autograsp.h\"\n");
-    let mut check = |expr: String, value: usize| {
+/// Check `asserts` (C constant expressions and their values) with the C
+/// compiler against `header` (included from `include_dir`).
+fn c_asserts(include_dir: &Path, header: &str, asserts: &[(String, i64)]) {
+    let mut c = format!("#include <stddef.h>\n#include \"{header}\"\n");
+    for (expr, value) in asserts {
         c.push_str(&format!("_Static_assert({expr} == {value}, \"{expr}\");\n"));
-    };
-    check("sizeof(ag_status)".into(), size_of::<ag_status>());
-    check("sizeof(ag_device)".into(), size_of::<ag_device>());
-    check("sizeof(ag_options)".into(), size_of::<ag_options>());
-    check("_Alignof(ag_options)".into(), align_of::<ag_options>());
-    check(
-        "offsetof(ag_options, device)".into(),
-        offset_of!(ag_options, device),
-    );
-    check(
-        "offsetof(ag_options, adapter)".into(),
-        offset_of!(ag_options, adapter),
-    );
-    check(
-        "offsetof(ag_options, cpu_threads)".into(),
-        offset_of!(ag_options, cpu_threads),
-    );
-    check(
-        "offsetof(ag_options, force_f32)".into(),
-        offset_of!(ag_options, force_f32),
-    );
-    check(
-        "offsetof(ag_options, cpu_isa)".into(),
-        offset_of!(ag_options, cpu_isa),
-    );
-    check("sizeof(ag_config)".into(), size_of::<ag_config>());
-    for (i, f) in [
-        "image_height",
-        "image_width",
-        "history",
-        "chunk",
-        "latent_dim",
-        "joints",
-        "forces",
-    ]
-    .iter()
-    .enumerate()
-    {
-        check(format!("offsetof(ag_config, {f})"), 4 * i);
     }
-    check("sizeof(bool)".into(), size_of::<bool>());
-    check("sizeof(size_t)".into(), size_of::<usize>());
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("layout.c");
     std::fs::write(&file, c).unwrap();
     let o = Command::new("cc")
         .args(["-std=c11", "-Wall", "-Werror", "-fsyntax-only", "-I"])
-        .arg(repo().join("engine/capi"))
+        .arg(include_dir)
         .arg(&file)
         .output()
         .expect("the system C compiler `cc` runs");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        o.status.success(),
+        "{header}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+/// The sizes, offsets and constants of this ABI as Rust lays them out,
+/// asserted by the C compiler against the generated header.
+#[test]
+fn c_compiler_agrees_on_the_layout() {
+    use autograsp::{ag_config, ag_device, ag_status};
+    use std::mem::{offset_of, size_of};
+    let mut a: Vec<(String, i64)> = vec![
+        ("sizeof(ag_status)".into(), size_of::<ag_status>() as i64),
+        ("sizeof(ag_device)".into(), size_of::<ag_device>() as i64),
+        ("sizeof(ag_config)".into(), size_of::<ag_config>() as i64),
+        ("sizeof(bool)".into(), size_of::<bool>() as i64),
+        ("sizeof(size_t)".into(), size_of::<usize>() as i64),
+        ("AG_ABI_VERSION".into(), autograsp::ag_abi_version() as i64),
+        (
+            "AG_MAX_CPU_THREADS".into(),
+            autograsp_engine::MAX_CPU_THREADS as i64,
+        ),
+        ("AG_ERR_BUSY".into(), ag_status::AG_ERR_BUSY as i64),
+        ("AG_ERR_VERSION".into(), ag_status::AG_ERR_VERSION as i64),
+        ("AG_DEVICE_AUTO".into(), autograsp::AG_DEVICE_AUTO as i64),
+    ];
+    let fields = [
+        ("image_height", offset_of!(ag_config, image_height)),
+        ("image_width", offset_of!(ag_config, image_width)),
+        ("history", offset_of!(ag_config, history)),
+        ("chunk", offset_of!(ag_config, chunk)),
+        ("latent_dim", offset_of!(ag_config, latent_dim)),
+        ("joints", offset_of!(ag_config, joints)),
+        ("forces", offset_of!(ag_config, forces)),
+    ];
+    for (f, at) in fields {
+        a.push((format!("offsetof(ag_config, {f})"), at as i64));
+    }
+    c_asserts(&repo().join("engine/capi"), "autograsp.h", &a);
+}
+
+/// The 0.2.0 header's `ag_options`, which `ag_options_default` and
+/// `ag_policy_open` still fill and read, is laid out as the library's
+/// `ag_options_v0_2`: a host built against that header keeps working.
+#[test]
+fn the_0_2_0_struct_keeps_its_layout() {
+    use autograsp::v0_2::ag_options_v0_2 as O;
+    use std::mem::{align_of, offset_of, size_of};
+    let a: Vec<(String, i64)> = vec![
+        ("sizeof(ag_options)".into(), size_of::<O>() as i64),
+        ("_Alignof(ag_options)".into(), align_of::<O>() as i64),
+        (
+            "offsetof(ag_options, device)".into(),
+            offset_of!(O, device) as i64,
+        ),
+        (
+            "offsetof(ag_options, adapter)".into(),
+            offset_of!(O, adapter) as i64,
+        ),
+        (
+            "offsetof(ag_options, cpu_threads)".into(),
+            offset_of!(O, cpu_threads) as i64,
+        ),
+        (
+            "offsetof(ag_options, force_f32)".into(),
+            offset_of!(O, force_f32) as i64,
+        ),
+        ("sizeof(((ag_options *)0)->force_f32)".into(), 1),
+        (
+            "offsetof(ag_options, cpu_isa)".into(),
+            offset_of!(O, cpu_isa) as i64,
+        ),
+        ("sizeof(ag_options)".into(), 32),
+    ];
+    c_asserts(&repo().join("tests/capi"), "autograsp-0.2.0.h", &a);
 }
 
 // ---------------------------------------------------------------------------
@@ -461,51 +197,98 @@ fn write_inputs(dir: &Path, case: &FixtureCase) -> (PathBuf, PathBuf, PathBuf) {
     (png, proprio_csv, latent_csv)
 }
 
-/// Compile the C program against `lib` (`-l:`-style full path for the
-/// static library; `-L`/rpath for the shared one).
-fn compile(out: &Path, lib: &Path, shared: bool) {
+/// How a C program links the library.
+enum Link<'a> {
+    /// `libautograsp.a` by path, with the system libraries it needs.
+    Static(&'a Path),
+    /// `-lautograsp` from a folder laid out as `install.sh` does
+    /// ([`shared_dir`]), with that folder as the run path.
+    Shared(&'a Path),
+}
+
+/// A folder `lib` under `tmp` holding the shared library `so` as
+/// `libautograsp.so` (the link name) and `libautograsp.so.0` (its soname,
+/// which the linked program names and the loader looks for).
+fn shared_dir(tmp: &Path, so: &Path) -> PathBuf {
+    let dir = tmp.join("lib");
+    std::fs::create_dir_all(&dir).unwrap();
+    for name in ["libautograsp.so", "libautograsp.so.0"] {
+        let link = dir.join(name);
+        let _ = std::fs::remove_file(&link);
+        std::os::unix::fs::symlink(so, &link).unwrap();
+    }
+    dir
+}
+
+/// Compile `source` (under tests/capi) with headers from `include` into
+/// `out`, linked as `link` says.
+fn compile(source: &str, include: &Path, out: &Path, link: &Link) {
     let mut cc = Command::new("cc");
     cc.args(["-std=c11", "-Wall", "-Wextra", "-Werror", "-g", "-O1", "-I"])
-        .arg(repo().join("engine/capi"))
-        .arg(repo().join("tests/capi/capi_test.c"))
+        .arg(include)
+        .arg(repo().join("tests/capi").join(source))
         .arg("-o")
         .arg(out);
-    if shared {
-        let dir = lib.parent().unwrap();
-        let name = lib.file_name().unwrap().to_str().unwrap();
-        cc.arg("-L")
-            .arg(dir)
-            .arg(format!("-l:{name}"))
-            .arg(format!("-Wl,-rpath,{}", dir.display()))
-            .args(["-lpthread", "-lm"]);
-    } else {
-        // What `cargo rustc -p autograsp-capi --crate-type staticlib --
-        // --print native-static-libs` lists on Linux (README).
-        cc.arg(lib).args([
-            "-ldl",
-            "-lgcc_s",
-            "-lutil",
-            "-lrt",
-            "-lpthread",
-            "-lm",
-            "-ldl",
-            "-lc",
-        ]);
+    match link {
+        Link::Shared(dir) => {
+            cc.arg("-L")
+                .arg(dir)
+                .arg("-lautograsp")
+                .arg(format!("-Wl,-rpath,{}", dir.display()))
+                .args(["-lpthread", "-lm"]);
+        }
+        Link::Static(lib) => {
+            // What `cargo rustc -p autograsp-capi --crate-type staticlib --
+            // --print native-static-libs` lists on Linux (install.sh writes
+            // them into autograsp.pc's Libs.private).
+            cc.arg(lib).args([
+                "-ldl",
+                "-lgcc_s",
+                "-lutil",
+                "-lrt",
+                "-lpthread",
+                "-lm",
+                "-ldl",
+                "-lc",
+            ]);
+        }
     }
     let o = cc.output().expect("the system C compiler `cc` runs");
     assert!(
         o.status.success(),
-        "cc failed:\n{}",
+        "cc {source} failed:\n{}",
         String::from_utf8_lossy(&o.stderr)
     );
 }
 
-/// Run the C program built against `lib`. `LD_LIBRARY_PATH` names only
-/// `lib`'s folder: cargo's own (which the test inherits) lists
-/// `target/debug` too, where `cargo build` leaves an uplifted
+/// The shared libraries `program` names (readelf's NEEDED entries).
+fn needed(program: &Path) -> Vec<String> {
+    let o = Command::new("readelf")
+        .arg("-d")
+        .arg(program)
+        .output()
+        .expect("binutils' readelf runs (it comes with the C compiler's linker)");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .filter(|l| l.contains("(NEEDED)"))
+        .filter_map(|l| Some(l.split('[').nth(1)?.trim_end_matches(']').to_string()))
+        .collect()
+}
+
+/// Run a C program (under valgrind if asked) and return its stdout; it
+/// must exit 0 and print `done`. A shared build runs with `LD_LIBRARY_PATH`
+/// naming only its library folder: cargo's own (which the test inherits)
+/// lists `target/debug` too, where `cargo build` leaves an uplifted
 /// `libautograsp.so` that may be older than the one under test, and it
 /// would take precedence over the program's run path.
-fn run_c(program: &Path, lib: &Path, ckpt: &Path, dir: &Path, repeats: &str, valgrind: bool) {
+fn run_c(
+    program: &Path,
+    link: &Link,
+    args: &[&std::ffi::OsStr],
+    valgrind: bool,
+    done: &str,
+) -> String {
     let mut cmd = if valgrind {
         let mut c = Command::new("valgrind");
         c.args([
@@ -520,18 +303,13 @@ fn run_c(program: &Path, lib: &Path, ckpt: &Path, dir: &Path, repeats: &str, val
     } else {
         Command::new(program)
     };
-    cmd.arg(ckpt).arg(dir).arg(repeats);
-    cmd.env(
-        "LD_LIBRARY_PATH",
-        lib.parent().expect("a library in a folder"),
-    );
-    if valgrind {
-        // Loading a Vulkan driver under valgrind takes minutes and is not
-        // this library's code: the valgrind run stays on the CPU.
-        cmd.arg("no-gpu-probe");
-    }
+    cmd.args(args);
+    match link {
+        Link::Shared(dir) => cmd.env("LD_LIBRARY_PATH", dir),
+        Link::Static(_) => cmd.env_remove("LD_LIBRARY_PATH"),
+    };
     let o = cmd.output().unwrap();
-    let out = String::from_utf8_lossy(&o.stdout);
+    let out = String::from_utf8_lossy(&o.stdout).into_owned();
     let err = String::from_utf8_lossy(&o.stderr);
     eprintln!("{out}");
     assert!(
@@ -540,12 +318,7 @@ fn run_c(program: &Path, lib: &Path, ckpt: &Path, dir: &Path, repeats: &str, val
         program.display(),
         o.status.code()
     );
-    assert!(out.contains("all checks passed"), "{out}");
-    assert!(
-        !out.contains("without the `gpu` feature"),
-        "{} is a CPU-only build (stale?); this test links the default, GPU-enabled one:\n{out}",
-        program.display()
-    );
+    assert!(out.contains(done), "{out}");
     // The library itself wrote nothing: the program's stderr is empty
     // (valgrind's quiet mode prints only errors, which fail above), but for
     // Mesa's Vulkan loader, which complains when XDG_RUNTIME_DIR is unset
@@ -556,6 +329,30 @@ fn run_c(program: &Path, lib: &Path, ckpt: &Path, dir: &Path, repeats: &str, val
         .filter(|l| !l.trim().is_empty() && !foreign(l))
         .collect();
     assert!(ours.is_empty(), "unexpected stderr: {err}");
+    out
+}
+
+/// Run `capi_test` (built against `link`) on the fixture in `dir`.
+fn run_capi_test(
+    program: &Path,
+    link: &Link,
+    ckpt: &Path,
+    dir: &Path,
+    repeats: &str,
+    valgrind: bool,
+) {
+    let mut args = vec![ckpt.as_os_str(), dir.as_os_str(), repeats.as_ref()];
+    if valgrind {
+        // Loading a Vulkan driver under valgrind takes minutes and is not
+        // this library's code: the valgrind run stays on the CPU.
+        args.push("no-gpu-probe".as_ref());
+    }
+    let out = run_c(program, link, &args, valgrind, "all checks passed");
+    assert!(
+        !out.contains("without the `gpu` feature"),
+        "{} is a CPU-only build (stale?); this test links the default, GPU-enabled one:\n{out}",
+        program.display()
+    );
 }
 
 fn valgrind_available() -> bool {
@@ -599,6 +396,14 @@ fn cli_actions(ckpt: &Path, png: &Path, proprio: &Path, latent: &Path) -> Vec<f3
         .collect()
 }
 
+fn read_f32s(path: &Path) -> Vec<f32> {
+    std::fs::read(path)
+        .unwrap()
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+        .collect()
+}
+
 #[test]
 fn c_program_against_static_and_shared_libraries() {
     let case = FixtureCase::load("tiny");
@@ -606,25 +411,122 @@ fn c_program_against_static_and_shared_libraries() {
     let (png, proprio, latent) = write_inputs(dir.path(), &case);
     let cli = cli_actions(&case.checkpoint, &png, &proprio, &latent);
     let valgrind = valgrind_available();
-    for (kind, shared) in [(".a", false), (".so", true)] {
-        let lib = library(kind);
-        eprintln!("linking {}", lib.display());
+    let include = repo().join("engine/capi");
+    let a = library(".a");
+    let so = library(".so");
+    let lib_dir = shared_dir(dir.path(), &so);
+    for (kind, link) in [(".a", Link::Static(&a)), (".so", Link::Shared(&lib_dir))] {
+        eprintln!("linking {kind}");
         let program = dir
             .path()
             .join(format!("capi_test{}", kind.replace('.', "_")));
-        compile(&program, &lib, shared);
+        compile("capi_test.c", &include, &program, &link);
+        if let Link::Shared(_) = link {
+            // The program names the soname, not the file it was linked with.
+            assert!(
+                needed(&program).contains(&"libautograsp.so.0".to_string()),
+                "{:?}",
+                needed(&program)
+            );
+        }
         let _ = std::fs::remove_file(dir.path().join("actions.bin"));
-        run_c(&program, &lib, &case.checkpoint, dir.path(), "100", false);
-        let got: Vec<f32> = std::fs::read(dir.path().join("actions.bin"))
-            .unwrap()
-            .chunks_exact(4)
-            .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
-            .collect();
+        run_capi_test(&program, &link, &case.checkpoint, dir.path(), "100", false);
+        let got = read_f32s(&dir.path().join("actions.bin"));
         assert_eq!(got, cli, "{kind}: C ABI actions = `infer --json` actions");
-        if valgrind && !shared {
+        if valgrind && matches!(link, Link::Static(_)) {
             // Small: the tiny model on the CPU, two repeats (about two
             // minutes on two busy cores).
-            run_c(&program, &lib, &case.checkpoint, dir.path(), "2", true);
+            run_capi_test(&program, &link, &case.checkpoint, dir.path(), "2", true);
         }
     }
+}
+
+/// A host built against the 0.2.0 header (caller-allocated `ag_options`,
+/// `ag_options_default`, `ag_policy_open`), run with this shared library as
+/// an updated library would be: it works, and valgrind sees no access past
+/// its 32-byte struct.
+#[test]
+fn a_host_built_against_the_0_2_0_header_keeps_working() {
+    let case = FixtureCase::load("tiny");
+    let dir = tempfile::tempdir().unwrap();
+    write_inputs(dir.path(), &case);
+    let lib_dir = shared_dir(dir.path(), &library(".so"));
+    let link = Link::Shared(&lib_dir);
+    let program = dir.path().join("old_host_0_2");
+    compile(
+        "old_host_0_2.c",
+        &repo().join("tests/capi"),
+        &program,
+        &link,
+    );
+    let args = [case.checkpoint.as_os_str(), dir.path().as_os_str()];
+    let out = run_c(
+        &program,
+        &link,
+        &args,
+        false,
+        "0.2.0 host: all checks passed",
+    );
+    assert!(
+        out.contains(&format!("library autograsp {}", autograsp_capi_version())),
+        "{out}"
+    );
+    assert_eq!(
+        read_f32s(&dir.path().join("actions_0_2.bin")).len(),
+        case.expected("actions").1.len()
+    );
+    if valgrind_available() {
+        run_c(
+            &program,
+            &link,
+            &args,
+            true,
+            "0.2.0 host: all checks passed",
+        );
+    }
+}
+
+/// The library's version string.
+fn autograsp_capi_version() -> String {
+    // SAFETY: ag_version returns a static NUL-terminated string.
+    unsafe { std::ffi::CStr::from_ptr(autograsp::ag_version()) }
+        .to_string_lossy()
+        .into_owned()
+}
+
+/// A host built against a header one ABI version newer than this library
+/// (as the next release's would be) is refused by `ag_policy_load` with
+/// `AG_ERR_VERSION`, never run on options it does not know.
+#[test]
+fn a_host_built_against_a_newer_header_is_refused() {
+    let case = FixtureCase::load("tiny");
+    let dir = tempfile::tempdir().unwrap();
+    let header = std::fs::read_to_string(repo().join("engine/capi/autograsp.h")).unwrap();
+    let current = format!("#define AG_ABI_VERSION {}\n", autograsp::AG_ABI_VERSION);
+    assert!(header.contains(&current), "the header defines {current}");
+    let newer = header.replace(
+        &current,
+        &format!("#define AG_ABI_VERSION {}\n", autograsp::AG_ABI_VERSION + 1),
+    );
+    let include = dir.path().join("include");
+    std::fs::create_dir_all(&include).unwrap();
+    std::fs::write(include.join("autograsp.h"), newer).unwrap();
+    let lib_dir = shared_dir(dir.path(), &library(".so"));
+    let link = Link::Shared(&lib_dir);
+    let program = dir.path().join("newer_host");
+    compile("newer_host.c", &include, &program, &link);
+    let out = run_c(
+        &program,
+        &link,
+        &[case.checkpoint.as_os_str()],
+        false,
+        "refused as expected",
+    );
+    assert!(
+        out.contains(&format!(
+            "built against autograsp.h ABI version {}",
+            autograsp::AG_ABI_VERSION + 1
+        )),
+        "{out}"
+    );
 }

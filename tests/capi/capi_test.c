@@ -1,6 +1,9 @@
 /*
- * A C host written against autograsp.h only: it reproduces the `tiny`
- * fixture, provokes every documented status (AG_ERR_HANDLE on double close,
+ * A C host written against autograsp.h only (the header of this ABI
+ * version: opaque options, ag_policy_load): it reproduces the `tiny`
+ * fixture, sets every option (the nice level of the CPU workers read back
+ * from /proc), is refused by ag_policy_load for an ABI version newer than
+ * the library's, provokes every documented status (AG_ERR_HANDLE on double close,
  * use after close and double free; AG_ERR_BUSY from two threads on one
  * handle), runs the temporal ensemble on a hand-computed example and
  * repeats open/infer/close.
@@ -12,10 +15,14 @@
  * Exit 0 when every check passes; otherwise 1 with the failed check on
  * stderr. Built and run by tests/capi.rs.
  */
+#define _DEFAULT_SOURCE /* getpriority, opendir under -std=c11 */
 #include "autograsp.h"
 
+#include <dirent.h>
+#include <errno.h>
 #include <math.h>
 #include <pthread.h>
+#include <sys/resource.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -81,16 +88,24 @@ typedef struct inputs {
   size_t proprio_len, latent_len, expected_len;
 } inputs;
 
+/* CPU options: `threads` workers on `isa` (NULL: the fastest this CPU has). */
+static ag_options *cpu_options(uint32_t threads, const char *isa) {
+  ag_options *o = NULL;
+  EXPECT_STATUS(ag_options_new(&o), AG_OK);
+  EXPECT_STATUS(ag_options_set_device(o, AG_DEVICE_CPU), AG_OK);
+  EXPECT_STATUS(ag_options_set_cpu_threads(o, threads), AG_OK);
+  EXPECT_STATUS(ag_options_set_cpu_isa(o, isa), AG_OK);
+  return o;
+}
+
 /* A CPU handle on `isa` (NULL: the fastest this CPU has). */
 static ag_policy *open_cpu_isa(const char *checkpoint, uint32_t threads, const char *isa) {
-  ag_options o;
-  ag_options_default(&o);
-  o.device = AG_DEVICE_CPU;
-  o.cpu_threads = threads;
-  o.cpu_isa = isa;
+  ag_options *o = cpu_options(threads, isa);
   ag_policy *p = NULL;
-  EXPECT_STATUS(ag_policy_open(checkpoint, &o, &p), AG_OK);
+  EXPECT_STATUS(ag_policy_load(AG_ABI_VERSION, checkpoint, o, &p), AG_OK);
   CHECK(p != NULL, "open gave a handle");
+  /* The policy keeps its own copy: the options may go at once. */
+  EXPECT_STATUS(ag_options_free(o), AG_OK);
   return p;
 }
 
@@ -125,17 +140,97 @@ static void infer_fixture(ag_policy *p, const inputs *in, const char *label, flo
   CHECK(e <= 1e-4, "fixture error%s %.3e", label, e);
 }
 
-static void test_defaults_and_version(void) {
+static void test_defaults_and_version(const char *checkpoint) {
   CHECK(strlen(ag_version()) > 0, "version \"%s\"", ag_version());
-  ag_options o;
-  memset(&o, 0xab, sizeof o);
-  ag_options_default(&o);
-  CHECK(o.device == AG_DEVICE_AUTO && o.adapter == NULL && o.cpu_threads == 0 && !o.force_f32 &&
-            o.cpu_isa == NULL,
-        "defaults");
-  ag_options_default(NULL); /* a no-op */
+  CHECK(ag_abi_version() == AG_ABI_VERSION, "library ABI %u, header %u", ag_abi_version(),
+        (unsigned)AG_ABI_VERSION);
   EXPECT_STATUS(ag_policy_close(NULL), AG_OK);
   EXPECT_STATUS(ag_ensemble_free(NULL), AG_OK);
+  EXPECT_STATUS(ag_options_free(NULL), AG_OK);
+  EXPECT_STATUS(ag_options_new(NULL), AG_ERR_ARGUMENT);
+
+  /* A header newer than the library (a larger AG_ABI_VERSION) is refused
+   * before anything else is read; so is 0. */
+  ag_policy *p = (ag_policy *)&p;
+  EXPECT_STATUS(ag_policy_load(AG_ABI_VERSION + 1, checkpoint, NULL, &p), AG_ERR_VERSION);
+  EXPECT_MESSAGE("this host was built against autograsp.h ABI version");
+  CHECK(p == NULL, "no handle after a version refusal");
+  EXPECT_STATUS(ag_policy_load(0, checkpoint, NULL, &p), AG_ERR_VERSION);
+  EXPECT_MESSAGE("ABI version 0");
+
+  /* Each setter refuses a bad value at once, naming the option, and
+   * leaves the options usable. */
+  ag_options *o = NULL;
+  EXPECT_STATUS(ag_options_new(&o), AG_OK);
+  EXPECT_STATUS(ag_options_set_device(o, 7), AG_ERR_ARGUMENT);
+  EXPECT_MESSAGE("`device`: 7");
+  EXPECT_STATUS(ag_options_set_cpu_threads(o, AG_MAX_CPU_THREADS + 1), AG_ERR_ARGUMENT);
+  EXPECT_MESSAGE("cpu_threads");
+  EXPECT_STATUS(ag_options_set_cpu_isa(o, "sse9"), AG_ERR_ARGUMENT);
+  EXPECT_MESSAGE("\"sse9\"");
+  EXPECT_STATUS(ag_options_set_cpu_nice(o, -21), AG_ERR_ARGUMENT);
+  EXPECT_MESSAGE("cpu_nice");
+  EXPECT_STATUS(ag_options_set_cpu_nice(o, 20), AG_ERR_ARGUMENT);
+  EXPECT_STATUS(ag_options_set_device(o, AG_DEVICE_CPU), AG_OK);
+  EXPECT_STATUS(ag_options_set_adapter(o, NULL), AG_OK);
+  EXPECT_STATUS(ag_options_set_force_f32(o, false), AG_OK);
+  EXPECT_STATUS(ag_options_set_cpu_isa(o, NULL), AG_OK);
+  CHECK(strcmp(ag_last_error(), "") == 0, "success clears the message");
+  /* Freed options are a dead handle, for the setters and for the load. */
+  EXPECT_STATUS(ag_options_free(o), AG_OK);
+  EXPECT_STATUS(ag_options_free(o), AG_ERR_HANDLE);
+  EXPECT_STATUS(ag_options_set_cpu_yield(o, true), AG_ERR_HANDLE);
+  EXPECT_MESSAGE("not a live handle");
+  EXPECT_STATUS(ag_policy_load(AG_ABI_VERSION, checkpoint, o, &p), AG_ERR_HANDLE);
+  CHECK(p == NULL, "no handle");
+  /* NULL options are an argument error for a setter (NULL is the
+   * defaults only for ag_policy_load). */
+  EXPECT_STATUS(ag_options_set_cpu_yield(NULL, true), AG_ERR_ARGUMENT);
+}
+
+/* The nice level of this process's threads named `prefix`*: -100 when
+ * there is none, -200 when they differ. */
+static int workers_nice(const char *prefix) {
+  DIR *d = opendir("/proc/self/task");
+  if (!d) return -100;
+  int found = -100;
+  struct dirent *e;
+  while ((e = readdir(d)) != NULL) {
+    if (e->d_name[0] == '.') continue;
+    char path[512], comm[64] = "";
+    snprintf(path, sizeof path, "/proc/self/task/%s/comm", e->d_name);
+    FILE *f = fopen(path, "r");
+    if (!f) continue;
+    if (!fgets(comm, sizeof comm, f)) comm[0] = 0;
+    fclose(f);
+    if (strncmp(comm, prefix, strlen(prefix)) != 0) continue;
+    errno = 0;
+    int nice = getpriority(PRIO_PROCESS, (id_t)atoi(e->d_name));
+    if (errno != 0) continue;
+    found = (found == -100 || found == nice) ? nice : -200;
+  }
+  closedir(d);
+  return found;
+}
+
+/* The scheduling options of issue 19 (the CLI's --cpu-yield and
+ * --inference-nice): a yielding pool of 2 workers at nice 7 gives the
+ * fixture's actions, and its workers run at nice 7. (A positive level is
+ * always allowed; a negative one needs CAP_SYS_NICE.) */
+static void test_scheduling_options(const char *checkpoint, const inputs *in) {
+  ag_options *o = cpu_options(2, NULL);
+  EXPECT_STATUS(ag_options_set_cpu_yield(o, true), AG_OK);
+  EXPECT_STATUS(ag_options_set_cpu_nice(o, 7), AG_OK);
+  ag_policy *p = NULL;
+  EXPECT_STATUS(ag_policy_load(AG_ABI_VERSION, checkpoint, o, &p), AG_OK);
+  EXPECT_STATUS(ag_options_free(o), AG_OK);
+  if (!p) return;
+  float *actions = calloc(in->expected_len, sizeof(float));
+  infer_fixture(p, in, " (yielding workers at nice 7)", actions);
+  int nice = workers_nice("autograsp-cpu-");
+  CHECK(nice == 7, "the CPU workers' nice level is %d, expected 7", nice);
+  free(actions);
+  EXPECT_STATUS(ag_policy_close(p), AG_OK);
 }
 
 static void test_fixture(const char *checkpoint, const char *dir, const inputs *in) {
@@ -181,7 +276,7 @@ static void test_fixture(const char *checkpoint, const char *dir, const inputs *
   free(actions);
 }
 
-/* ag_options.cpu_isa = "portable" (every CPU has it): the fixture on the
+/* cpu_isa = "portable" (every CPU has it): the fixture on the
  * portable path, and the device string names it. */
 static void test_cpu_isa(const char *checkpoint, const inputs *in) {
   ag_policy *p = open_cpu_isa(checkpoint, 1, "portable");
@@ -199,66 +294,61 @@ static int gpu_probe = 1;
 
 static void test_policy_errors(const char *checkpoint, const char *dir, const inputs *in) {
   ag_policy *p = NULL;
-  ag_options o;
-  ag_options_default(&o);
-  o.device = AG_DEVICE_CPU;
+  ag_options *o = cpu_options(1, NULL);
 
-  /* AG_ERR_ARGUMENT at open. */
-  EXPECT_STATUS(ag_policy_open(NULL, &o, &p), AG_ERR_ARGUMENT);
+  /* AG_ERR_ARGUMENT at load. */
+  EXPECT_STATUS(ag_policy_load(AG_ABI_VERSION, NULL, o, &p), AG_ERR_ARGUMENT);
   EXPECT_MESSAGE("checkpoint_path");
   CHECK(p == NULL, "no handle");
-  EXPECT_STATUS(ag_policy_open(checkpoint, &o, NULL), AG_ERR_ARGUMENT);
+  EXPECT_STATUS(ag_policy_load(AG_ABI_VERSION, checkpoint, o, NULL), AG_ERR_ARGUMENT);
   EXPECT_MESSAGE("`out` is NULL");
-  o.device = (ag_device)7;
-  EXPECT_STATUS(ag_policy_open(checkpoint, &o, &p), AG_ERR_ARGUMENT);
-  EXPECT_MESSAGE("device");
-  o.device = AG_DEVICE_CPU;
-  o.cpu_threads = 1000000;
-  EXPECT_STATUS(ag_policy_open(checkpoint, &o, &p), AG_ERR_ARGUMENT);
-  EXPECT_MESSAGE("cpu_threads");
-  o.cpu_threads = 1;
-  o.cpu_isa = "sse9";
-  EXPECT_STATUS(ag_policy_open(checkpoint, &o, &p), AG_ERR_ARGUMENT);
+  /* An instruction set this CPU cannot run is refused at load ("neon" on
+   * x86-64, "avx2" on aarch64). */
+#if defined(__x86_64__)
+  EXPECT_STATUS(ag_options_set_cpu_isa(o, "neon"), AG_OK);
+#else
+  EXPECT_STATUS(ag_options_set_cpu_isa(o, "avx2"), AG_OK);
+#endif
+  EXPECT_STATUS(ag_policy_load(AG_ABI_VERSION, checkpoint, o, &p), AG_ERR_ARGUMENT);
   EXPECT_MESSAGE("cpu_isa");
-  o.cpu_isa = NULL;
-  CHECK(p == NULL, "no handle after a refused open");
+  EXPECT_STATUS(ag_options_set_cpu_isa(o, NULL), AG_OK);
+  CHECK(p == NULL, "no handle after a refused load");
 
   /* AG_ERR_CHECKPOINT: a missing file names the path; garbage fails. */
   char missing[4096], garbage[4096];
   snprintf(missing, sizeof missing, "%s/no-such-checkpoint.safetensors", dir);
-  EXPECT_STATUS(ag_policy_open(missing, &o, &p), AG_ERR_CHECKPOINT);
+  EXPECT_STATUS(ag_policy_load(AG_ABI_VERSION, missing, o, &p), AG_ERR_CHECKPOINT);
   EXPECT_MESSAGE(missing);
   snprintf(garbage, sizeof garbage, "%s/garbage.safetensors", dir);
-  EXPECT_STATUS(ag_policy_open(garbage, &o, &p), AG_ERR_CHECKPOINT);
+  EXPECT_STATUS(ag_policy_load(AG_ABI_VERSION, garbage, o, &p), AG_ERR_CHECKPOINT);
   EXPECT_MESSAGE("garbage.safetensors");
   CHECK(p == NULL, "no handle");
   /* A FIFO (no writer) is refused at once, before any read, not waited on. */
   char fifo[4096];
   snprintf(fifo, sizeof fifo, "%s/pipe.safetensors", dir);
-  EXPECT_STATUS(ag_policy_open(fifo, &o, &p), AG_ERR_CHECKPOINT);
+  EXPECT_STATUS(ag_policy_load(AG_ABI_VERSION, fifo, o, &p), AG_ERR_CHECKPOINT);
   EXPECT_MESSAGE("is a named pipe (FIFO), not a regular file");
-  EXPECT_STATUS(ag_policy_open(dir, &o, &p), AG_ERR_CHECKPOINT);
+  EXPECT_STATUS(ag_policy_load(AG_ABI_VERSION, dir, o, &p), AG_ERR_CHECKPOINT);
   EXPECT_MESSAGE("is a directory");
   CHECK(p == NULL, "no handle");
   /* The message is one line whatever the path holds. */
   char evil[4096];
   snprintf(evil, sizeof evil, "%s/no\nsuch\x1b[2J.safetensors", dir);
-  EXPECT_STATUS(ag_policy_open(evil, &o, &p), AG_ERR_CHECKPOINT);
+  EXPECT_STATUS(ag_policy_load(AG_ABI_VERSION, evil, o, &p), AG_ERR_CHECKPOINT);
   EXPECT_MESSAGE("no\\nsuch\\x1b[2J.safetensors");
   CHECK(strchr(ag_last_error(), '\n') == NULL && strchr(ag_last_error(), 0x1b) == NULL,
         "no raw control character");
 
   /* AG_ERR_DEVICE: a GPU adapter that does not exist (or a CPU-only build). */
   if (gpu_probe) {
-    o.device = AG_DEVICE_GPU;
-    o.adapter = "no-such-adapter-anywhere";
-    EXPECT_STATUS(ag_policy_open(checkpoint, &o, &p), AG_ERR_DEVICE);
+    EXPECT_STATUS(ag_options_set_device(o, AG_DEVICE_GPU), AG_OK);
+    EXPECT_STATUS(ag_options_set_adapter(o, "no-such-adapter-anywhere"), AG_OK);
+    EXPECT_STATUS(ag_policy_load(AG_ABI_VERSION, checkpoint, o, &p), AG_ERR_DEVICE);
     CHECK(strlen(ag_last_error()) > 0, "a message");
     printf("AG_DEVICE_GPU with a missing adapter: %s\n", ag_last_error());
     CHECK(p == NULL, "no handle");
   }
-  o.adapter = NULL;
-  o.device = AG_DEVICE_CPU;
+  EXPECT_STATUS(ag_options_free(o), AG_OK);
 
   p = open_cpu(checkpoint, 1);
   if (!p) return;
@@ -428,12 +518,13 @@ typedef struct worker {
 
 static void *work(void *arg) {
   worker *w = arg;
-  ag_options o;
-  ag_options_default(&o);
-  o.device = AG_DEVICE_CPU;
-  o.cpu_threads = 1;
+  ag_options *o = NULL;
+  if (ag_options_new(&o) != AG_OK) return NULL;
+  int set = ag_options_set_device(o, AG_DEVICE_CPU) == AG_OK &&
+            ag_options_set_cpu_threads(o, 1) == AG_OK;
   ag_policy *p = NULL;
-  if (ag_policy_open(w->checkpoint, &o, &p) != AG_OK) return NULL;
+  ag_status loaded = ag_policy_load(AG_ABI_VERSION, w->checkpoint, o, &p);
+  if (ag_options_free(o) != AG_OK || !set || loaded != AG_OK) return NULL;
   float *actions = calloc(w->in->expected_len, sizeof(float));
   int ok = 1;
   for (int i = 0; i < 3; i++) {
@@ -552,9 +643,10 @@ int main(int argc, char **argv) {
   in.expected = read_file(dir, "expected.bin", &bytes);
   in.expected_len = bytes / sizeof(float);
 
-  test_defaults_and_version();
+  test_defaults_and_version(checkpoint);
   test_fixture(checkpoint, dir, &in);
   test_cpu_isa(checkpoint, &in);
+  test_scheduling_options(checkpoint, &in);
   test_policy_errors(checkpoint, dir, &in);
   test_ensemble();
   test_threads(checkpoint, &in);

@@ -1,11 +1,16 @@
 //! The C ABI of autograsp: `autograsp.h` over the engine and the temporal
 //! ensemble, built as `libautograsp.a` and `libautograsp.so`.
 //!
+//! `autograsp.h` is generated from this file by cbindgen (`cbindgen.toml`;
+//! `tests/header.rs` fails when the checked-in header differs, and
+//! `AUTOGRASP_WRITE_HEADER=1` rewrites it), so the doc comments of the
+//! exported items are the header's comments: they are written for C.
+//!
 //! Every entry point:
 //! - checks its pointers and lengths (`AG_ERR_ARGUMENT`) before reading;
 //! - catches panics (`AG_ERR_INTERNAL`), so none crosses into C;
 //! - on failure, stores the message (the CLI's wording: the error chain
-//!   joined by ": ") in a thread-local that [`ag_last_error`] returns, and on
+//!   joined by ": ") in a thread-local that `ag_last_error` returns, and on
 //!   success clears it;
 //! - leaves its handle as it was when it refuses a call;
 //! - finds its handle in a registry of live handles before using it: a
@@ -16,8 +21,9 @@
 //!   handle at the same time gets `AG_ERR_BUSY`, never a result computed
 //!   on a half-updated decoder.
 //!
-//! The declarations below are the header's, one for one: `tests/capi.rs`
-//! parses both and fails when they disagree.
+//! The 0.2.0 entry points (`ag_options_default`, `ag_policy_open` and
+//! their caller-allocated `ag_options` struct) stay, with their 0.2.0
+//! layout, in [`v0_2`]; the header no longer declares them.
 #![allow(non_camel_case_types)]
 
 use std::cell::RefCell;
@@ -33,69 +39,69 @@ use autograsp_engine::{
 };
 use autograsp_loaders::ModelWeights;
 
-/// A call's outcome (C `enum ag_status`).
-#[repr(transparent)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct ag_status(pub u32);
+pub mod v0_2;
 
-impl ag_status {
-    /// Success.
-    pub const AG_OK: ag_status = ag_status(0);
-    /// A null pointer, a wrong length or a bad option.
-    pub const AG_ERR_ARGUMENT: ag_status = ag_status(1);
-    /// The checkpoint cannot be read or fails validation.
-    pub const AG_ERR_CHECKPOINT: ag_status = ag_status(2);
-    /// No usable device for the requested choice.
-    pub const AG_ERR_DEVICE: ag_status = ag_status(3);
-    /// Non-finite input values.
-    pub const AG_ERR_INPUT: ag_status = ag_status(4);
-    /// The step failed: device lost, non-finite output.
-    pub const AG_ERR_INFERENCE: ag_status = ag_status(5);
-    /// A bug (a caught panic); the handle must be closed.
-    pub const AG_ERR_INTERNAL: ag_status = ag_status(6);
-    /// The ensemble has no chunk yet.
-    pub const AG_ERR_EMPTY: ag_status = ag_status(7);
-    /// Not a live handle: closed or freed already, or never returned by
-    /// the library.
-    pub const AG_ERR_HANDLE: ag_status = ag_status(8);
-    /// Another thread is using this handle right now; nothing was done.
-    pub const AG_ERR_BUSY: ag_status = ag_status(9);
-}
+/// The version of the ABI this header declares. A host passes it to
+/// ag_policy_load; a library older than the header (ag_abi_version() less
+/// than the host's AG_ABI_VERSION) refuses with AG_ERR_VERSION. It grows by
+/// one with each release that adds to the ABI; a release that changed or
+/// removed anything would change the soname (libautograsp.so.0) instead.
+pub const AG_ABI_VERSION: u32 = 1;
 
-/// Where to run (C `enum ag_device`). A newtype, not a Rust enum, so that
-/// any value a host writes is representable and an unknown one is refused.
-#[repr(transparent)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct ag_device(pub u32);
+/// The largest CPU worker count (ag_options_set_cpu_threads); more is
+/// AG_ERR_ARGUMENT.
+pub const AG_MAX_CPU_THREADS: u32 = 1024;
 
-impl ag_device {
-    /// The CPU reference path.
-    pub const AG_DEVICE_CPU: ag_device = ag_device(0);
-    /// A GPU adapter.
-    pub const AG_DEVICE_GPU: ag_device = ag_device(1);
-    /// A hardware GPU when usable, otherwise the CPU.
-    pub const AG_DEVICE_AUTO: ag_device = ag_device(2);
-}
+const _: () = assert!(AG_MAX_CPU_THREADS as usize == autograsp_engine::MAX_CPU_THREADS);
 
-/// Options of [`ag_policy_open`].
+/// The nice levels ag_options_set_cpu_nice takes (not in the header: a
+/// negative literal in a macro is a trap for C).
+const CPU_NICE: std::ops::RangeInclusive<i32> = -20..=19;
+
+/// A call's outcome. The library only returns these values; a host may
+/// switch on them (AG_ERR_VERSION is new in ABI version 1).
 #[repr(C)]
-#[derive(Debug, Clone, Copy)]
-pub struct ag_options {
-    /// Default `AG_DEVICE_AUTO`.
-    pub device: ag_device,
-    /// Substring of the GPU adapter's name, or NULL.
-    pub adapter: *const c_char,
-    /// 0 = all cores; at most `AG_MAX_CPU_THREADS` (1024), more is
-    /// `AG_ERR_ARGUMENT`.
-    pub cpu_threads: u32,
-    /// Widen F16 weights on the GPU.
-    pub force_f32: bool,
-    /// The CPU path's instruction set (`"amx"`, `"avx512"`, `"avx2"`,
-    /// `"portable"`), or NULL for the fastest this CPU has.
-    pub cpu_isa: *const c_char,
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ag_status {
+    /// Success.
+    AG_OK = 0,
+    /// A null pointer, a wrong length or a bad option value.
+    AG_ERR_ARGUMENT = 1,
+    /// The checkpoint cannot be read or fails validation.
+    AG_ERR_CHECKPOINT = 2,
+    /// No usable device for the requested choice.
+    AG_ERR_DEVICE = 3,
+    /// Non-finite input values.
+    AG_ERR_INPUT = 4,
+    /// The step failed: device lost, non-finite output.
+    AG_ERR_INFERENCE = 5,
+    /// A bug (a caught panic); the handle must be closed.
+    AG_ERR_INTERNAL = 6,
+    /// The ensemble has no chunk yet.
+    AG_ERR_EMPTY = 7,
+    /// Not a live handle: closed or freed already, or not from this library.
+    AG_ERR_HANDLE = 8,
+    /// Another thread is using this handle right now; nothing was done.
+    AG_ERR_BUSY = 9,
+    /// The host was built against a newer autograsp.h than this library
+    /// implements (or passed an ABI version no header defined): link a
+    /// library at least as new as the header.
+    AG_ERR_VERSION = 10,
 }
 
-/// The model's sizes, from [`ag_policy_config`].
+/// Where to run (AG_DEVICE_*). An integer, not a C enum, so that any value
+/// a host passes is representable and an unknown one is AG_ERR_ARGUMENT.
+pub type ag_device = u32;
+
+/// The CPU path.
+pub const AG_DEVICE_CPU: ag_device = 0;
+/// A GPU adapter.
+pub const AG_DEVICE_GPU: ag_device = 1;
+/// A hardware GPU when usable, otherwise the CPU (the default).
+pub const AG_DEVICE_AUTO: ag_device = 2;
+
+/// The model's sizes, from ag_policy_config. Caller-allocated and frozen:
+/// it never gains a field (a new size gets a getter of its own).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct ag_config {
@@ -115,15 +121,27 @@ pub struct ag_config {
     pub forces: u32,
 }
 
-/// An open policy (opaque to C). A handle is a registry key, never
+/// Options of ag_policy_load, opaque: made by ag_options_new, changed by
+/// the ag_options_set_* setters, freed by ag_options_free. A handle like
+/// the others (a registry key, never dereferenced).
+pub struct ag_options {
+    _opaque: [u8; 0],
+}
+
+/// An open policy (opaque). A handle is a registry key, never
 /// dereferenced; this type only gives it a name.
 pub struct ag_policy {
     _opaque: [u8; 0],
 }
 
-/// A temporal ensemble (opaque to C), a registry key like [`ag_policy`].
+/// A temporal ensemble (opaque), a registry key like ag_policy.
 pub struct ag_ensemble {
     _opaque: [u8; 0],
+}
+
+/// What a live options handle holds.
+struct OptionsSlot {
+    options: Mutex<EngineOptions>,
 }
 
 /// What a live policy handle holds.
@@ -152,6 +170,7 @@ type Registry<T> = LazyLock<Mutex<HashMap<usize, Arc<T>>>>;
 
 static POLICIES: Registry<PolicySlot> = LazyLock::new(|| Mutex::new(HashMap::new()));
 static ENSEMBLES: Registry<EnsembleSlot> = LazyLock::new(|| Mutex::new(HashMap::new()));
+static OPTIONS: Registry<OptionsSlot> = LazyLock::new(|| Mutex::new(HashMap::new()));
 
 /// The next handle key: 16-byte steps from 16, never reused, so a stale
 /// handle never names a newer one (2^60 handles before it would wrap).
@@ -277,7 +296,7 @@ fn clear_last_error() {
 }
 
 /// Install, once per process, a panic hook that records the message for
-/// [`ag_last_error`] instead of printing it: the library writes nothing to
+/// `ag_last_error` instead of printing it: the library writes nothing to
 /// stdout or stderr.
 fn quiet_panics() {
     static ONCE: std::sync::Once = std::sync::Once::new();
@@ -293,6 +312,10 @@ fn quiet_panics() {
                 .location()
                 .map(|l| format!(" at {}:{}", l.file(), l.line()))
                 .unwrap_or_default();
+            // The unit tests' own failed assertions are panics too: shown
+            // there, never in the library.
+            #[cfg(test)]
+            eprintln!("panic: {what}{at}");
             PANIC_MESSAGE.with(|m| *m.borrow_mut() = Some(format!("{what}{at}")));
         }));
     });
@@ -352,10 +375,18 @@ fn check_buffer<T>(ptr: *const T, len: usize, expected: usize, what: &str) -> Re
     Ok(())
 }
 
-/// The library's version, a static NUL-terminated string such as "0.2.0".
+/// The library's version, a static NUL-terminated string such as "0.3.0".
 #[unsafe(no_mangle)]
 pub extern "C" fn ag_version() -> *const c_char {
     concat!(env!("CARGO_PKG_VERSION"), "\0").as_ptr().cast()
+}
+
+/// The ABI version this library implements: the AG_ABI_VERSION of the
+/// header it was built with. A host may compare it with its own
+/// AG_ABI_VERSION; ag_policy_load does.
+#[unsafe(no_mangle)]
+pub extern "C" fn ag_abi_version() -> u32 {
+    AG_ABI_VERSION
 }
 
 /// This thread's last error message, "" if the last call succeeded or none
@@ -365,66 +396,223 @@ pub extern "C" fn ag_last_error() -> *const c_char {
     LAST_ERROR.with(|e| e.borrow().as_ptr())
 }
 
-/// Fill `options` with the defaults: `AG_DEVICE_AUTO`, no adapter, all
-/// cores, F16 weights kept, the fastest instruction set. NULL is a no-op.
+/// New options with the defaults: AG_DEVICE_AUTO, no adapter, one worker
+/// per core, F16 weights kept, the fastest instruction set, spinning
+/// workers, nice level unchanged. On success *out holds a handle to free
+/// with ag_options_free; on failure *out is NULL.
 ///
 /// # Safety
-/// `options` is NULL or points to writable `ag_options`.
+/// `out` is NULL or writable.
 #[unsafe(no_mangle)]
-pub unsafe extern "C" fn ag_options_default(options: *mut ag_options) {
-    // SAFETY: the caller's contract; writing plain data cannot panic.
-    if let Some(o) = unsafe { options.as_mut() } {
-        *o = ag_options {
-            device: ag_device::AG_DEVICE_AUTO,
-            adapter: std::ptr::null(),
-            cpu_threads: 0,
-            force_f32: false,
-            cpu_isa: std::ptr::null(),
-        };
+pub unsafe extern "C" fn ag_options_new(out: *mut *mut ag_options) -> ag_status {
+    guard(
+        || {
+            // SAFETY: the caller's contract.
+            let out = unsafe { non_null_mut(out, "out") }?;
+            *out = std::ptr::null_mut();
+            let key = register(
+                &OPTIONS,
+                OptionsSlot {
+                    options: Mutex::new(EngineOptions::default()),
+                },
+            );
+            *out = std::ptr::without_provenance_mut(key);
+            Ok(())
+        },
+        || {},
+    )
+}
+
+/// Free options. NULL is a no-op (AG_OK); freed already: AG_ERR_HANDLE; in
+/// use by another thread: AG_ERR_BUSY (kept). A policy loaded with them
+/// keeps its own copy: they may be freed right after ag_policy_load.
+#[unsafe(no_mangle)]
+pub extern "C" fn ag_options_free(options: *mut ag_options) -> ag_status {
+    guard(
+        || unregister(&OPTIONS, options.addr(), "options", |o| locked(&o.options)),
+        || {},
+    )
+}
+
+/// Change the options behind `options` with `set` (which may refuse).
+fn with_options(
+    options: *mut ag_options,
+    set: impl FnOnce(&mut EngineOptions) -> Result<(), Failure>,
+) -> ag_status {
+    guard(
+        || {
+            let slot = lookup(&OPTIONS, options.addr(), "options")?;
+            let mut o = lock_options(&slot)?;
+            // A refused value leaves the options as they were.
+            let mut changed = o.clone();
+            set(&mut changed)?;
+            *o = changed;
+            Ok(())
+        },
+        || {},
+    )
+}
+
+/// The options' lock, without waiting (`AG_ERR_BUSY`). Nothing panics
+/// while it is held; should something have, the options are still whole.
+fn lock_options(slot: &OptionsSlot) -> Result<MutexGuard<'_, EngineOptions>, Failure> {
+    match slot.options.try_lock() {
+        Ok(g) => Ok(g),
+        Err(TryLockError::WouldBlock) => Err(busy("options")),
+        Err(TryLockError::Poisoned(p)) => Ok(p.into_inner()),
     }
 }
 
-/// The engine options `options` describe (NULL: the defaults).
+/// The engine's device choice for an `ag_device` value.
+fn device_choice(device: ag_device) -> Result<DeviceChoice, Failure> {
+    match device {
+        AG_DEVICE_CPU => Ok(DeviceChoice::Cpu),
+        AG_DEVICE_GPU => Ok(DeviceChoice::Gpu),
+        AG_DEVICE_AUTO => Ok(DeviceChoice::Auto),
+        other => Err(Failure::argument(format!(
+            "option `device`: {other} is not an ag_device (expected 0 = AG_DEVICE_CPU, 1 = AG_DEVICE_GPU, 2 = AG_DEVICE_AUTO)"
+        ))),
+    }
+}
+
+/// The adapter option for a C string: NULL or blank is none.
 ///
 /// # Safety
-/// `options` is NULL or points to a valid `ag_options` whose `adapter` and
-/// `cpu_isa` are NULL or NUL-terminated strings.
-unsafe fn engine_options(options: *const ag_options) -> Result<EngineOptions, Failure> {
+/// `adapter` is NULL or NUL-terminated.
+unsafe fn adapter_option(adapter: *const c_char) -> Result<Option<String>, Failure> {
     // SAFETY: the caller's contract.
-    let Some(o) = (unsafe { options.as_ref() }) else {
-        return Ok(EngineOptions::default());
+    Ok(unsafe { option_str(adapter, "adapter") }?
+        .filter(|s| !s.trim().is_empty())
+        .map(str::to_string))
+}
+
+/// The instruction set a C string names: NULL is none (the fastest).
+///
+/// # Safety
+/// `name` is NULL or NUL-terminated.
+unsafe fn isa_option(name: *const c_char) -> Result<Option<Isa>, Failure> {
+    // SAFETY: the caller's contract.
+    let Some(name) = unsafe { option_str(name, "cpu_isa") }? else {
+        return Ok(None);
     };
-    let device = match o.device {
-        ag_device::AG_DEVICE_CPU => DeviceChoice::Cpu,
-        ag_device::AG_DEVICE_GPU => DeviceChoice::Gpu,
-        ag_device::AG_DEVICE_AUTO => DeviceChoice::Auto,
-        ag_device(other) => {
+    Isa::from_name(name).map(Some).ok_or_else(|| {
+        Failure::argument(format!(
+            "option `cpu_isa`: {name:?} is not an instruction set (expected \"amx\", \"avx512\", \"avx2\", \"neon\", \"portable\" or NULL)"
+        ))
+    })
+}
+
+/// The worker count option: at most AG_MAX_CPU_THREADS.
+fn threads_option(cpu_threads: u32) -> Result<usize, Failure> {
+    if cpu_threads > AG_MAX_CPU_THREADS {
+        return Err(Failure::argument(format!(
+            "option `cpu_threads`: {cpu_threads} is out of range (expected 0 (all cores) to {AG_MAX_CPU_THREADS})"
+        )));
+    }
+    usize::try_from(cpu_threads)
+        .map_err(|_| Failure::argument("option `cpu_threads` does not fit this platform"))
+}
+
+/// Where to run: AG_DEVICE_CPU, AG_DEVICE_GPU or AG_DEVICE_AUTO (the
+/// default); any other value is AG_ERR_ARGUMENT.
+#[unsafe(no_mangle)]
+pub extern "C" fn ag_options_set_device(options: *mut ag_options, device: ag_device) -> ag_status {
+    with_options(options, |o| {
+        o.device = device_choice(device)?;
+        Ok(())
+    })
+}
+
+/// A case-insensitive substring of the GPU adapter's name; NULL or "" (the
+/// default) takes the best compute-capable adapter. The string is copied.
+///
+/// # Safety
+/// `adapter` is NULL or a NUL-terminated string.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn ag_options_set_adapter(
+    options: *mut ag_options,
+    adapter: *const c_char,
+) -> ag_status {
+    with_options(options, |o| {
+        // SAFETY: the caller's contract.
+        o.adapter = unsafe { adapter_option(adapter) }?;
+        Ok(())
+    })
+}
+
+/// Worker threads of the CPU path for a policy loaded with these options
+/// (its own pool): 0 (the default) is one per core, at most
+/// AG_MAX_CPU_THREADS.
+#[unsafe(no_mangle)]
+pub extern "C" fn ag_options_set_cpu_threads(
+    options: *mut ag_options,
+    cpu_threads: u32,
+) -> ag_status {
+    with_options(options, |o| {
+        o.cpu_threads = threads_option(cpu_threads)?;
+        Ok(())
+    })
+}
+
+/// Widen F16 weights to F32 on the GPU even where the adapter has
+/// SHADER_F16 (default false).
+#[unsafe(no_mangle)]
+pub extern "C" fn ag_options_set_force_f32(options: *mut ag_options, force_f32: bool) -> ag_status {
+    with_options(options, |o| {
+        o.force_f32 = force_f32;
+        Ok(())
+    })
+}
+
+/// The CPU path's instruction set: "amx", "avx512", "avx2", "neon" or
+/// "portable" (as AUTOGRASP_CPU_ISA for the CLI); NULL (the default) is the
+/// fastest this CPU has. An unknown name is AG_ERR_ARGUMENT here; one this
+/// CPU cannot run is AG_ERR_ARGUMENT from ag_policy_load, whose message
+/// names the sets it can.
+///
+/// # Safety
+/// `cpu_isa` is NULL or a NUL-terminated string.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn ag_options_set_cpu_isa(
+    options: *mut ag_options,
+    cpu_isa: *const c_char,
+) -> ag_status {
+    with_options(options, |o| {
+        // SAFETY: the caller's contract.
+        o.cpu_isa = unsafe { isa_option(cpu_isa) }?;
+        Ok(())
+    })
+}
+
+/// Whether the CPU path's workers sleep between a step's parallel regions
+/// (true) instead of spinning for the step's length (false, the default):
+/// slower steps, but the cores are left to other work sooner. For small
+/// hosts shared with other work (the CLI's --cpu-yield).
+#[unsafe(no_mangle)]
+pub extern "C" fn ag_options_set_cpu_yield(options: *mut ag_options, cpu_yield: bool) -> ag_status {
+    with_options(options, |o| {
+        o.cpu_yield = cpu_yield;
+        Ok(())
+    })
+}
+
+/// Nice level of the CPU path's worker threads, -20 to 19; 0 (the default) leaves them at the host's. A
+/// negative level (above normal priority, the CLI's --inference-nice) needs
+/// CAP_SYS_NICE or an RLIMIT_NICE allowance; where the host refuses it the
+/// workers run at normal priority and the load still succeeds. A value out
+/// of range is AG_ERR_ARGUMENT.
+#[unsafe(no_mangle)]
+pub extern "C" fn ag_options_set_cpu_nice(options: *mut ag_options, cpu_nice: i32) -> ag_status {
+    with_options(options, |o| {
+        if !CPU_NICE.contains(&cpu_nice) {
             return Err(Failure::argument(format!(
-                "option `device`: {other} is not an ag_device (expected 0 = CPU, 1 = GPU, 2 = AUTO)"
+                "option `cpu_nice`: {cpu_nice} is out of range (expected {} to {})",
+                CPU_NICE.start(),
+                CPU_NICE.end()
             )));
         }
-    };
-    // SAFETY (both): the caller's contract: NULL or NUL-terminated.
-    let adapter = unsafe { option_str(o.adapter, "adapter") }?
-        .map(str::to_string)
-        .filter(|s| !s.trim().is_empty());
-    let cpu_isa = match unsafe { option_str(o.cpu_isa, "cpu_isa") }? {
-        None => None,
-        Some(name) => Some(Isa::from_name(name).ok_or_else(|| {
-            Failure::argument(format!(
-                "option `cpu_isa`: {name:?} is not an instruction set (expected \"amx\", \"avx512\", \"avx2\", \"portable\" or NULL)"
-            ))
-        })?),
-    };
-    let cpu_threads = usize::try_from(o.cpu_threads)
-        .map_err(|_| Failure::argument("option `cpu_threads` does not fit this platform"))?;
-    Ok(EngineOptions {
-        device,
-        adapter,
-        force_f32: o.force_f32,
-        cpu_threads,
-        cpu_isa,
-        ..EngineOptions::default()
+        o.cpu_nice = cpu_nice;
+        Ok(())
     })
 }
 
@@ -482,7 +670,29 @@ fn infer_status(err: &EngineError) -> ag_status {
     }
 }
 
-fn open(path: *const c_char, options: *const ag_options) -> Result<PolicySlot, Failure> {
+/// Refuse a host built against a newer header than this library.
+fn check_abi_version(host: u32) -> Result<(), Failure> {
+    if host == 0 {
+        return Err(Failure::new(
+            ag_status::AG_ERR_VERSION,
+            "ABI version 0 is not one autograsp.h ever declared (pass AG_ABI_VERSION)",
+        ));
+    }
+    if host > AG_ABI_VERSION {
+        return Err(Failure::new(
+            ag_status::AG_ERR_VERSION,
+            format!(
+                "this host was built against autograsp.h ABI version {host}, but this library (autograsp {}) implements ABI version {AG_ABI_VERSION}: link the library that came with that header, or a newer one",
+                env!("CARGO_PKG_VERSION")
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Load and build a policy: the checkpoint at `path` (NUL-terminated, not
+/// NULL-checked here) with these engine options.
+fn open(path: *const c_char, options: &EngineOptions) -> Result<PolicySlot, Failure> {
     if path.is_null() {
         return Err(Failure::argument("`checkpoint_path` is NULL"));
     }
@@ -491,8 +701,6 @@ fn open(path: *const c_char, options: *const ag_options) -> Result<PolicySlot, F
     let path = std::path::Path::new(
         <std::ffi::OsStr as std::os::unix::ffi::OsStrExt>::from_bytes(path.to_bytes()),
     );
-    // SAFETY: the caller's contract for `options`.
-    let options = unsafe { engine_options(options) }?;
     let weights = ModelWeights::load(path)
         .map_err(|e| Failure::new(ag_status::AG_ERR_CHECKPOINT, chain(&e)))?;
     let cfg = &weights.config;
@@ -512,7 +720,7 @@ fn open(path: *const c_char, options: *const ag_options) -> Result<PolicySlot, F
             "checkpoint sizes overflow the address space",
         ));
     };
-    let policy = autograsp_engine::load_policy(&weights, &options)
+    let policy = autograsp_engine::load_policy(&weights, options)
         .map_err(|e| Failure::new(open_status(&e), chain(&e)))?;
     Ok(PolicySlot {
         config,
@@ -525,28 +733,55 @@ fn open(path: *const c_char, options: *const ag_options) -> Result<PolicySlot, F
     })
 }
 
-/// Load the checkpoint at `checkpoint_path` (safetensors, MODEL.md) and
-/// build its decoder as `options` say (NULL: the defaults). On success
-/// `*out` holds a handle to close with [`ag_policy_close`]; on failure
-/// `*out` is NULL.
+/// Store a new policy handle in `*out` (NULL first, the handle on success).
 ///
 /// # Safety
-/// `checkpoint_path` is NULL or a NUL-terminated path; `options` is NULL or
-/// a valid `ag_options`; `out` is NULL or writable.
+/// `out` is NULL or writable.
+unsafe fn open_into(
+    out: *mut *mut ag_policy,
+    build: impl FnOnce() -> Result<PolicySlot, Failure>,
+) -> Result<(), Failure> {
+    // SAFETY: the caller's contract.
+    let out = unsafe { non_null_mut(out, "out") }?;
+    *out = std::ptr::null_mut();
+    let key = register(&POLICIES, build()?);
+    *out = std::ptr::without_provenance_mut(key);
+    Ok(())
+}
+
+/// Load the checkpoint at `checkpoint_path` (safetensors, MODEL.md) and
+/// build its decoder as `options` say (NULL: the defaults; the options may
+/// be freed afterwards). Pass AG_ABI_VERSION as `abi_version`: a library
+/// older than the host's header refuses with AG_ERR_VERSION before reading
+/// anything else. On success *out holds a handle to close with
+/// ag_policy_close; on failure *out is NULL.
+///
+/// # Safety
+/// `checkpoint_path` is NULL or a NUL-terminated path; `out` is NULL or
+/// writable; `options` may be any value (a dead handle is AG_ERR_HANDLE).
 #[unsafe(no_mangle)]
-pub unsafe extern "C" fn ag_policy_open(
+pub unsafe extern "C" fn ag_policy_load(
+    abi_version: u32,
     checkpoint_path: *const c_char,
     options: *const ag_options,
     out: *mut *mut ag_policy,
 ) -> ag_status {
     guard(
         || {
+            // SAFETY: the caller's contract: NULL or writable.
+            if let Some(out) = unsafe { out.as_mut() } {
+                *out = std::ptr::null_mut();
+            }
+            check_abi_version(abi_version)?;
+            let engine = if options.is_null() {
+                EngineOptions::default()
+            } else {
+                let slot = lookup(&OPTIONS, options.addr(), "options")?;
+                let o = lock_options(&slot)?;
+                o.clone()
+            };
             // SAFETY: the caller's contract.
-            let out = unsafe { non_null_mut(out, "out") }?;
-            *out = std::ptr::null_mut();
-            let key = register(&POLICIES, open(checkpoint_path, options)?);
-            *out = std::ptr::without_provenance_mut(key);
-            Ok(())
+            unsafe { open_into(out, || open(checkpoint_path, &engine)) }
         },
         || {},
     )
@@ -772,7 +1007,7 @@ pub unsafe extern "C" fn ag_ensemble_push(
 ///
 /// # Safety
 /// `out` is NULL or holds `out_len` writable floats; `ensemble` may be any
-/// value (as for [`ag_ensemble_push`]).
+/// value (as for ag_ensemble_push).
 #[unsafe(no_mangle)]
 pub unsafe extern "C" fn ag_ensemble_command(
     ensemble: *mut ag_ensemble,
@@ -866,9 +1101,9 @@ mod tests {
         let ckpt = tiny_checkpoint();
         let o = cpu_options();
         let mut p: *mut ag_policy = std::ptr::null_mut();
-        // SAFETY: a valid path, options and out pointer.
-        let status = unsafe { ag_policy_open(ckpt.as_ptr(), &o, &mut p) };
+        let status = load(&ckpt, o, &mut p);
         assert_eq!(status, ag_status::AG_OK, "{}", last_error());
+        assert_eq!(ag_options_free(o), ag_status::AG_OK);
         let key = p.addr();
         let slot = lookup(&POLICIES, key, "policy")
             .map_err(|f| f.message)
@@ -895,62 +1130,253 @@ mod tests {
         assert_eq!(ag_policy_close(p), ag_status::AG_OK);
     }
 
+    /// Each setter stores its value, and a refused value is
+    /// AG_ERR_ARGUMENT naming the option, leaving the options unchanged.
     #[test]
-    fn bad_device_value_is_an_argument_error() {
-        let mut o = ag_options {
-            device: ag_device(9),
-            adapter: std::ptr::null(),
-            cpu_threads: 0,
-            force_f32: false,
-            cpu_isa: std::ptr::null(),
-        };
-        // SAFETY: a valid options struct.
-        let err = unsafe { engine_options(&o) }.map(|_| ()).unwrap_err();
-        assert_eq!(err.status, ag_status::AG_ERR_ARGUMENT);
-        assert!(err.message.contains("`device`: 9"), "{}", err.message);
-        o.device = ag_device::AG_DEVICE_CPU;
-        // SAFETY: as above.
-        let opts = unsafe { engine_options(&o) }
-            .map_err(|f| f.message)
-            .unwrap();
-        assert_eq!(opts.device, DeviceChoice::Cpu);
-    }
-
-    #[test]
-    fn cpu_isa_names_an_instruction_set_or_is_an_argument_error() {
-        let mut o = ag_options {
-            device: ag_device::AG_DEVICE_CPU,
-            adapter: std::ptr::null(),
-            cpu_threads: 0,
-            force_f32: false,
-            cpu_isa: std::ptr::null(),
-        };
-        // SAFETY (every call below): a valid options struct whose strings
-        // are NULL or NUL-terminated literals.
-        let opts = unsafe { engine_options(&o) }.map_err(|f| f.message);
-        assert_eq!(opts.unwrap().cpu_isa, None);
+    fn setters_store_or_refuse_their_option() {
+        let o = cpu_options();
+        let before = engine_of(o);
+        assert_eq!(before.device, DeviceChoice::Cpu);
+        assert_eq!(before.cpu_threads, 1);
+        type Setter = Box<dyn Fn(*mut ag_options) -> ag_status>;
+        let refused: [(Setter, &str); 5] = [
+            (Box::new(|o| ag_options_set_device(o, 9)), "`device`: 9"),
+            (
+                Box::new(|o| ag_options_set_cpu_threads(o, AG_MAX_CPU_THREADS + 1)),
+                "`cpu_threads`: 1025",
+            ),
+            (
+                Box::new(|o| ag_options_set_cpu_nice(o, -21)),
+                "`cpu_nice`: -21",
+            ),
+            (
+                Box::new(|o| ag_options_set_cpu_nice(o, 20)),
+                "`cpu_nice`: 20",
+            ),
+            (
+                // SAFETY: a NUL-terminated literal.
+                Box::new(|o| unsafe { ag_options_set_cpu_isa(o, c"sse9".as_ptr()) }),
+                "\"sse9\"",
+            ),
+        ];
+        for (set, part) in refused {
+            assert_eq!(set(o), ag_status::AG_ERR_ARGUMENT, "{part}");
+            assert!(last_error().contains(part), "{part}: {}", last_error());
+            assert_eq!(engine_of(o), before, "unchanged after {part}");
+        }
+        // SAFETY (the string setters): NUL-terminated literals.
+        unsafe {
+            assert_eq!(
+                ag_options_set_adapter(o, c"\xff".as_ptr()),
+                ag_status::AG_ERR_ARGUMENT
+            );
+            assert_eq!(
+                ag_options_set_cpu_isa(o, c"".as_ptr()),
+                ag_status::AG_ERR_ARGUMENT
+            );
+        }
+        assert_eq!(engine_of(o), before);
+        assert_eq!(ag_options_set_device(o, AG_DEVICE_AUTO), ag_status::AG_OK);
+        assert_eq!(
+            ag_options_set_cpu_threads(o, AG_MAX_CPU_THREADS),
+            ag_status::AG_OK
+        );
+        assert_eq!(ag_options_set_force_f32(o, true), ag_status::AG_OK);
+        assert_eq!(ag_options_set_cpu_yield(o, true), ag_status::AG_OK);
+        assert_eq!(ag_options_set_cpu_nice(o, -20), ag_status::AG_OK);
+        // SAFETY: NUL-terminated literals.
+        unsafe {
+            assert_eq!(
+                ag_options_set_adapter(o, c"llvm".as_ptr()),
+                ag_status::AG_OK
+            );
+            assert_eq!(
+                ag_options_set_cpu_isa(o, c"avx2".as_ptr()),
+                ag_status::AG_OK
+            );
+        }
+        let set = engine_of(o);
+        assert_eq!(
+            set,
+            EngineOptions {
+                device: DeviceChoice::Auto,
+                adapter: Some("llvm".into()),
+                force_f32: true,
+                cpu_threads: 1024,
+                cpu_isa: Some(Isa::Avx2Fma),
+                cpu_yield: true,
+                cpu_nice: -20,
+            }
+        );
+        // NULL strings (and a blank adapter) go back to the defaults.
+        // SAFETY: NULL and a literal.
+        unsafe {
+            assert_eq!(ag_options_set_adapter(o, c"  ".as_ptr()), ag_status::AG_OK);
+            assert_eq!(
+                ag_options_set_cpu_isa(o, std::ptr::null()),
+                ag_status::AG_OK
+            );
+        }
+        let cleared = engine_of(o);
+        assert_eq!((cleared.adapter, cleared.cpu_isa), (None, None));
         for (name, isa) in [
             (c"amx", Isa::Amx),
-            (c"avx512", Isa::Avx512),
-            (c"avx2", Isa::Avx2Fma),
+            (c"AVX512", Isa::Avx512),
+            (c"neon", Isa::Neon),
             (c"portable", Isa::Portable),
         ] {
-            o.cpu_isa = name.as_ptr();
-            let opts = unsafe { engine_options(&o) }.map_err(|f| f.message);
-            assert_eq!(opts.unwrap().cpu_isa, Some(isa), "{name:?}");
+            // SAFETY: a NUL-terminated literal.
+            assert_eq!(
+                unsafe { ag_options_set_cpu_isa(o, name.as_ptr()) },
+                ag_status::AG_OK
+            );
+            assert_eq!(engine_of(o).cpu_isa, Some(isa), "{name:?}");
         }
-        for bad in [c"sse9", c"", c"\xff"] {
-            o.cpu_isa = bad.as_ptr();
-            let err = unsafe { engine_options(&o) }.map(|_| ()).unwrap_err();
-            assert_eq!(err.status, ag_status::AG_ERR_ARGUMENT, "{bad:?}");
-            assert!(err.message.contains("`cpu_isa`"), "{}", err.message);
+        assert_eq!(ag_options_free(o), ag_status::AG_OK);
+        assert_eq!(ag_options_free(o), ag_status::AG_ERR_HANDLE);
+        assert_eq!(ag_options_set_cpu_yield(o, false), ag_status::AG_ERR_HANDLE);
+        assert!(last_error().contains("`options`"), "{}", last_error());
+        assert_eq!(
+            ag_options_set_cpu_yield(std::ptr::null_mut(), false),
+            ag_status::AG_ERR_ARGUMENT
+        );
+        assert_eq!(ag_options_free(std::ptr::null_mut()), ag_status::AG_OK);
+        // SAFETY: NULL out pointer is refused.
+        assert_eq!(
+            unsafe { ag_options_new(std::ptr::null_mut()) },
+            ag_status::AG_ERR_ARGUMENT
+        );
+    }
+
+    /// Options in use by another thread: setters, free and a load with
+    /// them are AG_ERR_BUSY and change nothing.
+    #[test]
+    fn options_in_use_are_busy() {
+        let ckpt = tiny_checkpoint();
+        let o = cpu_options();
+        let key = o.addr();
+        let slot = lookup(&OPTIONS, key, "options")
+            .map_err(|f| f.message)
+            .unwrap();
+        let held = slot.options.lock().unwrap();
+        let (set, free, loaded) = std::thread::scope(|s| {
+            s.spawn(|| {
+                let o: *mut ag_options = std::ptr::without_provenance_mut(key);
+                let mut p: *mut ag_policy = std::ptr::dangling_mut();
+                let loaded = load(&ckpt, o, &mut p);
+                assert!(p.is_null());
+                (ag_options_set_cpu_threads(o, 2), ag_options_free(o), loaded)
+            })
+            .join()
+            .unwrap()
+        });
+        assert_eq!(
+            (set, free, loaded),
+            (
+                ag_status::AG_ERR_BUSY,
+                ag_status::AG_ERR_BUSY,
+                ag_status::AG_ERR_BUSY
+            )
+        );
+        assert_eq!(held.cpu_threads, 1);
+        drop(held);
+        drop(slot);
+        assert_eq!(ag_options_free(o), ag_status::AG_OK);
+    }
+
+    /// A host built against a newer header (a larger AG_ABI_VERSION), or
+    /// one passing 0, is refused with AG_ERR_VERSION before anything is
+    /// read; this header's version and older ones load.
+    #[test]
+    fn a_newer_headers_abi_version_is_refused() {
+        assert_eq!(ag_abi_version(), AG_ABI_VERSION);
+        let ckpt = tiny_checkpoint();
+        for version in [AG_ABI_VERSION + 1, u32::MAX, 0] {
+            let mut p: *mut ag_policy = std::ptr::dangling_mut();
+            // SAFETY: valid path and out pointer; options NULL.
+            let status =
+                unsafe { ag_policy_load(version, ckpt.as_ptr(), std::ptr::null(), &mut p) };
+            assert_eq!(status, ag_status::AG_ERR_VERSION, "{version}");
+            assert!(p.is_null(), "{version}: no handle");
+            assert!(
+                last_error().contains(&format!("ABI version {version}")),
+                "{version}: {}",
+                last_error()
+            );
         }
-        o.cpu_isa = c"sse9".as_ptr();
-        let err = unsafe { engine_options(&o) }.map(|_| ()).unwrap_err();
+        // The version is checked before the path and the options.
+        let mut p: *mut ag_policy = std::ptr::null_mut();
+        // SAFETY: NULL path and a made-up options handle: refused.
+        let status = unsafe {
+            ag_policy_load(
+                AG_ABI_VERSION + 1,
+                std::ptr::null(),
+                std::ptr::without_provenance(0xdead_bee0),
+                &mut p,
+            )
+        };
+        assert_eq!(status, ag_status::AG_ERR_VERSION);
+        let o = cpu_options();
+        assert_eq!(load(&ckpt, o, &mut p), ag_status::AG_OK, "{}", last_error());
+        assert_eq!(ag_policy_close(p), ag_status::AG_OK);
+        assert_eq!(ag_options_free(o), ag_status::AG_OK);
+    }
+
+    /// The 0.2.0 struct: ag_options_default writes its 32 bytes and no
+    /// more; a field the host left as garbage is refused, not read as UB.
+    #[test]
+    fn the_0_2_0_struct_is_filled_and_checked() {
+        use v0_2::{ag_options_default, ag_options_v0_2, engine_options};
+        assert_eq!(std::mem::size_of::<ag_options_v0_2>(), 32);
+        let mut buf = [0xabu8; 48];
+        // SAFETY: `buf` is 48 bytes, aligned below for the struct.
+        let at = buf.as_mut_ptr().align_offset(8);
+        let base = buf[at..].as_mut_ptr().cast::<ag_options_v0_2>();
+        // SAFETY: at least 40 bytes remain after `at` (at < 8).
+        unsafe { ag_options_default(base) };
         assert!(
-            err.message.contains("\"sse9\"") && err.message.contains("\"portable\""),
-            "{}",
-            err.message
+            buf[at + 32..].iter().all(|&b| b == 0xab),
+            "nothing past 32 bytes"
+        );
+        // SAFETY: `base` was just filled.
+        let o = unsafe { *base };
+        assert_eq!(
+            (o.device, o.cpu_threads, o.force_f32),
+            (AG_DEVICE_AUTO, 0, 0)
+        );
+        assert!(o.adapter.is_null() && o.cpu_isa.is_null());
+        let bad = ag_options_v0_2 {
+            force_f32: 0xab,
+            ..o
+        };
+        // SAFETY: a valid struct with NULL strings.
+        let err = unsafe { engine_options(&bad) }.map(|_| ()).unwrap_err();
+        assert_eq!(err.status, ag_status::AG_ERR_ARGUMENT);
+        assert!(err.message.contains("`force_f32`: 171"), "{}", err.message);
+        let bad = ag_options_v0_2 { device: 7, ..o };
+        // SAFETY: as above.
+        let err = unsafe { engine_options(&bad) }.map(|_| ()).unwrap_err();
+        assert!(err.message.contains("`device`: 7"), "{}", err.message);
+        let cpu = ag_options_v0_2 {
+            device: AG_DEVICE_CPU,
+            cpu_threads: 3,
+            force_f32: 1,
+            cpu_isa: c"portable".as_ptr(),
+            ..o
+        };
+        // SAFETY: as above, `cpu_isa` a literal.
+        let got = unsafe { engine_options(&cpu) }
+            .map_err(|f| f.message)
+            .unwrap();
+        assert_eq!(
+            got,
+            EngineOptions {
+                device: DeviceChoice::Cpu,
+                cpu_threads: 3,
+                force_f32: true,
+                cpu_isa: Some(Isa::Portable),
+                ..EngineOptions::default()
+            }
         );
     }
 
@@ -966,14 +1392,28 @@ mod tests {
         CString::new(path.into_os_string().into_encoded_bytes()).unwrap()
     }
 
-    fn cpu_options() -> ag_options {
-        ag_options {
-            device: ag_device::AG_DEVICE_CPU,
-            adapter: std::ptr::null(),
-            cpu_threads: 1,
-            force_f32: false,
-            cpu_isa: std::ptr::null(),
-        }
+    /// New options: the CPU with one worker.
+    fn cpu_options() -> *mut ag_options {
+        let mut o: *mut ag_options = std::ptr::null_mut();
+        // SAFETY: `o` is writable.
+        assert_eq!(unsafe { ag_options_new(&mut o) }, ag_status::AG_OK);
+        assert_eq!(ag_options_set_device(o, AG_DEVICE_CPU), ag_status::AG_OK);
+        assert_eq!(ag_options_set_cpu_threads(o, 1), ag_status::AG_OK);
+        o
+    }
+
+    /// Load `ckpt` with `o` at this header's ABI version.
+    fn load(ckpt: &CStr, o: *mut ag_options, p: &mut *mut ag_policy) -> ag_status {
+        // SAFETY: a valid path and out pointer; `o` is any value.
+        unsafe { ag_policy_load(AG_ABI_VERSION, ckpt.as_ptr(), o, p) }
+    }
+
+    /// The engine options behind a live options handle.
+    fn engine_of(o: *mut ag_options) -> EngineOptions {
+        let slot = lookup(&OPTIONS, o.addr(), "options")
+            .map_err(|f| f.message)
+            .unwrap();
+        slot.options.lock().unwrap().clone()
     }
 
     /// Close twice, use after close, a made-up handle: AG_ERR_HANDLE, and
@@ -983,9 +1423,9 @@ mod tests {
         let ckpt = tiny_checkpoint();
         let o = cpu_options();
         let mut p: *mut ag_policy = std::ptr::null_mut();
-        // SAFETY: a valid path, options and out pointer.
-        let status = unsafe { ag_policy_open(ckpt.as_ptr(), &o, &mut p) };
+        let status = load(&ckpt, o, &mut p);
         assert_eq!(status, ag_status::AG_OK, "{}", last_error());
+        assert_eq!(ag_options_free(o), ag_status::AG_OK);
         let mut c = ag_config::default();
         // SAFETY: `c` is writable.
         assert_eq!(unsafe { ag_policy_config(p, &mut c) }, ag_status::AG_OK);
@@ -1034,11 +1474,9 @@ mod tests {
         assert_eq!(ag_ensemble_free(e), ag_status::AG_OK);
         // A new handle gets a new value.
         let mut q: *mut ag_policy = std::ptr::null_mut();
-        // SAFETY: as above.
-        assert_eq!(
-            unsafe { ag_policy_open(ckpt.as_ptr(), &o, &mut q) },
-            ag_status::AG_OK
-        );
+        let o = cpu_options();
+        assert_eq!(load(&ckpt, o, &mut q), ag_status::AG_OK);
+        assert_eq!(ag_options_free(o), ag_status::AG_OK);
         assert_ne!(p, q);
         assert_eq!(ag_policy_close(p), ag_status::AG_ERR_HANDLE);
         assert_eq!(ag_policy_close(q), ag_status::AG_OK);
@@ -1076,9 +1514,9 @@ mod tests {
         let ckpt = tiny_checkpoint();
         let o = cpu_options();
         let mut p: *mut ag_policy = std::ptr::null_mut();
-        // SAFETY: a valid path, options and out pointer.
-        let status = unsafe { ag_policy_open(ckpt.as_ptr(), &o, &mut p) };
+        let status = load(&ckpt, o, &mut p);
         assert_eq!(status, ag_status::AG_OK, "{}", last_error());
+        assert_eq!(ag_options_free(o), ag_status::AG_OK);
         let key = p.addr();
         let slot = lookup(&POLICIES, key, "policy")
             .map_err(|f| f.message)
@@ -1172,26 +1610,22 @@ mod tests {
     #[cfg(not(feature = "gpu"))]
     #[test]
     fn gpu_without_the_feature_is_a_device_error() {
-        let ckpt = concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../../../shared/fixtures/tiny/checkpoint.safetensors\0"
-        );
-        let o = ag_options {
-            device: ag_device::AG_DEVICE_GPU,
-            adapter: std::ptr::null(),
-            cpu_threads: 0,
-            force_f32: false,
-            cpu_isa: std::ptr::null(),
-        };
+        let ckpt = tiny_checkpoint();
+        let o = cpu_options();
+        assert_eq!(ag_options_set_device(o, AG_DEVICE_GPU), ag_status::AG_OK);
         let mut p: *mut ag_policy = std::ptr::dangling_mut();
-        // SAFETY: valid path, options and out pointer.
-        let status = unsafe { ag_policy_open(ckpt.as_ptr().cast(), &o, &mut p) };
-        assert_eq!(status, ag_status::AG_ERR_DEVICE, "{}", last_error());
+        assert_eq!(
+            load(&ckpt, o, &mut p),
+            ag_status::AG_ERR_DEVICE,
+            "{}",
+            last_error()
+        );
         assert!(p.is_null());
         assert!(
             last_error().contains("without the `gpu` feature"),
             "{}",
             last_error()
         );
+        assert_eq!(ag_options_free(o), ag_status::AG_OK);
     }
 }
