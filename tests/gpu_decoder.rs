@@ -23,9 +23,12 @@ use safetensors::SafeTensors;
 /// of MODEL.md (1e-4) with headroom for the order of f32 sums on a GPU.
 const STAGE_TOL: f32 = 5e-5;
 
+/// `../shared/fixtures/<name>` beside the repository, or
+/// `$AUTOGRASP_FIXTURES/<name>` (the device kit carries its own copy).
 fn fixture_dir(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/fixtures")
+    std::env::var_os("AUTOGRASP_FIXTURES")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/fixtures"))
         .join(name)
 }
 
@@ -534,8 +537,13 @@ fn profile_times_every_launch() {
     assert!(rel_err(&a.values, want) < STAGE_TOL);
 }
 
+/// The `autograsp` binary: this build's, or `$AUTOGRASP_BIN` where the test
+/// binary runs away from its build (the device kit).
 fn autograsp(args: &[&str]) -> std::process::Output {
-    std::process::Command::new(env!("CARGO_BIN_EXE_autograsp"))
+    let bin = std::env::var_os("AUTOGRASP_BIN")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_BIN_EXE_autograsp")));
+    std::process::Command::new(bin)
         .args(args)
         .output()
         .expect("the autograsp binary runs")
