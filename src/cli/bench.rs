@@ -60,6 +60,20 @@ pub struct BenchArgs {
         conflicts_with_all = ["device", "per_kernel"]
     )]
     compare: Vec<CompareArg>,
+    /// Print the per-dispatch cost model of the plan the GPU adapter gets
+    /// (grid, workgroups per compute unit, FLOPs, bytes, modelled time and
+    /// what bounds it) instead of timing anything; `--explain=h100` models
+    /// the plan a discrete GPU gets on an H100's figures. Needs --device gpu.
+    #[arg(
+        long,
+        value_enum,
+        value_name = "PROFILE",
+        num_args = 0..=1,
+        require_equals = true,
+        default_missing_value = "adapter",
+        conflicts_with_all = ["per_kernel", "json", "compare"]
+    )]
+    explain: Option<super::explain::ExplainProfile>,
 }
 
 /// An executor of `--compare`.
@@ -175,6 +189,10 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
     );
     if !a.compare.is_empty() {
         return compare(&a, &weights);
+    }
+    if let Some(profile) = a.explain {
+        anyhow::ensure!(a.device == DeviceArg::Gpu, "--explain needs --device gpu");
+        return super::explain::run(&weights, profile);
     }
     let mut exec = Executor::open(&weights, a.device, a.per_kernel)?;
     let work = Work::of(&ModelPlan::new(&weights.config)?);

@@ -5,6 +5,7 @@ mod collect;
 mod common;
 mod demo;
 mod devices;
+mod explain;
 mod infer;
 mod init;
 mod inspect;

@@ -7,7 +7,7 @@ use autograsp_loaders::{ConvBn, DType};
 
 use crate::error::EngineError;
 use crate::gpu::context::{GpuContext, GpuWeight};
-use crate::gpu::dispatch::{Dispatch, LaunchSpec};
+use crate::gpu::dispatch::{Dispatch, LaunchShape, LaunchSpec};
 use crate::gpu::gemm::{
     BK, BK_MAX, COLS_PER_INVOCATION, ROWS_PER_INVOCATION, Tiling, tile_rows, tiling,
 };
@@ -384,7 +384,14 @@ fn prepare(
         &params,
         &[x, &conv.weight.buffer, sb, res, out, ds_x, ds_w],
     )
-    .map(|d| d.with_cost(cost))
+    .map(|d| {
+        d.with_cost(cost).with_shape(LaunchShape::Tiled {
+            m,
+            n: s.cout as u32,
+            k: kdim,
+            ds_k: ds_cin as u32,
+        })
+    })
 }
 
 /// The kernel's parameters for convolution `s` (and a fused downsample).

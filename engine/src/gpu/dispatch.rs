@@ -24,9 +24,40 @@ pub struct Dispatch {
     pipeline: Arc<wgpu::ComputePipeline>,
     bind_group: wgpu::BindGroup,
     groups: [u32; 3],
+    workgroups: u32,
     constants: Vec<(&'static str, f64)>,
     cost: Cost,
+    shape: LaunchShape,
     _params: wgpu::Buffer,
+}
+
+/// The sizes of a launch the cost model (`cost_model`, `bench --explain`)
+/// needs beyond its constants, grid and cost, set by the planner that
+/// knows them.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum LaunchShape {
+    /// A tiled GEMM or convolution (an implicit GEMM): `m × n` outputs over
+    /// a reduction of `k`, plus a fused downsample's `ds_k`.
+    Tiled {
+        /// Output rows.
+        m: u32,
+        /// Output columns.
+        n: u32,
+        /// Reduction length.
+        k: u32,
+        /// A fused downsample's reduction length (0 without).
+        ds_k: u32,
+    },
+    /// A selective scan over `len` tokens of `d_inner` channels.
+    Scan {
+        /// Tokens.
+        len: u32,
+        /// Channels.
+        d_inner: u32,
+    },
+    /// Anything else (its constants and cost say enough).
+    #[default]
+    Other,
 }
 
 /// Spread `total` workgroups over a grid whose dimensions stay within
@@ -105,8 +136,10 @@ impl Dispatch {
             pipeline,
             bind_group,
             groups: fold_workgroups(spec.workgroups, max),
+            workgroups: spec.workgroups.max(1),
             constants: spec.constants.to_vec(),
             cost: Cost::default(),
+            shape: LaunchShape::Other,
             _params: uniform,
         })
     }
@@ -124,6 +157,34 @@ impl Dispatch {
     /// the planner that knows its shapes estimates them).
     pub fn with_cost(self, cost: Cost) -> Self {
         Self { cost, ..self }
+    }
+
+    /// This launch with its sizes recorded for the cost model.
+    pub fn with_shape(self, shape: LaunchShape) -> Self {
+        Self { shape, ..self }
+    }
+
+    /// The sizes its planner recorded ([`LaunchShape::Other`] where none).
+    pub fn shape(&self) -> LaunchShape {
+        self.shape
+    }
+
+    /// Workgroups launched (before folding onto a 2-D grid).
+    pub fn workgroups(&self) -> u32 {
+        self.workgroups
+    }
+
+    /// Invocations of one workgroup, from the launch's constants (`WG`,
+    /// `WG_X·WG_Y·SK` or `MV_WG`; 1 where it has none of them).
+    pub fn invocations(&self) -> u32 {
+        let c = |n: &str| self.constant(n).map(|v| v as u32);
+        if let Some(wg) = c("WG") {
+            return wg;
+        }
+        if let (Some(x), Some(y)) = (c("WG_X"), c("WG_Y")) {
+            return x * y * c("SK").unwrap_or(1);
+        }
+        c("MV_WG").unwrap_or(1)
     }
 
     /// The launch's arithmetic work and minimum memory traffic (zero

@@ -4,7 +4,7 @@
 
 use crate::error::EngineError;
 use crate::gpu::context::{GpuContext, GpuWeight};
-use crate::gpu::dispatch::{Dispatch, LaunchSpec};
+use crate::gpu::dispatch::{Dispatch, LaunchShape, LaunchSpec};
 use crate::gpu::flip::IndexMap;
 use crate::gpu::profile::{Cost, F32_BYTES, NORM_FLOPS_PER_ELEMENT, SILU_FLOPS};
 use autograsp_kernels::gemm::Params;
@@ -379,7 +379,15 @@ pub fn linear_fused(
         workgroups,
     };
     let buffers = [a, &w.buffer, bias_buf, c, &aux, &side];
-    Ok(Dispatch::new(ctx, spec, &params, &buffers)?.with_cost(cost))
+    let dims = LaunchShape::Tiled {
+        m: shape.m,
+        n: shape.n,
+        k: shape.k,
+        ds_k: 0,
+    };
+    Ok(Dispatch::new(ctx, spec, &params, &buffers)?
+        .with_cost(cost)
+        .with_shape(dims))
 }
 
 /// The caller's shapes checked ([`EngineError::Shape`], as the CPU ops

@@ -31,6 +31,7 @@
 pub mod context;
 pub mod conv1d;
 pub mod conv2d;
+pub mod cost_model;
 pub mod decoder;
 pub mod dispatch;
 pub mod dtype;

@@ -14,7 +14,7 @@
 
 use crate::error::EngineError;
 use crate::gpu::context::{GpuContext, GpuWeight};
-use crate::gpu::dispatch::{Dispatch, LaunchSpec};
+use crate::gpu::dispatch::{Dispatch, LaunchShape, LaunchSpec};
 use crate::gpu::flip::IndexMap;
 use autograsp_kernels::selective_scan::{
     MAX_ENTRIES_PER_INVOCATION, MAX_SUBGROUP_LANES, Params, SubgroupParams,
@@ -262,8 +262,13 @@ pub fn selective_scan_planned(
         workgroups: (shape.d_inner as u32).div_ceil(plan.workgroup / plan.lanes),
     };
     let buffers = [b.xz, b.u, &b.dt_w.buffer, b.dbc, b.a_log_d, b.out];
+    let dims = LaunchShape::Scan {
+        len: shape.len as u32,
+        d_inner: shape.d_inner as u32,
+    };
     match plan.reduction {
         Reduction::Workgroup => Dispatch::new(ctx, spec, &params, &buffers),
         Reduction::Subgroup => Dispatch::new(ctx, spec, &SubgroupParams::from(params), &buffers),
     }
+    .map(|d| d.with_shape(dims))
 }

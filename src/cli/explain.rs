@@ -1,0 +1,130 @@
+//! `autograsp bench --device gpu --explain[=h100]`: the plan this adapter
+//! gets, launch by launch, through the per-dispatch cost model
+//! (`autograsp_engine::gpu::cost_model`): grid, workgroups per compute
+//! unit, FLOPs and bytes, modelled time and what bounds it. Nothing is
+//! timed; on a real GPU `bench --per-kernel` sets the measurement beside
+//! it.
+
+use std::fmt::Write as _;
+
+use autograsp_engine::gpu::cost_model::{
+    Bound, DeviceProfile, Scenario, StepEstimate, estimate_step,
+};
+use autograsp_engine::gpu::{GpuContext, GpuDecoder};
+use autograsp_loaders::ModelWeights;
+use clap::ValueEnum;
+
+use super::common::{DeviceArg, engine_options};
+
+/// Whose figures `--explain` models the plan with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ExplainProfile {
+    /// The adapter in use (rough figures; on lavapipe only the ranking
+    /// means anything).
+    Adapter,
+    /// An H100 SXM (132 SMs, subgroups of 32), with the plan a discrete
+    /// GPU gets: low, mid and high scenarios.
+    H100,
+}
+
+/// Plan the decoder for `weights` on the GPU and print the model's view of
+/// every launch.
+pub fn run(weights: &ModelWeights, profile: ExplainProfile) -> anyhow::Result<()> {
+    let options = engine_options(DeviceArg::Gpu)?;
+    let mut ctx = GpuContext::with_options(&options.gpu_options())?;
+    if profile == ExplainProfile::H100 {
+        // The split-K target a discrete GPU gets.
+        ctx.set_split_k_target(256);
+    }
+    let adapter = ctx.adapter().clone();
+    let decoder = GpuDecoder::with_context(ctx, weights)?;
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get() as u32);
+    let profiles: Vec<DeviceProfile> = match profile {
+        ExplainProfile::Adapter => vec![DeviceProfile::of_adapter(&adapter, cores)],
+        ExplainProfile::H100 => Scenario::ALL.into_iter().map(DeviceProfile::h100).collect(),
+    };
+    let steps: Vec<StepEstimate> = profiles
+        .iter()
+        .map(|p| estimate_step(p, decoder.dispatches()))
+        .collect();
+    // The table under the middle profile (the only one for an adapter).
+    let shown = steps.len() / 2;
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "plan for {} ({} launches, planned on {}); model: {}",
+        match profile {
+            ExplainProfile::Adapter => "this adapter",
+            ExplainProfile::H100 => "a discrete GPU",
+        },
+        decoder.dispatch_count(),
+        adapter.describe(),
+        profiles[shown].name
+    );
+    print_table(&mut out, &steps[shown], &profiles[shown]);
+    let _ = writeln!(
+        out,
+        "step (kernels + {} dispatch gaps + host), modelled, not measured:",
+        steps[shown].launches.len()
+    );
+    for (p, s) in profiles.iter().zip(&steps) {
+        let _ = writeln!(
+            out,
+            "  {:<48} kernels {:7.0} us  gaps {:4.0} us  host {:4.0} us  total {:7.0} us",
+            p.name,
+            s.kernels_us,
+            s.gaps_us,
+            s.host_us,
+            s.total_us()
+        );
+    }
+    print!("{out}");
+    Ok(())
+}
+
+fn print_table(out: &mut String, s: &StepEstimate, p: &DeviceProfile) {
+    let _ = writeln!(
+        out,
+        "{:>2} {:<27} {:<30} {:>10} {:>16} {:>5} {:>4} {:>8} {:>7} {:>7}  bound",
+        "#", "label", "kernel:entry", "grid", "tile/SK/BK", "WG/CU", "rnd", "MFLOP", "MB", "us"
+    );
+    for (i, l) in s.launches.iter().enumerate() {
+        let _ = writeln!(
+            out,
+            "{:>2} {:<27} {:<30} {:>10} {:>16} {:>5} {:>4} {:>8.1} {:>7.2} {:>7.1}  {}{}",
+            i + 1,
+            l.label,
+            l.kernel,
+            format!("{}x{}", l.workgroups, l.invocations),
+            l.tile,
+            l.per_cu,
+            l.rounds.map_or("-".to_string(), |r| r.to_string()),
+            l.flops / 1e6,
+            l.bytes / 1e6,
+            l.us,
+            l.bound.name(),
+            if l.grid_below_cus { ", grid<CUs" } else { "" }
+        );
+    }
+    let count = |b: Bound| s.launches.iter().filter(|l| l.bound == b).count();
+    let below = s.launches.iter().filter(|l| l.grid_below_cus).count();
+    let flops: f64 = s.launches.iter().map(|l| l.flops).sum();
+    let _ = writeln!(
+        out,
+        "(grid = workgroups x invocations; tile = BMxBN/k-groups/K depth, xS = K split over S workgroups, pf = K tiles prefetched; WG/CU on the busiest of {} compute units; rnd = K rounds per workgroup, tokens for a scan)",
+        p.compute_units
+    );
+    let _ = writeln!(
+        out,
+        "{} launches, {:.2} GFLOP; bound by latency {}, issue {}, DRAM {}, L2 {}, FP32 peak {}; grids below {} workgroups: {}",
+        s.launches.len(),
+        flops / 1e9,
+        count(Bound::Latency),
+        count(Bound::Issue),
+        count(Bound::Dram),
+        count(Bound::L2),
+        count(Bound::Fp32),
+        p.compute_units,
+        below
+    );
+}
