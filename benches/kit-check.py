@@ -31,7 +31,7 @@ def main():
     for line in lines[1:]:
         name, code, _seconds = line.split("\t")
         steps[name] = int(code)
-    for name in ("env", "devices", "gpu_ops", "gpu_decoder", "verify", "bench"):
+    for name in ("env", "devices", "verify", "explain", "explain_h100", "bench", "bench_portable", "gpu_ops", "gpu_decoder"):
         if name not in steps:
             problems.append(f"step {name} did not run")
     for name, code in steps.items():
@@ -74,6 +74,17 @@ def main():
         print(f"kit-check: bench on {device}: median {bench.get('median_ms')} ms over {bench.get('steps')} steps")
     except (OSError, ValueError) as e:
         problems.append(f"bench.json: {e}")
+
+    try:
+        portable = json.loads((res / "bench-portable.json").read_text())
+        if bench.get("median_ms") and portable.get("median_ms"):
+            print(
+                f"kit-check: discrete plan / portable plan, same machine: "
+                f"{bench['median_ms'] / portable['median_ms']:.2f}x "
+                f"({bench['median_ms']:.3f} / {portable['median_ms']:.3f} ms)"
+            )
+    except (OSError, ValueError, NameError) as e:
+        problems.append(f"bench-portable.json: {e}")
 
     for p in problems:
         print(f"kit-check: {p}", file=sys.stderr)

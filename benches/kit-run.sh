@@ -12,11 +12,16 @@
 #   env          the machine, nvidia-smi and vulkaninfo where installed,
 #                and which Vulkan driver (ICD) and loader are used
 #   devices      autograsp devices
+#   verify       autograsp verify --device gpu (paper-size random model)
+#   explain      autograsp bench --device gpu --explain: the cost model of
+#                the plan this adapter gets; explain_h100 the same on the
+#                H100 model's figures (--explain=h100)
+#   bench        autograsp bench --device gpu --config paper --per-kernel --json
+#   bench_portable  the same with AUTOGRASP_GPU_PLAN=portable (the plan of
+#                before the discrete plan), for a same-machine ratio
 #   gpu_ops      every kernel against its CPU reference (tests/gpu_ops.rs)
 #   gpu_decoder  the whole decoder against the PyTorch fixtures and the CPU
 #                (tests/gpu_decoder.rs); both with AUTOGRASP_REQUIRE_GPU=1
-#   verify       autograsp verify --device gpu (paper-size random model)
-#   bench        autograsp bench --device gpu --config paper --per-kernel --json
 #
 # The Vulkan driver: VK_DRIVER_FILES / VK_ICD_FILENAMES when set; else the
 # ICD manifests in the standard folders; else, where NVIDIA's
@@ -26,7 +31,7 @@
 # (AUTOGRASP_KIT_LOADER=bundled|system forces one).
 #
 # Environment passed through: AUTOGRASP_ADAPTER (adapter name substring),
-# AUTOGRASP_FORCE_F32, WGPU_BACKEND (default vulkan).
+# AUTOGRASP_FORCE_F32, AUTOGRASP_GPU_PLAN, WGPU_BACKEND (default vulkan).
 # KIT_TIME_SCALE multiplies every step's time limit (default 1);
 # KIT_BENCH_STEPS and KIT_BENCH_WARMUP set the bench's measured and
 # warm-up steps (default 100 and 3);
@@ -175,16 +180,23 @@ env_report() {
 }
 
 log "results in $res; binaries in $bin"
-# The limits add up to 290 s (times KIT_TIME_SCALE).
-step env 15 env.txt env_report
-step devices 20 devices.txt "$bin/autograsp" devices
+# The limits add up to 286 s (times KIT_TIME_SCALE). The quick steps that
+# give figures come first, so that slow or stuck tests cannot cost them.
 steps=${KIT_BENCH_STEPS:-100}
+warmup=${KIT_BENCH_WARMUP:-3}
+step env 10 env.txt env_report
+step devices 15 devices.txt "$bin/autograsp" devices
+step verify 20 verify.json "$bin/autograsp" verify --device gpu --json
+step explain 8 explain.txt "$bin/autograsp" bench --device gpu --config paper --explain
+step explain_h100 8 explain-h100.txt "$bin/autograsp" bench --device gpu --config paper --explain=h100
+step bench 25 bench.json "$bin/autograsp" bench --device gpu --config paper --per-kernel --json \
+    --steps "$steps" --warmup "$warmup"
+step bench_portable 20 bench-portable.json env AUTOGRASP_GPU_PLAN=portable \
+    "$bin/autograsp" bench --device gpu --config paper --per-kernel --json --steps "$steps" --warmup "$warmup"
 # shellcheck disable=SC2086 # the filters are words
-step gpu_ops 85 test-gpu-ops.txt "$bin/gpu_ops" --test-threads=1 ${KIT_GPU_OPS_TESTS:-}
+step gpu_ops 75 test-gpu-ops.txt "$bin/gpu_ops" --test-threads=1 ${KIT_GPU_OPS_TESTS:-}
 # shellcheck disable=SC2086
-step gpu_decoder 120 test-gpu-decoder.txt "$bin/gpu_decoder" --test-threads=1 ${KIT_GPU_DECODER_TESTS:-}
-step verify 25 verify.json "$bin/autograsp" verify --device gpu --json
-step bench 25 bench.json "$bin/autograsp" bench --device gpu --config paper --per-kernel --json --steps "$steps" --warmup "${KIT_BENCH_WARMUP:-3}"
+step gpu_decoder 105 test-gpu-decoder.txt "$bin/gpu_decoder" --test-threads=1 ${KIT_GPU_DECODER_TESTS:-}
 
 failed=$(awk -F'\t' 'NR > 1 && $2 != 0 { printf "%s(%s) ", $1, $2 }' "$res/steps.tsv")
 if [[ -n "$failed" ]]; then

@@ -16,7 +16,9 @@
 //
 // Tiling is that of `gemm.wgsl` (`common/tile.wgsl`, appended by the host):
 // (8*WG_Y) x (4*WG_X) outputs per workgroup, 8x4 per invocation, BK-deep
-// K tiles, K split over SK k-groups inside the workgroup. `conv_vec4` needs
+// K tiles, K split over SK k-groups inside the workgroup or over SPLITS
+// workgroups of the dispatch (the last of a tile reduces, with the fused
+// downsample's sums as a second block). `conv_vec4` needs
 // Cin % BK == 0 (a K tile then lies in one input pixel: vec4 loads, no
 // index arithmetic per element); `conv_scalar` takes any Cin; `conv_rgb8`
 // is `conv_scalar` on an RGB8 frame (Cin == 3, bytes packed four to a
@@ -52,13 +54,15 @@ override WG_Y: u32 = 4u;
 override SK: u32 = 1u;
 // Bounds checks on M, N and K (spatial padding is always checked).
 override CHECK_BOUNDS: bool = true;
-// K-tile depth (a multiple of 4, at most 32).
+// K-tile depth (a multiple of 4, at most 64).
 override BK: u32 = 32u;
 override BM: u32 = 8u * WG_Y;
 override BN: u32 = 4u * WG_X;
 // Workgroup memory in vec4s (the host sizes it, see common/tile.wgsl; the
 // default is the portable 16 KiB, which the default 32x64 tile fits).
 override TILE_MEM: u32 = 1024u;
+// Workgroups splitting each tile's K (1: none).
+override SPLITS: u32 = 1u;
 override HAS_RES: bool = false;
 // The residual is the block's downsample, computed here (`conv_vec4`).
 override HAS_DS: bool = false;
@@ -79,6 +83,8 @@ override RELU: bool = true;
 // (the host binds placeholders otherwise).
 @group(0) @binding(6) var<storage, read> ds_x4: array<vec4<f32>>;
 @group(0) @binding(7) var<storage, read> ds_w4: array<vec4<wt>>;
+// SPLITS > 1: the per-tile counters and partials (see common/tile.wgsl).
+@group(0) @binding(8) var<storage, read_write> splitk: array<atomic<u32>>;
 
 // HAS_DS: this invocation's 8x4 block of the downsample's sums (rows and
 // columns of a block are row % 8, col % 4: tiles start at multiples of 16).
@@ -129,10 +135,12 @@ const MAX_ITEMS: u32 = 8u;
 @compute @workgroup_size(WG_X, WG_Y, SK)
 fn conv_vec4(
     @builtin(local_invocation_id) lid3: vec3<u32>,
+    @builtin(local_invocation_index) lin: u32,
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let o = tile_origin(wid, nwg, p.cout);
+    let ts = tile_split(wid, nwg, p.m, p.cout);
+    let o = tile_origin(wid, nwg, p.m, p.cout);
     let n0 = o.x;
     let m0 = o.y;
     if (m0 >= p.m) {
@@ -156,8 +164,8 @@ fn conv_vec4(
         ix0[j] = i32(ox * p.stride) - i32(p.pad);
     }
     var acc: array<vec4<f32>, 8u>;
-    let rounds = k_rounds(p.kdim);
-    for (var rd = 0u; rd < rounds; rd++) {
+    let kr = split_range(k_rounds(p.kdim), ts.y);
+    for (var rd = kr.x; rd < kr.y; rd++) {
         let kbase = (rd * SK + g) * BK;
         let tile_live = kbase < p.kdim;
         if (tile_live) {
@@ -192,20 +200,41 @@ fn conv_vec4(
     reduce_k_groups(g, lid3.x, lid3.y, &acc);
     if (HAS_DS) {
         workgroupBarrier(); // k-group 0 has read the partials
-        downsample(g, m0, n0, lid3.x, lid3.y, lid);
+        downsample(g, m0, n0, lid3.x, lid3.y, lid, ts.y);
+    }
+    if (SPLITS > 1u) {
+        // the sums and (HAS_DS) the downsample's, as two blocks
+        let blocks = select(1u, 2u, HAS_DS);
+        let tiles = tiles_of(p.m, p.cout);
+        if (g == 0u) {
+            split_store(split_word(tiles, ts.x, ts.y, 0u, blocks, lid3.x, lid3.y), acc);
+            if (HAS_DS) {
+                split_store(split_word(tiles, ts.x, ts.y, 1u, blocks, lid3.x, lid3.y), ds_acc);
+            }
+        }
+        if (!split_arrive(ts.x, lin)) {
+            return; // another workgroup of this tile finishes it (uniform)
+        }
+        if (g == 0u) {
+            acc = split_sum(tiles, ts.x, 0u, blocks, lid3.x, lid3.y);
+            if (HAS_DS) {
+                ds_acc = split_sum(tiles, ts.x, 1u, blocks, lid3.x, lid3.y);
+            }
+        }
     }
     epilogue(g, m0, n0, lid3.x, lid3.y, acc, p.m, p.cout);
 }
 
 // HAS_DS: ds_acc = the 1x1, stride ds_stride convolution of the block's
 // input for this tile (the same k-group split and reduction as the main
-// loop; every invocation calls it).
-fn downsample(g: u32, m0: u32, n0: u32, tx: u32, ty: u32, lid: u32) {
+// loop, and split `split`'s share of its rounds; every invocation calls
+// it).
+fn downsample(g: u32, m0: u32, n0: u32, tx: u32, ty: u32, lid: u32, split: u32) {
     let nthreads = WG_X * WG_Y;
     let kq_per_row = BK / 4u;
     var acc2: array<vec4<f32>, 8u>;
-    let rounds = k_rounds(p.ds_cin);
-    for (var rd = 0u; rd < rounds; rd++) {
+    let kr = split_range(k_rounds(p.ds_cin), split);
+    for (var rd = kr.x; rd < kr.y; rd++) {
         let k0 = (rd * SK + g) * BK;
         let tile_live = k0 < p.ds_cin;
         if (tile_live) {
@@ -247,10 +276,12 @@ fn downsample(g: u32, m0: u32, n0: u32, tx: u32, ty: u32, lid: u32) {
 @compute @workgroup_size(WG_X, WG_Y, SK)
 fn conv_scalar(
     @builtin(local_invocation_id) lid3: vec3<u32>,
+    @builtin(local_invocation_index) lin: u32,
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let o = tile_origin(wid, nwg, p.cout);
+    let ts = tile_split(wid, nwg, p.m, p.cout);
+    let o = tile_origin(wid, nwg, p.m, p.cout);
     let n0 = o.x;
     let m0 = o.y;
     if (m0 >= p.m) {
@@ -260,8 +291,8 @@ fn conv_scalar(
     let lid = lid3.x + lid3.y * WG_X;
     let nthreads = WG_X * WG_Y;
     var acc: array<vec4<f32>, 8u>;
-    let rounds = k_rounds(p.kdim);
-    for (var rd = 0u; rd < rounds; rd++) {
+    let kr = split_range(k_rounds(p.kdim), ts.y);
+    for (var rd = kr.x; rd < kr.y; rd++) {
         let k0 = (rd * SK + g) * BK;
         let tile_live = k0 < p.kdim;
         if (tile_live) {
@@ -285,16 +316,21 @@ fn conv_scalar(
         workgroupBarrier();
     }
     reduce_k_groups(g, lid3.x, lid3.y, &acc);
+    if (!split_k_finish(p.m, p.cout, ts, g, lid3.x, lid3.y, lin, &acc)) {
+        return; // another workgroup of this tile finishes it (uniform)
+    }
     epilogue(g, m0, n0, lid3.x, lid3.y, acc, p.m, p.cout);
 }
 
 @compute @workgroup_size(WG_X, WG_Y, SK)
 fn conv_rgb8(
     @builtin(local_invocation_id) lid3: vec3<u32>,
+    @builtin(local_invocation_index) lin: u32,
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let o = tile_origin(wid, nwg, p.cout);
+    let ts = tile_split(wid, nwg, p.m, p.cout);
+    let o = tile_origin(wid, nwg, p.m, p.cout);
     let n0 = o.x;
     let m0 = o.y;
     if (m0 >= p.m) {
@@ -310,8 +346,8 @@ fn conv_rgb8(
     const MEAN = vec3<f32>(0.485, 0.456, 0.406);
     const STD = vec3<f32>(0.229, 0.224, 0.225);
     var acc: array<vec4<f32>, 8u>;
-    let rounds = k_rounds(p.kdim);
-    for (var rd = 0u; rd < rounds; rd++) {
+    let kr = split_range(k_rounds(p.kdim), ts.y);
+    for (var rd = kr.x; rd < kr.y; rd++) {
         let k0 = (rd * SK + g) * BK;
         let tile_live = k0 < p.kdim;
         if (tile_live) {
@@ -338,5 +374,8 @@ fn conv_rgb8(
         workgroupBarrier();
     }
     reduce_k_groups(g, lid3.x, lid3.y, &acc);
+    if (!split_k_finish(p.m, p.cout, ts, g, lid3.x, lid3.y, lin, &acc)) {
+        return; // another workgroup of this tile finishes it (uniform)
+    }
     epilogue(g, m0, n0, lid3.x, lid3.y, acc, p.m, p.cout);
 }

@@ -16,7 +16,9 @@
 //
 // The tiling (`common/tile.wgsl`, appended by the host) is shared with
 // conv2d.wgsl; with SK > 1 a workgroup splits K over SK groups of
-// invocations and reduces them itself (one launch, no partials buffer).
+// invocations and reduces them itself (one launch, no partials buffer);
+// with SPLITS > 1 the K of each tile is split over SPLITS workgroups of the
+// dispatch, the last of which reduces (see common/tile.wgsl).
 //
 // Fused A prologues (`gemm_vec4` only), replacing the launch that produced
 // A (each applied to an A element as it is loaded, so A is never written):
@@ -57,13 +59,15 @@ override WG_Y: u32 = 4u;
 // k-groups splitting K inside the workgroup (split-K).
 override SK: u32 = 1u;
 override CHECK_BOUNDS: bool = true;
-// K-tile depth (a multiple of 4, at most 32).
+// K-tile depth (a multiple of 4, at most 64).
 override BK: u32 = 32u;
 override BM: u32 = 8u * WG_Y;
 override BN: u32 = 4u * WG_X;
 // Workgroup memory in vec4s (the host sizes it, see common/tile.wgsl; the
 // default is the portable 16 KiB, which the default 32x64 tile fits).
 override TILE_MEM: u32 = 1024u;
+// Workgroups splitting each tile's K (1: none).
+override SPLITS: u32 = 1u;
 override HAS_BIAS: bool = true;
 // Add the previous contents of C (in-place residual `x += f(x)`).
 override ACCUMULATE: bool = false;
@@ -86,6 +90,8 @@ override MV_WG: u32 = 256u;
 @group(0) @binding(5) var<storage, read> aux4: array<vec4<f32>>;
 // CONV_A's copy of A (the host binds C here otherwise; unwritten).
 @group(0) @binding(6) var<storage, read_write> side4: array<vec4<f32>>;
+// SPLITS > 1: the per-tile counters and partials (see common/tile.wgsl).
+@group(0) @binding(7) var<storage, read_write> splitk: array<atomic<u32>>;
 
 // A-load items per invocation in `load_a_vec4` (BM*BK/4 over WG_X*WG_Y
 // invocations: 8*BK/BN, at most 8 as the host keeps it).
@@ -240,7 +246,8 @@ fn gemm_vec4(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let o = tile_origin(wid, nwg, p.n);
+    let ts = tile_split(wid, nwg, p.m, p.n);
+    let o = tile_origin(wid, nwg, p.m, p.n);
     if (o.y >= p.m) {
         return; // a whole padding workgroup of the folded grid (uniform)
     }
@@ -250,8 +257,8 @@ fn gemm_vec4(
         norm_rows(o.y, lin);
     }
     var acc: array<vec4<f32>, 8u>;
-    let rounds = k_rounds(p.k);
-    for (var r = 0u; r < rounds; r++) {
+    let kr = split_range(k_rounds(p.k), ts.y);
+    for (var r = kr.x; r < kr.y; r++) {
         let k0 = (r * SK + g) * BK;
         let live = k0 < p.k;
         if (live) {
@@ -265,24 +272,29 @@ fn gemm_vec4(
         workgroupBarrier();
     }
     reduce_k_groups(g, lid3.x, lid3.y, &acc);
+    if (!split_k_finish(p.m, p.n, ts, g, lid3.x, lid3.y, lin, &acc)) {
+        return; // another workgroup of this tile finishes it (uniform)
+    }
     epilogue(g, o.y, o.x, lid3.x, lid3.y, acc, p.m, p.n);
 }
 
 @compute @workgroup_size(WG_X, WG_Y, SK)
 fn gemm_scalar(
     @builtin(local_invocation_id) lid3: vec3<u32>,
+    @builtin(local_invocation_index) lin: u32,
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let o = tile_origin(wid, nwg, p.n);
+    let ts = tile_split(wid, nwg, p.m, p.n);
+    let o = tile_origin(wid, nwg, p.m, p.n);
     if (o.y >= p.m) {
         return; // a whole padding workgroup of the folded grid (uniform)
     }
     let g = lid3.z;
     let lid = lid3.x + lid3.y * WG_X;
     var acc: array<vec4<f32>, 8u>;
-    let rounds = k_rounds(p.k);
-    for (var r = 0u; r < rounds; r++) {
+    let kr = split_range(k_rounds(p.k), ts.y);
+    for (var r = kr.x; r < kr.y; r++) {
         let k0 = (r * SK + g) * BK;
         let live = k0 < p.k;
         if (live) {
@@ -296,6 +308,9 @@ fn gemm_scalar(
         workgroupBarrier();
     }
     reduce_k_groups(g, lid3.x, lid3.y, &acc);
+    if (!split_k_finish(p.m, p.n, ts, g, lid3.x, lid3.y, lin, &acc)) {
+        return; // another workgroup of this tile finishes it (uniform)
+    }
     epilogue(g, o.y, o.x, lid3.x, lid3.y, acc, p.m, p.n);
 }
 

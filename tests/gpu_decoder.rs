@@ -12,7 +12,7 @@ mod gpu_support;
 
 use std::path::PathBuf;
 
-use autograsp_engine::gpu::context::GpuOptions;
+use autograsp_engine::gpu::context::{GpuOptions, GpuPlan};
 use autograsp_engine::gpu::{GpuDecoder, ProfileMode};
 use autograsp_engine::{CpuDecoder, EngineError, Policy, PolicyInput, Trace};
 use autograsp_loaders::{DType, ModelConfig, ModelWeights};
@@ -68,13 +68,7 @@ fn load_case(name: &str) -> Option<(ModelWeights, Case)> {
 }
 
 fn gpu_decoder(test: &str, w: &ModelWeights, allow_f16: bool) -> Option<GpuDecoder> {
-    let ctx = context_with(
-        test,
-        &GpuOptions {
-            adapter: std::env::var("AUTOGRASP_ADAPTER").ok(),
-            allow_f16,
-        },
-    )?;
+    let ctx = context_with(test, &gpu_support::options(allow_f16))?;
     Some(GpuDecoder::with_context(ctx, w).unwrap())
 }
 
@@ -259,23 +253,29 @@ fn random_models_of_several_configs_gpu_equals_cpu() {
         let trace = gpu.infer_traced(&input).unwrap();
         compare(&format!("init #{i} gpu vs cpu"), &trace, &cpu, STAGE_TOL);
         if i == 2 {
-            // The same model planned as for a discrete GPU (split-K launches).
-            let mut ctx = context_with(test, &GpuOptions::default()).unwrap();
-            ctx.set_split_k_target(256);
-            let mut gpu = GpuDecoder::with_context(ctx, &w).unwrap();
-            let splits = gpu
-                .dispatches()
-                .filter(|d| d.constant("SK").is_some_and(|sk| sk > 1.0))
-                .count();
-            eprintln!("{what}, split-K planning: {splits} split launches");
-            assert!(splits > 0);
-            let trace = gpu.infer_traced(&input).unwrap();
-            compare(
-                &format!("init #{i} split-K gpu vs cpu"),
-                &trace,
-                &cpu,
-                STAGE_TOL,
-            );
+            // The same model planned as a discrete GPU got it before (split-K
+            // k-groups) and as it gets it now (split-K across workgroups).
+            for (plan, constant) in [(GpuPlan::Portable, "SK"), (GpuPlan::Discrete, "SPLITS")] {
+                let mut ctx = context_with(test, &GpuOptions::default()).unwrap();
+                ctx.set_plan(plan);
+                if plan == GpuPlan::Portable {
+                    ctx.set_split_k_target(256);
+                }
+                let mut gpu = GpuDecoder::with_context(ctx, &w).unwrap();
+                let splits = gpu
+                    .dispatches()
+                    .filter(|d| d.constant(constant).is_some_and(|s| s > 1.0))
+                    .count();
+                eprintln!("{what}, {} plan: {splits} split launches", plan.name());
+                assert!(splits > 0);
+                let trace = gpu.infer_traced(&input).unwrap();
+                compare(
+                    &format!("init #{i} {} plan gpu vs cpu", plan.name()),
+                    &trace,
+                    &cpu,
+                    STAGE_TOL,
+                );
+            }
         }
     }
 }
@@ -296,10 +296,15 @@ fn paper_step_is_one_submission_and_split_k_adds_no_launches() {
         latent: &latent,
     };
     let mut counts = Vec::new();
-    for target in [None, Some(256)] {
+    for (plan, target) in [
+        (GpuPlan::Portable, None),
+        (GpuPlan::Portable, Some(256)),
+        (GpuPlan::Discrete, None),
+    ] {
         let Some(mut ctx) = context_with(test, &GpuOptions::default()) else {
             return;
         };
+        ctx.set_plan(plan);
         if let Some(t) = target {
             ctx.set_split_k_target(t);
         }
@@ -307,24 +312,84 @@ fn paper_step_is_one_submission_and_split_k_adds_no_launches() {
         assert_eq!(gpu.dispatches_per_step(), 0, "no step yet");
         let split: Vec<String> = gpu
             .dispatches()
-            .filter(|d| d.constant("SK").is_some_and(|sk| sk > 1.0))
+            .filter(|d| {
+                d.constant("SK").is_some_and(|sk| sk > 1.0)
+                    || d.constant("SPLITS").is_some_and(|s| s > 1.0)
+            })
             .map(|d| d.label.clone())
             .collect();
         gpu.infer(&input).unwrap();
         eprintln!(
-            "paper step, split-K target {target:?}: {} dispatches, {} submissions, {} with split-K: {split:?}",
+            "paper step, {} plan, split-K target {target:?}: {} dispatches, {} submissions, {} with split-K: {split:?}",
+            plan.name(),
             gpu.dispatches_per_step(),
             gpu.submissions_per_step(),
             split.len()
         );
         assert_eq!(gpu.dispatches_per_step(), gpu.dispatch_count());
         assert_eq!(gpu.submissions_per_step(), 1);
-        if target.is_some() {
+        if target.is_some() || plan == GpuPlan::Discrete {
             assert!(!split.is_empty(), "discrete planning splits small grids");
         }
         counts.push(gpu.dispatches_per_step());
     }
-    assert_eq!(counts[0], counts[1], "split-K must not add launches");
+    assert!(
+        counts.iter().all(|&c| c == counts[0]),
+        "split-K must not add launches: {counts:?}"
+    );
+    assert!(counts[0] <= 61, "{} launches", counts[0]);
+}
+
+/// The discrete plan (tiles sized from the device's workgroup memory, K
+/// split across workgroups where grids are small), forced on this adapter:
+/// the paper-size step in one submission of at most 61 launches, every
+/// stage as the CPU computes it, the small grids (x_proj, out_proj, layer 4)
+/// split, and a second step on new inputs right too (the split counters
+/// are back at 0 after every step).
+#[test]
+fn paper_step_in_the_discrete_plan_matches_cpu_at_every_stage() {
+    let test = "paper_step_in_the_discrete_plan_matches_cpu_at_every_stage";
+    let cfg = ModelConfig::paper();
+    let w = autograsp_loaders::init::random_weights(&cfg, 3, DType::F32).unwrap();
+    let Some(mut ctx) = context_with(test, &GpuOptions::default()) else {
+        return;
+    };
+    ctx.set_plan(GpuPlan::Discrete);
+    // A paper step on lavapipe takes seconds, and much longer on a loaded
+    // CI host (the discrete plan's many small workgroups suit a CPU
+    // adapter least): room beyond the default 120 s before "hung".
+    ctx.set_poll_timeout(std::time::Duration::from_secs(600));
+    let mut gpu = GpuDecoder::with_context(ctx, &w).unwrap();
+    for needle in ["x_proj", "out_proj", "layer4"] {
+        let split = gpu
+            .dispatches()
+            .filter(|d| d.label.contains(needle))
+            .all(|d| d.constant("SPLITS").is_some_and(|s| s > 1.0));
+        assert!(split, "every {needle} launch splits K across workgroups");
+    }
+    for seed in [21, 22] {
+        let (frame, proprio, latent) = random_input(&cfg, seed);
+        let input = PolicyInput {
+            frame: &frame,
+            proprio: &proprio,
+            latent: &latent,
+        };
+        let cpu = cpu_trace(&w, &input);
+        let trace = gpu.infer_traced(&input).unwrap();
+        compare(
+            &format!("paper, discrete plan, input {seed}"),
+            &trace,
+            &cpu,
+            STAGE_TOL,
+        );
+        gpu.infer(&input).unwrap();
+        assert_eq!(gpu.submissions_per_step(), 1);
+        assert!(
+            gpu.dispatches_per_step() <= 61,
+            "{}",
+            gpu.dispatches_per_step()
+        );
+    }
 }
 
 #[test]
@@ -436,6 +501,7 @@ fn adapter_selection_by_name_and_error_listing_adapters() {
     let again = autograsp_engine::gpu::GpuContext::with_options(&GpuOptions {
         adapter: Some(part.clone()),
         allow_f16: true,
+        ..GpuOptions::default()
     })
     .unwrap();
     assert!(again.adapter().name.to_uppercase().contains(&part));
@@ -443,6 +509,7 @@ fn adapter_selection_by_name_and_error_listing_adapters() {
     let err = autograsp_engine::gpu::GpuContext::with_options(&GpuOptions {
         adapter: Some("no-such-adapter-xyz".into()),
         allow_f16: true,
+        ..GpuOptions::default()
     })
     .unwrap_err();
     let msg = err.to_string();

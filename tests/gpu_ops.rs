@@ -31,7 +31,7 @@ use autograsp_engine::ops::layer_norm::NormParams;
 use autograsp_engine::ops::linear::LinearWeights;
 use autograsp_loaders::weights::fold_batch_norm;
 use autograsp_loaders::{DType, LayerNormParams, ModelConfig, ModelWeights, Param};
-use gpu_support::{check, context, random, to_f16_exact};
+use gpu_support::{PLANNINGS, check, context, plan_as, random, to_f16_exact};
 
 /// F32 kernels agree with the CPU to rounding; this bounds every op test.
 const TOL: f32 = 1e-4;
@@ -82,7 +82,7 @@ fn gemm_case(
         c_off: 0,
         pad: 0,
     };
-    let v = variant(&shape, ctx.split_k_target());
+    let v = variant(&shape, &ctx.tile_plan());
     let d = linear(
         ctx,
         "gemm",
@@ -95,8 +95,11 @@ fn gemm_case(
     )
     .unwrap();
     assert_eq!(d.constant("SK").unwrap_or(1.0), v.k_groups as f64);
+    assert_eq!(d.constant("SPLITS").unwrap_or(1.0), v.splits as f64);
     let split = if v.k_groups > 1 {
         format!(" split-K x{}", v.k_groups)
+    } else if v.splits > 1 {
+        format!(" split-K across x{} workgroups", v.splits)
     } else {
         String::new()
     };
@@ -211,8 +214,9 @@ fn conv_case(
         &o_buf,
     )
     .unwrap();
-    let entry = match d.constant("SK") {
-        Some(sk) if sk > 1.0 => format!("{} split-K x{sk}", d.entry),
+    let entry = match (d.constant("SK"), d.constant("SPLITS")) {
+        (Some(sk), _) if sk > 1.0 => format!("{} split-K x{sk}", d.entry),
+        (_, Some(s)) if s > 1.0 => format!("{} split-K across x{s} workgroups", d.entry),
         _ => d.entry.to_string(),
     };
     let got = ctx
@@ -286,8 +290,8 @@ fn stem_on_rgb8_matches_cpu_image_norm_then_conv() {
         return;
     };
     let mut seed = 4000;
-    for target in [1, 256] {
-        ctx.set_split_k_target(target);
+    for planning in PLANNINGS {
+        plan_as(&mut ctx, planning);
         for f16 in [false, true] {
             for &(h, w, cout, (k, stride, pad)) in &[
                 (1, 1, 1, (7, 2, 3)),      // one pixel: all padding but the centre
@@ -422,8 +426,8 @@ fn conv2_with_fused_downsample_matches_cpu_downsample_then_conv2() {
         return;
     };
     let mut seed = 5000;
-    for target in [1, 256] {
-        ctx.set_split_k_target(target);
+    for planning in PLANNINGS {
+        plan_as(&mut ctx, planning);
         for f16 in [false, true] {
             // (block input h, w, cin), block width cout
             let cases: [((usize, usize, usize), usize); 4] = [
@@ -514,10 +518,17 @@ fn split_k_gemm_and_conv_match_cpu() {
     let Some(mut ctx) = context("split_k_gemm_and_conv_match_cpu") else {
         return;
     };
-    // Plan as for a discrete GPU: small grids split K over workgroups.
-    ctx.set_split_k_target(256);
+    // Plan as for a discrete GPU: small grids split K, inside workgroups
+    // (the portable plan at target 256), then across them (the discrete
+    // plan).
     let mut seed = 1000;
-    for f16 in [false, true] {
+    for (planning, f16) in [
+        (PLANNINGS[1], false),
+        (PLANNINGS[1], true),
+        (PLANNINGS[2], false),
+        (PLANNINGS[2], true),
+    ] {
+        plan_as(&mut ctx, planning);
         for &(shape, lda, off, bias, acc) in &[
             ((131, 48, 1024), 1024, 0, false, false), // x_proj at d = 512
             ((131, 512, 1024), 1024, 0, false, true), // out_proj, residual
@@ -539,6 +550,54 @@ fn split_k_gemm_and_conv_match_cpu() {
     }
 }
 
+/// The discrete plan's split across workgroups leaves its counters at 0:
+/// the same launches, run again on new inputs, give the new products (a
+/// counter left behind would leave the output of the first run), and the
+/// same inputs give the same bits (the partials are added in split order,
+/// whichever workgroup arrives last).
+#[test]
+fn split_k_across_workgroups_resets_its_counters_and_is_deterministic() {
+    let Some(mut ctx) =
+        context("split_k_across_workgroups_resets_its_counters_and_is_deterministic")
+    else {
+        return;
+    };
+    plan_as(&mut ctx, PLANNINGS[2]);
+    let (m, n, k) = (131, 64, 1024); // x_proj at d = 512
+    let w = random(7100, n * k, 1.0 / (k as f32).sqrt());
+    let wb = ctx.upload_weight("w", &w, false);
+    let ab = ctx.storage_f32("a", m * k);
+    let cb = ctx.storage_f32("c", m * n);
+    let shape = GemmShape::dense(m, n, k);
+    let d = linear(&mut ctx, "x_proj", shape, &ab, &wb, None, &cb, false).unwrap();
+    let splits = d.constant("SPLITS").unwrap_or(1.0);
+    assert!(splits > 1.0, "x_proj splits across workgroups");
+    let wt = LinearWeights::from_rows(&w, n, k, None).weight_t;
+    let mut first = Vec::new();
+    for (round, seed) in [7101, 7102, 7101].into_iter().enumerate() {
+        let a = random(seed, m * k, 1.0);
+        let bytes: Vec<u8> = a.iter().flat_map(|v| v.to_le_bytes()).collect();
+        ctx.write(&ab, 0, &bytes);
+        let got = ctx
+            .run(std::slice::from_ref(&d), &[(&cb, m * n)])
+            .unwrap()
+            .remove(0);
+        let mut want = vec![0.0; m * n];
+        ops::gemm::matmul_lda(m, n, k, &a, k, &wt, &mut want, true).unwrap();
+        check(
+            &format!("x_proj split x{splits}, run {round}"),
+            &got,
+            &want,
+            TOL,
+        );
+        if round == 0 {
+            first = got;
+        } else if round == 2 {
+            assert!(first == got, "the same inputs give the same bits");
+        }
+    }
+}
+
 /// Shapes one short of and one past the 8x4-per-invocation tiles (16, 48
 /// or 64 rows, 32 or 64 columns, 32-deep K, 8 and 16 under split-K), in
 /// each dimension, under both plannings.
@@ -548,8 +607,8 @@ fn gemm_and_conv_straddle_the_tile_sizes() {
         return;
     };
     let mut seed = 6000;
-    for target in [1, 256] {
-        ctx.set_split_k_target(target);
+    for planning in PLANNINGS {
+        plan_as(&mut ctx, planning);
         for &((m, n, k), f16) in &[
             ((2, 1, 1), false),       // one column, K of 1
             ((15, 31, 31), false),    // one short of 16 x 32 x 32
@@ -755,9 +814,10 @@ fn fused_norm_gemm_matches_cpu_two_norm_then_gemm() {
         return;
     };
     let mut seed = 2000;
-    for target in [1, 256] {
-        // lavapipe planning, then discrete planning (split-K k-groups).
-        ctx.set_split_k_target(target);
+    for planning in PLANNINGS {
+        // lavapipe planning, then discrete planning: split-K k-groups (as
+        // before), split-K across workgroups (the discrete plan).
+        plan_as(&mut ctx, planning);
         for f16 in [false, true] {
             for &(rows, d, n, split, offset) in &[
                 (2, 4, 8, 1, 0.0),           // smallest tiled shape
@@ -781,7 +841,7 @@ fn fused_norm_gemm_matches_cpu_two_norm_then_gemm() {
                 let wb = ctx.upload_weight("w", &w, f16);
                 let cb = ctx.storage_f32("c", rows * n);
                 let shape = GemmShape::dense(rows, n, d);
-                let v = variant(&shape, ctx.split_k_target());
+                let v = variant(&shape, &ctx.tile_plan());
                 let dsp = linear_fused(
                     &mut ctx,
                     "norm+gemm",
@@ -832,8 +892,8 @@ fn fused_conv1d_gemm_matches_cpu_conv1d_then_gemm() {
         return;
     };
     let mut seed = 3000;
-    for target in [1, 256] {
-        ctx.set_split_k_target(target);
+    for planning in PLANNINGS {
+        plan_as(&mut ctx, planning);
         for f16 in [false, true] {
             for &(len, di, n, k, l_rev, rev) in &[
                 (2, 4, 6, 4, 2, true),          // shorter than the kernel
@@ -863,7 +923,7 @@ fn fused_conv1d_gemm_matches_cpu_conv1d_then_gemm() {
                     lda: (2 * di) as u32,
                     ..GemmShape::dense(len, n, di)
                 };
-                let v = variant(&shape, ctx.split_k_target());
+                let v = variant(&shape, &ctx.tile_plan());
                 let dsp = linear_fused(
                     &mut ctx,
                     "conv1d+gemm",
@@ -1085,6 +1145,60 @@ fn scan_reductions_match_cpu_at_every_subgroup_width_and_in_the_tree() {
         let want: std::collections::BTreeSet<u32> = pow2_upto(lo.min(32)).collect();
         assert_eq!(subgroup_widths, want, "subgroup widths tested");
     }
+}
+
+/// The subgroup kernel's butterfly at the widths a 32-lane GPU gets (16
+/// lanes at N = 16, as NVIDIA runs the paper model; 32 at N = 32), and 1
+/// to 8, run where the device's subgroups are narrower: the same
+/// reduction (`common/scan_lanes.wgsl`) with its shuffles through
+/// workgroup memory (`selective_scan_emulated.wgsl`), against the CPU.
+#[test]
+fn scan_butterfly_at_16_and_32_lanes_matches_cpu_emulated() {
+    let Some(mut ctx) = context("scan_butterfly_at_16_and_32_lanes_matches_cpu_emulated") else {
+        return;
+    };
+    let mut seed = 1500;
+    for &(len, di, n, r, l_rev, rev, f16, lanes) in &[
+        (131, 1024, 16, 32, 111, true, false, 16), // paper decoder, NVIDIA's width
+        (111, 70, 16, 32, 111, false, true, 16),   // channels not a multiple of 4
+        (17, 70, 32, 4, 17, true, false, 32),      // 32 lanes, fewer tokens than lanes
+        (40, 9, 20, 3, 40, true, false, 32),       // N not a power of two
+        (33, 19, 20, 3, 20, false, true, 16),      // 2 entries per lane
+        (5, 7, 16, 2, 5, true, false, 8),
+        (1, 5, 3, 1, 1, false, false, 4),
+    ] {
+        let shape = ScanShape {
+            len,
+            d_inner: di,
+            n_state: n,
+            dt_rank: r,
+        };
+        let plan = ScanPlan::new(&ctx, shape, Reduction::EmulatedSubgroup, lanes).unwrap();
+        assert_eq!(
+            (plan.lanes, plan.reduction),
+            (lanes, Reduction::EmulatedSubgroup)
+        );
+        scan_case(
+            &mut ctx,
+            seed,
+            (len, di, n, r),
+            IndexMap {
+                l_rev,
+                reversed: rev,
+            },
+            f16,
+            Some(plan),
+        );
+        seed += 10;
+    }
+    // 64 lanes is past the butterfly's width.
+    let wide = ScanShape {
+        len: 4,
+        d_inner: 4,
+        n_state: 64,
+        dt_rank: 2,
+    };
+    assert!(ScanPlan::new(&ctx, wide, Reduction::EmulatedSubgroup, 64).is_err());
 }
 
 #[test]

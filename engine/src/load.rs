@@ -44,6 +44,9 @@ pub struct EngineOptions {
     /// Widen F16 weights to F32 on the GPU even where the adapter has
     /// `SHADER_F16`.
     pub force_f32: bool,
+    /// The GPU launch plan (by adapter type unless forced).
+    #[cfg(feature = "gpu")]
+    pub gpu_plan: crate::gpu::context::GpuPlan,
     /// Worker threads of the CPU path for this policy (its own pool); 0 =
     /// all cores (rayon's default count). At most [`MAX_CPU_THREADS`].
     pub cpu_threads: usize,
@@ -69,6 +72,7 @@ impl EngineOptions {
         crate::gpu::GpuOptions {
             adapter: self.adapter.clone(),
             allow_f16: !self.force_f32,
+            plan: self.gpu_plan,
         }
     }
 }

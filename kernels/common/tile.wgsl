@@ -16,11 +16,31 @@
 // each bank. The reads in `accumulate` are a broadcast (A) and
 // consecutive vec4s (B), also conflict-free.
 //
-// Split-K inside one workgroup: after the K loop the k-groups 1.. leave
-// their partial sums in the (then free) staging memory, and k-group 0 adds
-// them in order and runs the fused epilogue. Every ordering it needs is a
-// workgroupBarrier, so there is no second launch and no cross-workgroup
-// synchronisation (which WGSL's memory model does not order).
+// Split-K inside one workgroup (SK > 1, the portable plan): after the K
+// loop the k-groups 1.. leave their partial sums in the (then free)
+// staging memory, and k-group 0 adds them in order and runs the fused
+// epilogue. Every ordering it needs is a workgroupBarrier.
+//
+// Split-K across workgroups (SPLITS > 1, the discrete plan), still one
+// dispatch: the SPLITS workgroups of an output tile (workgroup
+// split * tiles + tile) each run a contiguous share of the K rounds
+// (`split_range`), store their sums in the `splitk` scratch buffer and
+// count themselves in at the tile's counter (`split_arrive`); the last to
+// arrive adds every split's partials in split order (so the result does
+// not depend on which arrives last), runs the epilogue and sets the
+// counter back to 0 for the next step: no second launch, no per-step
+// reset or allocation. No workgroup ever waits for another.
+//
+// Memory model: WGSL itself orders storage memory only within a workgroup
+// (storageBarrier) and has only relaxed atomics, so this relies on what
+// naga emits for SPIR-V (and HLSL/MSL alike): storageBarrier is a control
+// barrier with Device memory scope and AcquireRelease|UniformMemory
+// semantics, so the barrier before the counter's atomicAdd releases this
+// workgroup's partials at device scope and the barrier after it acquires
+// the others'. The partials themselves are atomicStore/atomicLoad of the
+// f32 bits, so no incoherent per-unit cache can hold a stale copy. The
+// host uses this only in the discrete plan; the portable plan keeps to
+// what WGSL guarantees.
 //
 // The including kernel declares the tiling constants (declared there, in
 // this order, since naga 30 mis-compacts overrides derived from others
@@ -28,15 +48,21 @@
 //     override WG_X, WG_Y, SK: u32; override CHECK_BOUNDS: bool;
 //     override BK: u32; override BM = 8u * WG_Y; override BN = 4u * WG_X;
 //     override TILE_MEM: u32 (vec4s of workgroup memory);
+//     override SPLITS: u32 (workgroups per tile's K, 1: none);
 // The host keeps BM and BN multiples of 16, BK a multiple of 4 (at most
-// 32), and TILE_MEM at least the staging (SK*BK*(SA + SB) floats), the
+// 64, and 8*BK/BN A-load items per invocation at most 8), and TILE_MEM at least the staging (SK*BK*(SA + SB) floats), the
 // partials ((SK-1)*BM*BN floats) and, for a fused norm, the row
 // statistics; CHECK_BOUNDS false (no bounds checks on M, N and K) only
 // when M, N are multiples of the tile and K of BK. It also declares:
 // - `w` / `w4`: the weights as rows of K values (`array<wt>` and
 //   `array<vec4<wt>>` at the same binding), one row per output column;
 // - `fn finish(row: u32, col: u32, v: f32)`: the fused epilogue of one
-//   output element.
+//   output element;
+// - `splitk`: `array<atomic<u32>>`, read_write, the cross-workgroup
+//   split's scratch (a placeholder where SPLITS is 1): the per-tile
+//   counters at words 0.. (zero when created), then from
+//   split_base(tiles) block b of split s of tile t at
+//   ((t * SPLITS + s) * blocks + b) * BM * BN, row-major BM x BN.
 // Workgroups are numbered linearly (x fastest, then y) so the host can fold
 // more than 65535 tiles onto a 2-D grid.
 
@@ -47,6 +73,8 @@ const TN: u32 = 4u;
 const PAD: u32 = 4u;
 
 var<workgroup> tile_mem: array<vec4<f32>, TILE_MEM>;
+// Whether this workgroup arrived last at its tile (split_arrive).
+var<workgroup> split_flag: u32;
 
 // The accumulator of one invocation is an `array<vec4<f32>, 8u>`, row i
 // of its block in acc[i] (spelt out everywhere: naga 30's compaction
@@ -171,12 +199,121 @@ fn accumulate(g: u32, tx: u32, ty: u32, acc: ptr<function, array<vec4<f32>, 8u>>
     }
 }
 
-// (n0, m0) of this workgroup's tile of an m x n output; m0 >= m for the
-// folded grid's surplus.
-fn tile_origin(wid: vec3<u32>, nwg: vec3<u32>, n: u32) -> vec2<u32> {
+// Output tiles of an m x n output.
+fn tiles_of(m: u32, n: u32) -> u32 {
+    return ((m + BM - 1u) / BM) * ((n + BN - 1u) / BN);
+}
+
+// (tile, split) of this workgroup of an m x n output; split >= SPLITS for
+// the folded grid's surplus.
+fn tile_split(wid: vec3<u32>, nwg: vec3<u32>, m: u32, n: u32) -> vec2<u32> {
     let t = tile_index(wid, nwg);
+    let tiles = tiles_of(m, n);
+    return vec2<u32>(t % tiles, t / tiles);
+}
+
+// (n0, m0) of this workgroup's tile of an m x n output; m0 = m for the
+// folded grid's surplus.
+fn tile_origin(wid: vec3<u32>, nwg: vec3<u32>, m: u32, n: u32) -> vec2<u32> {
+    let ts = tile_split(wid, nwg, m, n);
+    if (ts.y >= SPLITS) {
+        return vec2<u32>(0u, m);
+    }
     let tiles_n = (n + BN - 1u) / BN;
-    return vec2<u32>((t % tiles_n) * BN, (t / tiles_n) * BM);
+    return vec2<u32>((ts.x % tiles_n) * BN, (ts.x / tiles_n) * BM);
+}
+
+// The K rounds [x, y) split `split` runs of a K loop of `rounds` rounds
+// (all of them without splits).
+fn split_range(rounds: u32, split: u32) -> vec2<u32> {
+    let per = (rounds + SPLITS - 1u) / SPLITS;
+    let first = min(split * per, rounds);
+    return vec2<u32>(first, min(first + per, rounds));
+}
+
+// First word of the partials in `splitk`.
+fn split_base(tiles: u32) -> u32 {
+    return (tiles + 3u) & ~3u;
+}
+
+// Word of element (ty*TM, tx*TN) of block `blk` (of `blocks`) of split
+// `split` of tile `tile`.
+fn split_word(tiles: u32, tile: u32, split: u32, blk: u32, blocks: u32, tx: u32, ty: u32) -> u32 {
+    return split_base(tiles) + ((tile * SPLITS + split) * blocks + blk) * BM * BN
+        + ty * TM * BN + tx * TN;
+}
+
+// Store this invocation's 8x4 block of sums at word w0.
+fn split_store(w0: u32, acc: array<vec4<f32>, 8u>) {
+    for (var i = 0u; i < TM; i++) {
+        for (var j = 0u; j < TN; j++) {
+            atomicStore(&splitk[w0 + i * BN + j], bitcast<u32>(acc[i][j]));
+        }
+    }
+}
+
+// This invocation's 8x4 block of block `blk`, summed over every split in
+// split order.
+fn split_sum(tiles: u32, tile: u32, blk: u32, blocks: u32, tx: u32, ty: u32) -> array<vec4<f32>, 8u> {
+    var acc: array<vec4<f32>, 8u>;
+    for (var s = 0u; s < SPLITS; s++) {
+        let w0 = split_word(tiles, tile, s, blk, blocks, tx, ty);
+        for (var i = 0u; i < TM; i++) {
+            for (var j = 0u; j < TN; j++) {
+                acc[i][j] += bitcast<f32>(atomicLoad(&splitk[w0 + i * BN + j]));
+            }
+        }
+    }
+    return acc;
+}
+
+// Every invocation, after this workgroup's partials are stored: count the
+// workgroup in at its tile's counter. True (uniformly) in the tile's last
+// workgroup, which has then reset the counter and may read every split's
+// partials (see the header for the ordering).
+fn split_arrive(tile: u32, lin: u32) -> bool {
+    storageBarrier();
+    if (lin == 0u) {
+        let before = atomicAdd(&splitk[tile], 1u);
+        let last = before == SPLITS - 1u;
+        if (last) {
+            atomicStore(&splitk[tile], 0u);
+        }
+        split_flag = select(0u, 1u, last);
+    }
+    let last = workgroupUniformLoad(&split_flag) == 1u;
+    storageBarrier();
+    return last;
+}
+
+// The cross-workgroup reduction of a kernel with one block of sums (every
+// invocation calls it after reduce_k_groups; uniform control flow): false
+// in a workgroup that is not its tile's last (it returns then); in the
+// last, k-group 0's acc becomes the sum over all splits.
+fn split_k_finish(
+    m: u32,
+    n: u32,
+    ts: vec2<u32>,
+    g: u32,
+    tx: u32,
+    ty: u32,
+    lin: u32,
+    acc: ptr<function, array<vec4<f32>, 8u>>,
+) -> bool {
+    if (SPLITS == 1u) {
+        return true;
+    }
+    let tiles = tiles_of(m, n);
+    if (g == 0u) {
+        split_store(split_word(tiles, ts.x, ts.y, 0u, 1u, tx, ty), *acc);
+    }
+    if (!split_arrive(ts.x, lin)) {
+        return false;
+    }
+    if (g == 0u) {
+        *acc = split_sum(tiles, ts.x, 0u, 1u, tx, ty);
+    }
+    return true;
 }
 
 // The split-K reduction: k-groups 1.. store their partial sums, k-group 0

@@ -61,6 +61,7 @@ pub static SPEC: KernelSpec = KernelSpec::new::<Params>(
         "BM",
         "BN",
         "TILE_MEM",
+        "SPLITS",
         "HAS_RES",
         "HAS_DS",
         "RELU",
@@ -73,5 +74,6 @@ pub static SPEC: KernelSpec = KernelSpec::new::<Params>(
         Access::ReadWrite,
         Access::Read,
         Access::Read,
+        Access::ReadWrite,
     ],
 );

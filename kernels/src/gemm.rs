@@ -53,6 +53,7 @@ pub static SPEC: KernelSpec = KernelSpec::new::<Params>(
         "BM",
         "BN",
         "TILE_MEM",
+        "SPLITS",
         "HAS_BIAS",
         "ACCUMULATE",
         "NORM_A",
@@ -66,6 +67,7 @@ pub static SPEC: KernelSpec = KernelSpec::new::<Params>(
         Access::Read,
         Access::ReadWrite,
         Access::Read,
+        Access::ReadWrite,
         Access::ReadWrite,
     ],
 );

@@ -149,6 +149,10 @@ pub enum Kernel {
     /// `selective_scan_subgroup.wgsl`: the same scan reducing over the
     /// state with subgroup operations.
     SelectiveScanSubgroup,
+    /// `selective_scan_emulated.wgsl`: the subgroup variant's reduction
+    /// with its shuffles through workgroup memory (tests its widths on any
+    /// device).
+    SelectiveScanEmulated,
     /// `tokens.wgsl`: token assembly.
     Tokens,
     /// `head.wgsl`: head LayerNorm, action head, un-normalisation.
@@ -157,7 +161,7 @@ pub enum Kernel {
 
 impl Kernel {
     /// Every kernel.
-    pub const ALL: [Kernel; 10] = [
+    pub const ALL: [Kernel; 11] = [
         Kernel::Gemm,
         Kernel::Conv2d,
         Kernel::Maxpool,
@@ -166,6 +170,7 @@ impl Kernel {
         Kernel::Conv1d,
         Kernel::SelectiveScan,
         Kernel::SelectiveScanSubgroup,
+        Kernel::SelectiveScanEmulated,
         Kernel::Tokens,
         Kernel::Head,
     ];
@@ -181,6 +186,7 @@ impl Kernel {
             Kernel::Conv1d => &conv1d::SPEC,
             Kernel::SelectiveScan => &selective_scan::SPEC,
             Kernel::SelectiveScanSubgroup => &selective_scan::SUBGROUP_SPEC,
+            Kernel::SelectiveScanEmulated => &selective_scan::EMULATED_SPEC,
             Kernel::Tokens => &tokens::SPEC,
             Kernel::Head => &head::SPEC,
         }

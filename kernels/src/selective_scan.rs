@@ -1,8 +1,11 @@
 //! `selective_scan.wgsl` and `selective_scan_subgroup.wgsl`: the selective
 //! scan with dt_proj, softplus, discretisation, D skip and the silu(z) gate
 //! fused, in two variants that differ only in how they reduce over the
-//! state (a tree in workgroup memory, or subgroup operations). Both follow
-//! `common/scan.wgsl` and take the same bindings, overrides and parameters.
+//! state (a tree in workgroup memory, or subgroup operations), and
+//! `selective_scan_emulated.wgsl`, the subgroup variant's butterfly with
+//! its shuffles through workgroup memory (for testing its 16- and 32-lane
+//! widths on narrower subgroups). All follow `common/scan.wgsl` and take
+//! the same bindings, overrides and parameters.
 
 use crate::{Access, Kernel, KernelSpec, kernel_params};
 
@@ -57,6 +60,35 @@ impl From<Params> for SubgroupParams {
     }
 }
 
+kernel_params! {
+    /// The uniform block of `selective_scan_emulated.wgsl`: the same fields
+    /// as [`Params`] (convert with `From`).
+    pub struct EmulatedParams for Kernel::SelectiveScanEmulated {
+        /// Sequence length.
+        pub len: u32,
+        /// Channels.
+        pub d_inner: u32,
+        /// SSM state size.
+        pub n_state: u32,
+        /// Rank of dt_proj.
+        pub dt_rank: u32,
+        /// Row stride of xz (2*d_inner).
+        pub ld_xz: u32,
+        /// Row stride of x_proj's output (dt_rank + 2*n_state).
+        pub ld_dbc: u32,
+        /// Tokens under the (conditional) flip.
+        pub l_rev: u32,
+        /// 1 when the sequence is read flipped.
+        pub rev: u32,
+    }
+}
+
+impl From<Params> for EmulatedParams {
+    fn from(p: Params) -> Self {
+        bytemuck::cast(p)
+    }
+}
+
 /// Entry points of both variants.
 pub const ENTRY_POINTS: &[&str] = &["main"];
 
@@ -73,7 +105,7 @@ pub const OVERRIDES: &[&str] = &[
 pub const MAX_ENTRIES_PER_INVOCATION: u32 = 32;
 
 /// Most invocations per channel of the subgroup variant (`MAX_LANES` in
-/// `selective_scan_subgroup.wgsl`).
+/// `common/scan_lanes.wgsl`).
 pub const MAX_SUBGROUP_LANES: u32 = 32;
 
 const STORAGE: &[Access] = &[
@@ -105,7 +137,23 @@ pub static SUBGROUP_SPEC: KernelSpec = KernelSpec::new::<SubgroupParams>(
     "selective_scan_subgroup",
     concat!(
         include_str!("../common/scan.wgsl"),
+        include_str!("../common/scan_lanes.wgsl"),
         include_str!("../selective_scan_subgroup.wgsl"),
+    ),
+    true,
+    ENTRY_POINTS,
+    OVERRIDES,
+    STORAGE,
+);
+
+/// The declarations of `selective_scan_emulated.wgsl` (the subgroup
+/// variant's butterfly, shuffles through workgroup memory; any device).
+pub static EMULATED_SPEC: KernelSpec = KernelSpec::new::<EmulatedParams>(
+    "selective_scan_emulated",
+    concat!(
+        include_str!("../common/scan.wgsl"),
+        include_str!("../common/scan_lanes.wgsl"),
+        include_str!("../selective_scan_emulated.wgsl"),
     ),
     true,
     ENTRY_POINTS,
@@ -115,7 +163,7 @@ pub static SUBGROUP_SPEC: KernelSpec = KernelSpec::new::<SubgroupParams>(
 
 #[cfg(test)]
 mod tests {
-    use super::{SPEC, SUBGROUP_SPEC};
+    use super::{EMULATED_SPEC, SPEC, SUBGROUP_SPEC};
     use naga::valid::{Capabilities, ValidationFlags, Validator};
 
     fn validates_without_subgroups(source: &str) -> bool {
@@ -133,7 +181,7 @@ mod tests {
     fn named_overrides_come_before_the_array_sizes_anonymous_ones() {
         // naga's pipeline-constant pass panics on an anonymous override
         // (an array size expression) numbered before a named one.
-        for spec in [&SPEC, &SUBGROUP_SPEC] {
+        for spec in [&SPEC, &SUBGROUP_SPEC, &EMULATED_SPEC] {
             let src = format!("alias wt = f32;\n{}", spec.source);
             let module = naga::front::wgsl::parse_str(&src).expect("parses");
             let named: Vec<bool> = module
@@ -155,6 +203,10 @@ mod tests {
         assert!(
             validates_without_subgroups(SPEC.source),
             "the fallback must build on devices without subgroups"
+        );
+        assert!(
+            validates_without_subgroups(EMULATED_SPEC.source),
+            "the emulated butterfly must build on devices without subgroups"
         );
         assert!(
             !validates_without_subgroups(SUBGROUP_SPEC.source),

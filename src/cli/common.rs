@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use autograsp_engine::gpu::context::{ADAPTER_ENV, FORCE_F32_ENV};
+use autograsp_engine::gpu::context::{ADAPTER_ENV, FORCE_F32_ENV, GpuPlan, PLAN_ENV};
 use autograsp_engine::ops::isa::Isa;
 use autograsp_engine::{DeviceChoice, EngineOptions};
 use autograsp_loaders::{DType, ModelConfig, ModelWeights};
@@ -37,7 +37,8 @@ impl From<DeviceArg> for DeviceChoice {
 pub const CPU_ISA_ENV: &str = "AUTOGRASP_CPU_ISA";
 
 /// The engine options for `--device`, with `AUTOGRASP_ADAPTER=<substring>`
-/// (adapter by name), `AUTOGRASP_FORCE_F32=1` (F32 weights on the GPU) and
+/// (adapter by name), `AUTOGRASP_FORCE_F32=1` (F32 weights on the GPU),
+/// `AUTOGRASP_GPU_PLAN=discrete|portable` (the GPU launch plan) and
 /// `AUTOGRASP_CPU_ISA=<name>` (the CPU path's instruction set) from the
 /// environment: the one place the CLI turns them into options. An
 /// unknown instruction-set name is an error.
@@ -50,12 +51,19 @@ pub fn engine_options(device: DeviceArg) -> anyhow::Result<EngineOptions> {
         })?),
         _ => None,
     };
+    let plan = std::env::var(PLAN_ENV).unwrap_or_default();
+    let gpu_plan = GpuPlan::from_name(&plan).ok_or_else(|| {
+        anyhow::anyhow!(
+            "{PLAN_ENV}={plan:?} is not a GPU plan: expected auto, portable or discrete"
+        )
+    })?;
     Ok(EngineOptions {
         device: device.into(),
         adapter: std::env::var(ADAPTER_ENV)
             .ok()
             .filter(|s| !s.trim().is_empty()),
         force_f32: std::env::var(FORCE_F32_ENV).is_ok_and(|v| v.trim() == "1"),
+        gpu_plan,
         cpu_threads: 0,
         cpu_isa,
         ..EngineOptions::default()

@@ -7,6 +7,7 @@
 
 use std::fmt::Write as _;
 
+use autograsp_engine::gpu::context::GpuPlan;
 use autograsp_engine::gpu::cost_model::{
     Bound, DeviceProfile, Scenario, StepEstimate, estimate_step,
 };
@@ -16,14 +17,18 @@ use clap::ValueEnum;
 
 use super::common::{DeviceArg, engine_options};
 
+/// An H100's workgroup memory (Vulkan's maxComputeSharedMemorySize).
+const H100_WORKGROUP_BYTES: u32 = 48 * 1024;
+
 /// Whose figures `--explain` models the plan with.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum ExplainProfile {
     /// The adapter in use (rough figures; on lavapipe only the ranking
     /// means anything).
     Adapter,
-    /// An H100 SXM (132 SMs, subgroups of 32), with the plan a discrete
-    /// GPU gets: low, mid and high scenarios.
+    /// An H100 SXM (132 SMs, subgroups of 32, 48 KiB of workgroup
+    /// memory), with the plan a discrete GPU gets (AUTOGRASP_GPU_PLAN
+    /// still picks one): low, mid and high scenarios.
     H100,
 }
 
@@ -32,10 +37,28 @@ pub enum ExplainProfile {
 pub fn run(weights: &ModelWeights, profile: ExplainProfile) -> anyhow::Result<()> {
     let options = engine_options(DeviceArg::Gpu)?;
     let mut ctx = GpuContext::with_options(&options.gpu_options())?;
+    let mut note = String::new();
     if profile == ExplainProfile::H100 {
-        // The split-K target a discrete GPU gets.
-        ctx.set_split_k_target(256);
+        // The plan a discrete GPU gets, tiles within an H100's 48 KiB
+        // (or this device's limit where lower).
+        let plan = match options.gpu_plan {
+            GpuPlan::Auto => GpuPlan::Discrete,
+            p => p,
+        };
+        ctx.set_plan(plan);
+        if plan == GpuPlan::Portable {
+            ctx.set_split_k_target(256);
+        } else {
+            let got = ctx.set_tile_memory(H100_WORKGROUP_BYTES);
+            if got < H100_WORKGROUP_BYTES {
+                note = format!(
+                    "; tiles planned within this device's {} KiB of workgroup memory, not the H100's 48",
+                    got / 1024
+                );
+            }
+        }
     }
+    let plan = ctx.plan();
     let adapter = ctx.adapter().clone();
     let decoder = GpuDecoder::with_context(ctx, weights)?;
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get() as u32);
@@ -52,7 +75,8 @@ pub fn run(weights: &ModelWeights, profile: ExplainProfile) -> anyhow::Result<()
     let mut out = String::new();
     let _ = writeln!(
         out,
-        "plan for {} ({} launches, planned on {}); model: {}",
+        "{} plan for {} ({} launches, planned on {}{note}); model: {}",
+        plan.name(),
         match profile {
             ExplainProfile::Adapter => "this adapter",
             ExplainProfile::H100 => "a discrete GPU",
@@ -85,13 +109,13 @@ pub fn run(weights: &ModelWeights, profile: ExplainProfile) -> anyhow::Result<()
 fn print_table(out: &mut String, s: &StepEstimate, p: &DeviceProfile) {
     let _ = writeln!(
         out,
-        "{:>2} {:<27} {:<30} {:>10} {:>16} {:>5} {:>4} {:>8} {:>7} {:>7}  bound",
+        "{:>2} {:<34} {:<30} {:>10} {:>16} {:>5} {:>4} {:>8} {:>7} {:>7}  bound",
         "#", "label", "kernel:entry", "grid", "tile/SK/BK", "WG/CU", "rnd", "MFLOP", "MB", "us"
     );
     for (i, l) in s.launches.iter().enumerate() {
         let _ = writeln!(
             out,
-            "{:>2} {:<27} {:<30} {:>10} {:>16} {:>5} {:>4} {:>8.1} {:>7.2} {:>7.1}  {}{}",
+            "{:>2} {:<34} {:<30} {:>10} {:>16} {:>5} {:>4} {:>8.1} {:>7.2} {:>7.1}  {}{}",
             i + 1,
             l.label,
             l.kernel,

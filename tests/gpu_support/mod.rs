@@ -4,7 +4,7 @@
 #![allow(dead_code)]
 
 use autograsp_engine::gpu::GpuContext;
-use autograsp_engine::gpu::context::GpuOptions;
+use autograsp_engine::gpu::context::{DISCRETE_TARGET, GpuOptions, GpuPlan, PLAN_ENV};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -33,15 +33,44 @@ pub fn context_with(test: &str, opts: &GpuOptions) -> Option<GpuContext> {
     }
 }
 
+/// The launch plan `AUTOGRASP_GPU_PLAN` forces (`discrete`, `portable`),
+/// or the adapter's own; an unknown name fails the test.
+pub fn gpu_plan() -> GpuPlan {
+    let name = std::env::var(PLAN_ENV).unwrap_or_default();
+    GpuPlan::from_name(&name)
+        .unwrap_or_else(|| panic!("{PLAN_ENV}={name:?}: expected auto, portable or discrete"))
+}
+
+/// The options of a context on `AUTOGRASP_ADAPTER` with the plan of
+/// `AUTOGRASP_GPU_PLAN`.
+pub fn options(allow_f16: bool) -> GpuOptions {
+    GpuOptions {
+        adapter: std::env::var("AUTOGRASP_ADAPTER").ok(),
+        allow_f16,
+        plan: gpu_plan(),
+    }
+}
+
 /// A context that keeps F16 weights as F16 where the adapter can.
 pub fn context(test: &str) -> Option<GpuContext> {
-    context_with(
-        test,
-        &GpuOptions {
-            adapter: std::env::var("AUTOGRASP_ADAPTER").ok(),
-            allow_f16: true,
-        },
-    )
+    context_with(test, &options(true))
+}
+
+/// The plannings the kernel tests run under, with the split-K target:
+/// the portable plan as lavapipe gets it (no split-K) and as a discrete GPU
+/// got it before (k-groups inside workgroups), and the discrete plan
+/// (tiles sized from the device's workgroup memory, K split across
+/// workgroups).
+pub const PLANNINGS: [(GpuPlan, u32); 3] = [
+    (GpuPlan::Portable, 1),
+    (GpuPlan::Portable, 256),
+    (GpuPlan::Discrete, DISCRETE_TARGET),
+];
+
+/// Plan the launches made from now on as `planning` says.
+pub fn plan_as(ctx: &mut GpuContext, (plan, target): (GpuPlan, u32)) {
+    ctx.set_plan(plan);
+    ctx.set_split_k_target(target);
 }
 
 /// Deterministic uniform values in `[-scale, scale]`.

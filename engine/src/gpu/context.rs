@@ -17,6 +17,15 @@ pub const ADAPTER_ENV: &str = "AUTOGRASP_ADAPTER";
 /// F32 on the device even where the adapter supports `SHADER_F16` (mapped
 /// onto [`GpuOptions::allow_f16`]).
 pub const FORCE_F32_ENV: &str = "AUTOGRASP_FORCE_F32";
+/// The CLI's environment variable that forces the launch plan:
+/// `discrete` (what a discrete GPU gets: tiles sized from the device's
+/// workgroup memory, split-K across workgroups) or `portable` (what any
+/// other adapter gets); unset or `auto` chooses by adapter type (mapped
+/// onto [`GpuOptions::plan`]).
+pub const PLAN_ENV: &str = "AUTOGRASP_GPU_PLAN";
+/// Workgroups the discrete plan aims every GEMM and convolution at: two
+/// per SM of a 132-SM H100.
+pub const DISCRETE_TARGET: u32 = 264;
 /// Write this many buffers through the queue, then submit and wait before
 /// writing more (large unflushed batches of `write_buffer` have silently
 /// lost data in other engines).
@@ -175,6 +184,53 @@ fn default_split_k_target(ty: wgpu::DeviceType) -> u32 {
     }
 }
 
+/// How the launches of a step are planned.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum GpuPlan {
+    /// [`GpuPlan::Discrete`] on a discrete GPU, [`GpuPlan::Portable`] on
+    /// anything else.
+    #[default]
+    Auto,
+    /// Tiles within the portable 16 KiB of workgroup memory, K split over
+    /// groups of invocations inside a workgroup for small grids
+    /// ([`GpuContext::split_k_target`] by adapter type).
+    Portable,
+    /// Tiles and K depth sized from the device's workgroup-memory limit, K
+    /// split across the workgroups of one dispatch for grids below
+    /// [`DISCRETE_TARGET`] (`common/tile.wgsl`).
+    Discrete,
+}
+
+impl GpuPlan {
+    /// `auto` (or empty), `portable` or `discrete`, any case.
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name.trim().to_ascii_lowercase().as_str() {
+            "" | "auto" => Some(GpuPlan::Auto),
+            "portable" => Some(GpuPlan::Portable),
+            "discrete" => Some(GpuPlan::Discrete),
+            _ => None,
+        }
+    }
+
+    /// `auto`, `portable` or `discrete`.
+    pub fn name(self) -> &'static str {
+        match self {
+            GpuPlan::Auto => "auto",
+            GpuPlan::Portable => "portable",
+            GpuPlan::Discrete => "discrete",
+        }
+    }
+
+    /// The plan `self` means on an adapter of type `ty`.
+    pub fn resolve(self, ty: wgpu::DeviceType) -> Self {
+        match (self, ty) {
+            (GpuPlan::Auto, wgpu::DeviceType::DiscreteGpu) => GpuPlan::Discrete,
+            (GpuPlan::Auto, _) => GpuPlan::Portable,
+            (p, _) => p,
+        }
+    }
+}
+
 /// How to pick and open the device.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct GpuOptions {
@@ -183,6 +239,8 @@ pub struct GpuOptions {
     pub adapter: Option<String>,
     /// Keep F16 weights as F16 where the adapter has `SHADER_F16`.
     pub allow_f16: bool,
+    /// The launch plan.
+    pub plan: GpuPlan,
 }
 
 impl Default for GpuOptions {
@@ -190,6 +248,7 @@ impl Default for GpuOptions {
         Self {
             adapter: None,
             allow_f16: true,
+            plan: GpuPlan::Auto,
         }
     }
 }
@@ -222,9 +281,11 @@ pub struct GpuContext {
     pending_bytes: usize,
     poll_timeout: Duration,
     split_k_target: u32,
+    plan: GpuPlan,
+    tile_bytes: u32,
     f16_uploads: usize,
     submissions: u64,
-    placeholders: [Option<wgpu::Buffer>; 2],
+    placeholders: [Option<wgpu::Buffer>; 3],
 }
 
 /// The optional features a context asks for, and the request itself.
@@ -368,11 +429,61 @@ impl GpuContext {
             pending_bytes: 0,
             poll_timeout: DEFAULT_POLL_TIMEOUT,
             split_k_target: default_split_k_target(summary.device_type),
+            plan: GpuPlan::Portable,
+            tile_bytes: crate::gpu::gemm::WORKGROUP_BYTES,
             f16_uploads: 0,
             submissions: 0,
-            placeholders: [None, None],
+            placeholders: [None, None, None],
             summary,
         })
+        .map(|mut ctx: Self| {
+            ctx.set_plan(opts.plan);
+            ctx
+        })
+    }
+
+    /// The launch plan in use for launches planned from now on
+    /// ([`GpuPlan::Portable`] or [`GpuPlan::Discrete`]).
+    pub fn plan(&self) -> GpuPlan {
+        self.plan
+    }
+
+    /// Plan launches from now on with `plan` (resolved by adapter type
+    /// where [`GpuPlan::Auto`]); resets the split-K target and the tile
+    /// memory to the plan's own.
+    pub fn set_plan(&mut self, plan: GpuPlan) {
+        self.plan = plan.resolve(self.summary.device_type);
+        if self.plan == GpuPlan::Discrete {
+            self.split_k_target = DISCRETE_TARGET;
+            self.tile_bytes = self.device.limits().max_compute_workgroup_storage_size;
+        } else {
+            self.split_k_target = default_split_k_target(self.summary.device_type);
+            self.tile_bytes = crate::gpu::gemm::WORKGROUP_BYTES;
+        }
+    }
+
+    /// Let the discrete plan's tiles use at most `bytes` of workgroup
+    /// memory (at most the device's limit, at least the portable 16 KiB),
+    /// e.g. to plan on one device as for another with less; returns the
+    /// amount now used. The portable plan keeps 16 KiB.
+    pub fn set_tile_memory(&mut self, bytes: u32) -> u32 {
+        if self.plan == GpuPlan::Discrete {
+            let most = self.device.limits().max_compute_workgroup_storage_size;
+            self.tile_bytes = bytes.clamp(
+                crate::gpu::gemm::WORKGROUP_BYTES,
+                most.max(crate::gpu::gemm::WORKGROUP_BYTES),
+            );
+        }
+        self.tile_bytes
+    }
+
+    /// How GEMMs and convolutions planned now are tiled.
+    pub fn tile_plan(&self) -> crate::gpu::gemm::TilePlan {
+        use crate::gpu::gemm::TilePlan;
+        match self.plan {
+            GpuPlan::Discrete => TilePlan::discrete(self.split_k_target, self.tile_bytes),
+            _ => TilePlan::portable(self.split_k_target),
+        }
     }
 
     /// The adapter in use.
@@ -422,8 +533,9 @@ impl GpuContext {
     }
 
     /// How many workgroups a GEMM or convolution should launch at least:
-    /// below it, K is split over groups of invocations inside each
-    /// workgroup (reduced in workgroup memory, still one launch).
+    /// below it, K is split, over groups of invocations inside each
+    /// workgroup (the portable plan, reduced in workgroup memory) or over
+    /// workgroups (the discrete plan); either way one launch.
     pub fn split_k_target(&self) -> u32 {
         self.split_k_target
     }
@@ -493,6 +605,23 @@ impl GpuContext {
             mapped_at_creation: false,
         });
         self.placeholders[writable as usize] = Some(b.clone());
+        b
+    }
+
+    /// A 16-byte writable storage buffer for the split-K scratch binding of
+    /// a launch that does not split K across workgroups (created once per
+    /// context, apart from the other placeholders).
+    pub fn scratch_placeholder(&mut self) -> wgpu::Buffer {
+        if let Some(b) = &self.placeholders[2] {
+            return b.clone();
+        }
+        let b = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("placeholder.split_k"),
+            size: 16,
+            usage: wgpu::BufferUsages::STORAGE,
+            mapped_at_creation: false,
+        });
+        self.placeholders[2] = Some(b.clone());
         b
     }
 

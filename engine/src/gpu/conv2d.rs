@@ -9,7 +9,8 @@ use crate::error::EngineError;
 use crate::gpu::context::{GpuContext, GpuWeight};
 use crate::gpu::dispatch::{Dispatch, LaunchShape, LaunchSpec};
 use crate::gpu::gemm::{
-    BK, BK_MAX, COLS_PER_INVOCATION, ROWS_PER_INVOCATION, Tiling, tile_rows, tiling,
+    BK, COLS_PER_INVOCATION, ROWS_PER_INVOCATION, TilePlan, Tiling, split_scratch, tile_rows,
+    tiling,
 };
 use crate::gpu::profile::{Cost, F32_BYTES};
 use autograsp_kernels::conv2d::Params;
@@ -335,13 +336,13 @@ fn prepare(
     // The vec4 kernel's K tiles must lie in one input pixel (and in the
     // downsample's input channels): the deepest tile dividing them.
     let ds_cin = ds.as_ref().map_or(0, |d| d.conv.cin);
-    let deep = conv.cin.is_multiple_of(BK_MAX as usize) && ds_cin.is_multiple_of(BK_MAX as usize);
-    let max_depth = if entry != "conv_vec4" || deep {
-        BK_MAX
+    let plan = ctx.tile_plan();
+    let max_depth = if entry != "conv_vec4" {
+        plan.max_depth()
     } else {
-        BK
+        vec4_depth(conv.cin, ds_cin, plan.max_depth())
     };
-    let t = conv_tiling(&s, ctx.split_k_target(), max_depth);
+    let t = conv_tiling(&s, &plan, max_depth);
     let check = !(m.is_multiple_of(t.tile_m)
         && (s.cout as u32).is_multiple_of(t.tile_n)
         && kdim.is_multiple_of(t.k_depth));
@@ -351,8 +352,10 @@ fn prepare(
             t.k_depth
         )));
     }
-    let tiles = m.div_ceil(t.tile_m) * (s.cout as u32).div_ceil(t.tile_n);
+    let tiles = t.tiles(m, s.cout as u32);
     let params = conv_params(&s, ds.as_ref());
+    let blocks = 1 + ds.is_some() as u32;
+    let scratch = split_scratch(ctx, &label, t, m, s.cout as u32, blocks);
     let flag = |b: bool| b as u8 as f64;
     let constants = [
         ("WG_X", (t.tile_n / COLS_PER_INVOCATION) as f64),
@@ -360,6 +363,7 @@ fn prepare(
         ("SK", t.k_groups as f64),
         ("BK", t.k_depth as f64),
         ("TILE_MEM", t.tile_mem_vec4s() as f64),
+        ("SPLITS", t.splits as f64),
         ("CHECK_BOUNDS", flag(check)),
         ("HAS_RES", flag(residual.is_some())),
         ("HAS_DS", flag(ds.is_some())),
@@ -379,10 +383,10 @@ fn prepare(
             dtype: conv.weight.dtype,
             constants: &constants,
             label,
-            workgroups: tiles,
+            workgroups: tiles * t.splits,
         },
         &params,
-        &[x, &conv.weight.buffer, sb, res, out, ds_x, ds_w],
+        &[x, &conv.weight.buffer, sb, res, out, ds_x, ds_w, &scratch],
     )
     .map(|d| {
         d.with_cost(cost).with_shape(LaunchShape::Tiled {
@@ -453,11 +457,22 @@ fn conv_cost(
     Cost::new(flops, bytes)
 }
 
-/// The tiling of convolution `s` with split-K planned for about `target`
-/// workgroups and K tiles at most `max_depth` deep ([`tile_rows`]: 64-row
-/// tiles for large images, the least padding otherwise; 32-column tiles
-/// for narrow outputs).
-pub fn conv_tiling(s: &Conv2dShape, target: u32, max_depth: u32) -> Tiling {
+/// The deepest K tile of at most `max_depth` the vec4 kernel can take for
+/// `cin` input channels (and a fused downsample's `ds_cin`, 0 without):
+/// one that divides them, so that a K tile lies in one input pixel; at
+/// least [`BK`] (the vec4 kernel needs channels in multiples of it).
+pub fn vec4_depth(cin: usize, ds_cin: usize, max_depth: u32) -> u32 {
+    let mut d = max_depth.max(BK);
+    while d > BK && !(cin.is_multiple_of(d as usize) && ds_cin.is_multiple_of(d as usize)) {
+        d /= 2;
+    }
+    d
+}
+
+/// The tiling of convolution `s` under `plan` with K tiles at most
+/// `max_depth` deep ([`tile_rows`]: 64-row tiles for large images, the
+/// least padding otherwise; 32-column tiles for narrow outputs).
+pub fn conv_tiling(s: &Conv2dShape, plan: &TilePlan, max_depth: u32) -> Tiling {
     let m = (s.ho() * s.wo()) as u32;
     let kdim = (s.kernel * s.kernel * s.cin) as u32;
     let tile_n: u32 = if s.cout >= 64 { 64 } else { 32 };
@@ -466,7 +481,7 @@ pub fn conv_tiling(s: &Conv2dShape, target: u32, max_depth: u32) -> Tiling {
         s.cout as u32,
         kdim,
         (tile_rows(m), tile_n),
-        target,
+        plan,
         max_depth,
     )
 }

@@ -14,9 +14,63 @@ use autograsp_kernels::gemm::Params;
 /// fused downsample.
 pub const BK: u32 = 16;
 
-/// The deepest K tile (the kernels' `BK` override); a launch takes the
-/// deepest of 32, 16 and 8 whose staging fits the workgroup memory.
+/// The deepest K tile (the kernels' `BK` override) of the portable plan; a
+/// launch takes the deepest of 32, 16 and 8 whose staging fits the
+/// workgroup memory.
 pub const BK_MAX: u32 = 32;
+
+/// The deepest K tile of the discrete plan, whose tiles are sized from the
+/// device's workgroup-memory limit ([`TilePlan::workgroup_bytes`]).
+pub const BK_DEEP: u32 = 64;
+
+/// Most workgroups one output tile's K is split over in the discrete plan.
+pub const MAX_SPLITS: u32 = 32;
+
+/// How launches are tiled: the portable plan (tiles within the portable
+/// 16 KiB, K split over groups of invocations inside a workgroup) or the
+/// discrete plan (tiles and K depth sized from the device's
+/// workgroup-memory limit, K split over workgroups of one dispatch).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TilePlan {
+    /// Workgroups a launch should have at least; below it K is split.
+    pub target: u32,
+    /// Workgroup memory a launch's tile may use, in bytes.
+    pub workgroup_bytes: u32,
+    /// Split K across workgroups (partials and a per-tile counter, the last
+    /// workgroup of a tile reduces, `common/tile.wgsl`) rather than inside
+    /// them.
+    pub across_workgroups: bool,
+}
+
+impl TilePlan {
+    /// The portable plan with split-K aimed at `target` workgroups.
+    pub const fn portable(target: u32) -> Self {
+        Self {
+            target,
+            workgroup_bytes: WORKGROUP_BYTES,
+            across_workgroups: false,
+        }
+    }
+
+    /// The discrete plan: `target` workgroups, tiles within
+    /// `workgroup_bytes`.
+    pub const fn discrete(target: u32, workgroup_bytes: u32) -> Self {
+        Self {
+            target,
+            workgroup_bytes,
+            across_workgroups: true,
+        }
+    }
+
+    /// The deepest K tile this plan takes.
+    pub fn max_depth(&self) -> u32 {
+        if self.across_workgroups {
+            BK_DEEP
+        } else {
+            BK_MAX
+        }
+    }
+}
 
 /// Output rows of one invocation (`TM` in `common/tile.wgsl`).
 pub const ROWS_PER_INVOCATION: u32 = 8;
@@ -29,8 +83,8 @@ pub const COLS_PER_INVOCATION: u32 = 4;
 /// transposing stores on 32 distinct banks.
 const PAD: u32 = 4;
 
-/// Workgroup memory a launch may use: the portable limit the device is
-/// opened with.
+/// Workgroup memory a launch of the portable plan may use: the portable
+/// limit.
 pub const WORKGROUP_BYTES: u32 = 16 * 1024;
 
 /// The kernels' A-load items per invocation at most (`MAX_A`, `MAX_ITEMS`).
@@ -90,6 +144,8 @@ pub struct GemmVariant {
     pub k_groups: u32,
     /// Whether bounds are checked (off only when the shape fits the tile).
     pub check_bounds: bool,
+    /// Workgroups each output tile's K is split over (1: none).
+    pub splits: u32,
 }
 
 /// Tile and in-workgroup K split of one tiled launch (GEMM or conv).
@@ -103,6 +159,9 @@ pub struct Tiling {
     pub k_groups: u32,
     /// K-tile depth (`BK`).
     pub k_depth: u32,
+    /// Workgroups of one dispatch the K of each tile is split over
+    /// (`SPLITS`; 1: none).
+    pub splits: u32,
 }
 
 /// Largest k-group count of a split tile.
@@ -147,40 +206,73 @@ impl Tiling {
         self.tile_mem_vec4s() * 16
     }
 
-    /// Whether the kernel's invariants hold: tiles of whole 16-row (and
-    /// 16-column) load blocks, a K depth of 8, 16 or 32, at most 8 A-load
-    /// items per invocation, and the portable limits (256 invocations,
-    /// 16 KiB of workgroup memory) kept.
+    /// Whether the kernel's invariants hold within the portable limits
+    /// (256 invocations, 16 KiB of workgroup memory): [`Tiling::fits`].
     pub fn is_valid(&self) -> bool {
+        self.fits(WORKGROUP_BYTES)
+    }
+
+    /// Whether the kernel's invariants hold: tiles of whole 16-row (and
+    /// 16-column) load blocks, a K depth of 8, 16, 32 or 64, at most 8
+    /// A-load items per invocation, at most 256 invocations, at least one
+    /// split, and at most `workgroup_bytes` of workgroup memory.
+    pub fn fits(&self, workgroup_bytes: u32) -> bool {
         let items = |rows: u32| rows * self.k_depth / 4;
         // (B tiles are loaded in a loop: any count of items.)
         let per_group = self.invocations() / self.k_groups.max(1);
         self.k_groups >= 1
+            && self.splits >= 1
             && self.tile_m.is_multiple_of(16)
             && self.tile_n.is_multiple_of(16)
             && self.tile_m > 0
             && self.tile_n > 0
-            && matches!(self.k_depth, 8 | 16 | 32)
+            && matches!(self.k_depth, 8 | 16 | 32 | 64)
             && items(self.tile_m) <= MAX_LOAD_ITEMS * per_group
             && self.invocations() <= 256
-            && self.workgroup_bytes() <= WORKGROUP_BYTES
+            && self.workgroup_bytes() <= workgroup_bytes
     }
 
     /// `tile_m × tile_n` with `k_groups`, at the deepest K tile of at most
-    /// `max_depth` that keeps the invariants ([`Tiling::is_valid`]).
-    fn deepest(tile_m: u32, tile_n: u32, k_groups: u32, max_depth: u32) -> Self {
+    /// `max_depth` that keeps the invariants within `workgroup_bytes`
+    /// ([`Tiling::fits`]).
+    fn deepest(
+        tile_m: u32,
+        tile_n: u32,
+        k_groups: u32,
+        max_depth: u32,
+        workgroup_bytes: u32,
+    ) -> Self {
         let at = |k_depth| Tiling {
             tile_m,
             tile_n,
             k_groups,
             k_depth,
+            splits: 1,
         };
-        [32, 16, 8]
+        [64, 32, 16, 8]
             .into_iter()
             .filter(|&d| d <= max_depth)
             .map(at)
-            .find(Tiling::is_valid)
+            .find(|t| t.fits(workgroup_bytes))
             .unwrap_or_else(|| at(8))
+    }
+
+    /// Output tiles of an `m × n` output.
+    pub fn tiles(&self, m: u32, n: u32) -> u32 {
+        m.div_ceil(self.tile_m) * n.div_ceil(self.tile_n)
+    }
+
+    /// 32-bit words of a cross-workgroup split's scratch buffer for an
+    /// `m × n` output with `blocks` sums per invocation (2 with a fused
+    /// downsample): the per-tile counters (rounded up to 4), then every
+    /// split's partial tile. 0 without splits.
+    pub fn split_scratch_words(&self, m: u32, n: u32, blocks: u32) -> u64 {
+        if self.splits <= 1 {
+            return 0;
+        }
+        let tiles = self.tiles(m, n) as u64;
+        tiles.next_multiple_of(4)
+            + tiles * self.splits as u64 * blocks as u64 * (self.tile_m * self.tile_n) as u64
     }
 }
 
@@ -201,39 +293,105 @@ pub fn tile_rows(m: u32) -> u32 {
     best
 }
 
-/// The tiling of an `m × n` output over `k`: `tile_m × tile_n` tiles
-/// without split-K when they give at least `target` workgroups (or K is too
-/// short to split); otherwise 32×32 tiles with K split over 2 or 4 k-groups
-/// inside each workgroup (each k-group taking at least 64 of K), which
-/// multiplies the invocations at work without a second launch. The K tile
-/// is the deepest of at most `max_depth` that fits (32 unsplit, 16 and 8
-/// with 2 and 4 k-groups: one round covers 32 of K in each case).
+/// The tiling of an `m × n` output over `k` under `plan`
+/// ([`tiling_across`] for the discrete plan). The portable plan:
+/// `tile_m × tile_n` tiles without split-K when they give at least
+/// `plan.target` workgroups (or K is too short to split); otherwise 32×32
+/// tiles with K split over 2 or 4 k-groups inside each workgroup (each
+/// k-group taking at least 64 of K), which multiplies the invocations at
+/// work without a second launch. The K tile is the deepest of at most
+/// `max_depth` that fits (32 unsplit, 16 and 8 with 2 and 4 k-groups: one
+/// round covers 32 of K in each case).
 pub fn tiling(
     m: u32,
     n: u32,
     k: u32,
     (tile_m, tile_n): (u32, u32),
-    target: u32,
+    plan: &TilePlan,
     max_depth: u32,
 ) -> Tiling {
+    if plan.across_workgroups {
+        return tiling_across(m, n, k, (tile_m, tile_n), plan, max_depth);
+    }
+    let wg_bytes = WORKGROUP_BYTES;
+    let max_depth = max_depth.min(BK_MAX);
     let tiles = m.div_ceil(tile_m) * n.div_ceil(tile_n);
     let k_tiles = k.div_ceil(BK);
-    if tiles >= target || k_tiles < 2 * 4 {
-        return Tiling::deepest(tile_m, tile_n, 1, max_depth);
+    if tiles >= plan.target || k_tiles < 2 * 4 {
+        return Tiling::deepest(tile_m, tile_n, 1, max_depth, wg_bytes);
     }
     let k_groups = if k_tiles >= MAX_K_GROUPS * 4 {
         MAX_K_GROUPS
     } else {
         2
     };
-    Tiling::deepest(32, 32, k_groups, max_depth)
+    Tiling::deepest(32, 32, k_groups, max_depth, wg_bytes)
 }
 
-/// Pick the variant for `shape` (split-K planned for about `target`
-/// workgroups): the matrix-vector kernel for one row, vec4 loads when K,
-/// lda and the A offset are multiples of 4, bounds checks off when M, N
-/// and K are multiples of the tile.
-pub fn variant(shape: &GemmShape, target: u32) -> GemmVariant {
+/// The discrete plan's tiling: tiles at the deepest K tile (up to
+/// `max_depth`, at most [`BK_DEEP`]) within the device's workgroup memory,
+/// no k-groups. Where the tiles give fewer than `plan.target` workgroups,
+/// K is split across up to [`MAX_SPLITS`] workgroups per tile (one
+/// dispatch, the last workgroup of a tile reduces), in splits of equal
+/// whole K rounds. Of `tile_m` and 16 to 64 rows it takes the tile whose
+/// launch keeps the most warps busy on rows that are not padding, in a
+/// first wave of `plan.target` workgroups (on a tie the one that pads `m`
+/// least, then the larger: fewer loads and partials). The model behind it
+/// (`cost_model`, `bench --explain`): these launches are latency-bound, so
+/// warps in flight are what they lack.
+pub fn tiling_across(
+    m: u32,
+    n: u32,
+    k: u32,
+    (tile_m, tile_n): (u32, u32),
+    plan: &TilePlan,
+    max_depth: u32,
+) -> Tiling {
+    let depth = max_depth.min(BK_DEEP);
+    let split = |tm: u32| {
+        let t = Tiling::deepest(tm, tile_n, 1, depth, plan.workgroup_bytes);
+        let tiles = t.tiles(m, n);
+        let rounds = k.div_ceil(t.k_depth);
+        if tiles >= plan.target || rounds < 2 {
+            return t;
+        }
+        let wanted = plan.target.div_ceil(tiles).min(MAX_SPLITS);
+        let per = rounds.div_ceil(wanted);
+        Tiling {
+            splits: rounds.div_ceil(per),
+            ..t
+        }
+    };
+    // Warps (of 32) at work in the first `target` workgroups, and the rows
+    // the tiles cover.
+    let busy = |t: &Tiling| {
+        let warps = (t.tiles(m, n) * t.splits).min(plan.target) * t.invocations().div_ceil(32);
+        (warps as u64, m.div_ceil(t.tile_m) as u64 * t.tile_m as u64)
+    };
+    let better = |a: &Tiling, b: &Tiling| {
+        let ((wa, pa), (wb, pb)) = (busy(a), busy(b));
+        // warps on real rows, wa * m / pa against wb * m / pb; then padding
+        match (wa * pb).cmp(&(wb * pa)) {
+            std::cmp::Ordering::Equal => {
+                (pa, std::cmp::Reverse(a.tile_m)) < (pb, std::cmp::Reverse(b.tile_m))
+            }
+            o => o == std::cmp::Ordering::Greater,
+        }
+    };
+    let mut best = split(tile_m);
+    for tm in [16, 32, 48, 64] {
+        let t = split(tm);
+        if t.fits(plan.workgroup_bytes) && better(&t, &best) {
+            best = t;
+        }
+    }
+    best
+}
+
+/// Pick the variant for `shape` under `plan`: the matrix-vector kernel for
+/// one row, vec4 loads when K, lda and the A offset are multiples of 4,
+/// bounds checks off when M, N and K are multiples of the tile.
+pub fn variant(shape: &GemmShape, plan: &TilePlan) -> GemmVariant {
     if shape.m == 1 {
         return GemmVariant {
             entry: "matvec",
@@ -242,6 +400,7 @@ pub fn variant(shape: &GemmShape, target: u32) -> GemmVariant {
             k_depth: 0,
             k_groups: 1,
             check_bounds: true,
+            splits: 1,
         };
     }
     let vec4 =
@@ -253,8 +412,8 @@ pub fn variant(shape: &GemmShape, target: u32) -> GemmVariant {
         shape.n,
         shape.k,
         (tile_rows(shape.m), 64),
-        target,
-        BK_MAX,
+        plan,
+        plan.max_depth(),
     );
     let check_bounds = !(shape.m.is_multiple_of(t.tile_m)
         && shape.n.is_multiple_of(t.tile_n)
@@ -266,6 +425,7 @@ pub fn variant(shape: &GemmShape, target: u32) -> GemmVariant {
         k_depth: t.k_depth,
         k_groups: t.k_groups,
         check_bounds,
+        splits: t.splits,
     }
 }
 
@@ -356,9 +516,10 @@ pub fn linear_fused(
 ) -> Result<Dispatch, EngineError> {
     let label = label.into();
     check_linear(&label, &shape, w, &prologue)?;
-    let v = variant(&shape, ctx.split_k_target());
+    let v = variant(&shape, &ctx.tile_plan());
     let mut params = gemm_params(&shape);
     let (aux, side) = prologue_bindings(ctx, &prologue, &mut params);
+    let scratch = split_scratch(ctx, &label, v.tiling(), shape.m, shape.n, 1);
     let epilogue = Epilogue {
         bias: bias.is_some(),
         accumulate,
@@ -378,7 +539,7 @@ pub fn linear_fused(
         label,
         workgroups,
     };
-    let buffers = [a, &w.buffer, bias_buf, c, &aux, &side];
+    let buffers = [a, &w.buffer, bias_buf, c, &aux, &side, &scratch];
     let dims = LaunchShape::Tiled {
         m: shape.m,
         n: shape.n,
@@ -388,6 +549,39 @@ pub fn linear_fused(
     Ok(Dispatch::new(ctx, spec, &params, &buffers)?
         .with_cost(cost)
         .with_shape(dims))
+}
+
+impl GemmVariant {
+    /// The tiling of a tiled variant.
+    pub fn tiling(&self) -> Tiling {
+        Tiling {
+            tile_m: self.tile_m,
+            tile_n: self.tile_n,
+            k_groups: self.k_groups,
+            k_depth: self.k_depth,
+            splits: self.splits,
+        }
+    }
+}
+
+/// The scratch buffer of a launch whose K is split over workgroups
+/// (`t.splits > 1`): per-tile counters, zero at creation and left zero by
+/// every dispatch, then the partial tiles ([`Tiling::split_scratch_words`]);
+/// allocated once, here at plan time. A placeholder for any other launch.
+pub fn split_scratch(
+    ctx: &mut GpuContext,
+    label: &str,
+    t: Tiling,
+    m: u32,
+    n: u32,
+    blocks: u32,
+) -> wgpu::Buffer {
+    let words = t.split_scratch_words(m, n, blocks);
+    if words == 0 {
+        return ctx.scratch_placeholder();
+    }
+    // wgpu zero-initialises new buffers: every counter starts at 0.
+    ctx.storage(&format!("{label}.split_k"), (words * 4) as usize)
 }
 
 /// The caller's shapes checked ([`EngineError::Shape`], as the CPU ops
@@ -495,12 +689,7 @@ fn tiled_launch(
     e: Epilogue,
     prologue: &Prologue<'_>,
 ) -> Result<Launch, EngineError> {
-    let t = Tiling {
-        tile_m: v.tile_m,
-        tile_n: v.tile_n,
-        k_groups: v.k_groups,
-        k_depth: v.k_depth,
-    };
+    let t = v.tiling();
     let norm = matches!(prologue, Prologue::Norm { .. });
     if norm && !t.fits_row_stats() {
         return Err(EngineError::Gpu(format!(
@@ -508,20 +697,21 @@ fn tiled_launch(
             t.tile_m, t.tile_n, t.k_groups
         )));
     }
-    let tiles = shape.m.div_ceil(v.tile_m) * shape.n.div_ceil(v.tile_n);
+    let tiles = t.tiles(shape.m, shape.n);
     let constants = vec![
         ("WG_X", (v.tile_n / COLS_PER_INVOCATION) as f64),
         ("WG_Y", (v.tile_m / ROWS_PER_INVOCATION) as f64),
         ("SK", v.k_groups as f64),
         ("BK", v.k_depth as f64),
         ("TILE_MEM", t.tile_mem_vec4s() as f64),
+        ("SPLITS", t.splits as f64),
         ("CHECK_BOUNDS", flag(v.check_bounds)),
         ("HAS_BIAS", flag(e.bias)),
         ("ACCUMULATE", flag(e.accumulate)),
         ("NORM_A", flag(norm)),
         ("CONV_A", flag(matches!(prologue, Prologue::Conv { .. }))),
     ];
-    Ok((constants, tiles))
+    Ok((constants, tiles * t.splits))
 }
 
 /// The work and minimum traffic of `c (+)= prologue(a) · wᵀ + bias`:
@@ -576,7 +766,13 @@ fn gemm_params(s: &GemmShape) -> Params {
 
 #[cfg(test)]
 mod tests {
-    use super::{BK, BK_MAX, MAX_K_GROUPS, Tiling, tile_rows, tiling};
+    use super::{
+        BK, BK_DEEP, BK_MAX, MAX_K_GROUPS, MAX_SPLITS, TilePlan, Tiling, tile_rows, tiling,
+    };
+
+    fn portable(target: u32) -> TilePlan {
+        TilePlan::portable(target)
+    }
 
     #[test]
     fn tilings_keep_the_kernel_invariants_and_split_only_small_grids() {
@@ -594,7 +790,7 @@ mod tests {
             (80, 512, 512, 16, 32, 1),
         ] {
             for max_depth in [BK_MAX, BK] {
-                let t = tiling(m, n, k, (tm, tn), target, max_depth);
+                let t = tiling(m, n, k, (tm, tn), &portable(target), max_depth);
                 assert!(t.is_valid(), "{m}x{n}x{k}: {t:?}");
                 assert!(t.fits_row_stats(), "{m}x{n}x{k}: {t:?}");
                 assert!((1..=MAX_K_GROUPS).contains(&t.k_groups));
@@ -608,31 +804,44 @@ mod tests {
                 }
             }
         }
-        assert_eq!(tiling(131, 48, 1024, (32, 64), 256, BK_MAX).k_groups, 4);
-        assert_eq!(tiling(131, 48, 160, (32, 64), 256, BK_MAX).k_groups, 2);
+        assert_eq!(
+            tiling(131, 48, 1024, (32, 64), &portable(256), BK_MAX).k_groups,
+            4
+        );
+        assert_eq!(
+            tiling(131, 48, 160, (32, 64), &portable(256), BK_MAX).k_groups,
+            2
+        );
     }
 
     #[test]
     fn k_tiles_are_as_deep_as_the_workgroup_memory_allows() {
         // 32 deep unsplit up to 48x64 tiles; 64x64 tiles would need 17 KiB.
         for (tm, tn) in [(16, 32), (16, 64), (32, 64), (48, 64)] {
-            let t = tiling(131, 2048, 512, (tm, tn), 1, BK_MAX);
+            let t = tiling(131, 2048, 512, (tm, tn), &portable(1), BK_MAX);
             assert_eq!(t.k_depth, 32, "{t:?}");
         }
-        assert_eq!(tiling(19200, 64, 147, (64, 64), 1, BK_MAX).k_depth, 16);
+        assert_eq!(
+            tiling(19200, 64, 147, (64, 64), &portable(1), BK_MAX).k_depth,
+            16
+        );
         // Split-K: a round still covers 32 of K (2 x 16, 4 x 8).
         for k in [160, 1024] {
-            let t = tiling(131, 48, k, (32, 64), 256, BK_MAX);
+            let t = tiling(131, 48, k, (32, 64), &portable(256), BK_MAX);
             assert_eq!(t.k_depth * t.k_groups, 32, "{t:?}");
         }
         // A caller's cap (the vec4 conv's channel granularity) holds.
-        assert_eq!(tiling(131, 2048, 512, (32, 64), 1, BK).k_depth, 16);
+        assert_eq!(
+            tiling(131, 2048, 512, (32, 64), &portable(1), BK).k_depth,
+            16
+        );
         // The portable limits are kept, and broken tilings are refused.
         let t = Tiling {
             tile_m: 64,
             tile_n: 64,
             k_groups: 1,
             k_depth: 32,
+            splits: 1,
         };
         assert!(t.workgroup_bytes() > 16 * 1024 && !t.is_valid());
         let ragged = Tiling { tile_m: 24, ..t };
@@ -645,6 +854,74 @@ mod tests {
         assert!(!shallow.is_valid(), "16 A-load items per invocation");
         let none = Tiling { k_groups: 0, ..t };
         assert!(!none.is_valid());
+        let no_split = Tiling { splits: 0, ..t };
+        assert!(!no_split.fits(64 * 1024));
+        // 64x64 tiles 32 deep fit a larger workgroup memory.
+        assert!(t.fits(48 * 1024));
+    }
+
+    #[test]
+    fn the_discrete_plan_sizes_tiles_from_the_memory_and_splits_small_grids_across_workgroups() {
+        let plan = TilePlan::discrete(264, 48 * 1024);
+        // (m, n, k, tile rows, tile columns): the paper step's launches
+        for (m, n, k, tm, tn) in [
+            (19200, 64, 147, 64, 64), // stem
+            (4800, 64, 576, 64, 64),  // layer1
+            (80, 512, 4608, 16, 64),  // layer4 conv2
+            (131, 64, 1024, 48, 64),  // x_proj
+            (131, 512, 1024, 48, 64), // out_proj
+            (131, 2048, 512, 48, 64), // in_proj
+            (111, 48, 16, 16, 64),    // K shorter than two rounds
+            (20, 70, 517, 16, 64),
+        ] {
+            let t = tiling(m, n, k, (tm, tn), &plan, BK_DEEP);
+            assert!(t.fits(plan.workgroup_bytes), "{m}x{n}x{k}: {t:?}");
+            assert!(t.fits_row_stats(), "{m}x{n}x{k}: {t:?}");
+            assert_eq!(t.k_groups, 1, "no k-groups: {t:?}");
+            assert!([16, 32, 48, 64].contains(&t.tile_m), "{t:?}");
+            assert!((1..=MAX_SPLITS).contains(&t.splits), "{t:?}");
+            let rounds = k.div_ceil(t.k_depth);
+            // equal splits of whole rounds, none of them empty
+            let per = rounds.div_ceil(t.splits);
+            assert!((t.splits - 1) * per < rounds, "an empty split: {t:?}");
+            if t.tiles(m, n) >= plan.target || rounds < 2 {
+                assert_eq!(t.splits, 1, "{m}x{n}x{k}: {t:?}");
+            } else {
+                assert!(t.splits > 1, "{m}x{n}x{k}: a small grid splits: {t:?}");
+            }
+            // the scratch holds a counter per tile and every partial tile
+            let words = t.split_scratch_words(m, n, 2);
+            if t.splits > 1 {
+                let tiles = t.tiles(m, n) as u64;
+                assert!(
+                    words >= tiles + 2 * tiles * t.splits as u64 * (t.tile_m * t.tile_n) as u64
+                );
+            } else {
+                assert_eq!(words, 0);
+            }
+        }
+        // Deeper than the portable 16 KiB allows: 64x64 at 64 deep fit
+        // 48 KiB, and the stem's big grid is not split.
+        let stem = tiling(19200, 64, 147, (64, 64), &plan, BK_DEEP);
+        assert_eq!((stem.tile_m, stem.k_depth, stem.splits), (64, 64, 1));
+        // layer1 keeps its 64-row tiles (4 warps each), split 3 ways.
+        let l1 = tiling(4800, 64, 576, (64, 64), &plan, BK_DEEP);
+        assert_eq!((l1.tile_m, l1.splits), (64, 3));
+        // layer4's 80 rows: 48-row tiles (3 warps each), 72 rounds in 15
+        // splits, rather than 16-row tiles of one warp.
+        let l4 = tiling(80, 512, 4608, (16, 64), &plan, BK_DEEP);
+        assert_eq!((l4.tile_m, l4.splits), (48, 15));
+        // x_proj: 16 rounds, one each; out_proj: 24 tiles, 8 splits of 2.
+        let xp = tiling(131, 64, 1024, (48, 64), &plan, BK_DEEP);
+        assert_eq!((xp.tile_m, xp.splits), (48, 16));
+        let op = tiling(131, 512, 1024, (48, 64), &plan, BK_DEEP);
+        assert_eq!((op.tile_m, op.splits), (48, 8));
+        // The portable 16 KiB keeps the discrete plan at 32 deep.
+        let small = TilePlan::discrete(264, 16 * 1024);
+        assert_eq!(
+            tiling(131, 512, 1024, (48, 64), &small, BK_DEEP).k_depth,
+            32
+        );
     }
 
     #[test]

@@ -24,9 +24,12 @@
 //! Weights: matmul and convolution weights stored as F16 stay F16 on the
 //! device where the adapter has `SHADER_F16` (arithmetic is F32), unless
 //! `AUTOGRASP_FORCE_F32=1`; everything else is F32. GEMMs and convolutions
-//! whose output has too few tiles to fill the device split K over groups
-//! of invocations inside each workgroup ([`GpuContext::split_k_target`]),
-//! so every launch is one dispatch.
+//! whose output has too few tiles to fill the device split K
+//! ([`GpuContext::split_k_target`]): over groups of invocations inside each
+//! workgroup in the portable plan, over the workgroups of the dispatch in
+//! the discrete plan ([`context::GpuPlan`], tiles sized from the device's
+//! workgroup memory), so every launch is one dispatch. [`cost_model`] is
+//! the per-dispatch timing model behind `bench --explain`.
 
 pub mod context;
 pub mod conv1d;

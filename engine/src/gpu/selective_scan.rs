@@ -17,7 +17,7 @@ use crate::gpu::context::{GpuContext, GpuWeight};
 use crate::gpu::dispatch::{Dispatch, LaunchShape, LaunchSpec};
 use crate::gpu::flip::IndexMap;
 use autograsp_kernels::selective_scan::{
-    MAX_ENTRIES_PER_INVOCATION, MAX_SUBGROUP_LANES, Params, SubgroupParams,
+    EmulatedParams, MAX_ENTRIES_PER_INVOCATION, MAX_SUBGROUP_LANES, Params, SubgroupParams,
 };
 
 /// Invocations per workgroup where the lanes and subgroups allow fewer.
@@ -67,6 +67,12 @@ pub enum Reduction {
     /// `selective_scan.wgsl`: a tree in workgroup memory after every chunk
     /// (any device).
     Workgroup,
+    /// `selective_scan_emulated.wgsl`: the [`Reduction::Subgroup`]
+    /// butterfly with each shuffle through workgroup memory, at any width
+    /// up to 32 on any device: for testing the widths a device's subgroups
+    /// would give where they are narrower (lavapipe's 8). Never chosen by
+    /// [`ScanPlan::choose`].
+    EmulatedSubgroup,
 }
 
 /// The launch configuration of one scan.
@@ -159,15 +165,29 @@ impl ScanPlan {
                 limits.max_compute_invocations_per_workgroup
             )));
         }
+        if reduction == Reduction::EmulatedSubgroup && lanes > MAX_SUBGROUP_LANES {
+            return Err(EngineError::Gpu(format!(
+                "selective scan: {lanes} emulated subgroup lanes per channel exceed {MAX_SUBGROUP_LANES}"
+            )));
+        }
         let per_wg = workgroup / lanes;
         let r = shape.dt_rank as u32;
         let row = match reduction {
-            Reduction::Subgroup => r.max(per_wg),
+            Reduction::Subgroup | Reduction::EmulatedSubgroup => r.max(per_wg),
             Reduction::Workgroup => r.max(workgroup),
         };
-        // Per token: B and C rows, Δ and Δ·u per channel, one s_x row.
+        // Per token: B and C rows, Δ and Δ·u per channel, one s_x row
+        // (and the emulated shuffles' exchange, one value per invocation).
         let per_token = (2 * n + 2 * per_wg + row) * 4;
-        let fit = limits.max_compute_workgroup_storage_size / per_token;
+        let exchange = if reduction == Reduction::EmulatedSubgroup {
+            workgroup * 4
+        } else {
+            0
+        };
+        let fit = limits
+            .max_compute_workgroup_storage_size
+            .saturating_sub(exchange)
+            / per_token;
         if fit == 0 {
             return Err(EngineError::Gpu(format!(
                 "selective scan: one token needs {per_token} bytes of workgroup memory, the device allows {}",
@@ -269,6 +289,9 @@ pub fn selective_scan_planned(
     match plan.reduction {
         Reduction::Workgroup => Dispatch::new(ctx, spec, &params, &buffers),
         Reduction::Subgroup => Dispatch::new(ctx, spec, &SubgroupParams::from(params), &buffers),
+        Reduction::EmulatedSubgroup => {
+            Dispatch::new(ctx, spec, &EmulatedParams::from(params), &buffers)
+        }
     }
     .map(|d| d.with_shape(dims))
 }
