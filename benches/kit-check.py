@@ -79,7 +79,8 @@ def main():
         portable = json.loads((res / "bench-portable.json").read_text())
         if bench.get("median_ms") and portable.get("median_ms"):
             print(
-                f"kit-check: discrete plan / portable plan, same machine: "
+                f"kit-check: bench (the adapter's own plan: discrete on a discrete GPU) / "
+                f"bench_portable (AUTOGRASP_GPU_PLAN=portable), same machine: "
                 f"{bench['median_ms'] / portable['median_ms']:.2f}x "
                 f"({bench['median_ms']:.3f} / {portable['median_ms']:.3f} ms)"
             )
