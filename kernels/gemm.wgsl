@@ -73,6 +73,10 @@ override HAS_BIAS: bool = true;
 override ACCUMULATE: bool = false;
 // Fused A prologues (see the header).
 override NORM_A: bool = false;
+// NORM_A's row statistics in two passes (the sum, then the centred squares;
+// the discrete plan) rather than Welford's chain of one division per
+// element.
+override NORM_TWO_PASS: bool = false;
 override CONV_A: bool = false;
 // Invocations cooperating on one output in `matvec`.
 override MV_T: u32 = 32u;
@@ -115,16 +119,74 @@ fn finish(row: u32, col: u32, acc: f32) {
     out[o] = v;
 }
 
-// NORM_A: the row statistics of the tile's BM rows, each row's Welford
-// split over nall/BM invocations and merged in workgroup memory (Chan et
-// al.), then copied to registers for the rows this invocation loads. Every
-// invocation calls it (barriers); it leaves tile_mem free.
+// NORM_A: the row statistics of the tile's BM rows, each row split over
+// nall/BM invocations: Welford's per invocation, merged in workgroup memory
+// (Chan et al.), or with NORM_TWO_PASS the row's sum, then the sum of
+// squares about its mean, each a plain sum of vec4s (no division per
+// element, independent adds) merged in workgroup memory; then copied to
+// registers for the rows this invocation loads. Every invocation calls it
+// (barriers); it leaves tile_mem free.
 fn norm_rows(m0: u32, lin: u32) {
     let nall = WG_X * WG_Y * SK;
     let per_row = nall / BM;
     let r = lin / per_row;
     let q = lin % per_row;
     let row = m0 + r;
+    if (NORM_TWO_PASS) {
+        norm_rows_two_pass(lin, nall, per_row, r, q, row);
+    } else {
+        norm_rows_welford(lin, nall, per_row, r, q, row);
+    }
+    let nthreads = WG_X * WG_Y;
+    let lid = lin % nthreads;
+    for (var j = 0u; j < MAX_A; j++) {
+        let rr = min(vec_item(lid + j * nthreads).x, BM - 1u);
+        let st = tile_mem[nall + rr];
+        a_mu[j] = st.x;
+        a_rstd[j] = st.y;
+    }
+    workgroupBarrier();
+}
+
+// NORM_TWO_PASS: row r's mean and 1/std into tile_mem[nall + r].
+fn norm_rows_two_pass(lin: u32, nall: u32, per_row: u32, r: u32, q: u32, row: u32) {
+    let base = (p.a_off + min(row, p.m - 1u) * p.lda) / 4u;
+    let live = row < p.m;
+    var s4 = vec4<f32>(0.0);
+    if (live) {
+        for (var j = q; j < p.k / 4u; j += per_row) {
+            s4 += a4[base + j];
+        }
+    }
+    tile_mem[lin] = vec4<f32>(s4.x + s4.y + s4.z + s4.w, 0.0, 0.0, 0.0);
+    workgroupBarrier();
+    var sum = 0.0;
+    for (var h = 0u; h < per_row; h++) {
+        sum += tile_mem[r * per_row + h].x;
+    }
+    let mean = sum / f32(p.k);
+    workgroupBarrier();
+    var c4 = vec4<f32>(0.0);
+    if (live) {
+        for (var j = q; j < p.k / 4u; j += per_row) {
+            let d = a4[base + j] - vec4<f32>(mean);
+            c4 += d * d;
+        }
+    }
+    tile_mem[lin] = vec4<f32>(c4.x + c4.y + c4.z + c4.w, 0.0, 0.0, 0.0);
+    workgroupBarrier();
+    if (q == 0u) {
+        var m2 = 0.0;
+        for (var h = 0u; h < per_row; h++) {
+            m2 += tile_mem[lin + h].x;
+        }
+        tile_mem[nall + r] = vec4<f32>(mean, inverseSqrt(m2 / f32(p.k) + p.norm_eps), 0.0, 0.0);
+    }
+    workgroupBarrier();
+}
+
+// Welford: row r's mean and 1/std into tile_mem[nall + r].
+fn norm_rows_welford(lin: u32, nall: u32, per_row: u32, r: u32, q: u32, row: u32) {
     var n = 0.0;
     var mean = 0.0;
     var m2 = 0.0;
@@ -157,15 +219,6 @@ fn norm_rows(m0: u32, lin: u32) {
             }
         }
         tile_mem[nall + r] = vec4<f32>(s.y, inverseSqrt(s.z / f32(p.k) + p.norm_eps), 0.0, 0.0);
-    }
-    workgroupBarrier();
-    let nthreads = WG_X * WG_Y;
-    let lid = lin % nthreads;
-    for (var j = 0u; j < MAX_A; j++) {
-        let rr = min(vec_item(lid + j * nthreads).x, BM - 1u);
-        let st = tile_mem[nall + rr];
-        a_mu[j] = st.x;
-        a_rstd[j] = st.y;
     }
     workgroupBarrier();
 }

@@ -57,6 +57,7 @@ pub static SPEC: KernelSpec = KernelSpec::new::<Params>(
         "HAS_BIAS",
         "ACCUMULATE",
         "NORM_A",
+        "NORM_TWO_PASS",
         "CONV_A",
         "MV_T",
         "MV_WG",

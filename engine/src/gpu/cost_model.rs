@@ -293,7 +293,7 @@ fn tiled(
         } else if conv_a {
             120.0
         } else if norm {
-            26.0
+            if flag(d, "NORM_TWO_PASS") { 20.0 } else { 26.0 }
         } else {
             14.0
         };
@@ -316,10 +316,17 @@ fn tiled(
     let mut pro = 250.0;
     if norm {
         // the row statistics: per_row invocations per row, K / per_row
-        // elements each, a serial Welford with a division per element
+        // elements each, a serial Welford with a division per element, or
+        // two passes of independent vec4 adds (each one load latency per
+        // loads in flight, two more barriers)
         let per_row = (inv as f64 / tm).max(1.0);
         let elems = k as f64 / per_row;
-        pro = elems * 40.0 + (elems / 4.0 / p.loads_in_flight).ceil() * p.mem_latency + 3.0 * 60.0;
+        let loads = (elems / 4.0 / p.loads_in_flight).ceil() * p.mem_latency;
+        pro = if flag(d, "NORM_TWO_PASS") {
+            2.0 * (elems + loads) + 5.0 * 60.0
+        } else {
+            elems * 40.0 + loads + 3.0 * 60.0
+        };
     }
     if entry == "conv_vec4" {
         pro += 8.0 * 30.0;

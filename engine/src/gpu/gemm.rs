@@ -524,10 +524,12 @@ pub fn linear_fused(
         bias: bias.is_some(),
         accumulate,
     };
+    // The discrete plan takes a fused norm's statistics in two passes.
+    let two_pass = ctx.tile_plan().across_workgroups;
     let (constants, workgroups) = if v.entry == "matvec" {
         matvec_launch(&shape, epilogue)
     } else {
-        tiled_launch(&label, &shape, &v, epilogue, &prologue)?
+        tiled_launch(&label, &shape, &v, epilogue, &prologue, two_pass)?
     };
     let cost = gemm_cost(&shape, w, bias.is_some(), accumulate, &prologue);
     // An unused bias binding still needs a read-only buffer: the weight.
@@ -688,6 +690,7 @@ fn tiled_launch(
     v: &GemmVariant,
     e: Epilogue,
     prologue: &Prologue<'_>,
+    norm_two_pass: bool,
 ) -> Result<Launch, EngineError> {
     let t = v.tiling();
     let norm = matches!(prologue, Prologue::Norm { .. });
@@ -709,6 +712,7 @@ fn tiled_launch(
         ("HAS_BIAS", flag(e.bias)),
         ("ACCUMULATE", flag(e.accumulate)),
         ("NORM_A", flag(norm)),
+        ("NORM_TWO_PASS", flag(norm && norm_two_pass)),
         ("CONV_A", flag(matches!(prologue, Prologue::Conv { .. }))),
     ];
     Ok((constants, tiles * t.splits))
