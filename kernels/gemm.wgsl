@@ -16,7 +16,9 @@
 //
 // The tiling (`common/tile.wgsl`, appended by the host) is shared with
 // conv2d.wgsl; with SK > 1 a workgroup splits K over SK groups of
-// invocations and reduces them itself (one launch, no partials buffer).
+// invocations and reduces them itself (one launch, no partials buffer);
+// with SPLITS > 1 the K of each tile is split over SPLITS workgroups of the
+// dispatch, the last of which reduces (see common/tile.wgsl).
 //
 // Fused A prologues (`gemm_vec4` only), replacing the launch that produced
 // A (each applied to an A element as it is loaded, so A is never written):
@@ -57,18 +59,24 @@ override WG_Y: u32 = 4u;
 // k-groups splitting K inside the workgroup (split-K).
 override SK: u32 = 1u;
 override CHECK_BOUNDS: bool = true;
-// K-tile depth (a multiple of 4, at most 32).
+// K-tile depth (a multiple of 4, at most 64).
 override BK: u32 = 32u;
 override BM: u32 = 8u * WG_Y;
 override BN: u32 = 4u * WG_X;
 // Workgroup memory in vec4s (the host sizes it, see common/tile.wgsl; the
 // default is the portable 16 KiB, which the default 32x64 tile fits).
 override TILE_MEM: u32 = 1024u;
+// Workgroups splitting each tile's K (1: none).
+override SPLITS: u32 = 1u;
 override HAS_BIAS: bool = true;
 // Add the previous contents of C (in-place residual `x += f(x)`).
 override ACCUMULATE: bool = false;
 // Fused A prologues (see the header).
 override NORM_A: bool = false;
+// NORM_A's row statistics in two passes (the sum, then the centred squares;
+// the discrete plan) rather than Welford's chain of one division per
+// element.
+override NORM_TWO_PASS: bool = false;
 override CONV_A: bool = false;
 // Invocations cooperating on one output in `matvec`.
 override MV_T: u32 = 32u;
@@ -86,6 +94,8 @@ override MV_WG: u32 = 256u;
 @group(0) @binding(5) var<storage, read> aux4: array<vec4<f32>>;
 // CONV_A's copy of A (the host binds C here otherwise; unwritten).
 @group(0) @binding(6) var<storage, read_write> side4: array<vec4<f32>>;
+// SPLITS > 1: the per-tile counters and partials (see common/tile.wgsl).
+@group(0) @binding(7) var<storage, read_write> splitk: array<atomic<u32>>;
 
 // A-load items per invocation in `load_a_vec4` (BM*BK/4 over WG_X*WG_Y
 // invocations: 8*BK/BN, at most 8 as the host keeps it).
@@ -109,16 +119,74 @@ fn finish(row: u32, col: u32, acc: f32) {
     out[o] = v;
 }
 
-// NORM_A: the row statistics of the tile's BM rows, each row's Welford
-// split over nall/BM invocations and merged in workgroup memory (Chan et
-// al.), then copied to registers for the rows this invocation loads. Every
-// invocation calls it (barriers); it leaves tile_mem free.
+// NORM_A: the row statistics of the tile's BM rows, each row split over
+// nall/BM invocations: Welford's per invocation, merged in workgroup memory
+// (Chan et al.), or with NORM_TWO_PASS the row's sum, then the sum of
+// squares about its mean, each a plain sum of vec4s (no division per
+// element, independent adds) merged in workgroup memory; then copied to
+// registers for the rows this invocation loads. Every invocation calls it
+// (barriers); it leaves tile_mem free.
 fn norm_rows(m0: u32, lin: u32) {
     let nall = WG_X * WG_Y * SK;
     let per_row = nall / BM;
     let r = lin / per_row;
     let q = lin % per_row;
     let row = m0 + r;
+    if (NORM_TWO_PASS) {
+        norm_rows_two_pass(lin, nall, per_row, r, q, row);
+    } else {
+        norm_rows_welford(lin, nall, per_row, r, q, row);
+    }
+    let nthreads = WG_X * WG_Y;
+    let lid = lin % nthreads;
+    for (var j = 0u; j < MAX_A; j++) {
+        let rr = min(vec_item(lid + j * nthreads).x, BM - 1u);
+        let st = tile_mem[nall + rr];
+        a_mu[j] = st.x;
+        a_rstd[j] = st.y;
+    }
+    workgroupBarrier();
+}
+
+// NORM_TWO_PASS: row r's mean and 1/std into tile_mem[nall + r].
+fn norm_rows_two_pass(lin: u32, nall: u32, per_row: u32, r: u32, q: u32, row: u32) {
+    let base = (p.a_off + min(row, p.m - 1u) * p.lda) / 4u;
+    let live = row < p.m;
+    var s4 = vec4<f32>(0.0);
+    if (live) {
+        for (var j = q; j < p.k / 4u; j += per_row) {
+            s4 += a4[base + j];
+        }
+    }
+    tile_mem[lin] = vec4<f32>(s4.x + s4.y + s4.z + s4.w, 0.0, 0.0, 0.0);
+    workgroupBarrier();
+    var sum = 0.0;
+    for (var h = 0u; h < per_row; h++) {
+        sum += tile_mem[r * per_row + h].x;
+    }
+    let mean = sum / f32(p.k);
+    workgroupBarrier();
+    var c4 = vec4<f32>(0.0);
+    if (live) {
+        for (var j = q; j < p.k / 4u; j += per_row) {
+            let d = a4[base + j] - vec4<f32>(mean);
+            c4 += d * d;
+        }
+    }
+    tile_mem[lin] = vec4<f32>(c4.x + c4.y + c4.z + c4.w, 0.0, 0.0, 0.0);
+    workgroupBarrier();
+    if (q == 0u) {
+        var m2 = 0.0;
+        for (var h = 0u; h < per_row; h++) {
+            m2 += tile_mem[lin + h].x;
+        }
+        tile_mem[nall + r] = vec4<f32>(mean, inverseSqrt(m2 / f32(p.k) + p.norm_eps), 0.0, 0.0);
+    }
+    workgroupBarrier();
+}
+
+// Welford: row r's mean and 1/std into tile_mem[nall + r].
+fn norm_rows_welford(lin: u32, nall: u32, per_row: u32, r: u32, q: u32, row: u32) {
     var n = 0.0;
     var mean = 0.0;
     var m2 = 0.0;
@@ -151,15 +219,6 @@ fn norm_rows(m0: u32, lin: u32) {
             }
         }
         tile_mem[nall + r] = vec4<f32>(s.y, inverseSqrt(s.z / f32(p.k) + p.norm_eps), 0.0, 0.0);
-    }
-    workgroupBarrier();
-    let nthreads = WG_X * WG_Y;
-    let lid = lin % nthreads;
-    for (var j = 0u; j < MAX_A; j++) {
-        let rr = min(vec_item(lid + j * nthreads).x, BM - 1u);
-        let st = tile_mem[nall + rr];
-        a_mu[j] = st.x;
-        a_rstd[j] = st.y;
     }
     workgroupBarrier();
 }
@@ -240,7 +299,8 @@ fn gemm_vec4(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let o = tile_origin(wid, nwg, p.n);
+    let ts = tile_split(wid, nwg, p.m, p.n);
+    let o = tile_origin(wid, nwg, p.m, p.n);
     if (o.y >= p.m) {
         return; // a whole padding workgroup of the folded grid (uniform)
     }
@@ -250,8 +310,8 @@ fn gemm_vec4(
         norm_rows(o.y, lin);
     }
     var acc: array<vec4<f32>, 8u>;
-    let rounds = k_rounds(p.k);
-    for (var r = 0u; r < rounds; r++) {
+    let kr = split_range(k_rounds(p.k), ts.y);
+    for (var r = kr.x; r < kr.y; r++) {
         let k0 = (r * SK + g) * BK;
         let live = k0 < p.k;
         if (live) {
@@ -265,24 +325,29 @@ fn gemm_vec4(
         workgroupBarrier();
     }
     reduce_k_groups(g, lid3.x, lid3.y, &acc);
+    if (!split_k_finish(p.m, p.n, ts, g, lid3.x, lid3.y, lin, &acc)) {
+        return; // another workgroup of this tile finishes it (uniform)
+    }
     epilogue(g, o.y, o.x, lid3.x, lid3.y, acc, p.m, p.n);
 }
 
 @compute @workgroup_size(WG_X, WG_Y, SK)
 fn gemm_scalar(
     @builtin(local_invocation_id) lid3: vec3<u32>,
+    @builtin(local_invocation_index) lin: u32,
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let o = tile_origin(wid, nwg, p.n);
+    let ts = tile_split(wid, nwg, p.m, p.n);
+    let o = tile_origin(wid, nwg, p.m, p.n);
     if (o.y >= p.m) {
         return; // a whole padding workgroup of the folded grid (uniform)
     }
     let g = lid3.z;
     let lid = lid3.x + lid3.y * WG_X;
     var acc: array<vec4<f32>, 8u>;
-    let rounds = k_rounds(p.k);
-    for (var r = 0u; r < rounds; r++) {
+    let kr = split_range(k_rounds(p.k), ts.y);
+    for (var r = kr.x; r < kr.y; r++) {
         let k0 = (r * SK + g) * BK;
         let live = k0 < p.k;
         if (live) {
@@ -296,6 +361,9 @@ fn gemm_scalar(
         workgroupBarrier();
     }
     reduce_k_groups(g, lid3.x, lid3.y, &acc);
+    if (!split_k_finish(p.m, p.n, ts, g, lid3.x, lid3.y, lin, &acc)) {
+        return; // another workgroup of this tile finishes it (uniform)
+    }
     epilogue(g, o.y, o.x, lid3.x, lid3.y, acc, p.m, p.n);
 }
 
