@@ -1198,6 +1198,7 @@ mod tests {
                 cpu_isa: Some(Isa::Avx2Fma),
                 cpu_yield: true,
                 cpu_nice: -20,
+                ..EngineOptions::default()
             }
         );
         // NULL strings (and a blank adapter) go back to the defaults.
