@@ -46,6 +46,12 @@ pub struct DemoOptions {
     /// Size of the virtual object between the fingers, 0 to 1000 mm (0:
     /// none).
     pub object_mm: f32,
+    /// Instead of the synthetic scene and a fixed object: the trials of
+    /// `autograsp eval` from this seed, one after another
+    /// ([`crate::eval::live`]): objects that vary, whose weight the grip
+    /// carries once lifted and that fall from a weak grip. The scene the
+    /// shipped policy was trained on.
+    pub trials: Option<u64>,
 }
 
 impl Default for DemoOptions {
@@ -56,6 +62,7 @@ impl Default for DemoOptions {
                 ..ControlConfig::default()
             },
             object_mm: DEFAULT_OBJECT_MM,
+            trials: None,
         }
     }
 }
@@ -89,6 +96,9 @@ pub struct DemoReport {
     pub sim: SimSnapshot,
     /// The pty the loop talked through.
     pub pty: PathBuf,
+    /// With [`DemoOptions::trials`]: how each trial went (the last one
+    /// as far as it got).
+    pub trials: Vec<crate::eval::live::LiveTrial>,
 }
 
 /// Runs the demo: starts the simulated hand, drives it with `policy` on the
@@ -122,20 +132,50 @@ pub fn run_demo_with(
     let sim = SimHand::spawn(options.sim_config())?;
     let pty = sim.path();
     let mut link = SerialLink::open(SerialConfig::new(pty.to_string_lossy()))?;
-    let scene = SyntheticScene::new(model.image_width, model.image_height, options.control.hz);
-    let frames = frames.unwrap_or_else(|| Box::new(scene));
+    let (w, h, hz) = (model.image_width, model.image_height, options.control.hz);
+    let frames = frames.unwrap_or_else(|| match options.trials {
+        Some(seed) => Box::new(crate::eval::live::TrialFrames::new(seed, w, h, hz)),
+        None => Box::new(SyntheticScene::new(w, h, hz)),
+    });
+    let (mut objects, mut passthrough) = (None, None);
+    match options.trials {
+        Some(seed) => {
+            objects = Some(crate::eval::live::ObjectHook::new(
+                &sim,
+                options.sim_config(),
+                seed,
+                hz,
+                hook,
+            ));
+        }
+        None => passthrough = hook,
+    }
     let mut lp = ControlLoop::new(options.control.clone(), policy, &mut link, frames)
         .with_stop_flag(stop.clone())
         .on_status(|line| on_status(line));
     if let Some(w) = watchdog {
         lp = lp.with_watchdog(w);
     }
-    if let Some(h) = hook {
+    if let Some(o) = objects.as_mut() {
+        lp = lp.with_step_hook(o);
+    } else if let Some(h) = passthrough {
         lp = lp.with_step_hook(h);
     }
     let summary = lp.run()?;
+    let trials = match objects {
+        Some(mut o) => {
+            o.finish();
+            o.finished
+        }
+        None => Vec::new(),
+    };
     // Let the open command act before reading the hand's final state.
     std::thread::sleep(Duration::from_millis(100));
     let sim = sim.shutdown()?;
-    Ok(DemoReport { summary, sim, pty })
+    Ok(DemoReport {
+        summary,
+        sim,
+        pty,
+        trials,
+    })
 }

@@ -7,6 +7,7 @@ pub mod camera;
 pub mod control;
 pub mod dataset;
 pub mod demo;
+pub mod eval;
 pub use autograsp_engine::ensemble;
 pub mod protocol;
 pub mod scene;

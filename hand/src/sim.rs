@@ -371,6 +371,16 @@ enum Drive {
 /// Per-site weight of a finger's contact force (the distal sites press most).
 const SITE_WEIGHTS: [f32; 6] = [1.0, 0.85, 0.7, 0.9, 0.75, 0.6];
 
+/// Touch counts per newton of load that a touching site adds while the
+/// object hangs in the grip (its weight no longer on the table): the
+/// tactile cue of a lift, and of a set-down when it goes away.
+pub const LOAD_COUNTS_PER_N: f32 = 400.0;
+
+/// Touch counts of one site per newton of normal force it presses with:
+/// [`SimPhysics::normal_forces_n`] turns a finger's squeeze into newtons
+/// with it (a 20° squeeze at the default gain is about 5.8 N a finger).
+pub const COUNTS_PER_NEWTON: f32 = 1000.0;
+
 /// The hand's physics and API state, independent of any I/O.
 #[derive(Debug, Clone)]
 struct HandModel {
@@ -396,7 +406,19 @@ impl HandModel {
 
     /// Advances the physics by `dt` seconds.
     #[allow(clippy::needless_range_loop)] // indexes several per-joint arrays
-    fn step(&mut self, dt: f32, cfg: &SimConfig, object: Option<VirtualObject>, faults: &Faults) {
+    fn step(
+        &mut self,
+        dt: f32,
+        cfg: &SimConfig,
+        object: Option<VirtualObject>,
+        load_n: f32,
+        faults: &Faults,
+    ) {
+        let load_counts = if load_n.is_finite() {
+            LOAD_COUNTS_PER_N * load_n.clamp(0.0, 100.0)
+        } else {
+            0.0
+        };
         let tau = cfg.time_constant.as_secs_f32().max(1e-4);
         let vmax = cfg.max_speed_deg_s.max(0.0);
         let mut status = 0u8;
@@ -444,7 +466,7 @@ impl HandModel {
             if j < 5 {
                 for (s, w) in SITE_WEIGHTS.iter().enumerate() {
                     let force = if touching {
-                        cfg.touch_gain_per_deg * squeeze * w
+                        (cfg.touch_gain_per_deg * squeeze + load_counts) * w
                     } else {
                         0.0
                     };
@@ -578,6 +600,7 @@ enum Request {
 struct Inner {
     faults: Faults,
     object: Option<VirtualObject>,
+    load_n: f32,
     snapshot: SimSnapshot,
     requests: VecDeque<Request>,
     path: PathBuf,
@@ -688,6 +711,7 @@ impl SimHand {
             inner: Mutex::new(Inner {
                 faults: config.faults.clone(),
                 object: config.object,
+                load_n: 0.0,
                 snapshot,
                 requests: VecDeque::new(),
                 path: path.clone(),
@@ -741,6 +765,13 @@ impl SimHand {
         self.shared.lock().object = object;
     }
 
+    /// Sets the load the grip carries, newtons (the object's weight while
+    /// it is lifted off the table; 0 while it rests on it). Touching sites
+    /// read [`LOAD_COUNTS_PER_N`] more counts per newton.
+    pub fn set_load(&self, load_n: f32) {
+        self.shared.lock().load_n = load_n;
+    }
+
     /// Closes the pty (clients see a hang-up); with `reopen_after`, opens a
     /// new one after that delay. The symlink of [`SimConfig::link_path`] is
     /// removed meanwhile and then points at the new pty; a bare pty path
@@ -778,6 +809,89 @@ impl Drop for SimHand {
             remove_our_link(link, Some(&target));
         }
     }
+}
+
+/// The simulated hand's physics without a pty or a thread, stepped by the
+/// caller in simulated time (`autograsp eval`): the same joint dynamics,
+/// object contact, touch readings and replies as [`SimHand`], under API
+/// position control from the first command.
+#[derive(Debug, Clone)]
+pub struct SimPhysics {
+    cfg: SimConfig,
+    model: HandModel,
+}
+
+impl SimPhysics {
+    /// A hand at `cfg`'s initial positions (its faults are not injected).
+    pub fn new(cfg: SimConfig) -> Result<Self, SimError> {
+        cfg.validate()?;
+        let model = HandModel::new(&cfg);
+        Ok(SimPhysics { cfg, model })
+    }
+
+    /// Commands position targets in degrees (clamped to the joint ranges
+    /// by the physics, as on the hand).
+    pub fn command_positions(&mut self, targets_deg: &[f32; NUM_JOINTS]) {
+        self.model.snap.api_active = true;
+        for (d, t) in self.model.drive.iter_mut().zip(targets_deg) {
+            *d = Drive::Position(if t.is_finite() { *t } else { 0.0 });
+        }
+    }
+
+    /// Advances the physics by `dt` seconds in steps of at most 2 ms with
+    /// `object` between the fingers and `load_n` newtons in the grip.
+    pub fn step(&mut self, dt: f32, object: Option<VirtualObject>, load_n: f32) {
+        let faults = Faults::default();
+        let mut left = dt.max(0.0);
+        while left > 1e-7 {
+            let h = left.min(0.002);
+            self.model.step(h, &self.cfg, object, load_n, &faults);
+            left -= h;
+        }
+    }
+
+    /// The V1 reply (positions, currents, touch) the hand would send now.
+    pub fn reply(&self) -> Reply {
+        self.model.reply(0x21, ReplyVariant::V1)
+    }
+
+    /// The state now.
+    pub fn snapshot(&self) -> &SimSnapshot {
+        &self.model.snap
+    }
+
+    /// The normal force each finger (index, middle, ring, little, thumb
+    /// flexor) presses on `object` with now, newtons: its squeeze (the
+    /// commanded angle past contact) through the touch gain, summed over
+    /// its six sites, at [`COUNTS_PER_NEWTON`]; 0 for a finger not
+    /// touching. The load of a lifted object is not part of it.
+    pub fn normal_forces_n(&self, object: Option<VirtualObject>) -> [f32; 5] {
+        normal_forces_n(&self.model.snap, &self.cfg, object)
+    }
+}
+
+/// [`SimPhysics::normal_forces_n`] for a hand in state `snap` under `cfg`
+/// (e.g. a [`SimHand::snapshot`]).
+pub fn normal_forces_n(
+    snap: &SimSnapshot,
+    cfg: &SimConfig,
+    object: Option<VirtualObject>,
+) -> [f32; 5] {
+    let mut out = [0f32; 5];
+    let Some(o) = object else {
+        return out;
+    };
+    let sites: f32 = SITE_WEIGHTS.iter().sum();
+    for (j, f) in out.iter_mut().enumerate() {
+        let Some(c) = o.contact_angle_deg(j) else {
+            continue;
+        };
+        if snap.in_contact[j] {
+            let squeeze = (snap.targets_deg[j] - c).max(0.0);
+            *f = cfg.touch_gain_per_deg * squeeze * sites / COUNTS_PER_NEWTON;
+        }
+    }
+    out
 }
 
 /// Answers the decoded `frames` (clearing them) into `out`, with the
@@ -950,15 +1064,15 @@ impl SimThread {
         self.decoder.push(&self.buf[..n], &mut self.frames);
         // Faults and object as they are now, after the wait for input: a
         // change made before a frame was sent applies to that frame.
-        let (faults, object) = {
+        let (faults, object, load_n) = {
             let inner = self.shared.lock();
-            (inner.faults.clone(), inner.object)
+            (inner.faults.clone(), inner.object, inner.load_n)
         };
         let now = Instant::now();
         let dt = now.saturating_duration_since(self.last).as_secs_f32();
         self.last = now;
         if dt > 0.0 {
-            self.model.step(dt, &self.cfg, object, &faults);
+            self.model.step(dt, &self.cfg, object, load_n, &faults);
         }
         self.out.clear();
         let replies = answer(
@@ -1056,7 +1170,7 @@ mod tests {
         let faults = Faults::default();
         let steps = (secs / 0.002) as usize;
         for _ in 0..steps {
-            model.step(0.002, cfg, obj, &faults);
+            model.step(0.002, cfg, obj, 0.0, &faults);
         }
     }
 

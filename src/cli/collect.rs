@@ -88,6 +88,37 @@ pub struct CollectArgs {
     sim_object: f32,
 }
 
+/// The scripted demonstrator with the simulated hand's load kept in step
+/// with it: the object's weight while it is gripped off the table (the
+/// tactile cue of lift and set-down in the recorded forces).
+struct LoadedDemonstrator<'a> {
+    demonstrator: Demonstrator,
+    sim: Option<&'a SimHand>,
+    /// Whether the fingers are stalled now ([`Demonstrator::stalled`]).
+    stalled: bool,
+}
+
+impl TargetSource for LoadedDemonstrator<'_> {
+    fn target(&mut self, step: u64) -> Option<[f32; autograsp_hand::protocol::NUM_JOINTS]> {
+        let target = self.demonstrator.target(step);
+        if let Some(sim) = self.sim {
+            sim.set_load(self.demonstrator.load_n(step));
+            let stalled = self.demonstrator.stalled(step);
+            if stalled != self.stalled {
+                self.stalled = stalled;
+                let mut f = autograsp_hand::sim::Faults::default();
+                f.stalled[..5].fill(stalled);
+                sim.set_faults(f);
+            }
+        }
+        target
+    }
+
+    fn counts(&self) -> autograsp_hand::teleop::SourceCounts {
+        self.demonstrator.counts()
+    }
+}
+
 /// What one episode's run gave.
 struct Ran {
     summary: RunSummary,
@@ -196,12 +227,18 @@ pub fn run(a: CollectArgs) -> anyhow::Result<()> {
             let params = EpisodeParams::draw(a.seed, e);
             if let Some(s) = &sim {
                 s.set_object(Some(params.object()));
+                s.set_load(0.0);
+                s.set_faults(autograsp_hand::sim::Faults::default());
             }
             let scene = EpisodeScene::new(params, model.image_width, model.image_height, hz);
             let steps = episode_steps.unwrap_or(scene.steps());
             (
                 Box::new(scene.clone()),
-                Some(Demonstrator::new(scene)),
+                Some(LoadedDemonstrator {
+                    demonstrator: Demonstrator::new(scene),
+                    sim: sim.as_ref(),
+                    stalled: false,
+                }),
                 steps,
             )
         } else {

@@ -5,6 +5,7 @@ mod collect;
 mod common;
 mod demo;
 mod devices;
+mod eval;
 mod infer;
 mod init;
 mod inspect;
@@ -14,6 +15,7 @@ mod recording;
 mod replay;
 mod report;
 mod run;
+mod shipped;
 mod sim_hand;
 mod verify;
 
@@ -51,6 +53,7 @@ enum Command {
     Replay(replay::ReplayArgs),
     #[command(after_help = crate::exit::EXIT_CODES_HELP)]
     Collect(collect::CollectArgs),
+    Eval(eval::EvalArgs),
 }
 
 /// Run the parsed command.
@@ -68,5 +71,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Report(a) => report::run(a),
         Command::Replay(a) => replay::run(a),
         Command::Collect(a) => collect::run(a),
+        Command::Eval(a) => eval::run(a),
     }
 }

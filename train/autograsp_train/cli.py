@@ -51,7 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     f = sub.add_parser("fit", help="train on a LeRobot v3.0 dataset (ACT recipe)")
-    f.add_argument("--dataset", required=True, metavar="DIR", help="a LeRobot v3.0 dataset (e.g. from `autograsp collect`)")
+    f.add_argument("--dataset", required=True, action="append", metavar="DIR",
+                   help="a LeRobot v3.0 dataset (e.g. from `autograsp collect`); repeat it to train on several as one")
     f.add_argument("--config", required=True, metavar="tiny|paper|FILE", help="model sizes: a preset or a JSON file")
     f.add_argument("--out", required=True, metavar="RUN", help="run directory (checkpoints, loss.csv, last.pt)")
     f.add_argument("--steps", type=_positive_int("--steps"), default=2000)
@@ -65,6 +66,11 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--eval-every", type=_positive_int("--eval-every"), default=100)
     f.add_argument("--save-every", type=_positive_int("--save-every"), default=1000)
     f.add_argument("--threads", type=_nonneg_int, default=0, help="torch CPU threads (0: torch's default)")
+    f.add_argument("--freeze-backbone", action="store_true",
+                   help="keep the backbone at its initial weights (BatchNorm statistics fitted to the frames) "
+                        "and train the rest on its cached output: one backbone pass per frame in all")
+    f.add_argument("--anchor-stride", type=_positive_int("--anchor-stride"), default=1,
+                   help="train on every n-th frame of each episode (histories and chunks still use every frame)")
     f.add_argument("--device", choices=["cpu", "cuda", "auto"], default="cpu",
                    help="where to train (auto: cuda when torch sees one); cuda is untested here")
 
@@ -111,6 +117,8 @@ def cmd_fit(a) -> None:
         save_every=a.save_every,
         threads=a.threads,
         device=a.device,
+        freeze_backbone=a.freeze_backbone,
+        anchor_stride=a.anchor_stride,
     )
     fit(a.dataset, tc, a.out, recipe)
 

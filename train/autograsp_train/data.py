@@ -350,9 +350,65 @@ class LeRobotDataset:
 
 
 def _resize(img: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Area averaging (PIL's BOX filter): each model pixel the mean of the
+    camera pixels it covers, as `autograsp eval` resizes its rendered
+    wrist view (`area_resize`), so training and evaluation see the same
+    frames."""
     from PIL import Image
 
-    return np.asarray(Image.fromarray(img).resize((w, h), Image.BILINEAR))
+    return np.asarray(Image.fromarray(img).resize((w, h), Image.BOX))
+
+
+class ConcatDataset:
+    """Several LeRobot v3.0 datasets (e.g. `collect` runs with different
+    seeds) as one: episodes in the order given, rows numbered across them.
+    The normalisation statistics are computed from all their rows."""
+
+    def __init__(self, parts: list[LeRobotDataset]):
+        if not parts:
+            raise UserError("--dataset: expected at least one dataset")
+        fps = {p.fps for p in parts}
+        if len(fps) != 1:
+            raise UserError(f"--dataset: the datasets have different fps {sorted(fps)}; expected one rate")
+        self.parts = parts
+        self.fps = parts[0].fps
+        self.offsets = np.cumsum([0] + [len(p) for p in parts])
+        self.episode_of = [(i, e) for i, p in enumerate(parts) for e in range(len(p.episodes))]
+        self.episodes = [parts[i].episodes[e] for i, e in self.episode_of]
+        if len(parts) == 1:
+            self.stats = parts[0].stats
+        else:
+            self.stats = {}
+            for key, attr in ((STATE_KEY, "state"), (ACTION_KEY, "action")):
+                data = np.concatenate([getattr(p, attr) for p in parts]).astype(np.float64)
+                std = data.std(0)
+                self.stats[key + ".mean"] = data.mean(0).astype(np.float32)
+                self.stats[key + ".std"] = np.where(std < MIN_STD, 1.0, std).astype(np.float32)
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def sample(self, rows: np.ndarray) -> dict[str, np.ndarray]:
+        rows = np.asarray(rows, dtype=np.int64)
+        part = np.searchsorted(self.offsets, rows, side="right") - 1
+        out: dict[str, np.ndarray] | None = None
+        for i in np.unique(part):
+            sel = np.nonzero(part == i)[0]
+            b = self.parts[i].sample(rows[sel] - self.offsets[i])
+            if out is None:
+                out = {k: np.empty((len(rows),) + v.shape[1:], dtype=v.dtype) for k, v in b.items()}
+            for k, v in b.items():
+                out[k][sel] = v
+        assert out is not None
+        return out
+
+    def episode_rows(self, episode_positions) -> np.ndarray:
+        return np.concatenate(
+            [
+                self.parts[i].episode_rows([e]) + self.offsets[i]
+                for i, e in (self.episode_of[p] for p in episode_positions)
+            ]
+        )
 
 
 def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[list[int], list[int]]:

@@ -220,19 +220,31 @@ class VTMDecoder(nn.Module):
     def normalise_actions(self, a: torch.Tensor) -> torch.Tensor:
         return (a - self.norm.action_mean) / self.norm.action_std
 
+    def features(self, frame: torch.Tensor) -> torch.Tensor:
+        """Steps 1-2: the backbone's output [b, Hf, Wf, 512] for frames
+        [b, H, W, 3] (uint8, or float in 0..255)."""
+        x = frame.to(self.pos_embed.dtype) / 255.0
+        x = ((x - self._img_mean) / self._img_std).permute(0, 3, 1, 2)
+        return self.backbone(x).permute(0, 2, 3, 1)
+
     def forward(
-        self, frame: torch.Tensor, proprio: torch.Tensor, latent: torch.Tensor, trace: bool = False
+        self,
+        frame: torch.Tensor | None,
+        proprio: torch.Tensor,
+        latent: torch.Tensor,
+        trace: bool = False,
+        features: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """frame: [b, H, W, 3] RGB (uint8, or float in 0..255); proprio:
-        [b, p, J+F] raw units, oldest first; latent: [b, Z].
+        [b, p, J+F] raw units, oldest first; latent: [b, Z]. `features`
+        ([b, Hf, Wf, 512], from `features(frame)`) stand in for the frame
+        when the backbone is frozen and its output cached.
 
         Returns `actions_norm` and `actions` ([b, k, J]); with `trace`, also
         the fixtures' stages `features`, `tokens`, `encoded`, `action_tokens`.
         """
         cfg = self.cfg
-        x = frame.to(self.pos_embed.dtype) / 255.0
-        x = ((x - self._img_mean) / self._img_std).permute(0, 3, 1, 2)
-        f = self.backbone(x).permute(0, 2, 3, 1)  # b, Hf, Wf, 512
+        f = self.features(frame) if features is None else features.to(self.pos_embed.dtype)
         img = f[:, self._scan_rows, self._scan_cols]  # b, Hf*Wf, 512
         tokens = torch.cat(
             [
@@ -305,7 +317,12 @@ class VTMVAE(nn.Module):
         self.latent_encoder = LatentEncoder(cfg, enc)
 
     def forward(
-        self, frame: torch.Tensor, proprio: torch.Tensor, actions: torch.Tensor, pad: torch.Tensor
+        self,
+        frame: torch.Tensor | None,
+        proprio: torch.Tensor,
+        actions: torch.Tensor,
+        pad: torch.Tensor,
+        features: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """Training pass: encode the true chunk to q(z), sample z with the
         reparameterisation trick, decode. Returns the normalised prediction,
@@ -313,7 +330,7 @@ class VTMVAE(nn.Module):
         target = self.policy.normalise_actions(actions)
         mu, logvar = self.latent_encoder(self.policy.normalise_proprio(proprio[:, -1]), target, pad)
         z = mu + torch.exp(0.5 * logvar) * torch.randn_like(mu)
-        out = self.policy(frame, proprio, z)
+        out = self.policy(frame, proprio, z, features=features)
         return {"pred": out["actions_norm"], "target": target, "mu": mu, "logvar": logvar}
 
 

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from .config import EncoderConfig, ModelConfig, TrainConfig
-from .data import ACTION_KEY, STATE_KEY, LeRobotDataset, split_episodes
+from .data import ACTION_KEY, STATE_KEY, ConcatDataset, LeRobotDataset, split_episodes
 from .errors import UserError
 from .model import VTMVAE, vae_loss
 
@@ -46,6 +46,15 @@ class Recipe:
     save_every: int = 1000
     threads: int = 0
     device: str = "cpu"
+    # Keep the backbone at its initial weights (only its BatchNorm
+    # statistics are fitted to the training frames) and train the rest on
+    # its cached output: a from-scratch ResNet-18 at lr 1e-5 barely moves
+    # in a CPU-sized run anyway, and this costs one forward pass per frame.
+    freeze_backbone: bool = False
+    bn_frames: int = 1024
+    # Train on every n-th frame of each episode only (the history and the
+    # chunk still come from every frame): fewer backbone passes to cache.
+    anchor_stride: int = 1
 
 
 def _param_groups(model: VTMVAE, r: Recipe) -> list[dict]:
@@ -65,6 +74,46 @@ def _batch_to_torch(b: dict[str, np.ndarray], device: torch.device) -> dict[str,
         "actions": torch.from_numpy(b["actions"]).to(device),
         "pad": torch.from_numpy(b["pad"]).to(device),
     }
+
+
+def calibrate_batch_norm(model: VTMVAE, ds, rows: np.ndarray, n: int, seed: int, device, log) -> None:
+    """Fits the backbone's BatchNorm running statistics to `n` random
+    training frames (cumulative averages over batches of 64, no gradient):
+    the frozen backbone then normalises what it sees."""
+    bb = model.policy.backbone
+    bns = [m for m in bb.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None
+    pick = np.random.default_rng(seed + 3).choice(rows, size=min(n, len(rows)), replace=False)
+    t0 = time.time()
+    bb.train()
+    with torch.no_grad():
+        for i in range(0, len(pick), 64):
+            frames = torch.from_numpy(np.ascontiguousarray(ds.sample(pick[i : i + 64])["frame"])).to(device)
+            model.policy.features(frames)
+    bb.eval()
+    for m in bns:
+        m.momentum = 0.1
+    for p in bb.parameters():
+        p.requires_grad_(False)
+    log(f"backbone frozen: BatchNorm statistics fitted to {len(pick)} frames in {time.time() - t0:.1f} s")
+
+
+def cache_features(model: VTMVAE, ds, rows: np.ndarray, device, log) -> np.ndarray:
+    """The frozen backbone's output for `rows`, [n, Hf, Wf, 512] F16 indexed
+    by row (other rows are left unset: only `rows` are sampled)."""
+    cfg = model.cfg
+    out = np.empty((len(ds), cfg.feat_h, cfg.feat_w, 512), dtype=np.float16)
+    t0 = time.time()
+    model.policy.backbone.eval()
+    with torch.no_grad():
+        for i in range(0, len(rows), 128):
+            r = rows[i : i + 128]
+            frames = torch.from_numpy(np.ascontiguousarray(ds.sample(r)["frame"])).to(device)
+            out[r] = model.policy.features(frames).cpu().numpy().astype(np.float16)
+    log(f"backbone output cached for {len(rows)} frames in {time.time() - t0:.1f} s")
+    return out
 
 
 def resolve_device(name: str) -> torch.device:
@@ -111,7 +160,7 @@ def load_run_checkpoint(path: str | Path) -> tuple[TrainConfig, dict]:
     return TrainConfig(model, enc), ck
 
 
-def fit(dataset_dir: str, tc: TrainConfig, out: str, recipe: Recipe, log=None) -> dict:
+def fit(dataset_dir: str | list[str], tc: TrainConfig, out: str, recipe: Recipe, log=None) -> dict:
     log = log or (lambda msg: print(msg, file=sys.stderr))
     if recipe.steps < 1 or recipe.batch < 1:
         raise UserError(f"--steps and --batch: expected >= 1, found {recipe.steps} and {recipe.batch}")
@@ -125,10 +174,17 @@ def fit(dataset_dir: str, tc: TrainConfig, out: str, recipe: Recipe, log=None) -
     cfg = tc.model
 
     t0 = time.time()
-    ds = LeRobotDataset(dataset_dir, cfg, cache_dir=run / "cache", log=log)
+    dirs = [dataset_dir] if isinstance(dataset_dir, (str, Path)) else list(dataset_dir)
+    if len(dirs) == 1:
+        ds = LeRobotDataset(dirs[0], cfg, cache_dir=run / "cache", log=log)
+    else:
+        ds = ConcatDataset([LeRobotDataset(d, cfg, cache_dir=run / "cache" / str(i), log=log) for i, d in enumerate(dirs)])
+    dataset_dir = ",".join(str(d) for d in dirs)
     train_eps, val_eps = split_episodes(len(ds.episodes), recipe.val_fraction, recipe.seed)
-    train_rows = ds.episode_rows(train_eps)
-    val_rows = ds.episode_rows(val_eps) if val_eps else None
+    if recipe.anchor_stride < 1:
+        raise UserError(f"--anchor-stride: expected >= 1, found {recipe.anchor_stride}")
+    train_rows = ds.episode_rows(train_eps)[:: recipe.anchor_stride]
+    val_rows = ds.episode_rows(val_eps)[:: recipe.anchor_stride] if val_eps else None
     log(
         f"dataset {dataset_dir}: {len(ds.episodes)} episodes, {len(ds)} frames at {ds.fps:g} fps; "
         f"{len(train_eps)} for training, {len(val_eps)} held out; loaded in {time.time() - t0:.1f} s"
@@ -142,7 +198,19 @@ def fit(dataset_dir: str, tc: TrainConfig, out: str, recipe: Recipe, log=None) -
         n.action_mean.copy_(torch.from_numpy(ds.stats[ACTION_KEY + ".mean"]))
         n.action_std.copy_(torch.from_numpy(ds.stats[ACTION_KEY + ".std"]))
     model.to(device)
-    opt = torch.optim.AdamW(_param_groups(model, recipe), weight_decay=recipe.weight_decay)
+    feats = None
+    if recipe.freeze_backbone:
+        calibrate_batch_norm(model, ds, train_rows, recipe.bn_frames, recipe.seed, device, log)
+        feats = cache_features(model, ds, np.sort(np.concatenate([train_rows] + ([val_rows] if val_rows is not None else []))), device, log)
+        groups = [{"params": [p for n, p in model.named_parameters() if not n.startswith("policy.backbone.")], "lr": recipe.lr}]
+    else:
+        groups = _param_groups(model, recipe)
+    opt = torch.optim.AdamW(groups, weight_decay=recipe.weight_decay)
+
+    def batch(rows: np.ndarray) -> dict[str, torch.Tensor]:
+        b = _batch_to_torch(ds.sample(rows), device)
+        b["features"] = None if feats is None else torch.from_numpy(feats[rows].astype(np.float32)).to(device)
+        return b
 
     (run / "config.json").write_text(
         json.dumps(
@@ -171,27 +239,31 @@ def fit(dataset_dir: str, tc: TrainConfig, out: str, recipe: Recipe, log=None) -
         total, count = 0.0, 0
         with torch.no_grad():
             for i in range(0, len(vr), recipe.batch):
-                b = _batch_to_torch(ds.sample(vr[i : i + recipe.batch]), device)
+                b = batch(vr[i : i + recipe.batch])
                 # z = 0 (the prior's mean), as at inference.
                 z = torch.zeros(len(b["frame"]), cfg.latent_dim, device=device)
-                pred = model.policy(b["frame"], b["proprio"], z)["actions_norm"]
+                pred = model.policy(b["frame"], b["proprio"], z, features=b["features"])["actions_norm"]
                 target = model.policy.normalise_actions(b["actions"])
                 valid = (~b["pad"]).unsqueeze(-1).float()
                 total += float(((pred - target).abs() * valid).sum())
                 count += float(valid.sum()) * cfg.joints
         model.train()
+        if feats is not None:
+            model.policy.backbone.eval()
         return total / max(count, 1.0)
 
     # The initial weights too, so a run can be compared with where it began.
     save_run_checkpoint(run / "checkpoints" / "step-0.pt", model, opt, 0, tc, recipe, str(dataset_dir))
     history = []
     model.train()
+    if feats is not None:
+        model.policy.backbone.eval()
     start = time.time()
     last_ck = None
     for step in range(1, recipe.steps + 1):
         rows = rng.choice(train_rows, size=recipe.batch, replace=len(train_rows) < recipe.batch)
-        b = _batch_to_torch(ds.sample(rows), device)
-        out_ = model(b["frame"], b["proprio"], b["actions"], b["pad"])
+        b = batch(rows)
+        out_ = model(b["frame"], b["proprio"], b["actions"], b["pad"], features=b["features"])
         loss, l1, kl = vae_loss(out_, b["pad"], recipe.kl_weight)
         if not torch.isfinite(loss):
             raise UserError(f"step {step}: the loss is not finite ({loss.item()}); lower --lr or check the dataset")

@@ -108,3 +108,29 @@ def test_progress_bar_on_a_terminal(tiny_dataset, tmp_path):
                            capture_output=True, text=True)
     assert piped.returncode == 0, piped.stderr
     assert "2/2" not in piped.stderr and "fit: 2 steps" in piped.stderr
+
+
+def test_fit_on_two_datasets_with_a_frozen_backbone(tiny_dataset, tmp_path):
+    """`--dataset` twice trains on both as one; `--freeze-backbone` keeps
+    the backbone's weights where they started (only its BatchNorm
+    statistics move, to the frames') while the rest trains."""
+    from conftest import run_train
+
+    root, _ = tiny_dataset
+    run = tmp_path / "run"
+    run_train(
+        "fit", "--dataset", str(root), "--dataset", str(root), "--config", "tiny", "--out", str(run),
+        "--steps", "4", "--batch", "4", "--seed", "1", "--lr", "1e-3", "--threads", "1",
+        "--freeze-backbone", "--anchor-stride", "2", "--save-every", "4",
+    )
+    _, first = load_run_checkpoint(run / "checkpoints" / "step-0.pt")
+    _, last = load_run_checkpoint(run / "last.pt")
+    a, b = first["model"], last["model"]
+    assert torch.equal(a["policy.backbone.conv1.weight"], b["policy.backbone.conv1.weight"])
+    assert torch.equal(a["policy.backbone.layer4.1.bn2.weight"], b["policy.backbone.layer4.1.bn2.weight"])
+    # Fitted BatchNorm statistics (they start at mean 0, var 1).
+    assert not torch.allclose(b["policy.backbone.bn1.running_mean"], torch.zeros(64))
+    assert not torch.equal(a["policy.action_head.weight"], b["policy.action_head.weight"])
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["recipe"]["freeze_backbone"] is True
+    assert cfg["dataset"] == f"{root},{root}"

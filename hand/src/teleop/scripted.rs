@@ -30,14 +30,44 @@ use crate::sim::VirtualObject;
 pub struct EpisodeParams {
     /// Object size between the fingers, mm (the simulator's object).
     pub object_mm: f32,
+    /// Object weight, newtons (the load the grip carries once lifted).
+    pub weight_n: f32,
+    /// Ball colour at full light, RGB 0..255.
+    pub colour: [f32; 3],
     /// Ball radius at grasp distance, fraction of the frame height.
     pub radius: f64,
     /// Where the approach starts, fractions of the frame.
     pub start: (f64, f64),
     /// Where the ball is held, fractions of the frame.
     pub centre: (f64, f64),
-    /// Phase lengths, seconds: approach, hold, lift, lower, release.
-    pub durations: [f64; 5],
+    /// Phase lengths, seconds: approach, wait (on the table), lift, hold
+    /// (in the air), lower, withdraw.
+    pub durations: [f64; 6],
+    /// How long the simulated fingers stay stalled when the demonstrator
+    /// closes and when it opens, seconds (0: not at all). The recorded
+    /// commands then say "close" while the hand is still open (and "open"
+    /// while it is still closed): the states a policy that reacts a little
+    /// late finds itself in, with the demonstrator's answer (DART-style
+    /// perturbed demonstrations). `collect` applies them
+    /// ([`Demonstrator::stalled`]); evaluation trials have none.
+    pub stall_s: [f64; 2],
+}
+
+/// The ball's colour for a hue in degrees (full saturation, the red of the
+/// synthetic scene at hue 0).
+pub fn ball_colour(hue_deg: f64) -> [f32; 3] {
+    let h = hue_deg.rem_euclid(360.0) / 60.0;
+    let x = 1.0 - (h % 2.0 - 1.0).abs();
+    let (r, g, b) = match h as u32 {
+        0 => (1.0, x, 0.0),
+        1 => (x, 1.0, 0.0),
+        2 => (0.0, 1.0, x),
+        3 => (0.0, x, 1.0),
+        4 => (x, 0.0, 1.0),
+        _ => (1.0, 0.0, x),
+    };
+    // 210 at full light, 35..40 floor as the synthetic scene's red.
+    [r, g, b].map(|c| (35.0 + 175.0 * c) as f32)
 }
 
 impl EpisodeParams {
@@ -47,19 +77,42 @@ impl EpisodeParams {
         let object_mm = rng.random_range(40.0..90.0f32);
         let left = rng.random_bool(0.5);
         let sx = rng.random_range(0.08..0.22);
+        let start = (if left { sx } else { 1.0 - sx }, rng.random_range(0.6..0.8));
+        let centre = (rng.random_range(0.45..0.55), rng.random_range(0.45..0.55));
+        let durations = [
+            rng.random_range(2.0..3.5),
+            rng.random_range(0.8..1.4),
+            rng.random_range(1.5..2.2),
+            rng.random_range(0.5..1.5),
+            rng.random_range(1.5..2.2),
+            rng.random_range(1.0..1.4),
+        ];
+        let weight_n = rng.random_range(0.5..3.0f32);
+        // Reds to magentas, around the synthetic scene's red.
+        let colour = ball_colour(rng.random_range(-40.0..15.0));
+        let mut stall = |max: f64| {
+            if rng.random_bool(0.3) {
+                0.0
+            } else {
+                rng.random_range(0.05..max)
+            }
+        };
+        let stall_s = [stall(0.6), stall(0.3)];
         EpisodeParams {
+            stall_s,
             object_mm,
-            radius: 0.18 + 0.12 * f64::from((object_mm - 40.0) / 50.0),
-            start: (if left { sx } else { 1.0 - sx }, rng.random_range(0.6..0.8)),
-            centre: (rng.random_range(0.45..0.55), rng.random_range(0.45..0.55)),
-            durations: [
-                rng.random_range(2.0..3.5),
-                rng.random_range(0.8..1.4),
-                rng.random_range(1.5..2.2),
-                rng.random_range(1.5..2.2),
-                rng.random_range(1.0..1.4),
-            ],
+            weight_n,
+            colour,
+            radius: Self::radius_for(object_mm),
+            start,
+            centre,
+            durations,
         }
+    }
+
+    /// Ball radius at grasp distance for an object of `object_mm`.
+    pub fn radius_for(object_mm: f32) -> f64 {
+        0.18 + 0.12 * f64::from((object_mm - 40.0) / 50.0)
     }
 
     /// The episode's length.
@@ -89,9 +142,11 @@ pub struct Geometry {
 }
 
 /// The table edge when the object rests on it.
-const REST_EDGE: f64 = 0.55;
+pub const REST_EDGE: f64 = 0.55;
 /// How far the edge moves when lifted.
-const LIFT_EDGE: f64 = 0.35;
+pub const LIFT_EDGE: f64 = 0.35;
+/// The edge above which the object is off the table (lifted).
+pub const OFF_TABLE_EDGE: f64 = REST_EDGE + 0.02;
 
 /// One episode's scene; also its [`FrameSource`].
 #[derive(Debug, Clone)]
@@ -133,7 +188,7 @@ impl EpisodeScene {
         };
         let mut t = t.max(0.0);
         let mut phase = 0;
-        while phase < 4 && t >= p.durations[phase] {
+        while phase < 5 && t >= p.durations[phase] {
             t -= p.durations[phase];
             phase += 1;
         }
@@ -159,13 +214,13 @@ impl EpisodeScene {
                 radius: r,
                 edge: REST_EDGE,
             },
-            2 => Geometry {
+            2 | 3 => Geometry {
                 phase: ScenePhase::Lift,
                 centre: (cx, cy),
                 radius: r,
-                edge: REST_EDGE + LIFT_EDGE * smooth(s),
+                edge: REST_EDGE + LIFT_EDGE * if phase == 2 { smooth(s) } else { 1.0 },
             },
-            3 => Geometry {
+            4 => Geometry {
                 phase: ScenePhase::Lower,
                 centre: (cx, cy),
                 radius: r,
@@ -183,10 +238,20 @@ impl EpisodeScene {
         }
     }
 
+    /// When phase `phase` (0 approach … 5 withdraw) starts, seconds.
+    pub fn phase_start(&self, phase: usize) -> f64 {
+        self.params.durations.iter().take(phase).sum()
+    }
+
     /// Renders the frame at `t` seconds.
     pub fn render(&self, t: f64) -> RgbFrame {
+        self.render_geometry(&self.geometry(t))
+    }
+
+    /// Renders the scene with the ball and table at `g`.
+    pub fn render_geometry(&self, g: &Geometry) -> RgbFrame {
         let (w, h) = (self.width, self.height);
-        let g = self.geometry(t);
+        let base = self.params.colour.map(f64::from);
         let (cx, cy, r) = (
             g.centre.0 * w as f64,
             g.centre.1 * h as f64,
@@ -209,11 +274,7 @@ impl EpisodeScene {
                 if d2 <= 1.0 {
                     let nz = (1.0 - d2).sqrt();
                     let shade = (0.35 + 0.65 * (nz * 0.8 - dx * 0.3 - dy * 0.4)).clamp(0.15, 1.0);
-                    rgb = [
-                        210.0 * shade + 20.0,
-                        40.0 * shade + 10.0,
-                        35.0 * shade + 10.0,
-                    ];
+                    rgb = base.map(|c| c * shade + 10.0);
                 }
                 let i = (y * w + x) * 3;
                 for c in 0..3 {
@@ -258,6 +319,9 @@ pub struct Demonstrator {
     scene: EpisodeScene,
     state: Grasp,
     counts: SourceCounts,
+    /// When it closed and opened, seconds into the episode.
+    closed_at: Option<f64>,
+    opened_at: Option<f64>,
 }
 
 impl Demonstrator {
@@ -267,12 +331,38 @@ impl Demonstrator {
             scene,
             state: Grasp::Waiting,
             counts: SourceCounts::default(),
+            closed_at: None,
+            opened_at: None,
         }
     }
 
     /// Where it is in the episode.
     pub fn state(&self) -> Grasp {
         self.state
+    }
+
+    /// The load its grip carries at `step`, newtons: the object's weight
+    /// while it is gripped and off the table, else 0 (for
+    /// [`crate::sim::SimHand::set_load`]).
+    pub fn load_n(&self, step: u64) -> f32 {
+        let g = self.scene.geometry(step as f64 / self.scene.hz);
+        let gripping = matches!(self.state, Grasp::Closed | Grasp::Lifted);
+        if gripping && g.edge > OFF_TABLE_EDGE {
+            self.scene.params.weight_n
+        } else {
+            0.0
+        }
+    }
+
+    /// Whether the hand's fingers are to be stalled at `step`: for
+    /// [`EpisodeParams::stall_s`] after the demonstrator closes and after
+    /// it opens.
+    pub fn stalled(&self, step: u64) -> bool {
+        let t = step as f64 / self.scene.hz;
+        [self.closed_at, self.opened_at]
+            .iter()
+            .zip(self.scene.params.stall_s)
+            .any(|(at, d)| at.is_some_and(|a| t >= a && t < a + d))
     }
 
     /// The grip for the episode's object: 20° past the contact angle on
@@ -295,13 +385,20 @@ impl TargetSource for Demonstrator {
         let near = g.radius >= 0.9 * self.scene.params.radius;
         let centred = (g.centre.0 - 0.5).abs() < 0.08 && (g.centre.1 - 0.5).abs() < 0.08;
         let lifted = g.edge > REST_EDGE + 0.1;
-        let on_table = g.edge <= REST_EDGE + 0.02;
+        let on_table = g.edge <= OFF_TABLE_EDGE;
+        let before = self.state;
         self.state = match self.state {
             Grasp::Waiting if near && centred => Grasp::Closed,
             Grasp::Closed if lifted => Grasp::Lifted,
             Grasp::Lifted if on_table => Grasp::Released,
             s => s,
         };
+        let t = step as f64 / self.scene.hz;
+        match (before, self.state) {
+            (Grasp::Waiting, Grasp::Closed) => self.closed_at = Some(t),
+            (Grasp::Lifted, Grasp::Released) => self.opened_at = Some(t),
+            _ => {}
+        }
         self.counts.accept();
         Some(match self.state {
             Grasp::Waiting | Grasp::Released => OPEN_POSITION_DEG,
@@ -328,7 +425,7 @@ mod tests {
             let p = EpisodeParams::draw(3, e);
             assert!((40.0..90.0).contains(&p.object_mm));
             let t = p.total().as_secs_f64();
-            assert!((6.8..10.8).contains(&t), "{t}");
+            assert!((7.3..12.3).contains(&t), "{t}");
         }
     }
 
