@@ -438,7 +438,7 @@ fn a_stop_signal_while_loading_is_a_clean_stop() {
     // The paper-size random model takes a while to build: the signal
     // comes during the load, before the hand is commanded.
     let demo = bin()
-        .args(["demo", "--device", "cpu", "--duration", "30"])
+        .args(["demo", "--random", "--device", "cpu", "--duration", "30"])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
