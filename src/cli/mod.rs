@@ -5,6 +5,7 @@ mod collect;
 mod common;
 mod demo;
 mod devices;
+mod eval;
 mod explain;
 mod infer;
 mod init;
@@ -15,6 +16,7 @@ mod recording;
 mod replay;
 mod report;
 mod run;
+mod shipped;
 mod sim_hand;
 mod verify;
 
@@ -52,6 +54,7 @@ enum Command {
     Replay(replay::ReplayArgs),
     #[command(after_help = crate::exit::EXIT_CODES_HELP)]
     Collect(collect::CollectArgs),
+    Eval(eval::EvalArgs),
 }
 
 /// Run the parsed command.
@@ -69,5 +72,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Report(a) => report::run(a),
         Command::Replay(a) => replay::run(a),
         Command::Collect(a) => collect::run(a),
+        Command::Eval(a) => eval::run(a),
     }
 }
