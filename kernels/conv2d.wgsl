@@ -63,6 +63,10 @@ override BN: u32 = 4u * WG_X;
 override TILE_MEM: u32 = 1024u;
 // Workgroups splitting each tile's K (1: none).
 override SPLITS: u32 = 1u;
+// `conv_vec4` (and its fused downsample) fetches round r+1's A and B into
+// registers while round r accumulates (see common/tile.wgsl; the discrete
+// plan).
+override PREFETCH: bool = false;
 override HAS_RES: bool = false;
 // The residual is the block's downsample, computed here (`conv_vec4`).
 override HAS_DS: bool = false;
@@ -132,6 +136,40 @@ fn finish(row: u32, col: u32, acc: f32) {
 // per invocation, at most 8 as the host keeps it).
 const MAX_ITEMS: u32 = 8u;
 
+// conv_vec4's A value at input pixel (iy, ix), channels ci0 + 4*kq.. (zero
+// in the padding or where the row is not `on`).
+fn conv_value4(on: bool, iy: i32, ix: i32, ci0: u32, kq: u32) -> vec4<f32> {
+    var v = vec4<f32>(0.0);
+    if (on && iy >= 0 && ix >= 0 && iy < i32(p.h) && ix < i32(p.w)) {
+        v = x4[((u32(iy) * p.w + u32(ix)) * p.cin + ci0) / 4u + kq];
+    }
+    return v;
+}
+
+// PREFETCH: conv_vec4's A tile at kbase into pf_a (the rows' input origins
+// and liveness as decoded up front) and its B tile into pf_b.
+fn conv_fetch4(
+    kbase: u32,
+    n0: u32,
+    lid: u32,
+    iy0: array<i32, MAX_ITEMS>,
+    ix0: array<i32, MAX_ITEMS>,
+    live: array<bool, MAX_ITEMS>,
+) {
+    let pix = kbase / p.cin;
+    let ci0 = kbase % p.cin;
+    let ky = i32(pix / p.kw);
+    let kx = i32(pix % p.kw);
+    for (var j = 0u; j < PF_A; j++) {
+        let i = pf_item(j, lid);
+        if (i >= BM * (BK / 4u)) {
+            break;
+        }
+        pf_a[j] = conv_value4(live[j], iy0[j] + ky, ix0[j] + kx, ci0, vec_item(i).y);
+    }
+    fetch_b4(n0, p.cout, p.kdim, kbase, lid);
+}
+
 @compute @workgroup_size(WG_X, WG_Y, SK)
 fn conv_vec4(
     @builtin(local_invocation_id) lid3: vec3<u32>,
@@ -165,37 +203,55 @@ fn conv_vec4(
     }
     var acc: array<vec4<f32>, 8u>;
     let kr = split_range(k_rounds(p.kdim), ts.y);
-    for (var rd = kr.x; rd < kr.y; rd++) {
-        let kbase = (rd * SK + g) * BK;
-        let tile_live = kbase < p.kdim;
-        if (tile_live) {
-            let pix = kbase / p.cin;
-            let ci0 = kbase % p.cin;
-            let ky = pix / p.kw;
-            let kx = pix % p.kw;
-            for (var j = 0u; j < MAX_ITEMS; j++) {
-                let i = lid + j * nthreads;
-                if (i >= BM * kq_per_row) {
-                    break;
-                }
-                let it = vec_item(i);
-                let r = it.x;
-                let kq = it.y;
-                let iy = iy0[j] + i32(ky);
-                let ix = ix0[j] + i32(kx);
-                var v = vec4<f32>(0.0);
-                if (live[j] && iy >= 0 && ix >= 0 && iy < i32(p.h) && ix < i32(p.w)) {
-                    v = x4[((u32(iy) * p.w + u32(ix)) * p.cin + ci0) / 4u + kq];
-                }
-                store_a4(g, r, kq * 4u, v);
+    if (PREFETCH) {
+        // as gemm_vec4: round r+1's loads in flight during round r's products
+        let first = (kr.x * SK + g) * BK;
+        if (kr.x < kr.y && first < p.kdim) {
+            conv_fetch4(first, n0, lid, iy0, ix0, live);
+        }
+        for (var rd = kr.x; rd < kr.y; rd++) {
+            let kbase = (rd * SK + g) * BK;
+            let tile_live = kbase < p.kdim;
+            if (tile_live) {
+                stash_a4(g, lid);
+                stash_b4(g, lid);
             }
-            load_b_vec4(g, n0, p.cout, p.kdim, kbase, lid);
+            workgroupBarrier();
+            let k1 = kbase + SK * BK;
+            if (rd + 1u < kr.y && k1 < p.kdim) {
+                conv_fetch4(k1, n0, lid, iy0, ix0, live);
+            }
+            if (tile_live) {
+                accumulate(g, lid3.x, lid3.y, &acc);
+            }
+            workgroupBarrier();
         }
-        workgroupBarrier();
-        if (tile_live) {
-            accumulate(g, lid3.x, lid3.y, &acc);
+    } else {
+        for (var rd = kr.x; rd < kr.y; rd++) {
+            let kbase = (rd * SK + g) * BK;
+            let tile_live = kbase < p.kdim;
+            if (tile_live) {
+                let pix = kbase / p.cin;
+                let ci0 = kbase % p.cin;
+                let ky = pix / p.kw;
+                let kx = pix % p.kw;
+                for (var j = 0u; j < MAX_ITEMS; j++) {
+                    let i = lid + j * nthreads;
+                    if (i >= BM * kq_per_row) {
+                        break;
+                    }
+                    let it = vec_item(i);
+                    let v = conv_value4(live[j], iy0[j] + i32(ky), ix0[j] + i32(kx), ci0, it.y);
+                    store_a4(g, it.x, it.y * 4u, v);
+                }
+                load_b_vec4(g, n0, p.cout, p.kdim, kbase, lid);
+            }
+            workgroupBarrier();
+            if (tile_live) {
+                accumulate(g, lid3.x, lid3.y, &acc);
+            }
+            workgroupBarrier();
         }
-        workgroupBarrier();
     }
     reduce_k_groups(g, lid3.x, lid3.y, &acc);
     if (HAS_DS) {
@@ -225,6 +281,49 @@ fn conv_vec4(
     epilogue(g, m0, n0, lid3.x, lid3.y, acc, p.m, p.cout);
 }
 
+// HAS_DS: the downsample's A value of output row m, channels k0 + 4*kq..
+// (zero past the rows).
+fn ds_a_value4(m: u32, k0: u32, kq: u32) -> vec4<f32> {
+    var v = vec4<f32>(0.0);
+    if (m < p.m) {
+        let iy = (m / p.wo) * p.ds_stride;
+        let ix = (m % p.wo) * p.ds_stride;
+        v = ds_x4[((iy * p.ds_w + ix) * p.ds_cin + k0) / 4u + kq];
+    }
+    return v;
+}
+
+// HAS_DS: the downsample's B value of output column col, channels
+// k0 + 4*kq.. (zero past the columns).
+fn ds_b_value4(col: u32, k0: u32, kq: u32) -> vec4<f32> {
+    var v = vec4<f32>(0.0);
+    if (col < p.cout) {
+        v = vec4<f32>(ds_w4[(col * p.ds_cin + k0) / 4u + kq]);
+    }
+    return v;
+}
+
+// HAS_DS and PREFETCH: the downsample's A and B tiles at k0 into pf_a and
+// pf_b.
+fn ds_fetch4(m0: u32, n0: u32, k0: u32, lid: u32) {
+    for (var j = 0u; j < PF_A; j++) {
+        let i = pf_item(j, lid);
+        if (i >= BM * (BK / 4u)) {
+            break;
+        }
+        let it = vec_item(i);
+        pf_a[j] = ds_a_value4(m0 + it.x, k0, it.y);
+    }
+    for (var j = 0u; j < PF_B; j++) {
+        let i = pf_item(j, lid);
+        if (i >= BN * (BK / 4u)) {
+            break;
+        }
+        let it = vec_item(i);
+        pf_b[j] = ds_b_value4(n0 + it.x, k0, it.y);
+    }
+}
+
 // HAS_DS: ds_acc = the 1x1, stride ds_stride convolution of the block's
 // input for this tile (the same k-group split and reduction as the main
 // loop, and split `split`'s share of its rounds; every invocation calls
@@ -234,40 +333,48 @@ fn downsample(g: u32, m0: u32, n0: u32, tx: u32, ty: u32, lid: u32, split: u32) 
     let kq_per_row = BK / 4u;
     var acc2: array<vec4<f32>, 8u>;
     let kr = split_range(k_rounds(p.ds_cin), split);
-    for (var rd = kr.x; rd < kr.y; rd++) {
-        let k0 = (rd * SK + g) * BK;
-        let tile_live = k0 < p.ds_cin;
-        if (tile_live) {
-            for (var i = lid; i < BM * kq_per_row; i += nthreads) {
-                let it = vec_item(i);
-                let r = it.x;
-                let kq = it.y;
-                let m = m0 + r;
-                var v = vec4<f32>(0.0);
-                if (m < p.m) {
-                    let iy = (m / p.wo) * p.ds_stride;
-                    let ix = (m % p.wo) * p.ds_stride;
-                    v = ds_x4[((iy * p.ds_w + ix) * p.ds_cin + k0) / 4u + kq];
-                }
-                store_a4(g, r, kq * 4u, v);
-            }
-            for (var i = lid; i < BN * kq_per_row; i += nthreads) {
-                let it = vec_item(i);
-                let r = it.x;
-                let kq = it.y;
-                let col = n0 + r;
-                var v = vec4<f32>(0.0);
-                if (col < p.cout) {
-                    v = vec4<f32>(ds_w4[(col * p.ds_cin + k0) / 4u + kq]);
-                }
-                store_b4(g, r, kq * 4u, v);
-            }
+    if (PREFETCH) {
+        let first = (kr.x * SK + g) * BK;
+        if (kr.x < kr.y && first < p.ds_cin) {
+            ds_fetch4(m0, n0, first, lid);
         }
-        workgroupBarrier();
-        if (tile_live) {
-            accumulate(g, tx, ty, &acc2);
+        for (var rd = kr.x; rd < kr.y; rd++) {
+            let k0 = (rd * SK + g) * BK;
+            let tile_live = k0 < p.ds_cin;
+            if (tile_live) {
+                stash_a4(g, lid);
+                stash_b4(g, lid);
+            }
+            workgroupBarrier();
+            let k1 = k0 + SK * BK;
+            if (rd + 1u < kr.y && k1 < p.ds_cin) {
+                ds_fetch4(m0, n0, k1, lid);
+            }
+            if (tile_live) {
+                accumulate(g, tx, ty, &acc2);
+            }
+            workgroupBarrier();
         }
-        workgroupBarrier();
+    } else {
+        for (var rd = kr.x; rd < kr.y; rd++) {
+            let k0 = (rd * SK + g) * BK;
+            let tile_live = k0 < p.ds_cin;
+            if (tile_live) {
+                for (var i = lid; i < BM * kq_per_row; i += nthreads) {
+                    let it = vec_item(i);
+                    store_a4(g, it.x, it.y * 4u, ds_a_value4(m0 + it.x, k0, it.y));
+                }
+                for (var i = lid; i < BN * kq_per_row; i += nthreads) {
+                    let it = vec_item(i);
+                    store_b4(g, it.x, it.y * 4u, ds_b_value4(n0 + it.x, k0, it.y));
+                }
+            }
+            workgroupBarrier();
+            if (tile_live) {
+                accumulate(g, tx, ty, &acc2);
+            }
+            workgroupBarrier();
+        }
     }
     reduce_k_groups(g, tx, ty, &acc2);
     ds_acc = acc2;

@@ -10,6 +10,8 @@
 // Entry points:
 // - `gemm_vec4`: tiled, register-blocked (8x4 outputs per invocation), vec4
 //   loads of A and W along K. Needs K, lda and a_off to be multiples of 4.
+//   With PREFETCH the next K tile's loads are in flight while the current
+//   one accumulates (common/tile.wgsl).
 // - `gemm_scalar`: the same tiling with scalar loads (any K / lda).
 // - `matvec`: one row of A (M == 1): a group of MV_T invocations per output
 //   reduces a coalesced dot product in workgroup memory.
@@ -68,6 +70,9 @@ override BN: u32 = 4u * WG_X;
 override TILE_MEM: u32 = 1024u;
 // Workgroups splitting each tile's K (1: none).
 override SPLITS: u32 = 1u;
+// `gemm_vec4` fetches round r+1's A and B into registers while round r
+// accumulates (see common/tile.wgsl; the discrete plan).
+override PREFETCH: bool = false;
 override HAS_BIAS: bool = true;
 // Add the previous contents of C (in-place residual `x += f(x)`).
 override ACCUMULATE: bool = false;
@@ -244,6 +249,29 @@ fn conv_a4(row: u32, kk: u32) -> vec4<f32> {
     return acc / (vec4<f32>(1.0) + exp(-acc));
 }
 
+// The A value of load item j (`vec_item` it) of the K tile at k0, through
+// the fused prologue (zero out of bounds).
+fn a_value4(j: u32, it: vec2<u32>, m0: u32, n0: u32, k0: u32) -> vec4<f32> {
+    let row = m0 + it.x;
+    let kk = k0 + it.y * 4u;
+    var v = vec4<f32>(0.0);
+    if (!CHECK_BOUNDS || (row < p.m && kk < p.k)) {
+        if (CONV_A) {
+            v = conv_a4(row, kk);
+            if (n0 == 0u) {
+                side4[(row * p.k + kk) / 4u] = v;
+            }
+        } else {
+            v = a4[(p.a_off + row * p.lda + kk) / 4u];
+        }
+        if (NORM_A) {
+            let ps = select(2u * p.k, 0u, row < p.norm_split);
+            v = (v - a_mu[j]) * a_rstd[j] * aux4[(ps + kk) / 4u] + aux4[(ps + p.k + kk) / 4u];
+        }
+    }
+    return v;
+}
+
 // k-group g's A tile of K range k0..k0+BK (lid: index within the k-group),
 // through the fused prologue.
 fn load_a_vec4(g: u32, m0: u32, n0: u32, k0: u32, lid: u32) {
@@ -254,26 +282,18 @@ fn load_a_vec4(g: u32, m0: u32, n0: u32, k0: u32, lid: u32) {
             break;
         }
         let it = vec_item(i);
-        let r = it.x;
-        let kq = it.y;
-        let row = m0 + r;
-        let kk = k0 + kq * 4u;
-        var v = vec4<f32>(0.0);
-        if (!CHECK_BOUNDS || (row < p.m && kk < p.k)) {
-            if (CONV_A) {
-                v = conv_a4(row, kk);
-                if (n0 == 0u) {
-                    side4[(row * p.k + kk) / 4u] = v;
-                }
-            } else {
-                v = a4[(p.a_off + row * p.lda + kk) / 4u];
-            }
-            if (NORM_A) {
-                let ps = select(2u * p.k, 0u, row < p.norm_split);
-                v = (v - a_mu[j]) * a_rstd[j] * aux4[(ps + kk) / 4u] + aux4[(ps + p.k + kk) / 4u];
-            }
+        store_a4(g, it.x, it.y * 4u, a_value4(j, it, m0, n0, k0));
+    }
+}
+
+// PREFETCH: `load_a_vec4` into pf_a instead of workgroup memory.
+fn fetch_a4(m0: u32, n0: u32, k0: u32, lid: u32) {
+    for (var j = 0u; j < PF_A; j++) {
+        let i = pf_item(j, lid);
+        if (i >= BM * (BK / 4u)) {
+            break;
         }
-        store_a4(g, r, kq * 4u, v);
+        pf_a[j] = a_value4(j, vec_item(i), m0, n0, k0);
     }
 }
 
@@ -311,18 +331,47 @@ fn gemm_vec4(
     }
     var acc: array<vec4<f32>, 8u>;
     let kr = split_range(k_rounds(p.k), ts.y);
-    for (var r = kr.x; r < kr.y; r++) {
-        let k0 = (r * SK + g) * BK;
-        let live = k0 < p.k;
-        if (live) {
-            load_a_vec4(g, o.y, o.x, k0, lid);
-            load_b_vec4(g, o.x, p.n, p.k, k0, lid);
+    if (PREFETCH) {
+        // round kr.x's tile into registers; then per round: registers to
+        // workgroup memory, barrier, the next round's loads issued, this
+        // round's products while they are in flight, barrier
+        let first = (kr.x * SK + g) * BK;
+        if (kr.x < kr.y && first < p.k) {
+            fetch_a4(o.y, o.x, first, lid);
+            fetch_b4(o.x, p.n, p.k, first, lid);
         }
-        workgroupBarrier();
-        if (live) {
-            accumulate(g, lid3.x, lid3.y, &acc);
+        for (var r = kr.x; r < kr.y; r++) {
+            let k0 = (r * SK + g) * BK;
+            let live = k0 < p.k;
+            if (live) {
+                stash_a4(g, lid);
+                stash_b4(g, lid);
+            }
+            workgroupBarrier();
+            let k1 = k0 + SK * BK;
+            if (r + 1u < kr.y && k1 < p.k) {
+                fetch_a4(o.y, o.x, k1, lid);
+                fetch_b4(o.x, p.n, p.k, k1, lid);
+            }
+            if (live) {
+                accumulate(g, lid3.x, lid3.y, &acc);
+            }
+            workgroupBarrier();
         }
-        workgroupBarrier();
+    } else {
+        for (var r = kr.x; r < kr.y; r++) {
+            let k0 = (r * SK + g) * BK;
+            let live = k0 < p.k;
+            if (live) {
+                load_a_vec4(g, o.y, o.x, k0, lid);
+                load_b_vec4(g, o.x, p.n, p.k, k0, lid);
+            }
+            workgroupBarrier();
+            if (live) {
+                accumulate(g, lid3.x, lid3.y, &acc);
+            }
+            workgroupBarrier();
+        }
     }
     reduce_k_groups(g, lid3.x, lid3.y, &acc);
     if (!split_k_finish(p.m, p.n, ts, g, lid3.x, lid3.y, lin, &acc)) {

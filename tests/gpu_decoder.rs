@@ -310,6 +310,12 @@ fn paper_step_is_one_submission_and_split_k_adds_no_launches() {
         }
         let mut gpu = GpuDecoder::with_context(ctx, &w).unwrap();
         assert_eq!(gpu.dispatches_per_step(), 0, "no step yet");
+        // the register prefetch is the discrete plan's alone
+        let prefetching = gpu
+            .dispatches()
+            .filter(|d| d.constant("PREFETCH").is_some_and(|p| p != 0.0))
+            .count();
+        assert_eq!(prefetching > 0, plan == GpuPlan::Discrete, "{prefetching}");
         let split: Vec<String> = gpu
             .dispatches()
             .filter(|d| {
@@ -366,6 +372,16 @@ fn paper_step_in_the_discrete_plan_matches_cpu_at_every_stage() {
             .filter(|d| d.label.contains(needle))
             .all(|d| d.constant("SPLITS").is_some_and(|s| s > 1.0));
         assert!(split, "every {needle} launch splits K across workgroups");
+    }
+    // Every vec4 GEMM and convolution fetches its next K tile into
+    // registers, so the stages below check the prefetching kernels.
+    let vec4: Vec<_> = gpu
+        .dispatches()
+        .filter(|d| matches!(d.entry, "gemm_vec4" | "conv_vec4"))
+        .collect();
+    assert!(vec4.len() > 40, "{} vec4 launches", vec4.len());
+    for d in vec4 {
+        assert_eq!(d.constant("PREFETCH"), Some(1.0), "{} prefetches", d.label);
     }
     for seed in [21, 22] {
         let (frame, proprio, latent) = random_input(&cfg, seed);

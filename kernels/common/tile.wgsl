@@ -49,6 +49,8 @@
 //     override BK: u32; override BM = 8u * WG_Y; override BN = 4u * WG_X;
 //     override TILE_MEM: u32 (vec4s of workgroup memory);
 //     override SPLITS: u32 (workgroups per tile's K, 1: none);
+//     override PREFETCH: bool (register prefetch of the next K tile, see
+//     `fetch_b4`; its vec4 entry points only);
 // The host keeps BM and BN multiples of 16, BK a multiple of 4 (at most
 // 64, and 8*BK/BN A-load items per invocation at most 8), and TILE_MEM at least the staging (SK*BK*(SA + SB) floats), the
 // partials ((SK-1)*BM*BN floats) and, for a fused norm, the row
@@ -147,6 +149,72 @@ fn k_rounds(k_len: u32) -> u32 {
     return (k_len + BK * SK - 1u) / (BK * SK);
 }
 
+// Register prefetch (PREFETCH, the discrete plan's vec4 kernels): round
+// r+1's global loads are issued into these registers right after round
+// r's staging barrier, before round r's `accumulate`, and stored to
+// workgroup memory (`stash_a4`, `stash_b4`) at the top of round r+1, so
+// a round waits for its loads only as long as they outlast the previous
+// round's arithmetic; the staging itself stays single-buffered (same
+// TILE_MEM, same two barriers per round). The host turns it on only
+// where a tile's load items per invocation fit: at most PF_A vec4s of A
+// (8*BK/BN) and PF_B of B (8*BK/BM).
+const PF_A: u32 = 8u;
+const PF_B: u32 = 16u;
+var<private> pf_a: array<vec4<f32>, PF_A>;
+var<private> pf_b: array<vec4<f32>, PF_B>;
+
+// Load item j of this invocation (lid: index within the k-group; past
+// the tile's items where it has fewer).
+fn pf_item(j: u32, lid: u32) -> u32 {
+    return lid + j * WG_X * WG_Y;
+}
+
+// k-group g's staged A tile from pf_a (the items of `load_a_vec4`'s order).
+fn stash_a4(g: u32, lid: u32) {
+    for (var j = 0u; j < PF_A; j++) {
+        let i = pf_item(j, lid);
+        if (i >= BM * (BK / 4u)) {
+            break;
+        }
+        let it = vec_item(i);
+        store_a4(g, it.x, it.y * 4u, pf_a[j]);
+    }
+}
+
+// k-group g's staged B tile from pf_b.
+fn stash_b4(g: u32, lid: u32) {
+    for (var j = 0u; j < PF_B; j++) {
+        let i = pf_item(j, lid);
+        if (i >= BN * (BK / 4u)) {
+            break;
+        }
+        let it = vec_item(i);
+        store_b4(g, it.x, it.y * 4u, pf_b[j]);
+    }
+}
+
+// The B value of `load_b_vec4`'s item `it` (zero out of bounds).
+fn b_value4(it: vec2<u32>, n0: u32, n: u32, k_len: u32, k0: u32) -> vec4<f32> {
+    let col = n0 + it.x;
+    let kk = k0 + it.y * 4u;
+    var v = vec4<f32>(0.0);
+    if (!CHECK_BOUNDS || (col < n && kk < k_len)) {
+        v = vec4<f32>(w4[(col * k_len + kk) / 4u]);
+    }
+    return v;
+}
+
+// `load_b_vec4` into pf_b instead of workgroup memory.
+fn fetch_b4(n0: u32, n: u32, k_len: u32, k0: u32, lid: u32) {
+    for (var j = 0u; j < PF_B; j++) {
+        let i = pf_item(j, lid);
+        if (i >= BN * (BK / 4u)) {
+            break;
+        }
+        pf_b[j] = b_value4(vec_item(i), n0, n, k_len, k0);
+    }
+}
+
 // k-group g's B tile of K range k0..k0+BK (clipped to k_len): columns n0..
 // of `n`, each a weight row of `k_len` values, loaded by the k-group's
 // invocations (lid: index within the k-group); vec4 loads (k_len, k0
@@ -155,13 +223,7 @@ fn load_b_vec4(g: u32, n0: u32, n: u32, k_len: u32, k0: u32, lid: u32) {
     let nthreads = WG_X * WG_Y;
     for (var i = lid; i < BN * (BK / 4u); i += nthreads) {
         let it = vec_item(i);
-        let col = n0 + it.x;
-        let kk = k0 + it.y * 4u;
-        var v = vec4<f32>(0.0);
-        if (!CHECK_BOUNDS || (col < n && kk < k_len)) {
-            v = vec4<f32>(w4[(col * k_len + kk) / 4u]);
-        }
-        store_b4(g, it.x, it.y * 4u, v);
+        store_b4(g, it.x, it.y * 4u, b_value4(it, n0, n, k_len, k0));
     }
 }
 

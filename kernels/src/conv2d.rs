@@ -62,6 +62,7 @@ pub static SPEC: KernelSpec = KernelSpec::new::<Params>(
         "BN",
         "TILE_MEM",
         "SPLITS",
+        "PREFETCH",
         "HAS_RES",
         "HAS_DS",
         "RELU",

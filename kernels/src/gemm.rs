@@ -54,6 +54,7 @@ pub static SPEC: KernelSpec = KernelSpec::new::<Params>(
         "BN",
         "TILE_MEM",
         "SPLITS",
+        "PREFETCH",
         "HAS_BIAS",
         "ACCUMULATE",
         "NORM_A",

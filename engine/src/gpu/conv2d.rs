@@ -364,6 +364,11 @@ fn prepare(
         ("BK", t.k_depth as f64),
         ("TILE_MEM", t.tile_mem_vec4s() as f64),
         ("SPLITS", t.splits as f64),
+        // the discrete plan's register prefetch (vec4 kernel only)
+        (
+            "PREFETCH",
+            flag(plan.across_workgroups && entry == "conv_vec4" && t.prefetch_fits()),
+        ),
         ("CHECK_BOUNDS", flag(check)),
         ("HAS_RES", flag(residual.is_some())),
         ("HAS_DS", flag(ds.is_some())),

@@ -307,12 +307,23 @@ fn tiled(
     if conv_a {
         lmem += 60.0; // exp and division of the SiLU on the load path
     }
+    // PREFETCH (`common/tile.wgsl`): round r+1's loads are issued after
+    // round r's staging barrier and before its products, so only what
+    // outlasts one round's instructions is exposed; the first round of each
+    // K loop (the main one, the fused downsample's) has nothing to hide its
+    // loads behind and costs what a round without prefetch costs.
     let exposed = if prefetch {
         (lmem - i_round).max(0.0)
     } else {
         lmem
     };
     let t_round = (w * i_round).max(i_round + exposed + p.round_fixed);
+    let t_first = (w * i_round).max(i_round + lmem + p.round_fixed);
+    let first_rounds = if prefetch {
+        1.0 + (ds_k > 0) as u8 as f64
+    } else {
+        0.0
+    };
     let mut pro = 250.0;
     if norm {
         // the row statistics: per_row invocations per row, K / per_row
@@ -343,7 +354,8 @@ fn tiled(
         extra_us = 2.0 * splits * (m as f64) * (n as f64) * 4.0 * blocks / p.l2_bytes_per_s * 1e6
             + p.us(2.0 * p.mem_latency);
     }
-    let us = p.us(rounds * t_round + pro + epi) + extra_us;
+    let loops = rounds * t_round + first_rounds.min(rounds) * (t_first - t_round);
+    let us = p.us(loops + pro + epi) + extra_us;
     let (t, floor) = floors(p, d, us);
     let bound = floor.unwrap_or(if w * i_round >= i_round + exposed + p.round_fixed {
         Bound::Issue

@@ -87,8 +87,13 @@ const PAD: u32 = 4;
 /// limit.
 pub const WORKGROUP_BYTES: u32 = 16 * 1024;
 
-/// The kernels' A-load items per invocation at most (`MAX_A`, `MAX_ITEMS`).
+/// The kernels' A-load items per invocation at most (`MAX_A`, `MAX_ITEMS`,
+/// and the prefetch registers `PF_A`).
 const MAX_LOAD_ITEMS: u32 = 8;
+
+/// B-load items per invocation the register prefetch holds at most (`PF_B`
+/// in `common/tile.wgsl`).
+pub const PREFETCH_B_ITEMS: u32 = 16;
 
 /// Shape and strides of one GEMM, in elements.
 #[repr(C)]
@@ -230,6 +235,15 @@ impl Tiling {
             && items(self.tile_m) <= MAX_LOAD_ITEMS * per_group
             && self.invocations() <= 256
             && self.workgroup_bytes() <= workgroup_bytes
+    }
+
+    /// Whether the vec4 kernels' register prefetch of the next K tile
+    /// (`PREFETCH`, `common/tile.wgsl`) holds this tile's load items: at most
+    /// 8 vec4s of A and [`PREFETCH_B_ITEMS`] of B per invocation.
+    pub fn prefetch_fits(&self) -> bool {
+        let per_group = self.invocations() / self.k_groups.max(1);
+        let items = |cols: u32| (cols * self.k_depth / 4).div_ceil(per_group.max(1));
+        items(self.tile_m) <= MAX_LOAD_ITEMS && items(self.tile_n) <= PREFETCH_B_ITEMS
     }
 
     /// `tile_m × tile_n` with `k_groups`, at the deepest K tile of at most
@@ -524,12 +538,13 @@ pub fn linear_fused(
         bias: bias.is_some(),
         accumulate,
     };
-    // The discrete plan takes a fused norm's statistics in two passes.
-    let two_pass = ctx.tile_plan().across_workgroups;
+    // The discrete plan takes a fused norm's statistics in two passes and
+    // prefetches the next K tile into registers.
+    let discrete = ctx.tile_plan().across_workgroups;
     let (constants, workgroups) = if v.entry == "matvec" {
         matvec_launch(&shape, epilogue)
     } else {
-        tiled_launch(&label, &shape, &v, epilogue, &prologue, two_pass)?
+        tiled_launch(&label, &shape, &v, epilogue, &prologue, discrete)?
     };
     let cost = gemm_cost(&shape, w, bias.is_some(), accumulate, &prologue);
     // An unused bias binding still needs a read-only buffer: the weight.
@@ -682,15 +697,17 @@ fn matvec_launch(shape: &GemmShape, e: Epilogue) -> Launch {
     (constants, shape.n.div_ceil(per_wg))
 }
 
-/// The tiled kernel's constants and workgroups for variant `v`; an error
-/// where a fused norm's row statistics do not fit the tile's memory.
+/// The tiled kernel's constants and workgroups for variant `v` (`discrete`:
+/// the discrete plan's two-pass norm and, in `gemm_vec4` where the tile's
+/// items fit, the register prefetch); an error where a fused norm's row
+/// statistics do not fit the tile's memory.
 fn tiled_launch(
     label: &str,
     shape: &GemmShape,
     v: &GemmVariant,
     e: Epilogue,
     prologue: &Prologue<'_>,
-    norm_two_pass: bool,
+    discrete: bool,
 ) -> Result<Launch, EngineError> {
     let t = v.tiling();
     let norm = matches!(prologue, Prologue::Norm { .. });
@@ -708,11 +725,15 @@ fn tiled_launch(
         ("BK", v.k_depth as f64),
         ("TILE_MEM", t.tile_mem_vec4s() as f64),
         ("SPLITS", t.splits as f64),
+        (
+            "PREFETCH",
+            flag(discrete && v.entry == "gemm_vec4" && t.prefetch_fits()),
+        ),
         ("CHECK_BOUNDS", flag(v.check_bounds)),
         ("HAS_BIAS", flag(e.bias)),
         ("ACCUMULATE", flag(e.accumulate)),
         ("NORM_A", flag(norm)),
-        ("NORM_TWO_PASS", flag(norm && norm_two_pass)),
+        ("NORM_TWO_PASS", flag(norm && discrete)),
         ("CONV_A", flag(matches!(prologue, Prologue::Conv { .. }))),
     ];
     Ok((constants, tiles * t.splits))
@@ -884,6 +905,9 @@ mod tests {
             assert_eq!(t.k_groups, 1, "no k-groups: {t:?}");
             assert!([16, 32, 48, 64].contains(&t.tile_m), "{t:?}");
             assert!((1..=MAX_SPLITS).contains(&t.splits), "{t:?}");
+            if t.tile_m >= 32 {
+                assert!(t.prefetch_fits(), "the prefetch holds {t:?}");
+            }
             let rounds = k.div_ceil(t.k_depth);
             // equal splits of whole rounds, none of them empty
             let per = rounds.div_ceil(t.splits);
@@ -920,6 +944,17 @@ mod tests {
         assert_eq!((xp.tile_m, xp.splits), (48, 16));
         let op = tiling(131, 512, 1024, (48, 64), &plan, BK_DEEP);
         assert_eq!((op.tile_m, op.splits), (48, 8));
+        // The prefetch registers hold a 16-row tile's B only up to 32 deep
+        // (16 vec4s per invocation of its 32).
+        let thin = |k_depth| Tiling {
+            tile_m: 16,
+            tile_n: 64,
+            k_groups: 1,
+            k_depth,
+            splits: 1,
+        };
+        assert!(thin(32).prefetch_fits());
+        assert!(!thin(64).prefetch_fits());
         // The portable 16 KiB keeps the discrete plan at 32 deep.
         let small = TilePlan::discrete(264, 16 * 1024);
         assert_eq!(
