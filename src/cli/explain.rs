@@ -109,13 +109,13 @@ pub fn run(weights: &ModelWeights, profile: ExplainProfile) -> anyhow::Result<()
 fn print_table(out: &mut String, s: &StepEstimate, p: &DeviceProfile) {
     let _ = writeln!(
         out,
-        "{:>2} {:<34} {:<30} {:>10} {:>16} {:>5} {:>4} {:>8} {:>7} {:>7}  bound",
+        "{:>2} {:<34} {:<30} {:>10} {:>19} {:>5} {:>4} {:>8} {:>7} {:>7}  bound",
         "#", "label", "kernel:entry", "grid", "tile/SK/BK", "WG/CU", "rnd", "MFLOP", "MB", "us"
     );
     for (i, l) in s.launches.iter().enumerate() {
         let _ = writeln!(
             out,
-            "{:>2} {:<34} {:<30} {:>10} {:>16} {:>5} {:>4} {:>8.1} {:>7.2} {:>7.1}  {}{}",
+            "{:>2} {:<34} {:<30} {:>10} {:>19} {:>5} {:>4} {:>8.1} {:>7.2} {:>7.1}  {}{}",
             i + 1,
             l.label,
             l.kernel,
