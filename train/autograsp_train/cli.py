@@ -69,6 +69,11 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--freeze-backbone", action="store_true",
                    help="keep the backbone at its initial weights (BatchNorm statistics fitted to the frames) "
                         "and train the rest on its cached output: one backbone pass per frame in all")
+    f.add_argument("--freeze-backbone-until", metavar="PART", default="",
+                   choices=["stem", "layer1", "layer2", "layer3", "layer4"],
+                   help="freeze the backbone up to and including PART (stem, layer1 .. layer4; layer4 is "
+                        "--freeze-backbone): BatchNorm statistics fitted to the frames, PART's output cached, "
+                        "and the later layers trained on it at --lr-backbone")
     f.add_argument("--anchor-stride", type=_positive_int("--anchor-stride"), default=1,
                    help="train on every n-th frame of each episode (histories and chunks still use every frame)")
     f.add_argument("--device", choices=["cpu", "cuda", "auto"], default="cpu",
@@ -118,6 +123,7 @@ def cmd_fit(a) -> None:
         threads=a.threads,
         device=a.device,
         freeze_backbone=a.freeze_backbone,
+        freeze_until=a.freeze_backbone_until,
         anchor_stride=a.anchor_stride,
     )
     fit(a.dataset, tc, a.out, recipe)

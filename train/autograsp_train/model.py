@@ -24,6 +24,10 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 # ---------------------------------------------------------------- ResNet-18
+#: The trunk's parts in order; training can freeze a prefix of them.
+TRUNK_PARTS = ("stem", "layer1", "layer2", "layer3", "layer4")
+
+
 class BasicBlock(nn.Module):
     """torchvision's `BasicBlock` (same attribute names)."""
 
@@ -67,9 +71,25 @@ class ResNet18Trunk(nn.Module):
                 nn.init.ones_(m.weight)
                 nn.init.zeros_(m.bias)
 
+    def part_modules(self, part: str) -> list[nn.Module]:
+        """The modules of one of `TRUNK_PARTS` (the stem is conv1, bn1 and
+        the maxpool)."""
+        if part == "stem":
+            return [self.conv1, self.bn1]
+        return [getattr(self, part)]
+
+    def run_parts(self, x: torch.Tensor, first: int, last: int) -> torch.Tensor:
+        """Runs `TRUNK_PARTS[first..=last]` on `x` (NCHW): the input of part
+        `first` in, the output of part `last` out."""
+        for part in TRUNK_PARTS[first : last + 1]:
+            if part == "stem":
+                x = self.maxpool(F.relu(self.bn1(self.conv1(x))))
+            else:
+                x = getattr(self, part)(x)
+        return x
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = self.maxpool(F.relu(self.bn1(self.conv1(x))))
-        return self.layer4(self.layer3(self.layer2(self.layer1(x))))
+        return self.run_parts(x, 0, len(TRUNK_PARTS) - 1)
 
 
 # ---------------------------------------------------------------- Mamba
@@ -220,12 +240,22 @@ class VTMDecoder(nn.Module):
     def normalise_actions(self, a: torch.Tensor) -> torch.Tensor:
         return (a - self.norm.action_mean) / self.norm.action_std
 
+    def normalise_frame(self, frame: torch.Tensor) -> torch.Tensor:
+        """Step 1: frames [b, H, W, 3] (uint8, or float in 0..255) to the
+        backbone's ImageNet-normalised NCHW input."""
+        x = frame.to(self.pos_embed.dtype) / 255.0
+        return ((x - self._img_mean) / self._img_std).permute(0, 3, 1, 2)
+
     def features(self, frame: torch.Tensor) -> torch.Tensor:
         """Steps 1-2: the backbone's output [b, Hf, Wf, 512] for frames
         [b, H, W, 3] (uint8, or float in 0..255)."""
-        x = frame.to(self.pos_embed.dtype) / 255.0
-        x = ((x - self._img_mean) / self._img_std).permute(0, 3, 1, 2)
-        return self.backbone(x).permute(0, 2, 3, 1)
+        return self.backbone(self.normalise_frame(frame)).permute(0, 2, 3, 1)
+
+    def features_from(self, x: torch.Tensor, first: int) -> torch.Tensor:
+        """The backbone's output [b, Hf, Wf, 512] from the output `x` (NCHW)
+        of trunk part `first - 1`: the rest of step 2, for training on a
+        cached, frozen prefix of the trunk."""
+        return self.backbone.run_parts(x.to(self.pos_embed.dtype), first, len(TRUNK_PARTS) - 1).permute(0, 2, 3, 1)
 
     def forward(
         self,

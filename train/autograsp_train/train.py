@@ -27,7 +27,7 @@ import torch
 from .config import EncoderConfig, ModelConfig, TrainConfig
 from .data import ACTION_KEY, STATE_KEY, ConcatDataset, LeRobotDataset, split_episodes
 from .errors import UserError
-from .model import VTMVAE, vae_loss
+from .model import TRUNK_PARTS, VTMVAE, vae_loss
 
 RUN_FORMAT = "autograsp-train-run"
 
@@ -51,15 +51,37 @@ class Recipe:
     # its cached output: a from-scratch ResNet-18 at lr 1e-5 barely moves
     # in a CPU-sized run anyway, and this costs one forward pass per frame.
     freeze_backbone: bool = False
+    # Or freeze only the trunk up to and including this part (one of
+    # `TRUNK_PARTS`: "stem", "layer1" .. "layer4"; "layer4" is the whole
+    # backbone, as `freeze_backbone`): its output is cached, and the later
+    # parts train at `lr_backbone` on it. A from-scratch ResNet's last
+    # layer learns the task's visual cue (the object between the fingers)
+    # for a quarter of the backbone's cost at these frame sizes.
+    freeze_until: str = ""
     bn_frames: int = 1024
     # Train on every n-th frame of each episode only (the history and the
     # chunk still come from every frame): fewer backbone passes to cache.
     anchor_stride: int = 1
 
 
+def frozen_parts(r: Recipe) -> int:
+    """How many of `TRUNK_PARTS` the recipe freezes (0: none)."""
+    if r.freeze_backbone and r.freeze_until not in ("", TRUNK_PARTS[-1]):
+        raise UserError(f"--freeze-backbone and --freeze-backbone-until {r.freeze_until}: give one of them")
+    if r.freeze_backbone:
+        return len(TRUNK_PARTS)
+    if r.freeze_until == "":
+        return 0
+    if r.freeze_until not in TRUNK_PARTS:
+        raise UserError(f"--freeze-backbone-until: expected one of {', '.join(TRUNK_PARTS)}, found {r.freeze_until!r}")
+    return TRUNK_PARTS.index(r.freeze_until) + 1
+
+
 def _param_groups(model: VTMVAE, r: Recipe) -> list[dict]:
     backbone, rest = [], []
     for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
         (backbone if name.startswith("policy.backbone.") else rest).append(p)
     return [
         {"params": backbone, "lr": r.lr_backbone},
@@ -76,10 +98,11 @@ def _batch_to_torch(b: dict[str, np.ndarray], device: torch.device) -> dict[str,
     }
 
 
-def calibrate_batch_norm(model: VTMVAE, ds, rows: np.ndarray, n: int, seed: int, device, log) -> None:
+def calibrate_batch_norm(model: VTMVAE, ds, rows: np.ndarray, n: int, seed: int, device, log, frozen: int = len(TRUNK_PARTS)) -> None:
     """Fits the backbone's BatchNorm running statistics to `n` random
-    training frames (cumulative averages over batches of 64, no gradient):
-    the frozen backbone then normalises what it sees."""
+    training frames (cumulative averages over batches of 64, no gradient),
+    then freezes the first `frozen` trunk parts: the frozen part normalises
+    what it sees; the parts after it train on from these statistics."""
     bb = model.policy.backbone
     bns = [m for m in bb.modules() if isinstance(m, torch.nn.BatchNorm2d)]
     for m in bns:
@@ -95,24 +118,46 @@ def calibrate_batch_norm(model: VTMVAE, ds, rows: np.ndarray, n: int, seed: int,
     bb.eval()
     for m in bns:
         m.momentum = 0.1
-    for p in bb.parameters():
-        p.requires_grad_(False)
-    log(f"backbone frozen: BatchNorm statistics fitted to {len(pick)} frames in {time.time() - t0:.1f} s")
+    for part in TRUNK_PARTS[:frozen]:
+        for mod in bb.part_modules(part):
+            for p in mod.parameters():
+                p.requires_grad_(False)
+    what = "backbone" if frozen == len(TRUNK_PARTS) else f"backbone up to {TRUNK_PARTS[frozen - 1]}"
+    log(f"{what} frozen: BatchNorm statistics fitted to {len(pick)} frames in {time.time() - t0:.1f} s")
 
 
-def cache_features(model: VTMVAE, ds, rows: np.ndarray, device, log) -> np.ndarray:
-    """The frozen backbone's output for `rows`, [n, Hf, Wf, 512] F16 indexed
-    by row (other rows are left unset: only `rows` are sampled)."""
-    cfg = model.cfg
-    out = np.empty((len(ds), cfg.feat_h, cfg.feat_w, 512), dtype=np.float16)
+def set_train_mode(model: VTMVAE, training: bool, frozen: int) -> None:
+    """Training mode for the trained parts; the frozen trunk parts stay in
+    eval mode (their BatchNorm statistics fixed)."""
+    model.train(training)
+    for part in TRUNK_PARTS[:frozen]:
+        for mod in model.policy.backbone.part_modules(part):
+            mod.eval()
+
+
+def cache_features(model: VTMVAE, ds, rows: np.ndarray, device, log, frozen: int = len(TRUNK_PARTS)) -> np.ndarray:
+    """The frozen trunk prefix's output for `rows`, F16 indexed by row
+    (other rows are left unset: only `rows` are sampled): the backbone's
+    features [n, Hf, Wf, 512] when it is frozen whole, else the NCHW output
+    of part `frozen - 1`."""
+    bb = model.policy.backbone
+    bb.eval()
+    out = None
     t0 = time.time()
-    model.policy.backbone.eval()
     with torch.no_grad():
         for i in range(0, len(rows), 128):
             r = rows[i : i + 128]
             frames = torch.from_numpy(np.ascontiguousarray(ds.sample(r)["frame"])).to(device)
-            out[r] = model.policy.features(frames).cpu().numpy().astype(np.float16)
-    log(f"backbone output cached for {len(rows)} frames in {time.time() - t0:.1f} s")
+            y = bb.run_parts(model.policy.normalise_frame(frames), 0, frozen - 1)
+            if frozen == len(TRUNK_PARTS):
+                y = y.permute(0, 2, 3, 1)
+            y = y.cpu().numpy().astype(np.float16)
+            if out is None:
+                out = np.empty((len(ds),) + y.shape[1:], dtype=np.float16)
+            out[r] = y
+    what = "backbone" if frozen == len(TRUNK_PARTS) else TRUNK_PARTS[frozen - 1]
+    shape = "x".join(str(v) for v in out.shape[1:]) if out is not None else "-"
+    log(f"{what} output ({shape}) cached for {len(rows)} frames in {time.time() - t0:.1f} s")
     return out
 
 
@@ -199,17 +244,20 @@ def fit(dataset_dir: str | list[str], tc: TrainConfig, out: str, recipe: Recipe,
         n.action_std.copy_(torch.from_numpy(ds.stats[ACTION_KEY + ".std"]))
     model.to(device)
     feats = None
-    if recipe.freeze_backbone:
-        calibrate_batch_norm(model, ds, train_rows, recipe.bn_frames, recipe.seed, device, log)
-        feats = cache_features(model, ds, np.sort(np.concatenate([train_rows] + ([val_rows] if val_rows is not None else []))), device, log)
-        groups = [{"params": [p for n, p in model.named_parameters() if not n.startswith("policy.backbone.")], "lr": recipe.lr}]
-    else:
-        groups = _param_groups(model, recipe)
+    frozen = frozen_parts(recipe)
+    if frozen:
+        calibrate_batch_norm(model, ds, train_rows, recipe.bn_frames, recipe.seed, device, log, frozen)
+        feats = cache_features(model, ds, np.sort(np.concatenate([train_rows] + ([val_rows] if val_rows is not None else []))), device, log, frozen)
+    groups = [g for g in _param_groups(model, recipe) if g["params"]]
     opt = torch.optim.AdamW(groups, weight_decay=recipe.weight_decay)
 
     def batch(rows: np.ndarray) -> dict[str, torch.Tensor]:
         b = _batch_to_torch(ds.sample(rows), device)
-        b["features"] = None if feats is None else torch.from_numpy(feats[rows].astype(np.float32)).to(device)
+        if feats is None:
+            b["features"] = None
+        else:
+            cached = torch.from_numpy(feats[rows].astype(np.float32)).to(device)
+            b["features"] = cached if frozen == len(TRUNK_PARTS) else model.policy.features_from(cached, frozen)
         return b
 
     (run / "config.json").write_text(
@@ -247,17 +295,13 @@ def fit(dataset_dir: str | list[str], tc: TrainConfig, out: str, recipe: Recipe,
                 valid = (~b["pad"]).unsqueeze(-1).float()
                 total += float(((pred - target).abs() * valid).sum())
                 count += float(valid.sum()) * cfg.joints
-        model.train()
-        if feats is not None:
-            model.policy.backbone.eval()
+        set_train_mode(model, True, frozen)
         return total / max(count, 1.0)
 
     # The initial weights too, so a run can be compared with where it began.
     save_run_checkpoint(run / "checkpoints" / "step-0.pt", model, opt, 0, tc, recipe, str(dataset_dir))
     history = []
-    model.train()
-    if feats is not None:
-        model.policy.backbone.eval()
+    set_train_mode(model, True, frozen)
     start = time.time()
     last_ck = None
     for step in range(1, recipe.steps + 1):

@@ -134,3 +134,42 @@ def test_fit_on_two_datasets_with_a_frozen_backbone(tiny_dataset, tmp_path):
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["recipe"]["freeze_backbone"] is True
     assert cfg["dataset"] == f"{root},{root}"
+
+
+def test_fit_with_the_backbone_frozen_up_to_layer3_trains_layer4_only(tiny_dataset, tmp_path):
+    """`--freeze-backbone-until layer3` keeps the stem and layers 1-3 where
+    they started (BatchNorm statistics fitted) and trains layer4 on their
+    cached output, at --lr-backbone."""
+    from conftest import run_train
+
+    root, _ = tiny_dataset
+    run = tmp_path / "run"
+    run_train(
+        "fit", "--dataset", str(root), "--config", "tiny", "--out", str(run),
+        "--steps", "3", "--batch", "4", "--seed", "1", "--lr", "1e-3", "--lr-backbone", "1e-3",
+        "--threads", "1", "--freeze-backbone-until", "layer3", "--save-every", "3",
+    )
+    _, first = load_run_checkpoint(run / "checkpoints" / "step-0.pt")
+    _, last = load_run_checkpoint(run / "last.pt")
+    a, b = first["model"], last["model"]
+    for key in ("conv1.weight", "layer1.0.conv1.weight", "layer3.1.conv2.weight", "layer3.1.bn2.weight",
+                "layer3.1.bn2.running_var"):
+        assert torch.equal(a[f"policy.backbone.{key}"], b[f"policy.backbone.{key}"]), key
+    assert not torch.allclose(b["policy.backbone.layer3.1.bn2.running_mean"], torch.zeros(256))
+    for key in ("layer4.0.conv1.weight", "layer4.1.conv2.weight", "layer4.1.bn2.weight"):
+        assert not torch.equal(a[f"policy.backbone.{key}"], b[f"policy.backbone.{key}"]), key
+    assert not torch.equal(a["policy.action_head.weight"], b["policy.action_head.weight"])
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["recipe"]["freeze_until"] == "layer3"
+
+
+def test_fit_refuses_both_freeze_options(tiny_dataset, tmp_path):
+    from conftest import run_train
+
+    root, _ = tiny_dataset
+    r = run_train(
+        "fit", "--dataset", str(root), "--config", "tiny", "--out", str(tmp_path / "run"), "--steps", "1",
+        "--freeze-backbone", "--freeze-backbone-until", "layer2", check=False,
+    )
+    assert r.returncode != 0
+    assert "give one of them" in r.stderr and "Traceback" not in r.stderr
