@@ -140,7 +140,7 @@ fn collect_refuses_bad_setups_with_one_line() {
     let taken = dir.path().join("taken");
     std::fs::create_dir(&taken).unwrap();
     std::fs::write(taken.join("x"), b"x").unwrap();
-    let cases: [(&[&str], &str); 4] = [
+    let cases: [(&[&str], &str); 7] = [
         (
             &[
                 "--hand",
@@ -178,6 +178,42 @@ fn collect_refuses_bad_setups_with_one_line() {
                 "0",
             ],
             "--episodes 0",
+        ),
+        (
+            &[
+                "--hand",
+                "sim",
+                "--synthetic",
+                "--teleop",
+                "scripted",
+                "--wait-seconds",
+                "3..1",
+            ],
+            "expected 0.2 <= MIN <= MAX <= 10 seconds, found 3..1",
+        ),
+        (
+            &[
+                "--hand",
+                "sim",
+                "--synthetic",
+                "--teleop",
+                "scripted",
+                "--wait-seconds",
+                "NaN..2",
+            ],
+            "expected a number of seconds",
+        ),
+        (
+            &[
+                "--hand",
+                "sim",
+                "--synthetic",
+                "--teleop",
+                "keys",
+                "--wait-seconds",
+                "1..2",
+            ],
+            "--wait-seconds sets the scripted scene's wait",
         ),
     ];
     for (args, want) in cases {

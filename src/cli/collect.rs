@@ -72,6 +72,13 @@ pub struct CollectArgs {
     /// position per episode).
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// With --teleop scripted: draw each episode's wait at the object (on
+    /// the table, hand closed, before the lift) from MIN..MAX seconds
+    /// instead of the scene's 0.8..1.4 (0.2 to 10 s; MIN = MAX for a fixed
+    /// wait). Longer waits show the hand resting closed for longer than
+    /// the policy's proprioception history.
+    #[arg(long, value_name = "MIN..MAX", value_parser = parse_wait_range)]
+    wait_seconds: Option<(f64, f64)>,
     /// Control rate and dataset fps, 5 to 200 Hz (LeRobot takes an
     /// integer fps).
     #[arg(long, default_value_t = 30)]
@@ -128,6 +135,9 @@ struct Ran {
 /// Run `collect`.
 pub fn run(a: CollectArgs) -> anyhow::Result<()> {
     let scripted = a.teleop == TeleopSpec::Scripted;
+    if a.wait_seconds.is_some() && !scripted {
+        bail!("--wait-seconds sets the scripted scene's wait; it needs --teleop scripted");
+    }
     if scripted && !(a.synthetic && a.hand == "sim") {
         bail!("--teleop scripted needs --synthetic --hand sim (it watches the simulated scene)");
     }
@@ -224,7 +234,10 @@ pub fn run(a: CollectArgs) -> anyhow::Result<()> {
             break;
         }
         let (frames, mut demonstrator, steps): (Box<dyn FrameSource>, _, u64) = if scripted {
-            let params = EpisodeParams::draw(a.seed, e);
+            let mut params = EpisodeParams::draw(a.seed, e);
+            if let Some((min, max)) = a.wait_seconds {
+                params = params.with_wait(a.seed, e, min, max);
+            }
             if let Some(s) = &sim {
                 s.set_object(Some(params.object()));
                 s.set_load(0.0);
@@ -432,4 +445,26 @@ impl EyesArgs {
             None => None,
         })
     }
+}
+
+/// `--wait-seconds MIN..MAX`: two finite numbers of seconds, 0.2 ≤ MIN ≤
+/// MAX ≤ 10.
+fn parse_wait_range(text: &str) -> Result<(f64, f64), String> {
+    let (a, b) = text
+        .split_once("..")
+        .ok_or_else(|| format!("expected MIN..MAX seconds (e.g. 0.8..3), found {text:?}"))?;
+    let num = |v: &str| {
+        v.trim()
+            .parse::<f64>()
+            .ok()
+            .filter(|x| x.is_finite())
+            .ok_or_else(|| format!("expected a number of seconds, found {v:?}"))
+    };
+    let (min, max) = (num(a)?, num(b)?);
+    if !(0.2..=10.0).contains(&min) || !(0.2..=10.0).contains(&max) || min > max {
+        return Err(format!(
+            "expected 0.2 <= MIN <= MAX <= 10 seconds, found {min}..{max}"
+        ));
+    }
+    Ok((min, max))
 }

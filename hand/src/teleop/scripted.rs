@@ -110,6 +110,24 @@ impl EpisodeParams {
         }
     }
 
+    /// The same episode with its wait at the object (phase 1, on the
+    /// table before the lift) drawn from `min_s..=max_s` instead, from
+    /// `seed` and `episode` (so it repeats). Demonstrations that dwell
+    /// longer show a closed hand resting on the object for longer than
+    /// the policy's proprioception history, the state in which a policy
+    /// trained on short waits forgets it has closed.
+    pub fn with_wait(mut self, seed: u64, episode: u64, min_s: f64, max_s: f64) -> Self {
+        let mut rng = StdRng::seed_from_u64(
+            seed ^ episode.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ 0x5741_4954_5f53_4543,
+        );
+        self.durations[1] = if max_s > min_s {
+            rng.random_range(min_s..=max_s)
+        } else {
+            min_s
+        };
+        self
+    }
+
     /// Ball radius at grasp distance for an object of `object_mm`.
     pub fn radius_for(object_mm: f32) -> f64 {
         0.18 + 0.12 * f64::from((object_mm - 40.0) / 50.0)
@@ -427,6 +445,28 @@ mod tests {
             let t = p.total().as_secs_f64();
             assert!((7.3..12.3).contains(&t), "{t}");
         }
+    }
+
+    #[test]
+    fn a_wait_range_changes_only_the_wait_and_repeats() {
+        for e in 0..20 {
+            let p = EpisodeParams::draw(5, e);
+            let w = p.with_wait(5, e, 2.0, 3.0);
+            assert!((2.0..=3.0).contains(&w.durations[1]), "{}", w.durations[1]);
+            assert_eq!(w, p.with_wait(5, e, 2.0, 3.0));
+            let mut back = w;
+            back.durations[1] = p.durations[1];
+            assert_eq!(back, p);
+            assert_eq!(p.with_wait(5, e, 1.5, 1.5).durations[1], 1.5);
+        }
+        assert_ne!(
+            EpisodeParams::draw(5, 0)
+                .with_wait(5, 0, 1.0, 3.0)
+                .durations[1],
+            EpisodeParams::draw(5, 1)
+                .with_wait(5, 1, 1.0, 3.0)
+                .durations[1]
+        );
     }
 
     #[test]
