@@ -25,6 +25,16 @@
 // little-endian u32) with the ImageNet normalisation of
 // `image_norm.wgsl` fused into its A-load (the stem, one launch instead of
 // two; the zero padding stays zero, as after the separate normalisation).
+//
+// Max pool folded into the reads (the discrete plan's layer1.0, so the
+// pool needs no launch of its own): with POOL_A (`conv_vec4`) x is the map
+// *before* a max pool (pool_h x pool_w x Cin) and the convolution's input
+// (h x w) is its pooled map, each A value the max over its pool window as
+// it loads; with POOL_RES (HAS_RES) the residual is likewise the pooled
+// map of `res` (pool_h x pool_w x Cout), each value the max over its
+// window in the epilogue. The window is pool_k x pool_k, stride
+// pool_stride, padding pool_pad whose cells never win, as in
+// `maxpool.wgsl` (`engine/src/ops/maxpool.rs`).
 
 struct Params {
     h: u32,
@@ -44,7 +54,12 @@ struct Params {
     ds_w: u32,
     ds_cin: u32,
     ds_stride: u32,
-    _pad0: u32,
+    // POOL_A / POOL_RES: the map before the pool and the pool's window.
+    pool_h: u32,
+    pool_w: u32,
+    pool_k: u32,
+    pool_stride: u32,
+    pool_pad: u32,
 }
 
 // Invocations per workgroup along N and M (see common/tile.wgsl).
@@ -71,6 +86,10 @@ override HAS_RES: bool = false;
 // The residual is the block's downsample, computed here (`conv_vec4`).
 override HAS_DS: bool = false;
 override RELU: bool = true;
+// The input (`conv_vec4`) and the residual read through a max pool (see
+// the header).
+override POOL_A: bool = false;
+override POOL_RES: bool = false;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
@@ -114,12 +133,53 @@ fn a_offset(m: u32, kk: u32) -> u32 {
     return (u32(iy) * p.w + u32(ix)) * p.cin + ci;
 }
 
+// The first input row (column) of pool window `o` along a side of `n`
+// cells, and the window's end, both clipped to the side (the padding never
+// wins, so it is skipped).
+fn pool_span(o: u32, n: u32) -> vec2<u32> {
+    let first = i32(o * p.pool_stride) - i32(p.pool_pad);
+    let lo = u32(max(first, 0));
+    let hi = u32(clamp(first + i32(p.pool_k), 0, i32(n)));
+    return vec2<u32>(lo, hi);
+}
+
+// POOL_A: the pooled input at pixel (py, px), channels 4*c4.. : the max of
+// x over the pixel's pool window.
+fn pooled_x4(py: u32, px: u32, c4: u32) -> vec4<f32> {
+    let ys = pool_span(py, p.pool_h);
+    let xs = pool_span(px, p.pool_w);
+    var v = vec4<f32>(-3.4028235e38);
+    for (var iy = ys.x; iy < ys.y; iy++) {
+        for (var ix = xs.x; ix < xs.y; ix++) {
+            v = max(v, x4[(iy * p.pool_w + ix) * (p.cin / 4u) + c4]);
+        }
+    }
+    return v;
+}
+
+// POOL_RES: the pooled residual of output row `row`, channel `col`.
+fn pooled_res(row: u32, col: u32) -> f32 {
+    let ys = pool_span(row / p.wo, p.pool_h);
+    let xs = pool_span(row % p.wo, p.pool_w);
+    var v = -3.4028235e38;
+    for (var iy = ys.x; iy < ys.y; iy++) {
+        for (var ix = xs.x; ix < xs.y; ix++) {
+            v = max(v, res[(iy * p.pool_w + ix) * p.cout + col]);
+        }
+    }
+    return v;
+}
+
 // out[row, col] = BN(acc) (+ residual) (ReLU).
 fn finish(row: u32, col: u32, acc: f32) {
     let o = row * p.cout + col;
     var v = acc * sb[col] + sb[p.cout + col];
     if (HAS_RES) {
-        v += res[o];
+        if (POOL_RES) {
+            v += pooled_res(row, col);
+        } else {
+            v += res[o];
+        }
     }
     if (HAS_DS) {
         v += ds_acc[row % TM][col % TN] * sb[2u * p.cout + col] + sb[3u * p.cout + col];
@@ -137,11 +197,15 @@ fn finish(row: u32, col: u32, acc: f32) {
 const MAX_ITEMS: u32 = 8u;
 
 // conv_vec4's A value at input pixel (iy, ix), channels ci0 + 4*kq.. (zero
-// in the padding or where the row is not `on`).
+// in the padding or where the row is not `on`; POOL_A: of the pooled map).
 fn conv_value4(on: bool, iy: i32, ix: i32, ci0: u32, kq: u32) -> vec4<f32> {
     var v = vec4<f32>(0.0);
     if (on && iy >= 0 && ix >= 0 && iy < i32(p.h) && ix < i32(p.w)) {
-        v = x4[((u32(iy) * p.w + u32(ix)) * p.cin + ci0) / 4u + kq];
+        if (POOL_A) {
+            v = pooled_x4(u32(iy), u32(ix), ci0 / 4u + kq);
+        } else {
+            v = x4[((u32(iy) * p.w + u32(ix)) * p.cin + ci0) / 4u + kq];
+        }
     }
     return v;
 }

@@ -37,6 +37,16 @@
 //   workgroups of the first column tile also store A to `side4` (the
 //   scan's u): x_proj's A-load doing conv1d + SiLU
 //   (`engine/src/ops/conv1d.rs`).
+//
+// Fused token assembly (TOKENS, the tiled entry points; the discrete plan's
+// image_proj): A is the feature map (M = Hf*Wf cells), and the epilogue
+// writes row m (cell m) to token row p+1+s of C (s its place in the
+// central-aware scan order), adding pos_embed; the workgroups past the
+// GEMM's tiles (and splits) compute token rows 0..=p (latent_proj,
+// proprio_proj, pos_embed; `common/token_rows.wgsl`), one value per
+// invocation. `aux4` then holds the token constants and `tok_in` the
+// step's inputs: image_proj and `tokens.wgsl` in one launch
+// (`engine/src/ops/tokens.rs`).
 
 struct Params {
     m: u32,
@@ -53,6 +63,11 @@ struct Params {
     conv_k: u32,
     l_rev: u32,
     rev: u32,
+    // TOKENS: latent size Z, proprio width J+F, proprio history p.
+    tok_latent: u32,
+    tok_proprio: u32,
+    tok_history: u32,
+    _pad0: u32,
 }
 
 // Invocations per workgroup along N and M (see common/tile.wgsl).
@@ -83,6 +98,8 @@ override NORM_A: bool = false;
 // element.
 override NORM_TWO_PASS: bool = false;
 override CONV_A: bool = false;
+// Token assembly in the epilogue and the extra workgroups (see the header).
+override TOKENS: bool = false;
 // Invocations cooperating on one output in `matvec`.
 override MV_T: u32 = 32u;
 override MV_WG: u32 = 256u;
@@ -101,6 +118,9 @@ override MV_WG: u32 = 256u;
 @group(0) @binding(6) var<storage, read_write> side4: array<vec4<f32>>;
 // SPLITS > 1: the per-tile counters and partials (see common/tile.wgsl).
 @group(0) @binding(7) var<storage, read_write> splitk: array<atomic<u32>>;
+// TOKENS: the step's inputs, z then the proprio history (a placeholder
+// otherwise).
+@group(0) @binding(8) var<storage, read> tok_in: array<f32>;
 
 // A-load items per invocation in `load_a_vec4` (BM*BK/4 over WG_X*WG_Y
 // invocations: 8*BK/BN, at most 8 as the host keeps it).
@@ -111,13 +131,62 @@ var<private> a_rstd: array<f32, MAX_A>;
 
 var<workgroup> red: array<f32, MV_WG>;
 
-// C[row, col] = v (+ bias) (+ C's previous contents).
+// TOKENS: the token constants (common/token_rows.wgsl) in aux4, and the
+// inputs.
+fn tok_const(i: u32) -> f32 {
+    return aux4[i / 4u][i % 4u];
+}
+
+fn tok_input(i: u32) -> f32 {
+    return tok_in[i];
+}
+
+// TOKENS: first constant of pos_embed (C's width is the token width).
+fn tok_pos_first() -> u32 {
+    return tok_pos(p.n, p.tok_latent, p.tok_proprio);
+}
+
+// TOKENS: workgroup `e` past the GEMM's computes values e*inv.. of token
+// rows 0..=p (one per invocation, `lin` its index).
+fn token_rows(e: u32, lin: u32) {
+    let d = p.n;
+    let i = e * (WG_X * WG_Y * SK) + lin;
+    if (i >= (p.tok_history + 1u) * d) {
+        return;
+    }
+    let t = i / d;
+    let j = i % d;
+    let v = token_row_value(t, j, d, p.tok_latent, p.tok_proprio);
+    out[p.c_off + t * p.ldc + j] = v + tok_const(tok_pos_first() + i);
+}
+
+// TOKENS: whether this workgroup is past the GEMM's tiles and splits, and
+// if so its token rows done (uniform: it depends on the workgroup id only).
+fn token_workgroup(wid: vec3<u32>, nwg: vec3<u32>, lin: u32) -> bool {
+    let gemm = tiles_of(p.m, p.n) * SPLITS;
+    let t = tile_index(wid, nwg);
+    if (!TOKENS || t < gemm) {
+        return false;
+    }
+    token_rows(t - gemm, lin);
+    return true;
+}
+
+// C[row, col] = v (+ bias) (+ C's previous contents); TOKENS: at the token
+// row of cell `row`, plus pos_embed.
 fn finish(row: u32, col: u32, acc: f32) {
     var v = acc;
     if (HAS_BIAS) {
         v += bias[col];
     }
-    let o = p.c_off + row * p.ldc + col;
+    var o = p.c_off + row * p.ldc + col;
+    if (TOKENS) {
+        let pos = tok_pos_first();
+        let l1 = p.tok_history + 1u + p.m;
+        let t = u32(tok_const(pos + l1 * p.n + row));
+        v += tok_const(pos + t * p.n + col);
+        o = p.c_off + t * p.ldc + col;
+    }
     if (ACCUMULATE) {
         v += out[o];
     }
@@ -319,6 +388,9 @@ fn gemm_vec4(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
+    if (token_workgroup(wid, nwg, lin)) {
+        return; // TOKENS: a workgroup of token rows 0..=p (uniform)
+    }
     let ts = tile_split(wid, nwg, p.m, p.n);
     let o = tile_origin(wid, nwg, p.m, p.n);
     if (o.y >= p.m) {
@@ -387,6 +459,9 @@ fn gemm_scalar(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
+    if (token_workgroup(wid, nwg, lin)) {
+        return; // TOKENS: a workgroup of token rows 0..=p (uniform)
+    }
     let ts = tile_split(wid, nwg, p.m, p.n);
     let o = tile_origin(wid, nwg, p.m, p.n);
     if (o.y >= p.m) {

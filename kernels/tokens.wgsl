@@ -8,8 +8,9 @@
 // image_proj is applied to the whole feature map beforehand by the GEMM
 // kernel (a projection commutes with a gather), so the image rows here are
 // a gather through the scan-order index map, not a copy of f. The two small
-// projections (Z and J+F inputs) are computed here, one invocation per
-// output value.
+// projections (Z and J+F inputs, `common/token_rows.wgsl`) are computed
+// here, one invocation per output value. (The discrete plan assembles the
+// tokens in image_proj's epilogue instead: `gemm.wgsl`, TOKENS.)
 
 struct Params {
     d: u32,
@@ -27,15 +28,21 @@ override WG: u32 = 256u;
 @group(0) @binding(0) var<uniform> p: Params;
 // Per-step inputs: z (latent values) then h (history*proprio, raw units).
 @group(0) @binding(1) var<storage, read> inputs: array<f32>;
-// latent_proj.weight [d, Z] then proprio_proj.weight [d, J+F].
-@group(0) @binding(2) var<storage, read> wts: array<f32>;
-// latent bias [d] | proprio bias [d] | proprio mean [J+F] | proprio std [J+F] | pos_embed [L1, d].
-@group(0) @binding(3) var<storage, read> small: array<f32>;
+// The token constants (see common/token_rows.wgsl).
+@group(0) @binding(2) var<storage, read> consts: array<f32>;
 // Scan order: cell index r*Wf + c of image token s.
-@group(0) @binding(4) var<storage, read> scan: array<u32>;
+@group(0) @binding(3) var<storage, read> scan: array<u32>;
 // image_proj applied to every cell of f, raster order [Hf*Wf, d].
-@group(0) @binding(5) var<storage, read> img: array<f32>;
-@group(0) @binding(6) var<storage, read_write> out: array<f32>;
+@group(0) @binding(4) var<storage, read> img: array<f32>;
+@group(0) @binding(5) var<storage, read_write> out: array<f32>;
+
+fn tok_const(i: u32) -> f32 {
+    return consts[i];
+}
+
+fn tok_input(i: u32) -> f32 {
+    return inputs[i];
+}
 
 @compute @workgroup_size(WG, 1, 1)
 fn main(
@@ -50,25 +57,12 @@ fn main(
     let d = p.d;
     let j = i % d;
     let t = i / d;
-    let pw = p.proprio;
-    let pos_off = 2u * d + 2u * pw;
     var v = 0.0;
-    if (t == 0u) {
-        for (var k = 0u; k < p.latent; k++) {
-            v += inputs[k] * wts[j * p.latent + k];
-        }
-        v += small[j];
-    } else if (t <= p.history) {
-        let h0 = p.latent + (t - 1u) * pw;
-        let w0 = d * p.latent + j * pw;
-        for (var k = 0u; k < pw; k++) {
-            let hn = (inputs[h0 + k] - small[2u * d + k]) / small[2u * d + pw + k];
-            v += hn * wts[w0 + k];
-        }
-        v += small[d + j];
+    if (t <= p.history) {
+        v = token_row_value(t, j, d, p.latent, p.proprio);
     } else {
         let cell = scan[t - 1u - p.history];
         v = img[cell * d + j];
     }
-    out[i] = v + small[pos_off + i];
+    out[i] = v + consts[tok_pos(d, p.latent, p.proprio) + i];
 }

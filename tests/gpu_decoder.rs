@@ -94,6 +94,12 @@ fn cpu_trace(w: &ModelWeights, input: &PolicyInput<'_>) -> Vec<(String, Vec<f32>
         .collect()
 }
 
+/// Every stage of the fixture `name` on the GPU against the fixture and the
+/// CPU: with the plan `AUTOGRASP_GPU_PLAN` names (the adapter's own when
+/// unset), F16 weights kept and widened, then, unless that was already
+/// the discrete plan, once more with the discrete plan forced (its max pool
+/// folded into layer1.0's reads and its tokens assembled in image_proj's
+/// epilogue: the `features` and `tokens` stages check both fusions).
 fn fixture_test(test: &str, name: &str) {
     let Some((w, case)) = load_case(name) else {
         return;
@@ -109,40 +115,89 @@ fn fixture_test(test: &str, name: &str) {
         let (_, want) = case.expected.iter().find(|(n, _)| n == stage).unwrap();
         eprintln!("  cpu {stage:<52} {:.2e}", rel_err(values, want));
     }
-    for allow_f16 in [true, false] {
-        let Some(mut gpu) = gpu_decoder(test, &w, allow_f16) else {
+    let env = gpu_support::options(true);
+    let mut runs: Vec<GpuOptions> = [true, false]
+        .into_iter()
+        .map(|allow_f16| GpuOptions {
+            allow_f16,
+            ..env.clone()
+        })
+        .collect();
+    if env.plan != GpuPlan::Discrete {
+        runs.push(GpuOptions {
+            plan: GpuPlan::Discrete,
+            ..env.clone()
+        });
+    }
+    for (i, opts) in runs.into_iter().enumerate() {
+        let Some(ctx) = context_with(test, &opts) else {
             return;
         };
+        if i == 1 && !ctx.f16_weights() {
+            continue; // the adapter has no SHADER_F16: run 0 was F32 already
+        }
+        let plan = ctx.plan();
+        let mut gpu = GpuDecoder::with_context(ctx, &w).unwrap();
         let mode = if gpu.f16_tensors() > 0 {
             format!("F16 weights on device ({} tensors)", gpu.f16_tensors())
         } else {
             "F32 weights on device".to_string()
         };
         eprintln!(
-            "{name}: {} — {mode}, {} launches",
+            "{name}: {} — {} plan, {mode}, {} launches",
             gpu.device(),
+            plan.name(),
             gpu.dispatch_count()
         );
+        if plan == GpuPlan::Discrete {
+            assert_fused(&gpu, name);
+        }
         let started = std::time::Instant::now();
         let trace = gpu.infer_traced(&input).unwrap();
         eprintln!("  traced step {:.3} s", started.elapsed().as_secs_f64());
+        let label = format!("{name} {} plan", plan.name());
         compare(
-            &format!("{name} gpu vs fixture"),
+            &format!("{label} gpu vs fixture"),
             &trace,
             &case.expected,
             STAGE_TOL,
         );
-        compare(&format!("{name} gpu vs cpu"), &trace, &cpu, STAGE_TOL);
+        compare(&format!("{label} gpu vs cpu"), &trace, &cpu, STAGE_TOL);
         let actions = gpu.infer(&input).unwrap();
         assert_eq!(
             actions.values,
             trace.get("actions").unwrap().data,
             "infer and infer_traced disagree"
         );
-        if !gpu.context().f16_weights() {
-            break; // the adapter has no SHADER_F16: both runs would be F32
-        }
     }
+}
+
+/// The discrete plan's fusions are in `gpu`'s launches: no max-pool and no
+/// token-assembly launch, layer1.0's convolutions reading the stem's output
+/// through the pool, image_proj assembling the tokens.
+fn assert_fused(gpu: &GpuDecoder, what: &str) {
+    let kernels: Vec<&str> = gpu.dispatches().map(|d| d.kernel.name()).collect();
+    assert!(
+        !kernels.contains(&"maxpool") && !kernels.contains(&"tokens"),
+        "{what}: the discrete plan launches {kernels:?}"
+    );
+    let flagged = |name: &str| {
+        gpu.dispatches()
+            .filter(|d| d.constant(name) == Some(1.0))
+            .map(|d| d.label.as_str())
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(
+        flagged("POOL_A"),
+        ["backbone.layer1.0.maxpool+conv1"],
+        "{what}"
+    );
+    assert_eq!(
+        flagged("POOL_RES"),
+        ["backbone.layer1.0.conv2+maxpool"],
+        "{what}"
+    );
+    assert_eq!(flagged("TOKENS"), ["image_proj+tokens"], "{what}");
 }
 
 #[test]
@@ -252,38 +307,49 @@ fn random_models_of_several_configs_gpu_equals_cpu() {
         assert_eq!(unfused, expect, "{what}: unfused norm/conv1d launches");
         let trace = gpu.infer_traced(&input).unwrap();
         compare(&format!("init #{i} gpu vs cpu"), &trace, &cpu, STAGE_TOL);
+        // The same model planned as a discrete GPU got it before (split-K
+        // k-groups; the third model) and as it gets it now (split-K across
+        // workgroups, the max pool and the tokens fused; every model: the
+        // second one's 25x36 stem output puts the pool's padding on the
+        // last row and column).
+        let mut plans = vec![(GpuPlan::Discrete, "SPLITS")];
         if i == 2 {
-            // The same model planned as a discrete GPU got it before (split-K
-            // k-groups) and as it gets it now (split-K across workgroups).
-            for (plan, constant) in [(GpuPlan::Portable, "SK"), (GpuPlan::Discrete, "SPLITS")] {
-                let mut ctx = context_with(test, &GpuOptions::default()).unwrap();
-                ctx.set_plan(plan);
-                if plan == GpuPlan::Portable {
-                    ctx.set_split_k_target(256);
-                }
-                let mut gpu = GpuDecoder::with_context(ctx, &w).unwrap();
-                let splits = gpu
-                    .dispatches()
-                    .filter(|d| d.constant(constant).is_some_and(|s| s > 1.0))
-                    .count();
-                eprintln!("{what}, {} plan: {splits} split launches", plan.name());
-                assert!(splits > 0);
-                let trace = gpu.infer_traced(&input).unwrap();
-                compare(
-                    &format!("init #{i} {} plan gpu vs cpu", plan.name()),
-                    &trace,
-                    &cpu,
-                    STAGE_TOL,
-                );
+            plans.insert(0, (GpuPlan::Portable, "SK"));
+        }
+        for (plan, constant) in plans {
+            let mut ctx = context_with(test, &GpuOptions::default()).unwrap();
+            ctx.set_plan(plan);
+            if plan == GpuPlan::Portable {
+                ctx.set_split_k_target(256);
             }
+            let mut gpu = GpuDecoder::with_context(ctx, &w).unwrap();
+            let splits = gpu
+                .dispatches()
+                .filter(|d| d.constant(constant).is_some_and(|s| s > 1.0))
+                .count();
+            eprintln!("{what}, {} plan: {splits} split launches", plan.name());
+            if i == 2 {
+                assert!(splits > 0);
+            }
+            if plan == GpuPlan::Discrete {
+                assert_fused(&gpu, what);
+            }
+            let trace = gpu.infer_traced(&input).unwrap();
+            compare(
+                &format!("init #{i} {} plan gpu vs cpu", plan.name()),
+                &trace,
+                &cpu,
+                STAGE_TOL,
+            );
         }
     }
 }
 
 /// The paper-size step as planned for a discrete GPU (split-K where grids
-/// are small) and for lavapipe: the same launches, each one dispatch, all
-/// in one submission, and the counts `bench --json` reports are the ones
-/// recorded.
+/// are small) and for lavapipe: the same launches (the discrete plan two
+/// fewer: the max pool and the tokens fused into their neighbours), each
+/// one dispatch, all in one submission, and the counts `bench --json`
+/// reports are the ones recorded.
 #[test]
 fn paper_step_is_one_submission_and_split_k_adds_no_launches() {
     let test = "paper_step_is_one_submission_and_split_k_adds_no_launches";
@@ -337,18 +403,24 @@ fn paper_step_is_one_submission_and_split_k_adds_no_launches() {
         if target.is_some() || plan == GpuPlan::Discrete {
             assert!(!split.is_empty(), "discrete planning splits small grids");
         }
+        if plan == GpuPlan::Discrete {
+            assert_fused(&gpu, "paper step");
+        }
         counts.push(gpu.dispatches_per_step());
     }
-    assert!(
-        counts.iter().all(|&c| c == counts[0]),
+    assert_eq!(
+        counts[0], counts[1],
         "split-K must not add launches: {counts:?}"
     );
+    // The discrete plan has neither the max-pool launch nor the tokens one.
+    assert_eq!(counts[2] + 2, counts[0], "{counts:?}");
     assert!(counts[0] <= 61, "{} launches", counts[0]);
 }
 
 /// The discrete plan (tiles sized from the device's workgroup memory, K
-/// split across workgroups where grids are small), forced on this adapter:
-/// the paper-size step in one submission of at most 61 launches, every
+/// split across workgroups where grids are small, the max pool and the
+/// tokens fused), forced on this adapter: the paper-size step in one
+/// submission of at most 59 launches, every
 /// stage as the CPU computes it, the small grids (x_proj, out_proj, layer 4)
 /// split, and a second step on new inputs right too (the split counters
 /// are back at 0 after every step).
@@ -366,6 +438,7 @@ fn paper_step_in_the_discrete_plan_matches_cpu_at_every_stage() {
     // adapter least): room beyond the default 120 s before "hung".
     ctx.set_poll_timeout(std::time::Duration::from_secs(600));
     let mut gpu = GpuDecoder::with_context(ctx, &w).unwrap();
+    assert_fused(&gpu, "paper, discrete plan");
     for needle in ["x_proj", "out_proj", "layer4"] {
         let split = gpu
             .dispatches()
@@ -401,7 +474,7 @@ fn paper_step_in_the_discrete_plan_matches_cpu_at_every_stage() {
         gpu.infer(&input).unwrap();
         assert_eq!(gpu.submissions_per_step(), 1);
         assert!(
-            gpu.dispatches_per_step() <= 61,
+            gpu.dispatches_per_step() <= 59,
             "{}",
             gpu.dispatches_per_step()
         );

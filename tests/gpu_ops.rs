@@ -11,8 +11,8 @@ mod gpu_support;
 use autograsp_engine::gpu::GpuContext;
 use autograsp_engine::gpu::conv1d::conv1d_silu;
 use autograsp_engine::gpu::conv2d::{
-    FusedDownsample, GpuConv, block_scale_bias, conv2d, conv2d_downsampled, conv2d_rgb8,
-    downsample_fits,
+    ConvRead, FusedDownsample, GpuConv, PooledMap, block_scale_bias, conv2d, conv2d_downsampled,
+    conv2d_pooled, conv2d_rgb8, downsample_fits, pooled_reads_fit,
 };
 use autograsp_engine::gpu::flip::IndexMap;
 use autograsp_engine::gpu::gemm::{
@@ -25,7 +25,7 @@ use autograsp_engine::gpu::maxpool::maxpool3x3s2;
 use autograsp_engine::gpu::selective_scan::{
     Reduction, ScanBuffers, ScanPlan, ScanShape, selective_scan, selective_scan_planned,
 };
-use autograsp_engine::gpu::tokens::{GpuTokenParams, tokens};
+use autograsp_engine::gpu::tokens::{GpuTokenParams, ImageProj, image_tokens, tokens};
 use autograsp_engine::ops;
 use autograsp_engine::ops::layer_norm::NormParams;
 use autograsp_engine::ops::linear::LinearWeights;
@@ -511,6 +511,189 @@ fn conv2_with_fused_downsample_matches_cpu_downsample_then_conv2() {
     assert!(!downsample_fits(&c2, (4, 4), &ds3, (8, 8)));
     assert!(!downsample_fits(&c2, (4, 4), &ds_odd, (8, 8)));
     assert!(!downsample_fits(&c2, (3, 4), &ds_odd, (8, 8)));
+}
+
+/// The max pool folded into a convolution's reads (the discrete plan's
+/// layer1.0): conv1 loading the pooled map of the stem's output, conv2
+/// adding the pooled map as its residual, and both at once, against
+/// `ops::maxpool` then `ops::conv2d`, under every planning. Odd sides put
+/// the pool's padding on the last row and column, a 1×1 map is all
+/// padding but one cell, and the pooled maps' rows (M) are not multiples
+/// of the tile.
+#[test]
+fn maxpool_folded_into_conv_reads_matches_cpu_maxpool_then_conv() {
+    let Some(mut ctx) = context("maxpool_folded_into_conv_reads_matches_cpu_maxpool_then_conv")
+    else {
+        return;
+    };
+    let mut seed = 5500;
+    let mut scratch = Vec::new();
+    for planning in PLANNINGS {
+        plan_as(&mut ctx, planning);
+        for f16 in [false, true] {
+            // (h, w, c) before the pool, conv1's output channels
+            let mut cases = vec![
+                ((1, 1, 16), 16),   // one cell: the pooled map is 1x1
+                ((15, 21, 16), 32), // odd sides: 8x11 = 88 pooled rows
+                ((2, 3, 32), 48),   // even and odd, N not a multiple of the tile
+                ((25, 36, 64), 64), // an odd stem output (a 50x71 frame)
+            ];
+            if planning == PLANNINGS[2] && !f16 {
+                cases.push(((120, 160, 64), 64)); // the paper's stem output
+            }
+            for ((h, w, c), mid_c) in cases {
+                let (ph, pw) = autograsp_engine::plan::POOL_WINDOW.out_hw(h, w).unwrap();
+                let x = random(seed, h * w * c, 2.0);
+                let c1 = random_conv_bn(seed + 1, (mid_c, c), (3, 1, 1), f16);
+                let c2 = random_conv_bn(seed + 11, (c, mid_c), (3, 1, 1), f16);
+                seed += 30;
+                let mut pooled = vec![0.0; ph * pw * c];
+                ops::maxpool::maxpool_3x3_s2(&x, h, w, c, &mut pooled).unwrap();
+                let g1 = GpuConv::upload(&mut ctx, "conv1", &c1);
+                let g2 = GpuConv::upload(&mut ctx, "conv2", &c2);
+                let xb = ctx.upload_f32("stem_out", &x);
+                let pm = PooledMap { map: &xb, h, w };
+                assert!(pooled_reads_fit(&g1, (ph, pw), Some((h, w)), None));
+                assert!(pooled_reads_fit(&g2, (ph, pw), None, Some((h, w))));
+                let what = format!(
+                    "{h}x{w}x{c} pooled {ph}x{pw}, {} plan target {} {}",
+                    planning.0.name(),
+                    planning.1,
+                    if f16 { "f16" } else { "f32" }
+                );
+                // conv1 on the pooled map
+                let tb = ctx.storage_f32("t", ph * pw * mid_c);
+                let d = conv2d_pooled(
+                    &mut ctx,
+                    "maxpool+conv1",
+                    &g1,
+                    ph,
+                    pw,
+                    ConvRead::Pooled(pm),
+                    None,
+                    true,
+                    &tb,
+                )
+                .unwrap();
+                assert_eq!((d.entry, d.constant("POOL_A")), ("conv_vec4", Some(1.0)));
+                let t = ctx.run(&[d], &[(&tb, ph * pw * mid_c)]).unwrap().remove(0);
+                let w1 = ops::conv2d::Conv2dWeights::from_conv_bn(&c1);
+                let mut want_t = vec![0.0; ph * pw * mid_c];
+                ops::conv2d::conv2d(&pooled, ph, pw, &w1, None, true, &mut scratch, &mut want_t)
+                    .unwrap();
+                check(&format!("maxpool+conv1 {what}"), &t, &want_t, TOL);
+                // conv2 on conv1's output with the pooled map as residual
+                let ob = ctx.storage_f32("out", ph * pw * c);
+                let d = conv2d_pooled(
+                    &mut ctx,
+                    "conv2+maxpool",
+                    &g2,
+                    ph,
+                    pw,
+                    ConvRead::Map(&tb),
+                    Some(ConvRead::Pooled(pm)),
+                    true,
+                    &ob,
+                )
+                .unwrap();
+                assert_eq!(d.constant("POOL_RES"), Some(1.0));
+                let got = ctx.run(&[d], &[(&ob, ph * pw * c)]).unwrap().remove(0);
+                let w2 = ops::conv2d::Conv2dWeights::from_conv_bn(&c2);
+                let mut want = vec![0.0; ph * pw * c];
+                ops::conv2d::conv2d(
+                    &want_t,
+                    ph,
+                    pw,
+                    &w2,
+                    Some(&pooled),
+                    true,
+                    &mut scratch,
+                    &mut want,
+                )
+                .unwrap();
+                check(&format!("conv2+maxpool {what}"), &got, &want, TOL);
+                // both reads pooled: a same-width conv on the pooled map
+                // plus the pooled map, no ReLU (negative sums stay)
+                if mid_c == c {
+                    let d = conv2d_pooled(
+                        &mut ctx,
+                        "maxpool+conv+maxpool",
+                        &g1,
+                        ph,
+                        pw,
+                        ConvRead::Pooled(pm),
+                        Some(ConvRead::Pooled(pm)),
+                        false,
+                        &ob,
+                    )
+                    .unwrap();
+                    let got = ctx.run(&[d], &[(&ob, ph * pw * c)]).unwrap().remove(0);
+                    let mut want = vec![0.0; ph * pw * c];
+                    ops::conv2d::conv2d(
+                        &pooled,
+                        ph,
+                        pw,
+                        &w1,
+                        Some(&pooled),
+                        false,
+                        &mut scratch,
+                        &mut want,
+                    )
+                    .unwrap();
+                    check(&format!("maxpool+conv+maxpool {what}"), &got, &want, TOL);
+                }
+            }
+        }
+    }
+    // What the pooled reads cannot take is refused, not misread: channels
+    // off the vec4 path, a pooled map of the wrong size, input and residual
+    // pooled from maps of different sizes.
+    let odd = GpuConv::upload(
+        &mut ctx,
+        "odd",
+        &random_conv_bn(1, (16, 5), (3, 1, 1), false),
+    );
+    let even = GpuConv::upload(
+        &mut ctx,
+        "even",
+        &random_conv_bn(2, (16, 16), (3, 1, 1), false),
+    );
+    assert!(!pooled_reads_fit(&odd, (4, 4), Some((8, 8)), None));
+    assert!(!pooled_reads_fit(&even, (4, 5), Some((8, 8)), None));
+    assert!(!pooled_reads_fit(&even, (4, 4), None, Some((9, 9))));
+    assert!(!pooled_reads_fit(&even, (4, 4), Some((8, 8)), Some((7, 7))));
+    assert!(pooled_reads_fit(&even, (4, 4), Some((8, 8)), Some((8, 8))));
+    assert!(pooled_reads_fit(&even, (4, 4), Some((7, 8)), None));
+    let xb = ctx.storage_f32("x", 8 * 8 * 16);
+    let ob = ctx.storage_f32("o", 4 * 5 * 16);
+    let pm = PooledMap {
+        map: &xb,
+        h: 8,
+        w: 8,
+    };
+    let e = conv2d_pooled(
+        &mut ctx,
+        "bad",
+        &even,
+        4,
+        5,
+        ConvRead::Pooled(pm),
+        None,
+        true,
+        &ob,
+    )
+    .unwrap_err();
+    assert!(
+        matches!(
+            e,
+            autograsp_engine::EngineError::Shape {
+                expected: 5,
+                actual: 4,
+                ..
+            }
+        ),
+        "{e:?}"
+    );
 }
 
 #[test]
@@ -1421,6 +1604,39 @@ fn random_model(cfg: &ModelConfig, seed: u64, dtype: DType) -> ModelWeights {
     ModelWeights::load(&path).unwrap()
 }
 
+/// The CPU's token sequence for `w` on features `feats` and inputs
+/// `z`, `h` (`ops::tokens`: normalise, gather in scan order, project, add
+/// pos_embed).
+fn cpu_tokens(w: &ModelWeights, feats: &[f32], z: &[f32], h: &[f32]) -> Vec<f32> {
+    let cfg = &w.config;
+    let (cells, feat) = (cfg.image_tokens(), w.image_proj.weight.shape[1]);
+    let scan = ops::scan_order::central_aware_scan(cfg.feat_h(), cfg.feat_w());
+    let lat = LinearWeights::from_params(&w.latent_proj);
+    let pro = LinearWeights::from_params(&w.proprio_proj);
+    let imw = LinearWeights::from_params(&w.image_proj);
+    let mut hn = vec![0.0; h.len()];
+    ops::tokens::normalize_proprio(h, &w.norm.proprio_mean, &w.norm.proprio_std, &mut hn).unwrap();
+    let mut gathered = vec![0.0; cells * feat];
+    ops::tokens::gather_scan(feats, cfg.feat_w(), feat, &scan, &mut gathered).unwrap();
+    let mut want = vec![0.0; cfg.l1() * cfg.d_model];
+    let tw = ops::tokens::TokenWeights {
+        latent_proj: &lat,
+        proprio_proj: &pro,
+        image_proj: &imw,
+        pos_embed: &w.pos_embed.data,
+    };
+    ops::tokens::assemble_tokens(&tw, z, &hn, cfg.history, &gathered, &mut want).unwrap();
+    want
+}
+
+/// Token assembly both ways against the CPU: the image_proj GEMM then the
+/// tokens launch (the portable plan), and image_proj with the tokens in its
+/// epilogue as one launch (the discrete plan's `image_tokens`) under every
+/// planning, writing only the L1 token rows of a longer residual stream;
+/// then the head. Grids of 2×3, 1×1 (one cell: still the tiled kernel) and
+/// 7×9 cells (not a multiple of any tile; split K in the discrete plan),
+/// widths 20, 32, 48 and 64 (not multiples of the 64-column tile), token
+/// rows 0..=p over one and several workgroups.
 #[test]
 fn tokens_and_head_match_cpu() {
     let Some(mut ctx) = context("tokens_and_head_match_cpu") else {
@@ -1440,7 +1656,27 @@ fn tokens_and_head_match_cpu() {
             },
             DType::F32,
         ),
+        (
+            ModelConfig {
+                image_height: 32,
+                image_width: 30, // a 1×1 grid
+                history: 6,
+                ..ModelConfig::tiny().with_d_model(64)
+            },
+            DType::F16,
+        ),
+        (
+            ModelConfig {
+                image_height: 224,
+                image_width: 288, // a 7×9 grid
+                latent_dim: 5,
+                history: 5,
+                ..ModelConfig::tiny().with_d_model(48)
+            },
+            DType::F32,
+        ),
     ] {
+        plan_as(&mut ctx, PLANNINGS[0]);
         let w = random_model(&cfg, 42, dtype);
         let (d, l1, cells) = (cfg.d_model, cfg.l1(), cfg.image_tokens());
         let feats = random(800, cells * 512, 1.0);
@@ -1450,6 +1686,12 @@ fn tokens_and_head_match_cpu() {
             .map(|v| v + 50.0)
             .collect();
         let scan = ops::scan_order::central_aware_scan(cfg.feat_h(), cfg.feat_w());
+        let want = cpu_tokens(&w, &feats, &z, &h);
+        let what = format!(
+            "tokens {}x{} cells L1 {l1} d {d} {dtype}",
+            cfg.feat_h(),
+            cfg.feat_w()
+        );
 
         // GPU: image_proj GEMM over every cell, then assembly.
         let fb = ctx.upload_f32("features", &feats);
@@ -1474,24 +1716,46 @@ fn tokens_and_head_match_cpu() {
         .unwrap();
         let d2 = tokens(&mut ctx, "tokens", &cfg, &tp, &ib, &img, &out).unwrap();
         let got = ctx.run(&[d1, d2], &[(&out, l1 * d)]).unwrap().remove(0);
+        check(&format!("{what}, image_proj then tokens"), &got, &want, TOL);
 
-        let lat = LinearWeights::from_params(&w.latent_proj);
-        let pro = LinearWeights::from_params(&w.proprio_proj);
-        let imw = LinearWeights::from_params(&w.image_proj);
-        let mut hn = vec![0.0; h.len()];
-        ops::tokens::normalize_proprio(&h, &w.norm.proprio_mean, &w.norm.proprio_std, &mut hn)
-            .unwrap();
-        let mut gathered = vec![0.0; cells * 512];
-        ops::tokens::gather_scan(&feats, cfg.feat_w(), 512, &scan, &mut gathered).unwrap();
-        let mut want = vec![0.0; l1 * d];
-        let tw = ops::tokens::TokenWeights {
-            latent_proj: &lat,
-            proprio_proj: &pro,
-            image_proj: &imw,
-            pos_embed: &w.pos_embed.data,
+        // GPU: one launch, the tokens in image_proj's epilogue, into the
+        // first L1 rows of a stream of L1 + 3 rows whose last 3 stay.
+        let rest = random(804, 3 * d, 1.0);
+        let x0: Vec<f32> = vec![f32::NAN; l1 * d]
+            .into_iter()
+            .chain(rest.clone())
+            .collect();
+        let proj = ImageProj {
+            weight: &ipw,
+            bias: &ipb,
         };
-        ops::tokens::assemble_tokens(&tw, &z, &hn, cfg.history, &gathered, &mut want).unwrap();
-        check(&format!("tokens L1 {l1} d {d} {dtype}"), &got, &want, TOL);
+        for planning in PLANNINGS {
+            plan_as(&mut ctx, planning);
+            let xb = ctx.upload_f32("x", &x0);
+            let dt = image_tokens(
+                &mut ctx,
+                "image_proj+tokens",
+                &cfg,
+                &tp,
+                proj,
+                (&fb, 512),
+                &ib,
+                &xb,
+            )
+            .unwrap();
+            assert_eq!(dt.constant("TOKENS"), Some(1.0));
+            assert_ne!(dt.entry, "matvec");
+            let splits = dt.constant("SPLITS").unwrap_or(1.0);
+            let got = ctx.run(&[dt], &[(&xb, (l1 + 3) * d)]).unwrap().remove(0);
+            let label = format!(
+                "{what}, fused ({} plan target {}, split x{splits})",
+                planning.0.name(),
+                planning.1
+            );
+            check(&label, &got[..l1 * d], &want, TOL);
+            assert!(got[l1 * d..] == rest[..], "{label}: rows past L1 written");
+        }
+        plan_as(&mut ctx, PLANNINGS[0]);
 
         // Head on rows L1.. of a random residual stream.
         let (k, j) = (cfg.chunk, cfg.joints);

@@ -1,4 +1,4 @@
-//! `conv2d.wgsl`: 2-D convolution as an implicit GEMM with the BatchNorm, residual and ReLU epilogue fused (split-K inside the workgroup), and the stem on RGB8 frames with the image normalisation fused.
+//! `conv2d.wgsl`: 2-D convolution as an implicit GEMM with the BatchNorm, residual and ReLU epilogue fused (split-K inside the workgroup), the stem on RGB8 frames with the image normalisation fused, and a max pool folded into the input and residual reads.
 
 use crate::{Access, Kernel, KernelSpec, kernel_params};
 
@@ -35,8 +35,16 @@ kernel_params! {
         pub ds_cin: u32,
         /// HAS_DS: the downsample's stride.
         pub ds_stride: u32,
-        /// Padding to 16 bytes.
-        pub _pad0: u32,
+        /// POOL_A / POOL_RES: the height of the map before the pool.
+        pub pool_h: u32,
+        /// POOL_A / POOL_RES: its width.
+        pub pool_w: u32,
+        /// POOL_A / POOL_RES: the pool window's side.
+        pub pool_k: u32,
+        /// POOL_A / POOL_RES: the pool's stride.
+        pub pool_stride: u32,
+        /// POOL_A / POOL_RES: the pool's padding (cells that never win).
+        pub pool_pad: u32,
     }
 }
 
@@ -66,6 +74,8 @@ pub static SPEC: KernelSpec = KernelSpec::new::<Params>(
         "HAS_RES",
         "HAS_DS",
         "RELU",
+        "POOL_A",
+        "POOL_RES",
     ],
     &[
         Access::Read,

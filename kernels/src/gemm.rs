@@ -1,4 +1,4 @@
-//! `gemm.wgsl`: tiled GEMM / linear with bias (split-K inside the workgroup) the matrix-vector kernel, and fused A prologues (two-norm, conv1d + SiLU).
+//! `gemm.wgsl`: tiled GEMM / linear with bias (split-K inside the workgroup) the matrix-vector kernel, and fused A prologues (two-norm, conv1d + SiLU), and token assembly fused into image_proj's epilogue.
 
 use crate::{Access, Kernel, KernelSpec, kernel_params};
 
@@ -29,6 +29,14 @@ kernel_params! {
         pub l_rev: u32,
         /// CONV_A: whether the prefix is reversed (0 or 1).
         pub rev: u32,
+        /// TOKENS: the latent size Z.
+        pub tok_latent: u32,
+        /// TOKENS: the proprio width J+F.
+        pub tok_proprio: u32,
+        /// TOKENS: the proprio history p.
+        pub tok_history: u32,
+        /// Padding to 16 bytes.
+        pub _pad0: u32,
     }
 }
 
@@ -41,6 +49,7 @@ pub static SPEC: KernelSpec = KernelSpec::new::<Params>(
     concat!(
         include_str!("../gemm.wgsl"),
         include_str!("../common/tile.wgsl"),
+        include_str!("../common/token_rows.wgsl"),
     ),
     true,
     ENTRY_POINTS,
@@ -60,6 +69,7 @@ pub static SPEC: KernelSpec = KernelSpec::new::<Params>(
         "NORM_A",
         "NORM_TWO_PASS",
         "CONV_A",
+        "TOKENS",
         "MV_T",
         "MV_WG",
     ],
@@ -71,5 +81,6 @@ pub static SPEC: KernelSpec = KernelSpec::new::<Params>(
         Access::Read,
         Access::ReadWrite,
         Access::ReadWrite,
+        Access::Read,
     ],
 );

@@ -30,12 +30,14 @@ pub const ENTRY_POINTS: &[&str] = &["main"];
 /// The declarations of `tokens.wgsl`.
 pub static SPEC: KernelSpec = KernelSpec::new::<Params>(
     "tokens",
-    include_str!("../tokens.wgsl"),
+    concat!(
+        include_str!("../tokens.wgsl"),
+        include_str!("../common/token_rows.wgsl"),
+    ),
     false,
     ENTRY_POINTS,
     &["WG"],
     &[
-        Access::Read,
         Access::Read,
         Access::Read,
         Access::Read,

@@ -1,9 +1,9 @@
 //! `autograsp bench --device gpu --explain[=h100]`: the plan this adapter
 //! gets, launch by launch, through the per-dispatch cost model
 //! (`autograsp_engine::gpu::cost_model`): grid, workgroups per compute
-//! unit, FLOPs and bytes, modelled time and what bounds it. Nothing is
-//! timed; on a real GPU `bench --per-kernel` sets the measurement beside
-//! it.
+//! unit, FLOPs and bytes, modelled time, what bounds it and the ops fused
+//! into it. Nothing is timed; on a real GPU `bench --per-kernel` sets the
+//! measurement beside it.
 
 use std::fmt::Write as _;
 
@@ -106,16 +106,57 @@ pub fn run(weights: &ModelWeights, profile: ExplainProfile) -> anyhow::Result<()
     Ok(())
 }
 
+/// One line: how many launches run fused ops, and which ops, how often.
+fn fusion_summary(s: &StepEstimate) -> String {
+    let mut ops: Vec<(&str, usize)> = Vec::new();
+    for op in s.launches.iter().flat_map(|l| &l.fused) {
+        match ops.iter_mut().find(|(o, _)| o == op) {
+            Some((_, n)) => *n += 1,
+            None => ops.push((op, 1)),
+        }
+    }
+    let hosts = s.launches.iter().filter(|l| !l.fused.is_empty()).count();
+    let list: Vec<String> = ops.iter().map(|(o, n)| format!("{o} x{n}")).collect();
+    format!(
+        "fused: {hosts} launches run ops of their neighbours ({})",
+        if list.is_empty() {
+            "none".to_string()
+        } else {
+            list.join(", ")
+        }
+    )
+}
+
 fn print_table(out: &mut String, s: &StepEstimate, p: &DeviceProfile) {
     let _ = writeln!(
         out,
-        "{:>2} {:<34} {:<30} {:>10} {:>19} {:>5} {:>4} {:>8} {:>7} {:>7}  bound",
-        "#", "label", "kernel:entry", "grid", "tile/SK/BK", "WG/CU", "rnd", "MFLOP", "MB", "us"
+        "{:>2} {:<34} {:<30} {:>10} {:>19} {:>5} {:>4} {:>8} {:>7} {:>7}  {:<19} fused",
+        "#",
+        "label",
+        "kernel:entry",
+        "grid",
+        "tile/SK/BK",
+        "WG/CU",
+        "rnd",
+        "MFLOP",
+        "MB",
+        "us",
+        "bound"
     );
     for (i, l) in s.launches.iter().enumerate() {
+        let bound = format!(
+            "{}{}",
+            l.bound.name(),
+            if l.grid_below_cus { ", grid<CUs" } else { "" }
+        );
+        let fused = if l.fused.is_empty() {
+            "-".to_string()
+        } else {
+            l.fused.join("+")
+        };
         let _ = writeln!(
             out,
-            "{:>2} {:<34} {:<30} {:>10} {:>19} {:>5} {:>4} {:>8.1} {:>7.2} {:>7.1}  {}{}",
+            "{:>2} {:<34} {:<30} {:>10} {:>19} {:>5} {:>4} {:>8.1} {:>7.2} {:>7.1}  {:<19} {}",
             i + 1,
             l.label,
             l.kernel,
@@ -126,8 +167,8 @@ fn print_table(out: &mut String, s: &StepEstimate, p: &DeviceProfile) {
             l.flops / 1e6,
             l.bytes / 1e6,
             l.us,
-            l.bound.name(),
-            if l.grid_below_cus { ", grid<CUs" } else { "" }
+            bound,
+            fused
         );
     }
     let count = |b: Bound| s.launches.iter().filter(|l| l.bound == b).count();
@@ -135,9 +176,10 @@ fn print_table(out: &mut String, s: &StepEstimate, p: &DeviceProfile) {
     let flops: f64 = s.launches.iter().map(|l| l.flops).sum();
     let _ = writeln!(
         out,
-        "(grid = workgroups x invocations; tile = BMxBN/k-groups/K depth, xS = K split over S workgroups, pf = K tiles prefetched; WG/CU on the busiest of {} compute units; rnd = K rounds per workgroup, tokens for a scan)",
+        "(grid = workgroups x invocations; tile = BMxBN/k-groups/K depth, xS = K split over S workgroups, pf = K tiles prefetched; WG/CU on the busiest of {} compute units; rnd = K rounds per workgroup, tokens for a scan; fused = ops run inside the launch that would otherwise take launches of their own)",
         p.compute_units
     );
+    let _ = writeln!(out, "{}", fusion_summary(s));
     let _ = writeln!(
         out,
         "{} launches, {:.2} GFLOP; bound by latency {}, issue {}, DRAM {}, L2 {}, FP32 peak {}; grids below {} workgroups: {}",

@@ -2,7 +2,7 @@
 //! with inference BatchNorm, optional residual and optional ReLU fused (the
 //! GPU twin of `ops::conv2d`), plus the weight repacking it needs.
 
-use autograsp_loaders::plan::window_out_size;
+use autograsp_loaders::plan::{POOL_WINDOW, window_out_size};
 use autograsp_loaders::{ConvBn, DType};
 
 use crate::error::EngineError;
@@ -141,19 +141,171 @@ pub fn conv2d(
     } else {
         "conv_scalar"
     };
-    prepare(
-        ctx,
-        label.into(),
-        conv,
-        h,
-        w,
-        x,
-        entry,
-        residual,
-        None,
-        relu,
-        out,
-    )
+    let reads = Reads::plain(x, residual);
+    prepare(ctx, label.into(), conv, h, w, reads, entry, None, relu, out)
+}
+
+/// A map that a convolution reads as its max pool ([`POOL_WINDOW`]: 3×3,
+/// stride 2, padding 1 whose cells never win), the pool taken as the
+/// values are read, so it needs no launch of its own (the twin of
+/// `ops::maxpool` then the read).
+#[derive(Debug, Clone, Copy)]
+pub struct PooledMap<'a> {
+    /// The map before the pool (HWC).
+    pub map: &'a wgpu::Buffer,
+    /// Its rows.
+    pub h: usize,
+    /// Its columns.
+    pub w: usize,
+}
+
+impl PooledMap<'_> {
+    /// The pooled map's `(rows, columns)`, `None` where the window does not
+    /// fit.
+    pub fn pooled_hw(&self) -> Option<(usize, usize)> {
+        POOL_WINDOW.out_hw(self.h, self.w)
+    }
+}
+
+/// What a convolution reads as its input or its residual.
+#[derive(Debug, Clone, Copy)]
+pub enum ConvRead<'a> {
+    /// A map as it is.
+    Map(&'a wgpu::Buffer),
+    /// The max pool of a map, taken as it is read.
+    Pooled(PooledMap<'a>),
+}
+
+impl<'a> ConvRead<'a> {
+    fn buffer(&self) -> &'a wgpu::Buffer {
+        match *self {
+            ConvRead::Map(b) => b,
+            ConvRead::Pooled(p) => p.map,
+        }
+    }
+
+    fn pooled(&self) -> Option<PooledMap<'a>> {
+        match *self {
+            ConvRead::Map(_) => None,
+            ConvRead::Pooled(p) => Some(p),
+        }
+    }
+}
+
+/// Whether [`conv2d_pooled`] takes `conv` on an `h×w` input with these
+/// reads: a pooled input needs the vec4 kernel (input channels a multiple
+/// of 16) and pools to `h×w`; a pooled residual pools to the output's size;
+/// both pooled, the same map size before the pool.
+pub fn pooled_reads_fit(
+    conv: &GpuConv,
+    (h, w): (usize, usize),
+    x: Option<(usize, usize)>,
+    residual: Option<(usize, usize)>,
+) -> bool {
+    pool_misfit(conv, (h, w), x, residual).is_none()
+}
+
+/// The first condition of [`pooled_reads_fit`] that fails, as an
+/// [`EngineError::Shape`] operand with what it needs and what it got
+/// (`x`, `residual`: the sizes before the pool of the pooled reads).
+fn pool_misfit(
+    conv: &GpuConv,
+    (h, w): (usize, usize),
+    x: Option<(usize, usize)>,
+    residual: Option<(usize, usize)>,
+) -> Option<(&'static str, usize, usize)> {
+    let s = conv.shape(h, w);
+    let pooled = |(ph, pw): (usize, usize)| POOL_WINDOW.out_hw(ph, pw).unwrap_or((0, 0));
+    let mut checks = Vec::new();
+    if let Some(pre) = x {
+        let bk = BK as usize;
+        let (ph, pw) = pooled(pre);
+        checks.extend([
+            (
+                "input channels of a pooled read (a multiple of 16)",
+                conv.cin.next_multiple_of(bk),
+                conv.cin,
+            ),
+            ("pooled input rows", h, ph),
+            ("pooled input columns", w, pw),
+        ]);
+    }
+    if let Some(pre) = residual {
+        let (ph, pw) = pooled(pre);
+        checks.extend([
+            ("pooled residual rows", s.ho(), ph),
+            ("pooled residual columns", s.wo(), pw),
+        ]);
+    }
+    if let (Some(a), Some(b)) = (x, residual) {
+        checks.extend([
+            ("rows before the pool (input and residual)", a.0, b.0),
+            ("columns before the pool (input and residual)", a.1, b.1),
+        ]);
+    }
+    checks.into_iter().find(|&(_, want, got)| want != got)
+}
+
+/// Prepare `out = [relu](conv(x)·scale + bias [+ residual])` on an `h×w`
+/// input where `x` and the residual may each be read through the max pool
+/// of a map ([`ConvRead::Pooled`]: the discrete plan's layer1.0 reads the
+/// stem's output so, with no max-pool launch). An error unless
+/// [`pooled_reads_fit`].
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d_pooled(
+    ctx: &mut GpuContext,
+    label: impl Into<String>,
+    conv: &GpuConv,
+    h: usize,
+    w: usize,
+    x: ConvRead<'_>,
+    residual: Option<ConvRead<'_>>,
+    relu: bool,
+    out: &wgpu::Buffer,
+) -> Result<Dispatch, EngineError> {
+    let label = label.into();
+    let pre = |r: &ConvRead<'_>| r.pooled().map(|p| (p.h, p.w));
+    let (xp, rp) = (pre(&x), residual.as_ref().and_then(pre));
+    if let Some((operand, want, got)) = pool_misfit(conv, (h, w), xp, rp) {
+        tracing::debug!("{label}: the max pool cannot fold into this convolution's reads");
+        return Err(EngineError::shape("conv2d+maxpool", operand, want, got));
+    }
+    let entry = if conv.cin.is_multiple_of(BK as usize) {
+        "conv_vec4"
+    } else {
+        "conv_scalar"
+    };
+    let reads = Reads {
+        x: x.buffer(),
+        pool_x: xp.is_some(),
+        residual: residual.as_ref().map(ConvRead::buffer),
+        pool_res: rp.is_some(),
+        pool: xp.or(rp).unwrap_or((0, 0)),
+    };
+    prepare(ctx, label, conv, h, w, reads, entry, None, relu, out)
+}
+
+/// The input and residual buffers of a launch, and whether each is read
+/// through the max pool of a map of `pool` (rows, columns) before it.
+#[derive(Debug, Clone, Copy)]
+struct Reads<'a> {
+    x: &'a wgpu::Buffer,
+    pool_x: bool,
+    residual: Option<&'a wgpu::Buffer>,
+    pool_res: bool,
+    pool: (usize, usize),
+}
+
+impl<'a> Reads<'a> {
+    fn plain(x: &'a wgpu::Buffer, residual: Option<&'a wgpu::Buffer>) -> Self {
+        Self {
+            x,
+            pool_x: false,
+            residual,
+            pool_res: false,
+            pool: (0, 0),
+        }
+    }
 }
 
 /// A residual block's downsample fused into its conv2: the 1×1 convolution
@@ -261,15 +413,15 @@ pub fn conv2d_downsampled(
         tracing::debug!("{label}: the downsample cannot fuse into conv2");
         return Err(EngineError::shape("conv2d+downsample", operand, want, got));
     }
+    let reads = Reads::plain(x, None);
     prepare(
         ctx,
         label,
         conv2,
         h,
         w,
-        x,
+        reads,
         "conv_vec4",
-        None,
         Some(ds),
         relu,
         out,
@@ -301,19 +453,8 @@ pub fn conv2d_rgb8(
             conv.cin,
         ));
     }
-    prepare(
-        ctx,
-        label,
-        conv,
-        h,
-        w,
-        frame,
-        "conv_rgb8",
-        None,
-        None,
-        relu,
-        out,
-    )
+    let reads = Reads::plain(frame, None);
+    prepare(ctx, label, conv, h, w, reads, "conv_rgb8", None, relu, out)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -323,13 +464,13 @@ fn prepare(
     conv: &GpuConv,
     h: usize,
     w: usize,
-    x: &wgpu::Buffer,
+    reads: Reads<'_>,
     entry: &'static str,
-    residual: Option<&wgpu::Buffer>,
     ds: Option<FusedDownsample<'_>>,
     relu: bool,
     out: &wgpu::Buffer,
 ) -> Result<Dispatch, EngineError> {
+    let (x, residual) = (reads.x, reads.residual);
     let s = conv.shape(h, w);
     let m = (s.ho() * s.wo()) as u32;
     let kdim = (s.kernel * s.kernel * s.cin) as u32;
@@ -353,7 +494,11 @@ fn prepare(
         )));
     }
     let tiles = t.tiles(m, s.cout as u32);
-    let params = conv_params(&s, ds.as_ref());
+    let mut params = conv_params(&s, ds.as_ref());
+    if reads.pool_x || reads.pool_res {
+        params.pool_h = reads.pool.0 as u32;
+        params.pool_w = reads.pool.1 as u32;
+    }
     let blocks = 1 + ds.is_some() as u32;
     let scratch = split_scratch(ctx, &label, t, m, s.cout as u32, blocks);
     let flag = |b: bool| b as u8 as f64;
@@ -373,8 +518,13 @@ fn prepare(
         ("HAS_RES", flag(residual.is_some())),
         ("HAS_DS", flag(ds.is_some())),
         ("RELU", flag(relu)),
+        ("POOL_A", flag(reads.pool_x)),
+        ("POOL_RES", flag(reads.pool_res)),
     ];
-    let cost = conv_cost(&s, conv, entry, residual.is_some(), ds.as_ref(), relu);
+    let mut cost = conv_cost(&s, conv, entry, residual.is_some(), ds.as_ref(), relu);
+    if reads.pool_x || reads.pool_res {
+        cost = cost + pool_read_cost(&s, reads);
+    }
     let res = residual.unwrap_or(&conv.scale_bias);
     let ro = ctx.placeholder(false);
     let (sb, ds_x, ds_w) = match &ds {
@@ -421,8 +571,34 @@ fn conv_params(s: &Conv2dShape, ds: Option<&FusedDownsample<'_>>) -> Params {
         ds_w: ds.map_or(0, |d| d.w as u32),
         ds_cin: ds.map_or(0, |d| d.conv.cin as u32),
         ds_stride: ds.map_or(1, |d| d.conv.stride as u32),
-        _pad0: 0,
+        pool_h: 0,
+        pool_w: 0,
+        pool_k: POOL_WINDOW.kernel as u32,
+        pool_stride: POOL_WINDOW.stride as u32,
+        pool_pad: POOL_WINDOW.pad as u32,
     }
+}
+
+/// What the pooled reads add to a convolution's [`conv_cost`]: the
+/// comparisons of every pooled value read (`k² − 1` each: an A element per
+/// row and K index, a residual per output), and for the input the map
+/// before the pool read in place of the pooled one.
+fn pool_read_cost(s: &Conv2dShape, reads: Reads<'_>) -> Cost {
+    let cmp = (POOL_WINDOW.kernel * POOL_WINDOW.kernel - 1) as f64;
+    let m = (s.ho() * s.wo()) as f64;
+    let kdim = (s.kernel * s.kernel * s.cin) as f64;
+    let mut flops = 0.0;
+    let mut bytes = 0.0;
+    let pre = (reads.pool.0 * reads.pool.1) as f64;
+    if reads.pool_x {
+        flops += cmp * m * kdim;
+        bytes += (pre - (s.h * s.w) as f64) * s.cin as f64 * F32_BYTES;
+    }
+    if reads.pool_res {
+        flops += cmp * m * s.cout as f64;
+        bytes += (pre - m) * s.cout as f64 * F32_BYTES;
+    }
+    Cost::new(flops, bytes)
 }
 
 /// The work and minimum traffic of one convolution launch (an implicit

@@ -12,7 +12,12 @@
 //! plus a prologue, an epilogue, a cross-workgroup split-K reduction, and
 //! floors at the FP32 peak and the DRAM bandwidth. The scan and the small
 //! kernels have latency chains of their own. Every launch also pays a
-//! dispatch gap, and a step the host's submit and readback.
+//! dispatch gap, and a step the host's submit and readback. A fusion
+//! (`LaunchEstimate::fused`) saves its launch's gap and time and costs
+//! the launch it joins what it adds: a max pool folded into a
+//! convolution's reads nine loads per pooled value, token assembly in
+//! image_proj's epilogue its own workgroups beside the GEMM's (the longer
+//! of the two counts).
 //!
 //! [`DeviceProfile::h100`] holds the H100 SXM figures of the Python model
 //! (low / mid / high bracket clocks, latencies, unrolling and the gap);
@@ -213,6 +218,32 @@ pub struct LaunchEstimate {
     pub bound: Bound,
     /// Fewer workgroups than compute units.
     pub grid_below_cus: bool,
+    /// The ops fused into this launch besides its own (`image_norm`,
+    /// `norm`, `conv1d`, `downsample`, `maxpool`, `maxpool residual`,
+    /// `tokens`), from its entry point and constants.
+    pub fused: Vec<&'static str>,
+}
+
+/// The ops `d` runs besides its own, read from its entry point and
+/// constants.
+pub fn fused_ops(d: &Dispatch) -> Vec<&'static str> {
+    let mut ops = Vec::new();
+    if d.entry == "conv_rgb8" {
+        ops.push("image_norm");
+    }
+    for (constant, op) in [
+        ("NORM_A", "norm"),
+        ("CONV_A", "conv1d"),
+        ("HAS_DS", "downsample"),
+        ("POOL_A", "maxpool"),
+        ("POOL_RES", "maxpool residual"),
+        ("TOKENS", "tokens"),
+    ] {
+        if flag(d, constant) {
+            ops.push(op);
+        }
+    }
+    ops
 }
 
 /// The model of a whole step.
@@ -283,12 +314,16 @@ fn tiled(
     let norm = flag(d, "NORM_A");
     let conv_a = flag(d, "CONV_A");
     let conv = d.kernel.name() == "conv2d";
+    let tokens = flag(d, "TOKENS");
     let acc_round = kd * (32.0 + 3.0);
     let i_round = if entry == "conv_rgb8" || entry == "conv_scalar" {
         let a_cost = if entry == "conv_rgb8" { 100.0 } else { 75.0 };
         acc_round + tm * kd / thr_g * a_cost + tn * kd / thr_g * 10.0 + 12.0
     } else {
-        let a_cost = if conv {
+        let a_cost = if conv && flag(d, "POOL_A") {
+            // the max over a 3x3 window: nine loads, their bounds and maxes
+            18.0 + 9.0 * 6.0
+        } else if conv {
             18.0
         } else if conv_a {
             120.0
@@ -299,7 +334,14 @@ fn tiled(
         };
         acc_round + tm * kd / 4.0 / thr_g * a_cost + tn * kd / 4.0 / thr_g * 14.0 + 12.0
     };
-    let w = resident_warps(p, d.workgroups(), inv);
+    // TOKENS: the workgroups past the tiles' assemble token rows 0..=p
+    let tile_wgs = if tokens {
+        let tiles = (m as f64 / tm).ceil() * (n as f64 / tn).ceil();
+        ((tiles * splits) as u32).min(d.workgroups())
+    } else {
+        d.workgroups()
+    };
+    let w = resident_warps(p, tile_wgs, inv);
     let depth = kd * kg;
     let all_rounds = (k as f64 / depth).ceil() + (ds_k as f64 / depth).ceil();
     let rounds = (all_rounds / splits).ceil().max(1.0);
@@ -347,6 +389,10 @@ fn tiled(
     if kg > 1.0 {
         epi += 150.0;
     }
+    if flag(d, "POOL_RES") {
+        // a 3x3 max of the residual per output: loads, bounds and maxes
+        epi += 32.0 * 9.0 * 3.0;
+    }
     let mut extra_us = 0.0;
     if splits > 1.0 {
         // partials out and back through L2, two more global round trips
@@ -355,7 +401,11 @@ fn tiled(
             + p.us(2.0 * p.mem_latency);
     }
     let loops = rounds * t_round + first_rounds.min(rounds) * (t_first - t_round);
-    let us = p.us(loops + pro + epi) + extra_us;
+    let mut us = p.us(loops + pro + epi) + extra_us;
+    if tokens {
+        // the token rows' workgroups run beside the tiles': the longer
+        us = us.max(p.us(token_rows_cycles(p)));
+    }
     let (t, floor) = floors(p, d, us);
     let bound = floor.unwrap_or(if w * i_round >= i_round + exposed + p.round_fixed {
         Bound::Issue
@@ -372,6 +422,13 @@ fn tiled(
         if prefetch { " pf" } else { "" }
     );
     (t, bound, rounds as u32, tile)
+}
+
+/// Token rows 0..=p of token assembly (`common/token_rows.wgsl`), one
+/// value per invocation: the proprio rows' 36 serial FMAs with a load and a
+/// division each, between two L2 round trips.
+fn token_rows_cycles(p: &DeviceProfile) -> f64 {
+    p.l2_latency + 36.0 * (35.0 + 25.0) + p.l2_latency
 }
 
 /// The scan (`selective_scan*.wgsl`): staging, Δ, the recurrence in
@@ -444,9 +501,7 @@ pub fn estimate(p: &DeviceProfile, d: &Dispatch) -> LaunchEstimate {
                     let lat = (9.0 / p.loads_in_flight).ceil() * lm + 200.0;
                     (issue.max(2.0 * lat), Bound::L2)
                 }
-                // the proprio rows: 36 serial FMAs with a load and a
-                // division each
-                "tokens" => (lm + 36.0 * (35.0 + 25.0) + lm, Bound::Latency),
+                "tokens" => (token_rows_cycles(p), Bound::Latency),
                 // Welford and 7 barrier levels, then 6 joints of a weight
                 // load and 7 levels
                 "head" => (
@@ -481,6 +536,7 @@ pub fn estimate(p: &DeviceProfile, d: &Dispatch) -> LaunchEstimate {
         us,
         bound,
         grid_below_cus: wgs < p.compute_units,
+        fused: fused_ops(d),
     }
 }
 

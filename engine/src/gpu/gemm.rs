@@ -403,8 +403,7 @@ pub fn tiling_across(
 }
 
 /// Pick the variant for `shape` under `plan`: the matrix-vector kernel for
-/// one row, vec4 loads when K, lda and the A offset are multiples of 4,
-/// bounds checks off when M, N and K are multiples of the tile.
+/// one row, otherwise [`tiled_variant`].
 pub fn variant(shape: &GemmShape, plan: &TilePlan) -> GemmVariant {
     if shape.m == 1 {
         return GemmVariant {
@@ -417,6 +416,13 @@ pub fn variant(shape: &GemmShape, plan: &TilePlan) -> GemmVariant {
             splits: 1,
         };
     }
+    tiled_variant(shape, plan)
+}
+
+/// The tiled variant for `shape` under `plan` (any number of rows): vec4
+/// loads when K, lda and the A offset are multiples of 4, bounds checks
+/// off when M, N and K are multiples of the tile.
+pub fn tiled_variant(shape: &GemmShape, plan: &TilePlan) -> GemmVariant {
     let vec4 =
         shape.k.is_multiple_of(4) && shape.lda.is_multiple_of(4) && shape.a_off.is_multiple_of(4);
     // Short sequences (the Mamba layers' 80 to 131 rows) get the tile rows
@@ -528,25 +534,122 @@ pub fn linear_fused(
     accumulate: bool,
     prologue: Prologue<'_>,
 ) -> Result<Dispatch, EngineError> {
-    let label = label.into();
+    let out = Output::Rows { c, accumulate };
+    prepare_linear(ctx, label.into(), shape, a, w, bias, out, prologue)
+}
+
+/// Token assembly fused into a GEMM's epilogue (`gemm.wgsl`, TOKENS): the
+/// GEMM is image_proj over every feature cell, and the launch writes each
+/// cell's row to its token row with `pos_embed` added, and token rows
+/// `0..=history` (latent and proprio projections) from workgroups of its
+/// own. The host side is `gpu::tokens::image_tokens`.
+#[derive(Debug, Clone, Copy)]
+pub struct TokenEpilogue<'a> {
+    /// The token constants (`gpu::tokens::token_constants`).
+    pub consts: &'a wgpu::Buffer,
+    /// The step's inputs: z then the proprio history.
+    pub inputs: &'a wgpu::Buffer,
+    /// Latent size Z.
+    pub latent: u32,
+    /// Proprio width J+F.
+    pub proprio: u32,
+    /// Proprio history p.
+    pub history: u32,
+}
+
+impl TokenEpilogue<'_> {
+    /// Values of token rows `0..=history` at width `d`.
+    fn head_values(&self, d: u32) -> u32 {
+        (self.history + 1) * d
+    }
+}
+
+/// Prepare the image_proj GEMM `shape` (M feature cells, N = K = the
+/// widths) with token assembly in its epilogue ([`TokenEpilogue`]) into
+/// the `[L1, N]` token rows at the start of `c` (`ldc`, `c_off` as in
+/// `shape`): one launch for image_proj and the tokens. Always a tiled
+/// kernel (one cell too).
+#[allow(clippy::too_many_arguments)]
+pub fn linear_tokens(
+    ctx: &mut GpuContext,
+    label: impl Into<String>,
+    shape: GemmShape,
+    a: &wgpu::Buffer,
+    w: &GpuWeight,
+    bias: Option<&wgpu::Buffer>,
+    c: &wgpu::Buffer,
+    tokens: TokenEpilogue<'_>,
+) -> Result<Dispatch, EngineError> {
+    let out = Output::Tokens { c, tokens };
+    prepare_linear(ctx, label.into(), shape, a, w, bias, out, Prologue::None)
+}
+
+/// Where a GEMM's epilogue writes.
+#[derive(Debug, Clone, Copy)]
+enum Output<'a> {
+    /// Row m of the product to row m of C (added to it with `accumulate`).
+    Rows {
+        c: &'a wgpu::Buffer,
+        accumulate: bool,
+    },
+    /// Row m to its token row, with the token rows before the image's.
+    Tokens {
+        c: &'a wgpu::Buffer,
+        tokens: TokenEpilogue<'a>,
+    },
+}
+
+#[allow(clippy::too_many_arguments)]
+fn prepare_linear(
+    ctx: &mut GpuContext,
+    label: String,
+    shape: GemmShape,
+    a: &wgpu::Buffer,
+    w: &GpuWeight,
+    bias: Option<&wgpu::Buffer>,
+    out: Output<'_>,
+    prologue: Prologue<'_>,
+) -> Result<Dispatch, EngineError> {
     check_linear(&label, &shape, w, &prologue)?;
-    let v = variant(&shape, &ctx.tile_plan());
+    let (c, accumulate, tokens) = match out {
+        Output::Rows { c, accumulate } => (c, accumulate, None),
+        Output::Tokens { c, tokens } => (c, false, Some(tokens)),
+    };
+    let plan = ctx.tile_plan();
+    let v = if tokens.is_some() {
+        tiled_variant(&shape, &plan)
+    } else {
+        variant(&shape, &plan)
+    };
     let mut params = gemm_params(&shape);
     let (aux, side) = prologue_bindings(ctx, &prologue, &mut params);
+    let (aux, tok_in) = match tokens {
+        Some(t) => {
+            params.tok_latent = t.latent;
+            params.tok_proprio = t.proprio;
+            params.tok_history = t.history;
+            (t.consts.clone(), t.inputs.clone())
+        }
+        None => (aux, ctx.placeholder(false)),
+    };
     let scratch = split_scratch(ctx, &label, v.tiling(), shape.m, shape.n, 1);
     let epilogue = Epilogue {
         bias: bias.is_some(),
         accumulate,
+        token_rows: tokens.map_or(0, |t| t.head_values(shape.n)),
     };
     // The discrete plan takes a fused norm's statistics in two passes and
     // prefetches the next K tile into registers.
-    let discrete = ctx.tile_plan().across_workgroups;
+    let discrete = plan.across_workgroups;
     let (constants, workgroups) = if v.entry == "matvec" {
         matvec_launch(&shape, epilogue)
     } else {
         tiled_launch(&label, &shape, &v, epilogue, &prologue, discrete)?
     };
-    let cost = gemm_cost(&shape, w, bias.is_some(), accumulate, &prologue);
+    let mut cost = gemm_cost(&shape, w, bias.is_some(), accumulate, &prologue);
+    if let Some(t) = tokens {
+        cost = cost + token_epilogue_cost(&shape, &t);
+    }
     // An unused bias binding still needs a read-only buffer: the weight.
     let bias_buf = bias.unwrap_or(&w.buffer);
     let spec = LaunchSpec {
@@ -556,7 +659,7 @@ pub fn linear_fused(
         label,
         workgroups,
     };
-    let buffers = [a, &w.buffer, bias_buf, c, &aux, &side, &scratch];
+    let buffers = [a, &w.buffer, bias_buf, c, &aux, &side, &scratch, &tok_in];
     let dims = LaunchShape::Tiled {
         m: shape.m,
         n: shape.n,
@@ -566,6 +669,22 @@ pub fn linear_fused(
     Ok(Dispatch::new(ctx, spec, &params, &buffers)?
         .with_cost(cost)
         .with_shape(dims))
+}
+
+/// What token assembly adds to the GEMM's cost in [`linear_tokens`]: the
+/// latent projection (`2·N·Z` and the bias), the proprio rows (their
+/// normalisation `2·(J+F)`, `2·N·(J+F)` and the bias each) and `pos_embed`
+/// on every token row; the inputs, both projections' weights and biases,
+/// the proprio statistics, `pos_embed`, the cells' token rows and the
+/// rows `0..=history` written.
+fn token_epilogue_cost(shape: &GemmShape, t: &TokenEpilogue<'_>) -> Cost {
+    let (d, cells) = (shape.n as f64, shape.m as f64);
+    let (z, pw, hist) = (t.latent as f64, t.proprio as f64, t.history as f64);
+    let l1 = 1.0 + hist + cells;
+    let flops = (2.0 * z + 1.0) * d + hist * (2.0 * pw + (2.0 * pw + 1.0) * d) + l1 * d;
+    let values =
+        (z + hist * pw) + d * (z + pw) + (2.0 * d + 2.0 * pw) + l1 * d + cells + (1.0 + hist) * d;
+    Cost::new(flops, values * F32_BYTES)
 }
 
 impl GemmVariant {
@@ -670,11 +789,13 @@ fn prologue_bindings(
     }
 }
 
-/// What the epilogue adds to the product.
+/// What the epilogue adds to the product, and the values of token rows
+/// the launch computes besides (TOKENS; 0 without).
 #[derive(Debug, Clone, Copy)]
 struct Epilogue {
     bias: bool,
     accumulate: bool,
+    token_rows: u32,
 }
 
 fn flag(b: bool) -> f64 {
@@ -735,8 +856,12 @@ fn tiled_launch(
         ("NORM_A", flag(norm)),
         ("NORM_TWO_PASS", flag(norm && discrete)),
         ("CONV_A", flag(matches!(prologue, Prologue::Conv { .. }))),
+        ("TOKENS", flag(e.token_rows > 0)),
     ];
-    Ok((constants, tiles * t.splits))
+    // TOKENS: workgroups past the tiles' compute the token rows 0..=p,
+    // one value per invocation.
+    let token_workgroups = e.token_rows.div_ceil(t.invocations());
+    Ok((constants, tiles * t.splits + token_workgroups))
 }
 
 /// The work and minimum traffic of `c (+)= prologue(a) · wᵀ + bias`:
@@ -786,6 +911,10 @@ fn gemm_params(s: &GemmShape) -> Params {
         conv_k: 0,
         l_rev: 0,
         rev: 0,
+        tok_latent: 0,
+        tok_proprio: 0,
+        tok_history: 0,
+        _pad0: 0,
     }
 }
 

@@ -11,10 +11,11 @@ use autograsp_loaders::{
 };
 
 use crate::error::EngineError;
+use crate::gpu::context::GpuPlan;
 use crate::gpu::context::{GpuContext, GpuWeight};
 use crate::gpu::conv2d::{
-    FusedDownsample, GpuConv, block_scale_bias, conv2d, conv2d_downsampled, conv2d_rgb8,
-    downsample_fits,
+    ConvRead, FusedDownsample, GpuConv, PooledMap, block_scale_bias, conv2d, conv2d_downsampled,
+    conv2d_pooled, conv2d_rgb8, downsample_fits, pooled_reads_fit,
 };
 use crate::gpu::dispatch::Dispatch;
 use crate::gpu::flip::IndexMap;
@@ -23,7 +24,7 @@ use crate::gpu::head::{self, head};
 use crate::gpu::layer_norm;
 use crate::gpu::mamba::{BlockNorm, GpuMamba, MambaBuffers};
 use crate::gpu::maxpool::maxpool3x3s2;
-use crate::gpu::tokens::{GpuTokenParams, tokens};
+use crate::gpu::tokens::{GpuTokenParams, ImageProj, image_tokens, tokens};
 use crate::ops::scan_order::central_aware_scan;
 
 /// The compute passes of a step, in order; each is one stage of the model.
@@ -354,7 +355,9 @@ impl Map {
 
 impl Recorder<'_> {
     /// Stage 1: the stem on the frame (normalised as it loads), the max
-    /// pool, every residual block, then image_proj and token assembly.
+    /// pool, every residual block, then image_proj and token assembly. The
+    /// discrete plan folds the max pool into the first block's reads
+    /// ([`Recorder::first_block_pooled`]) where it fits: one launch fewer.
     pub fn backbone_tokens(&mut self, wts: &DeviceWeights) -> Result<Features, EngineError> {
         let bb = &self.plan.backbone;
         let acts = self.acts;
@@ -372,21 +375,89 @@ impl Recorder<'_> {
         )?;
         self.pass.push(d);
         let pool = bb.pool.input;
-        let dims = (pool.h, pool.w, pool.c);
-        self.pass.push(maxpool3x3s2(
-            self.ctx,
-            "backbone.maxpool",
-            dims,
-            &a[0],
-            &a[1],
-        )?);
-        let mut map = Map::at(1, bb.pool.output);
-        for blk in &wts.blocks {
+        let stem_out = Map::at(0, pool);
+        let mut blocks = wts.blocks.iter();
+        let mut map = match blocks.next() {
+            Some(first) if self.fold_pool(first, stem_out) => {
+                self.first_block_pooled(first, stem_out)?
+            }
+            first => {
+                let dims = (pool.h, pool.w, pool.c);
+                self.pass.push(maxpool3x3s2(
+                    self.ctx,
+                    "backbone.maxpool",
+                    dims,
+                    &a[0],
+                    &a[1],
+                )?);
+                let pooled = Map::at(1, bb.pool.output);
+                match first {
+                    Some(blk) => self.block(blk, pooled)?,
+                    None => pooled,
+                }
+            }
+        };
+        for blk in blocks {
             map = self.block(blk, map)?;
         }
         let features = Features { slot: map.slot };
         self.tokens(wts, features)?;
         Ok(features)
+    }
+
+    /// Whether the max pool folds into block `blk`'s reads of the stem's
+    /// output `stem`: the discrete plan, a block with the identity
+    /// shortcut whose conv1 takes a pooled input and whose conv2 a pooled
+    /// residual ([`pooled_reads_fit`]).
+    fn fold_pool(&self, blk: &BlockWeights, stem: Map) -> bool {
+        let pre = Some((stem.h, stem.w));
+        let (c1, mid) = (blk.step.conv1.input, blk.step.conv1.output);
+        self.ctx.plan() == GpuPlan::Discrete
+            && blk.downsample.is_none()
+            && pooled_reads_fit(&blk.conv1, (c1.h, c1.w), pre, None)
+            && pooled_reads_fit(&blk.conv2, (mid.h, mid.w), None, pre)
+    }
+
+    /// The first residual block on the max pool of the stem's output
+    /// `stem`, taken as conv1 loads its input and as conv2's epilogue reads
+    /// the shortcut (the identity of the pooled map), so the pool has no
+    /// launch and no buffer of its own.
+    fn first_block_pooled(&mut self, blk: &BlockWeights, stem: Map) -> Result<Map, EngineError> {
+        let a = &self.acts.backbone;
+        let name = &blk.name;
+        let pooled = PooledMap {
+            map: &a[stem.slot],
+            h: stem.h,
+            w: stem.w,
+        };
+        let (input, mid) = (blk.step.conv1.input, blk.step.conv1.output);
+        let t = free_slot(&[stem.slot]);
+        let c1 = conv2d_pooled(
+            self.ctx,
+            format!("{name}.maxpool+conv1"),
+            &blk.conv1,
+            input.h,
+            input.w,
+            ConvRead::Pooled(pooled),
+            None,
+            true,
+            &a[t],
+        )?;
+        self.pass.push(c1);
+        let out = free_slot(&[stem.slot, t]);
+        let c2 = conv2d_pooled(
+            self.ctx,
+            format!("{name}.conv2+maxpool"),
+            &blk.conv2,
+            mid.h,
+            mid.w,
+            ConvRead::Map(&a[t]),
+            Some(ConvRead::Pooled(pooled)),
+            true,
+            &a[out],
+        )?;
+        self.pass.push(c2);
+        Ok(Map::at(out, blk.step.conv1.output))
     }
 
     /// One residual block on `x` (the plan's block input): conv1, then conv2 with the shortcut
@@ -470,18 +541,38 @@ impl Recorder<'_> {
 
 impl Recorder<'_> {
     /// Stage 1, continued: image_proj over every feature cell, then the
-    /// gather and token assembly into rows 0..L1 of x.
+    /// gather and token assembly into rows 0..L1 of x; in the discrete
+    /// plan one launch for both ([`image_tokens`]).
     fn tokens(&mut self, wts: &DeviceWeights, features: Features) -> Result<(), EngineError> {
         let (cfg, acts) = (self.cfg, self.acts);
         let ip = &self.plan.tokens.image_proj;
+        let proj = ImageProj {
+            weight: &wts.image_proj,
+            bias: &wts.image_proj_bias,
+        };
+        if self.ctx.plan() == GpuPlan::Discrete {
+            let feats = (acts.features(features), ip.in_features);
+            let d = image_tokens(
+                self.ctx,
+                "image_proj+tokens",
+                cfg,
+                &wts.tokens,
+                proj,
+                feats,
+                &acts.inputs,
+                &acts.x,
+            )?;
+            self.pass.push(d);
+            return Ok(());
+        }
         let shape = GemmShape::dense(ip.rows, ip.out_features, ip.in_features);
         let ip = linear(
             self.ctx,
             "image_proj",
             shape,
             acts.features(features),
-            &wts.image_proj,
-            Some(&wts.image_proj_bias),
+            proj.weight,
+            Some(proj.bias),
             &acts.image_proj,
             false,
         )?;
