@@ -696,13 +696,18 @@ fn profile_times_every_launch() {
 /// The `autograsp` binary: this build's, or `$AUTOGRASP_BIN` where the test
 /// binary runs away from its build (the device kit).
 fn autograsp(args: &[&str]) -> std::process::Output {
+    autograsp_command()
+        .args(args)
+        .output()
+        .expect("the autograsp binary runs")
+}
+
+/// The CLI under test (`AUTOGRASP_BIN` where the device kit carries it).
+fn autograsp_command() -> std::process::Command {
     let bin = std::env::var_os("AUTOGRASP_BIN")
         .map(PathBuf::from)
         .unwrap_or_else(|| PathBuf::from(env!("CARGO_BIN_EXE_autograsp")));
     std::process::Command::new(bin)
-        .args(args)
-        .output()
-        .expect("the autograsp binary runs")
 }
 
 #[test]
@@ -823,4 +828,47 @@ fn cli_devices_infer_and_bench_on_the_gpu() {
     assert!((1..=64).contains(&dispatches), "{v}");
     assert_eq!(v["submissions"], 1, "{v}");
     assert!(v["median_ms"].as_f64().is_some_and(|t| t > 0.0), "{v}");
+
+    // bench --explain=h100 models the discrete plan: the fused launches
+    // and what they fuse, two launches fewer than the portable plan.
+    let explain = |plan: &str| {
+        let out = autograsp_command()
+            .args([
+                "bench",
+                "--device",
+                "gpu",
+                "--config",
+                "tiny",
+                "--explain=h100",
+            ])
+            .env(autograsp_engine::gpu::context::PLAN_ENV, plan)
+            .output()
+            .expect("the autograsp binary runs");
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    };
+    let (discrete, portable) = (explain("discrete"), explain("portable"));
+    for needle in [
+        "discrete plan",
+        "backbone.layer1.0.maxpool+conv1",
+        "backbone.layer1.0.conv2+maxpool",
+        "image_proj+tokens",
+        "maxpool residual",
+        "fused: ",
+    ] {
+        assert!(discrete.contains(needle), "{needle}: {discrete}");
+    }
+    assert!(!discrete.contains("maxpool:main") && !discrete.contains("tokens:main"));
+    assert!(portable.contains("maxpool:main") && portable.contains("tokens:main"));
+    let launches = |text: &str| -> usize {
+        // the summary line: "<n> launches, <x> GFLOP; ..."
+        let word = |l: &str| l.split_whitespace().next().and_then(|w| w.parse().ok());
+        let summary = text.lines().filter(|l| l.contains(" launches, "));
+        summary.filter_map(word).next().expect("a launch count")
+    };
+    assert_eq!(launches(&discrete) + 2, launches(&portable), "{discrete}");
 }

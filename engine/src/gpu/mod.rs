@@ -16,7 +16,10 @@
 //!   x_proj and the stem conv ([`gemm::Prologue`], [`conv2d::conv2d_rgb8`]),
 //!   the residual blocks' downsample inside conv2
 //!   ([`conv2d::conv2d_downsampled`]); their own kernels remain for shapes
-//!   the fused forms do not take.
+//!   the fused forms do not take. The discrete plan fuses two more (59
+//!   launches): the max pool into layer1.0's reads
+//!   ([`conv2d::conv2d_pooled`]) and token assembly into image_proj's
+//!   epilogue ([`tokens::image_tokens`]).
 //! - [`decoder`]: the [`GpuDecoder`]; [`planner`]: its plan-time parts
 //!   (weights, activations, the launches of each [`PassStage`]);
 //!   [`profile`]: per-launch timestamps, FLOPs and bytes.
