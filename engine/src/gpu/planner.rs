@@ -357,7 +357,7 @@ impl Recorder<'_> {
     /// Stage 1: the stem on the frame (normalised as it loads), the max
     /// pool, every residual block, then image_proj and token assembly. The
     /// discrete plan folds the max pool into the first block's reads
-    /// ([`Recorder::first_block_pooled`]) where it fits: one launch fewer.
+    /// (`Recorder::first_block_pooled`) where it fits: one launch fewer.
     pub fn backbone_tokens(&mut self, wts: &DeviceWeights) -> Result<Features, EngineError> {
         let bb = &self.plan.backbone;
         let acts = self.acts;
