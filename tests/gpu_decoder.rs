@@ -645,10 +645,18 @@ fn profile_times_every_launch() {
         p.kernels
     );
     let cfg = w.config.clone();
-    let ip = p.kernels.iter().find(|k| k.label == "image_proj").unwrap();
+    let ip = p.kernels.iter().find(|k| k.label.starts_with("image_proj"));
+    let ip = ip.expect("an image_proj launch");
     let kk = autograsp_loaders::layout::FEATURE_CHANNELS as f64;
     let (m, n) = (cfg.image_tokens() as f64, cfg.d_model as f64);
-    assert_eq!(ip.flops, 2.0 * m * n * kk + m * n, "GEMM with bias");
+    let gemm = 2.0 * m * n * kk + m * n;
+    if ip.label == "image_proj+tokens" {
+        // the discrete plan: token assembly's work in the same launch
+        let tokens = autograsp_engine::gpu::tokens::tokens_cost(&cfg).flops;
+        assert_eq!(ip.flops, gemm + tokens, "GEMM with bias, then the tokens");
+    } else {
+        assert_eq!(ip.flops, gemm, "GEMM with bias");
+    }
     let summed: f64 = p.by_kernel().iter().map(|s| s.flops).sum();
     assert_eq!(summed, p.total_cost().flops);
     for s in p.by_kernel() {

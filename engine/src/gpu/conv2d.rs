@@ -159,14 +159,6 @@ pub struct PooledMap<'a> {
     pub w: usize,
 }
 
-impl PooledMap<'_> {
-    /// The pooled map's `(rows, columns)`, `None` where the window does not
-    /// fit.
-    pub fn pooled_hw(&self) -> Option<(usize, usize)> {
-        POOL_WINDOW.out_hw(self.h, self.w)
-    }
-}
-
 /// What a convolution reads as its input or its residual.
 #[derive(Debug, Clone, Copy)]
 pub enum ConvRead<'a> {

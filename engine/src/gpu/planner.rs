@@ -457,7 +457,7 @@ impl Recorder<'_> {
             &a[out],
         )?;
         self.pass.push(c2);
-        Ok(Map::at(out, blk.step.conv1.output))
+        Ok(Map::at(out, blk.step.output))
     }
 
     /// One residual block on `x` (the plan's block input): conv1, then conv2 with the shortcut
