@@ -132,6 +132,10 @@ pub struct Faults {
     /// Joints that do not move (their status bit is set while commanded
     /// away from where they are stuck).
     pub stalled: [bool; NUM_JOINTS],
+    /// Joints whose drive falls short of a position command by this many
+    /// degrees (a weak or slipping actuator): they settle, and press on an
+    /// object, as if commanded that much less. 0 to 90.
+    pub slack_deg: [f32; NUM_JOINTS],
     /// Answer every frame with this reply variant, whatever its header
     /// asks (e.g. V3: a hand that sends no touch data).
     pub force_variant: Option<ReplyVariant>,
@@ -152,6 +156,17 @@ impl Faults {
                     expected: "a probability in [0, 1]",
                 });
             }
+        }
+        if let Some(s) = self
+            .slack_deg
+            .iter()
+            .find(|s| !(s.is_finite() && (0.0..=90.0).contains(*s)))
+        {
+            return Err(SimError::Setting {
+                name: "slack_deg",
+                value: s.to_string(),
+                expected: "0 to 90 degrees",
+            });
         }
         Ok(())
     }
@@ -428,7 +443,7 @@ impl HandModel {
             let contact = object.and_then(|o| o.contact_angle_deg(j));
             let (want_v, target) = match self.drive[j] {
                 Drive::Position(t) => {
-                    let t = t.clamp(lo, hi);
+                    let t = (t - faults.slack_deg[j]).clamp(lo, hi);
                     // Exact first-order step, then the speed limit.
                     let next = t + (pos - t) * (-dt / tau).exp();
                     ((next - pos) / dt.max(1e-6), t)
@@ -1223,6 +1238,45 @@ mod tests {
         let reply = m.reply(0x10, ReplyVariant::V1);
         assert!(reply.touch_newtons().unwrap()[0] > 3.0);
         assert!(reply.joint_overridden(0) && !reply.joint_overridden(5));
+    }
+
+    #[test]
+    fn a_slack_joint_presses_as_if_commanded_less() {
+        let cfg = SimConfig::default();
+        let obj = Some(VirtualObject { size_mm: 60.0 });
+        let mut m = HandModel::new(&cfg);
+        m.apply(
+            Command::position_deg(&[80.0, 80.0, 80.0, 80.0, 80.0, -80.0], ReplyVariant::V1),
+            Instant::now(),
+        );
+        let mut faults = Faults::default();
+        faults.slack_deg[..5].fill(10.0);
+        for _ in 0..500 {
+            m.step(0.002, &cfg, obj, 0.0, &faults);
+        }
+        // Still on the object (contact at 50°), with 20° of squeeze, not 30.
+        assert!((m.snap.positions_deg[0] - 50.0).abs() < 0.01);
+        assert!(
+            (1195..=1200).contains(&m.snap.touch[0]),
+            "{}",
+            m.snap.touch[0]
+        );
+        assert!(
+            (m.snap.targets_deg[0] - 80.0).abs() < 0.01,
+            "the hand reports its command: {}",
+            m.snap.targets_deg[0]
+        );
+        // Past the squeeze the fingers come off the object.
+        faults.slack_deg[..5].fill(40.0);
+        for _ in 0..500 {
+            m.step(0.002, &cfg, obj, 0.0, &faults);
+        }
+        assert!((m.snap.positions_deg[0] - 40.0).abs() < 0.5);
+        assert_eq!(m.snap.touch[0], 0);
+        faults.slack_deg[2] = f32::NAN;
+        assert!(faults.validate().is_err());
+        faults.slack_deg[2] = 91.0;
+        assert!(faults.validate().is_err());
     }
 
     #[test]

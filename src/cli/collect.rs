@@ -79,6 +79,14 @@ pub struct CollectArgs {
     /// the policy's proprioception history.
     #[arg(long, value_name = "MIN..MAX", value_parser = parse_wait_range)]
     wait_seconds: Option<(f64, f64)>,
+    /// With --teleop scripted: in 8 of 10 episodes, let the simulated
+    /// grip sag for 0.3-0.9 s while the demonstrator holds the object (the
+    /// fingers fall 5-18° short of the command, so the touch sensors read
+    /// less, while the recorded command still says "grip"): the states a
+    /// policy whose own command drifts open finds itself in, with the
+    /// demonstrator's answer.
+    #[arg(long)]
+    grip_sag: bool,
     /// Control rate and dataset fps, 5 to 200 Hz (LeRobot takes an
     /// integer fps).
     #[arg(long, default_value_t = 30)]
@@ -103,6 +111,9 @@ struct LoadedDemonstrator<'a> {
     sim: Option<&'a SimHand>,
     /// Whether the fingers are stalled now ([`Demonstrator::stalled`]).
     stalled: bool,
+    /// How far they fall short of the command now
+    /// ([`Demonstrator::slack_deg`]).
+    slack_deg: f32,
 }
 
 impl TargetSource for LoadedDemonstrator<'_> {
@@ -111,10 +122,13 @@ impl TargetSource for LoadedDemonstrator<'_> {
         if let Some(sim) = self.sim {
             sim.set_load(self.demonstrator.load_n(step));
             let stalled = self.demonstrator.stalled(step);
-            if stalled != self.stalled {
+            let slack = self.demonstrator.slack_deg(step);
+            if stalled != self.stalled || slack != self.slack_deg {
                 self.stalled = stalled;
+                self.slack_deg = slack;
                 let mut f = autograsp_hand::sim::Faults::default();
                 f.stalled[..5].fill(stalled);
+                f.slack_deg[..5].fill(slack);
                 sim.set_faults(f);
             }
         }
@@ -137,6 +151,9 @@ pub fn run(a: CollectArgs) -> anyhow::Result<()> {
     let scripted = a.teleop == TeleopSpec::Scripted;
     if a.wait_seconds.is_some() && !scripted {
         bail!("--wait-seconds sets the scripted scene's wait; it needs --teleop scripted");
+    }
+    if a.grip_sag && !scripted {
+        bail!("--grip-sag perturbs the scripted demonstrations; it needs --teleop scripted");
     }
     if scripted && !(a.synthetic && a.hand == "sim") {
         bail!("--teleop scripted needs --synthetic --hand sim (it watches the simulated scene)");
@@ -238,6 +255,9 @@ pub fn run(a: CollectArgs) -> anyhow::Result<()> {
             if let Some((min, max)) = a.wait_seconds {
                 params = params.with_wait(a.seed, e, min, max);
             }
+            if a.grip_sag {
+                params = params.with_grip_sag(a.seed, e);
+            }
             if let Some(s) = &sim {
                 s.set_object(Some(params.object()));
                 s.set_load(0.0);
@@ -251,6 +271,7 @@ pub fn run(a: CollectArgs) -> anyhow::Result<()> {
                     demonstrator: Demonstrator::new(scene),
                     sim: sim.as_ref(),
                     stalled: false,
+                    slack_deg: 0.0,
                 }),
                 steps,
             )

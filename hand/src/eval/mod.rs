@@ -256,6 +256,7 @@ impl TrialSpec {
                 centre,
                 durations,
                 stall_s: [0.0; 2],
+                grip_sag: None,
             },
             held_out,
             held_out_settings: which,
@@ -461,17 +462,25 @@ pub fn run_trial(
         let forces = sim.normal_forces_n(object.between_fingers());
         let touching = sim.snapshot().in_contact[..5].iter().any(|c| *c);
         object.after_step(t + dt, &g, grip_capacity_n(&forces), touching);
+        if let Some(s) = calibration.sample(&sim.reply()) {
+            history.push(s);
+        }
         tracing::debug!(
-            "trial {} step {step} t {t:.2} {phase:?}: command {:?}, grip {:.2} N of {:.2} N, {:?}",
+            "trial {} step {step} t {t:.2} {phase:?}: command {:?}, grip {:.2} N of {:.2} N, {:?}; \
+             proprio: positions {:?}, touch sum {:.0}",
             spec.index,
             command.map(|c| c.round()),
             grip_capacity_n(&forces),
             spec.params.weight_n,
-            object.place
+            object.place,
+            history.latest().map(|h| h[..NUM_JOINTS]
+                .iter()
+                .map(|p| p.round())
+                .collect::<Vec<_>>()),
+            history
+                .latest()
+                .map_or(0.0, |h| h[NUM_JOINTS..].iter().sum::<f32>())
         );
-        if let Some(s) = calibration.sample(&sim.reply()) {
-            history.push(s);
-        }
     }
     let grasped = grasped_at_lift.unwrap_or(false);
     let kept = grasped && object.touchdown_s.is_some() && object.dropped_s.is_none();

@@ -51,6 +51,25 @@ pub struct EpisodeParams {
     /// perturbed demonstrations). `collect` applies them
     /// ([`Demonstrator::stalled`]); evaluation trials have none.
     pub stall_s: [f64; 2],
+    /// A sag of the grip while the demonstrator holds the object: from
+    /// `start_s` after it closes, for `duration_s`, the simulated fingers
+    /// fall short of the command by up to `depth_deg` (ramped in over
+    /// 0.2 s), so the touch sensors read less while the recorded command
+    /// still says "grip" (`collect --grip-sag`; [`Demonstrator::slack_deg`]).
+    /// A policy whose own command drifts open while it holds finds itself
+    /// in those states, with the demonstrator's answer. None: no sag.
+    pub grip_sag: Option<GripSag>,
+}
+
+/// One sag of the grip ([`EpisodeParams::grip_sag`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GripSag {
+    /// When it starts, seconds after the demonstrator closes.
+    pub start_s: f64,
+    /// How long it lasts, seconds.
+    pub duration_s: f64,
+    /// How far the fingers fall short of the command, degrees.
+    pub depth_deg: f32,
 }
 
 /// The ball's colour for a hue in degrees (full saturation, the red of the
@@ -100,6 +119,7 @@ impl EpisodeParams {
         let stall_s = [stall(0.6), stall(0.3)];
         EpisodeParams {
             stall_s,
+            grip_sag: None,
             object_mm,
             weight_n,
             colour,
@@ -125,6 +145,22 @@ impl EpisodeParams {
         } else {
             min_s
         };
+        self
+    }
+
+    /// The same episode with a sag of the grip in 8 of 10 episodes (drawn
+    /// from `seed` and `episode`, so it repeats): 0.2–1.6 s after the
+    /// close, 0.3–0.9 s long, 5–18° short (the fingers stay on the object;
+    /// they only press less).
+    pub fn with_grip_sag(mut self, seed: u64, episode: u64) -> Self {
+        let mut rng = StdRng::seed_from_u64(
+            seed ^ episode.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ 0x4752_4950_5f53_4147,
+        );
+        self.grip_sag = rng.random_bool(0.8).then(|| GripSag {
+            start_s: rng.random_range(0.2..1.6),
+            duration_s: rng.random_range(0.3..0.9),
+            depth_deg: rng.random_range(5.0..18.0),
+        });
         self
     }
 
@@ -383,6 +419,23 @@ impl Demonstrator {
             .any(|(at, d)| at.is_some_and(|a| t >= a && t < a + d))
     }
 
+    /// How far the simulated fingers fall short of the command at `step`,
+    /// degrees ([`EpisodeParams::grip_sag`]; 0 outside a sag, and once the
+    /// demonstrator has opened).
+    pub fn slack_deg(&self, step: u64) -> f32 {
+        let (Some(sag), Some(closed)) = (self.scene.params.grip_sag, self.closed_at) else {
+            return 0.0;
+        };
+        if self.opened_at.is_some() {
+            return 0.0;
+        }
+        let into = step as f64 / self.scene.hz - closed - sag.start_s;
+        if !(0.0..sag.duration_s).contains(&into) {
+            return 0.0;
+        }
+        sag.depth_deg * (into / 0.2).min(1.0) as f32
+    }
+
     /// The grip for the episode's object: 20° past the contact angle on
     /// the fingers and the thumb flexor, the thumb rotator in opposition.
     pub fn grip(&self) -> [f32; NUM_JOINTS] {
@@ -467,6 +520,41 @@ mod tests {
                 .with_wait(5, 1, 1.0, 3.0)
                 .durations[1]
         );
+    }
+
+    #[test]
+    fn a_grip_sag_comes_only_while_the_demonstrator_holds() {
+        let mut sagged = 0;
+        for e in 0..20 {
+            let p = EpisodeParams::draw(4, e).with_grip_sag(4, e);
+            assert_eq!(p, EpisodeParams::draw(4, e).with_grip_sag(4, e));
+            let mut plain = p;
+            plain.grip_sag = None;
+            assert_eq!(plain, EpisodeParams::draw(4, e));
+            let scene = EpisodeScene::new(p, 80, 64, 30.0);
+            let mut d = Demonstrator::new(scene.clone());
+            let mut most = 0f32;
+            for s in 0..scene.steps() {
+                d.target(s);
+                let slack = d.slack_deg(s);
+                if slack > 0.0 {
+                    assert!(
+                        matches!(d.state(), Grasp::Closed | Grasp::Lifted),
+                        "{e} {s}"
+                    );
+                }
+                most = most.max(slack);
+            }
+            match p.grip_sag {
+                Some(g) => {
+                    assert!((5.0..18.0).contains(&g.depth_deg));
+                    assert!(most > 0.0 && most <= g.depth_deg, "{e}: {most}");
+                    sagged += 1;
+                }
+                None => assert_eq!(most, 0.0),
+            }
+        }
+        assert!((10..20).contains(&sagged), "{sagged} of 20");
     }
 
     #[test]
