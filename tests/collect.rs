@@ -140,7 +140,7 @@ fn collect_refuses_bad_setups_with_one_line() {
     let taken = dir.path().join("taken");
     std::fs::create_dir(&taken).unwrap();
     std::fs::write(taken.join("x"), b"x").unwrap();
-    let cases: [(&[&str], &str); 7] = [
+    let cases: [(&[&str], &str); 8] = [
         (
             &[
                 "--hand",
@@ -214,6 +214,17 @@ fn collect_refuses_bad_setups_with_one_line() {
                 "1..2",
             ],
             "--wait-seconds sets the scripted scene's wait",
+        ),
+        (
+            &[
+                "--hand",
+                "sim",
+                "--synthetic",
+                "--teleop",
+                "keys",
+                "--grip-sag",
+            ],
+            "--grip-sag perturbs the scripted demonstrations",
         ),
     ];
     for (args, want) in cases {
