@@ -298,3 +298,72 @@ fn collect_refuses_bad_setups_with_one_line() {
         "nothing created on a refused setup"
     );
 }
+
+/// `--grip-sag`: while the demonstrator holds the object on the table, the
+/// touch readings drop under a command that still says "grip".
+#[test]
+fn a_grip_sag_lowers_the_touch_readings_under_a_held_command() {
+    use autograsp_hand::teleop::scripted::EpisodeParams;
+    // An episode whose sag is deep, comes early while the object is still
+    // on the table, and is not hidden by a stall at the close.
+    let seed = (0..10_000u64)
+        .find(|&s| {
+            let p = EpisodeParams::draw(s, 0).with_grip_sag(s, 0);
+            p.grip_sag.is_some_and(|g| {
+                g.depth_deg >= 10.0 && (0.3..0.6).contains(&g.start_s) && g.duration_s >= 0.5
+            }) && p.stall_s[0] == 0.0
+                && p.durations[1] >= 1.2
+        })
+        .expect("such an episode");
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("sag");
+    let run = bin()
+        .args([
+            "collect",
+            "--hand",
+            "sim",
+            "--synthetic",
+            "--teleop",
+            "scripted",
+        ])
+        .args([
+            "--grip-sag",
+            "--episodes",
+            "1",
+            "--seed",
+            &seed.to_string(),
+            "--out",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let data = rows(&out.join("data/chunk-000/file-000.parquet"));
+    let actions: Vec<Vec<f32>> = data.iter().map(|r| floats(r, "action")).collect();
+    let states: Vec<Vec<f32>> = data
+        .iter()
+        .map(|r| floats(r, "observation.state"))
+        .collect();
+    let pressed = (0..states.len())
+        .find(|&i| force(&states[i]) > 100.0)
+        .expect("a grasp");
+    // The next 0.9 s: the object still on the table, the command the grip.
+    let window = pressed..(pressed + 27).min(states.len());
+    let grip = actions[pressed][0];
+    assert!(
+        window.clone().all(|i| (actions[i][0] - grip).abs() < 0.5),
+        "seed {seed}: the recorded command holds the grip"
+    );
+    let forces: Vec<f32> = window.map(|i| force(&states[i])).collect();
+    let (lo, hi) = forces
+        .iter()
+        .fold((f32::MAX, 0f32), |(lo, hi), f| (lo.min(*f), hi.max(*f)));
+    assert!(
+        lo <= 0.55 * hi,
+        "seed {seed}: the sag shows in the touch readings: {forces:?}"
+    );
+}
