@@ -140,11 +140,15 @@ impl EpisodeParams {
         let mut rng = StdRng::seed_from_u64(
             seed ^ episode.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ 0x5741_4954_5f53_4543,
         );
-        self.durations[1] = if max_s > min_s {
-            rng.random_range(min_s..=max_s)
-        } else {
-            min_s
-        };
+        // A range that is not one (non-finite or not positive) leaves the
+        // drawn wait.
+        if min_s.is_finite() && max_s.is_finite() && min_s > 0.0 {
+            self.durations[1] = if max_s > min_s {
+                rng.random_range(min_s..=max_s)
+            } else {
+                min_s
+            };
+        }
         self
     }
 
@@ -511,6 +515,8 @@ mod tests {
             back.durations[1] = p.durations[1];
             assert_eq!(back, p);
             assert_eq!(p.with_wait(5, e, 1.5, 1.5).durations[1], 1.5);
+            assert_eq!(p.with_wait(5, e, f64::NAN, 2.0), p);
+            assert_eq!(p.with_wait(5, e, 0.0, 2.0), p);
         }
         assert_ne!(
             EpisodeParams::draw(5, 0)
