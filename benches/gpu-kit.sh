@@ -76,7 +76,10 @@ cargo test --profile "$profile" --no-run --message-format=json $select \
     >"$stage/cargo.json" || die "building the GPU tests failed"
 python3 - "$stage/cargo.json" >"$stage/tests.txt" <<'EOF' || die "binaries missing from cargo's messages"
 import json, sys
-want = {("bin", "autograsp"), ("test", "gpu_ops"), ("test", "gpu_decoder")}
+# (kind, name) -> whether the artifact is a libtest harness. `cargo test`
+# also builds src/main.rs as a unit-test harness, a second executable of
+# kind "bin" named autograsp (profile.test true): that one is not the CLI.
+want = {("bin", "autograsp"): False, ("test", "gpu_ops"): True, ("test", "gpu_decoder"): True}
 found = {}
 for line in open(sys.argv[1]):
     try:
@@ -86,8 +89,12 @@ for line in open(sys.argv[1]):
     if m.get("reason") != "compiler-artifact" or not m.get("executable"):
         continue
     t = m.get("target", {})
+    harness = bool(m.get("profile", {}).get("test"))
     for kind in t.get("kind", []):
-        if (kind, t.get("name")) in want:
+        key = (kind, t.get("name"))
+        if want.get(key) is harness:
+            if found.get(t["name"], m["executable"]) != m["executable"]:
+                sys.exit("two executables for %s %s: %s and %s" % (kind, t["name"], found[t["name"]], m["executable"]))
             found[t["name"]] = m["executable"]
 if len(found) != len(want):
     sys.exit("found only %s" % sorted(found))
@@ -102,6 +109,10 @@ strip_to() {
 while read -r name exe; do
     strip_to "$exe" "$stage/bin/$name" || die "cannot strip $exe"
 done <"$stage/tests.txt"
+# The packed CLI must be the CLI (`autograsp X.Y.Z`), not a test harness.
+cli_version=$("$stage/bin/autograsp" --version 2>&1 </dev/null) || true
+[[ "$cli_version" == "autograsp "[0-9]* ]] ||
+    die "$(sed -n 's/^autograsp //p' "$stage/tests.txt") is not the autograsp CLI: --version printed '${cli_version:0:200}'"
 cp -L "$loader" "$stage/lib/libvulkan.so.1" || die "cannot copy $loader"
 for fx in tiny paper256; do
     mkdir -p "$stage/fixtures/$fx"

@@ -136,6 +136,7 @@ else
 fi
 
 # ---------------------------------------------------------------- steps
+failed_outputs=()
 # step NAME LIMIT_S OUTFILE CMD...: run with a time limit, stdout to
 # OUTFILE, stderr to OUTFILE.err (the same file for `-`).
 step() {
@@ -158,6 +159,7 @@ step() {
     local dt=$(($(date +%s) - t0))
     [[ $rc -eq 124 || $rc -eq 137 ]] && log "step $name ran past its ${limit}s limit"
     printf '%s\t%s\t%s\n' "$name" "$rc" "$dt" >>"$res/steps.tsv"
+    [[ $rc -ne 0 ]] && failed_outputs+=("$name:$res/$file")
     log "step $name: exit $rc in ${dt}s"
 }
 
@@ -201,6 +203,17 @@ step gpu_decoder 105 test-gpu-decoder.txt "$bin/gpu_decoder" --test-threads=1 ${
 failed=$(awk -F'\t' 'NR > 1 && $2 != 0 { printf "%s(%s) ", $1, $2 }' "$res/steps.tsv")
 if [[ -n "$failed" ]]; then
     log "done in $(($(date +%s) - started)) s; failed: $failed(see $res/steps.tsv and the .err files)"
+    # What each failed step last wrote, so that a log that is all one has
+    # (CI's) says why.
+    for entry in "${failed_outputs[@]}"; do
+        name=${entry%%:*}
+        file=${entry#*:}
+        for f in "$file" "$file.err"; do
+            [[ -s "$f" ]] || continue
+            echo "--- step $name: the last lines of $f" >&2
+            tail -n 15 "$f" >&2
+        done
+    done
     exit 1
 fi
 log "done in $(($(date +%s) - started)) s; every step exited 0; results in $res"
