@@ -1,7 +1,7 @@
 //! `autograsp eval` and its core (`autograsp_hand::eval`): the grip
-//! physics and criteria on controllers whose outcome is known, and the
-//! command's JSON on a tiny random-weight model. A few trials each (about
-//! 10 s of CPU in a debug build).
+//! physics and criteria on controllers whose outcome is known, the
+//! command's JSON on a tiny random-weight model, and the shipped policy in
+//! closed loop. A few trials each (about 20 s of CPU in a debug build).
 
 use std::process::Command;
 
@@ -192,5 +192,55 @@ fn eval_names_a_missing_shipped_policy() {
     assert!(
         err.contains("AUTOGRASP_POLICY=/nonexistent/sim-grasp.safetensors: no such file"),
         "{err}"
+    );
+}
+
+/// The shipped policy (`train/policies/sim-grasp.safetensors`, what `demo`
+/// and `eval` run by default) in closed loop: on the first six trials of
+/// the reported seed it grasps as the object comes near, keeps it through
+/// the lift, hold and lower, and lets go after the set-down, in most
+/// trials. Random weights grasp nothing (the lower bound is 0), so a
+/// broken, untrained or mis-loaded policy fails here.
+#[test]
+fn the_shipped_policy_grasps_holds_and_releases() {
+    let out = Command::new(env!("CARGO_BIN_EXE_autograsp"))
+        .args([
+            "eval",
+            "--trials",
+            "6",
+            "--seed",
+            "1",
+            "--no-bounds",
+            "--device",
+            "cpu",
+            "--json",
+        ])
+        .env_remove("AUTOGRASP_POLICY")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let policy = v["policy"].as_str().unwrap();
+    assert!(policy.contains("sim-grasp"), "{policy}");
+    let trials = v["per_trial"].as_array().unwrap();
+    assert_eq!(trials.len(), 6);
+    let mut succeeded = 0;
+    for t in trials {
+        if t["success"] == true {
+            succeeded += 1;
+            assert!(t["grasped"] == true && t["kept"] == true && t["released"] == true);
+            let grasp = t["time_to_grasp_s"].as_f64().unwrap();
+            let release = t["time_to_release_s"].as_f64().unwrap();
+            assert!(grasp > 0.0 && release >= 0.0 && release < 1.0, "{t}");
+        }
+    }
+    assert!(
+        succeeded >= 4,
+        "{succeeded} of 6 trials succeeded: {}",
+        serde_json::to_string_pretty(&v).unwrap()
     );
 }
