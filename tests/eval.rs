@@ -235,7 +235,7 @@ fn the_shipped_policy_grasps_holds_and_releases() {
             assert!(t["grasped"] == true && t["kept"] == true && t["released"] == true);
             let grasp = t["time_to_grasp_s"].as_f64().unwrap();
             let release = t["time_to_release_s"].as_f64().unwrap();
-            assert!(grasp > 0.0 && release >= 0.0 && release < 1.0, "{t}");
+            assert!(grasp > 0.0 && (0.0..1.0).contains(&release), "{t}");
         }
     }
     assert!(
