@@ -151,12 +151,15 @@ fn a_weak_grip_drops_a_heavy_object() {
     assert!(r.grasped && r.kept, "{r:#?}");
 }
 
-#[test]
-fn eval_json_reports_the_rates_and_every_trial() {
+/// `autograsp eval ARGS --device cpu --json` (the shipped policy unless
+/// ARGS name another, whatever `AUTOGRASP_POLICY` says), which must
+/// succeed: its JSON.
+fn eval_json(args: &[&str]) -> serde_json::Value {
     let out = Command::new(env!("CARGO_BIN_EXE_autograsp"))
-        .args([
-            "eval", "--random", "--trials", "2", "--seed", "4", "--device", "cpu", "--json",
-        ])
+        .arg("eval")
+        .args(args)
+        .args(["--device", "cpu", "--json"])
+        .env_remove("AUTOGRASP_POLICY")
         .output()
         .unwrap();
     assert!(
@@ -164,7 +167,12 @@ fn eval_json_reports_the_rates_and_every_trial() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn eval_json_reports_the_rates_and_every_trial() {
+    let v = eval_json(&["--random", "--trials", "2", "--seed", "4"]);
     assert_eq!(v["trials"], 2);
     for k in ["sr_rg", "sr_trial"] {
         let x = v[k].as_f64().unwrap();
@@ -203,27 +211,7 @@ fn eval_names_a_missing_shipped_policy() {
 /// broken, untrained or mis-loaded policy fails here.
 #[test]
 fn the_shipped_policy_grasps_holds_and_releases() {
-    let out = Command::new(env!("CARGO_BIN_EXE_autograsp"))
-        .args([
-            "eval",
-            "--trials",
-            "6",
-            "--seed",
-            "1",
-            "--no-bounds",
-            "--device",
-            "cpu",
-            "--json",
-        ])
-        .env_remove("AUTOGRASP_POLICY")
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = eval_json(&["--trials", "6", "--seed", "1", "--no-bounds"]);
     let policy = v["policy"].as_str().unwrap();
     assert!(policy.contains("sim-grasp"), "{policy}");
     let trials = v["per_trial"].as_array().unwrap();
