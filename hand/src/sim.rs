@@ -443,14 +443,8 @@ impl HandModel {
             let contact = object.and_then(|o| o.contact_angle_deg(j));
             let (want_v, target) = match self.drive[j] {
                 Drive::Position(t) => {
-                    // `set_faults` does not validate: a bad slack is none.
-                    let slack = faults.slack_deg[j];
-                    let slack = if slack.is_finite() {
-                        slack.clamp(0.0, 90.0)
-                    } else {
-                        0.0
-                    };
-                    let t = (t - slack).clamp(lo, hi);
+                    // The slack is validated (0 to 90°) on its way in.
+                    let t = (t - faults.slack_deg[j]).clamp(lo, hi);
                     // Exact first-order step, then the speed limit.
                     let next = t + (pos - t) * (-dt / tau).exp();
                     ((next - pos) / dt.max(1e-6), t)
@@ -777,9 +771,12 @@ impl SimHand {
         self.shared.lock().faults.clone()
     }
 
-    /// Replaces the faults in force.
-    pub fn set_faults(&self, faults: Faults) {
+    /// Replaces the faults in force; faults that [`Faults::validate`]
+    /// refuses are refused, and the ones in force stay.
+    pub fn set_faults(&self, faults: Faults) -> Result<(), SimError> {
+        faults.validate()?;
         self.shared.lock().faults = faults;
+        Ok(())
     }
 
     /// Replaces the object between the fingers.
@@ -1282,16 +1279,6 @@ mod tests {
         assert_eq!(m.snap.touch[0], 0);
         faults.slack_deg[2] = f32::NAN;
         assert!(faults.validate().is_err());
-        // Unvalidated, a NaN slack is none: the positions stay finite.
-        for _ in 0..50 {
-            m.step(0.002, &cfg, obj, 0.0, &faults);
-        }
-        assert!(m.snap.positions_deg.iter().all(|p| p.is_finite()));
-        assert!(
-            (m.snap.positions_deg[2] - 50.0).abs() < 0.5,
-            "{}",
-            m.snap.positions_deg[2]
-        );
         faults.slack_deg[2] = 91.0;
         assert!(faults.validate().is_err());
     }

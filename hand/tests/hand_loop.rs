@@ -321,7 +321,8 @@ fn stalled_hand() {
         sim.set_faults(Faults {
             stalled: [true, true, false, false, false, false],
             ..Faults::default()
-        });
+        })
+        .unwrap();
     });
     let s = run.result.expect("run");
     assert_rate(&s, 30.0);
@@ -654,9 +655,10 @@ fn replies_without_touch_once_running_are_counted_not_zeros() {
         sim.set_faults(Faults {
             force_variant: Some(ReplyVariant::V3),
             ..Faults::default()
-        });
+        })
+        .unwrap();
         std::thread::sleep(Duration::from_millis(400));
-        sim.set_faults(Faults::default());
+        sim.set_faults(Faults::default()).unwrap();
     });
     let s = run.result.expect("run");
     assert!(s.counts.replies_without_touch > 0, "{s}");

@@ -296,7 +296,8 @@ fn fault_dropped_replies() {
     sim.set_faults(Faults {
         drop_reply_prob: 1.0,
         ..Faults::default()
-    });
+    })
+    .unwrap();
     link.send(&cmd).unwrap();
     assert!(link.recv(Duration::from_millis(100)).unwrap().is_none());
     std::thread::sleep(Duration::from_millis(300));
@@ -333,7 +334,8 @@ fn fault_corrupted_replies_and_garbage() {
     sim.set_faults(Faults {
         garbage_prob: 1.0,
         ..Faults::default()
-    });
+    })
+    .unwrap();
     for _ in 0..20 {
         assert!(ask(&mut link, &cmd).is_some(), "reply lost to garbage");
     }
@@ -346,7 +348,8 @@ fn fault_stalled_joint() {
     sim.set_faults(Faults {
         stalled: [false, true, false, false, false, false],
         ..Faults::default()
-    });
+    })
+    .unwrap();
     let mut link = open(&sim);
     let r = drive(
         &mut link,
@@ -357,6 +360,11 @@ fn fault_stalled_joint() {
     assert!(r.positions_deg()[1].abs() < 0.1, "stalled joint moved");
     assert!((r.positions_deg()[0] - 40.0).abs() < 1.0);
     assert!(r.joint_overridden(1) && !r.joint_overridden(0));
+    // Faults out of range are refused, and the ones in force stay.
+    let mut bad = Faults::default();
+    bad.slack_deg[2] = f32::NAN;
+    assert!(sim.set_faults(bad).is_err());
+    assert!(sim.faults().stalled[1], "the stall is still in force");
 }
 
 #[test]

@@ -129,7 +129,10 @@ impl TargetSource for LoadedDemonstrator<'_> {
                 let mut f = autograsp_hand::sim::Faults::default();
                 f.stalled[..5].fill(stalled);
                 f.slack_deg[..5].fill(slack);
-                sim.set_faults(f);
+                // The demonstrator's slack is 5-18°: always in range.
+                if let Err(e) = sim.set_faults(f) {
+                    tracing::warn!("the grip sag's faults were refused: {e}");
+                }
             }
         }
         target
@@ -261,7 +264,8 @@ pub fn run(a: CollectArgs) -> anyhow::Result<()> {
             if let Some(s) = &sim {
                 s.set_object(Some(params.object()));
                 s.set_load(0.0);
-                s.set_faults(autograsp_hand::sim::Faults::default());
+                s.set_faults(autograsp_hand::sim::Faults::default())
+                    .context("resetting the simulated hand's faults")?;
             }
             let scene = EpisodeScene::new(params, model.image_width, model.image_height, hz);
             let steps = episode_steps.unwrap_or(scene.steps());
